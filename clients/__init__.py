@@ -1,0 +1,1 @@
+"""Subscribers of the perception stream: the shared controller, the dashboard, tools."""

@@ -1,0 +1,1 @@
+"""Capture processes that publish RgbdFrame: OpenNI2 devices, recordings, synthetic scenes."""

@@ -1,0 +1,75 @@
+"""Control messages: the user's joystick, odometry, velocity commands and controller status."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+from pydantic import Field
+
+from schemas.base import WireModel
+
+
+class ControlMode(str, Enum):
+    """What the shared controller is doing."""
+
+    UNKNOWN = "unknown"
+    STOP = "stop"
+    SHARED = "shared"
+    DOOR = "door"
+    DESK = "desk"
+    BED = "bed"
+
+
+class UserCommand(WireModel):
+    """The user's joystick command."""
+
+    robot: str = Field(default="jiaolong", min_length=1, max_length=64, description="Robot id.")
+    stamp_ns: int = Field(ge=0, description="When the command was read, ns since epoch.")
+    v_mps: float = Field(ge=-3, le=3, description="Requested forward speed, m/s.")
+    omega_radps: float = Field(ge=-6, le=6, description="Requested turn rate, rad/s, CCW > 0.")
+
+
+class Odometry(WireModel):
+    """The chair's pose and velocity from wheel encoders, in the odometry frame."""
+
+    robot: str = Field(default="jiaolong", min_length=1, max_length=64, description="Robot id.")
+    stamp_ns: int = Field(ge=0, description="Measurement time, ns since epoch.")
+    x_m: float = Field(description="Position x, metres.")
+    y_m: float = Field(description="Position y, metres.")
+    yaw_rad: float = Field(description="Heading, radians, CCW from +x.")
+    v_mps: float = Field(default=0.0, description="Forward speed, m/s.")
+    omega_radps: float = Field(default=0.0, description="Turn rate, rad/s.")
+
+
+class VelocityCommand(WireModel):
+    """The command sent to the motor controller."""
+
+    robot: str = Field(default="jiaolong", min_length=1, max_length=64, description="Robot id.")
+    stamp_ns: int = Field(ge=0, description="When the command was computed, ns since epoch.")
+    v_mps: float = Field(ge=-3, le=3, description="Forward speed, m/s.")
+    omega_radps: float = Field(ge=-6, le=6, description="Turn rate, rad/s, CCW > 0.")
+    mode: ControlMode = Field(default=ControlMode.UNKNOWN, description="Controller mode.")
+    user_weight: float = Field(
+        default=1.0, ge=0, le=1, description="k: weight of the user's command (1 = all user)."
+    )
+
+
+class ControllerStatus(WireModel):
+    """What the controller is doing and what it tells the user."""
+
+    robot: str = Field(default="jiaolong", min_length=1, max_length=64, description="Robot id.")
+    stamp_ns: int = Field(ge=0, description="Status time, ns since epoch.")
+    mode: ControlMode = Field(default=ControlMode.UNKNOWN, description="Controller mode.")
+    target_id: int = Field(default=0, ge=0, description="Track id of the target, 0 = none.")
+    target_label: str | None = Field(default=None, max_length=64, description="Target class.")
+    message: str = Field(default="", max_length=512, description="Sentence for the user.")
+    refused: str | None = Field(
+        default=None, max_length=512, description="Why a target behaviour was refused."
+    )
+    safety: float = Field(default=0.0, ge=0, le=1, description="Safety indicator.")
+    comfort: float = Field(default=0.0, ge=0, le=1, description="Comfort indicator.")
+    obedience: float = Field(default=0.0, ge=0, le=1, description="Obedience indicator.")
+    user_weight: float = Field(default=1.0, ge=0, le=1, description="k, the user's weight.")
+    stale_inputs: list[str] = Field(
+        default_factory=list, max_length=16, description="Inputs too old to trust."
+    )

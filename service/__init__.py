@@ -1,0 +1,1 @@
+"""Perception daemon: the pure core (vision2d, vision3d, pipeline) and its Zenoh adapters."""

@@ -1,0 +1,233 @@
+"""Local features (keypoints + descriptors) computed once per frame and shared by every stage."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.vision2d.errors import ImageError
+
+logger = logging.getLogger(__name__)
+
+Descriptor = Literal["sift", "rootsift", "orb", "akaze"]
+DESCRIPTORS: tuple[str, ...] = ("sift", "rootsift", "orb", "akaze")
+
+#: Per descriptor: (descriptor length, dtype name). AKAZE is OpenCV's full-size MLDB (486 bits).
+DESCRIPTOR_SHAPES: dict[str, tuple[int, str]] = {
+    "sift": (128, "float32"),
+    "rootsift": (128, "float32"),
+    "orb": (32, "uint8"),
+    "akaze": (61, "uint8"),
+}
+
+
+def is_binary_descriptor(descriptor: str) -> bool:
+    """True for descriptors compared by Hamming distance (ORB, AKAZE)."""
+    return DESCRIPTOR_SHAPES[descriptor][1] == "uint8"
+
+
+class FeatureConfig(BaseModel):
+    """How keypoints and descriptors are computed (one per model; hashable, so detectors cache)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    descriptor: Descriptor = Field(default="sift", description="Keypoint detector + descriptor.")
+    max_features: int = Field(
+        default=1000, ge=16, le=20000, description="Keep at most this many keypoints, strongest."
+    )
+    working_width_px: int | None = Field(
+        default=640,
+        ge=64,
+        description="Downscale wider images to this width before detection (None: never).",
+    )
+    sift_contrast_threshold: float = Field(default=0.04, gt=0, description="SIFT DoG threshold.")
+    sift_edge_threshold: float = Field(default=10.0, gt=0, description="SIFT edge rejection.")
+    orb_fast_threshold: int = Field(default=20, ge=1, description="ORB FAST threshold.")
+    akaze_threshold: float = Field(default=0.001, gt=0, description="AKAZE detector threshold.")
+
+
+@dataclass(frozen=True)
+class Features:
+    """Keypoints and descriptors of one image.
+
+    Attributes:
+        xy: (N, 2) float32 keypoint positions (u, v) in full-resolution pixels.
+        descriptors: (N, D) float32 (SIFT, RootSIFT) or uint8 (ORB, AKAZE, packed bits).
+        sizes: (N,) float32 keypoint diameters in full-resolution pixels.
+        angles: (N,) float32 keypoint orientations in degrees.
+        image_size: (width, height) of the full-resolution image in pixels.
+        descriptor: which descriptor produced ``descriptors``.
+    """
+
+    xy: np.ndarray
+    descriptors: np.ndarray
+    sizes: np.ndarray
+    angles: np.ndarray
+    image_size: tuple[int, int]
+    descriptor: str = "sift"
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+    @property
+    def is_binary(self) -> bool:
+        """True when descriptors are packed bits (Hamming distance)."""
+        return self.descriptors.dtype == np.uint8
+
+    def select(self, index: np.ndarray) -> Features:
+        """Return the subset of keypoints given by a boolean mask or an index array."""
+        return Features(
+            xy=self.xy[index],
+            descriptors=self.descriptors[index],
+            sizes=self.sizes[index],
+            angles=self.angles[index],
+            image_size=self.image_size,
+            descriptor=self.descriptor,
+        )
+
+    @classmethod
+    def empty(cls, descriptor: str, image_size: tuple[int, int] = (0, 0)) -> Features:
+        """A keypoint-free result with correctly shaped, typed arrays."""
+        dim, dtype = DESCRIPTOR_SHAPES[descriptor]
+        return cls(
+            xy=np.zeros((0, 2), np.float32),
+            descriptors=np.zeros((0, dim), dtype),
+            sizes=np.zeros(0, np.float32),
+            angles=np.zeros(0, np.float32),
+            image_size=image_size,
+            descriptor=descriptor,
+        )
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """Convert an image to 8-bit grayscale.
+
+    Args:
+        image: (H, W) gray, (H, W, 3) BGR or (H, W, 4) BGRA; uint8, uint16, bool or float in [0, 1].
+
+    Returns:
+        (H, W) uint8.
+
+    Raises:
+        ImageError: when the array is not an image.
+    """
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        shape = getattr(image, "shape", None)
+        raise ImageError(f"not an image: shape={shape}; expected (H, W) or (H, W, 3|4)")
+    img = image
+    if img.dtype == np.bool_:
+        img = img.astype(np.uint8) * 255
+    elif img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        f = np.asarray(img, dtype=np.float32)
+        if float(np.nanmax(f)) <= 1.0:
+            f = f * 255.0
+        img = np.clip(np.nan_to_num(f), 0, 255).astype(np.uint8)
+    if img.ndim == 3:
+        channels = img.shape[2]
+        if channels == 1:
+            img = img[:, :, 0]
+        elif channels == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        elif channels == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+        else:
+            raise ImageError(f"not an image: {channels} channels; expected 1, 3 or 4")
+    return np.ascontiguousarray(img)
+
+
+_local = threading.local()
+
+
+def _detector(config: FeatureConfig) -> Any:
+    """One cv2 detector per config and per thread (cv2 Feature2D objects are not re-entrant)."""
+    cache: dict[FeatureConfig, Any] | None = getattr(_local, "detectors", None)
+    if cache is None:
+        cache = {}
+        _local.detectors = cache
+    det = cache.get(config)
+    if det is None:
+        if config.descriptor in ("sift", "rootsift"):
+            det = cv2.SIFT_create(
+                nfeatures=config.max_features,
+                contrastThreshold=config.sift_contrast_threshold,
+                edgeThreshold=config.sift_edge_threshold,
+            )
+        elif config.descriptor == "orb":
+            det = cv2.ORB_create(nfeatures=config.max_features, fastThreshold=config.orb_fast_threshold)
+        else:
+            det = cv2.xfeatures2d.AKAZE_create(threshold=config.akaze_threshold)
+        cache[config] = det
+        logger.debug("event=detector_created descriptor=%s", config.descriptor)
+    return det
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelović & Zisserman 2012): L1-normalise, then element-wise square root.
+
+    Args:
+        descriptors: (N, 128) SIFT descriptors, non-negative.
+
+    Returns:
+        (N, 128) float32, each row of unit L2 norm (Hellinger kernel becomes a dot product).
+    """
+    d = descriptors.astype(np.float32)
+    d /= d.sum(axis=1, keepdims=True) + 1e-7
+    return np.sqrt(d, out=d)
+
+
+def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> Features:
+    """Detect keypoints and compute descriptors.
+
+    The image is converted to grayscale and, when wider than ``config.working_width_px``,
+    downscaled first; keypoint positions and sizes are mapped back to full-resolution pixels.
+
+    Args:
+        image: (H, W) gray or (H, W, 3) BGR image (see :func:`to_gray` for accepted dtypes).
+        config: feature settings; ``FeatureConfig()`` (SIFT, 1000 keypoints) when None.
+
+    Returns:
+        The :class:`Features` of the image (possibly empty).
+    """
+    cfg = config or FeatureConfig()
+    gray = to_gray(image)
+    h, w = gray.shape
+    scale = 1.0
+    if cfg.working_width_px is not None and w > cfg.working_width_px:
+        scale = cfg.working_width_px / w
+        gray = cv2.resize(
+            gray, (cfg.working_width_px, max(1, round(h * scale))), interpolation=cv2.INTER_AREA
+        )
+    keypoints, desc = _detector(cfg).detectAndCompute(gray, None)
+    if desc is None or len(keypoints) == 0:
+        return Features.empty(cfg.descriptor, (w, h))
+    if cfg.descriptor == "akaze" and len(keypoints) > cfg.max_features:
+        order = np.argsort([-k.response for k in keypoints])[: cfg.max_features]
+        keypoints = [keypoints[i] for i in order]
+        desc = desc[order]
+    xy = cv2.KeyPoint_convert(keypoints).astype(np.float32).reshape(-1, 2)
+    sizes = np.array([k.size for k in keypoints], np.float32)
+    angles = np.array([k.angle for k in keypoints], np.float32)
+    if scale != 1.0:
+        # Pixel centres: u_full + 0.5 = (u_small + 0.5) / scale.
+        xy = (xy + 0.5) / scale - 0.5
+        sizes /= scale
+    if cfg.descriptor == "rootsift":
+        desc = root_sift(desc)
+    elif cfg.descriptor == "sift":
+        desc = desc.astype(np.float32, copy=False)
+    return Features(
+        xy=np.ascontiguousarray(xy, np.float32),
+        descriptors=np.ascontiguousarray(desc),
+        sizes=sizes,
+        angles=angles,
+        image_size=(w, h),
+        descriptor=cfg.descriptor,
+    )
