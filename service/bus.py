@@ -1,0 +1,170 @@
+"""Zenoh adapter: session options shared by every command, and the bridge into asyncio."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import socket
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+DEFAULT_CONFIG = DEPLOY_DIR / "local.json5"
+LOCAL_PORT = 7447
+
+_log_started = False
+
+
+def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
+    """The Zenoh options every command takes: ``--zenoh-config``, ``--connect``, ``--listen``."""
+    g = ap.add_argument_group("zenoh")
+    g.add_argument("--zenoh-config", type=Path, default=None,
+                   help="Zenoh JSON5 config file (default: deploy/zenoh/local.json5 behaviour)")
+    g.add_argument("--mode", choices=("peer", "client", "router"), default=None,
+                   help="Zenoh mode (overrides the config file)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+
+
+def add_log_arg(ap: argparse.ArgumentParser) -> None:
+    """``--log-level`` for every command."""
+    ap.add_argument("--log-level", default="INFO",
+                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+
+
+def setup_logging(level: str) -> None:
+    """One line per event, key=value fields: journald-friendly."""
+    logging.basicConfig(level=getattr(logging, level),
+                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
+
+
+def zenoh_config(
+    config_file: Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+) -> zenoh.Config:
+    """Build a Zenoh config: a file (or the loopback default), then command-line overrides.
+
+    With no file and no endpoints, the session is a loopback peer with multicast scouting off
+    that listens on ``tcp/127.0.0.1:7447`` when that port is free and connects to it otherwise,
+    so that processes started on one machine find each other without any configuration.
+    """
+    if config_file is not None:
+        if not config_file.exists():
+            raise FileNotFoundError(f"zenoh config {config_file} does not exist")
+        conf = zenoh.Config.from_file(str(config_file))
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("mode", json.dumps(mode or "peer"))
+        if not connect and not listen:
+            hub = f"tcp/127.0.0.1:{LOCAL_PORT}"
+            if _port_free(LOCAL_PORT):
+                conf.insert_json5("listen/endpoints", json.dumps([hub]))
+            else:
+                # Someone holds the hub: join it, and listen on an ephemeral loopback port so
+                # that gossip can link the peers directly.
+                conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+                conf.insert_json5("connect/endpoints", json.dumps([hub]))
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return conf
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def open_session(args: argparse.Namespace) -> zenoh.Session:
+    """Open a Zenoh session from parsed ``add_zenoh_args`` options."""
+    global _log_started
+    if not _log_started:
+        zenoh.init_log_from_env_or("error")
+        _log_started = True
+    conf = zenoh_config(args.zenoh_config, mode=args.mode, connect=args.connect,
+                        listen=args.listen)
+    session = zenoh.open(conf)
+    log.info("event=zenoh_open zid=%s", session.info.zid())
+    return session
+
+
+def payload_bytes(sample: Any) -> bytes:
+    """The payload of a sample or reply as bytes."""
+    return bytes(sample.payload.to_bytes())
+
+
+class LatestSlot:
+    """An asyncio slot holding only the newest item: a put over an unread item drops it.
+
+    Fed from Zenoh threads with ``put_threadsafe``; the event loop awaits ``get``. This is the
+    latest-frame-wins buffer: it never queues without bound.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._item: Any = None
+        self._has = False
+        self._event = asyncio.Event()
+        self.dropped = 0
+        self.received = 0
+
+    def put_threadsafe(self, item: Any) -> None:
+        """Called from any thread (a Zenoh callback): never blocks."""
+        self._loop.call_soon_threadsafe(self._put, item)
+
+    def _put(self, item: Any) -> None:
+        self.received += 1
+        if self._has:
+            self.dropped += 1
+        self._item, self._has = item, True
+        self._event.set()
+
+    @property
+    def depth(self) -> int:
+        """Items waiting: 0 or 1."""
+        return 1 if self._has else 0
+
+    async def get(self) -> Any:
+        """The newest item, waiting for one."""
+        while not self._has:
+            self._event.clear()
+            await self._event.wait()
+        item, self._item, self._has = self._item, None, False
+        return item
+
+
+def subscribe_threadsafe(
+    session: zenoh.Session, key: str, on_payload: Callable[[bytes, str], None]
+) -> Any:
+    """Declare a subscriber whose callback hands ``(payload, key)`` on without blocking.
+
+    Exceptions in Zenoh callbacks are swallowed by Zenoh; this wrapper logs them instead.
+    """
+
+    def _cb(sample: Any) -> None:
+        try:
+            on_payload(payload_bytes(sample), str(sample.key_expr))
+        except Exception:  # never let a callback die silently
+            log.exception("event=callback_error key=%s", key)
+
+    return session.declare_subscriber(key, _cb)
