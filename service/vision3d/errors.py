@@ -1,0 +1,32 @@
+"""Domain errors of the 3D module; `locate` turns each into a Detection's `reason`."""
+
+from __future__ import annotations
+
+
+class Vision3dError(Exception):
+    """Base class of every 3D-stage failure; its message becomes a Detection's `reason`."""
+
+    reason: str = "error"
+
+    def __init__(self, message: str, *, reason: str | None = None) -> None:
+        super().__init__(message)
+        if reason is not None:
+            self.reason = reason
+
+
+class BadInputError(Vision3dError):
+    """The frame or the quadrilateral cannot be used (shape, NaN corners, degenerate quad)."""
+
+    reason = "bad_input"
+
+
+class ExtractionError(Vision3dError):
+    """No object cloud could be extracted (no depth in the region, too few points, no cluster)."""
+
+    reason = "extraction_failed"
+
+
+class GeometryError(Vision3dError):
+    """The object cloud does not define a box (flat, too few points, degenerate footprint)."""
+
+    reason = "geometry_failed"

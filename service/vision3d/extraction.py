@@ -1,0 +1,769 @@
+"""Object extraction (thesis §5.2): quadrilateral crop → filters → floor removal → clusters."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.frames import CameraIntrinsics, CameraMount
+from service.vision3d.errors import BadInputError, ExtractionError, Vision3dError
+from service.vision3d.transforms import DOWN_AXIS, LevelFrame, backproject, project
+
+log = logging.getLogger(__name__)
+
+Method = Literal["image", "open3d"]
+Selection = Literal["largest", "fill"]
+
+#: Thesis §6.4 "trade-off parameters based on the class of the object": furniture stands on the
+#: floor (its own top is never a support plane to remove) and can be far bigger than the thesis's
+#: 25000-point cluster limit at 1 cm; small boxes may sit on a table whose top must go.
+DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
+    "desk": {"remove_support_plane": False, "max_cluster_size": 200000},
+    "bed": {"remove_support_plane": False, "max_cluster_size": 200000},
+    "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
+    "door": {"remove_support_plane": False, "max_cluster_size": 200000, "selection": "fill"},
+    "box": {"min_cluster_size": 50},
+}
+
+
+class ExtractionConfig(BaseModel):
+    """Parameters of `extract_object`; defaults are the thesis's (§5.4.1) unless noted."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    method: Method = Field(
+        default="image",
+        description="'image': organized depth-image operations (default, faster at equal "
+        "accuracy); 'open3d': the thesis's PCL pipeline through Open3D.",
+    )
+    voxel_size: float = Field(
+        default=0.01,
+        gt=0,
+        description="Voxel-grid leaf, metres (thesis 1 cm). The image path "
+        "uses it to choose a pixel stride giving about this spacing at the object's depth.",
+    )
+    passthrough_max_m: float = Field(
+        default=4.0, gt=0, description="Pass-through: drop points farther than this along z, m."
+    )
+    passthrough_min_m: float = Field(
+        default=0.0, ge=0, description="Pass-through: drop points nearer than this along z, m."
+    )
+    # Normals and plane removal (thesis: normals, then RANSAC of planes perpendicular to up).
+    normals_radius_m: float = Field(default=0.03, gt=0, description="Normal-estimation radius.")
+    max_nn: int = Field(default=30, ge=3, description="Normal estimation: max neighbours.")
+    distance_threshold: float = Field(
+        default=0.02, gt=0, description="Plane inlier distance, metres (floor and support)."
+    )
+    ransac_n: int = Field(default=3, ge=3, description="RANSAC: points per plane hypothesis.")
+    num_iterations: int = Field(default=200, ge=1, description="RANSAC iterations.")
+    plane_max_tilt_deg: float = Field(
+        default=15.0,
+        gt=0,
+        lt=90,
+        description="A plane is horizontal when its normal is within this angle of the vertical.",
+    )
+    max_planes: int = Field(default=3, ge=0, description="RANSAC plane rounds (open3d path).")
+    remove_floor: bool = Field(default=True, description="Remove the floor plane.")
+    remove_support_plane: bool = Field(
+        default=True, description="Remove a horizontal plane the object stands on (a table top)."
+    )
+    support_min_above_fraction: float = Field(
+        default=0.3,
+        gt=0,
+        lt=1,
+        description="A horizontal plane is a support (not the object's "
+        "own top) when at least this fraction of the remaining points lies above it.",
+    )
+    support_min_points: int = Field(
+        default=50, ge=1, description="Fewest horizontal points that make a support plane."
+    )
+    # Radius outlier removal. Thesis: 50 neighbours in 50 cm; nb 8 in 3 cm keeps the same points
+    # in a third of the time on these clouds (measured, docs/RESULTS.md).
+    nb_points: int = Field(default=8, ge=0, description="Radius outliers: min neighbours.")
+    radius: float = Field(default=0.03, gt=0, description="Radius outliers: radius, metres.")
+    # Euclidean clustering.
+    eps: float = Field(
+        default=0.05, gt=0, description="Cluster tolerance, metres (open3d DBSCAN eps)."
+    )
+    min_points: int = Field(default=1, ge=1, description="DBSCAN density (1 = Euclidean).")
+    min_cluster_size: int = Field(default=100, ge=1, description="Smallest cluster, points.")
+    max_cluster_size: int = Field(default=25000, ge=1, description="Largest cluster, points.")
+    selection: Selection = Field(
+        default="largest",
+        description="'largest' cluster (thesis) or the one that best 'fill's "
+        "the 2D region (bounding-box overlap times density).",
+    )
+    # Image-space path.
+    median_ksize_px: int = Field(
+        default=5, ge=0, description="Median filter on the depth crop (0, 3 or 5 px; 0 = off)."
+    )
+    depth_jump_m: float = Field(
+        default=0.02,
+        ge=0,
+        description="Depth discontinuity between neighbour pixels, constant part, metres.",
+    )
+    depth_jump_per_m2: float = Field(
+        default=0.01,
+        ge=0,
+        description="Depth discontinuity, part growing with z², 1/m.",
+    )
+    min_neighbors: int = Field(
+        default=3, ge=0, le=8, description="Image path outlier filter: fewest valid 8-neighbours."
+    )
+    min_quad_area_px: float = Field(
+        default=64.0, ge=0, description="Smallest quadrilateral area, px²."
+    )
+    class_overrides: dict[str, dict[str, Any]] = Field(
+        default_factory=lambda: {k: dict(v) for k, v in DEFAULT_CLASS_OVERRIDES.items()},
+        description="Per-class parameter overrides, by label.",
+    )
+
+    def for_label(self, label: str | None) -> ExtractionConfig:
+        """This configuration with the overrides of `label` applied (validated)."""
+        over = self.class_overrides.get(label or "", {})
+        if not over:
+            return self
+        data = self.model_dump()
+        data.update(over)
+        return ExtractionConfig.model_validate(data)
+
+
+@dataclass
+class ExtractedObject:
+    """The object cloud cut out of one frame, or a `reason` why there is none.
+
+    Attributes:
+        points_cam: (N, 3) camera-frame points, metres.
+        points_level: (N, 3) the same points in the level frame, metres.
+        pixels_uv: (N, 2) int pixel coordinates of the points in the full image.
+        level: the level frame used.
+        floor_y_m: floor height (level +y) used for floor removal, or None.
+        support_y_m: level-frame height of a removed support plane, or None.
+        method: "image" or "open3d".
+        timings_ms: stage → milliseconds.
+        n_clusters: clusters found before selection.
+        reason: None on success; else a short code ("no_depth", "too_few_points", …).
+        detail: a human-readable explanation when `reason` is set.
+    """
+
+    points_cam: np.ndarray
+    points_level: np.ndarray
+    pixels_uv: np.ndarray
+    level: LevelFrame
+    floor_y_m: float | None
+    support_y_m: float | None = None
+    method: str = "image"
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    n_clusters: int = 0
+    reason: str | None = None
+    detail: str | None = None
+    image_size: tuple[int, int] = (0, 0)
+    step_px: int = 1
+
+    @property
+    def borders(self) -> set[str]:
+        """Image borders ('left', 'right', 'top', 'bottom') the cloud reaches: it is cut there."""
+        out: set[str] = set()
+        if self.pixels_uv.shape[0] == 0 or self.image_size == (0, 0):
+            return out
+        w, h = self.image_size
+        m = self.step_px + 1
+        u, v = self.pixels_uv[:, 0], self.pixels_uv[:, 1]
+        if u.min() < m:
+            out.add("left")
+        if u.max() >= w - m:
+            out.add("right")
+        if v.min() < m:
+            out.add("top")
+        if v.max() >= h - m:
+            out.add("bottom")
+        return out
+
+    @property
+    def ok(self) -> bool:
+        """True when a cloud was extracted."""
+        return self.reason is None
+
+    @property
+    def n_points(self) -> int:
+        """Points in the object cloud."""
+        return int(self.points_cam.shape[0])
+
+    @property
+    def support_level_y_m(self) -> float | None:
+        """Level-frame height of the surface the object stands on (support, else floor)."""
+        return self.support_y_m if self.support_y_m is not None else self.floor_y_m
+
+
+class _Timer:
+    """Accumulates stage durations in milliseconds."""
+
+    def __init__(self, out: dict[str, float]) -> None:
+        self.out = out
+        self.t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.out[stage] = self.out.get(stage, 0.0) + (now - self.t) * 1e3
+        self.t = now
+
+
+@dataclass
+class QuadRoi:
+    """A quadrilateral's bounding box clipped to the image and its polygon mask in that box."""
+
+    u0: int
+    v0: int
+    u1: int
+    v1: int
+    mask: np.ndarray  # (v1 - v0, u1 - u0) bool
+    area_px: float
+
+
+def quad_roi(
+    corners_px: np.ndarray, width: int, height: int, *, min_area_px: float = 64.0
+) -> QuadRoi:
+    """The polygon mask of a quadrilateral, clipped to the image.
+
+    Args:
+        corners_px: (4, 2) (u, v) pixels, any winding; a self-intersecting quad is replaced
+            by its convex hull.
+        width: image width, px.
+        height: image height, px.
+        min_area_px: smallest polygon area (inside the image) accepted, px².
+
+    Raises:
+        BadInputError: wrong shape, non-finite corners, entirely outside the image, or degenerate.
+    """
+    q = np.asarray(corners_px, dtype=np.float64)
+    if q.shape != (4, 2):
+        raise BadInputError(
+            f"corners_px: expected shape (4, 2), got {q.shape}", reason="bad_corners"
+        )
+    if not np.all(np.isfinite(q)):
+        raise BadInputError("corners_px: non-finite corner", reason="bad_corners")
+    u0 = max(0, math.floor(q[:, 0].min()))
+    v0 = max(0, math.floor(q[:, 1].min()))
+    u1 = min(width, math.ceil(q[:, 0].max()) + 1)
+    v1 = min(height, math.ceil(q[:, 1].max()) + 1)
+    if u1 <= u0 or v1 <= v0:
+        raise BadInputError(
+            f"corners_px: quadrilateral {q.round(1).tolist()} lies outside the {width}x{height} "
+            "image",
+            reason="outside_image",
+        )
+    pts: np.ndarray = q.astype(np.float32).reshape(-1, 1, 2)
+    if not cv2.isContourConvex(np.round(pts).astype(np.int32)):
+        pts = np.asarray(cv2.convexHull(pts))
+    mask = np.zeros((v1 - v0, u1 - u0), dtype=np.uint8)
+    shifted = np.round((pts.reshape(-1, 2) - [u0, v0]) * 16).astype(np.int32)
+    cv2.fillPoly(mask, [shifted], 1, lineType=cv2.LINE_8, shift=4)
+    area = float(mask.sum())
+    if area < max(min_area_px, 1.0):
+        raise BadInputError(
+            f"corners_px: degenerate quadrilateral (area {area:.0f} px² inside the image, "
+            f"minimum {min_area_px:.0f})",
+            reason="degenerate_quad",
+        )
+    return QuadRoi(u0, v0, u1, v1, mask.astype(bool), area)
+
+
+def fit_floor_plane(
+    depth_m: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    *,
+    stride_px: int = 4,
+    distance_threshold: float = 0.02,
+    num_iterations: int = 200,
+    max_tilt_deg: float = 40.0,
+    seed: int = 0,
+) -> np.ndarray | None:
+    """Floor plane of a whole frame by RANSAC, for when no mount is given.
+
+    Only planes whose normal is within `max_tilt_deg` of the camera's up (-y) axis are
+    hypotheses; among them the one with most inliers wins and is refined by least squares.
+
+    Args:
+        depth_m: (H, W) depth, metres, NaN = no reading.
+        intrinsics: the frame's intrinsics.
+        stride_px: pixel stride of the sample.
+        distance_threshold: inlier distance, metres.
+        num_iterations: RANSAC hypotheses.
+        max_tilt_deg: largest angle between the plane normal and camera -y, degrees.
+        seed: random seed.
+
+    Returns:
+        (4,) plane (a, b, c, d), unit normal toward the camera (d > 0), or None.
+    """
+    h = depth_m.shape[0]
+    v_start = h // 3  # the floor is in the lower part of the image of a forward camera
+    sub = depth_m[v_start::stride_px, ::stride_px]
+    pts = backproject(sub, intrinsics, 0, v_start, stride_px).reshape(-1, 3)
+    pts = pts[np.isfinite(pts[:, 2])]
+    if pts.shape[0] < 100:
+        return None
+    rng = np.random.default_rng(seed)
+    cos_max = math.cos(math.radians(max_tilt_deg))
+    idx = rng.integers(0, pts.shape[0], size=(num_iterations, 3))
+    a, b, c = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n[ok] /= norm[ok, None]
+    n[n[:, 1] > 0] *= -1  # point up (camera -y)
+    ok &= -n[:, 1] >= cos_max
+    if not ok.any():
+        return None
+    n, a = n[ok], a[ok]
+    d = -np.sum(n * a, axis=1)
+    eval_pts = pts[:: max(1, pts.shape[0] // 3000)]
+    counts = (np.abs(eval_pts @ n.T + d) < distance_threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    if counts[best] < 0.05 * eval_pts.shape[0]:
+        return None
+    inl = pts[np.abs(pts @ n[best] + d[best]) < distance_threshold]
+    centroid = inl.mean(axis=0)
+    _, _, vt = np.linalg.svd(inl - centroid, full_matrices=False)
+    normal = vt[2]
+    if normal[1] > 0:
+        normal = -normal
+    plane = np.array([*normal, -float(normal @ centroid)])
+    if plane[3] < 0:
+        return None  # the camera is below this "floor": not a floor
+    return plane
+
+
+def extract_object(
+    depth_m: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    corners_px: np.ndarray,
+    *,
+    mount: CameraMount | None = None,
+    config: ExtractionConfig | None = None,
+    level: LevelFrame | None = None,
+) -> ExtractedObject:
+    """Cut the object inside a quadrilateral out of an organized depth image.
+
+    Never raises on bad input: the returned object carries a `reason` instead.
+
+    Args:
+        depth_m: (H, W) float depth, metres, NaN (or 0) = no reading, registered to color.
+        intrinsics: the frame's intrinsics (H, W must match).
+        corners_px: (4, 2) quadrilateral (u, v) pixels from the 2D stage.
+        mount: camera-to-base transform; gives the level frame and the floor.
+        config: extraction parameters (use `config.for_label(label)` for class overrides).
+        level: a precomputed level frame (from `prepare_frame`); overrides `mount`.
+
+    Returns:
+        The object cloud (camera and level frames), the floor used, stage timings.
+    """
+    cfg = config or ExtractionConfig()
+    timings: dict[str, float] = {}
+    if level is None:
+        if mount is not None:
+            level = LevelFrame.from_mount(mount)
+        else:
+            plane = fit_floor_plane(np.asarray(depth_m, dtype=np.float32), intrinsics)
+            level = (
+                LevelFrame.from_floor_plane(plane) if plane is not None else LevelFrame.identity()
+            )
+    empty = np.zeros((0, 3))
+    try:
+        depth = np.asarray(depth_m)
+        if depth.shape != (intrinsics.height, intrinsics.width):
+            raise BadInputError(
+                f"depth_m: shape {depth.shape} does not match intrinsics "
+                f"{intrinsics.height}x{intrinsics.width}",
+                reason="bad_depth",
+            )
+        timer = _Timer(timings)
+        roi = quad_roi(
+            corners_px, intrinsics.width, intrinsics.height, min_area_px=cfg.min_quad_area_px
+        )
+        if cfg.method == "open3d":
+            pts, uv, support_y, n_clusters, step = _extract_open3d(
+                depth, intrinsics, roi, level, cfg, timer
+            )
+        else:
+            pts, uv, support_y, n_clusters, step = _extract_image(
+                depth, intrinsics, roi, level, cfg, timer
+            )
+        t0 = time.perf_counter()
+        pts_level = level.to_level(pts)
+        timings["to_level"] = (time.perf_counter() - t0) * 1e3
+        timings["total"] = sum(timings.values())
+        return ExtractedObject(
+            pts,
+            pts_level,
+            uv,
+            level,
+            level.floor_y_m if cfg.remove_floor else None,
+            support_y,
+            cfg.method,
+            timings,
+            n_clusters,
+            image_size=(intrinsics.width, intrinsics.height),
+            step_px=step,
+        )
+    except Vision3dError as exc:
+        timings["total"] = sum(timings.values())
+        return ExtractedObject(
+            empty,
+            empty,
+            np.zeros((0, 2), dtype=np.int32),
+            level,
+            level.floor_y_m,
+            None,
+            cfg.method,
+            timings,
+            0,
+            exc.reason,
+            str(exc),
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Image-space path: every step on the organized depth crop, no kd-tree.
+
+
+def _median_depth(z: np.ndarray, valid: np.ndarray, ksize: int) -> np.ndarray:
+    """Median-filter depth where the whole window is valid; elsewhere keep the raw depth."""
+    if ksize not in (3, 5):
+        return z
+    filled = np.where(valid, z, 0.0).astype(np.float32)
+    med = cv2.medianBlur(filled, ksize)
+    full = cv2.boxFilter(valid.astype(np.float32), -1, (ksize, ksize), normalize=False)
+    return np.where(full >= ksize * ksize - 0.5, med, z)
+
+
+def _jump_broken(z: np.ndarray, cfg: ExtractionConfig) -> np.ndarray:
+    """Mask of the farther pixel of every neighbour pair with a depth discontinuity."""
+    tau = cfg.depth_jump_m + cfg.depth_jump_per_m2 * z * z
+    broken = np.zeros(z.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        dr = z[:, 1:] - z[:, :-1]
+        tr = np.minimum(tau[:, 1:], tau[:, :-1])
+        broken[:, 1:] |= dr > tr
+        broken[:, :-1] |= -dr > tr
+        dd = z[1:, :] - z[:-1, :]
+        td = np.minimum(tau[1:, :], tau[:-1, :])
+        broken[1:, :] |= dd > td
+        broken[:-1, :] |= -dd > td
+    return broken
+
+
+def _vertical_normals(p_level: np.ndarray, cos_max: float, k: int = 2) -> np.ndarray:
+    """Mask of organized points whose image-gradient normal is within the tilt of vertical."""
+    out = np.zeros(p_level.shape[:2], dtype=bool)
+    if p_level.shape[0] <= 2 * k or p_level.shape[1] <= 2 * k:
+        return out
+    du = p_level[k:-k, 2 * k :] - p_level[k:-k, : -2 * k]
+    dv = p_level[2 * k :, k:-k] - p_level[: -2 * k, k:-k]
+    n = np.cross(du, dv)
+    with np.errstate(invalid="ignore"):
+        norm = np.linalg.norm(n, axis=-1)
+        out[k:-k, k:-k] = np.abs(n[..., DOWN_AXIS]) >= cos_max * norm
+    return out
+
+
+def _support_height(
+    height: np.ndarray, horizontal: np.ndarray, cfg: ExtractionConfig
+) -> float | None:
+    """Height (above the floor) of the highest horizontal plane with enough points above it.
+
+    Args:
+        height: (N,) heights above the floor of the remaining points, metres.
+        horizontal: (N,) bool, points whose normal is near vertical.
+        cfg: thresholds.
+    """
+    hz = height[horizontal]
+    if hz.size < cfg.support_min_points:
+        return None
+    bin_m = cfg.distance_threshold
+    lo = float(np.min(hz))
+    idx = ((hz - lo) / bin_m).astype(np.int64)
+    counts = np.bincount(idx)
+    # A plane straddles two bins: score windows of two.
+    pair = counts.astype(np.float64)
+    pair[1:] += counts[:-1]
+    min_count = max(cfg.support_min_points, 0.05 * height.size)
+    for b in range(pair.size - 1, -1, -1):  # highest first
+        if pair[b] < min_count:
+            continue
+        in_plane = (idx == b) | (idx == b - 1)
+        h_plane = float(np.median(hz[in_plane]))
+        above = int(np.count_nonzero(height > h_plane + 2 * cfg.distance_threshold))
+        if above >= cfg.support_min_above_fraction * height.size:
+            return h_plane
+    return None
+
+
+def _select(
+    labels: np.ndarray,
+    stats: np.ndarray,
+    n_labels: int,
+    n_eq_per_px: float,
+    shape: tuple[int, int],
+    cfg: ExtractionConfig,
+) -> tuple[int, int]:
+    """Pick a component label; returns (label, number of admissible components)."""
+    best, best_score, n_ok = -1, -1.0, 0
+    crop_area = float(shape[0] * shape[1])
+    for lab in range(1, n_labels):
+        area = int(stats[lab, cv2.CC_STAT_AREA])
+        n_eq = area * n_eq_per_px
+        if n_eq < cfg.min_cluster_size or n_eq > cfg.max_cluster_size:
+            continue
+        n_ok += 1
+        if cfg.selection == "fill":
+            bbox = float(stats[lab, cv2.CC_STAT_WIDTH] * stats[lab, cv2.CC_STAT_HEIGHT])
+            score = (bbox / crop_area) * math.sqrt(area / max(bbox, 1.0))
+        else:
+            score = float(area)
+        if score > best_score:
+            best, best_score = lab, score
+    return best, n_ok
+
+
+def _extract_image(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    crop = depth[roi.v0 : roi.v1, roi.u0 : roi.u1]
+    probe = crop[::4, ::4][roi.mask[::4, ::4]]
+    probe = probe[np.isfinite(probe) & (probe > 0)]
+    if probe.size == 0:
+        probe = crop[roi.mask]
+        probe = probe[np.isfinite(probe) & (probe > 0)]
+    if probe.size == 0:
+        raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
+    z_med = float(np.median(probe))
+    # The pixel stride that gives about one point per voxel_size at the object's depth.
+    step = max(1, int(cfg.voxel_size * intrinsics.fx / z_med))
+    z = np.array(crop[::step, ::step], dtype=np.float32)
+    inside = roi.mask[::step, ::step]
+    valid = np.isfinite(z) & (z > 0)
+    z[~valid] = np.nan
+    timer.lap("crop")
+    valid &= (z <= cfg.passthrough_max_m) & (z >= cfg.passthrough_min_m)
+    z = np.where(valid, z, np.nan).astype(np.float32)
+    timer.lap("passthrough")
+    if cfg.median_ksize_px:
+        z = np.where(valid, _median_depth(z, valid, cfg.median_ksize_px), np.nan).astype(np.float32)
+    timer.lap("downsample")
+    keep = valid & inside
+    if not keep.any():
+        raise ExtractionError(
+            f"no depth within the pass-through [{cfg.passthrough_min_m}, "
+            f"{cfg.passthrough_max_m}] m inside the quadrilateral",
+            reason="no_depth",
+        )
+    pts = backproject(z, intrinsics, roi.u0, roi.v0, step)
+    p_level = pts @ level.rotation.T
+    support_y: float | None = None
+    if level.floor_y_m is not None:
+        height = level.floor_y_m - p_level[..., DOWN_AXIS]
+        if cfg.remove_floor:
+            with np.errstate(invalid="ignore"):
+                keep &= height > cfg.distance_threshold
+        timer.lap("plane")
+        if cfg.remove_support_plane and keep.any():
+            cos_max = math.cos(math.radians(cfg.plane_max_tilt_deg))
+            horiz = _vertical_normals(p_level, cos_max) & keep
+            timer.lap("normals")
+            h_support = _support_height(height[keep], horiz[keep], cfg)
+            if h_support is not None:
+                with np.errstate(invalid="ignore"):
+                    keep &= height > h_support + cfg.distance_threshold
+                support_y = level.floor_y_m - h_support
+            timer.lap("plane")
+    else:
+        timer.lap("plane")
+    keep &= ~_jump_broken(z, cfg)
+    if cfg.min_neighbors > 0:
+        k8 = keep.astype(np.uint8)
+        nbrs = cv2.boxFilter(
+            k8, cv2.CV_16S, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+        keep &= (nbrs - k8) >= cfg.min_neighbors
+    timer.lap("outliers")
+    n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
+        keep.astype(np.uint8), connectivity=4, ltype=cv2.CV_32S
+    )
+    pixel_m = step * z_med / intrinsics.fx
+    n_eq_per_px = (pixel_m / cfg.voxel_size) ** 2
+    best, n_ok = _select(labels, stats, n_labels, n_eq_per_px, keep.shape, cfg)
+    timer.lap("cluster")
+    if best < 0:
+        n_kept = int(np.count_nonzero(keep))
+        raise ExtractionError(
+            f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
+            f"({n_labels - 1} components, {n_kept * n_eq_per_px:.0f} voxel-equivalent points "
+            "after filtering)",
+            reason="too_few_points",
+        )
+    sel = labels == best
+    rows, cols = np.nonzero(sel)
+    out = pts[rows, cols]
+    uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
+    timer.lap("select")
+    return out, uv, support_y, n_ok, step
+
+
+# ---------------------------------------------------------------------------------------------
+# The thesis's path through Open3D (PCL equivalents).
+
+
+def _extract_open3d(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    import open3d as o3d  # lazy: 0.5-1.2 s and ~210 MB
+
+    crop = np.asarray(depth[roi.v0 : roi.v1, roi.u0 : roi.u1], dtype=np.float64)
+    sel = roi.mask & np.isfinite(crop) & (crop > 0)
+    if not sel.any():
+        raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
+    pts_img = backproject(crop, intrinsics, roi.u0, roi.v0, 1)
+    pts = pts_img[sel]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    timer.lap("crop")
+    pcd = pcd.voxel_down_sample(voxel_size=cfg.voxel_size)
+    timer.lap("downsample")
+    p = np.asarray(pcd.points)
+    keep = (p[:, 2] <= cfg.passthrough_max_m) & (p[:, 2] >= cfg.passthrough_min_m)
+    pcd = pcd.select_by_index(np.flatnonzero(keep).tolist())
+    timer.lap("passthrough")
+    if len(pcd.points) < max(cfg.min_cluster_size, cfg.ransac_n):
+        raise ExtractionError(
+            f"{len(pcd.points)} points after the pass-through, fewer than {cfg.min_cluster_size}",
+            reason="too_few_points",
+        )
+    pcd.estimate_normals(
+        search_param=o3d.geometry.KDTreeSearchParamHybrid(
+            radius=cfg.normals_radius_m, max_nn=cfg.max_nn
+        )
+    )
+    pcd.orient_normals_towards_camera_location(camera_location=np.zeros(3))
+    timer.lap("normals")
+    support_y: float | None = None
+    if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
+        pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg)
+    timer.lap("plane")
+    if cfg.nb_points > 0 and len(pcd.points) > 0:
+        pcd, _ = pcd.remove_radius_outlier(nb_points=cfg.nb_points, radius=cfg.radius)
+    timer.lap("outliers")
+    n = len(pcd.points)
+    if n < cfg.min_cluster_size:
+        raise ExtractionError(
+            f"{n} points after filtering, fewer than {cfg.min_cluster_size}",
+            reason="too_few_points",
+        )
+    labels = np.asarray(pcd.cluster_dbscan(eps=cfg.eps, min_points=cfg.min_points))
+    timer.lap("cluster")
+    pts = np.asarray(pcd.points)
+    best, n_ok = -1, 0
+    best_score = -1.0
+    quad_area = float(roi.mask.size)
+    n_lab = int(labels.max()) + 1 if labels.size else 0
+    counts = np.bincount(labels[labels >= 0], minlength=n_lab) if n_lab else np.zeros(0, int)
+    for lab in range(n_lab):
+        c = int(counts[lab])
+        if c < cfg.min_cluster_size or c > cfg.max_cluster_size:
+            continue
+        n_ok += 1
+        if cfg.selection == "fill":
+            uv = project(pts[labels == lab], intrinsics)
+            w = float(np.ptp(uv[:, 0])) + 1.0
+            h = float(np.ptp(uv[:, 1])) + 1.0
+            z_c = float(np.median(pts[labels == lab, 2]))
+            px_per_pt = (cfg.voxel_size * intrinsics.fx / z_c) ** 2
+            score = (w * h / quad_area) * math.sqrt(min(1.0, c * px_per_pt / (w * h)))
+        else:
+            score = float(c)
+        if score > best_score:
+            best, best_score = lab, score
+    if best < 0:
+        raise ExtractionError(
+            f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
+            f"({n_lab} clusters from {n} points)",
+            reason="too_few_points",
+        )
+    out = pts[labels == best]
+    uv = np.round(project(out, intrinsics)).astype(np.int32)
+    timer.lap("select")
+    z_c = float(np.median(out[:, 2]))
+    return out, uv, support_y, n_ok, max(1, int(cfg.voxel_size * intrinsics.fx / z_c))
+
+
+def _remove_horizontal_planes(
+    o3d: Any, pcd: Any, level: LevelFrame, cfg: ExtractionConfig
+) -> tuple[Any, float | None]:
+    """RANSAC planes perpendicular to the vertical axis: remove the floor and a support plane.
+
+    Each round fits a plane to the points with near-vertical normals that are still candidates;
+    the floor (at the known floor height, or the lowest such plane) and a support plane (one with
+    enough points above it) are removed with everything below them; the object's own top is
+    only taken out of the candidates.
+    """
+    cos_max = math.cos(math.radians(cfg.plane_max_tilt_deg))
+    support_y: float | None = None
+    p = np.asarray(pcd.points)
+    pl = p @ level.rotation.T
+    nl = np.asarray(pcd.normals) @ level.rotation.T
+    alive = np.ones(p.shape[0], dtype=bool)
+    cand = np.abs(nl[:, DOWN_AXIS]) >= cos_max
+    y = pl[:, DOWN_AXIS]
+    floor_y = level.floor_y_m
+    for _ in range(cfg.max_planes):
+        idx = np.flatnonzero(cand & alive)
+        if idx.size < max(cfg.support_min_points, cfg.ransac_n):
+            break
+        plane, inliers = pcd.select_by_index(idx).segment_plane(
+            distance_threshold=cfg.distance_threshold,
+            ransac_n=cfg.ransac_n,
+            num_iterations=cfg.num_iterations,
+        )
+        inl = idx[np.asarray(inliers, dtype=np.int64)]
+        if inl.size < cfg.support_min_points:
+            break
+        normal_l = level.rotation @ np.asarray(plane[:3])
+        if abs(normal_l[DOWN_AXIS]) < cos_max * float(np.linalg.norm(normal_l)):
+            cand[inl] = False
+            continue
+        plane_y = float(np.median(y[inl]))
+        if floor_y is not None:
+            is_floor = abs(plane_y - floor_y) < 0.1
+        else:
+            is_floor = plane_y >= float(np.percentile(y[alive], 95)) - cfg.distance_threshold
+        n_alive = int(np.count_nonzero(alive))
+        above = int(np.count_nonzero(alive & (y < plane_y - 2 * cfg.distance_threshold)))
+        if is_floor and cfg.remove_floor:
+            alive &= y < plane_y - cfg.distance_threshold
+        elif (
+            not is_floor
+            and cfg.remove_support_plane
+            and above >= cfg.support_min_above_fraction * n_alive
+        ):
+            alive &= y < plane_y - cfg.distance_threshold
+            support_y = plane_y
+        cand[inl] = False
+    if floor_y is not None and cfg.remove_floor:
+        # Below-the-floor noise and the floor's rim that RANSAC left out.
+        alive &= y < floor_y - cfg.distance_threshold
+    return pcd.select_by_index(np.flatnonzero(alive)), support_y
