@@ -1,0 +1,37 @@
+"""Synthetic RGB-D driver: ray-cast indoor scenes with exact ground truth and Kinect v1 noise."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+# Public names -> defining module; imported on first use so that `import drivers.synthetic`
+# stays cheap (Open3D is loaded only when a renderer is needed).
+_EXPORTS = {
+    "Scene": "scene",
+    "SceneObject": "scene",
+    "GroundTruthBox": "scene",
+    "Light": "scene",
+    "TEXTURES": "scene",
+    "build_scene": "scene",
+    "single_object_scene": "scene",
+    "Renderer": "render",
+    "RenderResult": "render",
+    "GroundTruthObject": "render",
+    "KinectNoise": "noise",
+    "ColorEffects": "noise",
+    "camera_path": "paths",
+    "SyntheticSource": "source",
+    "write_training_views": "views",
+    "write_recording": "record",
+    "make_montage": "record",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'drivers.synthetic' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"drivers.synthetic.{module}"), name)

@@ -1,0 +1,252 @@
+"""Kinect v1 depth noise (axial, lateral, disparity quantization, dropout) and colour effects."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KinectNoise:
+    """Depth-noise model of a Kinect v1 / structured-light sensor.
+
+    Axial noise follows Nguyen, Izadi & Lovell (2012): sigma_z(z) = a + b (z - z0)^2. The sensor
+    measures disparity in 1/`subpixel` pixel steps, so depth comes out quantized with step
+    dz = z^2 / (f b subpixel). Gaussian noise of std sqrt(sigma_z^2 - dz^2/12 - unit^2/12) is
+    added *before* quantizing (and before rounding to `depth_unit_m`) so the total error std
+    matches sigma_z(z). Lateral noise resamples every pixel from a neighbour offset by a rounded
+    Gaussian shift. Readings are dropped outside [min_range_m, max_range_m], in the projector's
+    shadow, at grazing incidence, along depth discontinuities (with probability
+    edge_dropout_prob) and at random (random_dropout_prob).
+
+    Attributes:
+        sigma_a_m: constant term a of sigma_z, metres.
+        sigma_b_per_m: quadratic coefficient b of sigma_z, 1/metre (sigma_z in metres).
+        sigma_z0_m: z0 of sigma_z, metres.
+        lateral_sigma_px: std of the per-pixel resampling shift, pixels.
+        lateral_max_px: largest shift, pixels.
+        baseline_m: projector-to-IR-camera baseline, metres.
+        focal_px: IR camera focal length used for disparity, pixels.
+        subpixel: disparity steps per pixel (Kinect v1: 8).
+        depth_unit_m: output unit (1 mm: uint16 millimetres).
+        min_range_m: no reading closer than this, metres.
+        max_range_m: no reading farther than this, metres.
+        edge_jump_m: depth jump at 1 m that marks a discontinuity; scaled with z^2, i.e. a
+            constant disparity jump, which is what the sensor's correlation window sees.
+        edge_window_px: side of the neighbourhood searched for a jump, pixels.
+        edge_dropout_prob: probability that a discontinuity pixel has no reading.
+        random_dropout_prob: probability that any pixel has no reading.
+        projector_shadow: drop pixels the projector cannot see (left of foreground edges; the
+            projector sits baseline_m to the camera's right).
+        shadow_tolerance_px: disparity margin before a nearer surface counts as a shadow
+            caster, pixels.
+        max_incidence_deg: no reading where the ray meets the surface more obliquely.
+    """
+
+    sigma_a_m: float = 0.0012
+    sigma_b_per_m: float = 0.0019
+    sigma_z0_m: float = 0.4
+    lateral_sigma_px: float = 0.8
+    lateral_max_px: int = 2
+    baseline_m: float = 0.075
+    focal_px: float = 580.0
+    subpixel: int = 8
+    depth_unit_m: float = 0.001
+    min_range_m: float = 0.5
+    max_range_m: float = 4.5
+    edge_jump_m: float = 0.03
+    edge_window_px: int = 3
+    edge_dropout_prob: float = 0.7
+    random_dropout_prob: float = 0.002
+    projector_shadow: bool = True
+    shadow_tolerance_px: float = 0.5
+    max_incidence_deg: float = 82.0
+
+    def sigma_z(self, z_m: np.ndarray | float) -> np.ndarray:
+        """Total axial noise std at depth z.
+
+        Args:
+            z_m: depth(s), metres.
+
+        Returns:
+            sigma_z(z), metres, same shape.
+        """
+        z = np.asarray(z_m, dtype=np.float64)
+        return self.sigma_a_m + self.sigma_b_per_m * (z - self.sigma_z0_m) ** 2
+
+    def quantization_step(self, z_m: np.ndarray | float) -> np.ndarray:
+        """Depth step between neighbouring disparity levels, dz = z^2 / (f b subpixel), metres."""
+        z = np.asarray(z_m, dtype=np.float64)
+        return z**2 / (self.focal_px * self.baseline_m * self.subpixel)
+
+    def pre_quantization_sigma(self, z_m: np.ndarray | float) -> np.ndarray:
+        """Std of the Gaussian added before quantizing, so that the total std is sigma_z."""
+        var = (
+            self.sigma_z(z_m) ** 2
+            - self.quantization_step(z_m) ** 2 / 12.0
+            - self.depth_unit_m**2 / 12.0
+        )
+        return np.sqrt(np.maximum(var, 0.0))
+
+    def apply(
+        self,
+        depth_m: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        cos_incidence: np.ndarray | None = None,
+        fx_px: float | None = None,
+    ) -> np.ndarray:
+        """Turn a clean depth image into what the sensor would report.
+
+        Args:
+            depth_m: (H, W) float32 clean depth along the optical axis, metres; NaN = no hit.
+            rng: random generator (the caller seeds it per frame).
+            cos_incidence: (H, W) |cos| of the angle between ray and surface normal, or None.
+            fx_px: focal length of the output image, pixels, for the shadow width (defaults to
+                focal_px).
+
+        Returns:
+            (H, W) uint16 depth in depth_unit_m (millimetres by default); 0 = no reading.
+        """
+        f32 = np.float32
+        z = np.asarray(depth_m, dtype=f32)
+        h, w = z.shape
+        hit = np.isfinite(z)
+        fb = f32(self.focal_px * self.baseline_m)
+        z_safe = np.where(hit, z, f32(1.0))
+        disp = np.where(hit, fb / z_safe, f32(0.0))
+
+        # Per-pixel state before lateral resampling: bit 0 = no reading, bit 1 = discontinuity.
+        drop = ~hit
+        if self.projector_shadow:
+            drop |= self._shadow(z_safe, hit, fx_px or self.focal_px)
+        if cos_incidence is not None and self.max_incidence_deg < 90.0:
+            cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
+            drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
+        code = drop.view(np.uint8).copy()
+        if self.edge_window_px > 1 and self.edge_dropout_prob > 0:
+            k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
+            spread = cv2.dilate(disp, k) - cv2.erode(disp, k)
+            code |= (spread > fb * f32(self.edge_jump_m)).view(np.uint8) << 1
+
+        # Lateral noise: every pixel reads a neighbour's depth and state, offset by a rounded
+        # Gaussian shift drawn through its CDF from one uniform number per axis.
+        if self.lateral_sigma_px > 0 and self.lateral_max_px > 0:
+            m = self.lateral_max_px
+            thresholds = self._lateral_thresholds()
+            uv = rng.random((2, h, w), dtype=f32)
+            off = np.full((2, h, w), -m, np.int32)
+            for c in thresholds:
+                off += uv > c
+            wp = w + 2 * m
+            base = (np.arange(h, dtype=np.int32)[:, None] + m) * wp + (
+                np.arange(w, dtype=np.int32)[None, :] + m
+            )
+            flat = base + off[0] * wp + off[1]
+            zp = cv2.copyMakeBorder(z_safe, m, m, m, m, cv2.BORDER_REPLICATE)
+            cp = cv2.copyMakeBorder(code, m, m, m, m, cv2.BORDER_REPLICATE)
+            z_safe = np.take(zp.reshape(-1), flat)
+            code = np.take(cp.reshape(-1), flat)
+        drop = (code & 1) != 0
+        edge = (code & 2) != 0
+
+        z_safe[drop] = 1.0
+        noisy = z_safe + rng.standard_normal((h, w), dtype=f32) * self._pre_sigma32(z_safe)
+        # Quantize in disparity (1/subpixel px steps), then round to the output unit.
+        fbs = fb * f32(self.subpixel)
+        d_sub = np.rint(fbs / np.maximum(noisy, f32(1e-3)))
+        np.maximum(d_sub, f32(1.0), out=d_sub)
+        zq = fbs / d_sub
+        u = rng.random((h, w), dtype=f32)
+        drop |= edge & (u < f32(self.edge_dropout_prob))
+        drop |= u > f32(1.0 - self.random_dropout_prob)
+        drop |= zq < f32(self.min_range_m)
+        drop |= zq > f32(self.max_range_m)
+        out = np.minimum(np.rint(zq / f32(self.depth_unit_m)), f32(65535.0)).astype(np.uint16)
+        out[drop] = 0
+        return out
+
+    def _pre_sigma32(self, z: np.ndarray) -> np.ndarray:
+        """float32 version of pre_quantization_sigma for a depth image."""
+        f32 = np.float32
+        dz = z - f32(self.sigma_z0_m)
+        sz = f32(self.sigma_a_m) + f32(self.sigma_b_per_m) * dz * dz
+        q = z * z * f32(1.0 / (self.focal_px * self.baseline_m * self.subpixel))
+        var = sz * sz - q * q * f32(1.0 / 12.0) - f32(self.depth_unit_m**2 / 12.0)
+        return np.sqrt(np.maximum(var, f32(0.0)))
+
+    def _lateral_thresholds(self) -> list[float]:
+        """CDF cut points of round(N(0, lateral_sigma_px)) clipped to +-lateral_max_px."""
+        m, sd = self.lateral_max_px, self.lateral_sigma_px
+        return [0.5 * (1.0 + math.erf((k + 0.5) / (sd * math.sqrt(2.0)))) for k in range(-m, m)]
+
+    def _shadow(self, z: np.ndarray, hit: np.ndarray, fx_px: float) -> np.ndarray:
+        """Pixels the projector (baseline_m to the camera's right) cannot illuminate.
+
+        Each hit pixel at column u with disparity D = f b / z lands in the projector's image at
+        column p = u - D (same row, rectified geometry). A disparity z-buffer in projector
+        space keeps the nearest surface per projector pixel; a point is in shadow when a
+        nearer surface (larger D by more than `shadow_tolerance_px`) owns its projector pixel.
+        """
+        h, w = z.shape
+        d = np.where(hit, np.float32(fx_px * self.baseline_m) / z, np.float32(0.0))
+        shift = int(np.ceil(float(d.max()))) + 2 if hit.any() else 2
+        wp = w + shift
+        pcol = np.rint(np.arange(w, dtype=np.float32)[None, :] - d).astype(np.int64) + shift
+        idx = (np.arange(h, dtype=np.int64)[:, None] * wp + np.clip(pcol, 0, wp - 1))[hit]
+        dh = d[hit].astype(np.float32)
+        zbuf = np.zeros(h * wp, np.float32)
+        np.maximum.at(zbuf, idx, dh)
+        out = np.zeros_like(hit)
+        out[hit] = zbuf[idx] > dh + np.float32(self.shadow_tolerance_px)
+        return out
+
+
+@dataclass(frozen=True)
+class ColorEffects:
+    """Photometric changes of the colour image (the thesis's robustness experiments).
+
+    Attributes:
+        illumination_beta: in [-1, 1]; positive brightens, negative darkens, through a gamma
+            curve out = in^(3^-beta) (both directions reduce contrast at one end).
+        blur_sigma_px: std of a Gaussian blur, pixels (0 = none).
+        noise_sigma_dn: std of additive Gaussian sensor noise, 8-bit digital numbers.
+    """
+
+    illumination_beta: float = 0.0
+    blur_sigma_px: float = 0.0
+    noise_sigma_dn: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not -1.0 <= self.illumination_beta <= 1.0:
+            raise ValueError(f"illumination_beta={self.illumination_beta}: expected -1..1")
+        if self.blur_sigma_px < 0 or self.noise_sigma_dn < 0:
+            raise ValueError("blur_sigma_px and noise_sigma_dn must be >= 0")
+
+    def apply(self, bgr: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Apply illumination, blur and noise.
+
+        Args:
+            bgr: (H, W, 3) uint8 image.
+            rng: random generator for the sensor noise.
+
+        Returns:
+            (H, W, 3) uint8 image (a new array).
+        """
+        out = bgr
+        if self.illumination_beta != 0.0:
+            gamma = 3.0 ** (-self.illumination_beta)
+            lut = np.clip(255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+            out = cv2.LUT(out, lut)
+        if self.blur_sigma_px > 0:
+            out = cv2.GaussianBlur(out, (0, 0), self.blur_sigma_px)
+        if self.noise_sigma_dn > 0:
+            n = rng.standard_normal(out.shape, dtype=np.float32) * np.float32(self.noise_sigma_dn)
+            out = np.clip(out.astype(np.float32) + n, 0, 255).astype(np.uint8)
+        return np.array(out, copy=True) if out is bgr else out
