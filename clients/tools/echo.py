@@ -1,0 +1,66 @@
+"""``perception echo [KEY]``: print the decoded messages on a key expression, live."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import threading
+import time
+from typing import Any
+
+from clients.tools.common import payload_of, summarize, tool_parser, wait_until_stopped
+from schemas import keys
+from schemas.wire import WireError, decode_any
+from service.bus import open_session, setup_logging
+
+log = logging.getLogger(__name__)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Subscribe to KEY (default: everything of the robot) and print one line a message."""
+    ap = tool_parser("perception echo", __doc__)
+    ap.add_argument("key", nargs="?", help="key expression (default wheelchair/<robot>/**)")
+    ap.add_argument("--json", action="store_true", help="print each message as JSON")
+    ap.add_argument("--count", type=int, help="stop after N messages")
+    ap.add_argument("--duration", type=float, help="stop after S seconds")
+    ap.add_argument("--no-frames", action="store_true", help="skip camera frames")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    key = args.key or f"{keys.robot_prefix(args.robot)}/**"
+    stop = threading.Event()
+    lock = threading.Lock()
+    seen = {"n": 0, "bad": 0}
+
+    def on_sample(sample: Any) -> None:
+        k = str(sample.key_expr)
+        if args.no_frames and k.endswith("/camera/rgbd"):
+            return
+        try:
+            msg = decode_any(payload_of(sample))
+        except WireError as exc:
+            with lock:
+                seen["bad"] += 1
+            print(f"{k}: rejected: {exc}", flush=True)
+            return
+        if args.json:
+            data = msg.model_dump(mode="json", exclude={"color", "depth"})
+            line = json.dumps({"key": k, "schema": type(msg).__name__, "message": data})
+        else:
+            line = f"{time.strftime('%H:%M:%S')} {k}: {summarize(msg)}"
+        with lock:
+            seen["n"] += 1
+            print(line, flush=True)
+            if args.count and seen["n"] >= args.count:
+                stop.set()
+
+    session = open_session(args)
+    try:
+        sub = session.declare_subscriber(key, on_sample)
+        wait_until_stopped(stop, args.duration)
+        sub.undeclare()
+    finally:
+        session.close()
+    if seen["bad"]:
+        print(f"{seen['bad']} malformed messages rejected", file=sys.stderr)
+    return 0

@@ -1,0 +1,44 @@
+"""``perception query [LABEL]``: ask the service for the latest detection of each label."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from clients.tools.common import payload_of, summarize, tool_parser
+from schemas import keys
+from schemas.detections import Detection
+from schemas.wire import WireError, decode
+from service.bus import open_session, setup_logging
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Query ``…/perception/latest/<LABEL>`` (all labels by default) and print the replies."""
+    ap = tool_parser("perception query", __doc__)
+    ap.add_argument("label", nargs="?", default="**", help="class label (default: all)")
+    ap.add_argument("--json", action="store_true", help="print the replies as JSON")
+    ap.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    session = open_session(args)
+    found: list[Detection] = []
+    try:
+        for reply in session.get(keys.latest(args.robot, args.label), timeout=args.timeout):
+            if reply.ok is None:
+                print(f"error reply: {reply.err.payload.to_string()}", file=sys.stderr)
+                continue
+            try:
+                found.append(decode(payload_of(reply.ok), Detection))
+            except WireError as exc:
+                print(f"rejected reply on {reply.ok.key_expr}: {exc}", file=sys.stderr)
+    finally:
+        session.close()
+    if args.json:
+        print(json.dumps({"detections": [d.model_dump(mode="json") for d in found]}))
+    else:
+        for d in found:
+            print(summarize(d))
+        if not found:
+            print(f"no live detection for {args.label!r} (is `perception serve` running?)",
+                  file=sys.stderr)
+    return 0 if found else 1

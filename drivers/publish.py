@@ -1,0 +1,120 @@
+"""Publish an RgbdSource's frames on ``wheelchair/<robot>/camera/rgbd`` at a steady rate."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from typing import Any
+
+from drivers.base import RgbdSource
+from drivers.errors import DriverError, EndOfStream
+from schemas import keys
+from schemas.detections import Metrics
+from schemas.wire import encode
+
+log = logging.getLogger(__name__)
+
+
+class Pacer:
+    """Sleeps so that successive ticks are ``1/rate_hz`` apart, without drift."""
+
+    def __init__(self, rate_hz: float | None) -> None:
+        self.period_s = 1.0 / rate_hz if rate_hz else 0.0
+        self._next = time.monotonic()
+        self.late = 0
+
+    def wait(self, stop: threading.Event) -> None:
+        """Wait for the next tick (or until ``stop`` is set)."""
+        if not self.period_s:
+            return
+        self._next += self.period_s
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            stop.wait(delay)
+        elif delay < -self.period_s:
+            # Fell behind by more than a period (a slow read): resynchronise, don't burst.
+            self.late += 1
+            self._next = time.monotonic()
+
+
+def run_publisher(session: Any, source: RgbdSource, *, robot: str, rate_hz: float | None,
+                  stop: threading.Event, max_frames: int | None = None) -> int:
+    """Read frames from an open source and publish them until ``stop`` or the end.
+
+    Returns:
+        The number of frames published.
+    """
+    pub = session.declare_publisher(keys.camera_rgbd(robot))
+    metrics_pub = session.declare_publisher(keys.metrics(robot, "capture"))
+    token = session.liveliness().declare_token(keys.alive(robot, "capture"))
+    pacer = Pacer(rate_hz)
+    sent, errors, t_start = 0, 0, time.monotonic()
+    window_t, window_n = t_start, 0
+    try:
+        while not stop.is_set() and (max_frames is None or sent < max_frames):
+            try:
+                frame = source.read()
+            except EndOfStream:
+                log.info("event=end_of_stream frames=%d", sent)
+                break
+            except DriverError as exc:
+                errors += 1
+                log.error("event=read_error error=%r", str(exc))
+                stop.wait(0.2)
+                continue
+            if frame.robot != robot:
+                frame = frame.model_copy(update={"robot": robot})
+            pub.put(encode(frame))
+            sent += 1
+            window_n += 1
+            now = time.monotonic()
+            if now - window_t >= 1.0:
+                fps = window_n / (now - window_t)
+                metrics_pub.put(encode(Metrics(
+                    robot=robot, component="capture", stamp_ns=time.time_ns(),
+                    uptime_s=now - t_start, fps_in=fps, fps_out=fps, frames_in=sent,
+                    frames_out=sent, dropped=pacer.late, queue_depth=0,
+                    errors={"read": errors} if errors else {})))
+                window_t, window_n = now, 0
+            pacer.wait(stop)
+    finally:
+        token.undeclare()
+        pub.undeclare()
+        metrics_pub.undeclare()
+    return sent
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set ``stop`` (a clean shutdown: tokens undeclared, session closed)."""
+
+    def _handler(signum: int, _frame: Any) -> None:
+        log.info("event=signal signum=%d", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+def publish_source(source: RgbdSource, args: argparse.Namespace) -> int:
+    """``perception capture …``: open Zenoh, publish ``source`` until interrupted."""
+    from service.bus import open_session
+
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    rate = getattr(args, "rate", None) or source.rate_hz
+    robot = getattr(args, "robot", keys.DEFAULT_ROBOT)
+    session = open_session(args)
+    try:
+        with source:
+            n = run_publisher(session, source, robot=robot, rate_hz=rate, stop=stop,
+                              max_frames=getattr(args, "frames", None))
+        log.info("event=capture_done frames=%d", n)
+        return 0
+    except DriverError as exc:
+        log.error("event=capture_failed error=%r", str(exc))
+        return 1
+    finally:
+        session.close()

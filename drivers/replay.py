@@ -1,0 +1,283 @@
+"""Replay recorded RGB-D sequences: TUM RGB-D folders, this project's recordings, ROS bags."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.base import RgbdSource
+from drivers.errors import DeviceNotFound, DriverError, EndOfStream
+from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+
+log = logging.getLogger(__name__)
+
+# TUM RGB-D's Freiburg 1 camera, used when a TUM folder carries no intrinsics.json; its depth
+# PNGs are scaled by 5000 per metre.
+TUM_FR1 = CameraIntrinsics(fx=517.3, fy=516.5, cx=318.6, cy=255.3, width=640, height=480,
+                           depth_scale=5000.0)
+MAX_ASSOCIATION_DT_S = 0.02
+
+
+@dataclass(frozen=True)
+class RecordedPair:
+    """One associated color/depth pair of a recording."""
+
+    stamp_s: float
+    color_path: Path
+    depth_path: Path
+
+
+def read_tum_list(path: Path) -> list[tuple[float, str]]:
+    """Parse a TUM ``rgb.txt``/``depth.txt``: ``timestamp filename`` lines, ``#`` comments."""
+    out: list[tuple[float, str]] = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) < 2:
+            raise DriverError(f"{path}:{n}: expected 'timestamp filename', got {line!r}")
+        try:
+            out.append((float(parts[0]), parts[1]))
+        except ValueError:
+            raise DriverError(f"{path}:{n}: bad timestamp {parts[0]!r}") from None
+    return out
+
+
+def associate(
+    rgb: list[tuple[float, str]],
+    depth: list[tuple[float, str]],
+    max_dt_s: float = MAX_ASSOCIATION_DT_S,
+) -> list[tuple[float, str, str]]:
+    """Pair each color image with the nearest unused depth image within ``max_dt_s``.
+
+    Greedy by smallest time difference, as TUM's ``associate.py`` does.
+    """
+    if not rgb or not depth:
+        return []
+    d_stamps = np.array([t for t, _ in depth])
+    candidates: list[tuple[float, int, int]] = []
+    for i, (t, _) in enumerate(rgb):
+        j = int(np.searchsorted(d_stamps, t))
+        for k in (j - 1, j, j + 1):
+            if 0 <= k < len(depth) and abs(d_stamps[k] - t) <= max_dt_s:
+                candidates.append((abs(d_stamps[k] - t), i, k))
+    candidates.sort()
+    used_r: set[int] = set()
+    used_d: set[int] = set()
+    pairs: list[tuple[float, str, str]] = []
+    for _, i, k in candidates:
+        if i in used_r or k in used_d:
+            continue
+        used_r.add(i)
+        used_d.add(k)
+        pairs.append((rgb[i][0], rgb[i][1], depth[k][1]))
+    pairs.sort()
+    return pairs
+
+
+def load_intrinsics(path: Path) -> CameraIntrinsics:
+    """Read ``intrinsics.json`` (``fx, fy, cx, cy, width, height, depth_scale``)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DriverError(f"{path}: cannot read intrinsics ({exc})") from None
+    want = {"fx", "fy", "cx", "cy", "width", "height", "depth_scale"}
+    if not isinstance(data, dict) or set(data) != want:
+        got = sorted(data) if isinstance(data, dict) else type(data).__name__
+        raise DriverError(f"{path}: expected keys {sorted(want)}, got {got}")
+    return CameraIntrinsics(**data)
+
+
+class ReplaySource(RgbdSource):
+    """Frames from a recording on disk: a TUM RGB-D folder or a ROS 1/2 bag.
+
+    Args:
+        path: a folder with ``rgb.txt`` and ``depth.txt`` (TUM layout, as written by
+            ``perception capture synthetic --record`` and ``perception record``), or a bag.
+        realtime: sleep to reproduce the recorded timing (scaled by ``speed``); otherwise
+            as fast as possible.
+        loop: start again at the end instead of raising EndOfStream.
+        robot: robot id put in the frames.
+    """
+
+    def __init__(self, path: Path | str, *, realtime: bool = True, speed: float = 1.0,
+                 loop: bool = False, robot: str = "jiaolong") -> None:
+        self.path = Path(path)
+        self.realtime = realtime
+        self.speed = speed
+        self.loop = loop
+        self.robot = robot
+        self.intrinsics: CameraIntrinsics | None = None
+        self.mount: CameraMount | None = None
+        self._pairs: list[RecordedPair] = []
+        self._bag: _BagFrames | None = None
+        self._i = 0
+        self._seq = 0
+        self._t0_wall = 0.0
+        self._t0_rec = 0.0
+
+    @property
+    def rate_hz(self) -> float | None:
+        if len(self._pairs) < 2:
+            return None
+        span = self._pairs[-1].stamp_s - self._pairs[0].stamp_s
+        return (len(self._pairs) - 1) / span if span > 0 else None
+
+    def __len__(self) -> int:
+        return len(self._pairs) if self._bag is None else len(self._bag)
+
+    def connect(self) -> None:
+        if not self.path.exists():
+            raise DeviceNotFound(f"recording {self.path} does not exist")
+        if self.path.is_dir() and (self.path / "rgb.txt").exists():
+            self._open_tum()
+        elif self.path.suffix == ".bag" or (self.path / "metadata.yaml").exists():
+            self._bag = _BagFrames(self.path)
+        else:
+            raise DeviceNotFound(
+                f"{self.path}: not a TUM folder (rgb.txt + depth.txt) nor a ROS bag"
+            )
+        self._i = 0
+        self._t0_wall = time.monotonic()
+        log.info("event=replay_open path=%s frames=%d", self.path, len(self))
+
+    def _open_tum(self) -> None:
+        rgb = read_tum_list(self.path / "rgb.txt")
+        depth_txt = self.path / "depth.txt"
+        if not depth_txt.exists():
+            raise DeviceNotFound(f"{self.path}: no depth.txt")
+        pairs = associate(rgb, read_tum_list(depth_txt))
+        if not pairs:
+            raise DriverError(f"{self.path}: no color/depth pair within {MAX_ASSOCIATION_DT_S}s")
+        self._pairs = [RecordedPair(t, self.path / c, self.path / d) for t, c, d in pairs]
+        k_path = self.path / "intrinsics.json"
+        self.intrinsics = load_intrinsics(k_path) if k_path.exists() else TUM_FR1
+        m_path = self.path / "mount.json"
+        if m_path.exists():
+            self.mount = CameraMount(**json.loads(m_path.read_text()))
+        self._t0_rec = self._pairs[0].stamp_s
+
+    def disconnect(self) -> None:
+        self._pairs = []
+        self._bag = None
+
+    def _pace(self, stamp_s: float) -> None:
+        if not self.realtime:
+            return
+        due = self._t0_wall + (stamp_s - self._t0_rec) / self.speed
+        delay = due - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+    def read(self) -> RgbdFrame:
+        n = len(self)
+        if n == 0:
+            raise DriverError("replay source is not connected")
+        if self._i >= n:
+            if not self.loop:
+                raise EndOfStream(f"end of {self.path} after {n} frames")
+            self._i = 0
+            self._t0_wall = time.monotonic()
+        if self._bag is not None:
+            stamp_s, color, depth, intr = self._bag.frame(self._i)
+            self._t0_rec = self._t0_rec or stamp_s
+        else:
+            pair = self._pairs[self._i]
+            stamp_s = pair.stamp_s
+            color, depth = self._load_pair(pair)
+            intr = self.intrinsics
+        assert intr is not None
+        self._i += 1
+        self._pace(stamp_s)
+        frame = RgbdFrame.from_arrays(color, depth, intr, seq=self._seq, stamp_ns=time.time_ns(),
+                                      robot=self.robot, mount=self.mount)
+        self._seq += 1
+        return frame
+
+    def _load_pair(self, pair: RecordedPair) -> tuple[np.ndarray, np.ndarray]:
+        color = cv2.imread(str(pair.color_path), cv2.IMREAD_COLOR)
+        if color is None:
+            raise DriverError(f"{pair.color_path}: unreadable color image")
+        depth = cv2.imread(str(pair.depth_path), cv2.IMREAD_UNCHANGED)
+        if depth is None:
+            raise DriverError(f"{pair.depth_path}: unreadable depth image")
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            raise DriverError(f"{pair.depth_path}: depth must be a 16-bit single-channel PNG")
+        if color.shape[:2] != depth.shape:
+            raise DriverError(f"{pair.color_path}: color {color.shape[:2]} != depth {depth.shape}")
+        return color, depth
+
+
+class _BagFrames:
+    """Color/depth pairs of a ROS 1 or ROS 2 bag (``sensor_msgs/Image`` + ``CameraInfo``)."""
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.highlevel import AnyReader  # lazy: only bag users pay for it
+
+        self._frames: list[tuple[float, np.ndarray, np.ndarray]] = []
+        self.intrinsics: CameraIntrinsics | None = None
+        colors: list[tuple[float, np.ndarray]] = []
+        depths: list[tuple[float, np.ndarray, float]] = []
+        with AnyReader([path]) as reader:
+            for conn, _t, raw in reader.messages():
+                if conn.msgtype.endswith("CameraInfo") and self.intrinsics is None:
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    k = list(msg.k) if hasattr(msg, "k") else list(msg.K)
+                    self.intrinsics = CameraIntrinsics(
+                        fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=msg.width, height=msg.height
+                    )
+                if not conn.msgtype.endswith("sensor_msgs/msg/Image"):
+                    continue
+                msg = reader.deserialize(raw, conn.msgtype)
+                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                img = _image_array(msg)
+                if img.ndim == 3:
+                    colors.append((stamp, img))
+                else:
+                    depths.append((stamp, *_depth_mm(img, msg.encoding)))
+        pairs = associate([(t, str(i)) for i, (t, _) in enumerate(colors)],
+                          [(t, str(i)) for i, (t, _, _) in enumerate(depths)])
+        if not pairs:
+            raise DriverError(f"{path}: no associated color/depth image pairs")
+        for t, ci, di in pairs:
+            self._frames.append((t, colors[int(ci)][1], depths[int(di)][1]))
+        if self.intrinsics is None:
+            h, w = self._frames[0][2].shape
+            self.intrinsics = CameraIntrinsics.kinect_v1(w, h)
+            log.warning("event=bag_no_camera_info path=%s using=kinect_v1", path)
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def frame(self, i: int) -> tuple[float, np.ndarray, np.ndarray, CameraIntrinsics]:
+        t, color, depth = self._frames[i]
+        assert self.intrinsics is not None
+        return t, color, depth, self.intrinsics
+
+
+def _image_array(msg: object) -> np.ndarray:
+    enc = msg.encoding  # type: ignore[attr-defined]
+    h, w = msg.height, msg.width  # type: ignore[attr-defined]
+    data = np.asarray(msg.data, dtype=np.uint8)  # type: ignore[attr-defined]
+    if enc in ("bgr8", "rgb8"):
+        img = data.reshape(h, w, 3)
+        return img[:, :, ::-1].copy() if enc == "rgb8" else img
+    if enc in ("16UC1", "mono16"):
+        return data.view("<u2").reshape(h, w)
+    if enc == "32FC1":
+        return data.view("<f4").reshape(h, w)
+    raise DriverError(f"unsupported image encoding {enc!r}")
+
+
+def _depth_mm(img: np.ndarray, encoding: str) -> tuple[np.ndarray, float]:
+    if encoding == "32FC1":
+        mm = np.where(np.isfinite(img), img * 1000.0, 0.0)
+        return np.clip(mm, 0, 65535).astype(np.uint16), 1000.0
+    return img.astype(np.uint16), 1000.0

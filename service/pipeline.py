@@ -1,0 +1,130 @@
+"""One frame in, one DetectionSet out: the 2D and 3D modules composed; pure, no transport."""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import Executor
+from pathlib import Path
+from typing import Any, Protocol
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.detections import Detection, DetectionSet
+from schemas.frames import RgbdFrame
+
+log = logging.getLogger(__name__)
+
+
+class Detector2D(Protocol):
+    """What the pipeline needs from the 2D module (``service.vision2d.model.Recognizer``)."""
+
+    @property
+    def classes(self) -> list[str]: ...
+
+    def detect(self, image_bgr: Any, *, timings: dict[str, float] | None = None) -> list[Any]: ...
+
+
+class PipelineConfig(BaseModel):
+    """Per-frame processing options."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_objects: int = Field(default=8, ge=0, le=64, description="3D work for at most N objects.")
+    min_score: float = Field(default=0.0, ge=0, le=1, description="Drop 2D results below this.")
+    locate: dict[str, Any] = Field(
+        default_factory=dict, description="service.vision3d LocateConfig fields (overrides)."
+    )
+
+
+class Pipeline:
+    """Recognition, detection, extraction and estimation for one frame.
+
+    Args:
+        recognizer: the 2D module (features → BoF → multi-view verification).
+        config: pipeline options.
+    """
+
+    def __init__(self, recognizer: Detector2D, config: PipelineConfig | None = None) -> None:
+        from service.vision3d.locate import LocateConfig
+
+        self.recognizer = recognizer
+        self.config = config or PipelineConfig()
+        self.locate_config = LocateConfig(**self.config.locate)
+
+    @classmethod
+    def from_model(cls, model_dir: Path | str, config: PipelineConfig | None = None) -> Pipeline:
+        """Load a trained 2D model directory (``perception train``) into a pipeline."""
+        from service.vision2d.store import load_model
+
+        return cls(load_model(Path(model_dir)), config)
+
+    def detect_2d(self, frame: RgbdFrame, timings: dict[str, float]) -> list[Any]:
+        """The 2D stage: every trained object verified in the color image."""
+        stage: dict[str, float] = {}
+        dets = self.recognizer.detect(frame.color_array(), timings=stage)
+        for k, v in stage.items():
+            timings[f"2d.{k}"] = v
+        dets = [d for d in dets if d.score >= self.config.min_score]
+        return dets[: self.config.max_objects]
+
+    def prepare_3d(self, frame: RgbdFrame) -> Any:
+        """The per-frame part of the 3D stage (depth in metres, level frame)."""
+        from service.vision3d.locate import prepare_frame
+
+        return prepare_frame(frame, config=self.locate_config)
+
+    def locate_one(self, prepared: Any, det2d: Any) -> tuple[Detection, dict[str, float]]:
+        """The per-object part of the 3D stage; never raises (a reason instead)."""
+        from service.vision3d.locate import locate_object
+
+        timings: dict[str, float] = {}
+        return locate_object(prepared, det2d, config=self.locate_config, timings=timings), timings
+
+    def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
+        """Process one frame.
+
+        Args:
+            frame: a color + registered depth pair.
+            executor: when given, the 3D frame preparation overlaps the 2D stage and the
+                objects are located in parallel (OpenCV and numpy release the GIL).
+
+        Returns:
+            The DetectionSet of the frame (empty when none of the trained objects is seen).
+        """
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        if executor is not None:
+            prep_future = executor.submit(self._timed_prepare, frame)
+            dets2d = self.detect_2d(frame, timings)
+            prepared, t_prep = prep_future.result()
+        else:
+            dets2d = self.detect_2d(frame, timings)
+            prepared, t_prep = self._timed_prepare(frame) if dets2d else (None, 0.0)
+        timings["3d.prepare"] = t_prep
+        t3 = time.perf_counter()
+        detections: list[Detection] = []
+        if dets2d:
+            if executor is not None and len(dets2d) > 1:
+                results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
+            else:
+                results = [self.locate_one(prepared, d) for d in dets2d]
+            for det, obj_t in results:
+                detections.append(det)
+                for k, v in obj_t.items():
+                    timings[f"3d.{k}"] = timings.get(f"3d.{k}", 0.0) + v
+        timings["3d.objects"] = (time.perf_counter() - t3) * 1e3
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return DetectionSet(
+            robot=frame.robot,
+            frame_id=frame.frame_id,
+            seq=frame.seq,
+            stamp_ns=frame.stamp_ns,
+            detections=detections,
+            timings_ms={k: round(v, 3) for k, v in timings.items()},
+        )
+
+    def _timed_prepare(self, frame: RgbdFrame) -> tuple[Any, float]:
+        t = time.perf_counter()
+        prepared = self.prepare_3d(frame)
+        return prepared, (time.perf_counter() - t) * 1e3

@@ -1,0 +1,498 @@
+"""``perception serve``: the asyncio daemon — Zenoh in, a worker-process pool, detections out."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from collections import Counter, deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from schemas import keys
+from schemas.detections import Detection, DetectionSet, Metrics, StageStats
+from schemas.frames import RgbdFrame
+from schemas.wire import WireError, decode, encode
+from service.pipeline import PipelineConfig
+from service.tracking import Tracker, TrackerConfig
+
+log = logging.getLogger(__name__)
+
+TAG_READY, TAG_RESULT, TAG_ERROR = b"O", b"R", b"E"
+
+
+class ServeConfig(BaseModel):
+    """Configuration of the daemon (a JSON file via ``--config``, overridden by flags)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    robot: str = Field(default=keys.DEFAULT_ROBOT, description="Robot id in the key space.")
+    model: Path | None = Field(default=None, description="2D model directory.")
+    workers: int = Field(default=2, ge=1, le=32, description="Worker processes.")
+    threads_per_worker: int = Field(
+        default=2, ge=1, le=8, description="Threads inside a worker (2D ∥ 3D, objects ∥)."
+    )
+    max_age_ms: float = Field(
+        default=500.0, gt=0, description="Frames older than this at dispatch are not processed."
+    )
+    result_timeout_s: float = Field(
+        default=10.0, gt=0, description="A worker silent this long on a frame is replaced."
+    )
+    metrics_period_s: float = Field(default=1.0, gt=0, description="Metrics period, s.")
+    simulate_work_ms: float = Field(
+        default=0.0, ge=0, description="Extra work per frame, ms (load tests only)."
+    )
+    pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
+    tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+
+    @classmethod
+    def load(cls, path: Path | None) -> ServeConfig:
+        """Read a JSON config file (or the defaults)."""
+        if path is None:
+            return cls()
+        try:
+            return cls.model_validate(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SystemExit(f"perception serve: cannot read config {path}: {exc}") from None
+        except ValidationError as exc:
+            raise SystemExit(f"perception serve: invalid config {path}: {exc}") from None
+
+
+# ----------------------------------------------------------------------------- worker process
+
+
+def _limit_threads() -> None:
+    # Two worker processes on two cores: each library gets one thread per process, or BLAS
+    # busy-waits and TBB oversubscribes (GUIDE: 148 → 197 ms a frame with BLAS at 2 threads).
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    cv2.setNumThreads(1)
+    threadpool_limits(1)
+    try:
+        import open3d as o3d
+
+        o3d.utility.set_max_threads(1)  # type: ignore[attr-defined]
+    except Exception:  # Open3D is optional for the image-space path
+        pass
+
+
+def worker_main(conn: Any, model_dir: str, config_json: str, index: int) -> None:
+    """Child process: load the pipeline, then process frames sent as wire payloads."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts us down
+    from service.pipeline import Pipeline
+
+    config = ServeConfig.model_validate_json(config_json)
+    _limit_threads()
+    try:
+        pipeline = Pipeline.from_model(model_dir, config.pipeline)
+    except Exception as exc:
+        conn.send_bytes(TAG_ERROR + json.dumps({"kind": "model", "error": str(exc)}).encode())
+        return
+    executor = ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 \
+        else None
+    conn.send_bytes(TAG_READY + str(os.getpid()).encode())
+    while True:
+        try:
+            msg = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        if not msg:
+            return
+        try:
+            frame = decode(msg, RgbdFrame)
+            if config.simulate_work_ms:
+                time.sleep(config.simulate_work_ms / 1e3)
+            result = pipeline.process(frame, executor)
+            conn.send_bytes(TAG_RESULT + encode(result))
+        except Exception as exc:  # a bug on one frame must not kill the worker
+            log.exception("event=frame_failed worker=%d", index)
+            conn.send_bytes(TAG_ERROR + json.dumps(
+                {"kind": type(exc).__name__, "error": str(exc)}).encode())
+
+
+@dataclass
+class WorkerHandle:
+    """The parent's view of one worker process."""
+
+    index: int
+    proc: Any
+    conn: Any
+    ready: bool = False
+    ticket: int | None = None
+    sent_at: float = 0.0
+    token: Any = None
+
+
+@dataclass
+class Pending:
+    """A dispatched frame waiting to be published in order."""
+
+    ticket: int
+    seq: int
+    stamp_ns: int
+    result: DetectionSet | None = None
+    done: bool = False
+
+
+@dataclass
+class Stats:
+    """Counters and windows for the Metrics message."""
+
+    frames_in: int = 0
+    frames_out: int = 0
+    stale: int = 0
+    errors: Counter[str] = field(default_factory=Counter)
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=600))
+    stages: dict[str, deque[float]] = field(default_factory=dict)
+    window_in: int = 0
+    window_out: int = 0
+
+
+def _stats(values: Any) -> StageStats:
+    arr = np.asarray(list(values), dtype=np.float64)
+    return StageStats(p50_ms=float(np.percentile(arr, 50)), p95_ms=float(np.percentile(arr, 95)),
+                      count=int(arr.size))
+
+
+# ----------------------------------------------------------------------------- the service
+
+
+class PerceptionService:
+    """The daemon: one bridge from Zenoh into the event loop, a pool, ordered publication."""
+
+    def __init__(self, session: Any, config: ServeConfig) -> None:
+        if config.model is None:
+            raise ValueError("a model directory is required (--model)")
+        self.session = session
+        self.config = config
+        self.robot = config.robot
+        self.tracker = Tracker(config.tracker)
+        self.stats = Stats()
+        self.workers: list[WorkerHandle] = []
+        self.pending: deque[Pending] = deque()
+        self._latest: dict[str, Detection] = {}
+        self._ticket = 0
+        self._ctx = mp.get_context("spawn")
+        self._stop = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._t_start = time.monotonic()
+        self._cpu_t = (time.process_time(), time.monotonic())
+
+    # -- workers -----------------------------------------------------------------------------
+
+    def _spawn(self, index: int) -> WorkerHandle:
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(
+            target=worker_main, name=f"perception-worker-{index}", daemon=True,
+            args=(child, str(self.config.model), self.config.model_dump_json(), index))
+        proc.start()
+        child.close()
+        w = WorkerHandle(index=index, proc=proc, conn=parent)
+        self._loop.add_reader(parent.fileno(), self._on_worker_readable, w)
+        log.info("event=worker_start index=%d pid=%d", index, proc.pid)
+        return w
+
+    def _on_worker_readable(self, w: WorkerHandle) -> None:
+        try:
+            msg = w.conn.recv_bytes()
+        except (EOFError, OSError):
+            self._worker_lost(w, "exited")
+            return
+        tag, body = msg[:1], msg[1:]
+        if tag == TAG_READY:
+            w.ready = True
+            w.token = self.session.liveliness().declare_token(
+                keys.alive(self.robot, f"serve-worker-{w.index}"))
+            log.info("event=worker_ready index=%d pid=%s", w.index, body.decode())
+            self._idle.set()
+            return
+        ticket, w.ticket = w.ticket, None
+        self._idle.set()
+        if tag == TAG_RESULT:
+            try:
+                result = decode(body, DetectionSet)
+            except WireError as exc:
+                self.stats.errors["worker_result"] += 1
+                log.error("event=bad_worker_result error=%r", str(exc))
+                result = None
+            self._complete(ticket, result)
+        else:
+            info = json.loads(body or b"{}")
+            kind = info.get("kind", "unknown")
+            self.stats.errors[f"worker_{kind}"] += 1
+            log.error("event=worker_error index=%d kind=%s error=%r", w.index, kind,
+                      info.get("error"))
+            if ticket is None and kind == "model":
+                self._stop.set()  # the model can't load: no point respawning forever
+                self.fatal = f"model failed to load: {info.get('error')}"
+            self._complete(ticket, None)
+
+    def _worker_lost(self, w: WorkerHandle, why: str) -> None:
+        if w not in self.workers:
+            return
+        self._loop.remove_reader(w.conn.fileno())
+        w.conn.close()
+        if w.token is not None:
+            w.token.undeclare()
+        code = w.proc.exitcode
+        self.stats.errors["worker_died"] += 1
+        log.error("event=worker_lost index=%d why=%s exitcode=%s ticket=%s", w.index, why, code,
+                  w.ticket)
+        # Its frame is abandoned, never reprocessed: a late result would be stale.
+        self._complete(w.ticket, None)
+        i = self.workers.index(w)
+        if not self._stop.is_set():
+            self.workers[i] = self._spawn(w.index)
+        else:
+            self.workers.pop(i)
+
+    # -- ordered publication -----------------------------------------------------------------
+
+    def _complete(self, ticket: int | None, result: DetectionSet | None) -> None:
+        if ticket is None:
+            return
+        for p in self.pending:
+            if p.ticket == ticket:
+                p.result, p.done = result, True
+                break
+        while self.pending and self.pending[0].done:
+            p = self.pending.popleft()
+            if p.result is not None:
+                self._publish(p.result)
+
+    def _publish(self, ds: DetectionSet) -> None:
+        now = time.time_ns()
+        tracked = self.tracker.update(list(ds.detections), ds.stamp_ns)
+        ds = ds.model_copy(update={"detections": tracked, "published_ns": now})
+        self._det_pub.put(encode(ds))
+        self._latest = self.tracker.latest_by_label()
+        self.stats.frames_out += 1
+        self.stats.window_out += 1
+        self.stats.latency_ms.append((now - ds.stamp_ns) / 1e6)
+        for k, v in ds.timings_ms.items():
+            self.stats.stages.setdefault(k, deque(maxlen=600)).append(v)
+
+    # -- Zenoh side (callbacks on Zenoh threads) ---------------------------------------------
+
+    def _on_query(self, query: Any) -> None:
+        import zenoh
+
+        latest = self._latest  # one atomic read of the snapshot
+        try:
+            for label, det in latest.items():
+                key = keys.latest(self.robot, label)
+                if zenoh.KeyExpr(key).intersects(query.key_expr):
+                    query.reply(key, encode(det))
+        except Exception:
+            log.exception("event=query_failed selector=%s", query.selector)
+
+    # -- main loop ---------------------------------------------------------------------------
+
+    async def _dispatch(self, slot: Any) -> None:
+        while not self._stop.is_set():
+            idle = [w for w in self.workers if w.ready and w.ticket is None]
+            if not idle:
+                self._idle.clear()
+                await self._idle.wait()
+                continue
+            payload = await slot.get()
+            self.stats.frames_in = slot.received
+            try:
+                frame = decode(payload, RgbdFrame)
+            except WireError as exc:
+                self.stats.errors["wire"] += 1
+                log.warning("event=bad_frame error=%r", str(exc))
+                continue
+            if frame.robot != self.robot:
+                self.stats.errors["wrong_robot"] += 1
+                continue
+            age_ms = (time.time_ns() - frame.stamp_ns) / 1e6
+            if age_ms > self.config.max_age_ms:
+                self.stats.stale += 1
+                log.debug("event=stale_frame seq=%d age_ms=%.0f", frame.seq, age_ms)
+                continue
+            w = idle[0]
+            self._ticket += 1
+            w.ticket, w.sent_at = self._ticket, time.monotonic()
+            self.pending.append(Pending(self._ticket, frame.seq, frame.stamp_ns))
+            try:
+                w.conn.send_bytes(payload)
+            except (BrokenPipeError, OSError):
+                self._worker_lost(w, "pipe")
+
+    async def _housekeeping(self, slot: Any) -> None:
+        metrics_pub = self.session.declare_publisher(keys.metrics(self.robot))
+        try:
+            while not self._stop.is_set():
+                try:
+                    await asyncio.wait_for(self._stop.wait(), self.config.metrics_period_s)
+                except TimeoutError:
+                    pass
+                now = time.monotonic()
+                for w in list(self.workers):
+                    if not w.proc.is_alive():
+                        self._worker_lost(w, "dead")
+                    elif w.ticket is not None and now - w.sent_at > self.config.result_timeout_s:
+                        log.error("event=worker_timeout index=%d", w.index)
+                        w.proc.kill()
+                if self.tracker.expire(time.time_ns()):
+                    self._latest = self.tracker.latest_by_label()
+                metrics_pub.put(encode(self.metrics(slot)))
+        finally:
+            metrics_pub.undeclare()
+
+    def metrics(self, slot: Any) -> Metrics:
+        """The current Metrics message."""
+        import psutil
+
+        now = time.monotonic()
+        cpu_t, wall_t = self._cpu_t
+        proc = psutil.Process()
+        cpu = proc.cpu_times()
+        child_cpu = 0.0
+        rss = proc.memory_info().rss
+        for w in self.workers:
+            try:
+                p = psutil.Process(w.proc.pid)
+                child_cpu += sum(p.cpu_times()[:2])
+                rss += p.memory_info().rss
+            except (psutil.Error, TypeError):
+                pass
+        total_cpu = cpu.user + cpu.system + child_cpu
+        dt = max(now - wall_t, 1e-6)
+        cpu_pct = max(0.0, (total_cpu - cpu_t) / dt * 100.0)
+        self._cpu_t = (total_cpu, now)
+        received = slot.received
+        fps_in = (received - self.stats.window_in) / dt
+        fps_out = self.stats.window_out / dt
+        self.stats.window_in, self.stats.window_out = received, 0
+        return Metrics(
+            robot=self.robot, component="perception", stamp_ns=time.time_ns(),
+            uptime_s=now - self._t_start, fps_in=fps_in, fps_out=fps_out, frames_in=received,
+            frames_out=self.stats.frames_out, dropped=slot.dropped, stale=self.stats.stale,
+            queue_depth=slot.depth + len(self.pending),
+            latency_ms=_stats(self.stats.latency_ms) if self.stats.latency_ms else None,
+            stages={k: _stats(v) for k, v in self.stats.stages.items() if v},
+            errors=dict(self.stats.errors), rss_mb=rss / 2**20, cpu_percent=cpu_pct)
+
+    async def run(self) -> int:
+        """Serve until SIGINT/SIGTERM (or ``stop()``)."""
+        from service.bus import LatestSlot, subscribe_threadsafe
+
+        self._loop = asyncio.get_running_loop()
+        self.fatal: str | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._loop.add_signal_handler(sig, self.stop)
+            except (NotImplementedError, RuntimeError):
+                pass
+        slot = LatestSlot(self._loop)
+        self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
+        token = self.session.liveliness().declare_token(keys.alive(self.robot, "serve"))
+        queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
+        self.workers = [self._spawn(i) for i in range(self.config.workers)]
+        sub = subscribe_threadsafe(self.session, keys.camera_rgbd(self.robot),
+                                   lambda payload, _key: slot.put_threadsafe(payload))
+        log.info("event=serve_start robot=%s workers=%d model=%s", self.robot,
+                 self.config.workers, self.config.model)
+        tasks = [asyncio.create_task(self._dispatch(slot)),
+                 asyncio.create_task(self._housekeeping(slot))]
+        try:
+            await self._stop.wait()
+        finally:
+            sub.undeclare()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            await self._shutdown_workers()
+            queryable.undeclare()
+            token.undeclare()
+            self._det_pub.undeclare()
+            log.info("event=serve_stop frames_in=%d frames_out=%d dropped=%d stale=%d",
+                     slot.received, self.stats.frames_out, slot.dropped, self.stats.stale)
+        if self.fatal:
+            log.error("event=serve_fatal error=%r", self.fatal)
+            return 1
+        return 0
+
+    def stop(self) -> None:
+        """Ask the service to shut down."""
+        self._stop.set()
+        self._idle.set()
+
+    async def _shutdown_workers(self) -> None:
+        for w in self.workers:
+            self._loop.remove_reader(w.conn.fileno())
+            try:
+                w.conn.send_bytes(b"")
+            except OSError:
+                pass
+        deadline = time.monotonic() + 3.0
+        for w in self.workers:
+            while w.proc.is_alive() and time.monotonic() < deadline:
+                await asyncio.sleep(0.05)
+            if w.proc.is_alive():
+                w.proc.kill()
+            w.proc.join(timeout=1.0)
+            if w.token is not None:
+                w.token.undeclare()
+            w.conn.close()
+        self.workers = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options of ``perception serve``."""
+    from service.bus import add_log_arg, add_zenoh_args
+
+    ap = argparse.ArgumentParser(prog="perception serve", description=__doc__)
+    ap.add_argument("--model", type=Path, help="2D model directory (perception train --out)")
+    ap.add_argument("--config", type=Path, help="JSON file of ServeConfig fields")
+    ap.add_argument("--robot", help=f"robot id (default {keys.DEFAULT_ROBOT})")
+    ap.add_argument("--workers", type=int, help="worker processes (default 2)")
+    ap.add_argument("--max-age-ms", type=float, help="skip frames older than this (500)")
+    add_zenoh_args(ap)
+    add_log_arg(ap)
+    return ap
+
+
+def config_from_args(args: argparse.Namespace) -> ServeConfig:
+    """The file config with the command-line flags applied."""
+    config = ServeConfig.load(args.config)
+    update = {k: v for k, v in {"model": args.model, "robot": args.robot,
+                                 "workers": args.workers, "max_age_ms": args.max_age_ms}.items()
+              if v is not None}
+    return ServeConfig.model_validate({**config.model_dump(), **update})
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``perception serve --model MODEL [--config FILE]``."""
+    from service.bus import open_session, setup_logging
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        config = config_from_args(args)
+    except ValidationError as exc:
+        print(f"perception serve: invalid option: {exc}", file=sys.stderr)
+        return 2
+    if config.model is None or not Path(config.model).is_dir():
+        print(f"perception serve: model directory {config.model} not found "
+              "(train one with `perception train DATASET --out MODEL`)", file=sys.stderr)
+        return 2
+    session = open_session(args)
+    try:
+        return asyncio.run(PerceptionService(session, config).run())
+    finally:
+        session.close()
