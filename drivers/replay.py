@@ -122,13 +122,12 @@ class ReplaySource(RgbdSource):
         self._seq = 0
         self._t0_wall = 0.0
         self._t0_rec = 0.0
+        self._rate_hz: float | None = None
 
     @property
     def rate_hz(self) -> float | None:
-        if len(self._pairs) < 2:
-            return None
-        span = self._pairs[-1].stamp_s - self._pairs[0].stamp_s
-        return (len(self._pairs) - 1) / span if span > 0 else None
+        """The recorded frame rate (known once connected)."""
+        return self._rate_hz
 
     def __len__(self) -> int:
         return len(self._pairs) if self._bag is None else len(self._bag)
@@ -163,6 +162,9 @@ class ReplaySource(RgbdSource):
         if m_path.exists():
             self.mount = CameraMount(**json.loads(m_path.read_text()))
         self._t0_rec = self._pairs[0].stamp_s
+        span = self._pairs[-1].stamp_s - self._pairs[0].stamp_s
+        if len(self._pairs) > 1 and span > 0:
+            self._rate_hz = (len(self._pairs) - 1) / span
 
     def disconnect(self) -> None:
         self._pairs = []
