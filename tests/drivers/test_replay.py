@@ -48,7 +48,7 @@ def test_tum_folder_replays_all_pairs_in_order(tmp_path: Path) -> None:
     assert [f.seq for f in frames] == [0, 1, 2, 3, 4]
     assert [int(f.depth_array()[0, 0]) for f in frames] == [1000, 1001, 1002, 1003, 1004]
     assert frames[0].intrinsics.width == 64
-    assert src.rate_hz == pytest.approx(30.0)
+    assert src.rate_hz == pytest.approx(30.0, rel=1e-3)  # stamps have 1 µs resolution
 
 
 def test_realtime_pacing_and_loop(tmp_path: Path) -> None:
