@@ -155,15 +155,17 @@ def _detector(config: FeatureConfig) -> Any:
     det = cache.get(config)
     if det is None:
         if config.descriptor in ("sift", "rootsift"):
-            det = cv2.SIFT_create(
+            det = cv2.SIFT.create(
                 nfeatures=config.max_features,
                 contrastThreshold=config.sift_contrast_threshold,
                 edgeThreshold=config.sift_edge_threshold,
             )
         elif config.descriptor == "orb":
-            det = cv2.ORB_create(nfeatures=config.max_features, fastThreshold=config.orb_fast_threshold)
+            det = cv2.ORB.create(
+                nfeatures=config.max_features, fastThreshold=config.orb_fast_threshold
+            )
         else:
-            det = cv2.xfeatures2d.AKAZE_create(threshold=config.akaze_threshold)
+            det = cv2.xfeatures2d.AKAZE.create(threshold=config.akaze_threshold)
         cache[config] = det
         logger.debug("event=detector_created descriptor=%s", config.descriptor)
     return det
@@ -212,7 +214,7 @@ def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> 
         order = np.argsort([-k.response for k in keypoints])[: cfg.max_features]
         keypoints = [keypoints[i] for i in order]
         desc = desc[order]
-    xy = cv2.KeyPoint_convert(keypoints).astype(np.float32).reshape(-1, 2)
+    xy = np.asarray(cv2.KeyPoint.convert(keypoints), np.float32).reshape(-1, 2)
     sizes = np.array([k.size for k in keypoints], np.float32)
     angles = np.array([k.angle for k in keypoints], np.float32)
     if scale != 1.0:

@@ -1,0 +1,305 @@
+"""The 2D module as the pipeline uses it: features once → BoF probabilities → multi-view checks."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.vision2d.augment import synthesize_views
+from service.vision2d.bof import BagOfFeatures
+from service.vision2d.detector import Detection2D, MultiViewDetector, View
+from service.vision2d.errors import DatasetError
+from service.vision2d.features import FeatureConfig, Features, extract_features
+from service.vision2d.geometry import rect_corners
+
+logger = logging.getLogger(__name__)
+
+
+def combined_score(probability: float, inliers: int, inlier_scale: float) -> float:
+    """Detection score from recognition and geometry (noisy-OR of two pieces of evidence).
+
+    ``score = 1 − (1 − p) · (1 − q)`` with ``p`` the BoF probability of the class and
+    ``q = n / (n + n0)`` the geometric confidence of ``n`` homography inliers (``n0 =
+    inlier_scale``, 20 by default: 12 inliers → 0.375, 50 → 0.71, 100 → 0.83). Either strong
+    piece of evidence gives a high score; a verified detection never scores below ``q``.
+
+    Args:
+        probability: BoF probability in [0, 1] (NaN: treated as 0).
+        inliers: RANSAC inliers.
+        inlier_scale: n0.
+
+    Returns:
+        Score in [0, 1).
+    """
+    p = 0.0 if not np.isfinite(probability) else float(np.clip(probability, 0.0, 1.0))
+    q = inliers / (inliers + inlier_scale)
+    return float(1.0 - (1.0 - p) * (1.0 - q))
+
+
+@dataclass
+class TrainingImage:
+    """One training image.
+
+    Attributes:
+        image: BGR image.
+        label: class.
+        corners_px: (4, 2) object corners (None: the whole image).
+        bof: use it to train the recognizer (BoF).
+        view: use it as a detector view (only keypoints inside the corners are indexed).
+        name: for logs.
+    """
+
+    image: np.ndarray
+    label: str
+    corners_px: np.ndarray | None = None
+    bof: bool = True
+    view: bool = True
+    name: str = ""
+
+
+@dataclass
+class TrainingSummary:
+    """What training did (for the CLI's summary and the model manifest)."""
+
+    classes: list[str]
+    images_per_class: dict[str, int]
+    views_per_class: dict[str, int]
+    features_total: int
+    vocabulary_words: int
+    training_accuracy: float
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Recognizer:
+    """Recognition + detection for the pipeline: :meth:`detect` an image, get every object.
+
+    One frame: features are extracted ONCE and shared; the BoF gives class probabilities; every
+    class whose probability is at least ``gate`` (all classes at ``gate = 0``, the default —
+    see docs/RESULTS.md for the measurement) is verified by the multi-view detector; each
+    verified instance gets :func:`combined_score`.
+
+    Args:
+        feature_config: how features are computed (must be the one the models were trained with).
+        bof: fitted :class:`BagOfFeatures`.
+        detector: fitted :class:`MultiViewDetector`.
+        gate: minimum BoF probability for a class to be verified (0: verify all).
+        max_classes: verify at most this many classes, most probable first (None: no limit).
+        metadata: free information kept in the model manifest (training data hash, …).
+    """
+
+    def __init__(
+        self,
+        feature_config: FeatureConfig,
+        bof: BagOfFeatures,
+        detector: MultiViewDetector,
+        *,
+        gate: float = 0.0,
+        max_classes: int | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.feature_config = feature_config
+        self.bof = bof
+        self.detector = detector
+        self.gate = gate
+        self.max_classes = max_classes
+        self.metadata: dict[str, Any] = dict(metadata or {})
+
+    @property
+    def classes(self) -> list[str]:
+        """Class labels, sorted."""
+        return [str(c) for c in self.detector.classes_]
+
+    def extract(self, image_bgr: np.ndarray) -> Features:
+        """Features of an image with this model's :class:`FeatureConfig`."""
+        return extract_features(image_bgr, self.feature_config)
+
+    def classify(self, features: Features) -> dict[str, float]:
+        """BoF class probabilities (normalised, sum 1)."""
+        return self.bof.predict_proba(features)
+
+    def detect(
+        self, image_bgr: np.ndarray, *, timings: dict[str, float] | None = None
+    ) -> list[Detection2D]:
+        """Every trained object verified in a frame.
+
+        Args:
+            image_bgr: (H, W, 3) BGR or (H, W) gray frame.
+            timings: when given, per-stage milliseconds are written to it: ``features``,
+                ``quantization``, ``svm``, ``matching``, ``homography``, ``total``.
+
+        Returns:
+            Detections, best score first (empty when none of the objects is in the frame).
+        """
+        t0 = time.perf_counter()
+        feats = self.extract(image_bgr)
+        t_feat = (time.perf_counter() - t0) * 1e3
+        dets = self.detect_features(feats, timings=timings)
+        if timings is not None:
+            timings["features"] = t_feat
+            timings["total"] = (time.perf_counter() - t0) * 1e3
+        return dets
+
+    def detect_features(
+        self, features: Features, *, timings: dict[str, float] | None = None
+    ) -> list[Detection2D]:
+        """Like :meth:`detect` for a caller that already has the frame's features."""
+        t0 = time.perf_counter()
+        if len(features):
+            words = self.bof.words(features)
+            t1 = time.perf_counter()
+            counts = np.bincount(words, minlength=self.bof.vocabulary_.shape[0])
+            x = self.bof._encode(counts[None, :].astype(np.float64))[0]
+            decision = x @ self.bof.coef_.T + self.bof.intercept_
+            prob = self.bof._probabilities(decision, normalize=True)
+        else:
+            t1 = t0
+            prob = np.full(len(self.bof.classes_), 1.0 / max(len(self.bof.classes_), 1))
+        t2 = time.perf_counter()
+        probs = {str(c): float(p) for c, p in zip(self.bof.classes_, prob, strict=True)}
+        order = sorted(probs, key=lambda c: -probs[c])
+        todo = [c for c in order if probs[c] >= self.gate] or order[:1]
+        if self.max_classes is not None:
+            todo = todo[: self.max_classes]
+        stage: dict[str, float] = {}
+        dets = self.detector.detect(features, todo, timings=stage)
+        for d in dets:
+            d.probability = probs.get(d.label, float("nan"))
+            d.score = combined_score(d.probability, d.inliers, self.detector.inlier_scale)
+        dets.sort(key=lambda d: -d.score)
+        if timings is not None:
+            timings["quantization"] = (t1 - t0) * 1e3
+            timings["svm"] = (t2 - t1) * 1e3
+            timings["matching"] = stage.get("matching", 0.0)
+            timings["homography"] = stage.get("homography", 0.0)
+            timings.setdefault("features", 0.0)
+        logger.debug(
+            "event=detect n=%d labels=%s verified_classes=%d",
+            len(dets),
+            ",".join(d.label for d in dets),
+            len(todo),
+        )
+        return dets
+
+    def get_params(self) -> dict[str, Any]:
+        """Recognizer-level parameters (gate, max_classes)."""
+        return {"gate": self.gate, "max_classes": self.max_classes}
+
+
+def train_recognizer(
+    images: Sequence[TrainingImage],
+    *,
+    feature_config: FeatureConfig | None = None,
+    bof: BagOfFeatures | None = None,
+    detector: MultiViewDetector | None = None,
+    augment: bool = False,
+    augment_options: Mapping[str, Any] | None = None,
+    gate: float = 0.0,
+    progress: Callable[[int], None] | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> tuple[Recognizer, TrainingSummary]:
+    """Train the whole 2D module from labelled images.
+
+    Every image's features are computed once and used by both the BoF (``bof=True`` images) and
+    the detector (``view=True`` images). With ``augment``, each view image is expanded into the
+    15° multi-view set of :func:`service.vision2d.augment.synthesize_views` (pitch/yaw ±45°,
+    light, blur); when the image also trains the BoF, so do its synthetic views.
+
+    Args:
+        images: the training images.
+        feature_config: features (default SIFT, 1000 keypoints).
+        bof: an unfitted BagOfFeatures (default ``BagOfFeatures(2000)``; its descriptor is set).
+        detector: an unfitted MultiViewDetector (default parameters).
+        augment: synthesise multi-view training data.
+        augment_options: keyword arguments for ``synthesize_views``.
+        gate: the recognizer's class gate.
+        progress: called with 1 after each feature extraction (e.g. ``tqdm.update``).
+        metadata: stored with the model.
+
+    Returns:
+        (the fitted Recognizer, a TrainingSummary).
+
+    Raises:
+        DatasetError: no images, a class with no view, or a class with no usable features.
+    """
+    t0 = time.perf_counter()
+    cfg = feature_config or FeatureConfig()
+    if not images:
+        raise DatasetError("no training images")
+    bof_model = bof if bof is not None else BagOfFeatures(2000)
+    bof_model.descriptor = cfg.descriptor
+    det = detector if detector is not None else MultiViewDetector()
+    det.feature_config = cfg
+    bof_feats: list[Features] = []
+    bof_labels: list[str] = []
+    views: dict[str, list[View]] = {}
+    per_class: dict[str, int] = {}
+    n_features = 0
+    opts = dict(augment_options or {})
+    for source, item in enumerate(images):
+        per_class[item.label] = per_class.get(item.label, 0) + 1
+        corners = item.corners_px
+        variants: list[tuple[np.ndarray, np.ndarray | None, str, np.ndarray | None]] = [
+            (item.image, corners, item.name, None)
+        ]
+        if augment and item.view:
+            synth = synthesize_views(item.image, corners, **opts)
+            variants += [
+                (v.image, v.corners_px, f"{item.name}:{v.name}", v.to_source) for v in synth[1:]
+            ]
+        for img, c, name, to_source in variants:
+            feats = extract_features(img, cfg)
+            n_features += len(feats)
+            if progress is not None:
+                progress(1)
+            if item.bof:
+                bof_feats.append(feats)
+                bof_labels.append(item.label)
+            if item.view:
+                cc = rect_corners(*feats.image_size) if c is None else np.asarray(c, np.float32)
+                views.setdefault(item.label, []).append(
+                    View(feats, cc, name, source=source, to_source=to_source)
+                )
+    labels = sorted(per_class)
+    missing = [lb for lb in labels if lb not in views]
+    if missing:
+        raise DatasetError(f"classes without any detector view: {missing}")
+    for lb in labels:
+        if sum(len(v.features) for v in views[lb]) == 0:
+            raise DatasetError(
+                f"class {lb!r}: no features in any of its {per_class[lb]} images; use sharper, "
+                f"more textured photos"
+            )
+    if len(set(bof_labels)) < len(labels):
+        raise DatasetError("every class needs at least one recognition (BoF) training image")
+    bof_model.fit(bof_feats, bof_labels)
+    det.fit(views)
+    model = Recognizer(cfg, bof_model, det, gate=gate, metadata=metadata)
+    summary = TrainingSummary(
+        classes=labels,
+        images_per_class=per_class,
+        views_per_class={lb: len(views[lb]) for lb in labels},
+        features_total=n_features,
+        vocabulary_words=int(bof_model.vocabulary_.shape[0]),
+        training_accuracy=float(bof_model.training_accuracy_),
+        seconds=time.perf_counter() - t0,
+    )
+    logger.info(
+        "event=recognizer_trained classes=%d images=%d features=%d words=%d train_acc=%.3f s=%.1f",
+        len(labels),
+        len(images),
+        n_features,
+        summary.vocabulary_words,
+        summary.training_accuracy,
+        summary.seconds,
+    )
+    return model, summary
+
+
+#: Alias used by the pipeline documentation.
+Model2D = Recognizer
