@@ -81,6 +81,10 @@ def zenoh_config(
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if not listen and config_file is None and all("127.0.0.1" in e or "[::1]" in e
+                                                      for e in connect):
+            # A loopback-only setup stays on loopback (never bind every interface).
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     return conf

@@ -7,3 +7,57 @@ import os
 # Keep the 2-core CI machine from oversubscribing: every library gets one thread per process.
 for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
+
+
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+def _crops(results, min_visible: float = 0.8):  # type: ignore[no-untyped-def]
+    from service.vision2d.model import TrainingImage
+
+    images = []
+    for rr in results:
+        for o in rr.objects:
+            if o.visible_fraction < min_visible:
+                continue
+            x0, y0 = np.floor(o.corners_px.min(0)).astype(int)
+            x1, y1 = np.ceil(o.corners_px.max(0)).astype(int)
+            if x0 < 0 or y0 < 0 or x1 > rr.color.shape[1] or y1 > rr.color.shape[0]:
+                continue
+            images.append(TrainingImage(image=rr.color[y0:y1, x0:x1].copy(), label=o.label))
+    return images
+
+
+@pytest.fixture(scope="session")
+def room_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small 2D model of the room's furniture, trained on views the tests never see."""
+    from drivers.synthetic import Renderer, build_scene, camera_path
+    from service.vision2d.bof import BagOfFeatures
+    from service.vision2d.model import train_recognizer
+    from service.vision2d.store import save_model
+
+    renderer = Renderer(build_scene("room"), seed=11)
+    poses = camera_path("room_tour", 24, seed=5) + camera_path("drive_to_desk", 12, seed=5)
+    results = [renderer.render(p, frame_index=i) for i, p in enumerate(poses)]
+    recognizer, _ = train_recognizer(_crops(results), bof=BagOfFeatures(vocab_size=200))
+    return save_model(recognizer, tmp_path_factory.mktemp("model") / "room")
+
+
+@pytest.fixture(scope="session")
+def room_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short TUM-layout recording of the room tour (with noise), written by the recorder."""
+    from clients.tools.record import RecordingWriter
+    from drivers.synthetic import Renderer, build_scene, camera_path
+
+    renderer = Renderer(build_scene("room"), seed=0)
+    out = tmp_path_factory.mktemp("rec") / "room"
+    writer = RecordingWriter(out)
+    t0 = time.time_ns()
+    poses = camera_path("room_tour", 90)[30:90:2]
+    for i, pose in enumerate(poses):
+        writer.add_frame(renderer.render(pose, frame_index=i).frame(i, t0 + i * 33_333_333))
+    return writer.close()

@@ -1,0 +1,170 @@
+"""capture → serve → subscribers, over real Zenoh sessions on loopback, in real processes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from schemas import keys
+from schemas.detections import Detection, DetectionSet, Metrics
+from schemas.wire import decode
+from service.bus import zenoh_config
+from tests.helpers import REPO, children_of, free_port, perception, stop, wait_for
+
+
+class Listener:
+    """The test's own session: the hub the processes connect to, and a subscriber."""
+
+    def __init__(self, port: int) -> None:
+        zenoh.init_log_from_env_or("error")
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.session = zenoh.open(zenoh_config(listen=[self.endpoint]))
+        self.sets: list[DetectionSet] = []
+        self.metrics: list[Metrics] = []
+        self.alive: set[str] = set()
+        self.lock = threading.Lock()
+        self.subs = [
+            self.session.declare_subscriber(keys.detections(), self._on_sets),
+            self.session.declare_subscriber(keys.metrics(), self._on_metrics),
+            self.session.liveliness().declare_subscriber(keys.alive(), self._on_alive,
+                                                         history=True),
+        ]
+
+    def _on_sets(self, sample: Any) -> None:
+        with self.lock:
+            self.sets.append(decode(bytes(sample.payload.to_bytes()), DetectionSet))
+
+    def _on_metrics(self, sample: Any) -> None:
+        with self.lock:
+            self.metrics.append(decode(bytes(sample.payload.to_bytes()), Metrics))
+
+    def _on_alive(self, sample: Any) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+@pytest.fixture()
+def hub() -> Any:
+    listener = Listener(free_port())
+    yield listener
+    listener.close()
+
+
+def _serve(model: Path, hub: Listener, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+    return perception("serve", "--model", str(model), "--connect", hub.endpoint,
+                      "--log-level", "INFO", *extra, log=tmp_path / "serve.log")
+
+
+def _wait_ready(hub: Listener, workers: int, proc: subprocess.Popen[bytes], log: Path) -> None:
+    def ready() -> bool:
+        assert proc.poll() is None, log.read_text()[-3000:]
+        return {"serve", *(f"serve-worker-{i}" for i in range(workers))} <= hub.alive
+    wait_for(ready, 90, "the service and its workers to declare liveliness")
+
+
+def test_capture_serve_subscribe_query_and_clean_shutdown(
+    room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
+) -> None:
+    serve = _serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000")
+    try:
+        _wait_ready(hub, 2, serve, tmp_path / "serve.log")
+        ext = subprocess.Popen(
+            [sys.executable, str(REPO / "tests/service/external_subscriber.py"), hub.endpoint,
+             keys.detections(), str(REPO / "schemas/json/DetectionSet.json"), "3"],
+            cwd="/", stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={"PATH": "/usr/bin"})
+        time.sleep(1.0)
+        capture = perception("capture", "replay", str(room_recording), "--rate", "10",
+                             "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        assert capture.wait(timeout=60) == 0, (tmp_path / "capture.log").read_text()[-2000:]
+        wait_for(lambda: len(hub.sets) >= 10, 60, "DetectionSets")
+        time.sleep(2.0)
+        with hub.lock:
+            sets = list(hub.sets)
+        labels = {d.label for s in sets for d in s.detections}
+        assert {"door", "desk"} <= labels, labels
+        seqs = [s.seq for s in sets]
+        assert seqs == sorted(seqs), "DetectionSets must arrive in frame order"
+        assert len(set(seqs)) == len(seqs), "no frame is published twice"
+        desk = [d for s in sets for d in s.detections if d.label == "desk" and d.size_m]
+        assert desk and all(d.id > 0 for d in desk)
+        assert len({d.id for d in desk}) <= 3, "the desk keeps (nearly) one track id"
+
+        # A late joiner asks for the latest detections by key.
+        late = zenoh.open(zenoh_config(connect=[hub.endpoint]))
+        try:
+            time.sleep(0.5)
+            replies = [r.ok for r in late.get(keys.latest(label="desk"), timeout=3) if r.ok]
+            everything = [r.ok for r in late.get(keys.latest(), timeout=3) if r.ok]
+        finally:
+            late.close()
+        assert [decode(bytes(r.payload.to_bytes()), Detection).label for r in replies] == ["desk"]
+        assert {"desk", "door"} <= {str(r.key_expr).rsplit("/", 1)[-1] for r in everything}
+
+        out, _ = ext.communicate(timeout=60)
+        lines = [json.loads(line) for line in out.decode().splitlines() if line.startswith("{")]
+        assert ext.returncode == 0, out.decode()
+        assert lines[-1] == {"own_modules_imported": []}
+        assert all("error" not in line for line in lines), lines
+
+        wait_for(lambda: len(hub.metrics) >= 2, 10, "Metrics")
+        m = hub.metrics[-1]
+        assert m.frames_out >= 10 and m.latency_ms is not None and "total" in m.stages
+        workers = children_of(serve.pid)
+        assert len(workers) >= 2
+    finally:
+        rc = stop(serve, signal.SIGTERM)
+    assert rc == 0, (tmp_path / "serve.log").read_text()[-3000:]
+    import psutil
+
+    assert not [p for p in workers if psutil.pid_exists(p)
+                and psutil.Process(p).status() != psutil.STATUS_ZOMBIE], "orphan workers"
+    wait_for(lambda: not (hub.alive & {"serve", "serve-worker-0", "serve-worker-1"}), 10,
+             "liveliness tokens to be withdrawn")
+
+
+def test_slow_worker_drops_frames_instead_of_queueing(
+    room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
+) -> None:
+    config = tmp_path / "slow.json"
+    config.write_text(json.dumps({"simulate_work_ms": 400, "workers": 1, "max_age_ms": 5000}))
+    serve = _serve(room_model, hub, tmp_path, "--config", str(config))
+    try:
+        _wait_ready(hub, 1, serve, tmp_path / "serve.log")
+        capture = perception("capture", "replay", str(room_recording), "--rate", "30",
+                             "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        assert capture.wait(timeout=60) == 0, (tmp_path / "capture.log").read_text()[-2000:]
+        wait_for(lambda: len(hub.metrics) >= 1 and hub.metrics[-1].frames_in >= 25, 10,
+                 "the service to count the frames in")
+        time.sleep(1.5)
+        with hub.lock:
+            n_sets, m = len(hub.sets), hub.metrics[-1]
+        # 30 frames in 1 s against 0.4 s a frame: most are dropped, none waits in a queue.
+        assert m.dropped >= 20, m
+        assert n_sets <= 8
+        assert m.queue_depth <= 2
+    finally:
+        assert stop(serve, signal.SIGINT) == 0, (tmp_path / "serve.log").read_text()[-3000:]
+
+
+def test_serve_refuses_a_missing_model(tmp_path: Path) -> None:
+    proc = perception("serve", "--model", str(tmp_path / "nope"), log=tmp_path / "log")
+    assert proc.wait(timeout=60) == 2
+    assert "not found" in (tmp_path / "log").read_text()
