@@ -58,6 +58,30 @@ def demo_model(progress: bool = True) -> Path:
     return model_dir
 
 
+def demo_recording(frames: int = 300) -> Path:
+    """The room tour rendered once (with Kinect noise) and cached as a TUM recording.
+
+    Rendering costs about a core at 30 Hz; replaying the cached frames leaves both cores to
+    the service, which is what the demo measures.
+    """
+    out = cache_dir() / "recordings" / f"room_tour-{frames}-seed0"
+    if (out / "rgb.txt").exists():
+        return out
+    from tqdm import tqdm
+
+    from clients.tools.record import RecordingWriter
+    from drivers.synthetic import Renderer, build_scene, camera_path
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    renderer = Renderer(build_scene("room"), seed=0)
+    writer = RecordingWriter(out)
+    t0 = time.time_ns()
+    poses = camera_path("room_tour", frames)
+    for i, pose in enumerate(tqdm(poses, desc="rendering the room tour (first use only)")):
+        writer.add_frame(renderer.render(pose, frame_index=i).frame(i, t0 + i * 33_333_333))
+    return writer.close()
+
+
 def free_port() -> int:
     """A free TCP port on loopback."""
     with socket.socket() as s:
@@ -175,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     model = args.model or demo_model()
+    recording = demo_recording()
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
     exe = [sys.executable, "-m", "service.cli"]
@@ -197,9 +222,8 @@ def main(argv: list[str] | None = None) -> int:
             print("perception serve exited early", file=sys.stderr)
             return 1
         time.sleep(0.3)
-    procs.append(subprocess.Popen([*exe, "capture", "synthetic", "--scene", "room",
-                                   "--path", "room_tour", "--rate", str(args.rate),
-                                   "--loop", *common]))
+    procs.append(subprocess.Popen([*exe, "capture", "replay", str(recording),
+                                   "--rate", str(args.rate), "--loop", *common]))
     print(f"demo running for {args.duration:.0f} s (Ctrl-C to stop); the service publishes on "
           f"{keys.detections()}. Watch it live: `perception dashboard --connect {hub}` then "
           "open http://localhost:8080", flush=True)
