@@ -73,6 +73,7 @@ class GroundTruthObject:
         alone_px: pixels the object covers when rendered alone.
         in_front: every box corner is in front of the camera (z > 0); when False the
             projected corners are not meaningful.
+        truncated: some box corner projects outside the image (or lies behind the camera).
     """
 
     label: str
@@ -91,6 +92,7 @@ class GroundTruthObject:
     visible_px: int = 0
     alone_px: int = 0
     in_front: bool = True
+    truncated: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (arrays as nested lists)."""
@@ -338,6 +340,8 @@ class Renderer:
     def _grid(self, intr: CameraIntrinsics) -> _RayGrid:
         g = self._grids.get(intr)
         if g is None:
+            if len(self._grids) >= 8:  # training views use a new crop per view
+                self._grids.pop(next(iter(self._grids)))
             g = self._grids[intr] = _RayGrid.make(intr)
         return g
 
@@ -529,6 +533,7 @@ class Renderer:
         intr: CameraIntrinsics,
     ) -> list[GroundTruthObject]:
         """Ground truth of every object at least partly in view."""
+        H, W = instance.shape
         T_cw = np.linalg.inv(T_wc)
         T_bw = np.linalg.inv(T_wb)
         K = intr.matrix()
@@ -551,6 +556,7 @@ class Renderer:
             umin, vmin = px.min(axis=0)
             umax, vmax = px.max(axis=0)
             rect = np.array([[umin, vmin], [umax, vmin], [umax, vmax], [umin, vmax]])
+            inside = umin >= -0.5 and vmin >= -0.5 and umax <= W - 0.5 and vmax <= H - 0.5
             c_w = np.asarray(obj.box.center_m)
             ln, wd, ht = (float(x) for x in obj.box.size_lwh)
             out.append(
@@ -571,6 +577,7 @@ class Renderer:
                     visible_px=visible,
                     alone_px=alone,
                     in_front=in_front,
+                    truncated=not (in_front and inside),
                 )
             )
         return out

@@ -33,12 +33,12 @@ TEXTURES: dict[str, tuple[str, str]] = {
     "desk_top": ("coffee", "desk top: printed desk mat"),
     "desk_drawers": ("coins", "desk pedestal front: three drawer fronts (seams painted)"),
     "desk_modesty": ("stereo_motorcycle", "desk modesty panel, side facing the user"),
-    "bed_cover": ("immunohistochemistry", "bed cover: mattress top, sides and foot"),
-    "bed_headboard": ("hubble_deep_field", "bed headboard, side facing the foot"),
+    "bed_cover": ("immunohistochemistry", "bed cover (tiled 0.9 m): mattress, valance, foot"),
+    "bed_headboard": ("hubble_deep_field", "bed headboard, both faces"),
     "cabinet_doors": ("chelsea", "cabinet front: two doors (seam and handles painted)"),
-    "cabinet_sides": ("retina", "cabinet side panels"),
+    "cabinet_sides": ("grass", "cabinet side panels"),
     "box_front": ("camera", "box front and back"),
-    "box_sides": ("moon", "box left and right sides"),
+    "box_sides": ("gravel", "box left and right sides"),
     "box_top": ("text", "box top"),
 }
 
@@ -660,16 +660,22 @@ def _bed(
     body_l = length_m - hb_t
     xc = -length_m / 2 + body_l / 2
     wood = FaceSpec("wood", 0.5)
-    cover = FaceSpec("bed_cover")
+    cover = FaceSpec("bed_cover", 0.9)  # a bedspread: tiled so thin sides keep full detail
+    sides = {f: cover for f in ("top", "front", "back", "left")}
     parts = [
+        # Base with the bedspread's valance hanging over its sides and foot.
         cuboid(
-            lib, (body_l, width_m, base_h - 0.05), (xc, 0, 0.05 + (base_h - 0.05) / 2), default=wood
+            lib,
+            (body_l, width_m, base_h - 0.05),
+            (xc, 0, 0.05 + (base_h - 0.05) / 2),
+            faces={f: cover for f in ("front", "back", "left")},
+            default=wood,
         ),
         cuboid(
             lib,
             (body_l, width_m, mattress_top_m - base_h),
             (xc, 0, base_h + (mattress_top_m - base_h) / 2),
-            faces={f: cover for f in ("top", "front", "back", "left")},
+            faces=sides,
             default=FaceSpec("fabric", 0.5),
             skip=("bottom",),
         ),
@@ -684,7 +690,7 @@ def _bed(
             lib,
             (hb_t, width_m, headboard_height_m),
             (length_m / 2 - hb_t / 2, 0, headboard_height_m / 2),
-            faces={"left": FaceSpec("bed_headboard")},
+            faces={"left": FaceSpec("bed_headboard"), "right": FaceSpec("bed_headboard")},
             default=wood,
         ),
     ]

@@ -1,0 +1,236 @@
+"""`perception capture <driver>`: record, render training views or publish a camera's frames."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable
+
+from drivers.errors import DriverError
+
+log = logging.getLogger(__name__)
+
+DRIVERS: tuple[str, ...] = ("synthetic", "replay", "openni2")
+
+
+def _common() -> argparse.ArgumentParser:
+    """Options every level accepts (so `--log-level` may follow any subcommand)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "--log-level",
+        default=argparse.SUPPRESS,
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging level (default INFO)",
+    )
+    return p
+
+
+def _publish_opts() -> argparse.ArgumentParser:
+    """Options of publishing drivers: robot id, rate and the Zenoh session."""
+    from service.bus import add_zenoh_args
+
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--robot", default="jiaolong", help="robot id in the key space")
+    add_zenoh_args(p)
+    return p
+
+
+def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "replay",
+        parents=[_common(), _publish_opts()],
+        help="a TUM RGB-D folder, a recording of `perception record`, or a ROS 1/2 bag",
+        description="Publish a recorded sequence as if it came from the camera.",
+    )
+    p.add_argument("path", help="recording folder (rgb.txt + depth.txt) or bag")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="publish at this rate, Hz (default: the recorded timing)",
+    )
+    p.add_argument("--fast", action="store_true", help="as fast as possible (capacity tests)")
+    p.add_argument("--loop", action="store_true", help="start again at the end")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.set_defaults(run=_run_replay)
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from drivers.publish import publish_source
+    from drivers.replay import ReplaySource
+
+    # Pacing: --rate → the publisher paces; --fast → nobody does; else the recorded timing.
+    realtime = args.rate is None and not args.fast
+    source = ReplaySource(args.path, realtime=realtime, loop=args.loop, robot=args.robot)
+    return int(publish_source(source, args, pace=args.rate is not None and not args.fast))
+
+
+def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "openni2",
+        parents=[_common(), _publish_opts()],
+        help="Kinect / Xtion / Astra through OpenNI2 (or an .oni file)",
+        description="Publish registered, synchronized color + depth pairs from an OpenNI2 "
+        "device. The device runs in a child process.",
+    )
+    p.add_argument("--uri", default=None, help="device URI (default: the first device)")
+    p.add_argument("--oni", default=None, help="play an .oni recording through the same path")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--rate", type=float, default=30.0, help="device frame rate, Hz")
+    p.add_argument("--calibration", default=None, help="intrinsics JSON (fx, fy, cx, cy, …)")
+    p.add_argument("--mount", default=None, help="camera mount JSON (height_m, tilt_deg, …)")
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.set_defaults(run=_run_openni2)
+
+
+def _run_openni2(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from drivers.openni2 import OpenNI2Source
+    from drivers.publish import publish_source
+    from schemas.frames import CameraMount
+
+    mount = None
+    if args.mount:
+        mount = CameraMount(**json.loads(Path(args.mount).read_text()))
+    source = OpenNI2Source(
+        args.uri,
+        oni_file=args.oni,
+        width=args.width,
+        height=args.height,
+        fps=int(args.rate),
+        calibration=args.calibration,
+        mount=mount,
+        robot=args.robot,
+    )
+    # The device paces itself: the publisher forwards frames as they come.
+    return int(publish_source(source, args, pace=False))
+
+
+def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from drivers.synthetic.paths import PATH_NAMES
+    from drivers.synthetic.scene import LABELS, SCENE_NAMES
+
+    p = sub.add_parser(
+        "synthetic",
+        parents=[_common(), _publish_opts()],
+        help="ray-cast indoor scenes with ground truth and Kinect v1 noise",
+        description="Render a synthetic scene along a chair path: record it (TUM layout + "
+        "ground truth), write training views, or publish it like a camera.",
+    )
+    p.add_argument("--scene", default="room", choices=SCENE_NAMES, help="scene name")
+    p.add_argument("--path", default="room_tour", choices=PATH_NAMES, help="camera path")
+    p.add_argument("--seed", type=int, default=0, help="scene, path and noise seed")
+    p.add_argument("--frames", type=int, default=None, help="frames (default 300, record 90)")
+    p.add_argument("--rate", type=float, default=30.0, help="frame rate, Hz")
+    p.add_argument("--no-noise", action="store_true", help="exact depth (no Kinect noise)")
+    p.add_argument("--loop", action="store_true", help="restart the path at its end")
+    p.add_argument("--record", metavar="DIR", help="write a TUM RGB-D recording to DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --record DIR")
+    p.add_argument("--montage", metavar="PNG", help="with --record: also write a preview PNG")
+    p.add_argument("--training-views", metavar="DIR", help="write per-class training views")
+    p.add_argument("--labels", nargs="+", default=list(LABELS), help="classes for --training-views")
+    p.add_argument("--size", type=int, default=360, help="training-view long side, pixels")
+    p.add_argument("--yaw-step", type=float, default=15.0, help="training-view yaw step, degrees")
+    p.set_defaults(run=_run_synthetic)
+
+
+def _run_synthetic(args: argparse.Namespace) -> int:
+    if args.training_views:
+        from drivers.synthetic.views import write_training_views
+
+        recs = write_training_views(
+            args.training_views,
+            labels=args.labels,
+            yaw_step_deg=args.yaw_step,
+            size_px=args.size,
+            seed=args.seed,
+        )
+        print(f"wrote {len(recs)} training views to {args.training_views}")
+        return 0
+    if args.record:
+        from drivers.synthetic.record import make_montage, write_recording
+
+        frames = args.frames if args.frames is not None else 90
+        out = write_recording(
+            args.record,
+            scene=args.scene,
+            path=args.path,
+            seed=args.seed,
+            frames=frames,
+            noise=not args.no_noise,
+            rate_hz=args.rate,
+            overwrite=args.overwrite,
+        )
+        print(f"wrote {frames} frames to {out}")
+        if args.montage:
+            print(f"wrote montage {make_montage(out, args.montage)}")
+        return 0
+    if args.montage:
+        log.error("event=bad_arguments reason=--montage needs --record")
+        return 2
+    from drivers.publish import publish_source
+    from drivers.synthetic.source import SyntheticSource
+
+    source = SyntheticSource(
+        args.scene,
+        args.path,
+        n_frames=args.frames if args.frames is not None else 300,
+        rate_hz=args.rate,
+        seed=args.seed,
+        loop=args.loop,
+        noise=not args.no_noise,
+        realtime=False,  # publish_source paces the reads at --rate
+    )
+    return int(publish_source(source, args))
+
+
+_ADDERS: dict[str, Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = {
+    "synthetic": _add_synthetic,
+    "replay": _add_replay,
+    "openni2": _add_openni2,
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `capture` command line: one subparser per driver."""
+    parser = argparse.ArgumentParser(
+        prog="perception", description="RGB-D capture drivers.", parents=[_common()]
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    capture = commands.add_parser("capture", help="run a capture driver", parents=[_common()])
+    drivers = capture.add_subparsers(dest="driver", required=True, metavar="DRIVER")
+    for name in DRIVERS:
+        _ADDERS[name](drivers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: `capture synthetic --scene room --record DIR …`.
+
+    The leading "capture" may be left out (the `perception` dispatcher may already have
+    consumed it).
+
+    Returns:
+        Process exit status.
+    """
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in and args_in[0] in DRIVERS:
+        args_in.insert(0, "capture")
+    args = build_parser().parse_args(args_in)
+    logging.basicConfig(
+        level=getattr(logging, getattr(args, "log_level", "INFO")),
+        format="%(asctime)s %(levelname)s %(name)s %(message)s",
+    )
+    try:
+        return int(args.run(args))
+    except (FileExistsError, ValueError, DriverError) as exc:
+        log.error("event=capture_failed error=%r", str(exc))
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
