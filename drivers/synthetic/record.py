@@ -342,6 +342,8 @@ def make_montage(
         f = frames[int(i)]
         color = cv2.imread(str(rec / f["rgb"]), cv2.IMREAD_COLOR)
         depth = cv2.imread(str(rec / f["depth"]), cv2.IMREAD_UNCHANGED)
+        if color is None or depth is None:
+            raise OSError(f"{rec}: cannot read frame {f['seq']} ({f['rgb']}, {f['depth']})")
         left = draw_ground_truth(color, f["objects"])
         right = colorize_depth(depth)
         cv2.putText(

@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from drivers.synthetic.noise import ColorEffects, KinectNoise
-from drivers.synthetic.scene import Light, Mesh, Scene, SceneObject, pose_matrix
+from drivers.synthetic.scene import Light, Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -166,10 +166,15 @@ class RenderResult:
 def _add_mesh(rc: o3d.t.geometry.RaycastingScene, mesh: Mesh) -> int:
     return int(
         rc.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
+            o3d_tensor(mesh.vertices.astype(np.float32)),
+            o3d_tensor(mesh.triangles.astype(np.uint32)),
         )
     )
+
+
+def _from_numpy(array: np.ndarray) -> Any:
+    """Zero-copy Open3D view of a contiguous array."""
+    return o3d.core.Tensor.from_numpy(array)
 
 
 @dataclass
@@ -201,9 +206,8 @@ class _RayGrid:
     def directions(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World-frame components (dx, dy, dz) of the rays for camera rotation R (3x3)."""
         r = R.astype(np.float32)
-        return tuple(  # type: ignore[return-value]
-            r[i, 0] * self.x + r[i, 1] * self.y + r[i, 2] for i in range(3)
-        )
+        dx, dy, dz = (r[i, 0] * self.x + r[i, 1] * self.y + r[i, 2] for i in range(3))
+        return dx, dy, dz
 
 
 class Renderer:
@@ -258,7 +262,8 @@ class Renderer:
         if scene.room.n_triangles:
             meshes.append((0, scene.room))
         meshes += [(o.instance_id, o.mesh) for o in scene.objects]
-        offsets, inst = [], []
+        offsets: list[int] = []
+        inst: list[int] = []
         n_tri = 0
         for iid, m in meshes:
             gid = _add_mesh(self._rc, m)
@@ -408,7 +413,7 @@ class Renderer:
             [ones * o[0], ones * o[1], ones * o[2]] + [c.reshape(H, W) for c in (dx, dy, dz)]
         ).reshape(-1, 6)
         t1 = time.perf_counter()
-        ans = self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)
+        ans = self._rc.cast_rays(_from_numpy(rays), nthreads=self.threads)
         t2 = time.perf_counter()
         geom = ans["geometry_ids"].numpy().view(np.int32)
         t_hit = ans["t_hit"].numpy()
@@ -623,10 +628,9 @@ class Renderer:
         n_own = int(np.count_nonzero(own))
         cand = ~own & ~(depth_clean[v0:v1, u0:u1] > far)  # NaN (no hit) stays a candidate
         if hull is not None:
-            mask = np.zeros(region.shape, np.uint8)
-            cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
-            mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-            cand &= mask.astype(bool)
+            poly = np.zeros(region.shape, np.uint8)
+            cv2.fillConvexPoly(poly, hull, 1, lineType=cv2.LINE_8, shift=4)
+            cand &= cv2.dilate(poly, np.ones((3, 3), np.uint8)).astype(bool)
         rows, cols = np.nonzero(cand)
         if rows.size == 0:
             return n_own
@@ -639,7 +643,7 @@ class Renderer:
             rays[:, 3 + i] = R[i, 0] * xs + R[i, 1] * ys + R[i, 2]
         geom = (
             self._alone[obj.instance_id]
-            .cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)["geometry_ids"]
+            .cast_rays(_from_numpy(rays), nthreads=self.threads)["geometry_ids"]
             .numpy()
         )
         return n_own + int(np.count_nonzero(geom != _INVALID))

@@ -219,6 +219,26 @@ class MaterialLibrary:
 # --------------------------------------------------------------------------------------------
 
 
+def o3d_tensor(array: np.ndarray) -> Any:
+    """An Open3D core Tensor copying a NumPy array (Open3D loaded on first use)."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.ascontiguousarray(array))  # type: ignore[call-overload]
+
+
+def raycasting_scene(meshes: Iterable[Mesh]) -> Any:
+    """An Open3D RaycastingScene holding the meshes (geometry ids in order, empty ones skipped)."""
+    import open3d as o3d
+
+    rc = o3d.t.geometry.RaycastingScene()
+    for m in meshes:
+        if m.n_triangles:
+            rc.add_triangles(
+                o3d_tensor(m.vertices.astype(np.float32)), o3d_tensor(m.triangles.astype(np.uint32))
+            )
+    return rc
+
+
 @dataclass
 class Mesh:
     """A textured triangle soup.
@@ -353,13 +373,14 @@ def cuboid(
         if name in skip:
             continue
         spec = faces.get(name, default)
-        tl, tr, _, bl = np.asarray(_FACE_CORNERS[name], np.float64) * half
+        corners = np.asarray(_FACE_CORNERS[name], np.float64) * half
+        tl, tr, bl = corners[0], corners[1], corners[3]
         w = float(np.linalg.norm(tr - tl))
         h = float(np.linalg.norm(bl - tl))
         nu = max(1, math.ceil(w / max_cell_m - 1e-9))
         nv = max(1, math.ceil(h / max_cell_m - 1e-9))
-        sg, rg = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1))
-        sg, rg = sg.reshape(-1), rg.reshape(-1)
+        sg2, rg2 = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1))
+        sg, rg = sg2.reshape(-1), rg2.reshape(-1)
         pts = tl + sg[:, None] * (tr - tl) + rg[:, None] * (bl - tl)
         if spec.tile_m is None:
             e = 0.5 / size  # keep samples on texel centres, never exactly 1.0
@@ -936,15 +957,7 @@ def _side_clearance(
     length and several heights (0.05 .. 1.0 m); returns the smallest hit distance (max_m if
     nothing is hit).
     """
-    import open3d as o3d
-
-    rc = o3d.t.geometry.RaycastingScene()
-    for m in scene_meshes:
-        if m.n_triangles:
-            rc.add_triangles(
-                o3d.core.Tensor(m.vertices.astype(np.float32)),
-                o3d.core.Tensor(m.triangles.astype(np.uint32)),
-            )
+    rc = raycasting_scene(scene_meshes)
     length, w, _ = obj.box.size_lwh
     rot = pose_matrix(0, 0, obj.box.yaw_rad)[:3, :3]
     c = np.asarray(obj.box.center_m)
@@ -954,7 +967,7 @@ def _side_clearance(
             o = c[:2] + (rot[:2, :2] @ [s, side_sign * (w / 2 + 1e-3)])
             dvec = rot[:2, :2] @ [0.0, float(side_sign)]
             rays.append([o[0], o[1], z, dvec[0], dvec[1], 0.0])
-    hits = rc.cast_rays(o3d.core.Tensor(np.asarray(rays, np.float32)))["t_hit"].numpy()
+    hits = rc.cast_rays(o3d_tensor(np.asarray(rays, np.float32)))["t_hit"].numpy()
     return float(min(max_m, np.min(hits)))
 
 
@@ -1267,24 +1280,18 @@ def _fit_occluder(
     The box stands on the floor, tall enough to cover the target's full image height, and
     covers it from one side; its inner edge is found by bisection on the rasterized silhouettes.
     """
-    import open3d as o3d
-
     T_wc = mount.camera_to_base()  # chair at the origin: world = base
     T_cw = np.linalg.inv(T_wc)
     cam = T_wc[:3, 3]
     K = intrinsics.matrix()
     H, W = intrinsics.height, intrinsics.width
     # The target's silhouette when rendered alone.
-    rc = o3d.t.geometry.RaycastingScene()
-    rc.add_triangles(
-        o3d.core.Tensor(target.mesh.vertices.astype(np.float32)),
-        o3d.core.Tensor(target.mesh.triangles.astype(np.uint32)),
-    )
+    rc = raycasting_scene([target.mesh])
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     d_w = d_cam.reshape(-1, 3) @ T_wc[:3, :3].T
     rays = np.concatenate([np.broadcast_to(cam, d_w.shape), d_w], 1).astype(np.float32)
-    hit = np.isfinite(rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(H, W)
+    hit = np.isfinite(rc.cast_rays(o3d_tensor(rays))["t_hit"].numpy()).reshape(H, W)
     n_alone = int(hit.sum())
     if n_alone == 0:
         raise ValueError("occlusion requested but the object is not in view")
