@@ -19,16 +19,16 @@ from service.vision3d.transforms import DOWN_AXIS, LevelFrame, backproject, proj
 log = logging.getLogger(__name__)
 
 Method = Literal["image", "open3d"]
-Selection = Literal["largest", "fill"]
+Selection = Literal["largest", "fill", "farthest"]
 
 #: Thesis §6.4 "trade-off parameters based on the class of the object": furniture stands on the
 #: floor (its own top is never a support plane to remove) and can be far bigger than the thesis's
 #: 25000-point cluster limit at 1 cm; small boxes may sit on a table whose top must go.
 DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
-    "desk": {"remove_support_plane": False, "max_cluster_size": 200000},
-    "bed": {"remove_support_plane": False, "max_cluster_size": 200000},
+    "desk": {"remove_support_plane": False, "max_cluster_size": 200000, "merge_depth_m": 0.7},
+    "bed": {"remove_support_plane": False, "max_cluster_size": 200000, "selection": "largest"},
     "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
-    "door": {"remove_support_plane": False, "max_cluster_size": 200000, "selection": "fill"},
+    "door": {"remove_support_plane": False, "max_cluster_size": 200000, "merge_depth_m": 0.3},
     "box": {"min_cluster_size": 50},
 }
 
@@ -50,7 +50,10 @@ class ExtractionConfig(BaseModel):
         "uses it to choose a pixel stride giving about this spacing at the object's depth.",
     )
     passthrough_max_m: float = Field(
-        default=4.0, gt=0, description="Pass-through: drop points farther than this along z, m."
+        default=4.5,
+        gt=0,
+        description="Pass-through: drop points farther than this along z, m. Thesis 4 m; "
+        "4.5 m (the sensor's range) measured better: 4 m truncates objects straddling it.",
     )
     passthrough_min_m: float = Field(
         default=0.0, ge=0, description="Pass-through: drop points nearer than this along z, m."
@@ -96,9 +99,25 @@ class ExtractionConfig(BaseModel):
     min_cluster_size: int = Field(default=100, ge=1, description="Smallest cluster, points.")
     max_cluster_size: int = Field(default=25000, ge=1, description="Largest cluster, points.")
     selection: Selection = Field(
-        default="largest",
+        default="farthest",
         description="'largest' cluster (thesis) or the one that best 'fill's "
         "the 2D region (bounding-box overlap times density).",
+    )
+    farthest_min_ratio: float = Field(
+        default=0.5,
+        gt=0,
+        le=1,
+        description="'farthest' selection: clusters at least this "
+        "fraction of the largest compete; the farthest wins (occluders are in front).",
+    )
+    merge_depth_m: float = Field(
+        default=0.0,
+        ge=0,
+        description="Also take clusters whose mean depth is within this of "
+        "the selected one (a desk's back legs, a door's two jambs); 0 = off.",
+    )
+    merge_min_points: int = Field(
+        default=30, ge=1, description="Smallest cluster merged, voxel-equivalent points."
     )
     # Image-space path.
     median_ksize_px: int = Field(
@@ -505,31 +524,45 @@ def _support_height(
     return None
 
 
-def _select(
-    labels: np.ndarray,
-    stats: np.ndarray,
-    n_labels: int,
-    n_eq_per_px: float,
-    shape: tuple[int, int],
+def select_clusters(
+    counts: np.ndarray,
+    mean_z: np.ndarray,
+    fill: np.ndarray,
     cfg: ExtractionConfig,
-) -> tuple[int, int]:
-    """Pick a component label; returns (label, number of admissible components)."""
-    best, best_score, n_ok = -1, -1.0, 0
-    crop_area = float(shape[0] * shape[1])
-    for lab in range(1, n_labels):
-        area = int(stats[lab, cv2.CC_STAT_AREA])
-        n_eq = area * n_eq_per_px
-        if n_eq < cfg.min_cluster_size or n_eq > cfg.max_cluster_size:
-            continue
-        n_ok += 1
-        if cfg.selection == "fill":
-            bbox = float(stats[lab, cv2.CC_STAT_WIDTH] * stats[lab, cv2.CC_STAT_HEIGHT])
-            score = (bbox / crop_area) * math.sqrt(area / max(bbox, 1.0))
-        else:
-            score = float(area)
-        if score > best_score:
-            best, best_score = lab, score
-    return best, n_ok
+) -> tuple[list[int], int]:
+    """Choose the object's cluster(s) among candidates.
+
+    Args:
+        counts: (K,) voxel-equivalent points per cluster.
+        mean_z: (K,) mean depth per cluster, metres.
+        fill: (K,) how well each cluster fills the 2D region (0..1).
+        cfg: selection parameters.
+
+    Returns:
+        (indices of the chosen clusters — the selected one first, then those merged with it
+        — and the number of admissible clusters).
+    """
+    ok = (counts >= cfg.min_cluster_size) & (counts <= cfg.max_cluster_size)
+    n_ok = int(np.count_nonzero(ok))
+    if n_ok == 0:
+        return [], 0
+    idx = np.flatnonzero(ok)
+    if cfg.selection == "fill":
+        best = int(idx[np.argmax(fill[idx])])
+    elif cfg.selection == "farthest":
+        # Occluders stand in front of the object: among the big clusters take the farthest.
+        big = idx[counts[idx] >= cfg.farthest_min_ratio * counts[idx].max()]
+        best = int(big[np.argmax(mean_z[big])])
+    else:
+        best = int(idx[np.argmax(counts[idx])])
+    chosen = [best]
+    if cfg.merge_depth_m > 0:
+        near = (np.abs(mean_z - mean_z[best]) <= cfg.merge_depth_m) & (
+            counts >= cfg.merge_min_points
+        )
+        near &= counts <= cfg.max_cluster_size
+        chosen += [int(i) for i in np.flatnonzero(near) if i != best]
+    return chosen, n_ok
 
 
 def _extract_image(
@@ -603,9 +636,17 @@ def _extract_image(
     )
     pixel_m = step * z_med / intrinsics.fx
     n_eq_per_px = (pixel_m / cfg.voxel_size) ** 2
-    best, n_ok = _select(labels, stats, n_labels, n_eq_per_px, keep.shape, cfg)
+    flat = labels.ravel()
+    zsum = np.bincount(flat, weights=np.nan_to_num(z.ravel()), minlength=n_labels)
+    area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+    bbox = (stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT]).astype(np.float64)
+    fill = (bbox / float(keep.size)) * np.sqrt(area / np.maximum(bbox, 1.0))
+    mean_z = zsum[1:] / np.maximum(area[1:], 1.0)
+    # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
+    counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
+    chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg)
     timer.lap("cluster")
-    if best < 0:
+    if not chosen:
         n_kept = int(np.count_nonzero(keep))
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
@@ -613,7 +654,7 @@ def _extract_image(
             "after filtering)",
             reason="too_few_points",
         )
-    sel = labels == best
+    sel = np.isin(labels, np.asarray(chosen) + 1)
     rows, cols = np.nonzero(sel)
     out = pts[rows, cols]
     uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
@@ -677,34 +718,29 @@ def _extract_open3d(
     labels = np.asarray(pcd.cluster_dbscan(eps=cfg.eps, min_points=cfg.min_points))
     timer.lap("cluster")
     pts = np.asarray(pcd.points)
-    best, n_ok = -1, 0
-    best_score = -1.0
-    quad_area = float(roi.mask.size)
     n_lab = int(labels.max()) + 1 if labels.size else 0
-    counts = np.bincount(labels[labels >= 0], minlength=n_lab) if n_lab else np.zeros(0, int)
-    for lab in range(n_lab):
-        c = int(counts[lab])
-        if c < cfg.min_cluster_size or c > cfg.max_cluster_size:
-            continue
-        n_ok += 1
-        if cfg.selection == "fill":
-            uv = project(pts[labels == lab], intrinsics)
-            w = float(np.ptp(uv[:, 0])) + 1.0
-            h = float(np.ptp(uv[:, 1])) + 1.0
-            z_c = float(np.median(pts[labels == lab, 2]))
-            px_per_pt = (cfg.voxel_size * intrinsics.fx / z_c) ** 2
-            score = (w * h / quad_area) * math.sqrt(min(1.0, c * px_per_pt / (w * h)))
-        else:
-            score = float(c)
-        if score > best_score:
-            best, best_score = lab, score
-    if best < 0:
+    good = labels >= 0
+    counts = np.bincount(labels[good], minlength=n_lab).astype(np.float64)
+    mean_z = np.bincount(labels[good], weights=pts[good, 2], minlength=n_lab) / np.maximum(
+        counts, 1
+    )
+    fill = np.zeros(n_lab)
+    if cfg.selection == "fill":
+        quad_area = float(roi.mask.size)
+        for lab in range(n_lab):
+            uvl = project(pts[labels == lab], intrinsics)
+            w = float(np.ptp(uvl[:, 0])) + 1.0
+            h = float(np.ptp(uvl[:, 1])) + 1.0
+            px_per_pt = (cfg.voxel_size * intrinsics.fx / max(mean_z[lab], 1e-3)) ** 2
+            fill[lab] = (w * h / quad_area) * math.sqrt(min(1.0, counts[lab] * px_per_pt / (w * h)))
+    chosen, n_ok = select_clusters(counts, mean_z, fill, cfg)
+    if not chosen:
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
             f"({n_lab} clusters from {n} points)",
             reason="too_few_points",
         )
-    out = pts[labels == best]
+    out = pts[np.isin(labels, chosen)]
     uv = np.round(project(out, intrinsics)).astype(np.int32)
     timer.lap("select")
     z_c = float(np.median(out[:, 2]))

@@ -51,14 +51,35 @@ class GeometryConfig(BaseModel):
         "on it (the plane removal cut the object's lowest centimetres).",
     )
     max_points: int = Field(default=1500, ge=100, description="Points used (subsampled above).")
-    yaw_search_deg: float = Field(
-        default=8.0,
-        ge=0,
-        le=45,
-        description="Rect refinement: search ± this around cv2.minAreaRect's angle, degrees.",
+    coarse_step_deg: float = Field(
+        default=3.0, gt=0, le=15, description="Rect heading search: coarse step over 0-90°."
     )
-    yaw_step_deg: float = Field(default=1.0, gt=0, description="Rect refinement step, degrees.")
+    closeness_m: float = Field(
+        default=0.01, gt=0, description="Rect heading criterion: on-edge distance, metres."
+    )
+    search_points: int = Field(
+        default=600, ge=50, description="Rect heading search: points used (subsampled above)."
+    )
+    face_band_sigmas: float = Field(
+        default=3.0,
+        ge=0,
+        description="Visible-face band, in Kinect sigmas at the object's "
+        "depth (0 = use the extremes, like the thesis).",
+    )
+    face_band_min_m: float = Field(default=0.015, ge=0, description="Smallest face band, m.")
     min_points: int = Field(default=20, ge=3, description="Fewest points for a box.")
+    thin_width_m: float = Field(
+        default=0.06,
+        ge=0,
+        description="A footprint thinner than this was seen from one face "
+        "only: its depth is unobserved and the class prior is used.",
+    )
+    class_priors: dict[str, dict[str, float]] = Field(
+        default_factory=lambda: {"cabinet": {"width_m": 0.40}, "door": {"width_m": 0.14}},
+        description="Per-class prior 'width_m' (thesis §6.4 class trade-offs): the depth of an "
+        "object seen from one face only (a cabinet or a door frame head-on), extended away "
+        "from the camera behind the visible face.",
+    )
 
 
 @dataclass
@@ -158,6 +179,15 @@ def _footprint(
     )
 
 
+def _extend_unseen(fp: Footprint, width_m: float) -> Footprint:
+    """Grow a one-face footprint to `width_m`, away from the camera (at the level origin)."""
+    t = math.radians(fp.yaw_deg)
+    e_wid = np.array([-math.sin(t), math.cos(t)])
+    away = e_wid if float(fp.centre_xz @ e_wid) >= 0 else -e_wid
+    centre = fp.centre_xz + 0.5 * (width_m - fp.width_m) * away
+    return _footprint(centre, fp.yaw_deg, fp.length_m, width_m, fp.method + "+prior")
+
+
 def hidden_corner_cramer(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray | None:
     """The hidden corner D of a rectangle from its visible corners A, B, C (thesis §5.3.1).
 
@@ -239,49 +269,158 @@ def _trimmed_extents(u: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return part[..., k], part[..., n - 1 - k]
 
 
+def _closeness(g: np.ndarray, thetas_deg: np.ndarray, k: int, d0_m: float) -> np.ndarray:
+    """L-shape closeness score of each heading (Zhang et al. 2017): Σ 1 / max(d, d0).
+
+    d is each point's distance to the nearest edge of the (trimmed) bounding rectangle at that
+    heading: points on the visible faces lie on the edges of the right rectangle only.
+    """
+    t = np.radians(thetas_deg)
+    c, s = np.cos(t)[:, None], np.sin(t)[:, None]
+    u = c * g[:, 0] + s * g[:, 1]
+    v = -s * g[:, 0] + c * g[:, 1]
+    u0, u1 = _trimmed_extents(u, k)
+    v0, v1 = _trimmed_extents(v, k)
+    du = np.minimum(np.abs(u - u0[:, None]), np.abs(u1[:, None] - u))
+    dv = np.minimum(np.abs(v - v0[:, None]), np.abs(v1[:, None] - v))
+    d = np.maximum(np.minimum(du, dv), d0_m)
+    return np.sum(1.0 / d, axis=1)
+
+
 def rect_footprint(
     ground_xz: np.ndarray,
     *,
     trim_fraction: float = 0.002,
-    yaw_search_deg: float = 8.0,
-    yaw_step_deg: float = 1.0,
+    coarse_step_deg: float = 3.0,
+    closeness_m: float = 0.01,
+    search_points: int = 600,
+    face_band_m: float = 0.0,
 ) -> Footprint:
-    """A robust minimum-area rectangle of the ground projection.
+    """A robust oriented rectangle of the ground projection (a minimum-area-rectangle variant).
 
-    cv2.minAreaRect gives the starting angle; the angle is then refined by minimising the area
-    of the rectangle that leaves out the `trim_fraction` most extreme points on each side (stray
-    points do not move it), searched at `yaw_step_deg`, then at a tenth of it.
+    A plain minimum-area rectangle is ambiguous on an L (two visible faces, no top: the
+    rectangle along the L's hypotenuse has the same area), so the heading maximises the
+    L-shape closeness criterion over 0–90° (coarse, then two refinements; cv2.minAreaRect's
+    angle is one of the candidates), and the extents leave out the `trim_fraction` most
+    extreme points on each side.
 
     Args:
         ground_xz: (N, 2) projected points (level x, z), metres.
         trim_fraction: fraction of the points left outside each side (at least one point).
-        yaw_search_deg: half-width of the angle search, degrees.
-        yaw_step_deg: coarse step, degrees.
+        coarse_step_deg: step of the coarse heading search, degrees.
+        closeness_m: distance below which a point counts as on an edge, metres.
+        search_points: points used by the heading search (evenly subsampled).
+        face_band_m: noise band of the visible faces (≈ 3 sigma at the object's depth); > 0
+            puts each camera-facing side at the median of its face instead of the extreme.
     """
     g = np.asarray(ground_xz, dtype=np.float64)
+    g = g - g.mean(axis=0)
     (_, _), (_, _), ang = cv2.minAreaRect(g.astype(np.float32))
     k = max(1, int(trim_fraction * g.shape[0]))
-
-    def extents(thetas_deg: np.ndarray) -> tuple[np.ndarray, ...]:
-        t = np.radians(thetas_deg)
-        c, s = np.cos(t), np.sin(t)
-        u0, u1 = _trimmed_extents(np.stack([c, s], axis=1) @ g.T, k)
-        v0, v1 = _trimmed_extents(np.stack([-s, c], axis=1) @ g.T, k)
-        return (u1 - u0) * (v1 - v0), u0, u1, v0, v1
-
-    best = float(ang)
-    if yaw_search_deg > 0:
-        coarse = best + np.arange(-yaw_search_deg, yaw_search_deg + 1e-9, yaw_step_deg)
-        best = float(coarse[int(np.argmin(extents(coarse)[0]))])
-        fine = best + np.arange(-yaw_step_deg, yaw_step_deg + 1e-9, yaw_step_deg / 10)
-        best = float(fine[int(np.argmin(extents(fine)[0]))])
-    _, u0a, u1a, v0a, v1a = extents(np.array([best]))
-    u0, u1, v0, v1 = float(u0a[0]), float(u1a[0]), float(v0a[0]), float(v1a[0])
+    gs = g[np.linspace(0, g.shape[0] - 1, min(search_points, g.shape[0])).astype(np.int64)]
+    ks = max(1, int(trim_fraction * gs.shape[0]))
+    cand = np.concatenate([np.arange(0.0, 90.0, coarse_step_deg), [float(ang) % 90.0]])
+    best = float(cand[int(np.argmax(_closeness(gs, cand, ks, closeness_m)))])
+    for step in (coarse_step_deg / 6.0,):  # the least-squares refinement does the rest
+        fine = best + np.arange(-6, 7) * step
+        best = float(fine[int(np.argmax(_closeness(gs, fine, ks, closeness_m)))])
+    best = _refine_orthogonal(g, best, k, max(2.0 * closeness_m, face_band_m))
     t = math.radians(best)
     e1 = np.array([math.cos(t), math.sin(t)])
     e2 = np.array([-math.sin(t), math.cos(t)])
-    centre = 0.5 * (u0 + u1) * e1 + 0.5 * (v0 + v1) * e2
+    mean = np.asarray(ground_xz, dtype=np.float64).mean(axis=0)
+    u, v = g @ e1, g @ e2
+    u0, u1 = (float(x) for x in _trimmed_extents(u, k))
+    v0, v1 = (float(x) for x in _trimmed_extents(v, k))
+    if face_band_m > 0:
+        # Sides facing the camera (at level (0, 0)) are visible faces: depth noise spreads their
+        # points on both sides of the true face, so the extreme is biased toward the camera by
+        # ~2-3 sigma while the median of the face's points is not.
+        cam = -mean
+        u0 = _face_side(u, u0, +1, float(cam @ e1) < u0, face_band_m)
+        u1 = _face_side(u, u1, -1, float(cam @ e1) > u1, face_band_m)
+        v0 = _face_side(v, v0, +1, float(cam @ e2) < v0, face_band_m)
+        v1 = _face_side(v, v1, -1, float(cam @ e2) > v1, face_band_m)
+    centre = 0.5 * (u0 + u1) * e1 + 0.5 * (v0 + v1) * e2 + mean
     return _footprint(centre, best, u1 - u0, v1 - v0, "rect")
+
+
+def _refine_orthogonal(g: np.ndarray, theta_deg: float, k: int, band_m: float) -> float:
+    """Refine a heading by a least-squares fit of perpendicular lines to the edge points.
+
+    Points within `band_m` of exactly one edge of the rectangle at `theta_deg` are fitted with
+    a common pair of perpendicular directions (each edge with its own offset): the normal of the
+    u-edges is the eigenvector of S_u − S_v with the smallest eigenvalue, S being the scatter
+    of each edge's points about their own mean.
+    """
+    for _ in range(2):
+        t = math.radians(theta_deg)
+        e1 = np.array([math.cos(t), math.sin(t)])
+        e2 = np.array([-math.sin(t), math.cos(t)])
+        u, v = g @ e1, g @ e2
+        u0, u1 = _trimmed_extents(u, k)
+        v0, v1 = _trimmed_extents(v, k)
+        near = [np.abs(u - u0) < band_m, np.abs(u - u1) < band_m,
+                np.abs(v - v0) < band_m, np.abs(v - v1) < band_m]  # fmt: skip
+        n_near = np.sum(near, axis=0)
+        s_u = np.zeros((2, 2))
+        s_v = np.zeros((2, 2))
+        used = 0
+        for i, m in enumerate(near):
+            sel = g[m & (n_near == 1)]
+            if sel.shape[0] < 10:
+                continue
+            d = sel - sel.mean(axis=0)
+            if i < 2:
+                s_u += d.T @ d
+            else:
+                s_v += d.T @ d
+            used += sel.shape[0]
+        if used < 20:
+            return theta_deg
+        _, vec = np.linalg.eigh(s_u - s_v)
+        n = vec[:, 0]
+        if n @ e1 < 0:
+            n = -n
+        new = math.degrees(math.atan2(n[1], n[0]))
+        if abs(new - theta_deg) > 5.0:  # not a refinement: keep the search's answer
+            return theta_deg
+        theta_deg = new
+    return theta_deg
+
+
+def _face_side(s: np.ndarray, edge: float, inward: int, facing: bool, band_m: float) -> float:
+    """Position of a rectangle side: the median of its face's points when it is a visible face.
+
+    Args:
+        s: (N,) point coordinates along the side's axis, metres.
+        edge: the trimmed extreme on that side, metres.
+        inward: +1 when the inside of the rectangle is toward larger s, else -1.
+        facing: the side faces the camera.
+        band_m: half-width of the band searched for the face, metres (≈ 3 sigma of the noise).
+
+    Returns:
+        The side's position; `edge` unchanged when it is not a face (e.g. the sparse far edge
+        of a top face).
+    """
+    if not facing:
+        return edge
+    d = (s - edge) * inward  # >= 0 inside
+    near = d <= 2 * band_m
+    behind = (d > 2 * band_m) & (d <= 4 * band_m)
+    n_near = int(np.count_nonzero(near))
+    # A face is a dense wall of points: far more than the same depth of top-face points behind.
+    if n_near < 30 or n_near < 3 * int(np.count_nonzero(behind)):
+        return edge
+    m = float(np.median(s[near]))
+    for _ in range(2):
+        sel = np.abs(s - m) <= band_m
+        if np.count_nonzero(sel) < 10:
+            break
+        m = float(np.median(s[sel]))
+    # Never move a side outward, and never by more than the band.
+    shift = (m - edge) * inward
+    return edge + inward * min(max(shift, 0.0), 2 * band_m)
 
 
 def estimate_box(
@@ -291,6 +430,7 @@ def estimate_box(
     support_y_m: float | None = None,
     level: LevelFrame | None = None,
     bottom_unseen: bool = False,
+    label: str | None = None,
 ) -> BoxEstimate:
     """Size, yaw, corners and distance of an object cloud's box (thesis §5.3 and beyond).
 
@@ -303,6 +443,7 @@ def estimate_box(
         level: the level frame, to also report camera- and base-frame corners.
         bottom_unseen: the cloud reaches the image's lower border, so its bottom is out of
             view: put it on the support plane whatever the gap.
+        label: class name, for the class priors of unobserved dimensions.
 
     Returns:
         The box; `rect` and `thesis` hold both footprint estimates, `footprint` the reported one.
@@ -314,12 +455,15 @@ def estimate_box(
     p = np.asarray(points_level, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise GeometryError(f"points_level: expected (N, 3), got {p.shape}", reason="bad_points")
+    if p.shape[0] > 2 * cfg.max_points:  # cheap pre-subsample before the finiteness check
+        p = p[:: p.shape[0] // cfg.max_points]
     p = p[np.all(np.isfinite(p), axis=1)]
     if p.shape[0] < cfg.min_points:
         raise GeometryError(
             f"{p.shape[0]} points, fewer than the {cfg.min_points} a box needs",
             reason="too_few_points",
         )
+    p_all = p
     if p.shape[0] > cfg.max_points:
         p = p[np.linspace(0, p.shape[0] - 1, cfg.max_points).astype(np.int64)]
     y = p[:, DOWN_AXIS]
@@ -336,20 +480,29 @@ def estimate_box(
         rect = rect_footprint(
             p[:, GROUND_AXES],
             trim_fraction=cfg.trim_fraction,
-            yaw_search_deg=cfg.yaw_search_deg,
-            yaw_step_deg=cfg.yaw_step_deg,
+            coarse_step_deg=cfg.coarse_step_deg,
+            closeness_m=cfg.closeness_m,
+            search_points=cfg.search_points,
+            face_band_m=max(
+                cfg.face_band_min_m,
+                cfg.face_band_sigmas
+                * float(kinect_sigma_z_m(float(np.median(np.linalg.norm(p, axis=1))))),
+            ),
         )
     except (cv2.error, ValueError) as exc:
         log.debug("event=rect_footprint_failed error=%s", exc)
     try:
-        thesis = thesis_footprint(p, slice_thickness_m=cfg.slice_thickness_m)
+        thesis = thesis_footprint(p_all, slice_thickness_m=cfg.slice_thickness_m)
     except GeometryError as exc:
         log.debug("event=thesis_footprint_failed error=%s", exc)
     fp = (rect or thesis) if cfg.estimator == "rect" else (thesis or rect)
     if fp is None:
         raise GeometryError("no footprint could be estimated", reason="degenerate_box")
-    if fp.method == "thesis":
-        y_top, y_bot = float(y.min()), float(y.max())
+    prior = cfg.class_priors.get(label or "", {}).get("width_m")
+    if prior is not None and fp.width_m < cfg.thin_width_m and prior > fp.width_m:
+        fp = _extend_unseen(fp, float(prior))
+    if fp.method.startswith("thesis"):
+        y_top, y_bot = float(p_all[:, DOWN_AXIS].min()), float(p_all[:, DOWN_AXIS].max())
         height = y_bot - y_top
     corners = np.empty((8, 3))
     gx, gz = GROUND_AXES

@@ -269,6 +269,7 @@ def locate_object_full(
             support_y_m=ex.support_level_y_m,
             level=prepared.level,
             bottom_unseen="bottom" in ex.borders,
+            label=part["label"],
         )
         t1 = time.perf_counter()
         timings["geometry"] = (t1 - t0) * 1e3
