@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 
 from drivers.synthetic.noise import ColorEffects, KinectNoise
-from drivers.synthetic.scene import Light, Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
+from drivers.synthetic.scene import Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -179,46 +179,95 @@ def _from_numpy(array: np.ndarray) -> Any:
 
 @dataclass
 class _RayGrid:
-    """Camera-frame ray directions per pixel (z = 1, so t_hit = depth), as contiguous columns."""
+    """Per-intrinsics ray geometry: pixel directions and the coarse sampling lattice.
+
+    Directions are in the camera frame with z = 1 (so t_hit is the depth), as contiguous
+    columns. The coarse lattice samples every second row and column (plus the last ones); a
+    pixel's cell is the 2 x 2 lattice square around it.
+    """
 
     height: int
     width: int
     x: np.ndarray  # (N,) float32
     y: np.ndarray  # (N,) float32
     norm: np.ndarray  # (N,) float32 |(x, y, 1)|
+    coarse: np.ndarray  # (Nc,) flat pixel index of each lattice sample, row-major
+    coarse_shape: tuple[int, int]
+    cell: np.ndarray  # (N,) flat index (into the lattice) of the cell's top-left sample
+    sample_of: np.ndarray  # (N,) lattice index when the pixel is a sample, else -1
 
     @classmethod
     def make(cls, intr: CameraIntrinsics) -> _RayGrid:
-        u, v = np.meshgrid(
-            np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64)
-        )
+        H, W = intr.height, intr.width
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         x = ((u - intr.cx) / intr.fx).reshape(-1)
         y = ((v - intr.cy) / intr.fy).reshape(-1)
         norm = np.sqrt(x * x + y * y + 1.0)
+        rows = np.unique(np.minimum(np.arange(0, H + 1, 2), H - 1))
+        cols = np.unique(np.minimum(np.arange(0, W + 1, 2), W - 1))
+        hc, wc = rows.size, cols.size
+        coarse = (rows[:, None] * W + cols[None, :]).reshape(-1)
+        ci = np.clip(np.searchsorted(rows, np.arange(H), side="right") - 1, 0, max(hc - 2, 0))
+        cj = np.clip(np.searchsorted(cols, np.arange(W), side="right") - 1, 0, max(wc - 2, 0))
+        cell = (ci[:, None] * wc + cj[None, :]).reshape(-1)
+        sample_of = np.full(H * W, -1, np.intp)
+        sample_of[coarse] = np.arange(coarse.size)
         return cls(
-            intr.height,
-            intr.width,
+            H,
+            W,
             x.astype(np.float32),
             y.astype(np.float32),
             norm.astype(np.float32),
+            coarse.astype(np.intp),
+            (hc, wc),
+            cell.astype(np.intp),
+            sample_of,
         )
 
-    def directions(self, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World-frame components (dx, dy, dz) of the rays for camera rotation R (3x3)."""
+    def directions(
+        self, R: np.ndarray, index: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World-frame components (dx, dy, dz) of the rays (all, or those at flat `index`)."""
         r = R.astype(np.float32)
-        dx, dy, dz = (r[i, 0] * self.x + r[i, 1] * self.y + r[i, 2] for i in range(3))
+        x = self.x if index is None else self.x[index]
+        y = self.y if index is None else self.y[index]
+        dx, dy, dz = (r[i, 0] * x + r[i, 1] * y + r[i, 2] for i in range(3))
         return dx, dy, dz
+
+
+def _rays(origin: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> np.ndarray:
+    """(N, 6) float32 Open3D rays from one origin."""
+    n = dx.shape[0]
+    out = np.empty((n, 6), np.float32)
+    out[:, 0] = origin[0]
+    out[:, 1] = origin[1]
+    out[:, 2] = origin[2]
+    out[:, 3] = dx
+    out[:, 4] = dy
+    out[:, 5] = dz
+    return out
+
+
+# Columns of the per-face table (one row per face plus a sentinel row of zeros for misses).
+_NX, _NY, _NZ, _D = 0, 1, 2, 3
+_AU, _AV = 4, 8  # u = A[AU:AU+3] . p + A[AU+3]; v likewise
+_DENSITY, _MATERIAL, _INSTANCE = 12, 13, 14
+_FACE_COLUMNS = 15
 
 
 class Renderer:
     """Renders colour, noisy depth, instance ids and ground truth of a Scene.
 
-    The ray-casting structure is built once per scene. Colour: each hit's texture is looked up
-    through its triangle's UVs (barycentric interpolation; nearest texel of the mip level that
-    matches the pixel's footprint), times Lambert + ambient shading from the scene's point
-    light, evaluated per vertex and interpolated (Gouraud; faces are gridded finely enough for
-    that; no cast shadows). Every surface is a face of a closed box seen from outside, so the
-    diffuse shading does not depend on the viewpoint and is computed once, here.
+    The Open3D ray-casting structure is built once per scene. Rays are cast adaptively: on a
+    lattice of every second row and column first; a pixel whose four surrounding lattice
+    samples hit the same planar face is solved exactly by intersecting its ray with that plane,
+    and only the others (about 3 % of a room frame: face borders and silhouettes) are cast.
+    The result equals a full cast except for features thinner than 2 pixels that fall wholly
+    between samples (`adaptive=False` casts every pixel).
+
+    Colour: texture coordinates are affine over each face; the nearest texel is read from the
+    mip level that matches the pixel's footprint, then shaded Lambert + ambient by the scene's
+    point light (per pixel, no cast shadows).
 
     Determinism: the noise of a render comes from np.random.SeedSequence([seed, frame_index]),
     so the same scene, seed, pose and frame_index always give identical bytes.
@@ -231,6 +280,7 @@ class Renderer:
         color: photometric effects; None leaves the colour image as shaded.
         seed: noise seed (>= 0).
         threads: Open3D ray-casting threads (0 = all cores).
+        adaptive: cast the coarse lattice and borders only (see above); False casts every ray.
     """
 
     def __init__(
@@ -242,6 +292,7 @@ class Renderer:
         color: ColorEffects | None = None,
         seed: int = 0,
         threads: int = 0,
+        adaptive: bool = True,
     ) -> None:
         if seed < 0:
             raise ValueError(f"seed={seed}: expected >= 0")
@@ -252,6 +303,7 @@ class Renderer:
         self.color = color
         self.seed = seed
         self.threads = threads
+        self.adaptive = adaptive
         self._cam_to_base = mount.camera_to_base()
         self._grids: dict[CameraIntrinsics, _RayGrid] = {}
         self.timings_ms: dict[str, float] = {}
@@ -263,22 +315,26 @@ class Renderer:
             meshes.append((0, scene.room))
         meshes += [(o.instance_id, o.mesh) for o in scene.objects]
         offsets: list[int] = []
-        inst: list[int] = []
         n_tri = 0
-        for iid, m in meshes:
+        for _, m in meshes:
             gid = _add_mesh(self._rc, m)
             if gid != len(offsets):
                 raise RuntimeError(f"Open3D geometry id {gid}: expected {len(offsets)}")
             offsets.append(n_tri)
-            inst.append(iid)
             n_tri += m.n_triangles
-        # Misses (geometry id -1 as int32) read the sentinel entries at the end of each table.
-        self._geom_offset = np.asarray([*offsets, n_tri + 1], np.intp)
-        self._geom_instance = np.asarray([*inst, 0], np.int32)
+        # Misses (geometry id -1 as int32) land on the sentinel entries at the end.
+        self._geom_offset = np.asarray([*offsets, n_tri], np.intp)
         self._n_tri = n_tri
         all_mesh = Mesh.concat(m for _, m in meshes)
-        self._tab = self._triangle_table(all_mesh, scene.light)
-        self._tri_material = np.append(all_mesh.material, 0).astype(np.int32)
+        tri_instance = (
+            np.concatenate([np.full(m.n_triangles, iid, np.int32) for iid, m in meshes])
+            if meshes
+            else np.zeros(0, np.int32)
+        )
+        faces, self._tri_face = self._face_table(all_mesh, tri_instance)
+        self._n_faces = faces.shape[0] - 1
+        self._face_instance = faces[:, _INSTANCE].astype(np.int32)
+        self._faces = np.ascontiguousarray(faces.T, dtype=np.float32)  # (15, F + 1)
         # Texture atlas: every material and mip level packed as BGRA uint32 in one flat array;
         # level k of material m starts at level_offset[k] + m * (S >> k)^2.
         mats = scene.materials.materials
@@ -303,42 +359,53 @@ class Renderer:
             _add_mesh(rc, o.mesh)
             self._alone[o.instance_id] = rc
         log.debug(
-            "renderer ready scene=%s triangles=%d materials=%d size=%dx%d",
+            "renderer ready scene=%s triangles=%d faces=%d materials=%d size=%dx%d",
             scene.name,
             n_tri,
+            self._n_faces,
             len(mats),
             intrinsics.width,
             intrinsics.height,
         )
 
     @staticmethod
-    def _triangle_table(mesh: Mesh, light: Light) -> np.ndarray:
-        """(10, T + 1) float32 per-triangle rows, one sentinel column (zeros) for misses.
+    def _face_table(mesh: Mesh, tri_instance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-face plane, affine texture map, texel density, material and instance.
 
-        Rows: u0, u1 - u0, u2 - u0, v0, v1 - v0, v2 - v0 (texture coordinates of the corners),
-        s0, s1 - s0, s2 - s0 (Lambert + ambient shade at the corners), texel density.
+        Returns:
+            (F + 1, 15) float64 table (last row: zeros, for misses) and the (T + 1,) face index
+            of every triangle (last entry: the sentinel face).
         """
         n = mesh.n_triangles
-        tab = np.zeros((10, n + 1), np.float32)
+        face = mesh.face_ids()
+        n_faces = int(face.max()) + 1 if n else 0
+        tab = np.zeros((n_faces + 1, _FACE_COLUMNS), np.float64)
+        tri_face = np.append(face, n_faces).astype(np.intp)
         if n == 0:
-            return tab
-        uv = mesh.uvs.astype(np.float64)
-        for row, c in ((0, 0), (3, 1)):
-            tab[row, :n] = uv[:, 0, c]
-            tab[row + 1, :n] = uv[:, 1, c] - uv[:, 0, c]
-            tab[row + 2, :n] = uv[:, 2, c] - uv[:, 0, c]
-        p = mesh.vertices[mesh.triangles]  # (T, 3 corners, 3)
-        nrm = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-        to_l = np.asarray(light.position_m, np.float64)[None, None, :] - p
-        to_l /= np.linalg.norm(to_l, axis=2, keepdims=True) + 1e-12
-        lam = np.maximum(np.einsum("tk,tck->tc", nrm, to_l), 0.0)
-        shade = light.ambient + light.diffuse * lam  # (T, 3)
-        tab[6, :n] = shade[:, 0]
-        tab[7, :n] = shade[:, 1] - shade[:, 0]
-        tab[8, :n] = shade[:, 2] - shade[:, 0]
-        tab[9, :n] = mesh.texel_density
-        return tab
+            return tab, tri_face
+        first = np.full(n_faces, -1, np.intp)
+        first[face[::-1]] = np.arange(n)[::-1]  # first triangle of each face
+        p = mesh.vertices[mesh.triangles[first]]  # (F, 3, 3)
+        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        nrm = np.cross(e1, e2)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-300
+        tab[:-1, _NX : _NZ + 1] = nrm
+        tab[:-1, _D] = np.einsum("fk,fk->f", nrm, p[:, 0])
+        # Dual basis of (e1, e2) in the plane: p = p0 + a e1 + b e2, (a, b) = G (p - p0).
+        E = np.stack([e1, e2], axis=2)  # (F, 3, 2)
+        G = np.linalg.pinv(E)  # (F, 2, 3)
+        uv = mesh.uvs[first].astype(np.float64)  # (F, 3, 2)
+        duv = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)  # (F, 2, 2)
+        A = duv @ G  # (F, 2, 3): uv = uv0 + A (p - p0)
+        c = uv[:, 0] - np.einsum("fij,fj->fi", A, p[:, 0])
+        tab[:-1, _AU : _AU + 3] = A[:, 0]
+        tab[:-1, _AU + 3] = c[:, 0]
+        tab[:-1, _AV : _AV + 3] = A[:, 1]
+        tab[:-1, _AV + 3] = c[:, 1]
+        tab[:-1, _DENSITY] = mesh.texel_density[first]
+        tab[:-1, _MATERIAL] = mesh.material[first]
+        tab[:-1, _INSTANCE] = tri_instance[first]
+        return tab, tri_face
 
     # ----------------------------------------------------------------------------------------
 
@@ -369,6 +436,18 @@ class Renderer:
         return self.render_camera(
             T_wb @ self._cam_to_base, frame_index=frame_index, world_from_base=T_wb, chair_pose=pose
         )
+
+    def _cast(
+        self, origin: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Cast rays; returns (face index, t) per ray (sentinel face and inf for misses)."""
+        if dx.size == 0:
+            return np.zeros(0, np.intp), np.zeros(0, np.float32)
+        ans = self._rc.cast_rays(_from_numpy(_rays(origin, dx, dy, dz)), nthreads=self.threads)
+        geom = ans["geometry_ids"].numpy().view(np.int32)
+        tri = np.take(self._geom_offset, geom) + ans["primitive_ids"].numpy().view(np.int32)
+        tri[geom == -1] = self._n_tri
+        return np.take(self._tri_face, tri), ans["t_hit"].numpy()
 
     def render_camera(
         self,
@@ -406,34 +485,65 @@ class Renderer:
                 math.atan2(float(fwd[1]), float(fwd[0])),
             )
         grid = self._grid(intr)
-        dx, dy, dz = grid.directions(T_wc[:3, :3])
+        R = T_wc[:3, :3]
         o = T_wc[:3, 3].astype(np.float32)
-        ones = np.ones((H, W), np.float32)
-        rays = cv2.merge(
-            [ones * o[0], ones * o[1], ones * o[2]] + [c.reshape(H, W) for c in (dx, dy, dz)]
-        ).reshape(-1, 6)
+        dx, dy, dz = grid.directions(R)
+        n_cast = 0
         t1 = time.perf_counter()
-        ans = self._rc.cast_rays(_from_numpy(rays), nthreads=self.threads)
-        t2 = time.perf_counter()
-        geom = ans["geometry_ids"].numpy().view(np.int32)
-        t_hit = ans["t_hit"].numpy()
-        hit = geom != -1
-        all_hit = bool(hit.all())
-        tri = np.take(self._geom_offset, geom) + ans["primitive_ids"].numpy().view(np.int32)
-        if all_hit:
-            t = t_hit
+        if self.adaptive and H >= 2 and W >= 2:
+            face_c, t_c = self._cast(o, dx[grid.coarse], dy[grid.coarse], dz[grid.coarse])
+            n_cast += face_c.size
+            hc, wc = grid.coarse_shape
+            F = face_c.reshape(hc, wc)
+            same = (
+                (F[:-1, :-1] == F[1:, :-1])
+                & (F[:-1, :-1] == F[:-1, 1:])
+                & (F[:-1, :-1] == F[1:, 1:])
+            )
+            uniform = np.zeros((hc, wc), bool)
+            uniform[:-1, :-1] = same
+            cell = grid.cell
+            face = np.take(face_c, cell)
+            exact = ~np.take(uniform.reshape(-1), cell)
+            is_sample = grid.sample_of >= 0
+            exact &= ~is_sample
+            face[is_sample] = face_c  # lattice samples are exact already
+            idx = np.flatnonzero(exact)
+            face_e, t_e = self._cast(o, dx[idx], dy[idx], dz[idx])
+            n_cast += idx.size
+            face[idx] = face_e
+            # Plane intersection for every pixel (exact casts and samples are overwritten).
+            nx, ny, nz = (np.take(self._faces[k], face) for k in (_NX, _NY, _NZ))
+            ndd = nx * dx + ny * dy + nz * dz
+            ndo = nx * o[0] + ny * o[1] + nz * o[2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (np.take(self._faces[_D], face) - ndo) / ndd
+            t[is_sample] = t_c
+            t[idx] = t_e
         else:
-            tri[~hit] = self._n_tri
-            t = np.where(hit, t_hit, np.float32(0.0))
-        depth_clean = np.where(hit, t_hit, np.float32(np.nan)).reshape(H, W)
-        instance = np.take(self._geom_instance, geom).reshape(H, W)
-        b1, b2 = (c.reshape(-1) for c in cv2.split(ans["primitive_uvs"].numpy().reshape(H, W, 2)))
-        nx, ny, nz = (
-            c.reshape(-1) for c in cv2.split(ans["primitive_normals"].numpy().reshape(H, W, 3))
+            face, t = self._cast(o, dx, dy, dz)
+            n_cast += face.size
+            nx, ny, nz = (np.take(self._faces[k], face) for k in (_NX, _NY, _NZ))
+            ndd = nx * dx + ny * dy + nz * dz
+        t2 = time.perf_counter()
+        hit = face != self._n_faces
+        t = np.where(hit, t, np.float32(np.nan))
+        depth_clean = t.reshape(H, W)
+        instance = np.take(self._face_instance, face).reshape(H, W)
+        cos_inc = (np.abs(ndd) / grid.norm).astype(np.float32)
+        image = self._shade(
+            face,
+            (nx, ny, nz),
+            ndd,
+            np.where(hit, t, np.float32(0.0)),
+            o,
+            (dx, dy, dz),
+            grid.norm,
+            cos_inc,
+            intr,
         )
-        cos_inc = np.abs(nx * dx + ny * dy + nz * dz) / grid.norm
-        image = self._shade(tri, b1, b2, t, grid.norm, cos_inc, intr).reshape(H, W, 3)
-        if not all_hit:
+        image = image.reshape(H, W, 3)
+        if not hit.all():
             image[~hit.reshape(H, W)] = self._background
 
         t3 = time.perf_counter()
@@ -459,6 +569,7 @@ class Renderer:
             "noise": (t4 - t3) * 1e3,
             "ground_truth": (t5 - t4) * 1e3,
             "total": (t5 - t0) * 1e3,
+            "rays_cast": float(n_cast),
         }
         return RenderResult(
             color=image,
@@ -476,10 +587,12 @@ class Renderer:
 
     def _shade(
         self,
-        tri: np.ndarray,
-        b1: np.ndarray,
-        b2: np.ndarray,
+        face: np.ndarray,
+        normal: tuple[np.ndarray, np.ndarray, np.ndarray],
+        ndd: np.ndarray,
         t: np.ndarray,
+        o: np.ndarray,
+        d: tuple[np.ndarray, np.ndarray, np.ndarray],
         ray_norm: np.ndarray,
         cos_inc: np.ndarray,
         intr: CameraIntrinsics,
@@ -487,46 +600,63 @@ class Renderer:
         """Textured, shaded colour per ray, (N, 3) uint8 BGR.
 
         Args:
-            tri: (N,) global triangle index per ray (the sentinel for misses).
-            b1, b2: (N,) barycentric weights of triangle corners 1 and 2.
+            face: (N,) face index per ray (the sentinel for misses).
+            normal: (N,) x, y, z of the face normals.
+            ndd: (N,) face normal . ray direction.
             t: (N,) depth of the hit (0 for misses), metres.
-            ray_norm: (N,) length of the ray direction (z = 1).
+            o: (3,) camera centre, world.
+            d: (N,) x, y, z of the world ray directions (camera z component 1).
+            ray_norm: (N,) length of the ray direction.
             cos_inc: (N,) |cos| of the incidence angle.
             intr: intrinsics (focal length for the mip footprint).
         """
         f32 = np.float32
-        tab = self._tab
+        tab = self._faces
 
-        def interp(row: int) -> np.ndarray:
-            return (
-                np.take(tab[row], tri)
-                + b1 * np.take(tab[row + 1], tri)
-                + b2 * np.take(tab[row + 2], tri)
-            )
+        def col(k: int) -> np.ndarray:
+            return np.take(tab[k], face)
 
+        px = o[0] + d[0] * t
+        py = o[1] + d[1] * t
+        pz = o[2] + d[2] * t
+        u = col(_AU) * px
+        u += col(_AU + 1) * py
+        u += col(_AU + 2) * pz
+        u += col(_AU + 3)
+        v = col(_AV) * px
+        v += col(_AV + 1) * py
+        v += col(_AV + 2) * pz
+        v += col(_AV + 3)
         s = self._size
-        u = interp(0)
-        v = interp(3)
         u -= np.floor(u)
         v -= np.floor(v)
-        x0 = np.minimum((u * f32(s)).astype(np.int32), s - 1)
-        y0 = np.minimum((v * f32(s)).astype(np.int32), s - 1)
+        x0 = np.minimum((u * s).astype(np.int32), s - 1)
+        y0 = np.minimum((v * s).astype(np.int32), s - 1)
         # Mip level: log2 of the texels one pixel covers on the surface, rounded.
-        footprint = np.take(tab[9], tri) * t
+        footprint = col(_DENSITY) * t
         footprint *= ray_norm
         footprint /= np.maximum(cos_inc, f32(0.25)) * f32(intr.fx)
-        level = np.zeros(tri.shape[0], np.int32)
+        level = np.zeros(t.shape[0], np.int32)
         for k in range(1, self._n_levels):
             level += footprint > f32(2.0 ** (k - 0.5))
         sk = np.right_shift(np.int32(s), level)
-        idx = (np.take(self._tri_material, tri) * sk + (y0 >> level)) * sk + (x0 >> level)
+        idx = (col(_MATERIAL).astype(np.int32) * sk + (y0 >> level)) * sk + (x0 >> level)
         idx += np.take(self._level_offset, level)
-        bgra = np.take(self._atlas, idx).view(np.uint8).reshape(-1, 1, 4)
+        # cv2 works row by row: give it image-shaped (H, W, C) arrays, not (N, 1, C).
+        rows = intr.height
+        bgra = np.take(self._atlas, idx).view(np.uint8).reshape(rows, -1, 4)
         albedo = cv2.cvtColor(bgra, cv2.COLOR_BGRA2BGR)
-        shade = np.clip(interp(6) * f32(128.0), 0, 255).astype(np.uint8).reshape(-1, 1)
-        return cv2.multiply(albedo, cv2.merge([shade, shade, shade]), scale=1.0 / 128.0).reshape(
-            -1, 3
-        )
+        # Lambert + ambient from the point light, normals turned toward the camera.
+        light = self.scene.light
+        lx = f32(light.position_m[0]) - px
+        ly = f32(light.position_m[1]) - py
+        lz = f32(light.position_m[2]) - pz
+        ndl = normal[0] * lx + normal[1] * ly + normal[2] * lz
+        ndl /= np.sqrt(lx * lx + ly * ly + lz * lz) + f32(1e-9)
+        ndl *= np.where(ndd > 0, f32(-1.0), f32(1.0))
+        shade = f32(light.ambient) + f32(light.diffuse) * np.maximum(ndl, f32(0.0))
+        s8 = np.clip(shade * f32(128.0), 0, 255).astype(np.uint8).reshape(rows, -1)
+        return cv2.multiply(albedo, cv2.merge([s8, s8, s8]), scale=1.0 / 128.0).reshape(-1, 3)
 
     def _ground_truth(
         self,

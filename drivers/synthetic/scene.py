@@ -250,6 +250,8 @@ class Mesh:
             texture's top-left and 1 its full size; values outside [0, 1) repeat (tiling).
         material: (T,) int32 index into the scene's MaterialLibrary.
         texel_density: (T,) float32 level-0 texels per metre on that triangle (mip selection).
+        face: (T,) int32 planar convex face each triangle belongs to (a cuboid side); texture
+            coordinates are affine over a face. None: every triangle is its own face.
     """
 
     vertices: np.ndarray
@@ -257,6 +259,13 @@ class Mesh:
     uvs: np.ndarray
     material: np.ndarray
     texel_density: np.ndarray
+    face: np.ndarray | None = None
+
+    def face_ids(self) -> np.ndarray:
+        """(T,) int32 face index of every triangle (0 .. n_faces - 1)."""
+        if self.face is None:
+            return np.arange(self.n_triangles, dtype=np.int32)
+        return self.face.astype(np.int32)
 
     @staticmethod
     def empty() -> Mesh:
@@ -281,6 +290,11 @@ class Mesh:
         if not ms:
             return Mesh.empty()
         offsets = np.cumsum([0] + [m.vertices.shape[0] for m in ms[:-1]])
+        faces, base = [], 0
+        for m in ms:
+            f = m.face_ids()
+            faces.append(f + base)
+            base += int(f.max()) + 1
         return Mesh(
             np.concatenate([m.vertices for m in ms]),
             np.concatenate([m.triangles + o for m, o in zip(ms, offsets, strict=True)]).astype(
@@ -289,12 +303,13 @@ class Mesh:
             np.concatenate([m.uvs for m in ms]).astype(np.float32),
             np.concatenate([m.material for m in ms]).astype(np.int32),
             np.concatenate([m.texel_density for m in ms]).astype(np.float32),
+            np.concatenate(faces).astype(np.int32),
         )
 
     def transformed(self, transform: np.ndarray) -> Mesh:
         """This mesh with vertices mapped through a 4x4 rigid transform."""
         v = self.vertices @ transform[:3, :3].T + transform[:3, 3]
-        return Mesh(v, self.triangles, self.uvs, self.material, self.texel_density)
+        return Mesh(v, self.triangles, self.uvs, self.material, self.texel_density, self.face)
 
 
 def pose_matrix(x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0) -> np.ndarray:
@@ -367,7 +382,7 @@ def cuboid(
     rot = pose_matrix(0.0, 0.0, yaw_rad)[:3, :3]
     center = np.asarray(center_xyz, np.float64)
     size = lib.size_px
-    verts, tris, uvs, mats, dens = [], [], [], [], []
+    verts, tris, uvs, mats, dens, face_ids = [], [], [], [], [], []
     n_v = 0
     for name in FACES:
         if name in skip:
@@ -402,6 +417,7 @@ def cuboid(
         uvs.append(uv[cell])
         mats.append(np.full(cell.shape[0], mat))
         dens.append(np.full(cell.shape[0], density))
+        face_ids.append(np.full(cell.shape[0], len(face_ids)))
         n_v += pts.shape[0]
     return Mesh(
         np.concatenate(verts),
@@ -409,6 +425,7 @@ def cuboid(
         np.concatenate(uvs).astype(np.float32),
         np.concatenate(mats).astype(np.int32),
         np.concatenate(dens).astype(np.float32),
+        np.concatenate(face_ids).astype(np.int32),
     )
 
 

@@ -149,3 +149,16 @@ def test_custom_intrinsics() -> None:
     r = Renderer(scene, intrinsics=intr, noise=None).render((0.0, 0.0, 0.0))
     assert r.color.shape == (240, 320, 3)
     _check_geometry(r)
+
+
+def test_adaptive_cast_equals_full_cast(room: Scene) -> None:
+    for pose in [POSE, (4.0, -0.7, -0.41), (3.0, 1.2, 0.9)]:
+        a = Renderer(room, noise=None).render(pose)
+        e = Renderer(room, noise=None, adaptive=False).render(pose)
+        assert np.mean(a.instance_ids != e.instance_ids) < 1e-3
+        same = (a.instance_ids == e.instance_ids) & np.isfinite(e.depth_clean_m)
+        assert np.abs(a.depth_clean_m - e.depth_clean_m)[same].max() < 1e-4
+        assert np.mean(np.abs(a.color.astype(int) - e.color.astype(int)).max(2) > 2) < 2e-3
+        assert [o.visible_px for o in a.objects] == pytest.approx(
+            [o.visible_px for o in e.objects], abs=50
+        )
