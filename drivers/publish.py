@@ -98,13 +98,19 @@ def install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, _handler)
 
 
-def publish_source(source: RgbdSource, args: argparse.Namespace) -> int:
-    """``perception capture …``: open Zenoh, publish ``source`` until interrupted."""
+def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool = True) -> int:
+    """``perception capture …``: open Zenoh, publish ``source`` until interrupted.
+
+    Args:
+        source: an unopened source.
+        args: parsed options (``--rate``, ``--robot``, ``--frames`` and the Zenoh options).
+        pace: publish at ``args.rate`` (False: as the source delivers frames).
+    """
     from service.bus import open_session
 
     stop = threading.Event()
     install_stop_handlers(stop)
-    rate = getattr(args, "rate", None) or source.rate_hz
+    rate = getattr(args, "rate", None) if pace else None
     robot = getattr(args, "robot", keys.DEFAULT_ROBOT)
     session = open_session(args)
     try:

@@ -18,6 +18,14 @@ class TrackerConfig(BaseModel):
 
     gate_m: float = Field(default=0.5, gt=0, description="Max 3D centre jump between frames, m.")
     gate_px: float = Field(default=80.0, gt=0, description="Max 2D centre jump without 3D, px.")
+    apparent_speed_mps: float = Field(
+        default=1.5, ge=0,
+        description="Gate growth per second since last seen, m/s: the chair's own motion "
+        "(driving and turning) moves objects in the camera frame.",
+    )
+    apparent_speed_pxps: float = Field(
+        default=400.0, ge=0, description="The same for 2D-only association, px/s."
+    )
     alpha: float = Field(default=0.4, gt=0, le=1, description="EMA weight of a new measurement.")
     ttl_s: float = Field(default=1.5, gt=0, description="Withdraw a track unseen for this long.")
 
@@ -49,19 +57,25 @@ def _yaw_blend(old: float, new: float, alpha: float) -> float:
 
 
 class Tracker:
-    """Greedy nearest-neighbour association per label, in 3D when a box exists, else in 2D."""
+    """Greedy nearest-neighbour association per label, by 3D box centre and by 2D quad centre."""
 
     def __init__(self, config: TrackerConfig | None = None) -> None:
         self.config = config or TrackerConfig()
         self.tracks: dict[int, Track] = {}
         self._next_id = 1
 
-    def _distance(self, t: Track, d: Detection) -> float:
-        if t.center is not None and d.center_m is not None:
-            dist = float(np.linalg.norm(t.center - np.asarray(d.center_m)))
-            return dist / self.config.gate_m
+    def _distance(self, t: Track, d: Detection, stamp_ns: int) -> float:
+        """Distance in units of the gate (≤ 1 may associate)."""
+        dt_s = max(0.0, (stamp_ns - t.last_seen_ns) / 1e9)
+        c = self.config
         dist_px = float(np.linalg.norm(_center_px(t.last) - _center_px(d)))
-        return dist_px / self.config.gate_px
+        cost = dist_px / (c.gate_px + c.apparent_speed_pxps * dt_s)
+        if t.center is not None and d.center_m is not None:
+            # Either cue may carry the association: a bad depth estimate on one frame must
+            # not split a track that the image still follows.
+            dist = float(np.linalg.norm(t.center - np.asarray(d.center_m)))
+            cost = min(cost, dist / (c.gate_m + c.apparent_speed_mps * dt_s))
+        return cost
 
     def update(self, detections: list[Detection], stamp_ns: int) -> list[Detection]:
         """Assign ids (and smoothed boxes) to one frame's detections.
@@ -78,7 +92,7 @@ class Tracker:
         for i, d in enumerate(detections):
             for tid, t in self.tracks.items():
                 if t.label == d.label:
-                    cost = self._distance(t, d)
+                    cost = self._distance(t, d, stamp_ns)
                     if cost <= 1.0:
                         pairs.append((cost, i, tid))
         pairs.sort()

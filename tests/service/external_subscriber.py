@@ -16,7 +16,8 @@ TYPES = {"integer": int, "number": (int, float), "string": str, "array": list, "
 
 
 def check(value, schema, defs, where):
-    """A small JSON-Schema subset: $ref, anyOf, type, required, properties, items, const."""
+    """A JSON-Schema subset: $ref, anyOf, type, required, properties, additionalProperties,
+    items, prefixItems, const."""
     if "$ref" in schema:
         return check(value, defs[schema["$ref"].split("/")[-1]], defs, where)
     if "anyOf" in schema:
@@ -34,9 +35,11 @@ def check(value, schema, defs, where):
             if req not in value:
                 return f"{where}: missing {req}"
         for k, v in value.items():
-            sub = schema.get("properties", {}).get(k)
-            if sub is None:
+            sub = schema.get("properties", {}).get(k, schema.get("additionalProperties"))
+            if sub is None or sub is False:
                 return f"{where}: unknown field {k}"
+            if sub is True:
+                continue
             err = check(v, sub, defs, f"{where}.{k}")
             if err:
                 return err

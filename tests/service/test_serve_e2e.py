@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 import zenoh
 
+from drivers.replay import read_tum_list
 from schemas import keys
 from schemas.detections import Detection, DetectionSet, Metrics
 from schemas.wire import decode
@@ -92,22 +93,10 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
             cwd="/", stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={"PATH": "/usr/bin"})
         time.sleep(1.0)
         capture = perception("capture", "replay", str(room_recording), "--rate", "10",
-                             "--connect", hub.endpoint, log=tmp_path / "capture.log")
-        assert capture.wait(timeout=60) == 0, (tmp_path / "capture.log").read_text()[-2000:]
-        wait_for(lambda: len(hub.sets) >= 10, 60, "DetectionSets")
-        time.sleep(2.0)
-        with hub.lock:
-            sets = list(hub.sets)
-        labels = {d.label for s in sets for d in s.detections}
-        assert {"door", "desk"} <= labels, labels
-        seqs = [s.seq for s in sets]
-        assert seqs == sorted(seqs), "DetectionSets must arrive in frame order"
-        assert len(set(seqs)) == len(seqs), "no frame is published twice"
-        desk = [d for s in sets for d in s.detections if d.label == "desk" and d.size_m]
-        assert desk and all(d.id > 0 for d in desk)
-        assert len({d.id for d in desk}) <= 3, "the desk keeps (nearly) one track id"
+                             "--loop", "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        wait_for(lambda: len(hub.sets) >= 12, 90, "DetectionSets")
 
-        # A late joiner asks for the latest detections by key.
+        # A late joiner asks for the latest detections by key while the stream runs.
         late = zenoh.open(zenoh_config(connect=[hub.endpoint]))
         try:
             time.sleep(0.5)
@@ -116,7 +105,37 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         finally:
             late.close()
         assert [decode(bytes(r.payload.to_bytes()), Detection).label for r in replies] == ["desk"]
-        assert {"desk", "door"} <= {str(r.key_expr).rsplit("/", 1)[-1] for r in everything}
+        live = {str(r.key_expr).rsplit("/", 1)[-1] for r in everything}
+        assert "desk" in live and live <= {"desk", "door", "bed", "cabinet", "box"}
+
+        assert stop(capture, signal.SIGINT) == 0, (tmp_path / "capture.log").read_text()[-2000:]
+        assert "capture" not in hub.alive or wait_for(
+            lambda: "capture" not in hub.alive, 5, "the capture token to go") is None
+        with hub.lock:
+            sets = list(hub.sets)
+        labels = {d.label for s in sets for d in s.detections}
+        assert {"door", "desk"} <= labels, labels
+        stamps = [s.stamp_ns for s in sets]
+        assert stamps == sorted(stamps), "DetectionSets must arrive in frame order"
+        assert len(set(stamps)) == len(stamps), "no frame is published twice"
+        # Track ids over the first pass (the loop teleports the chair back to the start).
+        n_rec = len(read_tum_list(room_recording / "rgb.txt"))
+        desk = [d for s in sets if s.seq < n_rec for d in s.detections
+                if d.label == "desk" and d.size_m]
+        assert desk and all(d.id > 0 for d in desk)
+        ids = [d.id for d in desk]
+        trace = [(s.seq, [(d.label, d.id, d.center_m, d.corners_px[0]) for d in s.detections])
+                 for s in sets if s.seq < n_rec]
+        assert len(set(ids)) == 1, f"the desk keeps one track id while the chair drives: {trace}"
+
+        # Time-to-live: with the camera stopped, the latest entries are withdrawn.
+        time.sleep(3.0)
+        late = zenoh.open(zenoh_config(connect=[hub.endpoint]))
+        try:
+            time.sleep(0.5)
+            assert not [r for r in late.get(keys.latest(), timeout=2) if r.ok]
+        finally:
+            late.close()
 
         out, _ = ext.communicate(timeout=60)
         lines = [json.loads(line) for line in out.decode().splitlines() if line.startswith("{")]

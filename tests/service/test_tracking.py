@@ -16,8 +16,8 @@ def det(label: str, x: float, z: float = 2.0, yaw: float = 10.0, u: float = 100.
 
 def test_ids_are_stable_and_distinct_per_object() -> None:
     tr = Tracker()
-    a = tr.update([det("desk", 0.0), det("desk", 2.0)], stamp_ns=0)
-    b = tr.update([det("desk", 2.05), det("desk", 0.03)], stamp_ns=33_000_000)
+    a = tr.update([det("desk", 0.0), det("desk", 2.0, u=400)], stamp_ns=0)
+    b = tr.update([det("desk", 2.05, u=405), det("desk", 0.03, u=102)], stamp_ns=33_000_000)
     assert {d.id for d in a} == {1, 2}
     assert b[0].id == a[1].id and b[1].id == a[0].id
 
@@ -30,9 +30,9 @@ def test_labels_never_share_a_track() -> None:
 
 
 def test_jump_beyond_gate_starts_a_new_track() -> None:
-    tr = Tracker(TrackerConfig(gate_m=0.5))
+    tr = Tracker(TrackerConfig(gate_m=0.5, apparent_speed_mps=1.0))
     a = tr.update([det("box", 0.0)], stamp_ns=0)
-    b = tr.update([det("box", 1.0)], stamp_ns=1)
+    b = tr.update([det("box", 1.0, u=400.0)], stamp_ns=1)
     assert a[0].id != b[0].id
 
 
@@ -66,3 +66,11 @@ def test_time_to_live_withdraws_the_latest_entry() -> None:
     gone = tr.expire(now_ns=2_000_000_000)
     assert [t.label for t in gone] == ["bed"]
     assert tr.latest_by_label() == {}
+
+
+def test_gate_grows_with_time_since_last_seen() -> None:
+    tr = Tracker(TrackerConfig(gate_m=0.5, apparent_speed_mps=1.0))
+    a = tr.update([det("box", 0.0)], stamp_ns=0)
+    # 0.9 m after 0.5 s: within 0.5 + 1.0 * 0.5 = 1.0 m.
+    b = tr.update([det("box", 0.9)], stamp_ns=500_000_000)
+    assert a[0].id == b[0].id
