@@ -1,0 +1,1 @@
+"""Live web dashboard of the perception stream: a page fed from Zenoh over Server-Sent Events."""
