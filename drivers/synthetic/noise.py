@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -104,6 +105,11 @@ class KinectNoise:
     ) -> np.ndarray:
         """Turn a clean depth image into what the sensor would report.
 
+        Random numbers come from one draw of 16-bit words per pixel and purpose: the lateral
+        shift (8 bits per axis through the rounded Gaussian's CDF), the axial Gaussian (through
+        a 65536-entry inverse-CDF table, i.e. a Gaussian quantized to 1/65536 in probability)
+        and the dropout decision.
+
         Args:
             depth_m: (H, W) float32 clean depth along the optical axis, metres; NaN = no hit.
             rng: random generator (the caller seeds it per frame).
@@ -120,35 +126,29 @@ class KinectNoise:
         hit = np.isfinite(z)
         fb = f32(self.focal_px * self.baseline_m)
         z_safe = np.where(hit, z, f32(1.0))
-        disp = np.where(hit, fb / z_safe, f32(0.0))
+        disp = fb / z_safe
+        disp[~hit] = 0.0
+        words = np.frombuffer(rng.bytes(6 * h * w), np.uint16).reshape(3, h, w)
 
         # Per-pixel state before lateral resampling: bit 0 = no reading, bit 1 = discontinuity.
         drop = ~hit
         if self.projector_shadow:
-            drop |= self._shadow(z_safe, hit, fx_px or self.focal_px)
+            drop |= self._shadow(disp * f32((fx_px or self.focal_px) / self.focal_px))
         if cos_incidence is not None and self.max_incidence_deg < 90.0:
             cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
             drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
-        code = drop.view(np.uint8).copy()
+        code = drop.view(np.uint8)
         if self.edge_window_px > 1 and self.edge_dropout_prob > 0:
             k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
-            spread = cv2.dilate(disp, k) - cv2.erode(disp, k)
-            code |= (spread > fb * f32(self.edge_jump_m)).view(np.uint8) << 1
+            spread = cv2.dilate(disp, k)
+            spread -= cv2.erode(disp, k)
+            code = code | ((spread > fb * f32(self.edge_jump_m)).view(np.uint8) << 1)
 
-        # Lateral noise: every pixel reads a neighbour's depth and state, offset by a rounded
-        # Gaussian shift drawn through its CDF from one uniform number per axis.
+        # Lateral noise: every pixel reads a neighbour's depth and state.
         if self.lateral_sigma_px > 0 and self.lateral_max_px > 0:
             m = self.lateral_max_px
-            thresholds = self._lateral_thresholds()
-            uv = rng.random((2, h, w), dtype=f32)
-            off = np.full((2, h, w), -m, np.int32)
-            for c in thresholds:
-                off += uv > c
             wp = w + 2 * m
-            base = (np.arange(h, dtype=np.int32)[:, None] + m) * wp + (
-                np.arange(w, dtype=np.int32)[None, :] + m
-            )
-            flat = base + off[0] * wp + off[1]
+            flat = np.take(self._lateral_table(wp), words[0]) + self._lateral_base(h, w)
             zp = cv2.copyMakeBorder(z_safe, m, m, m, m, cv2.BORDER_REPLICATE)
             cp = cv2.copyMakeBorder(code, m, m, m, m, cv2.BORDER_REPLICATE)
             z_safe = np.take(zp.reshape(-1), flat)
@@ -156,56 +156,106 @@ class KinectNoise:
         drop = (code & 1) != 0
         edge = (code & 2) != 0
 
-        z_safe[drop] = 1.0
-        noisy = z_safe + rng.standard_normal((h, w), dtype=f32) * self._pre_sigma32(z_safe)
+        sigma = self._pre_sigma32(z_safe)
+        sigma *= np.take(_gaussian_table(), words[1])
+        noisy = z_safe + sigma
         # Quantize in disparity (1/subpixel px steps), then round to the output unit.
         fbs = fb * f32(self.subpixel)
         d_sub = np.rint(fbs / np.maximum(noisy, f32(1e-3)))
         np.maximum(d_sub, f32(1.0), out=d_sub)
         zq = fbs / d_sub
-        u = rng.random((h, w), dtype=f32)
-        drop |= edge & (u < f32(self.edge_dropout_prob))
-        drop |= u > f32(1.0 - self.random_dropout_prob)
+        u = words[2]
+        drop |= edge & (u < round(self.edge_dropout_prob * 65536))
+        drop |= u >= 65536 - round(self.random_dropout_prob * 65536)
         drop |= zq < f32(self.min_range_m)
         drop |= zq > f32(self.max_range_m)
-        out = np.minimum(np.rint(zq / f32(self.depth_unit_m)), f32(65535.0)).astype(np.uint16)
-        out[drop] = 0
-        return out
+        zq *= f32(1.0 / self.depth_unit_m)
+        np.rint(zq, out=zq)
+        np.minimum(zq, f32(65535.0), out=zq)
+        zq[drop] = 0.0
+        return zq.astype(np.uint16)
 
     def _pre_sigma32(self, z: np.ndarray) -> np.ndarray:
         """float32 version of pre_quantization_sigma for a depth image."""
         f32 = np.float32
         dz = z - f32(self.sigma_z0_m)
-        sz = f32(self.sigma_a_m) + f32(self.sigma_b_per_m) * dz * dz
-        q = z * z * f32(1.0 / (self.focal_px * self.baseline_m * self.subpixel))
-        var = sz * sz - q * q * f32(1.0 / 12.0) - f32(self.depth_unit_m**2 / 12.0)
-        return np.sqrt(np.maximum(var, f32(0.0)))
+        sz = dz * dz
+        sz *= f32(self.sigma_b_per_m)
+        sz += f32(self.sigma_a_m)
+        q = z * z
+        q *= f32(1.0 / (self.focal_px * self.baseline_m * self.subpixel))
+        var = sz * sz
+        var -= q * q * f32(1.0 / 12.0)
+        var -= f32(self.depth_unit_m**2 / 12.0)
+        np.maximum(var, f32(0.0), out=var)
+        return np.sqrt(var, out=var)
 
     def _lateral_thresholds(self) -> list[float]:
         """CDF cut points of round(N(0, lateral_sigma_px)) clipped to +-lateral_max_px."""
         m, sd = self.lateral_max_px, self.lateral_sigma_px
         return [0.5 * (1.0 + math.erf((k + 0.5) / (sd * math.sqrt(2.0)))) for k in range(-m, m)]
 
-    def _shadow(self, z: np.ndarray, hit: np.ndarray, fx_px: float) -> np.ndarray:
+    def _lateral_table(self, padded_width: int) -> np.ndarray:
+        """(65536,) int32 flat offsets in a padded image: high byte -> row, low byte -> column."""
+        return _lateral_table(self.lateral_sigma_px, self.lateral_max_px, padded_width)
+
+    def _lateral_base(self, h: int, w: int) -> np.ndarray:
+        """(H, W) int32 flat index of each pixel in the image padded by lateral_max_px."""
+        return _padded_base(h, w, self.lateral_max_px)
+
+    def _shadow(self, disp: np.ndarray) -> np.ndarray:
         """Pixels the projector (baseline_m to the camera's right) cannot illuminate.
 
         Each hit pixel at column u with disparity D = f b / z lands in the projector's image at
         column p = u - D (same row, rectified geometry). A disparity z-buffer in projector
         space keeps the nearest surface per projector pixel; a point is in shadow when a
         nearer surface (larger D by more than `shadow_tolerance_px`) owns its projector pixel.
+
+        Args:
+            disp: (H, W) float32 disparity in output pixels, 0 where nothing was hit.
         """
-        h, w = z.shape
-        d = np.where(hit, np.float32(fx_px * self.baseline_m) / z, np.float32(0.0))
-        shift = int(np.ceil(float(d.max()))) + 2 if hit.any() else 2
+        h, w = disp.shape
+        shift = int(np.ceil(float(disp.max()))) + 2
         wp = w + shift
-        pcol = np.rint(np.arange(w, dtype=np.float32)[None, :] - d).astype(np.int64) + shift
-        idx = (np.arange(h, dtype=np.int64)[:, None] * wp + np.clip(pcol, 0, wp - 1))[hit]
-        dh = d[hit].astype(np.float32)
+        pcol = np.arange(w, dtype=np.float32)[None, :] + np.float32(shift)
+        pcol = pcol - disp
+        idx = np.rint(pcol).astype(np.int32)
+        idx += (np.arange(h, dtype=np.int32) * wp)[:, None]
         zbuf = np.zeros(h * wp, np.float32)
-        np.maximum.at(zbuf, idx, dh)
-        out = np.zeros_like(hit)
-        out[hit] = zbuf[idx] > dh + np.float32(self.shadow_tolerance_px)
-        return out
+        np.maximum.at(zbuf, idx.reshape(-1), disp.reshape(-1))
+        owner = np.take(zbuf, idx)
+        owner -= disp
+        return owner > np.float32(self.shadow_tolerance_px)
+
+
+@lru_cache(maxsize=4)
+def _gaussian_table() -> np.ndarray:
+    """(65536,) float32 standard-normal quantiles at probabilities (k + 0.5) / 65536."""
+    from scipy.special import ndtri
+
+    p = (np.arange(65536, dtype=np.float64) + 0.5) / 65536.0
+    q = ndtri(p)
+    return (q / q.std()).astype(np.float32)  # unit variance exactly
+
+
+@lru_cache(maxsize=16)
+def _lateral_table(sigma_px: float, max_px: int, padded_width: int) -> np.ndarray:
+    cuts = [
+        0.5 * (1.0 + math.erf((k + 0.5) / (sigma_px * math.sqrt(2.0))))
+        for k in range(-max_px, max_px)
+    ]
+    byte = np.arange(256)
+    off = -max_px + sum((byte + 0.5) / 256.0 > c for c in cuts)  # offset for each byte value
+    hi, lo = np.divmod(np.arange(65536), 256)
+    return (off[hi] * padded_width + off[lo]).astype(np.int32)
+
+
+@lru_cache(maxsize=16)
+def _padded_base(h: int, w: int, m: int) -> np.ndarray:
+    wp = w + 2 * m
+    base = (np.arange(h, dtype=np.int32)[:, None] + m) * wp + (np.arange(w, dtype=np.int32) + m)
+    base.setflags(write=False)
+    return base
 
 
 @dataclass(frozen=True)

@@ -294,27 +294,13 @@ def draw_ground_truth(image: np.ndarray, objects: list[dict[str, Any]]) -> np.nd
             cv2.LINE_AA,
             shift=2,
         )
-        tl = np.clip(quad[0], [2, 14], [w - 150, h - 4]).astype(int)
-        text = f"{o['label']} {o['distance_m']:.2f}m vis {o['visible_fraction']:.2f}"
+        text = f"{o['label']} {o['distance_m']:.1f} m"
+        (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+        x = int(np.clip(quad[0, 0], 0, w - tw - 6))
+        y = int(np.clip(quad[0, 1] - th - 8, 0, h - th - 8))  # label above the box when possible
+        cv2.rectangle(out, (x, y), (x + tw + 6, y + th + 8), col, -1)
         cv2.putText(
-            out,
-            text,
-            (int(tl[0]) + 3, int(tl[1]) + 14),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.45,
-            (0, 0, 0),
-            3,
-            cv2.LINE_AA,
-        )
-        cv2.putText(
-            out,
-            text,
-            (int(tl[0]) + 3, int(tl[1]) + 14),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.45,
-            col,
-            1,
-            cv2.LINE_AA,
+            out, text, (x + 3, y + th + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA
         )
     return out
 

@@ -196,7 +196,7 @@ class MaterialLibrary:
         elif key in PROCEDURAL:
             bgr, amp, blob = PROCEDURAL[key]
             rng = np.random.default_rng([self._seed, len(self._index) + 1, 7])
-            n = _tileable_noise(s, blob, rng) * amp + _tileable_noise(s, blob * 6, rng) * amp
+            n = (_tileable_noise(s, blob, rng) + 0.5 * _tileable_noise(s, blob * 6, rng)) * amp
             base = np.clip(np.asarray(bgr, np.float64)[None, None, :] + n[:, :, None], 0, 255)
             base = base.astype(np.uint8)
         else:
@@ -354,13 +354,12 @@ def cuboid(
     yaw_rad: float = 0.0,
     skip: Iterable[str] = (),
     uv_offset: tuple[float, float] = (0.0, 0.0),
-    max_cell_m: float = 0.5,
+    max_cell_m: float = math.inf,
 ) -> Mesh:
-    """An axis-aligned (then yawed) textured box; each face a grid of cells <= max_cell_m.
+    """An axis-aligned (then yawed) textured box: 6 faces (each optionally a grid of cells).
 
-    Faces are split into cells so that per-vertex (Gouraud) lighting follows a point light's
-    falloff across large surfaces. Triangles wind counter-clockwise seen from outside (normals
-    point outward).
+    Triangles wind counter-clockwise seen from outside (normals point outward); each side is
+    one planar face over which the texture coordinates are affine.
 
     Args:
         lib: where the faces' materials are registered.
@@ -371,7 +370,8 @@ def cuboid(
         yaw_rad: rotation about +z applied around the centre.
         skip: faces to leave out (e.g. a bottom on the floor).
         uv_offset: shift of tiled textures, in repeats (hides seams between pieces).
-        max_cell_m: largest cell side of the face grids, metres.
+        max_cell_m: largest cell side of the face grids, metres (default: one cell per face;
+            finer grids only help per-vertex consumers).
 
     Returns:
         The mesh.

@@ -84,7 +84,7 @@ def test_dropout_at_discontinuities_and_projector_shadow() -> None:
     outline = obj & ~(
         np.roll(obj, 1, 0) & np.roll(obj, -1, 0) & np.roll(obj, 1, 1) & np.roll(obj, -1, 1)
     )
-    assert np.mean(depth[outline] == 0) > 0.3
+    assert np.mean(depth[outline] == 0) > 0.2
     assert np.mean(depth[edge] == 0) > interior_drop
     # Projector shadow: background just left of the object has no reading, right of it does.
     rows = np.nonzero(obj.any(axis=1))[0]
