@@ -84,7 +84,10 @@ def _wait_ready(hub: Listener, workers: int, proc: subprocess.Popen[bytes], log:
 def test_capture_serve_subscribe_query_and_clean_shutdown(
     room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
 ) -> None:
-    serve = _serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000")
+    config = tmp_path / "serve.json"
+    config.write_text(json.dumps({"tracker": {"ttl_s": 3.0}}))
+    serve = _serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000",
+                   "--config", str(config))
     try:
         _wait_ready(hub, 2, serve, tmp_path / "serve.log")
         ext = subprocess.Popen(
@@ -129,7 +132,7 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         assert len(set(ids)) == 1, f"the desk keeps one track id while the chair drives: {trace}"
 
         # Time-to-live: with the camera stopped, the latest entries are withdrawn.
-        time.sleep(3.0)
+        time.sleep(4.0)
         late = zenoh.open(zenoh_config(connect=[hub.endpoint]))
         try:
             time.sleep(0.5)
