@@ -168,32 +168,31 @@ def _pts(a: np.ndarray) -> list[list[float]]:
 
 
 def affordance(det: Detection) -> dict[str, Any] | None:
-    """What the chair may do with a detection: kind, verdict and a short explanation."""
+    """What the chair may do with a detection: kind, verdict and the deciding measurement."""
     if det.door is not None:
         d = det.door
+        cmp = "≥" if d.passable else "<"
         return {
             "kind": "passable",
             "ok": d.passable,
-            "text": f"opening {d.opening_width_m:.2f} m, needs {d.required_width_m:.2f} m",
+            "text": f"opening {d.opening_width_m:.2f} {cmp} {d.required_width_m:.2f} m",
             "approach": _pose(d.approach),
         }
     if det.desk is not None:
         k = det.desk
-        return {
-            "kind": "dockable",
-            "ok": k.dockable,
-            "text": (
-                f"knee {k.knee_width_m:.2f} × {k.knee_height_m:.2f} m, "
-                f"needs {k.required_width_m:.2f} × {k.required_height_m:.2f} m"
-            ),
-            "approach": _pose(k.approach),
-        }
+        if k.knee_width_m < k.required_width_m:
+            text = f"knee width {k.knee_width_m:.2f} < {k.required_width_m:.2f} m"
+        elif k.knee_height_m < k.required_height_m:
+            text = f"knee height {k.knee_height_m:.2f} < {k.required_height_m:.2f} m"
+        else:
+            text = f"knee {k.knee_width_m:.2f} × {k.knee_height_m:.2f} m clear"
+        return {"kind": "dockable", "ok": k.dockable, "text": text, "approach": _pose(k.approach)}
     if det.bed is not None:
         b = det.bed
         return {
             "kind": "accostable",
             "ok": b.accostable,
-            "text": f"{b.free_side} side free, {b.free_space_m:.2f} m",
+            "text": f"{b.free_side} side, {b.free_space_m:.2f} m free",
             "approach": _pose(b.approach),
         }
     return None

@@ -594,8 +594,10 @@
       li.dataset.health = c.health;
       li.querySelector(".name").textContent = c.name;
       let reason = c.reason;
-      if (c.metrics_age_s !== null) reason += ` · metrics ${fmt(c.metrics_age_s, 1)} s`;
-      li.querySelector(".reason").textContent = reason;
+      if (c.metrics_age_s !== null) reason += ` · ${fmt(c.metrics_age_s, 1)} s`;
+      const r = li.querySelector(".reason");
+      r.textContent = reason;
+      r.title = c.metrics_age_s === null ? c.reason : `${c.reason}; last metrics ${fmt(c.metrics_age_s, 1)} s ago`;
       const parts = [];
       if (c.fps_out !== undefined) parts.push(`${fmt(c.fps_out, 1)} fps`);
       if (c.latency_p95_ms !== undefined && c.latency_p95_ms !== null) parts.push(`p95 ${fmt(c.latency_p95_ms, 0)} ms`);
@@ -626,7 +628,7 @@
     const list = $("error-list");
     const bySource = Object.entries(e.by_source).map(([s, n]) => `${s} ${n}`).join(" · ");
     const rows = [el("li", "", "")];
-    rows[0].append(el("b", "", `${e.total} total`), document.createTextNode(bySource));
+    rows[0].append(el("b", "", `${e.total} total`), document.createTextNode(`by source: ${bySource}`));
     for (const r of e.recent.slice(0, 3)) {
       const li = el("li");
       li.append(el("b", "", r.source), document.createTextNode(`${r.message} (${fmt(r.age_s, 0)} s ago)`));
@@ -676,11 +678,18 @@
     renderController(st);
     renderHealth(st);
     renderErrors(st);
-    drawColor();
-    drawDepth();
-    drawMap();
+    // Canvases are redrawn only when what they show changed: new detections (overlays, map)
+    // or a new image (its own callback). That keeps the page light on a busy machine.
+    const key = `${st.detections.seq}|${st.detections.items.length}|${st.camera.hfov_deg}|${st.camera.x_m}`;
+    if (key !== overlayKey) {
+      overlayKey = key;
+      drawColor();
+      drawDepth();
+      drawMap();
+    }
     if (now - lastCharts > 250) { lastCharts = now; drawCharts(); }
   }
+  let overlayKey = "";
 
   function setConn(state) {
     const p = $("conn");

@@ -204,13 +204,14 @@ def test_footprint_paths_agree() -> None:
     from_pose, centre_b, frame_b = views.footprint(det.model_copy(update={"corners_m": None}), c2b)
     assert frame_a == frame_b == "base"
     assert from_corners is not None and from_pose is not None
+    assert centre_a is not None and centre_b is not None
     assert np.allclose(sorted(map(tuple, from_corners)), sorted(map(tuple, from_pose)), atol=1e-3)
     assert np.allclose(centre_a, [3.0, -0.8], atol=1e-3)
     assert np.allclose(centre_b, [3.0, -0.8], atol=1e-3)
     # Without a mount nor a base pose: the camera frame laid flat, forward is camera +z.
     bare = det.model_copy(update={"base_position_m": None, "base_yaw_deg": None})
     flat, centre, frame = views.footprint(bare, None)
-    assert frame == "camera" and flat is not None and centre[0] > 2.0
+    assert frame == "camera" and flat is not None and centre is not None and centre[0] > 2.0
 
 
 def test_numbers_are_json_safe() -> None:
