@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import logging
 import os
@@ -28,6 +29,9 @@ log = logging.getLogger(__name__)
 LABELS = ("desk", "door", "bed", "cabinet", "box")
 BEGIN, END = "<!-- BEGIN 3D -->", "<!-- END 3D -->"
 RESULTS_MD = Path("docs/RESULTS.md")
+#: The Open3D path costs 0.1-3 s per object: it runs on this sub-grid of the sweep only.
+OPEN3D_DISTANCES = (1.5, 2.5, 3.5)
+OPEN3D_YAWS = (-30.0, 30.0)
 METRICS = ("size_l", "size_w", "size_h", "center", "yaw", "distance")
 
 
@@ -37,13 +41,14 @@ def _driver() -> tuple[Callable[..., Any], type, Callable[..., Any]]:
     Raises:
         ImportError: the synthetic driver is not available.
     """
-    try:
-        from drivers.synthetic import KinectNoise, Renderer, single_object_scene
-    except ImportError:
-        from drivers.synthetic.noise import KinectNoise
-        from drivers.synthetic.render import Renderer
-        from drivers.synthetic.scene import single_object_scene
-    return single_object_scene, Renderer, KinectNoise
+    # Imported by name: the driver is an optional, separately checked dependency of the bench.
+    pkg = importlib.import_module("drivers.synthetic")
+    if all(hasattr(pkg, n) for n in ("KinectNoise", "Renderer", "single_object_scene")):
+        return pkg.single_object_scene, pkg.Renderer, pkg.KinectNoise
+    noise = importlib.import_module("drivers.synthetic.noise")
+    render = importlib.import_module("drivers.synthetic.render")
+    scene = importlib.import_module("drivers.synthetic.scene")
+    return scene.single_object_scene, render.Renderer, noise.KinectNoise
 
 
 @dataclass(frozen=True)
@@ -251,7 +256,7 @@ def cases(quick: bool) -> list[Case]:
     """The sweep: distance × yaw (no occlusion), occlusion, and the open-door affordance."""
     out: list[Case] = []
     if quick:
-        dists, yaws = [1.5, 3.0], [-40.0, 25.0]
+        dists, yaws = [2.0], [-40.0, 25.0]
         occ_d, occ_y, occ_f = [2.0], [30.0], [0.3]
         door_d = [2.0]
     else:
@@ -337,6 +342,19 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
                         add(key, sel, out["groups"])
                         if method == "image":
                             add(key + "|thesis", sel, out["groups"], "thesis_errors")
+                grid = [
+                    r
+                    for r in geo
+                    if r["method"] == method
+                    and r["noise"] == noisy
+                    and not r["perturbed"]
+                    and r["sweep"] == "distance_yaw"
+                    and r["distance_m"] in OPEN3D_DISTANCES
+                    and r["yaw_deg"] in OPEN3D_YAWS
+                ]
+                if grid:
+                    tag = "noise" if noisy else "clean"
+                    add(f"{method}|{tag}|gt|open3d-grid", grid, out["groups"])
                 sel = [
                     r
                     for r in geo
@@ -724,9 +742,18 @@ def main(argv: list[str] | None = None) -> int:
         help="write the table into this RESULTS.md (default: docs/RESULTS.md for a "
         "full run, none for --quick)",
     )
+    ap.add_argument(
+        "--summarize",
+        type=Path,
+        default=None,
+        metavar="BENCH_JSON",
+        help="re-summarize the rows of an earlier bench_3d.json (no rendering)",
+    )
     ap.add_argument("--log-level", default="WARNING")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s %(message)s")
+    if args.summarize is not None:
+        return _resummarize(args.summarize, args.out, args.results_md)
     try:
         _driver()
     except ImportError as exc:
@@ -742,7 +769,14 @@ def main(argv: list[str] | None = None) -> int:
 
     def o3d_filter(case: Case, noisy: bool, pert: bool) -> bool:
         # The Open3D path costs ~0.1-0.4 s per object: run it on the main grid only.
-        return (case.sweep == "distance_yaw" and not pert) or (args.quick and not pert)
+        if args.quick:
+            return noisy and not pert and case.sweep == "distance_yaw"
+        return (
+            case.sweep == "distance_yaw"
+            and not pert
+            and case.distance_m in OPEN3D_DISTANCES
+            and case.yaw_deg in OPEN3D_YAWS
+        )
 
     rows: list[dict[str, Any]] = []
     for case in tqdm(all_cases, desc="bench 3d", unit="scene", file=sys.stderr):
@@ -788,9 +822,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _resummarize(src: Path, out_dir: Path, md_path: Path | None) -> int:
+    """Summary, plots and RESULTS.md section again from the rows of an earlier run."""
+    try:
+        data = json.loads(src.read_text(encoding="utf-8"))
+        rows, meta = data["rows"], data["meta"]
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"perception bench 3d: --summarize {src}: {exc}", file=sys.stderr)
+        return 2
+    summary = summarize(rows)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "bench_3d.json").write_text(
+        json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
+        encoding="utf-8",
+    )
+    pngs = _plots(rows, out_dir)
+    if md_path is not None:
+        write_results_md(markdown(summary, meta), md_path)
+        for p in pngs:
+            if p.parent.resolve() != md_path.parent.resolve():
+                (md_path.parent / p.name).write_bytes(p.read_bytes())
+    _print_summary(summary, float(meta.get("elapsed_s", 0.0)))
+    return 0
+
+
 def _print_summary(summary: dict[str, Any], elapsed: float) -> None:
     for key, s in summary["groups"].items():
-        if not key.endswith("in_view") and "|thesis" not in key and "occlusion" not in key:
+        if not key.endswith(("in_view", "occlusion", "open3d-grid")) and "|thesis" not in key:
             continue
         med = {m: s[m].get("median") for m in METRICS if s[m].get("n")}
         txt = " ".join(

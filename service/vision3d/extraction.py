@@ -19,7 +19,7 @@ from service.vision3d.transforms import DOWN_AXIS, LevelFrame, backproject, proj
 log = logging.getLogger(__name__)
 
 Method = Literal["image", "open3d"]
-Selection = Literal["largest", "fill", "farthest"]
+Selection = Literal["largest", "fill", "farthest", "sides", "plane"]
 
 #: Thesis §6.4 "trade-off parameters based on the class of the object": furniture stands on the
 #: floor (its own top is never a support plane to remove) and can be far bigger than the thesis's
@@ -28,7 +28,12 @@ DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
     "desk": {"remove_support_plane": False, "max_cluster_size": 200000, "merge_depth_m": 0.7},
     "bed": {"remove_support_plane": False, "max_cluster_size": 200000, "selection": "largest"},
     "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
-    "door": {"remove_support_plane": False, "max_cluster_size": 200000, "merge_depth_m": 0.3},
+    "door": {
+        "remove_support_plane": False,
+        "max_cluster_size": 200000,
+        "merge_depth_m": 0.6,
+        "selection": "plane",
+    },
     "box": {"min_cluster_size": 50},
 }
 
@@ -109,6 +114,16 @@ class ExtractionConfig(BaseModel):
         le=1,
         description="'farthest' selection: clusters at least this "
         "fraction of the largest compete; the farthest wins (occluders are in front).",
+    )
+    side_fraction: float = Field(
+        default=0.15,
+        gt=0,
+        lt=0.5,
+        description="'sides' selection: width of the region's side "
+        "strips a jamb must reach, as a fraction of the region's width.",
+    )
+    plane_band_m: float = Field(
+        default=0.15, gt=0, description="'plane' selection: half-width of the wall band, m."
     )
     merge_depth_m: float = Field(
         default=0.0,
@@ -214,6 +229,15 @@ class ExtractedObject:
     def n_points(self) -> int:
         """Points in the object cloud."""
         return int(self.points_cam.shape[0])
+
+    @property
+    def floor_plane_cam(self) -> np.ndarray | None:
+        """(4,) floor plane (a, b, c, d), a·x + b·y + c·z + d = 0 in the camera frame, unit
+        normal pointing up; None when the floor is unknown."""
+        if self.floor_y_m is None:
+            return None
+        n_cam = self.level.rotation.T @ np.array([0.0, -1.0, 0.0])
+        return np.array([*n_cam, self.floor_y_m])
 
     @property
     def support_level_y_m(self) -> float | None:
@@ -529,6 +553,7 @@ def select_clusters(
     mean_z: np.ndarray,
     fill: np.ndarray,
     cfg: ExtractionConfig,
+    sides: np.ndarray | None = None,
 ) -> tuple[list[int], int]:
     """Choose the object's cluster(s) among candidates.
 
@@ -537,6 +562,9 @@ def select_clusters(
         mean_z: (K,) mean depth per cluster, metres.
         fill: (K,) how well each cluster fills the 2D region (0..1).
         cfg: selection parameters.
+        sides: (K, 2) bool, the cluster reaches the left / right `side_fraction` of the region
+            (for 'sides': a door's jambs stand at the quadrilateral's sides, what is seen
+            through the opening in its middle).
 
     Returns:
         (indices of the chosen clusters — the selected one first, then those merged with it
@@ -549,6 +577,19 @@ def select_clusters(
     idx = np.flatnonzero(ok)
     if cfg.selection == "fill":
         best = int(idx[np.argmax(fill[idx])])
+    elif cfg.selection in ("sides", "plane") and sides is not None and np.any(sides[idx]):
+        picks = []
+        for j in (0, 1):
+            on = idx[sides[idx, j]]
+            if on.size:
+                picks.append(int(on[np.argmax(counts[on])]))
+        best = max(picks, key=lambda i: counts[i])
+        chosen = [best]
+        chosen += [
+            i for i in picks
+            if i != best and abs(mean_z[i] - mean_z[best]) <= max(cfg.merge_depth_m, 0.0)
+        ]  # fmt: skip
+        return chosen, n_ok
     elif cfg.selection == "farthest":
         # Occluders stand in front of the object: among the big clusters take the farthest.
         big = idx[counts[idx] >= cfg.farthest_min_ratio * counts[idx].max()]
@@ -563,6 +604,36 @@ def select_clusters(
         near &= counts <= cfg.max_cluster_size
         chosen += [int(i) for i in np.flatnonzero(near) if i != best]
     return chosen, n_ok
+
+
+def _wall_band(p_level: np.ndarray, keep: np.ndarray, cfg: ExtractionConfig) -> np.ndarray | None:
+    """'plane' selection (doors): the points near the wall line through both side strips.
+
+    A door's jambs stand at the quadrilateral's left and right sides; the line on the ground
+    through the median points of the two side strips is the wall, and the points within
+    `plane_band_m` of it are the door (what is seen through the opening is farther).
+    """
+    w = keep.shape[1]
+    strip = max(1, int(cfg.side_fraction * w))
+    g = p_level[..., [0, 2]]
+    meds = []
+    for sl in (slice(0, strip), slice(w - strip, w)):
+        sel = keep[:, sl]
+        if np.count_nonzero(sel) < 20:
+            return None
+        pts = g[:, sl][sel]
+        # The nearest dense layer of the strip: the jamb / wall, not what is seen past it.
+        zq = np.percentile(pts[:, 1], 25)
+        pts = pts[np.abs(pts[:, 1] - zq) < 0.3]
+        meds.append(np.median(pts, axis=0))
+    d = meds[1] - meds[0]
+    n_len = float(np.linalg.norm(d))
+    if n_len < 0.2:
+        return None
+    normal = np.array([-d[1], d[0]]) / n_len
+    dist = np.abs((g - meds[0]) @ normal)
+    with np.errstate(invalid="ignore"):
+        return keep & (dist < cfg.plane_band_m)
 
 
 def _extract_image(
@@ -623,6 +694,15 @@ def _extract_image(
             timer.lap("plane")
     else:
         timer.lap("plane")
+    if cfg.selection == "plane":
+        wall = _wall_band(p_level, keep, cfg)
+        if wall is not None:
+            rows, cols = np.nonzero(wall)
+            timer.lap("cluster")
+            out = pts[rows, cols]
+            uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
+            timer.lap("select")
+            return out, uv, support_y, 1, step
     keep &= ~_jump_broken(z, cfg)
     if cfg.min_neighbors > 0:
         k8 = keep.astype(np.uint8)
@@ -644,7 +724,13 @@ def _extract_image(
     mean_z = zsum[1:] / np.maximum(area[1:], 1.0)
     # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
     counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
-    chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg)
+    w_crop = keep.shape[1]
+    left = stats[1:, cv2.CC_STAT_LEFT]
+    right = left + stats[1:, cv2.CC_STAT_WIDTH]
+    sides = np.stack(
+        [left < cfg.side_fraction * w_crop, right > (1 - cfg.side_fraction) * w_crop], axis=1
+    )
+    chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg, sides)
     timer.lap("cluster")
     if not chosen:
         n_kept = int(np.count_nonzero(keep))
@@ -733,7 +819,14 @@ def _extract_open3d(
             h = float(np.ptp(uvl[:, 1])) + 1.0
             px_per_pt = (cfg.voxel_size * intrinsics.fx / max(mean_z[lab], 1e-3)) ** 2
             fill[lab] = (w * h / quad_area) * math.sqrt(min(1.0, counts[lab] * px_per_pt / (w * h)))
-    chosen, n_ok = select_clusters(counts, mean_z, fill, cfg)
+    sides = np.zeros((n_lab, 2), dtype=bool)
+    if cfg.selection in ("sides", "plane"):
+        w_roi = float(roi.u1 - roi.u0)
+        for lab in range(n_lab):
+            uu = project(pts[labels == lab], intrinsics)[:, 0] - roi.u0
+            sides[lab] = [uu.min() < cfg.side_fraction * w_roi,
+                          uu.max() > (1 - cfg.side_fraction) * w_roi]  # fmt: skip
+    chosen, n_ok = select_clusters(counts, mean_z, fill, cfg, sides)
     if not chosen:
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "

@@ -24,6 +24,10 @@ def test_floor_removed(render) -> None:
     height = r.level.floor_y_m - ex.points_level[:, 1]
     cfg = ExtractionConfig()
     assert height.min() > cfg.distance_threshold - 1e-6
+    plane = ex.floor_plane_cam
+    assert plane is not None  # the optical centre is height_m above it
+    assert plane[3] == pytest.approx(r.mount.height_m)
+    assert np.all(ex.points_cam @ plane[:3] + plane[3] > 0)
     # Every point belongs to the box (within noise): nothing of the floor around it.
     gt = r.corners_level
     g = ex.points_level[:, [0, 2]]

@@ -1,0 +1,131 @@
+"""The `perception locate` command on files, its bad-input exits, and `bench 3d --quick`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.vision3d.cli import locate_main
+from tests.service.vision3d.scenes import box_scene
+
+K_JSON = {"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480,
+          "depth_scale": 1000.0}  # fmt: skip
+
+
+@pytest.fixture
+def files(tmp_path: Path, render) -> dict[str, Path]:
+    r = render(box_scene(2.0, 30.0), noise=True)
+    depth = np.nan_to_num(r.depth_m * 1000.0).astype(np.uint16)
+    color = np.full((480, 640, 3), 90, np.uint8)
+    paths = {
+        "color": tmp_path / "c.png",
+        "depth": tmp_path / "d.png",
+        "K": tmp_path / "K.json",
+        "M": tmp_path / "M.json",
+    }
+    cv2.imwrite(str(paths["color"]), color)
+    cv2.imwrite(str(paths["depth"]), depth)
+    paths["K"].write_text(json.dumps(K_JSON))
+    paths["M"].write_text(json.dumps({"height_m": 1.0, "tilt_deg": 10.0}))
+    q = r.quad.round(1).ravel()
+    paths["corners"] = Path("box:" + ",".join(str(v) for v in q))
+    return paths
+
+
+def _args(f: dict[str, Path], *extra: str) -> list[str]:
+    return ["--color", str(f["color"]), "--depth", str(f["depth"]), "--intrinsics",
+            str(f["K"]), *extra]  # fmt: skip
+
+
+def test_locate_cli_json(files, tmp_path: Path, capsys) -> None:
+    ply, png = tmp_path / "o.ply", tmp_path / "o.png"
+    rc = locate_main(
+        _args(
+            files,
+            "--mount",
+            str(files["M"]),
+            "--corners",
+            str(files["corners"]),
+            "--json",
+            "--cloud",
+            str(ply),
+            "--annotate",
+            str(png),
+            "--corners",
+            "far:600,10,630,10,630,40,600,40",
+        )
+    )
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    box, far = out["detections"]
+    assert box["label"] == "box" and box["reason"] is None
+    np.testing.assert_allclose(box["size_m"], [0.8, 0.5, 0.6], atol=0.03)
+    assert abs(box["yaw_deg"] - 30.0) < 3
+    assert len(box["corners_m"]) == 8 and len(box["center_m"]) == 3
+    assert box["n_points"] > 100 and box["distance_m"] > 1.0
+    assert far["size_m"] is None and far["reason"]
+    assert ply.read_text().startswith("ply") and "element edge 12" in ply.read_text()
+    assert cv2.imread(str(png)) is not None
+
+
+def test_locate_cli_table(files, capsys) -> None:
+    assert locate_main(_args(files, "--corners", str(files["corners"]))) == 0
+    text = capsys.readouterr().out
+    assert "box" in text and "label" in text
+
+
+@pytest.mark.parametrize(
+    "break_it",
+    [
+        "missing_color",
+        "missing_depth",
+        "bad_k_keys",
+        "k_not_json",
+        "depth_8bit",
+        "bad_corners",
+        "no_2d",
+    ],
+)
+def test_locate_cli_bad_input_exits_2(files, tmp_path: Path, capsys, break_it: str) -> None:
+    args = _args(files, "--corners", str(files["corners"]))
+    if break_it == "missing_color":
+        args[1] = str(tmp_path / "nope.png")
+    elif break_it == "missing_depth":
+        args[3] = str(tmp_path / "nope.png")
+    elif break_it == "bad_k_keys":
+        files["K"].write_text(json.dumps({"f": 525.0, "cx": 1, "cy": 1}))
+    elif break_it == "k_not_json":
+        files["K"].write_text("{not json")
+    elif break_it == "depth_8bit":
+        cv2.imwrite(str(files["depth"]), np.zeros((480, 640), np.uint8))
+    elif break_it == "bad_corners":
+        args[-1] = "box:1,2,3"
+    elif break_it == "no_2d":
+        args = args[:-2]
+    assert locate_main(args) == 2
+    err = capsys.readouterr().err
+    assert "perception locate:" in err
+    if break_it in ("missing_color", "missing_depth", "depth_8bit"):
+        assert "nope.png" in err or "d.png" in err
+    if break_it in ("bad_k_keys", "k_not_json"):
+        assert "K.json" in err
+
+
+def test_bench_quick(tmp_path: Path) -> None:
+    pytest.importorskip("drivers.synthetic.render", reason="drivers.synthetic is not importable")
+    from service.vision3d.bench import main
+
+    out = tmp_path / "bench"
+    md = tmp_path / "RESULTS.md"
+    md.write_text("# Results\n\n<!-- BEGIN 2D -->\nkeep me\n<!-- END 2D -->\n")
+    assert main(["--out", str(out), "--quick", "--results-md", str(md)]) == 0
+    data = json.loads((out / "bench_3d.json").read_text())
+    assert data["meta"]["quick"] is True and data["rows"]
+    assert any(k.startswith("image|noise") for k in data["summary"]["groups"])
+    assert (out / "results_3d_error_vs_distance.png").exists()
+    text = md.read_text()
+    assert "keep me" in text and "<!-- BEGIN 3D -->" in text and "| method |" in text
