@@ -140,9 +140,9 @@ class KinectNoise:
         code = drop.view(np.uint8)
         if self.edge_window_px > 1 and self.edge_dropout_prob > 0:
             k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
-            spread = cv2.dilate(disp, k)
-            spread -= cv2.erode(disp, k)
-            code = code | ((spread > fb * f32(self.edge_jump_m)).view(np.uint8) << 1)
+            spread = np.subtract(cv2.dilate(disp, k), cv2.erode(disp, k))
+            jump = (spread > fb * f32(self.edge_jump_m)).view(np.uint8)
+            code = np.bitwise_or(code, np.left_shift(jump, np.uint8(1)))
 
         # Lateral noise: every pixel reads a neighbour's depth and state.
         if self.lateral_sigma_px > 0 and self.lateral_max_px > 0:
@@ -245,7 +245,9 @@ def _lateral_table(sigma_px: float, max_px: int, padded_width: int) -> np.ndarra
         for k in range(-max_px, max_px)
     ]
     byte = np.arange(256)
-    off = -max_px + sum((byte + 0.5) / 256.0 > c for c in cuts)  # offset for each byte value
+    off = np.full(256, -max_px, np.int64)  # offset for each byte value
+    for c in cuts:
+        off += (byte + 0.5) / 256.0 > c
     hi, lo = np.divmod(np.arange(65536), 256)
     return (off[hi] * padded_width + off[lo]).astype(np.int32)
 

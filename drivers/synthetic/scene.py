@@ -382,7 +382,12 @@ def cuboid(
     rot = pose_matrix(0.0, 0.0, yaw_rad)[:3, :3]
     center = np.asarray(center_xyz, np.float64)
     size = lib.size_px
-    verts, tris, uvs, mats, dens, face_ids = [], [], [], [], [], []
+    verts: list[np.ndarray] = []
+    tris: list[np.ndarray] = []
+    uvs: list[np.ndarray] = []
+    mats: list[np.ndarray] = []
+    dens: list[np.ndarray] = []
+    face_ids: list[np.ndarray] = []
     n_v = 0
     for name in FACES:
         if name in skip:
