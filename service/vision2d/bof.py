@@ -277,6 +277,7 @@ class BagOfFeatures:
             n_clusters=k,
             batch_size=max(2048, 3 * k),
             n_init=1,
+            init_size=min(sample.shape[0], max(3 * k, 300)),
             max_iter=50,
             max_no_improvement=5,
             random_state=self.random_state,
@@ -385,11 +386,19 @@ class BagOfFeatures:
         return {str(c): float(v) for c, v in zip(self.classes_, p, strict=True)}
 
     def _predict_index(self, X: np.ndarray) -> np.ndarray:
-        return np.asarray(np.argmax(X @ self.coef_.T + self.intercept_, axis=1))
+        z = np.clip(self.platt_a_ * (X @ self.coef_.T + self.intercept_) + self.platt_b_, -500, 500)
+        return np.asarray(np.argmin(z, axis=1))  # the largest sigmoid(−z)
 
     def predict(self, features: Features | np.ndarray) -> str:
-        """The class with the largest SVM output (thesis: one-against-all, largest output wins)."""
-        return str(self.classes_[int(np.argmax(self.decision_function(features)))])
+        """The most probable class.
+
+        One-against-all as in the thesis, but the winner is the largest *calibrated* output
+        (each SVM through its Platt sigmoid), so it always agrees with :meth:`predict_proba`;
+        raw SVM outputs of separately trained classifiers are not on one scale.
+        """
+        self._check_fitted()
+        p = self._probabilities(self.decision_function(features), normalize=False)
+        return str(self.classes_[int(np.argmax(p))])
 
     # ------------------------------------------------------------------ state
     def state_arrays(self) -> dict[str, np.ndarray]:

@@ -25,8 +25,14 @@ from service.vision2d.geometry import (
 
 logger = logging.getLogger(__name__)
 
-HomographyMethod = Literal["ransac", "magsac", "rho"]
-_METHODS = {"ransac": cv2.RANSAC, "magsac": cv2.USAC_MAGSAC, "rho": cv2.RHO}
+HomographyMethod = Literal["ransac", "magsac", "prosac", "usac", "rho"]
+_METHODS = {
+    "ransac": cv2.RANSAC,
+    "magsac": cv2.USAC_MAGSAC,
+    "prosac": cv2.USAC_PROSAC,
+    "usac": cv2.USAC_DEFAULT,
+    "rho": cv2.RHO,
+}
 
 # FLANN algorithm ids (flann/defines.h): randomized kd-trees and multi-probe LSH.
 _FLANN_KDTREE = 1
@@ -175,7 +181,9 @@ class MultiViewDetector:
         knn: neighbours per query (≥ 2).
         pool_views: pool synthetic views of one photo into one reference frame.
         duplicate_px: neighbours closer than this in the reference frame are the same point.
-        method: homography estimator: ``"ransac"``, ``"magsac"`` (USAC_MAGSAC) or ``"rho"``.
+        method: homography estimator: ``"magsac"`` (USAC_MAGSAC, default: as accurate as RANSAC
+            and ≈ 7× faster on clutter, see docs/RESULTS.md), ``"ransac"``, ``"prosac"`` (matches
+            ranked by distance ratio), ``"usac"`` (USAC_DEFAULT) or ``"rho"``.
         ransac_iters: maximum RANSAC iterations.
         views_to_try: best-ranked views (reference frames) verified per class and instance.
         max_instances: detections per class per frame (repeated instances).
@@ -202,7 +210,7 @@ class MultiViewDetector:
         knn: int = 8,
         pool_views: bool = True,
         duplicate_px: float = 4.0,
-        method: HomographyMethod = "ransac",
+        method: HomographyMethod = "magsac",
         ransac_iters: int = 2000,
         views_to_try: int = 2,
         max_instances: int = 3,
@@ -598,7 +606,7 @@ class MultiViewDetector:
                 sel = loose[r[loose] < strict]
                 if sel.size < self.min_inliers:
                     sel = loose
-                det = self._fit_homography(label, ix, int(g), sel, nn, features.xy, max_area)
+                det = self._fit_homography(label, ix, int(g), sel, nn, features.xy, max_area, r)
                 if det is not None:
                     break
             if det is None:
@@ -620,7 +628,11 @@ class MultiViewDetector:
         nn: np.ndarray,
         frame_xy: np.ndarray,
         max_area: float,
+        ratios: np.ndarray,
     ) -> Detection2D | None:
+        if self.method == "prosac":
+            # PROSAC samples the best-ranked matches first: rank by distance ratio.
+            rows = rows[np.argsort(ratios[rows], kind="stable")]
         src = ix.ref_xy[nn[rows]]
         dst = frame_xy[rows]
         H, mask = cv2.findHomography(

@@ -79,16 +79,17 @@ class TrainingSummary:
 class Recognizer:
     """Recognition + detection for the pipeline: :meth:`detect` an image, get every object.
 
-    One frame: features are extracted ONCE and shared; the BoF gives class probabilities; every
-    class whose probability is at least ``gate`` (all classes at ``gate = 0``, the default —
-    see docs/RESULTS.md for the measurement) is verified by the multi-view detector; each
-    verified instance gets :func:`combined_score`.
+    One frame: features are extracted ONCE and shared; the BoF gives class probabilities; the
+    classes whose probability is at least ``gate``, at most ``max_classes`` of them, most
+    probable first (the top one always), are verified by the multi-view detector
+    (``gate=0, max_classes=None``: every class; docs/RESULTS.md compares both); each verified
+    instance gets :func:`combined_score`.
 
     Args:
         feature_config: how features are computed (must be the one the models were trained with).
         bof: fitted :class:`BagOfFeatures`.
         detector: fitted :class:`MultiViewDetector`.
-        gate: minimum BoF probability for a class to be verified (0: verify all).
+        gate: minimum BoF probability for a class to be verified (0: no threshold).
         max_classes: verify at most this many classes, most probable first (None: no limit).
         metadata: free information kept in the model manifest (training data hash, …).
     """
@@ -99,8 +100,8 @@ class Recognizer:
         bof: BagOfFeatures,
         detector: MultiViewDetector,
         *,
-        gate: float = 0.0,
-        max_classes: int | None = None,
+        gate: float = 0.05,
+        max_classes: int | None = 3,
         metadata: dict[str, Any] | None = None,
     ) -> None:
         self.feature_config = feature_config
@@ -199,8 +200,9 @@ def train_recognizer(
     detector: MultiViewDetector | None = None,
     augment: bool = False,
     augment_options: Mapping[str, Any] | None = None,
-    gate: float = 0.0,
-    progress: Callable[[int], None] | None = None,
+    gate: float = 0.05,
+    max_classes: int | None = 3,
+    progress: Callable[[int], object] | None = None,
     metadata: dict[str, Any] | None = None,
 ) -> tuple[Recognizer, TrainingSummary]:
     """Train the whole 2D module from labelled images.
@@ -218,6 +220,7 @@ def train_recognizer(
         augment: synthesise multi-view training data.
         augment_options: keyword arguments for ``synthesize_views``.
         gate: the recognizer's class gate.
+        max_classes: the recognizer's limit on verified classes.
         progress: called with 1 after each feature extraction (e.g. ``tqdm.update``).
         metadata: stored with the model.
 
@@ -279,7 +282,7 @@ def train_recognizer(
         raise DatasetError("every class needs at least one recognition (BoF) training image")
     bof_model.fit(bof_feats, bof_labels)
     det.fit(views)
-    model = Recognizer(cfg, bof_model, det, gate=gate, metadata=metadata)
+    model = Recognizer(cfg, bof_model, det, gate=gate, max_classes=max_classes, metadata=metadata)
     summary = TrainingSummary(
         classes=labels,
         images_per_class=per_class,
