@@ -1232,10 +1232,15 @@ def single_object_scene(
     def box_at(x: float) -> GroundTruthBox:
         return GroundTruthBox((x, 0.0, h / 2), (length, w, h), yaw_w)
 
-    lo, hi = 0.0, 60.0
-    if _nearest_corner_distance(box_at(lo), cam) > distance_m:
+    # Start where the whole box is ahead of the camera: from there on the nearest-corner
+    # distance grows monotonically with x.
+    lo = float(cam[0] + 0.05 - (box_at(0.0).corners()[:, 0].min()))
+    hi = lo + 60.0
+    nearest = _nearest_corner_distance(box_at(lo), cam)
+    if nearest > distance_m:
         raise ValueError(
-            f"distance_m={distance_m}: too close for a {label} (box would contain the camera)"
+            f"distance_m={distance_m}: a {label} at yaw {yaw_deg} deg cannot be that close to a "
+            f"camera {cam[2]:.2f} m high (nearest possible {nearest:.2f} m)"
         )
     for _ in range(60):
         mid = (lo + hi) / 2
