@@ -559,7 +559,11 @@ def _door(
     """Door frame (two jambs + head) and a hinged leaf that swings toward the front (-y).
 
     The leaf hangs on the left jamb (seen from the front); open_angle_deg 0 = closed, 90 = open
-    square to the wall. Ground-truth box: jambs' outer extent x frame depth x frame height.
+    square to the wall. Ground-truth box: jambs' outer extent x frame depth (wall thickness +
+    the frame standing 1 cm proud on each side) x frame height (opening + head). Affordance:
+    opening_width_m (clear width between the jambs), opening_height_m, leaf_open_deg and
+    passage_width_m (what the swung leaf leaves free: 0 when closed, opening - gap - leaf
+    thickness at 90 deg).
     """
     if not 0.7 <= opening_width_m <= 1.4:
         raise ValueError(f"opening_width_m={opening_width_m}: expected 0.7..1.4 m")
@@ -601,10 +605,14 @@ def _door(
         -opening_width_m / 2 + gap, -wall_thickness_m / 2, -math.radians(open_angle_deg)
     )
     parts.append(leaf.transformed(hinge))
+    # What the swung leaf leaves free of the opening's width (on the side it opens to).
+    th = math.radians(open_angle_deg)
+    taken = gap + leaf_w * math.cos(th) + leaf_t * math.sin(th)
     aff = {
         "opening_width_m": float(opening_width_m),
         "opening_height_m": float(height_m),
         "leaf_open_deg": float(open_angle_deg),
+        "passage_width_m": float(max(0.0, opening_width_m - taken)) if open_angle_deg > 0 else 0.0,
         "wall_thickness_m": float(wall_thickness_m),
     }
     return Mesh.concat(parts), (outer_w, depth, outer_h), aff
