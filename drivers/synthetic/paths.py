@@ -164,5 +164,5 @@ def camera_path(
         leg_b = _line(here[:2], stop, face_desk, n_b + 1)[1:]
         poses = (leg_a + leg_t + leg_b)[:n_frames]
     poses = _jitter(poses, seed)
-    log.debug("path name=%s frames=%d seed=%d", name, len(poses), seed)
+    log.debug("event=path_built name=%s frames=%d seed=%d", name, len(poses), seed)
     return poses

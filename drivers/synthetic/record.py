@@ -182,7 +182,7 @@ def write_recording(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     log.info(
-        "recording written dir=%s scene=%s path=%s frames=%d seed=%d",
+        "event=recording_written dir=%s scene=%s path=%s frames=%d seed=%d",
         out,
         scene,
         path,
@@ -364,5 +364,5 @@ def make_montage(
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), grid)
-    log.info("montage written path=%s frames=%d", out, len(idx))
+    log.info("event=montage_written path=%s frames=%d", out, len(idx))
     return out

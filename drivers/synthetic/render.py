@@ -359,7 +359,7 @@ class Renderer:
             _add_mesh(rc, o.mesh)
             self._alone[o.instance_id] = rc
         log.debug(
-            "renderer ready scene=%s triangles=%d faces=%d materials=%d size=%dx%d",
+            "event=renderer_ready scene=%s triangles=%d faces=%d materials=%d size=%dx%d",
             scene.name,
             n_tri,
             self._n_faces,

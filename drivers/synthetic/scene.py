@@ -1028,7 +1028,7 @@ def _finish(scene: Scene) -> Scene:
     _fill_bed_free_side(scene)
     n_tri = scene.room.n_triangles + sum(o.mesh.n_triangles for o in scene.objects)
     log.info(
-        "scene built name=%s objects=%s triangles=%d materials=%d",
+        "event=scene_built name=%s objects=%s triangles=%d materials=%d",
         scene.name,
         ",".join(o.label for o in scene.objects),
         n_tri,
@@ -1391,7 +1391,7 @@ def _fit_occluder(
     occ = SceneObject("occluder", 2, mesh, box, {})
     achieved = covered(edge)
     log.info(
-        "occluder fitted requested=%.3f achieved=%.3f side=%s",
+        "event=occluder_fitted requested=%.3f achieved=%.3f side=%s",
         fraction,
         achieved,
         "left" if from_left else "right",

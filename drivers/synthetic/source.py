@@ -113,7 +113,7 @@ class SyntheticSource(RgbdSource):
         self._seq = 0
         self._t0 = time.monotonic()
         log.info(
-            "synthetic source connected scene=%s path=%s frames=%d seed=%d noise=%s",
+            "event=synthetic_connected scene=%s path=%s frames=%d seed=%d noise=%s",
             self.scene_name,
             self.path,
             self.n_frames,

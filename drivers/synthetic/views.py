@@ -177,7 +177,7 @@ def write_training_views(
     }
     (out / "views.json").write_text(json.dumps(index, indent=1))
     log.info(
-        "training views written dir=%s images=%d labels=%s seconds=%.1f",
+        "event=training_views_written dir=%s images=%d labels=%s seconds=%.1f",
         out,
         len(records),
         ",".join(labels),
