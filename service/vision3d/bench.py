@@ -208,9 +208,10 @@ def run_case(
                 cfg = config.model_copy(
                     update={"extraction": config.extraction.model_copy(update={"method": method})}
                 )
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 located = locate_object_full(prepared, det2d, config=cfg)
                 wall_ms = (time.perf_counter() - t0) * 1e3
+                cpu_ms = (time.process_time() - c0) * 1e3
                 det = located.detection
                 row: dict[str, Any] = {
                     "label": case.label,
@@ -226,6 +227,7 @@ def run_case(
                     "in_view": _in_view(gt, intr),
                     "seed": case.seed,
                     "ms": wall_ms,
+                    "cpu_ms": cpu_ms,
                     "timings_ms": located.timings_ms,
                     "n_points": det.n_points,
                     "reason": det.reason,
@@ -388,6 +390,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 stages.setdefault(k, []).append(v)
         out["timings"][method] = {
             "per_object_ms": _stats([r["ms"] for r in sel]),
+            "per_object_cpu_ms": _stats([r.get("cpu_ms", r["ms"]) for r in sel]),
             "stages_ms": {k: _stats(v) for k, v in sorted(stages.items())},
         }
         reasons: dict[str, int] = {}
@@ -620,9 +623,12 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        "Time per object, one core (noisy depth; ms, median / mean / σ / max):",
+        "Time per object, one thread in every library (noisy depth; ms, median / mean / σ / max)."
+        " CPU = the process CPU time; wall = elapsed, inflated when the machine is shared "
+        f"(load average {meta.get('load_avg', '?')} at the end of the run). Stage columns: "
+        "mean wall ms.",
         "",
-        "| method | per object | "
+        "| method | per object CPU | per object wall | "
         + " | ".join(
             [
                 "crop",
@@ -638,7 +644,7 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             ]
         )
         + " |",
-        "|---|---|" + "---|" * 10,
+        "|---|---|---|" + "---|" * 10,
     ]
     for m, t in summary["timings"].items():
         st = t["stages_ms"]
@@ -648,9 +654,13 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             return f"{v['mean']:.2f}" if v else "–"
 
         po = t["per_object_ms"]
+        pc = t.get("per_object_cpu_ms", po)
+        nan = float("nan")
         lines.append(
-            f"| {m} | {po.get('median', float('nan')):.1f} / {po.get('mean', float('nan')):.1f} / "
-            f"{po.get('std', float('nan')):.1f} / {po.get('max', float('nan')):.1f} | "
+            f"| {m} | {pc.get('median', nan):.1f} / {pc.get('mean', nan):.1f} / "
+            f"{pc.get('std', nan):.1f} / {pc.get('max', nan):.1f} "
+            f"| {po.get('median', nan):.1f} / {po.get('mean', nan):.1f} / "
+            f"{po.get('std', nan):.1f} / {po.get('max', nan):.1f} | "
             + " | ".join(
                 g(f"extract.{k}")
                 for k in [
@@ -805,6 +815,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{platform.machine()}, {os.cpu_count()} cpus, Python {platform.python_version()}"
         ),
         "config": config.model_dump(mode="json"),
+        "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg()),
     }
     (args.out / "bench_3d.json").write_text(
         json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
@@ -857,8 +868,12 @@ def _print_summary(summary: dict[str, Any], elapsed: float) -> None:
         print(f"{key:45s} n={s['n_cases']:4d} boxes={s['n_boxes']:4d} median {txt}")
     for m, t in summary["timings"].items():
         po = t["per_object_ms"]
+        pc = t.get("per_object_cpu_ms", po)
         if po.get("n"):
-            print(f"time {m}: per object median {po['median']:.1f} ms, mean {po['mean']:.1f} ms")
+            print(
+                f"time {m}: per object CPU median {pc['median']:.1f} ms mean {pc['mean']:.1f} ms;"
+                f" wall median {po['median']:.1f} ms mean {po['mean']:.1f} ms"
+            )
     print(f"elapsed {elapsed:.0f} s")
 
 

@@ -105,8 +105,12 @@ class ExtractionConfig(BaseModel):
     max_cluster_size: int = Field(default=25000, ge=1, description="Largest cluster, points.")
     selection: Selection = Field(
         default="farthest",
-        description="'largest' cluster (thesis) or the one that best 'fill's "
-        "the 2D region (bounding-box overlap times density).",
+        description="Which cluster is the object: 'largest' (thesis), 'fill' (best fills the 2D "
+        "region: bounding-box overlap times density), 'farthest' (default: the farthest of the "
+        "clusters at least farthest_min_ratio of the largest — occluders stand in front; equal "
+        "to 'largest' without occlusion in the benchmark), 'sides' (the clusters reaching the "
+        "region's left and right strips) or 'plane' (doors: the band around the wall line "
+        "through both side strips).",
     )
     farthest_min_ratio: float = Field(
         default=0.5,
