@@ -736,23 +736,31 @@ class Renderer:
         """
         H, W = instance.shape
         vc = obj.mesh.vertices @ T_cw[:3, :3].T + T_cw[:3, 3]
-        if np.all(vc[:, 2] <= 1e-3):
+        near = 0.02
+        z = vc[:, 2]
+        if np.all(z <= near):
             return 0
-        far = float(np.max(vc[:, 2])) + 0.01
+        far = float(np.max(z)) + 0.01
+        pts = vc[z > near]
+        if np.any(z <= near):
+            # Clip the mesh at the near plane: its visible part projects inside the hull of
+            # the remaining vertices and of the edge crossings.
+            e = obj.mesh.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+            cross = (z[e[:, 0]] > near) != (z[e[:, 1]] > near)
+            a, b = vc[e[cross, 0]], vc[e[cross, 1]]
+            s = (near - a[:, 2]) / (b[:, 2] - a[:, 2])
+            pts = np.concatenate([pts, a + s[:, None] * (b - a)])
+        uu = intr.fx * pts[:, 0] / pts[:, 2] + intr.cx
+        vv = intr.fy * pts[:, 1] / pts[:, 2] + intr.cy
+        u0 = max(0, int(np.floor(max(uu.min(), -1.0))) - 1)
+        v0 = max(0, int(np.floor(max(vv.min(), -1.0))) - 1)
+        u1 = min(W, int(np.ceil(min(uu.max(), W + 1.0))) + 2)
+        v1 = min(H, int(np.ceil(min(vv.max(), H + 1.0))) + 2)
+        if u0 >= u1 or v0 >= v1:
+            return 0
         hull: np.ndarray | None = None
-        if np.any(vc[:, 2] <= 0.05):
-            u0, v0, u1, v1 = 0, 0, W, H
-        else:
-            uu = intr.fx * vc[:, 0] / vc[:, 2] + intr.cx
-            vv = intr.fy * vc[:, 1] / vc[:, 2] + intr.cy
-            u0 = max(0, int(np.floor(uu.min())) - 1)
-            v0 = max(0, int(np.floor(vv.min())) - 1)
-            u1 = min(W, int(np.ceil(uu.max())) + 2)
-            v1 = min(H, int(np.ceil(vv.max())) + 2)
-            if u0 >= u1 or v0 >= v1:
-                return 0
-            pts = np.stack([uu - u0, vv - v0], 1)
-            hull = cv2.convexHull(np.round(pts * 16).astype(np.int32))
+        if np.abs(uu).max() < 8 * W and np.abs(vv).max() < 8 * H:  # fixed-point range
+            hull = cv2.convexHull(np.round(np.stack([uu - u0, vv - v0], 1) * 16).astype(np.int32))
         region = instance[v0:v1, u0:u1]
         own = region == obj.instance_id
         n_own = int(np.count_nonzero(own))
