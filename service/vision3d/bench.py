@@ -123,7 +123,7 @@ def _affordance_row(det: Any, gt: Any, probe_m: float) -> dict[str, Any]:
     if det.door is not None:
         out.update(
             opening_m=det.door.opening_width_m,
-            opening_gt_m=aff.get("opening_width_m"),
+            opening_gt_m=aff.get("passage_width_m", aff.get("opening_width_m")),
             leaf_open_deg=aff.get("leaf_open_deg"),
             passable=det.door.passable,
         )
