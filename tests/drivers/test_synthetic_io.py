@@ -221,3 +221,15 @@ def test_cli_training_views(tmp_path: Path) -> None:
     assert (tmp_path / "v" / "box" / "box_yaw+00_pitch00_l0.png").exists()
     with pytest.raises(SystemExit):
         main(["capture", "synthetic", "--scene", "nowhere"])
+
+
+def test_source_realtime_pacing() -> None:
+    import time
+
+    src = SyntheticSource("flat_wall", "static", n_frames=4, rate_hz=50.0, realtime=True)
+    with src:
+        t0 = time.monotonic()
+        frames = list(src)
+        elapsed = time.monotonic() - t0
+    assert len(frames) == 4 and elapsed >= 3 / 50.0 - 0.005
+    assert src.rate_hz == 50.0
