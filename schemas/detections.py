@@ -21,9 +21,15 @@ class Pose2D(WireModel):
 class DoorInfo(WireModel):
     """What the chair needs to know about a door."""
 
-    opening_width_m: float = Field(description="Clear opening between the jambs, metres.")
+    opening_width_m: float = Field(
+        description="Clear width the chair can use, metres: between the jambs, less what an "
+        "open leaf takes; for a closed door, the frame's inner width."
+    )
     required_width_m: float = Field(description="Chair width plus both side margins, metres.")
-    passable: bool = Field(description="True when the opening is at least the required width.")
+    closed: bool = Field(default=False, description="True when the leaf closes the opening.")
+    passable: bool = Field(
+        description="True when the door is open and the opening is at least the required width."
+    )
     approach: Pose2D | None = Field(
         default=None, description="Pose on the door's centre line, before it, facing through."
     )
@@ -79,7 +85,9 @@ class Detection(WireModel):
         default=None, description="Box centre in the chair's base frame, metres, when known."
     )
     base_yaw_deg: float | None = Field(
-        default=None, description="Box yaw in the base frame, degrees, when known."
+        default=None,
+        description="Heading of the box's length axis in the base frame, degrees, "
+        "counter-clockwise from base +x, wrapped to (-90, 90], when the mount is known.",
     )
     n_points: int = Field(default=0, ge=0, description="Points in the extracted object cloud.")
     uncertainty_m: float | None = Field(

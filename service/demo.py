@@ -216,7 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     # Wait for the service's liveliness before starting the camera, so the first frames count.
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if list(session.liveliness().get(keys.alive(component="serve-worker-*"), timeout=0.5)):
+        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(keys.alive(), timeout=0.5)
+                  if r.ok is not None]
+        if any(t.rsplit("/", 1)[-1].startswith("serve-worker-") for t in tokens):
             break
         if procs[0].poll() is not None:
             print("perception serve exited early", file=sys.stderr)
