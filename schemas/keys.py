@@ -49,6 +49,11 @@ def metrics(robot: str = DEFAULT_ROBOT, component: str = "perception") -> str:
     return f"{robot_prefix(robot)}/{_chunk(component, 'component')}/metrics"
 
 
+def metrics_all(robot: str = DEFAULT_ROBOT) -> str:
+    """Metrics of every component (``wheelchair/<robot>/*/metrics``)."""
+    return f"{robot_prefix(robot)}/*/metrics"
+
+
 def alive(robot: str = DEFAULT_ROBOT, component: str = "**") -> str:
     """Liveliness token of a component process (``**`` to watch all)."""
     tail = component if component == "**" else _chunk(component, "component")

@@ -15,6 +15,7 @@ def test_key_layout() -> None:
     assert keys.latest(label="door") == "wheelchair/jiaolong/perception/latest/door"
     assert keys.latest() == "wheelchair/jiaolong/perception/latest/**"
     assert keys.metrics() == "wheelchair/jiaolong/perception/metrics"
+    assert keys.metrics_all() == "wheelchair/jiaolong/*/metrics"
     assert keys.alive(component="serve") == "wheelchair/jiaolong/alive/serve"
     assert keys.latest_label(keys.latest(label="desk")) == "desk"
 
