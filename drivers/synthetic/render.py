@@ -6,6 +6,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import cv2
@@ -255,6 +256,15 @@ _DENSITY, _MATERIAL, _INSTANCE = 12, 13, 14
 _FACE_COLUMNS = 15
 
 
+@lru_cache(maxsize=16)
+def _ray_grid(intr: CameraIntrinsics) -> _RayGrid:
+    """The ray grid of an intrinsics, shared by every renderer (read-only arrays)."""
+    g = _RayGrid.make(intr)
+    for a in (g.x, g.y, g.norm, g.coarse, g.cell, g.sample_of):
+        a.setflags(write=False)
+    return g
+
+
 class Renderer:
     """Renders colour, noisy depth, instance ids and ground truth of a Scene.
 
@@ -305,7 +315,6 @@ class Renderer:
         self.threads = threads
         self.adaptive = adaptive
         self._cam_to_base = mount.camera_to_base()
-        self._grids: dict[CameraIntrinsics, _RayGrid] = {}
         self.timings_ms: dict[str, float] = {}
         """Stage times of the last render, milliseconds."""
 
@@ -344,10 +353,13 @@ class Renderer:
         for k in range(self._n_levels):
             level_offset.append(pos)
             for mt in mats:
-                lv = mt.levels[k]
-                bgra = np.zeros((lv.shape[0] * lv.shape[1], 4), np.uint8)
-                bgra[:, :3] = lv.reshape(-1, 3)
-                chunks.append(bgra.view(np.uint32).reshape(-1))
+                if mt.packed is not None:
+                    chunks.append(mt.packed[k])
+                else:
+                    lv = mt.levels[k]
+                    bgra = np.zeros((lv.shape[0] * lv.shape[1], 4), np.uint8)
+                    bgra[:, :3] = lv.reshape(-1, 3)
+                    chunks.append(bgra.view(np.uint32).reshape(-1))
                 pos += chunks[-1].size
         self._atlas = np.concatenate(chunks) if chunks else np.zeros(1, np.uint32)
         self._level_offset = np.asarray(level_offset, np.int32)
@@ -410,12 +422,7 @@ class Renderer:
     # ----------------------------------------------------------------------------------------
 
     def _grid(self, intr: CameraIntrinsics) -> _RayGrid:
-        g = self._grids.get(intr)
-        if g is None:
-            if len(self._grids) >= 8:  # training views use a new crop per view
-                self._grids.pop(next(iter(self._grids)))
-            g = self._grids[intr] = _RayGrid.make(intr)
-        return g
+        return _ray_grid(intr)
 
     def world_from_camera(self, chair_pose: ChairPose) -> np.ndarray:
         """4x4 camera-to-world transform for a chair pose."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import zlib
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -151,11 +152,14 @@ class Material:
         name: unique key, e.g. "door_front@0.44" (photo, face aspect) or "wall" (procedural).
         levels: mip pyramid; level k is (S/2^k, S/2^k, 3) uint8 BGR, S = TEXTURE_SIZE_PX.
         photo: the skimage.data image it comes from, or None for a procedural material.
+        packed: the same levels as flat BGRA uint32 arrays (what the renderer samples), when
+            known.
     """
 
     name: str
     levels: list[np.ndarray]
     photo: str | None = None
+    packed: list[np.ndarray] | None = None
 
 
 class MaterialLibrary:
@@ -184,34 +188,64 @@ class MaterialLibrary:
         idx = self._index.get(name)
         if idx is not None:
             return idx
-        s = self.size_px
-        photo: str | None = None
-        if key in TEXTURES:
-            photo = TEXTURES[key][0]
-            img = _crop_to_aspect(load_photo(photo), aspect)
-            interp = cv2.INTER_AREA if min(img.shape[:2]) >= s else cv2.INTER_CUBIC
-            base = cv2.resize(img, (s, s), interpolation=interp)
-            if key in _PAINT:
-                base = _PAINT[key](base)
-        elif key in PROCEDURAL:
-            bgr, amp, blob = PROCEDURAL[key]
-            rng = np.random.default_rng([self._seed, len(self._index) + 1, 7])
-            n = (_tileable_noise(s, blob, rng) + 0.5 * _tileable_noise(s, blob * 6, rng)) * amp
-            base = np.clip(np.asarray(bgr, np.float64)[None, None, :] + n[:, :, None], 0, 255)
-            base = base.astype(np.uint8)
-        else:
+        if key not in TEXTURES and key not in PROCEDURAL:
             raise KeyError(f"material {key!r}: not in TEXTURES or PROCEDURAL")
-        levels = [np.ascontiguousarray(base)]
-        for _ in range(1, MIP_LEVELS):
-            prev = levels[-1]
-            levels.append(
-                cv2.resize(
-                    prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA
-                )
-            )
-        self.materials.append(Material(name=name, levels=levels, photo=photo))
+        seed = 0 if key in TEXTURES else self._seed  # photos do not depend on the seed
+        levels, packed = _material_levels(key, round(aspect, 2), self.size_px, seed)
+        photo = TEXTURES[key][0] if key in TEXTURES else None
+        self.materials.append(Material(name, list(levels), photo, list(packed)))
         self._index[name] = len(self.materials) - 1
         return self._index[name]
+
+
+@lru_cache(maxsize=32)
+def _procedural_base(key: str, size_px: int) -> np.ndarray:
+    """(S, S, 3) uint8 tileable low-texture image of a PROCEDURAL material."""
+    bgr, amp, blob = PROCEDURAL[key]
+    rng = np.random.default_rng([zlib.crc32(key.encode()), 7])
+    n = (_tileable_noise(size_px, blob, rng) + 0.5 * _tileable_noise(size_px, blob * 6, rng)) * amp
+    base = np.clip(np.asarray(bgr, np.float64)[None, None, :] + n[:, :, None], 0, 255)
+    return base.astype(np.uint8)
+
+
+@lru_cache(maxsize=256)
+def _material_levels(
+    key: str, aspect: float, size_px: int, seed: int
+) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+    """Mip pyramid of one material, as BGR images and as packed BGRA (cached, read-only)."""
+    s = size_px
+    if key in TEXTURES:
+        img = _crop_to_aspect(load_photo(TEXTURES[key][0]), aspect)
+        interp = cv2.INTER_AREA if min(img.shape[:2]) >= s else cv2.INTER_CUBIC
+        base = cv2.resize(img, (s, s), interpolation=interp)
+        if key in _PAINT:
+            base = _PAINT[key](base)
+    else:
+        # Each seed gets its own circular shift and flip of one tileable noise field: a
+        # different realisation at no extra FFT cost.
+        base = _procedural_base(key, s)
+        rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
+        dy, dx = (int(v) for v in rng.integers(0, s, size=2))
+        base = np.roll(base, (dy, dx), axis=(0, 1))
+        if rng.integers(2):
+            base = base[:, ::-1]
+        if rng.integers(2):
+            base = base.transpose(1, 0, 2)
+    levels = [np.ascontiguousarray(base)]
+    for _ in range(1, MIP_LEVELS):
+        prev = levels[-1]
+        levels.append(
+            cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        )
+    packed = []
+    for lv in levels:
+        lv.setflags(write=False)
+        bgra = np.zeros((lv.shape[0] * lv.shape[1], 4), np.uint8)
+        bgra[:, :3] = lv.reshape(-1, 3)
+        flat = bgra.view(np.uint32).reshape(-1)
+        flat.setflags(write=False)
+        packed.append(flat)
+    return tuple(levels), tuple(packed)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1319,17 +1353,18 @@ def _fit_occluder(
     T_cw = np.linalg.inv(T_wc)
     cam = T_wc[:3, 3]
     K = intrinsics.matrix()
-    H, W = intrinsics.height, intrinsics.width
-    # The target's silhouette when rendered alone.
-    rc = raycasting_scene([target.mesh])
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-    d_w = d_cam.reshape(-1, 3) @ T_wc[:3, :3].T
-    rays = np.concatenate([np.broadcast_to(cam, d_w.shape), d_w], 1).astype(np.float32)
-    hit = np.isfinite(rc.cast_rays(o3d_tensor(rays))["t_hit"].numpy()).reshape(H, W)
+    # The target's silhouette when rendered alone (the renderer that later measures it).
+    from drivers.synthetic.render import Renderer
+
+    alone = Scene("alone", Mesh.empty(), [target], lib, Light())
+    res = Renderer(alone, intrinsics=intrinsics, mount=mount, noise=None).render((0.0, 0.0, 0.0))
+    hit = res.instance_ids == target.instance_id
     n_alone = int(hit.sum())
     if n_alone == 0:
         raise ValueError("occlusion requested but the object is not in view")
+    rows, cols = np.nonzero(hit)
+    r0, c0 = int(rows.min()), int(cols.min())
+    hit_crop = hit[r0 : int(rows.max()) + 1, c0 : int(cols.max()) + 1]
     corners = target.box.corners()
     near_x = float(min(corners[:, 0].min(), target.mesh.vertices[:, 0].min()))
     thick = 0.10
@@ -1359,11 +1394,11 @@ def _fit_occluder(
         pts = np.array([[x, y, z] for x in xs for y in (y0, y1) for z in (0.0, height)])
         pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
         px = pc @ K.T
-        px = px[:, :2] / px[:, 2:3]
+        px = px[:, :2] / px[:, 2:3] - [c0, r0]  # in the crop around the object's pixels
         hull = cv2.convexHull(np.round(px * 16).astype(np.int32))
-        mask = np.zeros((H, W), np.uint8)
+        mask = np.zeros(hit_crop.shape, np.uint8)
         cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
-        return float((mask.astype(bool) & hit).sum()) / n_alone
+        return float(np.count_nonzero(mask.view(bool) & hit_crop)) / n_alone
 
     lo, hi = (y_max, y_min) if from_left else (y_min, y_max)  # covered(lo) = 0, covered(hi) = 1
     for _ in range(40):
