@@ -1,0 +1,308 @@
+"""The control core: inputs in, a VelocityCommand and a ControllerStatus per tick out."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clients.controller.behaviours import BehaviourManager, ManagerOutput
+from clients.controller.config import ControllerConfig
+from clients.controller.geometry import Pose2, integrate_unicycle
+from clients.controller.safety import (
+    RateLimiter,
+    all_finite,
+    clamp_command,
+    is_stale,
+    speed_governor,
+)
+from clients.controller.shared_control import blend, prepare_points
+from clients.controller.targets import (
+    ObstacleMemory,
+    OdomHistory,
+    TargetTracker,
+    box_obstacle_points,
+)
+from schemas.control import (
+    ControllerStatus,
+    ControlMode,
+    Odometry,
+    UserCommand,
+    VelocityCommand,
+)
+from schemas.detections import DetectionSet
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TickInfo:
+    """Diagnostics of one control tick (for the simulation, logs and benchmarks).
+
+    Attributes:
+        compute_ms: time spent in `step`, milliseconds.
+        mode: the controller's mode.
+        phase: the behaviour's phase ('' in shared control).
+        v_ref: reference speed fed to shared control (the user's or the plan's), m/s.
+        omega_ref: reference turn rate, rad/s.
+        omega_mach: reactive turn rate, rad/s.
+        k: user weight.
+        safety: safety indicator.
+        comfort: comfort indicator.
+        obedience: obedience indicator.
+        dis_m: free path of the final command, metres.
+        governed: the speed governor slowed the chair.
+        n_points: obstacle points used.
+        stale: inputs too old.
+        events: behaviour events this tick (started, done, cancelled, ...).
+        target_key: the active or refused target's key.
+    """
+
+    compute_ms: float = 0.0
+    mode: ControlMode = ControlMode.UNKNOWN
+    phase: str = ""
+    v_ref: float = 0.0
+    omega_ref: float = 0.0
+    omega_mach: float = 0.0
+    k: float = 1.0
+    safety: float = 0.0
+    comfort: float = 0.0
+    obedience: float = 0.0
+    dis_m: float = 0.0
+    governed: bool = False
+    n_points: int = 0
+    stale: list[str] = field(default_factory=list)
+    events: list[str] = field(default_factory=list)
+    target_key: tuple[str, int] | None = None
+
+
+@dataclass
+class ControlOutput:
+    """One tick's output: the command, the status, and diagnostics."""
+
+    command: VelocityCommand
+    status: ControllerStatus
+    info: TickInfo
+
+
+def _clip01(x: float) -> float:
+    return float(min(1.0, max(0.0, x))) if math.isfinite(x) else 0.0
+
+
+class Controller:
+    """Shared control plus target behaviours, fed by `on_*` calls, stepped at a fixed rate.
+
+    Not thread-safe: call every method from one thread (the node's control loop).
+
+    Args:
+        config: the validated configuration.
+        robot: robot id written into the outputs.
+    """
+
+    def __init__(self, config: ControllerConfig, robot: str = "jiaolong") -> None:
+        self.cfg = config
+        self.robot = robot
+        self.tracker = TargetTracker(config.behaviour)
+        self.manager = BehaviourManager(config)
+        self.limiter = RateLimiter(
+            config.max_accel_mps2, config.max_decel_mps2, config.max_alpha_radps2
+        )
+        self.odom_history = OdomHistory(horizon_s=5.0)
+        self.obstacles = ObstacleMemory(config.obstacle_memory_s)
+        self.user: UserCommand | None = None
+        self.odom: Odometry | None = None
+        self.detections_stamp_ns: int | None = None
+        self.obstacles_stamp_ns: int | None = None
+        self._box_points_odom = np.zeros((0, 3))
+        self._dead_reckoned = Pose2(0.0, 0.0, 0.0)
+        self._last_step_ns: int | None = None
+        self.rejected: dict[str, int] = {}
+        self.ticks = 0
+
+    # ---------------------------------------------------------------- inputs
+
+    def _reject(self, what: str, why: str) -> None:
+        self.rejected[what] = self.rejected.get(what, 0) + 1
+        log.warning(
+            "event=input_rejected input=%s reason=%s count=%d", what, why, self.rejected[what]
+        )
+
+    def on_user(self, cmd: UserCommand) -> None:
+        """A joystick command (non-finite values are rejected and counted)."""
+        if not all_finite(cmd.v_mps, cmd.omega_radps):
+            self._reject("user", "non-finite")
+            return
+        self.user = cmd
+
+    def on_odom(self, odom: Odometry) -> None:
+        """An odometry message."""
+        if not all_finite(odom.x_m, odom.y_m, odom.yaw_rad, odom.v_mps, odom.omega_radps):
+            self._reject("odom", "non-finite")
+            return
+        if self.odom is not None and odom.stamp_ns < self.odom.stamp_ns:
+            return  # out of order
+        self.odom = odom
+        self.odom_history.add(odom.stamp_ns * 1e-9, Pose2(odom.x_m, odom.y_m, odom.yaw_rad))
+
+    @property
+    def pose(self) -> Pose2:
+        """The chair's pose in the odom frame (odometry, or dead reckoning without it)."""
+        if self.odom is not None:
+            return Pose2(self.odom.x_m, self.odom.y_m, self.odom.yaw_rad)
+        return self._dead_reckoned
+
+    def _pose_at(self, stamp_ns: int) -> Pose2:
+        p = self.odom_history.at(stamp_ns * 1e-9)
+        return self.pose if p is None else p
+
+    def on_detections(self, ds: DetectionSet) -> None:
+        """A DetectionSet: targets are fused (odom frame); boxes become obstacle points."""
+        if self.detections_stamp_ns is None or ds.stamp_ns >= self.detections_stamp_ns:
+            self.detections_stamp_ns = ds.stamp_ns
+        pose = self._pose_at(ds.stamp_ns)
+        if self.cfg.recognition:
+            self.tracker.update(ds.detections, pose, ds.stamp_ns * 1e-9)
+        if self.cfg.obstacles_from_boxes:
+            pts = [box_obstacle_points(d, self.cfg.chair) for d in ds.detections]
+            pts_base = np.concatenate(pts) if pts else np.zeros((0, 3))
+            xy = pose.to_world(pts_base[:, :2]) if pts_base.shape[0] else np.zeros((0, 2))
+            self._box_points_odom = np.concatenate([xy, pts_base[:, 2:3]], 1)
+
+    def on_obstacles(self, points_base: np.ndarray, stamp_ns: int) -> None:
+        """Obstacle points of one depth frame or scan: (N, 3) base frame (x, y, height), metres."""
+        p = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
+        p = p[np.all(np.isfinite(p), axis=1)]
+        pose = self._pose_at(stamp_ns)
+        xy = pose.to_world(p[:, :2])
+        self.obstacles.add(stamp_ns * 1e-9, np.concatenate([xy, p[:, 2:3]], 1))
+        if self.obstacles_stamp_ns is None or stamp_ns >= self.obstacles_stamp_ns:
+            self.obstacles_stamp_ns = stamp_ns
+
+    # ---------------------------------------------------------------- the tick
+
+    def stale_inputs(self, now_ns: int) -> list[str]:
+        """Inputs too old (or never received, for the joystick and the detections)."""
+        c = self.cfg
+        fut = c.future_tolerance_s
+        out = []
+        if is_stale(
+            now_ns, None if self.user is None else self.user.stamp_ns, c.user_timeout_s, fut
+        ):
+            out.append("user")
+        if is_stale(now_ns, self.detections_stamp_ns, c.detections_timeout_s, fut):
+            out.append("detections")
+        if self.odom is not None and is_stale(now_ns, self.odom.stamp_ns, c.odom_timeout_s, fut):
+            out.append("odom")
+        if self.obstacles_stamp_ns is not None and is_stale(
+            now_ns, self.obstacles_stamp_ns, c.obstacles_timeout_s, fut
+        ):
+            out.append("obstacles")
+        return out
+
+    def obstacle_points(self, now_ns: int, pose: Pose2) -> np.ndarray:
+        """(N, 3) obstacle points in the current base frame: remembered scans and boxes."""
+        pts = self.obstacles.points(now_ns * 1e-9, pose)
+        if self._box_points_odom.shape[0]:
+            xy = pose.to_local(self._box_points_odom[:, :2])
+            pts = np.concatenate([pts, np.concatenate([xy, self._box_points_odom[:, 2:3]], 1)])
+        return pts
+
+    def step(self, now_ns: int) -> ControlOutput:
+        """One control tick.
+
+        Args:
+            now_ns: the current time, ns (the clock the input stamps use).
+
+        Returns:
+            The velocity command, the status and diagnostics.
+        """
+        t0 = time.perf_counter()
+        c = self.cfg
+        dt = c.dt_s if self._last_step_ns is None else (now_ns - self._last_step_ns) * 1e-9
+        dt = min(max(dt, 0.0), 0.25)
+        self._last_step_ns = now_ns
+        self.ticks += 1
+        info = TickInfo()
+        stale = self.stale_inputs(now_ns)
+        pose = self.pose
+        if stale:
+            v = w = 0.0
+            self.limiter.reset()
+            info.mode = ControlMode.STOP
+            info.stale = stale
+            msg = "stopped: no fresh " + ", ".join(stale)
+            mo = ManagerOutput(ControlMode.STOP, 0.0, 0.0, message=msg)
+        else:
+            assert self.user is not None
+            now_s = now_ns * 1e-9
+            self.tracker.expire(now_s, keep=self.manager.active_key)
+            v_u, w_u = clamp_command(self.user.v_mps, self.user.omega_radps, c)
+            if c.recognition:
+                mo = self.manager.update(now_s, dt, pose, v_u, w_u, self.tracker.targets)
+            else:
+                mo = ManagerOutput(ControlMode.SHARED, v_u, w_u)
+            info.mode, info.phase, info.events = mo.mode, mo.phase, mo.events
+            info.target_key = None if mo.target is None else mo.target.key
+            v, w = self._drive(now_ns, pose, mo, dt, info)
+        v, w = clamp_command(v, w, c)
+        if not stale:
+            v, w = self.limiter.limit(v, w, dt)
+        if self.odom is None:
+            self._dead_reckoned = integrate_unicycle(self._dead_reckoned, v, w, dt)
+        info.compute_ms = (time.perf_counter() - t0) * 1e3
+        return self._outputs(now_ns, v, w, mo, info)
+
+    def _drive(
+        self, now_ns: int, pose: Pose2, mo: ManagerOutput, dt: float, info: TickInfo
+    ) -> tuple[float, float]:
+        c = self.cfg
+        info.v_ref, info.omega_ref = mo.v_ref, mo.omega_ref
+        if mo.hold or (abs(mo.v_ref) < 1e-6 and abs(mo.omega_ref) < 1e-6):
+            info.k = 1.0
+            return 0.0, 0.0
+        shared = c.shared if mo.behaviour is None else c.behaviour_shared
+        raw = self.obstacle_points(now_ns, pose)
+        if mo.behaviour is not None and mo.target is not None:
+            raw = mo.behaviour.mask(raw, pose, mo.target)
+        pts = prepare_points(raw, c.chair, shared)
+        info.n_points = int(pts.shape[0])
+        omega0 = self.odom.omega_radps if self.odom is not None else self.limiter.omega
+        res = blend(pts, mo.v_ref, mo.omega_ref, omega0, c.chair, shared, c.max_omega_radps)
+        gov = speed_governor(
+            pts, res.v_mps, res.omega_radps, c.chair, shared, c.max_decel_mps2, dt, c.stop_margin_m
+        )
+        info.k, info.omega_mach = res.k, res.omega_mach
+        info.safety, info.comfort, info.obedience = res.safety, res.comfort, res.obedience
+        info.dis_m, info.governed = gov.free_m, gov.limited
+        return gov.v_mps, gov.omega_radps
+
+    def _outputs(
+        self, now_ns: int, v: float, w: float, mo: ManagerOutput, info: TickInfo
+    ) -> ControlOutput:
+        target = mo.target
+        cmd = VelocityCommand(
+            robot=self.robot,
+            stamp_ns=now_ns,
+            v_mps=float(v),
+            omega_radps=float(w),
+            mode=info.mode,
+            user_weight=_clip01(info.k),
+        )
+        status = ControllerStatus(
+            robot=self.robot,
+            stamp_ns=now_ns,
+            mode=info.mode,
+            target_id=0 if target is None else max(0, min(target.track_id, 2**31)),
+            target_label=None if target is None else target.label,
+            message=mo.message[:512],
+            refused=None if mo.refused is None else mo.refused[:512],
+            safety=_clip01(info.safety),
+            comfort=_clip01(info.comfort),
+            obedience=_clip01(info.obedience),
+            user_weight=_clip01(info.k),
+            stale_inputs=info.stale[:16],
+        )
+        return ControlOutput(cmd, status, info)

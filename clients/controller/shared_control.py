@@ -1,0 +1,607 @@
+"""Shared control (thesis §2.2.1): VFH-style reactive command and the minimax user weight k."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from clients.controller.config import ChairConfig, SharedControlConfig
+from clients.controller.geometry import footprint_box, wrap_angle
+
+log = logging.getLogger(__name__)
+
+INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0  # 1/phi ≈ 0.618
+
+
+# --------------------------------------------------------------------------------------------
+# Indicators (thesis §2.2.1)
+# --------------------------------------------------------------------------------------------
+
+
+def safety(dis_m: float, alpha_per_m: float) -> float:
+    """Safety = 1 - exp(-alpha * dis).
+
+    Args:
+        dis_m: free distance along the chair's path before it would touch an obstacle, metres.
+        alpha_per_m: alpha, 1/m.
+    """
+    return 1.0 - math.exp(-alpha_per_m * max(0.0, dis_m))
+
+
+def comfort(omega_radps: float, omega0_radps: float, beta_s_per_rad: float) -> float:
+    """Comfort = exp(-beta * |omega - omega0|): omega desired, omega0 current, rad/s."""
+    return math.exp(-beta_s_per_rad * abs(omega_radps - omega0_radps))
+
+
+def obedience(xi_rad: float, xi_user_rad: float, gamma_per_rad: float) -> float:
+    """Obedience = exp(-gamma * |xi - xi*|): orientations of the final and the user's command."""
+    return math.exp(-gamma_per_rad * abs(wrap_angle(xi_rad - xi_user_rad)))
+
+
+def command_orientation(v_mps: float, omega_radps: float, horizon_s: float) -> float:
+    """Orientation xi of a command (v, omega): atan2(omega * T, v), radians.
+
+    The direction a joystick deflection points at, with turning scaled to the heading reached
+    after `horizon_s` (straight ahead 0, full left +pi/2 at standstill, reversing about pi).
+    """
+    return math.atan2(omega_radps * horizon_s, v_mps)
+
+
+# --------------------------------------------------------------------------------------------
+# One-dimensional search
+# --------------------------------------------------------------------------------------------
+
+
+def golden_section_max(
+    f: Callable[[float], float], a: float, b: float, tol: float = 1e-4, max_iter: int = 200
+) -> tuple[float, float]:
+    """Maximize a unimodal function on [a, b] by golden-section search.
+
+    Each iteration shrinks the bracket by 1/phi and costs one evaluation.
+
+    Args:
+        f: the function.
+        a: bracket start.
+        b: bracket end (>= a).
+        tol: stop when the bracket is narrower than this.
+        max_iter: safety bound on iterations.
+
+    Returns:
+        (x, f(x)) of the best point evaluated.
+    """
+    if b < a:
+        a, b = b, a
+    c = b - INV_PHI * (b - a)
+    d = a + INV_PHI * (b - a)
+    fc, fd = f(c), f(d)
+    it = 0
+    while b - a > tol and it < max_iter:
+        if fc >= fd:  # the maximum lies in [a, d]
+            b, d, fd = d, c, fc
+            c = b - INV_PHI * (b - a)
+            fc = f(c)
+        else:  # in [c, b]
+            a, c, fc = c, d, fd
+            d = a + INV_PHI * (b - a)
+            fd = f(d)
+        it += 1
+    return (c, fc) if fc >= fd else (d, fd)
+
+
+def rough_then_golden(
+    f: Callable[[float], float],
+    lo: float = 0.0,
+    hi: float = 1.0,
+    grid_points: int = 11,
+    tol: float = 1e-3,
+    grid_values: np.ndarray | None = None,
+) -> tuple[float, float]:
+    """Maximize f on [lo, hi]: a rough grid finds the bracket, golden section refines it.
+
+    Ties on the grid go to the larger argument (for k: to the user).
+
+    Args:
+        f: the objective.
+        lo: interval start.
+        hi: interval end.
+        grid_points: rough grid size (>= 3).
+        tol: golden-section tolerance.
+        grid_values: f on the grid when already known (vectorized callers).
+
+    Returns:
+        (x, f(x)), never worse than the best grid point.
+    """
+    xs = np.linspace(lo, hi, grid_points)
+    ys = np.array([f(float(x)) for x in xs]) if grid_values is None else np.asarray(grid_values)
+    best = float(np.max(ys))
+    i = int(np.flatnonzero(ys >= best - 1e-12)[-1])
+    a = float(xs[max(i - 1, 0)])
+    b = float(xs[min(i + 1, grid_points - 1)])
+    x, fx = golden_section_max(f, a, b, tol=tol)
+    if fx > best + 1e-12:
+        return x, fx
+    return float(xs[i]), best
+
+
+# --------------------------------------------------------------------------------------------
+# Obstacle points
+# --------------------------------------------------------------------------------------------
+
+
+def points_from_depth(
+    depth_m: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    camera_to_base: np.ndarray,
+    stride: int = 8,
+) -> np.ndarray:
+    """Depth image → base-frame points (every `stride`-th pixel), before any height filter.
+
+    Args:
+        depth_m: (H, W) depth along the optical axis, metres; 0 or NaN = no reading.
+        fx: focal length x, pixels.
+        fy: focal length y, pixels.
+        cx: principal point x, pixels.
+        cy: principal point y, pixels.
+        camera_to_base: 4x4 transform, camera optical frame → base frame.
+        stride: pixel step in both directions.
+
+    Returns:
+        (N, 3) points in the base frame, metres (z up, above the floor).
+    """
+    d = np.asarray(depth_m, dtype=np.float64)[::stride, ::stride]
+    vv, uu = np.mgrid[0 : depth_m.shape[0] : stride, 0 : depth_m.shape[1] : stride]
+    ok = np.isfinite(d) & (d > 0)
+    z = d[ok]
+    x = (uu[ok] - cx) / fx * z
+    y = (vv[ok] - cy) / fy * z
+    cam = np.stack([x, y, z], 1)
+    return cam @ camera_to_base[:3, :3].T + camera_to_base[:3, 3]
+
+
+def prepare_points(points: np.ndarray, chair: ChairConfig, cfg: SharedControlConfig) -> np.ndarray:
+    """Obstacle points for the histogram: height band, range, outside the chair, thinned.
+
+    Args:
+        points: (N, 3) base-frame points (x, y, height above the floor), (N, 4) with a fourth
+            column flagging points that only the chair's high part can hit (a desk top the
+            knees go under), or (N, 2) floor points already known to be obstacles.
+        chair: footprint.
+        cfg: band, range and thinning cell.
+
+    Returns:
+        (M, 3) floor points (x, y, flag), nearest first; at most one per `voxel_m` cell and
+        flag (the nearest).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.size == 0:
+        return np.zeros((0, 3))
+    p = p.reshape(len(p), -1)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if p.shape[1] >= 3:
+        p = p[(p[:, 2] > cfg.min_height_m) & (p[:, 2] < cfg.max_height_m)]
+    flag = p[:, 3] if p.shape[1] >= 4 else np.zeros(p.shape[0])
+    xy = p[:, :2]
+    r = np.hypot(xy[:, 0], xy[:, 1])
+    keep = r < cfg.range_m
+    # Points inside the chair's own footprint are its own body or the user's feet, not
+    # obstacles the chair could still avoid.
+    x_min, x_max, hw = footprint_box(chair)
+    x_max_p = np.where(flag > 0, x_max - chair.knee_depth_m, x_max)
+    inside = (xy[:, 0] > x_min) & (xy[:, 0] < x_max_p) & (np.abs(xy[:, 1]) < hw)
+    keep &= ~inside
+    xy, r, flag = xy[keep], r[keep], flag[keep]
+    if xy.shape[0] == 0:
+        return np.zeros((0, 3))
+    order = np.argsort(r, kind="stable")
+    xy, flag = xy[order], flag[order]
+    cells = np.floor(xy / cfg.voxel_m).astype(np.int64)
+    key = ((cells[:, 0] + (1 << 20)) * (1 << 21) + (cells[:, 1] + (1 << 20))) * 2 + (flag > 0)
+    _, first = np.unique(key, return_index=True)
+    first = np.sort(first)
+    return np.concatenate([xy[first], (flag[first] > 0)[:, None].astype(np.float64)], axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Free path length along a command's arc
+# --------------------------------------------------------------------------------------------
+
+
+def _pseudo_angle(c: np.ndarray, sn: np.ndarray) -> np.ndarray:
+    """A monotonic stand-in for atan2(sn, c) mod 2pi, in [0, 4)."""
+    ac, asn = np.abs(c), np.abs(sn)
+    t = asn / np.maximum(ac + asn, 1e-300)
+    return np.where(
+        sn >= 0,
+        np.where(c >= 0, t, 2.0 - t),
+        np.where(c < 0, 2.0 + t, 4.0 - t),
+    )
+
+
+_QUAD_C = np.array([1.0, -1.0, -1.0, 1.0])
+_QUAD_S = np.array([1.0, 1.0, -1.0, -1.0])
+
+
+def _pseudo_to_angle(pa: np.ndarray) -> np.ndarray:
+    """Inverse of _pseudo_angle: the angle in [0, 2pi) (inf stays inf)."""
+    fin = np.isfinite(pa)
+    p = np.where(fin, pa, 0.0)
+    q = np.minimum(p.astype(np.int64), 3)
+    r = p - q
+    t = np.where(q % 2 == 0, r, 1.0 - r)  # |s| / (|c| + |s|)
+    ang = np.mod(np.arctan2(_QUAD_S[q] * t, _QUAD_C[q] * (1.0 - t)), 2.0 * math.pi)
+    return np.where(fin, ang, np.inf)
+
+
+def free_path_lengths(
+    points_xy: np.ndarray,
+    commands: np.ndarray,
+    chair: ChairConfig,
+    cfg: SharedControlConfig,
+    lateral_margin_m: float | None = None,
+    front_margin_m: float | None = None,
+) -> np.ndarray:
+    """How far each command's path is free: the thesis's `dis`, for many commands at once.
+
+    A command (v, omega) is followed as the arc it draws, measured by the generalized length
+    ds = sqrt(dx² + (r dθ)²) (r = rotation_radius_m) so that turning on the spot has a length
+    too. The first contact of the chair's rectangular footprint (inflated by the margins) with
+    each point is exact: in the frame of the arc's centre a point circles at a fixed radius, and
+    it first touches the rectangle where that circle crosses one of its edges. Points already
+    inside the inflated footprint at the start are tested against the bare footprint, so that
+    passing a door jamb at 3 cm is not a collision.
+
+    Args:
+        points_xy: (N, 2) obstacle points, base frame, metres, or (N, 3) with a flag column
+            (prepare_points): flagged points only meet the footprint behind knee_depth_m.
+        commands: (M, 2) rows of (v_mps, omega_radps).
+        chair: footprint.
+        cfg: path length and margins.
+        lateral_margin_m: overrides cfg.lateral_margin_m.
+        front_margin_m: overrides cfg.front_margin_m.
+
+    Returns:
+        (M,) free length, metres, in [0, path_length_m] (path_length_m = nothing in the way).
+    """
+    cmds = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
+    s_max = cfg.path_length_m
+    out = np.full(cmds.shape[0], s_max)
+    raw = np.asarray(points_xy, dtype=np.float64)
+    if raw.size == 0 or cmds.shape[0] == 0:
+        return out
+    raw = raw.reshape(raw.shape[0], -1)
+    pts = raw[:, :2]
+    lat = cfg.lateral_margin_m if lateral_margin_m is None else lateral_margin_m
+    lon = cfg.front_margin_m if front_margin_m is None else front_margin_m
+    x0, x1s, hw = footprint_box(chair)
+    # Flagged points (third column) only meet the part behind the knees.
+    x1 = np.where(raw[:, 2] > 0, x1s - chair.knee_depth_m, x1s) if raw.shape[1] > 2 else x1s
+    near = (pts[:, 0] > x0 - lon) & (pts[:, 0] < x1 + lon) & (np.abs(pts[:, 1]) < hw + lat)
+    lo_x = np.where(near, x0, x0 - lon)[None, :]
+    hi_x = np.where(near, x1, x1 + lon)[None, :]
+    half = np.where(near, hw, hw + lat)[None, :]
+
+    v, w = cmds[:, 0], cmds[:, 1]
+    n = np.hypot(v, w * cfg.rotation_radius_m)
+    moving = n > 1e-9
+    vh = np.where(moving, v / np.maximum(n, 1e-12), 0.0)[:, None]
+    wh = np.where(moving, w / np.maximum(n, 1e-12), 0.0)[:, None]
+    # Mirror every command into "forward (or still), turning left": reversing mirrors x (and
+    # flips the sense of turning), turning right mirrors y. The footprint mirrors with it.
+    sx = np.where(vh < 0, -1.0, 1.0)
+    wl = wh * sx
+    sy = np.where(wl < 0, -1.0, 1.0)
+    px = pts[None, :, 0] * sx
+    py = pts[None, :, 1] * sy
+    rx0 = np.where(sx > 0, lo_x, -hi_x)
+    rx1 = np.where(sx > 0, hi_x, -lo_x)
+    a_v, a_w = np.abs(vh), np.abs(wl)
+
+    inside = (px >= rx0) & (px <= rx1) & (np.abs(py) <= half)
+    straight = a_w < 1e-4
+    # Straight: a point ahead within the half-width is met after px - front.
+    s_straight = np.where(
+        (np.abs(py) <= half) & (px >= rx1), (px - rx1) / np.maximum(a_v, 1e-12), np.inf
+    )
+    # Arc: centre at (0, R); in its frame a point at angle psi0 moves to psi0 - phi. The first
+    # edge crossing met is the one with the smallest counter-clockwise angle from the crossing
+    # point to the point; candidates are ranked by a cheap monotonic pseudo-angle.
+    R = np.where(straight, 0.0, a_v / np.maximum(a_w, 1e-12))
+    qy = py - R
+    rho2 = px * px + qy * qy
+    yb0, yb1 = -half - R, half - R
+    shape = inside.shape
+    # Seen from the chair, a point circles clockwise about the centre, so it can only enter the
+    # rectangle through the front edge below the centre, the rear edge above it, the outer
+    # (lower) edge left of the centre and the inner (upper) edge right of it: one candidate
+    # crossing per edge.
+    ex = np.stack(np.broadcast_arrays(rx1, rx0)).astype(np.float64)  # front, rear
+    ey = np.stack(np.broadcast_arrays(yb0, yb1)).astype(np.float64)  # outer, inner
+    dvx = rho2[None] - ex * ex
+    dhy = rho2[None] - ey * ey
+    rvx = np.sqrt(np.maximum(dvx, 0.0))
+    rhy = np.sqrt(np.maximum(dhy, 0.0))
+    sign = np.array([-1.0, 1.0])[:, None, None]
+    cx = np.concatenate([ex, sign * rhy])
+    cy = np.concatenate([sign * rvx, ey])
+    valid = np.concatenate(
+        [
+            (dvx >= 0) & (cy[:2] >= yb0[None]) & (cy[:2] <= yb1[None]),
+            (dhy >= 0) & (cx[2:] >= rx0[None]) & (cx[2:] <= rx1[None]),
+        ]
+    )
+    # Counter-clockwise angle from each crossing to the point, ranked by a pseudo-angle.
+    dot = cx * px[None] + cy * qy[None]
+    crs = cx * qy[None] - cy * px[None]
+    pa = np.where(valid, _pseudo_angle(dot, crs), np.inf).min(axis=0)
+    best = _pseudo_to_angle(pa).reshape(shape)
+    s_arc = best / np.maximum(a_w, 1e-12)
+    contact = np.where(straight, s_straight, s_arc)
+    contact = np.where(inside, 0.0, contact)
+    free = np.min(contact, axis=1)
+    return np.where(moving, np.clip(free, 0.0, s_max), s_max)
+
+
+# --------------------------------------------------------------------------------------------
+# Reactive command: VFH-style polar histogram of free path length
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class VfhResult:
+    """The reactive command and the histogram it came from.
+
+    Attributes:
+        omega_mach: reactive turn rate, rad/s.
+        goal_rad: goal direction (from the reference command), radians, base frame.
+        chosen_rad: direction of the chosen sector, radians.
+        directions_rad: (S,) sector directions, radians.
+        free_m: (S,) free path length toward each sector, metres.
+        free_mask: (S,) sectors counted as free.
+    """
+
+    omega_mach: float
+    goal_rad: float
+    chosen_rad: float
+    directions_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    free_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    free_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Inclusive (start, end) index runs of True."""
+    runs: list[tuple[int, int]] = []
+    start = -1
+    for i, m in enumerate(mask):
+        if m and start < 0:
+            start = i
+        elif not m and start >= 0:
+            runs.append((start, i - 1))
+            start = -1
+    if start >= 0:
+        runs.append((start, len(mask) - 1))
+    return runs
+
+
+def reactive_command(
+    points_xy: np.ndarray,
+    v_ref: float,
+    omega_ref: float,
+    chair: ChairConfig,
+    cfg: SharedControlConfig,
+    max_omega: float,
+) -> VfhResult:
+    """The reactive (machine) turn rate omega_mach: the free valley nearest the goal.
+
+    The polar histogram holds, for each sector direction θ, the free length of the arc that
+    turns the chair to θ within the heading horizon T (ω = θ / T) at the reference speed.
+    Sectors whose path is clear at least `free_distance_m` (or 95 % of the best sector, in a
+    cluttered place) are free; runs of free sectors are valleys. The goal direction is the
+    reference command's (θ* = ω_ref T); the chosen direction is the one nearest the goal inside
+    a valley, kept `valley_margin_sectors` from its edges (the centre of a narrow valley).
+
+    Args:
+        points_xy: (N, 2) obstacle points in the base frame (see prepare_points).
+        v_ref: reference forward speed (the user's or the plan's), m/s.
+        omega_ref: reference turn rate, rad/s.
+        chair: footprint.
+        cfg: histogram parameters.
+        max_omega: turn-rate limit, rad/s.
+
+    Returns:
+        The reactive command and its histogram. When not moving forward, omega_mach = omega_ref
+        (the sensor looks ahead only).
+    """
+    T = cfg.heading_horizon_s
+    win = math.radians(cfg.window_deg)
+    goal = float(np.clip(omega_ref * T, -win, win))
+    if v_ref <= 0.0 or points_xy.shape[0] == 0:
+        return VfhResult(omega_ref, goal, goal)
+    step = math.radians(cfg.sector_deg)
+    n_half = round(win / step)
+    dirs = np.arange(-n_half, n_half + 1) * step
+    v_geo = max(v_ref, cfg.min_geometry_speed_mps)
+    cmds = np.stack([np.full_like(dirs, v_geo), dirs / T], 1)
+    free = free_path_lengths(points_xy, cmds, chair, cfg)
+    best = float(np.max(free))
+    if best <= cfg.path_step_m:
+        # Boxed in: nothing is free; turn toward the least bad direction.
+        j = int(np.argmax(free))
+        chosen = float(dirs[j])
+        mask = np.zeros_like(dirs, dtype=bool)
+    else:
+        thr = min(cfg.free_distance_m, 0.95 * best)
+        mask = free >= thr - 1e-9
+        margin = cfg.valley_margin_sectors
+        j_goal = goal / step + n_half  # fractional index of the goal
+        best_cand, best_err = 0.0, math.inf
+        for a, b in _runs(mask):
+            if b - a >= 2 * margin:
+                jj = float(np.clip(j_goal, a + margin, b - margin))
+            else:
+                jj = (a + b) / 2.0
+            cand = (jj - n_half) * step
+            err = abs(cand - goal)
+            if err < best_err - 1e-12:
+                best_cand, best_err = cand, err
+        chosen = best_cand
+    omega_mach = float(np.clip(chosen / T, -max_omega, max_omega))
+    return VfhResult(omega_mach, goal, chosen, dirs, free, mask)
+
+
+# --------------------------------------------------------------------------------------------
+# Weight optimization
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SharedResult:
+    """The shared command and why.
+
+    Attributes:
+        v_mps: final forward speed (= the reference speed), m/s.
+        omega_radps: final turn rate, k * omega_ref + (1 - k) * omega_mach, rad/s.
+        k: user weight in [0, 1].
+        safety: safety indicator at k.
+        comfort: comfort indicator at k.
+        obedience: obedience indicator at k.
+        dis_m: free path length of the final command, metres.
+        omega_mach: the reactive command, rad/s.
+        vfh: the histogram.
+    """
+
+    v_mps: float
+    omega_radps: float
+    k: float
+    safety: float
+    comfort: float
+    obedience: float
+    dis_m: float
+    omega_mach: float
+    vfh: VfhResult | None = None
+
+
+def indicators(
+    k: float,
+    v_ref: float,
+    omega_ref: float,
+    omega_mach: float,
+    omega0: float,
+    dis_m: float,
+    cfg: SharedControlConfig,
+) -> tuple[float, float, float]:
+    """(safety, comfort, obedience) of the blend with weight k whose path is free for dis_m."""
+    omega = k * omega_ref + (1.0 - k) * omega_mach
+    T = cfg.heading_horizon_s
+    xi = command_orientation(v_ref, omega, T)
+    xi_user = command_orientation(v_ref, omega_ref, T)
+    return (
+        safety(dis_m, cfg.alpha_per_m),
+        comfort(omega, omega0, cfg.beta_s_per_rad),
+        obedience(xi, xi_user, cfg.gamma_per_rad),
+    )
+
+
+def blend(
+    points_xy: np.ndarray,
+    v_ref: float,
+    omega_ref: float,
+    omega0: float,
+    chair: ChairConfig,
+    cfg: SharedControlConfig,
+    max_omega: float,
+) -> SharedResult:
+    """Shared control: max over k in [0, 1] of min(safety, comfort, obedience).
+
+    v = v_ref; omega = k * omega_ref + (1 - k) * omega_mach. k is found by a rough grid search
+    then golden-section search inside the best bracket (thesis §2.2.1).
+
+    Args:
+        points_xy: (N, 2) prepared obstacle points, base frame.
+        v_ref: the user's (or the plan's) forward speed, m/s.
+        omega_ref: the user's (or the plan's) turn rate, rad/s.
+        omega0: the chair's current turn rate, rad/s.
+        chair: footprint.
+        cfg: indicator constants and histogram parameters.
+        max_omega: turn-rate limit, rad/s.
+
+    Returns:
+        The shared command with its indicators.
+    """
+    vfh = reactive_command(points_xy, v_ref, omega_ref, chair, cfg, max_omega)
+    om = vfh.omega_mach
+
+    def dis_of(ks: np.ndarray) -> np.ndarray:
+        omegas = ks * omega_ref + (1.0 - ks) * om
+        cmds = np.stack([np.full_like(omegas, v_ref), omegas], 1)
+        return free_path_lengths(points_xy, cmds, chair, cfg)
+
+    grid = np.linspace(0.0, 1.0, cfg.grid_points)
+    if abs(om - omega_ref) < 1e-9:
+        # The reactive command agrees with the user: k does not change the command.
+        d = float(dis_of(np.array([1.0]))[0])
+        s, c, o = indicators(1.0, v_ref, omega_ref, om, omega0, d, cfg)
+        return SharedResult(v_ref, omega_ref, 1.0, s, c, o, d, om, vfh)
+    dis_grid = dis_of(grid)
+
+    def objective_with(k: float, d: float) -> float:
+        return min(indicators(k, v_ref, omega_ref, om, omega0, d, cfg))
+
+    grid_vals = np.array(
+        [objective_with(float(k), float(d)) for k, d in zip(grid, dis_grid, strict=True)]
+    )
+
+    def objective(k: float) -> float:
+        return objective_with(k, float(dis_of(np.array([k]))[0]))
+
+    k, _ = rough_then_golden(objective, 0.0, 1.0, cfg.grid_points, cfg.golden_tol, grid_vals)
+    k = float(np.clip(k, 0.0, 1.0))
+    d = float(dis_of(np.array([k]))[0])
+    s, c, o = indicators(k, v_ref, omega_ref, om, omega0, d, cfg)
+    omega = k * omega_ref + (1.0 - k) * om
+    return SharedResult(v_ref, omega, k, s, c, o, d, om, vfh)
+
+
+class SharedController:
+    """Shared control with fixed chair geometry: `step` blends one reference command.
+
+    Args:
+        chair: footprint.
+        cfg: indicator constants and histogram parameters.
+        max_omega: turn-rate limit, rad/s.
+    """
+
+    def __init__(self, chair: ChairConfig, cfg: SharedControlConfig, max_omega: float) -> None:
+        self.chair = chair
+        self.cfg = cfg
+        self.max_omega = max_omega
+
+    def step(
+        self,
+        points: np.ndarray,
+        v_ref: float,
+        omega_ref: float,
+        omega0: float,
+        cfg: SharedControlConfig | None = None,
+    ) -> SharedResult:
+        """Blend a reference command with the reactive one.
+
+        Args:
+            points: (N, 3) or (N, 2) obstacle points, base frame, metres (raw: filtered here).
+            v_ref: reference forward speed, m/s.
+            omega_ref: reference turn rate, rad/s.
+            omega0: current turn rate, rad/s.
+            cfg: a different parameter profile for this step (e.g. while a behaviour drives).
+
+        Returns:
+            The shared command.
+        """
+        c = cfg or self.cfg
+        pts = prepare_points(points, self.chair, c)
+        return blend(pts, v_ref, omega_ref, omega0, self.chair, c, self.max_omega)

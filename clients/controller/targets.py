@@ -1,0 +1,457 @@
+"""Targets in the odometry frame: fused sightings, odometry history, remembered obstacles."""
+
+from __future__ import annotations
+
+import bisect
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from clients.controller.config import BehaviourConfig, ChairConfig
+from clients.controller.geometry import Pose2, wrap_angle
+from schemas.detections import Detection
+
+log = logging.getLogger(__name__)
+
+TARGET_LABELS = ("door", "desk", "bed")
+ASSOCIATION_RADIUS_M = 1.0
+
+
+class OdomHistory:
+    """Recent chair poses by time, to place a detection where the chair was at its capture.
+
+    Args:
+        horizon_s: how long poses are kept, seconds.
+    """
+
+    def __init__(self, horizon_s: float = 5.0) -> None:
+        self.horizon_s = horizon_s
+        self._t: list[float] = []
+        self._p: list[Pose2] = []
+
+    def add(self, t_s: float, pose: Pose2) -> None:
+        """Record a pose (times must not go backwards; an older one is ignored)."""
+        if self._t and t_s < self._t[-1]:
+            return
+        self._t.append(t_s)
+        self._p.append(pose)
+        cut = bisect.bisect_left(self._t, t_s - self.horizon_s)
+        if cut > 0:
+            del self._t[:cut], self._p[:cut]
+
+    def at(self, t_s: float) -> Pose2 | None:
+        """The pose at t (linear interpolation; the nearest end outside the kept span)."""
+        if not self._t:
+            return None
+        i = bisect.bisect_left(self._t, t_s)
+        if i <= 0:
+            return self._p[0]
+        if i >= len(self._t):
+            return self._p[-1]
+        t0, t1 = self._t[i - 1], self._t[i]
+        a, b = self._p[i - 1], self._p[i]
+        f = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
+        return Pose2(
+            a.x + f * (b.x - a.x),
+            a.y + f * (b.y - a.y),
+            wrap_angle(a.yaw + f * wrap_angle(b.yaw - a.yaw)),
+        )
+
+
+class ObstacleMemory:
+    """Obstacle points kept in the odometry frame for a while (the camera sees only ahead).
+
+    Args:
+        memory_s: how long a scan is kept, seconds.
+    """
+
+    def __init__(self, memory_s: float) -> None:
+        self.memory_s = memory_s
+        self._scans: deque[tuple[float, np.ndarray]] = deque()
+
+    def add(self, t_s: float, points_odom: np.ndarray) -> None:
+        """Store (N, 3) odom-frame points (x, y, height) seen at t."""
+        self._scans.append((t_s, np.asarray(points_odom, dtype=np.float64).reshape(-1, 3)))
+
+    def points(self, now_s: float, pose: Pose2) -> np.ndarray:
+        """(N, 3) remembered points in the base frame of `pose` (the newest scans)."""
+        while self._scans and now_s - self._scans[0][0] > self.memory_s:
+            self._scans.popleft()
+        if not self._scans:
+            return np.zeros((0, 3))
+        pts = np.concatenate([p for _, p in self._scans])
+        xy = pose.to_local(pts[:, :2])
+        return np.concatenate([xy, pts[:, 2:3]], axis=1)
+
+    def clear(self) -> None:
+        """Forget everything."""
+        self._scans.clear()
+
+
+@dataclass
+class Sighting:
+    """One detection reduced to what a behaviour needs, in the odometry frame.
+
+    Attributes:
+        anchor: door: centre of the opening on the door's mid-plane, heading through it (away
+            from the chair); desk: centre of the knee space on the front edge, heading into the
+            desk; bed: where the chair's footprint centre parks, heading along the bed.
+        centre_xy: box centre, metres.
+        length_m: box length, metres.
+        width_m: box width (door: frame depth), metres.
+        height_m: box height, metres.
+        axis_yaw: heading of the box's length axis, radians (an axis: mod pi).
+        values: affordance numbers (opening_width_m, knee_height_m, knee_width_m, free_space_m).
+        flags: affordance flags (passable, dockable, accostable) and the bed's free side.
+        distance_m: distance from the chair when seen, metres.
+    """
+
+    anchor: Pose2
+    centre_xy: tuple[float, float]
+    length_m: float
+    width_m: float
+    height_m: float
+    axis_yaw: float
+    values: dict[str, float] = field(default_factory=dict)
+    flags: dict[str, Any] = field(default_factory=dict)
+    distance_m: float = 0.0
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
+    """Reduce a door / desk / bed detection to a Sighting in the odom frame.
+
+    Args:
+        det: the detection (base-frame box needed: base_position_m, base_yaw_deg, size_m).
+        pose: the chair's odom pose when the frame was captured.
+
+    Returns:
+        The sighting, or None when the detection has no usable 3D box or affordance.
+    """
+    if det.label not in TARGET_LABELS or det.base_position_m is None or det.size_m is None:
+        return None
+    if det.base_yaw_deg is None:
+        return None
+    cx, cy, _ = det.base_position_m
+    length, width, height = det.size_m
+    yaw = math.radians(det.base_yaw_deg)
+    if not _finite(cx, cy, length, width, height, yaw):
+        return None
+    c = np.array([cx, cy])
+    a = np.array([math.cos(yaw), math.sin(yaw)])
+    n = np.array([-a[1], a[0]])
+    if float(n @ c) < 0:  # normal pointing from the chair toward the box
+        n = -n
+    values: dict[str, float] = {}
+    flags: dict[str, Any] = {}
+    if det.label == "door":
+        if det.door is None:
+            return None
+        o = c
+        if det.door.approach is not None:
+            ap = np.array([det.door.approach.x_m, det.door.approach.y_m])
+            o = c + float((ap - c) @ a) * a
+        anchor_xy, heading = o, n
+        values["opening_width_m"] = float(det.door.opening_width_m)
+        flags["passable"] = bool(det.door.passable)
+    elif det.label == "desk":
+        if det.desk is None:
+            return None
+        front = c - (width / 2.0) * n  # the long side facing the chair
+        o = front
+        if det.desk.approach is not None:
+            ap = np.array([det.desk.approach.x_m, det.desk.approach.y_m])
+            o = front + float((ap - c) @ a) * a
+        anchor_xy, heading = o, n
+        values["knee_height_m"] = float(det.desk.knee_height_m)
+        values["knee_width_m"] = float(det.desk.knee_width_m)
+        flags["dockable"] = bool(det.desk.dockable)
+    else:
+        if det.bed is None:
+            return None
+        values["free_space_m"] = float(det.bed.free_space_m)
+        flags["accostable"] = bool(det.bed.accostable)
+        flags["free_side"] = det.bed.free_side
+        if det.bed.approach is None:
+            anchor_xy, heading = c, a
+            flags["no_approach"] = True
+        else:
+            bp = det.bed.approach
+            anchor_xy = np.array([bp.x_m, bp.y_m])
+            h = math.radians(bp.yaw_deg)
+            heading = np.array([math.cos(h), math.sin(h)])
+            if float(heading @ anchor_xy) < 0:  # drive along the bed away from the chair
+                heading = -heading
+    local = Pose2(
+        float(anchor_xy[0]), float(anchor_xy[1]), math.atan2(float(heading[1]), float(heading[0]))
+    )
+    anchor = pose.compose(local)
+    cw = pose.to_world(c[None, :])[0]
+    return Sighting(
+        anchor=anchor,
+        centre_xy=(float(cw[0]), float(cw[1])),
+        length_m=float(length),
+        width_m=float(width),
+        height_m=float(height),
+        axis_yaw=wrap_angle(pose.yaw + yaw),
+        values=values,
+        flags=flags,
+        distance_m=float(np.hypot(cx, cy)),
+    )
+
+
+@dataclass
+class Target:
+    """A recognized object fused over its sightings (odom frame).
+
+    Attributes:
+        key: (label, track id or a local number).
+        label: class name.
+        track_id: the perception service's track id (0 = untracked).
+        anchor: fused anchor pose (see Sighting).
+        centre_xy: fused box centre.
+        length_m: fused box length.
+        width_m: fused box width.
+        height_m: fused box height.
+        axis_yaw: fused length-axis heading, radians.
+        values: fused affordance numbers.
+        flags: latest affordance flags.
+        first_seen_s: time of the first sighting.
+        last_seen_s: time of the latest sighting.
+        n_seen: number of sightings.
+    """
+
+    key: tuple[str, int]
+    label: str
+    track_id: int
+    anchor: Pose2
+    centre_xy: tuple[float, float]
+    length_m: float
+    width_m: float
+    height_m: float
+    axis_yaw: float
+    values: dict[str, float]
+    flags: dict[str, Any]
+    first_seen_s: float
+    last_seen_s: float
+    n_seen: int = 1
+    _w: float = 0.0
+    _sums: dict[str, float] = field(default_factory=dict)
+
+    def box_polygon(self, grow_m: float = 0.0) -> np.ndarray:
+        """(4, 2) odom-frame footprint of the box, grown by `grow_m` on every side."""
+        c, s = math.cos(self.axis_yaw), math.sin(self.axis_yaw)
+        hl, hw = self.length_m / 2 + grow_m, self.width_m / 2 + grow_m
+        loc = np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]])
+        return np.stack(
+            [
+                self.centre_xy[0] + c * loc[:, 0] - s * loc[:, 1],
+                self.centre_xy[1] + s * loc[:, 0] + c * loc[:, 1],
+            ],
+            1,
+        )
+
+
+class TargetTracker:
+    """Fuses door / desk / bed sightings into targets in the odometry frame.
+
+    Each sighting is weighted by 1/sigma² with sigma = sigma_base + sigma_per_m * distance;
+    older sightings fade with the fusion time constant (so that odometry drift and a moved
+    object are forgotten). Headings are averaged as unit vectors; a sighting whose heading
+    disagrees by more than 90° with the target is flipped first (the same door seen from its
+    other side keeps its sense).
+
+    Args:
+        cfg: behaviour parameters (noise model, memory).
+    """
+
+    def __init__(self, cfg: BehaviourConfig) -> None:
+        self.cfg = cfg
+        self.targets: dict[tuple[str, int], Target] = {}
+        self._next_local = 1_000_000
+
+    def _associate(self, label: str, track_id: int, s: Sighting) -> tuple[str, int] | None:
+        if track_id > 0 and (label, track_id) in self.targets:
+            return (label, track_id)
+        best, best_d = None, ASSOCIATION_RADIUS_M
+        for key, t in self.targets.items():
+            if t.label != label:
+                continue
+            d = math.hypot(t.centre_xy[0] - s.centre_xy[0], t.centre_xy[1] - s.centre_xy[1])
+            if d < best_d:
+                best, best_d = key, d
+        return best
+
+    def update(self, detections: list[Detection], pose: Pose2, t_s: float) -> int:
+        """Fuse the target detections of one frame.
+
+        Args:
+            detections: the frame's detections (others than door/desk/bed are ignored).
+            pose: the chair's odom pose at the frame's capture time.
+            t_s: capture time, seconds.
+
+        Returns:
+            The number of sightings fused.
+        """
+        n = 0
+        for det in detections:
+            s = sighting_from_detection(det, pose)
+            if s is None:
+                continue
+            key = self._associate(det.label, det.id, s)
+            if key is None:
+                if det.id > 0:
+                    key = (det.label, det.id)
+                else:
+                    key = (det.label, self._next_local)
+                    self._next_local += 1
+                self.targets[key] = self._new(key, det, s, t_s)
+            else:
+                self._fuse(self.targets[key], s, t_s)
+            n += 1
+        return n
+
+    def _weight(self, s: Sighting) -> float:
+        sigma = self.cfg.sigma_base_m + self.cfg.sigma_per_m * s.distance_m
+        return 1.0 / (sigma * sigma)
+
+    def _new(self, key: tuple[str, int], det: Detection, s: Sighting, t_s: float) -> Target:
+        t = Target(
+            key=key,
+            label=det.label,
+            track_id=det.id,
+            anchor=s.anchor,
+            centre_xy=s.centre_xy,
+            length_m=s.length_m,
+            width_m=s.width_m,
+            height_m=s.height_m,
+            axis_yaw=s.axis_yaw,
+            values=dict(s.values),
+            flags=dict(s.flags),
+            first_seen_s=t_s,
+            last_seen_s=t_s,
+        )
+        t._w = 0.0
+        t._sums = {}
+        self._accumulate(t, s, 1.0)
+        self._finish(t)
+        log.info(
+            "event=target_new label=%s key=%s x=%.2f y=%.2f",
+            det.label,
+            key[1],
+            s.anchor.x,
+            s.anchor.y,
+        )
+        return t
+
+    def _accumulate(self, t: Target, s: Sighting, decay: float) -> None:
+        w = self._weight(s)
+        sums = t._sums
+        for k in list(sums):
+            sums[k] *= decay
+        t._w = t._w * decay + w
+        h = s.anchor.yaw
+        if t.n_seen > 0 and sums and abs(wrap_angle(h - t.anchor.yaw)) > math.pi / 2:
+            h = wrap_angle(h + math.pi)
+        # Axis yaw: an undirected line, averaged as a doubled angle.
+        ax2 = 2.0 * s.axis_yaw
+        terms = {
+            "ax": s.anchor.x,
+            "ay": s.anchor.y,
+            "hc": math.cos(h),
+            "hs": math.sin(h),
+            "cx": s.centre_xy[0],
+            "cy": s.centre_xy[1],
+            "l": s.length_m,
+            "wd": s.width_m,
+            "ht": s.height_m,
+            "a2c": math.cos(ax2),
+            "a2s": math.sin(ax2),
+        }
+        terms.update({f"v:{k}": v for k, v in s.values.items()})
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + w * v
+        t.flags.update(s.flags)
+
+    def _finish(self, t: Target) -> None:
+        sums, w = t._sums, max(t._w, 1e-12)
+        t.anchor = Pose2(sums["ax"] / w, sums["ay"] / w, math.atan2(sums["hs"], sums["hc"]))
+        t.centre_xy = (sums["cx"] / w, sums["cy"] / w)
+        t.length_m, t.width_m, t.height_m = sums["l"] / w, sums["wd"] / w, sums["ht"] / w
+        t.axis_yaw = 0.5 * math.atan2(sums["a2s"], sums["a2c"])
+        t.values = {k[2:]: v / w for k, v in sums.items() if k.startswith("v:")}
+
+    def _fuse(self, t: Target, s: Sighting, t_s: float) -> None:
+        decay = math.exp(-max(0.0, t_s - t.last_seen_s) / self.cfg.fusion_time_constant_s)
+        self._accumulate(t, s, decay)
+        t.n_seen += 1
+        t.last_seen_s = max(t.last_seen_s, t_s)
+        self._finish(t)
+
+    def expire(self, now_s: float, keep: tuple[str, int] | None = None) -> None:
+        """Forget targets not seen for target_memory_s (except `keep`, the active one)."""
+        for key in [
+            k
+            for k, t in self.targets.items()
+            if k != keep and now_s - t.last_seen_s > self.cfg.target_memory_s
+        ]:
+            log.info("event=target_forgotten label=%s key=%s", key[0], key[1])
+            del self.targets[key]
+
+    def clear(self) -> None:
+        """Forget every target."""
+        self.targets.clear()
+
+
+def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05) -> np.ndarray:
+    """Obstacle points (base frame) standing for a detected 3D box: its outline.
+
+    A door's box spans the whole frame, opening included: only its two jambs are obstacles.
+
+    Args:
+        det: a detection with base_position_m, base_yaw_deg and size_m.
+        chair: for the height of the points (clipped below the chair height).
+        step_m: spacing of the outline points, metres.
+
+    Returns:
+        (N, 3) points (x, y, height), metres; empty without a box.
+    """
+    if det.base_position_m is None or det.size_m is None or det.base_yaw_deg is None:
+        return np.zeros((0, 3))
+    cx, cy, _ = det.base_position_m
+    length, width, height = det.size_m
+    yaw = math.radians(det.base_yaw_deg)
+    if not _finite(cx, cy, length, width, height, yaw) or length <= 0 or width < 0:
+        return np.zeros((0, 3))
+    z = min(height, chair.height_m) - 0.01
+    rects: list[tuple[float, float, float, float]] = []  # local x0, x1, y0, y1
+    if det.label == "door" and det.door is not None and det.door.opening_width_m > 0:
+        jamb = max(0.02, (length - det.door.opening_width_m) / 2.0)
+        rects += [
+            (-length / 2, -length / 2 + jamb, -width / 2, width / 2),
+            (length / 2 - jamb, length / 2, -width / 2, width / 2),
+        ]
+    else:
+        rects.append((-length / 2, length / 2, -width / 2, width / 2))
+    out = []
+    for x0, x1, y0, y1 in rects:
+        nx = max(2, math.ceil((x1 - x0) / step_m) + 1)
+        ny = max(2, math.ceil((y1 - y0) / step_m) + 1)
+        xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
+        out += [
+            np.stack([xs, np.full(nx, y0)], 1),
+            np.stack([xs, np.full(nx, y1)], 1),
+            np.stack([np.full(ny, x0), ys], 1),
+            np.stack([np.full(ny, x1), ys], 1),
+        ]
+    loc = np.concatenate(out)
+    c, s = math.cos(yaw), math.sin(yaw)
+    xy = np.stack([cx + c * loc[:, 0] - s * loc[:, 1], cy + s * loc[:, 0] + c * loc[:, 1]], 1)
+    return np.concatenate([xy, np.full((xy.shape[0], 1), z)], 1)
