@@ -1,0 +1,1 @@
+"""Deployment tests: systemd units, the install script, TLS and access control."""

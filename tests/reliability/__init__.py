@@ -1,0 +1,1 @@
+"""Reliability tests: bad input over real Zenoh, link cuts between hosts, soak."""
