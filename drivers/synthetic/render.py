@@ -196,6 +196,8 @@ class _RayGrid:
     coarse_shape: tuple[int, int]
     cell: np.ndarray  # (N,) flat index (into the lattice) of the cell's top-left sample
     sample_of: np.ndarray  # (N,) lattice index when the pixel is a sample, else -1
+    map_x: np.ndarray  # (H, W) float32 lattice column coordinate of each pixel (cv2.remap)
+    map_y: np.ndarray  # (H, W) float32 lattice row coordinate of each pixel
 
     @classmethod
     def make(cls, intr: CameraIntrinsics) -> _RayGrid:
@@ -213,6 +215,10 @@ class _RayGrid:
         cell = (ci[:, None] * wc + cj[None, :]).reshape(-1)
         sample_of = np.full(H * W, -1, np.intp)
         sample_of[coarse] = np.arange(coarse.size)
+        lx = np.interp(np.arange(W), cols, np.arange(wc)).astype(np.float32)
+        ly = np.interp(np.arange(H), rows, np.arange(hc)).astype(np.float32)
+        map_x = np.ascontiguousarray(np.broadcast_to(lx[None, :], (H, W)))
+        map_y = np.ascontiguousarray(np.broadcast_to(ly[:, None], (H, W)))
         return cls(
             H,
             W,
@@ -223,6 +229,8 @@ class _RayGrid:
             (hc, wc),
             cell.astype(np.intp),
             sample_of,
+            map_x,
+            map_y,
         )
 
     def directions(
@@ -260,7 +268,7 @@ _FACE_COLUMNS = 15
 def _ray_grid(intr: CameraIntrinsics) -> _RayGrid:
     """The ray grid of an intrinsics, shared by every renderer (read-only arrays)."""
     g = _RayGrid.make(intr)
-    for a in (g.x, g.y, g.norm, g.coarse, g.cell, g.sample_of):
+    for a in (g.x, g.y, g.norm, g.coarse, g.cell, g.sample_of, g.map_x, g.map_y):
         a.setflags(write=False)
     return g
 
@@ -269,15 +277,16 @@ class Renderer:
     """Renders colour, noisy depth, instance ids and ground truth of a Scene.
 
     The Open3D ray-casting structure is built once per scene. Rays are cast adaptively: on a
-    lattice of every second row and column first; a pixel whose four surrounding lattice
-    samples hit the same planar face is solved exactly by intersecting its ray with that plane,
-    and only the others (about 3 % of a room frame: face borders and silhouettes) are cast.
-    The result equals a full cast except for features thinner than 2 pixels that fall wholly
-    between samples (`adaptive=False` casts every pixel).
+    lattice of every second row and column first (a quarter of the pixels); inside a cell whose
+    four samples hit one planar face, depth and texture coordinates follow exactly from the
+    samples (1/t, u/t, v/t and n . d are affine in the image over a plane), and only the other
+    pixels (about 3 % of a room frame: face borders and silhouettes) are cast. The result equals
+    a full cast except for features thinner than 2 pixels that fall wholly between samples
+    (`adaptive=False` casts every pixel).
 
     Colour: texture coordinates are affine over each face; the nearest texel is read from the
     mip level that matches the pixel's footprint, then shaded Lambert + ambient by the scene's
-    point light (per pixel, no cast shadows).
+    point light (exact at the samples and border pixels, bilinear in between; no cast shadows).
 
     Determinism: the noise of a render comes from np.random.SeedSequence([seed, frame_index]),
     so the same scene, seed, pose and frame_index always give identical bytes.
@@ -495,61 +504,21 @@ class Renderer:
         R = T_wc[:3, :3]
         o = T_wc[:3, 3].astype(np.float32)
         dx, dy, dz = grid.directions(R)
-        n_cast = 0
         t1 = time.perf_counter()
         if self.adaptive and H >= 2 and W >= 2:
-            face_c, t_c = self._cast(o, dx[grid.coarse], dy[grid.coarse], dz[grid.coarse])
-            n_cast += face_c.size
-            hc, wc = grid.coarse_shape
-            F = face_c.reshape(hc, wc)
-            same = (
-                (F[:-1, :-1] == F[1:, :-1])
-                & (F[:-1, :-1] == F[:-1, 1:])
-                & (F[:-1, :-1] == F[1:, 1:])
-            )
-            uniform = np.zeros((hc, wc), bool)
-            uniform[:-1, :-1] = same
-            cell = grid.cell
-            face = np.take(face_c, cell)
-            exact = ~np.take(uniform.reshape(-1), cell)
-            is_sample = grid.sample_of >= 0
-            exact &= ~is_sample
-            face[is_sample] = face_c  # lattice samples are exact already
-            idx = np.flatnonzero(exact)
-            face_e, t_e = self._cast(o, dx[idx], dy[idx], dz[idx])
-            n_cast += idx.size
-            face[idx] = face_e
-            # Plane intersection for every pixel (exact casts and samples are overwritten).
-            nx, ny, nz = (np.take(self._faces[k], face) for k in (_NX, _NY, _NZ))
-            ndd = nx * dx + ny * dy + nz * dz
-            ndo = nx * o[0] + ny * o[1] + nz * o[2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (np.take(self._faces[_D], face) - ndo) / ndd
-            t[is_sample] = t_c
-            t[idx] = t_e
+            face, t, u, v, ndd, shade, n_cast = self._adaptive(grid, o, (dx, dy, dz))
         else:
             face, t = self._cast(o, dx, dy, dz)
-            n_cast += face.size
-            nx, ny, nz = (np.take(self._faces[k], face) for k in (_NX, _NY, _NZ))
-            ndd = nx * dx + ny * dy + nz * dz
+            n_cast = int(face.size)
+            t = np.where(face != self._n_faces, t, np.float32(0.0))
+            u, v, ndd, shade = self._surface(face, t, o, (dx, dy, dz))
         t2 = time.perf_counter()
         hit = face != self._n_faces
-        t = np.where(hit, t, np.float32(np.nan))
-        depth_clean = t.reshape(H, W)
+        depth_clean = np.where(hit, t, np.float32(np.nan)).reshape(H, W)
         instance = np.take(self._face_instance, face).reshape(H, W)
-        cos_inc = (np.abs(ndd) / grid.norm).astype(np.float32)
-        image = self._shade(
-            face,
-            (nx, ny, nz),
-            ndd,
-            np.where(hit, t, np.float32(0.0)),
-            o,
-            (dx, dy, dz),
-            grid.norm,
-            cos_inc,
-            intr,
-        )
-        image = image.reshape(H, W, 3)
+        cos_inc = np.abs(ndd)
+        cos_inc /= grid.norm
+        image = self._shade(face, t, u, v, shade, grid.norm, cos_inc, intr).reshape(H, W, 3)
         if not hit.all():
             image[~hit.reshape(H, W)] = self._background
 
@@ -592,14 +561,108 @@ class Renderer:
 
     # ----------------------------------------------------------------------------------------
 
-    def _shade(
+    def _surface(
         self,
         face: np.ndarray,
-        normal: tuple[np.ndarray, np.ndarray, np.ndarray],
-        ndd: np.ndarray,
         t: np.ndarray,
         o: np.ndarray,
         d: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Exact surface quantities of rays that hit `face` at depth `t`.
+
+        Args:
+            face: (N,) face index (the sentinel for misses).
+            t: (N,) depth of the hit, metres (finite; 0 for misses).
+            o: (3,) camera centre, world.
+            d: (N,) x, y, z of the world ray directions (camera z component 1).
+
+        Returns:
+            u, v (texture coordinates, unwrapped), n . d (face normal . ray direction) and the
+            Lambert + ambient shade, each (N,) float32.
+        """
+        f32 = np.float32
+        tab = self._faces
+
+        def col(k: int) -> np.ndarray:
+            return np.take(tab[k], face)
+
+        nx, ny, nz = col(_NX), col(_NY), col(_NZ)
+        ndd = nx * d[0] + ny * d[1] + nz * d[2]
+        px = o[0] + d[0] * t
+        py = o[1] + d[1] * t
+        pz = o[2] + d[2] * t
+        u = col(_AU) * px + col(_AU + 1) * py + col(_AU + 2) * pz + col(_AU + 3)
+        v = col(_AV) * px + col(_AV + 1) * py + col(_AV + 2) * pz + col(_AV + 3)
+        # Lambert + ambient from the point light, normals turned toward the camera.
+        light = self.scene.light
+        lx = f32(light.position_m[0]) - px
+        ly = f32(light.position_m[1]) - py
+        lz = f32(light.position_m[2]) - pz
+        ndl = nx * lx + ny * ly + nz * lz
+        ndl /= np.sqrt(lx * lx + ly * ly + lz * lz) + f32(1e-9)
+        ndl *= np.where(ndd > 0, f32(-1.0), f32(1.0))
+        shade = f32(light.ambient) + f32(light.diffuse) * np.maximum(ndl, f32(0.0))
+        return u, v, ndd, shade
+
+    def _adaptive(
+        self, grid: _RayGrid, o: np.ndarray, d: tuple[np.ndarray, np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """Adaptive cast: the lattice, then exact rays only where a cell spans several faces.
+
+        Inside a cell whose four lattice samples hit one planar face, 1/t, u/t, v/t and n . d
+        are affine in the pixel coordinates, so bilinear interpolation of the samples gives
+        them exactly; the smooth shade is interpolated the same way.
+
+        Returns:
+            face, t, u, v, n . d, shade (each (N,)) and the number of rays cast.
+        """
+        f32 = np.float32
+        dx, dy, dz = d
+        c = grid.coarse
+        face_c, t_c = self._cast(o, dx[c], dy[c], dz[c])
+        hit_c = face_c != self._n_faces
+        t_c = np.where(hit_c, t_c, f32(0.0))
+        u_c, v_c, ndd_c, sh_c = self._surface(face_c, t_c, o, (dx[c], dy[c], dz[c]))
+        inv_c = np.zeros_like(t_c)
+        np.divide(f32(1.0), t_c, out=inv_c, where=hit_c)
+        hc, wc = grid.coarse_shape
+        up = [
+            cv2.remap(q.reshape(hc, wc), grid.map_x, grid.map_y, cv2.INTER_LINEAR).reshape(-1)
+            for q in (inv_c, u_c * inv_c, v_c * inv_c, ndd_c, sh_c)
+        ]
+        F = face_c.reshape(hc, wc)
+        same = (
+            (F[:-1, :-1] == F[1:, :-1]) & (F[:-1, :-1] == F[:-1, 1:]) & (F[:-1, :-1] == F[1:, 1:])
+        )
+        uniform = np.zeros((hc, wc), bool)
+        uniform[:-1, :-1] = same
+        face = np.take(face_c, grid.cell)
+        is_sample = grid.sample_of >= 0
+        exact = ~np.take(uniform.reshape(-1), grid.cell)
+        exact &= ~is_sample
+        face[is_sample] = face_c  # lattice samples are exact already
+        idx = np.flatnonzero(exact)
+        d_e = (dx[idx], dy[idx], dz[idx])
+        face_e, t_e = self._cast(o, *d_e)
+        t_e = np.where(face_e != self._n_faces, t_e, f32(0.0))
+        u_e, v_e, ndd_e, sh_e = self._surface(face_e, t_e, o, d_e)
+        face[idx] = face_e
+        inv, ut, vt, ndd, shade = up
+        t = np.zeros_like(inv)
+        np.divide(f32(1.0), inv, out=t, where=inv > 0)
+        t[is_sample] = t_c
+        u = ut * t
+        v = vt * t
+        t[idx], u[idx], v[idx], ndd[idx], shade[idx] = t_e, u_e, v_e, ndd_e, sh_e
+        return face, t, u, v, ndd, shade, int(face_c.size + idx.size)
+
+    def _shade(
+        self,
+        face: np.ndarray,
+        t: np.ndarray,
+        u: np.ndarray,
+        v: np.ndarray,
+        shade: np.ndarray,
         ray_norm: np.ndarray,
         cos_inc: np.ndarray,
         intr: CameraIntrinsics,
@@ -608,60 +671,35 @@ class Renderer:
 
         Args:
             face: (N,) face index per ray (the sentinel for misses).
-            normal: (N,) x, y, z of the face normals.
-            ndd: (N,) face normal . ray direction.
             t: (N,) depth of the hit (0 for misses), metres.
-            o: (3,) camera centre, world.
-            d: (N,) x, y, z of the world ray directions (camera z component 1).
+            u, v: (N,) texture coordinates (unwrapped; repeats are folded here).
+            shade: (N,) Lambert + ambient factor.
             ray_norm: (N,) length of the ray direction.
             cos_inc: (N,) |cos| of the incidence angle.
             intr: intrinsics (focal length for the mip footprint).
         """
         f32 = np.float32
         tab = self._faces
-
-        def col(k: int) -> np.ndarray:
-            return np.take(tab[k], face)
-
-        px = o[0] + d[0] * t
-        py = o[1] + d[1] * t
-        pz = o[2] + d[2] * t
-        u = col(_AU) * px
-        u += col(_AU + 1) * py
-        u += col(_AU + 2) * pz
-        u += col(_AU + 3)
-        v = col(_AV) * px
-        v += col(_AV + 1) * py
-        v += col(_AV + 2) * pz
-        v += col(_AV + 3)
         s = self._size
-        u -= np.floor(u)
-        v -= np.floor(v)
+        u = u - np.floor(u)
+        v = v - np.floor(v)
         x0 = np.minimum((u * s).astype(np.int32), s - 1)
         y0 = np.minimum((v * s).astype(np.int32), s - 1)
         # Mip level: log2 of the texels one pixel covers on the surface, rounded.
-        footprint = col(_DENSITY) * t
+        footprint = np.take(tab[_DENSITY], face) * t
         footprint *= ray_norm
         footprint /= np.maximum(cos_inc, f32(0.25)) * f32(intr.fx)
         level = np.zeros(t.shape[0], np.int32)
         for k in range(1, self._n_levels):
             level += footprint > f32(2.0 ** (k - 0.5))
         sk = np.right_shift(np.int32(s), level)
-        idx = (col(_MATERIAL).astype(np.int32) * sk + (y0 >> level)) * sk + (x0 >> level)
+        mat = np.take(tab[_MATERIAL], face).astype(np.int32)
+        idx = (mat * sk + (y0 >> level)) * sk + (x0 >> level)
         idx += np.take(self._level_offset, level)
         # cv2 works row by row: give it image-shaped (H, W, C) arrays, not (N, 1, C).
         rows = intr.height
         bgra = np.take(self._atlas, idx).view(np.uint8).reshape(rows, -1, 4)
         albedo = cv2.cvtColor(bgra, cv2.COLOR_BGRA2BGR)
-        # Lambert + ambient from the point light, normals turned toward the camera.
-        light = self.scene.light
-        lx = f32(light.position_m[0]) - px
-        ly = f32(light.position_m[1]) - py
-        lz = f32(light.position_m[2]) - pz
-        ndl = normal[0] * lx + normal[1] * ly + normal[2] * lz
-        ndl /= np.sqrt(lx * lx + ly * ly + lz * lz) + f32(1e-9)
-        ndl *= np.where(ndd > 0, f32(-1.0), f32(1.0))
-        shade = f32(light.ambient) + f32(light.diffuse) * np.maximum(ndl, f32(0.0))
         s8 = np.clip(shade * f32(128.0), 0, 255).astype(np.uint8).reshape(rows, -1)
         return cv2.multiply(albedo, cv2.merge([s8, s8, s8]), scale=1.0 / 128.0).reshape(-1, 3)
 
