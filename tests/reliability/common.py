@@ -146,7 +146,8 @@ class LoopPublisher:
     ) -> None:
         from drivers.replay import ReplaySource
 
-        with ReplaySource(recording, realtime=False, robot=robot) as src:
+        src = ReplaySource(recording, realtime=False, robot=robot)
+        with src:
             self.frames = [src.read() for _ in range(len(src))]
         self.rate_hz = rate_hz
         self.pub = session.declare_publisher(keys.camera_rgbd(robot))

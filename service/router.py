@@ -1,0 +1,95 @@
+"""``perception router``: the Zenoh router of the wheelchair, where TLS and ACL are enforced."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from schemas import keys
+from service import sdnotify
+
+log = logging.getLogger(__name__)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Options of ``perception router``."""
+    from service.bus import add_log_arg, add_zenoh_args
+
+    ap = argparse.ArgumentParser(prog="perception router", description=__doc__)
+    ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (liveliness token)")
+    ap.add_argument(
+        "--status-period",
+        type=float,
+        default=30.0,
+        help="seconds between status log lines (0: never)",
+    )
+    add_zenoh_args(ap)
+    add_log_arg(ap)
+    return ap
+
+
+def run(session: Any, stop: threading.Event, *, robot: str, status_period_s: float) -> None:
+    """Hold the router session open until ``stop``: liveliness, systemd readiness, watchdog.
+
+    Args:
+        session: an open Zenoh session in router mode.
+        stop: set to return.
+        robot: robot id of the liveliness token ``wheelchair/<robot>/alive/router``.
+        status_period_s: period of the status log line, seconds (0: never).
+    """
+    token = session.liveliness().declare_token(keys.alive(robot, "router"))
+    sdnotify.notify_ready(status=f"routing zid={session.info.zid()}")
+    sdnotify.start_watchdog(stop, healthy=lambda: not session.is_closed())
+    log.info("event=router_ready zid=%s", session.info.zid())
+    try:
+        while not stop.wait(status_period_s or None):
+            routers = list(session.info.routers_zid())
+            peers = list(session.info.peers_zid())
+            log.info("event=router_status routers=%d peers=%d", len(routers), len(peers))
+    finally:
+        sdnotify.notify_stopping()
+        token.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``perception router --zenoh-config CERTS/zenoh-router.json5``."""
+    from service.bus import open_session, setup_logging
+
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    if args.mode is None:
+        args.mode = "router"
+    elif args.mode != "router":
+        print("perception router: --mode must be router", file=sys.stderr)
+        return 2
+    if args.zenoh_config is not None and not Path(args.zenoh_config).exists():
+        print(f"perception router: {args.zenoh_config} does not exist", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+
+    def _handler(signum: int, _frame: Any) -> None:
+        log.info("event=signal signum=%d", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    try:
+        session = open_session(args)
+    except Exception as exc:  # zenoh raises ZError on a bad config, a busy port, a bad cert
+        print(f"perception router: cannot open the router: {exc}", file=sys.stderr)
+        return 1
+    try:
+        run(session, stop, robot=args.robot, status_period_s=args.status_period)
+    finally:
+        session.close()
+    log.info("event=router_stop")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
