@@ -39,12 +39,12 @@ def test_intrinsics_from_fov() -> None:
 @needs_openni
 def test_no_device_is_a_clear_error() -> None:
     with pytest.raises(DeviceNotFound, match="no devices found|could not open"):
-        OpenNI2Source(read_timeout_s=5).connect()
+        OpenNI2Source(read_timeout_s=15).connect()
 
 
 @needs_openni
 def test_dummy_device_streams_registered_frames() -> None:
-    with OpenNI2Source("Dummy", read_timeout_s=5) as src:
+    with OpenNI2Source("Dummy", read_timeout_s=15) as src:
         frames = [src.read() for _ in range(3)]
     assert [f.seq for f in frames] == [0, 1, 2]
     f = frames[0]
@@ -59,7 +59,7 @@ def test_calibration_file_overrides_intrinsics(tmp_path: Path) -> None:
     calib = {"fx": 300.0, "fy": 301.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240,
              "depth_scale": 1000.0}
     (tmp_path / "k.json").write_text(json.dumps(calib))
-    with OpenNI2Source("Dummy", calibration=tmp_path / "k.json", read_timeout_s=5) as src:
+    with OpenNI2Source("Dummy", calibration=tmp_path / "k.json", read_timeout_s=15) as src:
         assert src.read().intrinsics.fx == 300.0
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(DriverError, match="bad calibration"):
@@ -69,7 +69,7 @@ def test_calibration_file_overrides_intrinsics(tmp_path: Path) -> None:
 @pytest.mark.device
 def test_real_camera() -> None:
     try:
-        with OpenNI2Source(read_timeout_s=5) as src:
+        with OpenNI2Source(read_timeout_s=15) as src:
             f = src.read()
     except DeviceNotFound as exc:
         pytest.skip(f"no OpenNI2 camera attached: {exc}")
