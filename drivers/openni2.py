@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -35,13 +36,21 @@ def find_openni2_lib() -> str:
     )
 
 
-def intrinsics_from_fov(width: int, height: int, hfov_rad: float, vfov_rad: float | None,
-                        depth_scale: float = 1000.0) -> CameraIntrinsics:
+def intrinsics_from_fov(
+    width: int, height: int, hfov_rad: float, vfov_rad: float | None, depth_scale: float = 1000.0
+) -> CameraIntrinsics:
     """Pinhole intrinsics from the field of view the device reports."""
     fx = width / (2.0 * math.tan(hfov_rad / 2.0))
     fy = height / (2.0 * math.tan(vfov_rad / 2.0)) if vfov_rad else fx
-    return CameraIntrinsics(fx=fx, fy=fy, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0,
-                            width=width, height=height, depth_scale=depth_scale)
+    return CameraIntrinsics(
+        fx=fx,
+        fy=fy,
+        cx=(width - 1) / 2.0,
+        cy=(height - 1) / 2.0,
+        width=width,
+        height=height,
+        depth_scale=depth_scale,
+    )
 
 
 def _put_latest(q: Any, item: Any) -> None:
@@ -49,18 +58,22 @@ def _put_latest(q: Any, item: Any) -> None:
     try:
         q.put_nowait(item)
     except queue.Full:
-        try:
+        with contextlib.suppress(queue.Empty):
             q.get_nowait()
-        except queue.Empty:
-            pass
-        try:
+        with contextlib.suppress(queue.Full):
             q.put_nowait(item)
-        except queue.Full:
-            pass
 
 
-def _device_loop(uri: str | None, oni_file: str | None, width: int, height: int, fps: int,
-                 calibration: dict[str, Any] | None, out: Any, stop: Any) -> None:
+def _device_loop(
+    uri: str | None,
+    oni_file: str | None,
+    width: int,
+    height: int,
+    fps: int,
+    calibration: dict[str, Any] | None,
+    out: Any,
+    stop: Any,
+) -> None:
     """Child process: open the device, stream registered, synchronized pairs into ``out``."""
     try:
         from openni import openni2
@@ -85,16 +98,22 @@ def _device_loop(uri: str | None, oni_file: str | None, width: int, height: int,
         depth = dev.create_depth_stream()
         color = dev.create_color_stream()
         if not oni_file:
-            for stream, fmt in ((depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
-                                (color, openni2.PIXEL_FORMAT_RGB888)):
+            for stream, fmt in (
+                (depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
+                (color, openni2.PIXEL_FORMAT_RGB888),
+            ):
                 try:
-                    stream.set_video_mode(openni2.VideoMode(
-                        pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps))
+                    stream.set_video_mode(
+                        openni2.VideoMode(
+                            pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps
+                        )
+                    )
                 except Exception as exc:  # keep the device's own mode
                     out.put(("warning", f"video mode {width}x{height}@{fps} refused: {exc}"))
             try:
                 if dev.is_image_registration_mode_supported(
-                        openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR):
+                    openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR
+                ):
                     dev.set_image_registration_mode(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR)
                 else:
                     out.put(("warning", "depth-to-color registration not supported"))
@@ -163,10 +182,19 @@ class OpenNI2Source(RgbdSource):
         mount: camera-to-base transform to put in every frame.
     """
 
-    def __init__(self, uri: str | None = None, *, oni_file: Path | str | None = None,
-                 width: int = 640, height: int = 480, fps: int = 30,
-                 calibration: Path | str | None = None, mount: CameraMount | None = None,
-                 robot: str = "jiaolong", read_timeout_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        uri: str | None = None,
+        *,
+        oni_file: Path | str | None = None,
+        width: int = 640,
+        height: int = 480,
+        fps: int = 30,
+        calibration: Path | str | None = None,
+        mount: CameraMount | None = None,
+        robot: str = "jiaolong",
+        read_timeout_s: float = 3.0,
+    ) -> None:
         self.uri = uri
         self.oni_file = str(oni_file) if oni_file else None
         self.width, self.height, self.fps = width, height, fps
@@ -197,17 +225,32 @@ class OpenNI2Source(RgbdSource):
         self._queue = ctx.Queue(maxsize=4)
         self._stop = ctx.Event()
         self._proc = ctx.Process(
-            target=_device_loop, name="openni2-device", daemon=True,
-            args=(self.uri, self.oni_file, self.width, self.height, self.fps, calib,
-                  self._queue, self._stop),
+            target=_device_loop,
+            name="openni2-device",
+            daemon=True,
+            args=(
+                self.uri,
+                self.oni_file,
+                self.width,
+                self.height,
+                self.fps,
+                calib,
+                self._queue,
+                self._stop,
+            ),
         )
         self._proc.start()
         while self.intrinsics is None:
             kind, payload = self._next(timeout_s=max(self.read_timeout_s, 10.0))
             if kind == "intrinsics":
                 self.intrinsics = CameraIntrinsics(**payload)
-        log.info("event=openni2_open uri=%s file=%s size=%dx%d", self.uri, self.oni_file,
-                 self.intrinsics.width, self.intrinsics.height)
+        log.info(
+            "event=openni2_open uri=%s file=%s size=%dx%d",
+            self.uri,
+            self.oni_file,
+            self.intrinsics.width,
+            self.intrinsics.height,
+        )
 
     def _next(self, timeout_s: float) -> tuple[str, Any]:
         deadline = time.monotonic() + timeout_s
@@ -216,8 +259,9 @@ class OpenNI2Source(RgbdSource):
                 kind, *rest = self._queue.get(timeout=max(0.05, deadline - time.monotonic()))
             except queue.Empty:
                 if self._proc is not None and not self._proc.is_alive():
-                    raise DriverError(f"OpenNI2 device process died (exit {self._proc.exitcode})"
-                                      ) from None
+                    raise DriverError(
+                        f"OpenNI2 device process died (exit {self._proc.exitcode})"
+                    ) from None
                 if time.monotonic() >= deadline:
                     raise DriverError(f"no frame from OpenNI2 in {timeout_s:.1f} s") from None
                 continue
@@ -244,9 +288,17 @@ class OpenNI2Source(RgbdSource):
             raise DriverError("OpenNI2 source is not connected")
         _, (stamp_ns, color, depth) = self._next(self.read_timeout_s)
         k = self.intrinsics
-        frame = RgbdFrame(robot=self.robot, seq=self._seq, stamp_ns=stamp_ns, intrinsics=k,
-                          color_shape=(k.height, k.width, 3), color=color,
-                          depth_shape=(k.height, k.width), depth=depth, mount=self.mount)
+        frame = RgbdFrame(
+            robot=self.robot,
+            seq=self._seq,
+            stamp_ns=stamp_ns,
+            intrinsics=k,
+            color_shape=(k.height, k.width, 3),
+            color=color,
+            depth_shape=(k.height, k.width),
+            depth=depth,
+            mount=self.mount,
+        )
         self._seq += 1
         return frame
 

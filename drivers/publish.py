@@ -40,8 +40,15 @@ class Pacer:
             self._next = time.monotonic()
 
 
-def run_publisher(session: Any, source: RgbdSource, *, robot: str, rate_hz: float | None,
-                  stop: threading.Event, max_frames: int | None = None) -> int:
+def run_publisher(
+    session: Any,
+    source: RgbdSource,
+    *,
+    robot: str,
+    rate_hz: float | None,
+    stop: threading.Event,
+    max_frames: int | None = None,
+) -> int:
     """Read frames from an open source and publish them until ``stop`` or the end.
 
     Returns:
@@ -73,11 +80,23 @@ def run_publisher(session: Any, source: RgbdSource, *, robot: str, rate_hz: floa
             now = time.monotonic()
             if now - window_t >= 1.0:
                 fps = window_n / (now - window_t)
-                metrics_pub.put(encode(Metrics(
-                    robot=robot, component="capture", stamp_ns=time.time_ns(),
-                    uptime_s=now - t_start, fps_in=fps, fps_out=fps, frames_in=sent,
-                    frames_out=sent, dropped=pacer.late, queue_depth=0,
-                    errors={"read": errors} if errors else {})))
+                metrics_pub.put(
+                    encode(
+                        Metrics(
+                            robot=robot,
+                            component="capture",
+                            stamp_ns=time.time_ns(),
+                            uptime_s=now - t_start,
+                            fps_in=fps,
+                            fps_out=fps,
+                            frames_in=sent,
+                            frames_out=sent,
+                            dropped=pacer.late,
+                            queue_depth=0,
+                            errors={"read": errors} if errors else {},
+                        )
+                    )
+                )
                 window_t, window_n = now, 0
             pacer.wait(stop)
     finally:
@@ -115,8 +134,14 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
     session = open_session(args)
     try:
         with source:
-            n = run_publisher(session, source, robot=robot, rate_hz=rate, stop=stop,
-                              max_frames=getattr(args, "frames", None))
+            n = run_publisher(
+                session,
+                source,
+                robot=robot,
+                rate_hz=rate,
+                stop=stop,
+                max_frames=getattr(args, "frames", None),
+            )
         log.info("event=capture_done frames=%d", n)
         return 0
     except DriverError as exc:

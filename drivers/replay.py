@@ -19,8 +19,9 @@ log = logging.getLogger(__name__)
 
 # TUM RGB-D's Freiburg 1 camera, used when a TUM folder carries no intrinsics.json; its depth
 # PNGs are scaled by 5000 per metre.
-TUM_FR1 = CameraIntrinsics(fx=517.3, fy=516.5, cx=318.6, cy=255.3, width=640, height=480,
-                           depth_scale=5000.0)
+TUM_FR1 = CameraIntrinsics(
+    fx=517.3, fy=516.5, cx=318.6, cy=255.3, width=640, height=480, depth_scale=5000.0
+)
 MAX_ASSOCIATION_DT_S = 0.02
 
 
@@ -107,8 +108,15 @@ class ReplaySource(RgbdSource):
         robot: robot id put in the frames.
     """
 
-    def __init__(self, path: Path | str, *, realtime: bool = True, speed: float = 1.0,
-                 loop: bool = False, robot: str = "jiaolong") -> None:
+    def __init__(
+        self,
+        path: Path | str,
+        *,
+        realtime: bool = True,
+        speed: float = 1.0,
+        loop: bool = False,
+        robot: str = "jiaolong",
+    ) -> None:
         self.path = Path(path)
         self.realtime = realtime
         self.speed = speed
@@ -198,8 +206,15 @@ class ReplaySource(RgbdSource):
         assert intr is not None
         self._i += 1
         self._pace(stamp_s)
-        frame = RgbdFrame.from_arrays(color, depth, intr, seq=self._seq, stamp_ns=time.time_ns(),
-                                      robot=self.robot, mount=self.mount)
+        frame = RgbdFrame.from_arrays(
+            color,
+            depth,
+            intr,
+            seq=self._seq,
+            stamp_ns=time.time_ns(),
+            robot=self.robot,
+            mount=self.mount,
+        )
         self._seq += 1
         return frame
 
@@ -244,8 +259,10 @@ class _BagFrames:
                     colors.append((stamp, img))
                 else:
                     depths.append((stamp, *_depth_mm(img, msg.encoding)))
-        pairs = associate([(t, str(i)) for i, (t, _) in enumerate(colors)],
-                          [(t, str(i)) for i, (t, _, _) in enumerate(depths)])
+        pairs = associate(
+            [(t, str(i)) for i, (t, _) in enumerate(colors)],
+            [(t, str(i)) for i, (t, _, _) in enumerate(depths)],
+        )
         if not pairs:
             raise DriverError(f"{path}: no associated color/depth image pairs")
         for t, ci, di in pairs:

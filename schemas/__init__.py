@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+from schemas.control import (
+    ControllerStatus,
+    ControlMode,
+    Odometry,
+    UserCommand,
+    VelocityCommand,
+)
 from schemas.detections import (
     BedInfo,
     DeskInfo,
@@ -12,33 +19,26 @@ from schemas.detections import (
     Pose2D,
     StageStats,
 )
-from schemas.control import (
-    ControllerStatus,
-    ControlMode,
-    Odometry,
-    UserCommand,
-    VelocityCommand,
-)
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 from schemas.wire import WireError, decode, encode
 
 __all__ = [
-    "ControlMode",
-    "ControllerStatus",
-    "Odometry",
-    "UserCommand",
-    "VelocityCommand",
     "BedInfo",
     "CameraIntrinsics",
     "CameraMount",
+    "ControlMode",
+    "ControllerStatus",
     "DeskInfo",
     "Detection",
     "DetectionSet",
     "DoorInfo",
     "Metrics",
+    "Odometry",
     "Pose2D",
     "RgbdFrame",
     "StageStats",
+    "UserCommand",
+    "VelocityCommand",
     "WireError",
     "decode",
     "encode",

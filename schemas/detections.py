@@ -49,7 +49,9 @@ class DeskInfo(WireModel):
 class BedInfo(WireModel):
     """What the chair needs to know about a bed."""
 
-    free_side: str = Field(description="Which long side is free to accost: 'left', 'right', 'none'.")
+    free_side: str = Field(
+        description="Which long side is free to accost: 'left', 'right', 'none'."
+    )
     free_space_m: float = Field(description="Free floor width beside that side, metres.")
     accostable: bool = Field(description="True when the chair fits alongside.")
     approach: Pose2D | None = Field(default=None, description="Parking pose alongside the bed.")
@@ -145,8 +147,6 @@ class Metrics(WireModel):
     stages: dict[str, StageStats] = Field(
         default_factory=dict, description="Per-stage processing time."
     )
-    errors: dict[str, int] = Field(
-        default_factory=dict, description="Errors since start, by kind."
-    )
+    errors: dict[str, int] = Field(default_factory=dict, description="Errors since start, by kind.")
     rss_mb: float = Field(default=0.0, ge=0, description="Resident memory, MiB.")
     cpu_percent: float = Field(default=0.0, ge=0, description="CPU use over the window, percent.")

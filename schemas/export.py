@@ -46,8 +46,11 @@ def stale_files(directory: Path = JSON_DIR) -> list[str]:
     """Names of schema files that are missing, different or extra in ``directory``."""
     want = render_all()
     have = {p.name for p in directory.glob("*.json")} if directory.exists() else set()
-    bad = [n for n, text in want.items() if not (directory / n).exists()
-           or (directory / n).read_text() != text]
+    bad = [
+        n
+        for n, text in want.items()
+        if not (directory / n).exists() or (directory / n).read_text() != text
+    ]
     return sorted(bad + sorted(have - set(want)))
 
 
@@ -60,8 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.check:
         stale = stale_files(args.out)
         if stale:
-            print(f"stale JSON schemas in {args.out}: {', '.join(stale)}; "
-                  "run `perception schemas` to regenerate", file=sys.stderr)
+            print(
+                f"stale JSON schemas in {args.out}: {', '.join(stale)}; "
+                "run `perception schemas` to regenerate",
+                file=sys.stderr,
+            )
             return 1
         print(f"{len(MESSAGES)} JSON schemas in {args.out} are current")
         return 0

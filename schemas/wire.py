@@ -119,8 +119,13 @@ def _unpack(payload: bytes | bytearray | memoryview, limit: int) -> Any:
             max_map_len=1024,
             max_ext_len=0,
         )
-    except (ValueError, TypeError, msgpack.ExtraData, msgpack.FormatError,
-            msgpack.StackError) as exc:
+    except (
+        ValueError,
+        TypeError,
+        msgpack.ExtraData,
+        msgpack.FormatError,
+        msgpack.StackError,
+    ) as exc:
         raise WireError("payload", f"not a valid msgpack message ({exc})") from None
     except Exception as exc:  # msgpack raises a few odd types on corrupt input
         raise WireError("payload", f"not a valid msgpack message ({type(exc).__name__})") from None

@@ -16,8 +16,10 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``perception bench <which> [options]``."""
     args = sys.argv[1:] if argv is None else list(argv)
     if not args or args[0] not in BENCHES:
-        print(f"usage: perception bench {{{'|'.join(BENCHES)}}} [--out DIR] [--quick]",
-              file=sys.stderr)
+        print(
+            f"usage: perception bench {{{'|'.join(BENCHES)}}} [--out DIR] [--quick]",
+            file=sys.stderr,
+        )
         return 2
     module = importlib.import_module(BENCHES[args[0]])
     return int(module.main(args[1:]) or 0)

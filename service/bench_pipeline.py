@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
@@ -22,11 +23,24 @@ log = logging.getLogger(__name__)
 # The thesis's 3D stage as written (§5.4.1) through Open3D, with the radius filter the GUIDE
 # measured as the thesis baseline (16 neighbours in 5 cm: 50 in 50 cm costs seconds a frame).
 THESIS_LOCATE: dict[str, Any] = {
-    "extraction": {"method": "open3d", "passthrough_max_m": 4.0, "selection": "largest",
-                   "nb_points": 16, "radius": 0.05}
+    "extraction": {
+        "method": "open3d",
+        "passthrough_max_m": 4.0,
+        "selection": "largest",
+        "nb_points": 16,
+        "radius": 0.05,
+    }
 }
-STAGE_ORDER = ("2d.features", "2d.quantization", "2d.svm", "2d.matching", "2d.homography",
-               "3d.prepare", "3d.objects", "total")
+STAGE_ORDER = (
+    "2d.features",
+    "2d.quantization",
+    "2d.svm",
+    "2d.matching",
+    "2d.homography",
+    "3d.prepare",
+    "3d.objects",
+    "total",
+)
 
 
 def _single_thread() -> None:
@@ -43,8 +57,9 @@ def _single_thread() -> None:
         pass
 
 
-def stage_costs(model: Path, recording: Path, frames: int, locate: dict[str, Any] | None = None,
-                every: int = 1) -> dict[str, Any]:
+def stage_costs(
+    model: Path, recording: Path, frames: int, locate: dict[str, Any] | None = None, every: int = 1
+) -> dict[str, Any]:
     """Per-stage time of the pure pipeline, one frame at a time, one thread."""
     from tqdm import tqdm
 
@@ -64,16 +79,30 @@ def stage_costs(model: Path, recording: Path, frames: int, locate: dict[str, Any
         n_objects.append(len(ds.detections))
         for k, v in ds.timings_ms.items():
             per_stage.setdefault(k, []).append(v)
-    table = {k: {"mean_ms": float(np.mean(v)), "p50_ms": float(np.percentile(v, 50)),
-                 "p95_ms": float(np.percentile(v, 95))} for k, v in per_stage.items()}
-    return {"frames": len(wall), "objects_per_frame": float(np.mean(n_objects)),
-            "frame_ms": {"mean": float(np.mean(wall)), "p50": float(np.percentile(wall, 50)),
-                         "p95": float(np.percentile(wall, 95))},
-            "fps_one_core": 1000.0 / float(np.mean(wall)), "stages": table}
+    table = {
+        k: {
+            "mean_ms": float(np.mean(v)),
+            "p50_ms": float(np.percentile(v, 50)),
+            "p95_ms": float(np.percentile(v, 95)),
+        }
+        for k, v in per_stage.items()
+    }
+    return {
+        "frames": len(wall),
+        "objects_per_frame": float(np.mean(n_objects)),
+        "frame_ms": {
+            "mean": float(np.mean(wall)),
+            "p50": float(np.percentile(wall, 50)),
+            "p95": float(np.percentile(wall, 95)),
+        },
+        "fps_one_core": 1000.0 / float(np.mean(wall)),
+        "stages": table,
+    }
 
 
-def end_to_end(model: Path, recording: Path, duration_s: float, rate_hz: float | None,
-               workers: int) -> dict[str, Any]:
+def end_to_end(
+    model: Path, recording: Path, duration_s: float, rate_hz: float | None, workers: int
+) -> dict[str, Any]:
     """Replay → ``perception serve`` → this process's subscriber, all real processes."""
     import subprocess
     import sys
@@ -98,22 +127,39 @@ def end_to_end(model: Path, recording: Path, duration_s: float, rate_hz: float |
         with lock:
             metrics.append(decode(bytes(sample.payload.to_bytes()), Metrics))
 
-    subs = [session.declare_subscriber(keys.detections(), on_sets),
-            session.declare_subscriber(keys.metrics(), on_metrics)]
+    subs = [
+        session.declare_subscriber(keys.detections(), on_sets),
+        session.declare_subscriber(keys.metrics(), on_metrics),
+    ]
     exe = [sys.executable, "-m", "service.cli"]
     common = ["--connect", hub, "--log-level", "WARNING"]
-    serve = subprocess.Popen([*exe, "serve", "--model", str(model), "--workers", str(workers),
-                              "--max-age-ms", "1000", *common])
+    serve = subprocess.Popen(
+        [
+            *exe,
+            "serve",
+            "--model",
+            str(model),
+            "--workers",
+            str(workers),
+            "--max-age-ms",
+            "1000",
+            *common,
+        ]
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
-            names = {str(r.ok.key_expr).rsplit("/", 1)[-1]
-                     for r in session.liveliness().get(keys.alive(), timeout=0.5) if r.ok}
+            names = {
+                str(r.ok.key_expr).rsplit("/", 1)[-1]
+                for r in session.liveliness().get(keys.alive(), timeout=0.5)
+                if r.ok
+            }
             if {f"serve-worker-{i}" for i in range(workers)} <= names:
                 break
         rate = ["--rate", str(rate_hz)] if rate_hz else ["--fast"]
-        capture = subprocess.Popen([*exe, "capture", "replay", str(recording), *rate, "--loop",
-                                    *common])
+        capture = subprocess.Popen(
+            [*exe, "capture", "replay", str(recording), *rate, "--loop", *common]
+        )
         time.sleep(3.0)  # warm-up: first frames, caches
         with lock:
             lat.clear()
@@ -146,13 +192,21 @@ def end_to_end(model: Path, recording: Path, duration_s: float, rate_hz: float |
     frames_out = m1.frames_out - m0.frames_out
     arr = np.asarray(latency or [np.nan])
     return {
-        "rate_hz": rate_hz, "workers": workers, "duration_s": elapsed,
-        "fps_in": frames_in / elapsed, "fps_out": frames_out / elapsed,
-        "dropped": m1.dropped - m0.dropped, "stale": m1.stale - m0.stale,
-        "latency_ms": {"p50": float(np.nanpercentile(arr, 50)),
-                       "p95": float(np.nanpercentile(arr, 95)),
-                       "p99": float(np.nanpercentile(arr, 99))},
-        "cpu_percent": cpu, "rss_mb_peak": rss_peak, "errors": m1.errors,
+        "rate_hz": rate_hz,
+        "workers": workers,
+        "duration_s": elapsed,
+        "fps_in": frames_in / elapsed,
+        "fps_out": frames_out / elapsed,
+        "dropped": m1.dropped - m0.dropped,
+        "stale": m1.stale - m0.stale,
+        "latency_ms": {
+            "p50": float(np.nanpercentile(arr, 50)),
+            "p95": float(np.nanpercentile(arr, 95)),
+            "p99": float(np.nanpercentile(arr, 99)),
+        },
+        "cpu_percent": cpu,
+        "rss_mb_peak": rss_peak,
+        "errors": m1.errors,
     }
 
 
@@ -180,10 +234,8 @@ def _cpu_seconds(pid: int) -> float:
 def _rss_mb(pid: int) -> float:
     total = 0.0
     for p in _procs(pid):
-        try:
+        with contextlib.suppress(Exception):
             total += p.memory_info().rss / 2**20
-        except Exception:
-            pass
     return total
 
 
@@ -255,13 +307,19 @@ def _machine() -> dict[str, Any]:
     import os
     import platform
 
-    return {"cpus": os.cpu_count(), "python": platform.python_version(),
-            "load_avg_1m": os.getloadavg()[0]}
+    return {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_avg_1m": os.getloadavg()[0],
+    }
 
 
 def report(r: dict[str, Any]) -> str:
     """The figures as a Markdown table."""
-    lines = ["| stage | ours mean ms | ours p95 ms | thesis baseline mean ms |", "|---|---|---|---|"]
+    lines = [
+        "| stage | ours mean ms | ours p95 ms | thesis baseline mean ms |",
+        "|---|---|---|---|",
+    ]
     for s in STAGE_ORDER:
         a = r["ours"]["stages"].get(s)
         b = r["thesis_baseline"]["stages"].get(s)
@@ -269,14 +327,21 @@ def report(r: dict[str, Any]) -> str:
             continue
         lines.append(f"| {s} | {a['mean_ms']:.1f} | {a['p95_ms']:.1f} | {b['mean_ms']:.1f} |")
     e, f = r["e2e_30hz"], r["e2e_fast"]
-    lines += ["", "| end to end | fps in | fps out | dropped | p50 ms | p95 ms | p99 ms | CPU % | "
-              "RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| end to end | fps in | fps out | dropped | p50 ms | p95 ms | p99 ms | CPU % | RSS MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, x in (("30 Hz replay", e), ("as fast as possible", f)):
-        lines.append(f"| {name} | {x['fps_in']:.1f} | {x['fps_out']:.1f} | {x['dropped']} | "
-                     f"{x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
-                     f"{x['latency_ms']['p99']:.0f} | {x['cpu_percent']:.0f} | "
-                     f"{x['rss_mb_peak']:.0f} |")
-    lines.append(f"\ncapacity vs the sequential thesis baseline: "
-                 f"{r['capacity_ratio_vs_thesis']:.1f}× (load average at start "
-                 f"{r['machine']['load_avg_1m']:.1f})")
+        lines.append(
+            f"| {name} | {x['fps_in']:.1f} | {x['fps_out']:.1f} | {x['dropped']} | "
+            f"{x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
+            f"{x['latency_ms']['p99']:.0f} | {x['cpu_percent']:.0f} | "
+            f"{x['rss_mb_peak']:.0f} |"
+        )
+    lines.append(
+        f"\ncapacity vs the sequential thesis baseline: "
+        f"{r['capacity_ratio_vs_thesis']:.1f}× (load average at start "
+        f"{r['machine']['load_avg_1m']:.1f})"
+    )
     return "\n".join(lines)

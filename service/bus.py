@@ -25,26 +25,49 @@ _log_started = False
 def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
     """The Zenoh options every command takes: ``--zenoh-config``, ``--connect``, ``--listen``."""
     g = ap.add_argument_group("zenoh")
-    g.add_argument("--zenoh-config", type=Path, default=None,
-                   help="Zenoh JSON5 config file (default: deploy/zenoh/local.json5 behaviour)")
-    g.add_argument("--mode", choices=("peer", "client", "router"), default=None,
-                   help="Zenoh mode (overrides the config file)")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="Zenoh JSON5 config file (default: deploy/zenoh/local.json5 behaviour)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help="Zenoh mode (overrides the config file)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
 
 
 def add_log_arg(ap: argparse.ArgumentParser) -> None:
     """``--log-level`` for every command."""
-    ap.add_argument("--log-level", default="INFO",
-                    choices=("DEBUG", "INFO", "WARNING", "ERROR"), help="logging level")
+    ap.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging level",
+    )
 
 
 def setup_logging(level: str) -> None:
     """One line per event, key=value fields: journald-friendly."""
-    logging.basicConfig(level=getattr(logging, level),
-                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    logging.basicConfig(
+        level=getattr(logging, level), format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
 
 
 def zenoh_config(
@@ -81,8 +104,11 @@ def zenoh_config(
         conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if not listen and config_file is None and all("127.0.0.1" in e or "[::1]" in e
-                                                      for e in connect):
+        if (
+            not listen
+            and config_file is None
+            and all("127.0.0.1" in e or "[::1]" in e for e in connect)
+        ):
             # A loopback-only setup stays on loopback (never bind every interface).
             conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     if listen:
@@ -105,8 +131,7 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
     if not _log_started:
         zenoh.init_log_from_env_or("error")
         _log_started = True
-    conf = zenoh_config(args.zenoh_config, mode=args.mode, connect=args.connect,
-                        listen=args.listen)
+    conf = zenoh_config(args.zenoh_config, mode=args.mode, connect=args.connect, listen=args.listen)
     session = zenoh.open(conf)
     log.info("event=zenoh_open zid=%s", session.info.zid())
     return session

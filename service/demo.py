@@ -51,8 +51,9 @@ def demo_model(progress: bool = True) -> Path:
         write_training_views(views, labels=DEMO_LABELS)
     print(f"training the 2D model (first use only) into {model_dir} …", flush=True)
     model_dir.parent.mkdir(parents=True, exist_ok=True)
-    rc = train_main([str(views), "--out", str(model_dir),
-                     "--descriptor", str(MODEL_RECIPE["descriptor"])])
+    rc = train_main(
+        [str(views), "--out", str(model_dir), "--descriptor", str(MODEL_RECIPE["descriptor"])]
+    )
     if rc != 0:
         raise SystemExit(f"training the demo model failed (exit {rc})")
     return model_dir
@@ -146,22 +147,29 @@ def summary(view: ConsoleView, duration_s: float) -> str:
     """The end-of-demo report: rates, drops, latency, and sizes beside the ground truth."""
     m = view.metrics
     lat = np.asarray(view.latency_ms) if view.latency_ms else np.asarray([np.nan])
-    lines = ["", "=== demo summary ===",
-             f"detection sets received: {view.sets} in {duration_s:.1f} s "
-             f"({view.sets / max(duration_s, 1e-9):.1f} per s), out of order: {view.out_of_order}",
-             f"capture-to-detection latency: p50 {np.nanpercentile(lat, 50):.0f} ms, "
-             f"p95 {np.nanpercentile(lat, 95):.0f} ms"]
+    lines = [
+        "",
+        "=== demo summary ===",
+        f"detection sets received: {view.sets} in {duration_s:.1f} s "
+        f"({view.sets / max(duration_s, 1e-9):.1f} per s), out of order: {view.out_of_order}",
+        f"capture-to-detection latency: p50 {np.nanpercentile(lat, 50):.0f} ms, "
+        f"p95 {np.nanpercentile(lat, 95):.0f} ms",
+    ]
     if m is not None:
-        lines.append(f"service: frames in {m.frames_in}, out {m.frames_out}, dropped {m.dropped}, "
-                     f"stale {m.stale}, errors {m.errors or 0}, RSS {m.rss_mb:.0f} MB")
+        lines.append(
+            f"service: frames in {m.frames_in}, out {m.frames_out}, dropped {m.dropped}, "
+            f"stale {m.stale}, errors {m.errors or 0}, RSS {m.rss_mb:.0f} MB"
+        )
     try:
         gt = _ground_truth_sizes()
     except Exception as exc:  # the summary must not fail on the comparison
         log.warning("event=gt_unavailable error=%r", str(exc))
         gt = {}
     lines.append("")
-    lines.append(f"{'label':<8} {'frames':>6}  {'median size l×w×h (m)':<24} {'truth':<18} "
-                 f"{'median dist':>11}")
+    lines.append(
+        f"{'label':<8} {'frames':>6}  {'median size l×w×h (m)':<24} {'truth':<18} "
+        f"{'median dist':>11}"
+    )
     for label in sorted(set(view.by_label) | set(gt)):
         dets = view.by_label.get(label, [])
         boxed = [d for d in dets if d.size_m is not None]
@@ -205,30 +213,42 @@ def main(argv: list[str] | None = None) -> int:
     exe = [sys.executable, "-m", "service.cli"]
     common = ["--connect", hub, "--log-level", "WARNING"]
     procs = [
-        subprocess.Popen([*exe, "serve", "--model", str(model), "--workers", str(args.workers),
-                          *common]),
+        subprocess.Popen(
+            [*exe, "serve", "--model", str(model), "--workers", str(args.workers), *common]
+        ),
     ]
     zenoh.init_log_from_env_or("error")
     session = zenoh.open(zenoh_config(listen=[hub]))
     view = ConsoleView()
-    subs = [session.declare_subscriber(keys.detections(), view.on_detections),
-            session.declare_subscriber(keys.metrics(), view.on_metrics)]
+    subs = [
+        session.declare_subscriber(keys.detections(), view.on_detections),
+        session.declare_subscriber(keys.metrics(), view.on_metrics),
+    ]
     # Wait for the service's liveliness before starting the camera, so the first frames count.
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(keys.alive(), timeout=0.5)
-                  if r.ok is not None]
+        tokens = [
+            str(r.ok.key_expr)
+            for r in session.liveliness().get(keys.alive(), timeout=0.5)
+            if r.ok is not None
+        ]
         if any(t.rsplit("/", 1)[-1].startswith("serve-worker-") for t in tokens):
             break
         if procs[0].poll() is not None:
             print("perception serve exited early", file=sys.stderr)
             return 1
         time.sleep(0.3)
-    procs.append(subprocess.Popen([*exe, "capture", "replay", str(recording),
-                                   "--rate", str(args.rate), "--loop", *common]))
-    print(f"demo running for {args.duration:.0f} s (Ctrl-C to stop); the service publishes on "
-          f"{keys.detections()}. Watch it live: `perception dashboard --connect {hub}` then "
-          "open http://localhost:8080", flush=True)
+    procs.append(
+        subprocess.Popen(
+            [*exe, "capture", "replay", str(recording), "--rate", str(args.rate), "--loop", *common]
+        )
+    )
+    print(
+        f"demo running for {args.duration:.0f} s (Ctrl-C to stop); the service publishes on "
+        f"{keys.detections()}. Watch it live: `perception dashboard --connect {hub}` then "
+        "open http://localhost:8080",
+        flush=True,
+    )
     t0 = time.monotonic()
     try:
         while time.monotonic() - t0 < args.duration:
@@ -252,11 +272,22 @@ def main(argv: list[str] | None = None) -> int:
     session.close()
     print(summary(view, elapsed))
     if args.json:
-        args.json.write_text(json.dumps({
-            "sets": view.sets, "duration_s": elapsed, "out_of_order": view.out_of_order,
-            "latency_ms_p50": float(np.percentile(view.latency_ms, 50)) if view.latency_ms else None,
-            "latency_ms_p95": float(np.percentile(view.latency_ms, 95)) if view.latency_ms else None,
-            "metrics": view.metrics.model_dump(mode="json") if view.metrics else None,
-            "labels": {k: len(v) for k, v in view.by_label.items()},
-        }, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "sets": view.sets,
+                    "duration_s": elapsed,
+                    "out_of_order": view.out_of_order,
+                    "latency_ms_p50": float(np.percentile(view.latency_ms, 50))
+                    if view.latency_ms
+                    else None,
+                    "latency_ms_p95": float(np.percentile(view.latency_ms, 95))
+                    if view.latency_ms
+                    else None,
+                    "metrics": view.metrics.model_dump(mode="json") if view.metrics else None,
+                    "labels": {k: len(v) for k, v in view.by_label.items()},
+                },
+                indent=2,
+            )
+        )
     return 0

@@ -19,7 +19,8 @@ class TrackerConfig(BaseModel):
     gate_m: float = Field(default=0.5, gt=0, description="Max 3D centre jump between frames, m.")
     gate_px: float = Field(default=80.0, gt=0, description="Max 2D centre jump without 3D, px.")
     apparent_speed_mps: float = Field(
-        default=1.5, ge=0,
+        default=1.5,
+        ge=0,
         description="Gate growth per second since last seen, m/s: the chair's own motion "
         "(driving and turning) moves objects in the camera frame.",
     )
@@ -109,8 +110,9 @@ class Tracker:
             if tid is None:
                 tid = self._next_id
                 self._next_id += 1
-                self.tracks[tid] = Track(id=tid, label=d.label, last=d, last_seen_ns=stamp_ns,
-                                         hits=0)
+                self.tracks[tid] = Track(
+                    id=tid, label=d.label, last=d, last_seen_ns=stamp_ns, hits=0
+                )
             out.append(self._absorb(self.tracks[tid], d, stamp_ns))
         return out
 
@@ -132,8 +134,9 @@ class Tracker:
                 if t.yaw_deg is not None and math.isfinite(t.yaw_deg):
                     update["yaw_deg"] = float(t.yaw_deg)
                 if d.corners_m is not None:
-                    update["corners_m"] = [tuple(float(x) for x in np.asarray(p) + shift)
-                                           for p in d.corners_m]
+                    update["corners_m"] = [
+                        tuple(float(x) for x in np.asarray(p) + shift) for p in d.corners_m
+                    ]
         smoothed = d.model_copy(update=update)
         t.last, t.last_seen_ns = smoothed, stamp_ns
         t.hits += 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
 import multiprocessing as mp
@@ -100,8 +101,9 @@ def worker_main(conn: Any, model_dir: str, config_json: str, index: int) -> None
     except Exception as exc:
         conn.send_bytes(TAG_ERROR + json.dumps({"kind": "model", "error": str(exc)}).encode())
         return
-    executor = ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 \
-        else None
+    executor = (
+        ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 else None
+    )
     conn.send_bytes(TAG_READY + str(os.getpid()).encode())
     while True:
         try:
@@ -118,8 +120,9 @@ def worker_main(conn: Any, model_dir: str, config_json: str, index: int) -> None
             conn.send_bytes(TAG_RESULT + encode(result))
         except Exception as exc:  # a bug on one frame must not kill the worker
             log.exception("event=frame_failed worker=%d", index)
-            conn.send_bytes(TAG_ERROR + json.dumps(
-                {"kind": type(exc).__name__, "error": str(exc)}).encode())
+            conn.send_bytes(
+                TAG_ERROR + json.dumps({"kind": type(exc).__name__, "error": str(exc)}).encode()
+            )
 
 
 @dataclass
@@ -162,8 +165,11 @@ class Stats:
 
 def _stats(values: Any) -> StageStats:
     arr = np.asarray(list(values), dtype=np.float64)
-    return StageStats(p50_ms=float(np.percentile(arr, 50)), p95_ms=float(np.percentile(arr, 95)),
-                      count=int(arr.size))
+    return StageStats(
+        p50_ms=float(np.percentile(arr, 50)),
+        p95_ms=float(np.percentile(arr, 95)),
+        count=int(arr.size),
+    )
 
 
 # ----------------------------------------------------------------------------- the service
@@ -195,8 +201,11 @@ class PerceptionService:
     def _spawn(self, index: int) -> WorkerHandle:
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
-            target=worker_main, name=f"perception-worker-{index}", daemon=True,
-            args=(child, str(self.config.model), self.config.model_dump_json(), index))
+            target=worker_main,
+            name=f"perception-worker-{index}",
+            daemon=True,
+            args=(child, str(self.config.model), self.config.model_dump_json(), index),
+        )
         proc.start()
         child.close()
         w = WorkerHandle(index=index, proc=proc, conn=parent)
@@ -214,7 +223,8 @@ class PerceptionService:
         if tag == TAG_READY:
             w.ready = True
             w.token = self.session.liveliness().declare_token(
-                keys.alive(self.robot, f"serve-worker-{w.index}"))
+                keys.alive(self.robot, f"serve-worker-{w.index}")
+            )
             log.info("event=worker_ready index=%d pid=%s", w.index, body.decode())
             self._idle.set()
             return
@@ -232,8 +242,9 @@ class PerceptionService:
             info = json.loads(body or b"{}")
             kind = info.get("kind", "unknown")
             self.stats.errors[f"worker_{kind}"] += 1
-            log.error("event=worker_error index=%d kind=%s error=%r", w.index, kind,
-                      info.get("error"))
+            log.error(
+                "event=worker_error index=%d kind=%s error=%r", w.index, kind, info.get("error")
+            )
             if ticket is None and kind == "model":
                 self._stop.set()  # the model can't load: no point respawning forever
                 self.fatal = f"model failed to load: {info.get('error')}"
@@ -248,8 +259,9 @@ class PerceptionService:
             w.token.undeclare()
         code = w.proc.exitcode
         self.stats.errors["worker_died"] += 1
-        log.error("event=worker_lost index=%d why=%s exitcode=%s ticket=%s", w.index, why, code,
-                  w.ticket)
+        log.error(
+            "event=worker_lost index=%d why=%s exitcode=%s ticket=%s", w.index, why, code, w.ticket
+        )
         # Its frame is abandoned, never reprocessed: a late result would be stale.
         self._complete(w.ticket, None)
         i = self.workers.index(w)
@@ -336,10 +348,8 @@ class PerceptionService:
         metrics_pub = self.session.declare_publisher(keys.metrics(self.robot))
         try:
             while not self._stop.is_set():
-                try:
+                with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._stop.wait(), self.config.metrics_period_s)
-                except TimeoutError:
-                    pass
                 now = time.monotonic()
                 for w in list(self.workers):
                     if not w.proc.is_alive():
@@ -379,13 +389,23 @@ class PerceptionService:
         fps_out = self.stats.window_out / dt
         self.stats.window_in, self.stats.window_out = received, 0
         return Metrics(
-            robot=self.robot, component="perception", stamp_ns=time.time_ns(),
-            uptime_s=now - self._t_start, fps_in=fps_in, fps_out=fps_out, frames_in=received,
-            frames_out=self.stats.frames_out, dropped=slot.dropped, stale=self.stats.stale,
+            robot=self.robot,
+            component="perception",
+            stamp_ns=time.time_ns(),
+            uptime_s=now - self._t_start,
+            fps_in=fps_in,
+            fps_out=fps_out,
+            frames_in=received,
+            frames_out=self.stats.frames_out,
+            dropped=slot.dropped,
+            stale=self.stats.stale,
             queue_depth=slot.depth + len(self.pending),
             latency_ms=_stats(self.stats.latency_ms) if self.stats.latency_ms else None,
             stages={k: _stats(v) for k, v in self.stats.stages.items() if v},
-            errors=dict(self.stats.errors), rss_mb=rss / 2**20, cpu_percent=cpu_pct)
+            errors=dict(self.stats.errors),
+            rss_mb=rss / 2**20,
+            cpu_percent=cpu_pct,
+        )
 
     async def run(self) -> int:
         """Serve until SIGINT/SIGTERM (or ``stop()``)."""
@@ -394,21 +414,28 @@ class PerceptionService:
         self._loop = asyncio.get_running_loop()
         self.fatal: str | None = None
         for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
+            with contextlib.suppress(NotImplementedError, RuntimeError):
                 self._loop.add_signal_handler(sig, self.stop)
-            except (NotImplementedError, RuntimeError):
-                pass
         slot = LatestSlot(self._loop)
         self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
         token = self.session.liveliness().declare_token(keys.alive(self.robot, "serve"))
         queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
         self.workers = [self._spawn(i) for i in range(self.config.workers)]
-        sub = subscribe_threadsafe(self.session, keys.camera_rgbd(self.robot),
-                                   lambda payload, _key: slot.put_threadsafe(payload))
-        log.info("event=serve_start robot=%s workers=%d model=%s", self.robot,
-                 self.config.workers, self.config.model)
-        tasks = [asyncio.create_task(self._dispatch(slot)),
-                 asyncio.create_task(self._housekeeping(slot))]
+        sub = subscribe_threadsafe(
+            self.session,
+            keys.camera_rgbd(self.robot),
+            lambda payload, _key: slot.put_threadsafe(payload),
+        )
+        log.info(
+            "event=serve_start robot=%s workers=%d model=%s",
+            self.robot,
+            self.config.workers,
+            self.config.model,
+        )
+        tasks = [
+            asyncio.create_task(self._dispatch(slot)),
+            asyncio.create_task(self._housekeeping(slot)),
+        ]
         try:
             await self._stop.wait()
         finally:
@@ -420,8 +447,13 @@ class PerceptionService:
             queryable.undeclare()
             token.undeclare()
             self._det_pub.undeclare()
-            log.info("event=serve_stop frames_in=%d frames_out=%d dropped=%d stale=%d",
-                     slot.received, self.stats.frames_out, slot.dropped, self.stats.stale)
+            log.info(
+                "event=serve_stop frames_in=%d frames_out=%d dropped=%d stale=%d",
+                slot.received,
+                self.stats.frames_out,
+                slot.dropped,
+                self.stats.stale,
+            )
         if self.fatal:
             log.error("event=serve_fatal error=%r", self.fatal)
             return 1
@@ -435,10 +467,8 @@ class PerceptionService:
     async def _shutdown_workers(self) -> None:
         for w in self.workers:
             self._loop.remove_reader(w.conn.fileno())
-            try:
+            with contextlib.suppress(OSError):
                 w.conn.send_bytes(b"")
-            except OSError:
-                pass
         deadline = time.monotonic() + 3.0
         for w in self.workers:
             while w.proc.is_alive() and time.monotonic() < deadline:
@@ -470,9 +500,16 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> ServeConfig:
     """The file config with the command-line flags applied."""
     config = ServeConfig.load(args.config)
-    update = {k: v for k, v in {"model": args.model, "robot": args.robot,
-                                 "workers": args.workers, "max_age_ms": args.max_age_ms}.items()
-              if v is not None}
+    update = {
+        k: v
+        for k, v in {
+            "model": args.model,
+            "robot": args.robot,
+            "workers": args.workers,
+            "max_age_ms": args.max_age_ms,
+        }.items()
+        if v is not None
+    }
     return ServeConfig.model_validate({**config.model_dump(), **update})
 
 
@@ -488,8 +525,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"perception serve: invalid option: {exc}", file=sys.stderr)
         return 2
     if config.model is None or not Path(config.model).is_dir():
-        print(f"perception serve: model directory {config.model} not found "
-              "(train one with `perception train DATASET --out MODEL`)", file=sys.stderr)
+        print(
+            f"perception serve: model directory {config.model} not found "
+            "(train one with `perception train DATASET --out MODEL`)",
+            file=sys.stderr,
+        )
         return 2
     session = open_session(args)
     try:

@@ -24,8 +24,13 @@ def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     """Start ``perception ARGS…`` as a child process (output to ``log`` when given)."""
     out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115 - owned by the child
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "service.cli", *args], cwd=REPO, env=env,
-                            stdout=out, stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [sys.executable, "-m", "service.cli", *args],
+        cwd=REPO,
+        env=env,
+        stdout=out,
+        stderr=subprocess.STDOUT,
+    )
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, step_s: float = 0.1) -> None:
@@ -47,7 +52,7 @@ def stop(proc: subprocess.Popen[bytes], sig: int, timeout_s: float = 15.0) -> in
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
-        raise AssertionError(f"pid {proc.pid} did not exit within {timeout_s} s of {sig}")
+        raise AssertionError(f"pid {proc.pid} did not exit within {timeout_s} s of {sig}") from None
 
 
 def children_of(pid: int) -> list[int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import threading
 from typing import Any
 
@@ -32,11 +33,13 @@ def _det(d: Detection) -> str:
     if d.yaw_deg is not None:
         parts.append(f"yaw={d.yaw_deg:+.0f}°")
     if d.door is not None:
-        parts.append(f"door={d.door.opening_width_m:.2f}m "
-                     f"{'passable' if d.door.passable else 'too narrow'}")
+        parts.append(
+            f"door={d.door.opening_width_m:.2f}m {'passable' if d.door.passable else 'too narrow'}"
+        )
     if d.desk is not None:
-        parts.append(f"knee={d.desk.knee_height_m:.2f}m "
-                     f"{'dockable' if d.desk.dockable else 'not dockable'}")
+        parts.append(
+            f"knee={d.desk.knee_height_m:.2f}m {'dockable' if d.desk.dockable else 'not dockable'}"
+        )
     if d.bed is not None:
         parts.append(f"bed free side={d.bed.free_side}")
     if d.reason:
@@ -57,9 +60,11 @@ def summarize(msg: WireModel) -> str:
         return f"RgbdFrame seq={msg.seq} {w}x{h} robot={msg.robot}"
     if isinstance(msg, Metrics):
         lat = f" p95={msg.latency_ms.p95_ms:.0f}ms" if msg.latency_ms else ""
-        return (f"Metrics {msg.component} in={msg.fps_in:.1f}fps out={msg.fps_out:.1f}fps "
-                f"dropped={msg.dropped} stale={msg.stale}{lat} rss={msg.rss_mb:.0f}MB "
-                f"errors={msg.errors}")
+        return (
+            f"Metrics {msg.component} in={msg.fps_in:.1f}fps out={msg.fps_out:.1f}fps "
+            f"dropped={msg.dropped} stale={msg.stale}{lat} rss={msg.rss_mb:.0f}MB "
+            f"errors={msg.errors}"
+        )
     if isinstance(msg, VelocityCommand | UserCommand):
         return f"{type(msg).__name__} v={msg.v_mps:+.2f}m/s ω={msg.omega_radps:+.2f}rad/s"
     if isinstance(msg, ControllerStatus):
@@ -69,10 +74,8 @@ def summarize(msg: WireModel) -> str:
 
 def wait_until_stopped(stop: threading.Event, duration_s: float | None) -> None:
     """Block until ``stop`` is set, Ctrl-C, or ``duration_s`` has passed."""
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         stop.wait(duration_s)
-    except KeyboardInterrupt:
-        pass
 
 
 def payload_of(sample: Any) -> bytes:

@@ -39,6 +39,8 @@ def main(argv: list[str] | None = None) -> int:
         for d in found:
             print(summarize(d))
         if not found:
-            print(f"no live detection for {args.label!r} (is `perception serve` running?)",
-                  file=sys.stderr)
+            print(
+                f"no live detection for {args.label!r} (is `perception serve` running?)",
+                file=sys.stderr,
+            )
     return 0 if found else 1

@@ -58,7 +58,8 @@ class RecordingWriter:
         self._depth.write(f"{stamp} depth/{stamp}.png\n")
         if not self._intrinsics_written:
             (self.tmp / "intrinsics.json").write_text(
-                json.dumps(frame.intrinsics.model_dump(), indent=2))
+                json.dumps(frame.intrinsics.model_dump(), indent=2)
+            )
             if frame.mount is not None:
                 (self.tmp / "mount.json").write_text(json.dumps(frame.mount.model_dump()))
             self._intrinsics_written = True
@@ -103,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                 items.put_nowait((kind, payload_of(sample)))
             except queue.Full:
                 log.warning("event=record_overflow kind=%s", kind)
+
         return cb
 
     def write_loop() -> None:
@@ -126,8 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     thread = threading.Thread(target=write_loop, name="record-writer")
     thread.start()
     try:
-        subs = [session.declare_subscriber(keys.camera_rgbd(args.robot), feed("frame")),
-                session.declare_subscriber(keys.detections(args.robot), feed("dets"))]
+        subs = [
+            session.declare_subscriber(keys.camera_rgbd(args.robot), feed("frame")),
+            session.declare_subscriber(keys.detections(args.robot), feed("dets")),
+        ]
         t0 = time.monotonic()
         wait_until_stopped(stop, args.duration)
         for s in subs:
@@ -141,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as exc:
         print(f"perception record: {exc}", file=sys.stderr)
         return 1
-    print(f"recorded {writer.frames} frames and {writer.detection_sets} detection sets "
-          f"in {time.monotonic() - t0:.1f} s to {out} ({bad['n']} malformed rejected)")
+    print(
+        f"recorded {writer.frames} frames and {writer.detection_sets} detection sets "
+        f"in {time.monotonic() - t0:.1f} s to {out} ({bad['n']} malformed rejected)"
+    )
     return 0

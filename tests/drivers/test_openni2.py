@@ -31,7 +31,9 @@ needs_openni = pytest.mark.skipif(skip_reason is not None, reason=skip_reason or
 
 
 def test_intrinsics_from_fov() -> None:
-    k = intrinsics_from_fov(640, 480, hfov_rad=2 * math.atan(320 / 525), vfov_rad=2 * math.atan(240 / 525))
+    k = intrinsics_from_fov(
+        640, 480, hfov_rad=2 * math.atan(320 / 525), vfov_rad=2 * math.atan(240 / 525)
+    )
     assert k.fx == pytest.approx(525.0, rel=0.01)
     assert k.fy == pytest.approx(525.0, rel=0.02)
 
@@ -56,8 +58,15 @@ def test_dummy_device_streams_registered_frames() -> None:
 
 @needs_openni
 def test_calibration_file_overrides_intrinsics(tmp_path: Path) -> None:
-    calib = {"fx": 300.0, "fy": 301.0, "cx": 160.0, "cy": 120.0, "width": 320, "height": 240,
-             "depth_scale": 1000.0}
+    calib = {
+        "fx": 300.0,
+        "fy": 301.0,
+        "cx": 160.0,
+        "cy": 120.0,
+        "width": 320,
+        "height": 240,
+        "depth_scale": 1000.0,
+    }
     (tmp_path / "k.json").write_text(json.dumps(calib))
     with OpenNI2Source("Dummy", calibration=tmp_path / "k.json", read_timeout_s=15) as src:
         assert src.read().intrinsics.fx == 300.0

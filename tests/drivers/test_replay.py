@@ -29,9 +29,19 @@ def make_tum(root: Path, n: int = 5, offset_s: float = 0.004, intrinsics: bool =
     (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     if intrinsics:
-        (root / "intrinsics.json").write_text(json.dumps(
-            {"fx": 52.5, "fy": 52.5, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48,
-             "depth_scale": 1000.0}))
+        (root / "intrinsics.json").write_text(
+            json.dumps(
+                {
+                    "fx": 52.5,
+                    "fy": 52.5,
+                    "cx": 31.5,
+                    "cy": 23.5,
+                    "width": 64,
+                    "height": 48,
+                    "depth_scale": 1000.0,
+                }
+            )
+        )
     return root
 
 

@@ -34,18 +34,51 @@ def write_bag(path: Path, n: int = 4) -> None:
             rgb[..., 0] = 200  # red in RGB
             depth = np.full((h, w), np.float32(1.5 + i * 0.1))
             msgs = [
-                (c_rgb, Image(header=hdr, height=h, width=w, encoding="rgb8", is_bigendian=0,
-                              step=w * 3, data=rgb.reshape(-1))),
-                (c_depth, Image(header=hdr, height=h, width=w, encoding="32FC1", is_bigendian=0,
-                                step=w * 4, data=depth.view(np.uint8).reshape(-1))),
+                (
+                    c_rgb,
+                    Image(
+                        header=hdr,
+                        height=h,
+                        width=w,
+                        encoding="rgb8",
+                        is_bigendian=0,
+                        step=w * 3,
+                        data=rgb.reshape(-1),
+                    ),
+                ),
+                (
+                    c_depth,
+                    Image(
+                        header=hdr,
+                        height=h,
+                        width=w,
+                        encoding="32FC1",
+                        is_bigendian=0,
+                        step=w * 4,
+                        data=depth.view(np.uint8).reshape(-1),
+                    ),
+                ),
             ]
             if i == 0:
                 k = np.array([40.0, 0, 15.5, 0, 40.0, 11.5, 0, 0, 1])
-                msgs.append((c_info, Info(
-                    header=hdr, height=h, width=w, distortion_model="plumb_bob",
-                    d=np.zeros(5), k=k, r=np.eye(3).reshape(-1), p=np.zeros(12), binning_x=0,
-                    binning_y=0, roi=Roi(x_offset=0, y_offset=0, height=0, width=0,
-                                         do_rectify=False))))
+                msgs.append(
+                    (
+                        c_info,
+                        Info(
+                            header=hdr,
+                            height=h,
+                            width=w,
+                            distortion_model="plumb_bob",
+                            d=np.zeros(5),
+                            k=k,
+                            r=np.eye(3).reshape(-1),
+                            p=np.zeros(12),
+                            binning_x=0,
+                            binning_y=0,
+                            roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+                        ),
+                    )
+                )
             for conn, msg in msgs:
                 bag.write(conn, t_ns, ts.serialize_cdr(msg, msg.__msgtype__))
 

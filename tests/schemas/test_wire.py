@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import msgpack
@@ -70,16 +71,24 @@ def detection() -> Detection:
 SAMPLES = [
     small_frame(),
     detection(),
-    DetectionSet(seq=3, stamp_ns=10, published_ns=20, detections=[detection()],
-                 timings_ms={"features": 12.5}),
+    DetectionSet(
+        seq=3, stamp_ns=10, published_ns=20, detections=[detection()], timings_ms={"features": 12.5}
+    ),
     DetectionSet(seq=4, stamp_ns=11),
-    Metrics(component="perception", stamp_ns=1, uptime_s=2.0, fps_in=30.0, fps_out=29.5,
-            dropped=1, queue_depth=0, stages={"2d": StageStats(p50_ms=10, p95_ms=12, count=30)},
-            errors={"wire": 2}),
+    Metrics(
+        component="perception",
+        stamp_ns=1,
+        uptime_s=2.0,
+        fps_in=30.0,
+        fps_out=29.5,
+        dropped=1,
+        queue_depth=0,
+        stages={"2d": StageStats(p50_ms=10, p95_ms=12, count=30)},
+        errors={"wire": 2},
+    ),
     UserCommand(stamp_ns=5, v_mps=0.5, omega_radps=-0.1),
     Odometry(stamp_ns=5, x_m=1.0, y_m=2.0, yaw_rad=0.3),
-    VelocityCommand(stamp_ns=6, v_mps=0.4, omega_radps=0.2, mode=ControlMode.DOOR,
-                    user_weight=0.3),
+    VelocityCommand(stamp_ns=6, v_mps=0.4, omega_radps=0.2, mode=ControlMode.DOOR, user_weight=0.3),
     ControllerStatus(stamp_ns=7, mode=ControlMode.SHARED, message="door 0.82 m: too narrow"),
 ]
 
@@ -160,12 +169,21 @@ def test_oversized_payload_is_refused_before_unpacking() -> None:
 
 payloads = st.one_of(
     st.binary(max_size=512),
-    st.builds(lambda v: msgpack.packb(v, use_bin_type=True), st.recursive(
-        st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=20)
-        | st.binary(max_size=40),
-        lambda c: st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=10), c, max_size=5),
-        max_leaves=20,
-    )),
+    st.builds(
+        lambda v: msgpack.packb(v, use_bin_type=True),
+        st.recursive(
+            st.none()
+            | st.booleans()
+            | st.integers(-(2**63), 2**64 - 1)
+            | st.floats()
+            | st.text(max_size=20)
+            | st.binary(max_size=40),
+            lambda c: (
+                st.lists(c, max_size=5) | st.dictionaries(st.text(max_size=10), c, max_size=5)
+            ),
+            max_leaves=20,
+        ),
+    ),
 )
 
 
@@ -173,10 +191,8 @@ payloads = st.one_of(
 @given(payloads)
 def test_fuzz_decoders_only_raise_wire_error(payload: bytes) -> None:
     for cls in (RgbdFrame, DetectionSet, Metrics, UserCommand):
-        try:
+        with contextlib.suppress(WireError):
             decode(payload, cls)
-        except WireError:
-            pass
 
 
 @settings(max_examples=300, deadline=None)
@@ -189,10 +205,13 @@ def test_fuzz_truncated_and_type_confused_real_messages(data: st.DataObject) -> 
         decode(payload[:cut], type(msg))
     d = msgpack.unpackb(payload)
     key = data.draw(st.sampled_from(sorted(k for k in d if k not in ("schema", "version"))))
-    d[key] = data.draw(st.one_of(st.text(max_size=5), st.lists(st.integers(-(2**63), 2**63), max_size=3),
-                                 st.dictionaries(st.text(max_size=3), st.integers(-9, 9), max_size=2),
-                                 st.binary(max_size=4)))
-    try:
+    d[key] = data.draw(
+        st.one_of(
+            st.text(max_size=5),
+            st.lists(st.integers(-(2**63), 2**63), max_size=3),
+            st.dictionaries(st.text(max_size=3), st.integers(-9, 9), max_size=2),
+            st.binary(max_size=4),
+        )
+    )
+    with contextlib.suppress(WireError):
         decode(_pack(d), type(msg))
-    except WireError:
-        pass

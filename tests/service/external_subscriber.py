@@ -11,8 +11,14 @@ import threading
 import msgpack
 import zenoh
 
-TYPES = {"integer": int, "number": (int, float), "string": str, "array": list, "object": dict,
-         "boolean": bool}
+TYPES = {
+    "integer": int,
+    "number": (int, float),
+    "string": str,
+    "array": list,
+    "object": dict,
+    "boolean": bool,
+}
 
 
 def check(value, schema, defs, where):
@@ -49,7 +55,7 @@ def check(value, schema, defs, where):
             if err:
                 return err
     if t == "array" and "prefixItems" in schema:
-        for i, (v, s) in enumerate(zip(value, schema["prefixItems"])):
+        for i, (v, s) in enumerate(zip(value, schema["prefixItems"], strict=False)):
             err = check(v, s, defs, f"{where}[{i}]")
             if err:
                 return err
@@ -58,7 +64,8 @@ def check(value, schema, defs, where):
 
 def main():
     endpoint, key, schema_path, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-    schema = json.load(open(schema_path))
+    with open(schema_path) as fh:
+        schema = json.load(fh)
     defs = schema.get("$defs", {})
     done = threading.Event()
     count = [0]
@@ -85,8 +92,9 @@ def main():
     ok = done.wait(60)
     sub.undeclare()
     session.close()
-    mine = sorted(m for m in sys.modules if m.split(".")[0] in ("schemas", "service", "drivers",
-                                                                  "clients"))
+    mine = sorted(
+        m for m in sys.modules if m.split(".")[0] in ("schemas", "service", "drivers", "clients")
+    )
     print(json.dumps({"own_modules_imported": mine}), flush=True)
     sys.exit(0 if ok and not mine else 1)
 

@@ -10,8 +10,22 @@ from service.bench_pipeline import main
 
 def test_bench_pipeline_quick(room_model: Path, room_recording: Path, tmp_path: Path) -> None:
     out = tmp_path / "bench"
-    assert main(["--out", str(out), "--quick", "--model", str(room_model),
-                 "--recording", str(room_recording), "--log-level", "WARNING"]) == 0
+    assert (
+        main(
+            [
+                "--out",
+                str(out),
+                "--quick",
+                "--model",
+                str(room_model),
+                "--recording",
+                str(room_recording),
+                "--log-level",
+                "WARNING",
+            ]
+        )
+        == 0
+    )
     r = json.loads((out / "pipeline.json").read_text())
     assert r["ours"]["frames"] == 6 and r["thesis_baseline"]["frames"] == 6
     assert r["ours"]["stages"]["total"]["mean_ms"] > 0

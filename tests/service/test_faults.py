@@ -9,7 +9,7 @@ from pathlib import Path
 import psutil
 
 from tests.helpers import children_of, perception, stop, wait_for
-from tests.service.test_serve_e2e import Listener, _serve, _wait_ready, hub  # noqa: F401
+from tests.service.conftest import Listener, start_serve, wait_ready
 
 
 def workers_of(pid: int) -> list[int]:
@@ -25,26 +25,50 @@ def workers_of(pid: int) -> list[int]:
 
 
 def test_worker_killed_mid_stream_is_replaced(
-    room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path  # noqa: F811
+    room_model: Path,
+    room_recording: Path,
+    hub: Listener,
+    tmp_path: Path,
 ) -> None:
-    serve = _serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000")
+    serve = start_serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000")
     capture = None
     try:
-        _wait_ready(hub, 2, serve, tmp_path / "serve.log")
-        capture = perception("capture", "replay", str(room_recording), "--rate", "10", "--loop",
-                             "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        wait_ready(hub, 2, serve, tmp_path / "serve.log")
+        capture = perception(
+            "capture",
+            "replay",
+            str(room_recording),
+            "--rate",
+            "10",
+            "--loop",
+            "--connect",
+            hub.endpoint,
+            log=tmp_path / "capture.log",
+        )
         wait_for(lambda: len(hub.sets) >= 5, 60, "the first DetectionSets")
         victim = workers_of(serve.pid)[0]
         t_kill = time.time_ns()
         psutil.Process(victim).send_signal(signal.SIGKILL)
-        wait_for(lambda: any(s.published_ns > t_kill for s in hub.sets), 2.0,
-                 "a DetectionSet published within 2 s of the kill")
-        wait_for(lambda: len(workers_of(serve.pid)) == 2 and victim not in workers_of(serve.pid)
-                 and hub.metrics
-                 and hub.metrics[-1].errors.get("worker_died", 0) >= 1, 30,
-                 "the dead worker to be counted and replaced")
-        wait_for(lambda: {"serve-worker-0", "serve-worker-1"} <= hub.alive, 60,
-                 "the replacement worker's liveliness")
+        wait_for(
+            lambda: any(s.published_ns > t_kill for s in hub.sets),
+            2.0,
+            "a DetectionSet published within 2 s of the kill",
+        )
+        wait_for(
+            lambda: (
+                len(workers_of(serve.pid)) == 2
+                and victim not in workers_of(serve.pid)
+                and hub.metrics
+                and hub.metrics[-1].errors.get("worker_died", 0) >= 1
+            ),
+            30,
+            "the dead worker to be counted and replaced",
+        )
+        wait_for(
+            lambda: {"serve-worker-0", "serve-worker-1"} <= hub.alive,
+            60,
+            "the replacement worker's liveliness",
+        )
         n = len(hub.sets)
         wait_for(lambda: len(hub.sets) >= n + 5, 30, "publication to go on")
         with hub.lock:
@@ -61,16 +85,28 @@ def test_worker_killed_mid_stream_is_replaced(
 
 
 def test_restarted_capture_is_picked_up(
-    room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path  # noqa: F811
+    room_model: Path,
+    room_recording: Path,
+    hub: Listener,
+    tmp_path: Path,
 ) -> None:
-    serve = _serve(room_model, hub, tmp_path, "--workers", "1", "--max-age-ms", "2000")
+    serve = start_serve(room_model, hub, tmp_path, "--workers", "1", "--max-age-ms", "2000")
     try:
-        _wait_ready(hub, 1, serve, tmp_path / "serve.log")
+        wait_ready(hub, 1, serve, tmp_path / "serve.log")
         for run in range(2):
             n = len(hub.sets)
-            capture = perception("capture", "replay", str(room_recording), "--rate", "10",
-                                 "--frames", "10", "--connect", hub.endpoint,
-                                 log=tmp_path / f"capture{run}.log")
+            capture = perception(
+                "capture",
+                "replay",
+                str(room_recording),
+                "--rate",
+                "10",
+                "--frames",
+                "10",
+                "--connect",
+                hub.endpoint,
+                log=tmp_path / f"capture{run}.log",
+            )
             assert capture.wait(timeout=60) == 0
             wait_for(lambda n=n: len(hub.sets) >= n + 3, 30, f"DetectionSets of capture run {run}")
     finally:

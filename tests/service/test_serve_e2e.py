@@ -6,79 +6,18 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
-from typing import Any
 
-import pytest
 import zenoh
 
 from drivers.replay import read_tum_list
 from schemas import keys
-from schemas.detections import Detection, DetectionSet, Metrics
+from schemas.detections import Detection
 from schemas.wire import decode
 from service.bus import zenoh_config
-from tests.helpers import REPO, children_of, free_port, perception, stop, wait_for
-
-
-class Listener:
-    """The test's own session: the hub the processes connect to, and a subscriber."""
-
-    def __init__(self, port: int) -> None:
-        zenoh.init_log_from_env_or("error")
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.session = zenoh.open(zenoh_config(listen=[self.endpoint]))
-        self.sets: list[DetectionSet] = []
-        self.metrics: list[Metrics] = []
-        self.alive: set[str] = set()
-        self.lock = threading.Lock()
-        self.subs = [
-            self.session.declare_subscriber(keys.detections(), self._on_sets),
-            self.session.declare_subscriber(keys.metrics(), self._on_metrics),
-            self.session.liveliness().declare_subscriber(keys.alive(), self._on_alive,
-                                                         history=True),
-        ]
-
-    def _on_sets(self, sample: Any) -> None:
-        with self.lock:
-            self.sets.append(decode(bytes(sample.payload.to_bytes()), DetectionSet))
-
-    def _on_metrics(self, sample: Any) -> None:
-        with self.lock:
-            self.metrics.append(decode(bytes(sample.payload.to_bytes()), Metrics))
-
-    def _on_alive(self, sample: Any) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
-
-    def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
-        self.session.close()
-
-
-@pytest.fixture()
-def hub() -> Any:
-    listener = Listener(free_port())
-    yield listener
-    listener.close()
-
-
-def _serve(model: Path, hub: Listener, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
-    return perception("serve", "--model", str(model), "--connect", hub.endpoint,
-                      "--log-level", "INFO", *extra, log=tmp_path / "serve.log")
-
-
-def _wait_ready(hub: Listener, workers: int, proc: subprocess.Popen[bytes], log: Path) -> None:
-    def ready() -> bool:
-        assert proc.poll() is None, log.read_text()[-3000:]
-        return {"serve", *(f"serve-worker-{i}" for i in range(workers))} <= hub.alive
-    wait_for(ready, 90, "the service and its workers to declare liveliness")
+from tests.helpers import REPO, children_of, perception, stop, wait_for
+from tests.service.conftest import Listener, start_serve, wait_ready
 
 
 def test_capture_serve_subscribe_query_and_clean_shutdown(
@@ -86,17 +25,37 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
 ) -> None:
     config = tmp_path / "serve.json"
     config.write_text(json.dumps({"tracker": {"ttl_s": 3.0}}))
-    serve = _serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000",
-                   "--config", str(config))
+    serve = start_serve(
+        room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000", "--config", str(config)
+    )
     try:
-        _wait_ready(hub, 2, serve, tmp_path / "serve.log")
+        wait_ready(hub, 2, serve, tmp_path / "serve.log")
         ext = subprocess.Popen(
-            [sys.executable, str(REPO / "tests/service/external_subscriber.py"), hub.endpoint,
-             keys.detections(), str(REPO / "schemas/json/DetectionSet.json"), "3"],
-            cwd="/", stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env={"PATH": "/usr/bin"})
+            [
+                sys.executable,
+                str(REPO / "tests/service/external_subscriber.py"),
+                hub.endpoint,
+                keys.detections(),
+                str(REPO / "schemas/json/DetectionSet.json"),
+                "3",
+            ],
+            cwd="/",
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env={"PATH": "/usr/bin"},
+        )
         time.sleep(1.0)
-        capture = perception("capture", "replay", str(room_recording), "--rate", "10",
-                             "--loop", "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        capture = perception(
+            "capture",
+            "replay",
+            str(room_recording),
+            "--rate",
+            "10",
+            "--loop",
+            "--connect",
+            hub.endpoint,
+            log=tmp_path / "capture.log",
+        )
         wait_for(lambda: len(hub.sets) >= 12, 90, "DetectionSets")
 
         # A late joiner asks for the latest detections by key while the stream runs.
@@ -112,8 +71,10 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         assert "desk" in live and live <= {"desk", "door", "bed", "cabinet", "box"}
 
         assert stop(capture, signal.SIGINT) == 0, (tmp_path / "capture.log").read_text()[-2000:]
-        assert "capture" not in hub.alive or wait_for(
-            lambda: "capture" not in hub.alive, 5, "the capture token to go") is None
+        assert (
+            "capture" not in hub.alive
+            or wait_for(lambda: "capture" not in hub.alive, 5, "the capture token to go") is None
+        )
         with hub.lock:
             sets = list(hub.sets)
         labels = {d.label for s in sets for d in s.detections}
@@ -123,12 +84,16 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         assert len(set(stamps)) == len(stamps), "no frame is published twice"
         # Track ids over the first pass (the loop teleports the chair back to the start).
         n_rec = len(read_tum_list(room_recording / "rgb.txt"))
-        desk = [d for s in sets if s.seq < n_rec for d in s.detections
-                if d.label == "desk" and d.size_m]
+        desk = [
+            d for s in sets if s.seq < n_rec for d in s.detections if d.label == "desk" and d.size_m
+        ]
         assert desk and all(d.id > 0 for d in desk)
         ids = [d.id for d in desk]
-        trace = [(s.seq, [(d.label, d.id, d.center_m, d.corners_px[0]) for d in s.detections])
-                 for s in sets if s.seq < n_rec]
+        trace = [
+            (s.seq, [(d.label, d.id, d.center_m, d.corners_px[0]) for d in s.detections])
+            for s in sets
+            if s.seq < n_rec
+        ]
         assert len(set(ids)) == 1, f"the desk keeps one track id while the chair drives: {trace}"
 
         # Time-to-live: with the camera stopped, the latest entries are withdrawn.
@@ -156,10 +121,16 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
     assert rc == 0, (tmp_path / "serve.log").read_text()[-3000:]
     import psutil
 
-    assert not [p for p in workers if psutil.pid_exists(p)
-                and psutil.Process(p).status() != psutil.STATUS_ZOMBIE], "orphan workers"
-    wait_for(lambda: not (hub.alive & {"serve", "serve-worker-0", "serve-worker-1"}), 10,
-             "liveliness tokens to be withdrawn")
+    assert not [
+        p
+        for p in workers
+        if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+    ], "orphan workers"
+    wait_for(
+        lambda: not (hub.alive & {"serve", "serve-worker-0", "serve-worker-1"}),
+        10,
+        "liveliness tokens to be withdrawn",
+    )
 
 
 def test_slow_worker_drops_frames_instead_of_queueing(
@@ -167,14 +138,25 @@ def test_slow_worker_drops_frames_instead_of_queueing(
 ) -> None:
     config = tmp_path / "slow.json"
     config.write_text(json.dumps({"simulate_work_ms": 400, "workers": 1, "max_age_ms": 5000}))
-    serve = _serve(room_model, hub, tmp_path, "--config", str(config))
+    serve = start_serve(room_model, hub, tmp_path, "--config", str(config))
     try:
-        _wait_ready(hub, 1, serve, tmp_path / "serve.log")
-        capture = perception("capture", "replay", str(room_recording), "--rate", "30",
-                             "--connect", hub.endpoint, log=tmp_path / "capture.log")
+        wait_ready(hub, 1, serve, tmp_path / "serve.log")
+        capture = perception(
+            "capture",
+            "replay",
+            str(room_recording),
+            "--rate",
+            "30",
+            "--connect",
+            hub.endpoint,
+            log=tmp_path / "capture.log",
+        )
         assert capture.wait(timeout=60) == 0, (tmp_path / "capture.log").read_text()[-2000:]
-        wait_for(lambda: len(hub.metrics) >= 1 and hub.metrics[-1].frames_in >= 25, 10,
-                 "the service to count the frames in")
+        wait_for(
+            lambda: len(hub.metrics) >= 1 and hub.metrics[-1].frames_in >= 25,
+            10,
+            "the service to count the frames in",
+        )
         time.sleep(1.5)
         with hub.lock:
             n_sets, m = len(hub.sets), hub.metrics[-1]

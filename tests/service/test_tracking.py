@@ -8,9 +8,12 @@ from service.tracking import Tracker, TrackerConfig
 
 def det(label: str, x: float, z: float = 2.0, yaw: float = 10.0, u: float = 100.0) -> Detection:
     return Detection(
-        label=label, score=0.9,
+        label=label,
+        score=0.9,
         corners_px=[(u, 100.0), (u + 50, 100.0), (u + 50, 150.0), (u, 150.0)],
-        center_m=(x, 0.0, z), size_m=(1.2, 0.6, 0.74), yaw_deg=yaw,
+        center_m=(x, 0.0, z),
+        size_m=(1.2, 0.6, 0.74),
+        yaw_deg=yaw,
     )
 
 
@@ -53,8 +56,9 @@ def test_yaw_smoothing_wraps_modulo_180() -> None:
 
 def test_2d_only_detections_associate_in_image_space() -> None:
     tr = Tracker()
-    d0 = Detection(label="door", score=0.5, corners_px=[(0, 0), (10, 0), (10, 10), (0, 10)],
-                   reason="no depth")
+    d0 = Detection(
+        label="door", score=0.5, corners_px=[(0, 0), (10, 0), (10, 10), (0, 10)], reason="no depth"
+    )
     d1 = d0.model_copy(update={"corners_px": [(5, 0), (15, 0), (15, 10), (5, 10)]})
     assert tr.update([d0], 0)[0].id == tr.update([d1], 1)[0].id
 
