@@ -7,6 +7,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -196,7 +197,8 @@ class ReplaySource(RgbdSource):
             self._i = 0
             self._t0_wall = time.monotonic()
         if self._bag is not None:
-            stamp_s, color, depth, intr = self._bag.frame(self._i)
+            stamp_s, color, depth, bag_intr = self._bag.frame(self._i)
+            intr: CameraIntrinsics | None = bag_intr
             self._t0_rec = self._t0_rec or stamp_s
         else:
             pair = self._pairs[self._i]
@@ -245,14 +247,14 @@ class _BagFrames:
         with AnyReader([path]) as reader:
             for conn, _t, raw in reader.messages():
                 if conn.msgtype.endswith("CameraInfo") and self.intrinsics is None:
-                    msg = reader.deserialize(raw, conn.msgtype)
+                    msg: Any = reader.deserialize(raw, conn.msgtype)
                     k = list(msg.k) if hasattr(msg, "k") else list(msg.K)
                     self.intrinsics = CameraIntrinsics(
                         fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=msg.width, height=msg.height
                     )
                 if not conn.msgtype.endswith("sensor_msgs/msg/Image"):
                     continue
-                msg = reader.deserialize(raw, conn.msgtype)
+                msg = reader.deserialize(raw, conn.msgtype)  # ROS 1 and 2 Image alike
                 stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
                 img = _image_array(msg)
                 if img.ndim == 3:

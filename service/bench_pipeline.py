@@ -52,7 +52,7 @@ def _single_thread() -> None:
     try:
         import open3d as o3d
 
-        o3d.utility.set_max_threads(1)  # type: ignore[attr-defined]
+        o3d.utility.set_max_threads(1)
     except Exception:
         pass
 

@@ -39,7 +39,7 @@ def _usage() -> str:
 def resolve(name: str) -> Callable[[list[str]], int]:
     """The ``main(argv)`` function of a subcommand."""
     module, func, _ = COMMANDS[name]
-    return getattr(importlib.import_module(module), func)  # type: ignore[no-any-return]
+    return getattr(importlib.import_module(module), func)
 
 
 def main(argv: list[str] | None = None) -> int:

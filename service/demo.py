@@ -137,9 +137,10 @@ def _ground_truth_sizes() -> dict[str, tuple[float, float, float]]:
     from drivers.synthetic import build_scene
 
     scene = build_scene("room")
-    out = {}
+    out: dict[str, tuple[float, float, float]] = {}
     for obj in scene.objects:
-        out[obj.label] = tuple(float(v) for v in obj.box.size_lwh)
+        length, width, height = (float(v) for v in obj.box.size_lwh)
+        out[obj.label] = (length, width, height)
     return out
 
 

@@ -106,13 +106,15 @@ class Tracker:
             used.add(tid)
         out: list[Detection] = []
         for i, d in enumerate(detections):
-            tid = assigned.get(i)
-            if tid is None:
+            found = assigned.get(i)
+            if found is None:
                 tid = self._next_id
                 self._next_id += 1
                 self.tracks[tid] = Track(
                     id=tid, label=d.label, last=d, last_seen_ns=stamp_ns, hits=0
                 )
+            else:
+                tid = found
             out.append(self._absorb(self.tracks[tid], d, stamp_ns))
         return out
 

@@ -84,7 +84,7 @@ def _limit_threads() -> None:
     try:
         import open3d as o3d
 
-        o3d.utility.set_max_threads(1)  # type: ignore[attr-defined]
+        o3d.utility.set_max_threads(1)
     except Exception:  # Open3D is optional for the image-space path
         pass
 
@@ -195,6 +195,7 @@ class PerceptionService:
         self._idle = asyncio.Event()
         self._t_start = time.monotonic()
         self._cpu_t = (time.process_time(), time.monotonic())
+        self.fatal: str | None = None
 
     # -- workers -----------------------------------------------------------------------------
 
@@ -412,7 +413,7 @@ class PerceptionService:
         from service.bus import LatestSlot, subscribe_threadsafe
 
         self._loop = asyncio.get_running_loop()
-        self.fatal: str | None = None
+        self.fatal = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 self._loop.add_signal_handler(sig, self.stop)

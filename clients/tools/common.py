@@ -59,10 +59,10 @@ def summarize(msg: WireModel) -> str:
         h, w = msg.depth_shape
         return f"RgbdFrame seq={msg.seq} {w}x{h} robot={msg.robot}"
     if isinstance(msg, Metrics):
-        lat = f" p95={msg.latency_ms.p95_ms:.0f}ms" if msg.latency_ms else ""
+        p95 = f" p95={msg.latency_ms.p95_ms:.0f}ms" if msg.latency_ms else ""
         return (
             f"Metrics {msg.component} in={msg.fps_in:.1f}fps out={msg.fps_out:.1f}fps "
-            f"dropped={msg.dropped} stale={msg.stale}{lat} rss={msg.rss_mb:.0f}MB "
+            f"dropped={msg.dropped} stale={msg.stale}{p95} rss={msg.rss_mb:.0f}MB "
             f"errors={msg.errors}"
         )
     if isinstance(msg, VelocityCommand | UserCommand):

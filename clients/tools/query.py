@@ -25,7 +25,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for reply in session.get(keys.latest(args.robot, args.label), timeout=args.timeout):
             if reply.ok is None:
-                print(f"error reply: {reply.err.payload.to_string()}", file=sys.stderr)
+                err = reply.err.payload.to_string() if reply.err is not None else "?"
+                print(f"error reply: {err}", file=sys.stderr)
                 continue
             try:
                 found.append(decode(payload_of(reply.ok), Detection))
