@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from schemas.frames import CameraIntrinsics, CameraMount
+from service.vision3d import bench_room
 from service.vision3d.errors import GeometryError
 from service.vision3d.extraction import ExtractionConfig
 from service.vision3d.geometry import BoxEstimate, Footprint
@@ -746,6 +747,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="bounded smoke run (< 60 s)")
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D (thesis) path")
     ap.add_argument(
+        "--sweeps",
+        default="single,room",
+        help="comma-separated: 'single' (one object per scene) and/or 'room' (clutter: the "
+        "synthetic room along its paths and random poses); default both",
+    )
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="trained 2D model directory for the room sweep's '2D model' quads (default: the "
+        "one cached in --out, trained there on first use; --quick never trains)",
+    )
+    ap.add_argument(
         "--results-md",
         type=Path,
         default=None,
@@ -788,6 +802,13 @@ def main(argv: list[str] | None = None) -> int:
             and case.yaw_deg in OPEN3D_YAWS
         )
 
+    sweeps = {w.strip() for w in str(args.sweeps).split(",") if w.strip()}
+    if not sweeps <= {"single", "room"}:
+        print(f"perception bench 3d: --sweeps {args.sweeps}: expected single and/or room",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    if "single" not in sweeps:
+        all_cases = []
     rows: list[dict[str, Any]] = []
     for case in tqdm(all_cases, desc="bench 3d", unit="scene", file=sys.stderr):
         try:
@@ -801,11 +822,19 @@ def main(argv: list[str] | None = None) -> int:
             )
         except ValueError as exc:  # e.g. too close for that class
             log.warning("event=case_skipped case=%s error=%s", case, exc)
+    args.out.mkdir(parents=True, exist_ok=True)
+    room_rows: list[dict[str, Any]] = []
+    room_meta: dict[str, Any] = {}
+    if "room" in sweeps:
+        room_rows, room_meta = _room_sweep(args, config, methods)
     elapsed = time.perf_counter() - t0
     summary = summarize(rows)
-    args.out.mkdir(parents=True, exist_ok=True)
+    summary["room"] = bench_room.summarize_room(room_rows)
     cmd = "perception bench 3d --out " + str(args.out) + (" --quick" if args.quick else "")
+    if args.sweeps != "single,room":
+        cmd += f" --sweeps {args.sweeps}"
     meta = {
+        **room_meta,
         "command": cmd,
         "quick": bool(args.quick),
         "n_cases": len(all_cases),
@@ -818,19 +847,72 @@ def main(argv: list[str] | None = None) -> int:
         "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg()),
     }
     (args.out / "bench_3d.json").write_text(
-        json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
+        json.dumps(
+            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows},
+            indent=1,
+            default=float,
+        ),
         encoding="utf-8",
     )
-    pngs = _plots(rows, args.out)
+    pngs = _plots(rows, args.out) if rows else []
+    room_png = bench_room.room_plot(room_rows, args.out)
+    if room_png is not None:
+        pngs.append(room_png)
     md_path = args.results_md if args.results_md else (None if args.quick else RESULTS_MD)
     if md_path is not None:
-        write_results_md(markdown(summary, meta), md_path)
+        write_results_md(_section(summary, meta), md_path)
         docs = md_path.parent
         for p in pngs:
             if p.parent.resolve() != docs.resolve():
                 (docs / p.name).write_bytes(p.read_bytes())
     _print_summary(summary, elapsed)
     return 0
+
+
+def _room_sweep(
+    args: argparse.Namespace, config: LocateConfig, methods: list[str]
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The clutter sweep (service.vision3d.bench_room) with the 2D model when there is one."""
+    from tqdm import tqdm
+
+    from service.pipeline import Pipeline
+
+    mdir = bench_room.model_dir(args.out, args.model, train=not args.quick)
+    detector = None
+    if mdir is not None:
+        try:
+            detector = Pipeline.from_model(mdir)
+        except Exception as exc:  # a broken model directory: the sweep goes on without it
+            log.warning("event=bench_model_unreadable path=%s error=%r", mdir, str(exc))
+            mdir = None
+    frames = bench_room.room_frames(args.quick)
+    rows = bench_room.room_rows(
+        frames,
+        config=config,
+        errors=_errors,
+        perturb=perturb_quad,
+        detector=detector,
+        methods=methods,
+        open3d_every=0 if args.quick else 8,
+        progress=lambda it: tqdm(it, desc="bench 3d room", unit="frame", file=sys.stderr),
+    )
+    meta = {
+        "room_frames": len(frames),
+        "room_random": sum(f.path == "random" for f in frames),
+        "room_model": str(mdir) if mdir is not None else None,
+    }
+    return rows, meta
+
+
+def _section(summary: dict[str, Any], meta: dict[str, Any]) -> str:
+    """The whole 3D section: the single-object tables, then the room's."""
+    parts = []
+    if summary.get("groups"):
+        parts.append(markdown(summary, meta))
+    room = summary.get("room") or {}
+    if room.get("groups"):
+        parts.append(bench_room.room_markdown(room, meta))
+    return "\n\n".join(parts)
 
 
 def _resummarize(src: Path, out_dir: Path, md_path: Path | None) -> int:
@@ -841,15 +923,24 @@ def _resummarize(src: Path, out_dir: Path, md_path: Path | None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"perception bench 3d: --summarize {src}: {exc}", file=sys.stderr)
         return 2
+    room_rows = data.get("room_rows", [])
     summary = summarize(rows)
+    summary["room"] = bench_room.summarize_room(room_rows)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench_3d.json").write_text(
-        json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
+        json.dumps(
+            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows},
+            indent=1,
+            default=float,
+        ),
         encoding="utf-8",
     )
-    pngs = _plots(rows, out_dir)
+    pngs = _plots(rows, out_dir) if rows else []
+    room_png = bench_room.room_plot(room_rows, out_dir)
+    if room_png is not None:
+        pngs.append(room_png)
     if md_path is not None:
-        write_results_md(markdown(summary, meta), md_path)
+        write_results_md(_section(summary, meta), md_path)
         for p in pngs:
             if p.parent.resolve() != md_path.parent.resolve():
                 (md_path.parent / p.name).write_bytes(p.read_bytes())
@@ -874,6 +965,18 @@ def _print_summary(summary: dict[str, Any], elapsed: float) -> None:
                 f"time {m}: per object CPU median {pc['median']:.1f} ms mean {pc['mean']:.1f} ms;"
                 f" wall median {po['median']:.1f} ms mean {po['mean']:.1f} ms"
             )
+    room = summary.get("room") or {}
+    for key, s in room.get("groups", {}).items():
+        med = {m: s[m].get("median") for m in METRICS if s[m].get("n")}
+        txt = " ".join(
+            f"{m}={v * (1 if m == 'yaw' else 100):.2f}" for m, v in med.items() if v is not None
+        )
+        print(f"room {key:40s} n={s['n_cases']:4d} boxes={s['n_boxes']:4d} median {txt}")
+    for m, t in room.get("timings", {}).items():
+        pc = t.get("per_object_cpu_ms", {})
+        if pc.get("n"):
+            print(f"room time {m}: per object CPU median {pc['median']:.1f} ms mean "
+                  f"{pc['mean']:.1f} ms")  # fmt: skip
     print(f"elapsed {elapsed:.0f} s")
 
 

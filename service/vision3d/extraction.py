@@ -14,22 +14,33 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from schemas.frames import CameraIntrinsics, CameraMount
 from service.vision3d.errors import BadInputError, ExtractionError, Vision3dError
-from service.vision3d.transforms import DOWN_AXIS, LevelFrame, backproject, project
+from service.vision3d.transforms import (
+    DOWN_AXIS,
+    GROUND_AXES,
+    LevelFrame,
+    backproject,
+    kinect_sigma_z_m,
+    project,
+)
 
 log = logging.getLogger(__name__)
 
 Method = Literal["image", "open3d"]
-Selection = Literal["largest", "fill", "farthest", "sides", "plane"]
+Selection = Literal["iou", "largest", "fill", "farthest", "sides", "plane"]
 
 #: Thesis §6.4 "trade-off parameters based on the class of the object": furniture stands on the
 #: floor (its own top is never a support plane to remove) and can be far bigger than the thesis's
 #: 25000-point cluster limit at 1 cm; small boxes may sit on a table whose top must go.
 DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
-    "desk": {"remove_support_plane": False, "max_cluster_size": 200000, "merge_depth_m": 0.7},
-    "bed": {"remove_support_plane": False, "max_cluster_size": 200000, "selection": "largest"},
+    # What is seen of a desk through its knee space (back legs, modesty panel) stands up to its
+    # depth behind the front.
+    "desk": {"remove_support_plane": False, "max_cluster_size": 200000, "footprint_reach_m": 0.7},
+    "bed": {"remove_support_plane": False, "max_cluster_size": 200000},
     "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
+    # A door is part of its wall: no background-plane removal, the wall band is the door.
     "door": {
         "remove_support_plane": False,
+        "remove_background_planes": False,
         "max_cluster_size": 200000,
         "merge_depth_m": 0.6,
         "selection": "plane",
@@ -104,13 +115,91 @@ class ExtractionConfig(BaseModel):
     min_cluster_size: int = Field(default=100, ge=1, description="Smallest cluster, points.")
     max_cluster_size: int = Field(default=25000, ge=1, description="Largest cluster, points.")
     selection: Selection = Field(
-        default="farthest",
-        description="Which cluster is the object: 'largest' (thesis), 'fill' (best fills the 2D "
-        "region: bounding-box overlap times density), 'farthest' (default: the farthest of the "
-        "clusters at least farthest_min_ratio of the largest — occluders stand in front; equal "
-        "to 'largest' without occlusion in the benchmark), 'sides' (the clusters reaching the "
-        "region's left and right strips) or 'plane' (doors: the band around the wall line "
-        "through both side strips).",
+        default="iou",
+        description="Which cluster is the object: 'iou' (default: the group of clusters — one "
+        "and those standing on its ground footprint — whose pixel mask has the highest "
+        "intersection-over-union with the quadrilateral; clusters are grown in the region "
+        "dilated by grow_fraction), 'largest' (thesis), 'fill' (best fills the 2D "
+        "region: bounding-box overlap times density), 'farthest' (the farthest of the "
+        "clusters at least farthest_min_ratio of the largest — occluders stand in front), "
+        "'sides' (the clusters reaching the region's left and right strips) or 'plane' "
+        "(doors: the band around the wall line through both side strips). Only 'iou' looks "
+        "beyond the quadrilateral.",
+    )
+    grow_fraction: float = Field(
+        default=0.10,
+        ge=0,
+        le=0.5,
+        description="'iou' selection: the region searched extends this fraction of the quad's "
+        "width (height) beyond its left and right (top and bottom) sides, so that a loose, "
+        "shifted or too small 2D quad does not cut the object: segmentation bounds it.",
+    )
+    grow_min_px: int = Field(
+        default=4, ge=0, description="'iou' selection: smallest growth of the region, px."
+    )
+    footprint_cell_m: float = Field(
+        default=0.04,
+        gt=0,
+        description="'iou' selection: ground-grid cell for the footprint test, metres.",
+    )
+    footprint_merge_fraction: float = Field(
+        default=0.3,
+        gt=0,
+        le=1,
+        description="'iou' selection: a cluster joins another when at least this fraction of "
+        "its ground cells lie in the other's footprint (a desk's back legs under its top).",
+    )
+    footprint_reach_m: float = Field(
+        default=0.10,
+        ge=0,
+        description="'iou' selection: a cluster whose footprint comes this close to the "
+        "object's joins it when that raises the IoU with the quad, metres.",
+    )
+    # Background vertical planes (walls, the side of a wardrobe behind the object).
+    remove_background_planes: bool = Field(
+        default=True,
+        description="Remove vertical planes that are background: their points run past at "
+        "least `background_min_sides` sides of the quad (or fill most of it at the far depth) "
+        "and almost nothing of the region lies behind them (a wall behind a desk).",
+    )
+    max_background_planes: int = Field(
+        default=3, ge=0, description="Vertical-plane hypotheses examined (RANSAC rounds)."
+    )
+    background_band_m: float = Field(
+        default=0.015,
+        gt=0,
+        description="Smallest half-width of a background plane's inlier band, metres.",
+    )
+    background_band_sigmas: float = Field(
+        default=1.5,
+        gt=0,
+        description="Inlier band of a background plane in Kinect sigmas at the point's depth "
+        "(the 5-px median leaves about 0.6 sigma: 1.5 sigma is 2.5 of the filtered noise).",
+    )
+    background_min_sides: int = Field(
+        default=2,
+        ge=1,
+        le=4,
+        description="Quad sides the plane must be seen past to be background.",
+    )
+    background_side_fraction: float = Field(
+        default=0.25,
+        gt=0,
+        le=1,
+        description="A plane is seen past a quad side when at least this fraction of the "
+        "non-floor points in the strip beyond that side are its inliers.",
+    )
+    background_max_points: int = Field(
+        default=3000,
+        ge=100,
+        description="Background planes are searched on a sub-grid of about this many points.",
+    )
+    background_max_behind: float = Field(
+        default=0.2,
+        ge=0,
+        le=1,
+        description="A background plane has at most this fraction of the region's "
+        "off-plane points behind it (the mattress top lies behind the side of a bed).",
     )
     farthest_min_ratio: float = Field(
         default=0.5,
@@ -264,7 +353,16 @@ class _Timer:
 
 @dataclass
 class QuadRoi:
-    """A quadrilateral's bounding box clipped to the image and its polygon mask in that box."""
+    """A quadrilateral's region: a box clipped to the image and the polygon mask in that box.
+
+    The box is the quad's bounding box grown by `grow_px` on each side (0 = the bounding box).
+
+    Attributes:
+        u0, v0, u1, v1: the box, pixels (u1, v1 exclusive).
+        mask: (v1 - v0, u1 - u0) bool, the quadrilateral's pixels.
+        area_px: pixels of the quadrilateral inside the image.
+        qu0, qv0, qu1, qv1: the quadrilateral's own bounding box clipped to the image, pixels.
+    """
 
     u0: int
     v0: int
@@ -272,12 +370,22 @@ class QuadRoi:
     v1: int
     mask: np.ndarray  # (v1 - v0, u1 - u0) bool
     area_px: float
+    qu0: int = 0
+    qv0: int = 0
+    qu1: int = 0
+    qv1: int = 0
 
 
 def quad_roi(
-    corners_px: np.ndarray, width: int, height: int, *, min_area_px: float = 64.0
+    corners_px: np.ndarray,
+    width: int,
+    height: int,
+    *,
+    min_area_px: float = 64.0,
+    grow_fraction: float = 0.0,
+    grow_min_px: int = 0,
 ) -> QuadRoi:
-    """The polygon mask of a quadrilateral, clipped to the image.
+    """The polygon mask of a quadrilateral, clipped to the image, in an optionally grown box.
 
     Args:
         corners_px: (4, 2) (u, v) pixels, any winding; a self-intersecting quad is replaced
@@ -285,6 +393,9 @@ def quad_roi(
         width: image width, px.
         height: image height, px.
         min_area_px: smallest polygon area (inside the image) accepted, px².
+        grow_fraction: the box extends this fraction of the quad's width (height) beyond its
+            left and right (top and bottom) sides.
+        grow_min_px: smallest growth when grow_fraction > 0, px.
 
     Raises:
         BadInputError: wrong shape, non-finite corners, entirely outside the image, or degenerate.
@@ -296,16 +407,22 @@ def quad_roi(
         )
     if not np.all(np.isfinite(q)):
         raise BadInputError("corners_px: non-finite corner", reason="bad_corners")
-    u0 = max(0, math.floor(q[:, 0].min()))
-    v0 = max(0, math.floor(q[:, 1].min()))
-    u1 = min(width, math.ceil(q[:, 0].max()) + 1)
-    v1 = min(height, math.ceil(q[:, 1].max()) + 1)
-    if u1 <= u0 or v1 <= v0:
+    qu0 = max(0, math.floor(q[:, 0].min()))
+    qv0 = max(0, math.floor(q[:, 1].min()))
+    qu1 = min(width, math.ceil(q[:, 0].max()) + 1)
+    qv1 = min(height, math.ceil(q[:, 1].max()) + 1)
+    if qu1 <= qu0 or qv1 <= qv0:
         raise BadInputError(
             f"corners_px: quadrilateral {q.round(1).tolist()} lies outside the {width}x{height} "
             "image",
             reason="outside_image",
         )
+    gu = gv = 0
+    if grow_fraction > 0:
+        gu = max(grow_min_px, math.ceil(grow_fraction * float(np.ptp(q[:, 0]))))
+        gv = max(grow_min_px, math.ceil(grow_fraction * float(np.ptp(q[:, 1]))))
+    u0, v0 = max(0, qu0 - gu), max(0, qv0 - gv)
+    u1, v1 = min(width, qu1 + gu), min(height, qv1 + gv)
     pts: np.ndarray = q.astype(np.float32).reshape(-1, 1, 2)
     if not cv2.isContourConvex(np.round(pts).astype(np.int32)):
         pts = np.asarray(cv2.convexHull(pts))
@@ -319,7 +436,7 @@ def quad_roi(
             f"minimum {min_area_px:.0f})",
             reason="degenerate_quad",
         )
-    return QuadRoi(u0, v0, u1, v1, mask.astype(bool), area)
+    return QuadRoi(u0, v0, u1, v1, mask.astype(bool), area, qu0, qv0, qu1, qv1)
 
 
 def fit_floor_plane(
@@ -431,8 +548,14 @@ def extract_object(
                 reason="bad_depth",
             )
         timer = _Timer(timings)
+        grow = cfg.grow_fraction if cfg.selection == "iou" else 0.0
         roi = quad_roi(
-            corners_px, intrinsics.width, intrinsics.height, min_area_px=cfg.min_quad_area_px
+            corners_px,
+            intrinsics.width,
+            intrinsics.height,
+            min_area_px=cfg.min_quad_area_px,
+            grow_fraction=grow,
+            grow_min_px=cfg.grow_min_px,
         )
         if cfg.method == "open3d":
             pts, uv, support_y, n_clusters, step = _extract_open3d(
@@ -490,34 +613,44 @@ def _median_depth(z: np.ndarray, valid: np.ndarray, ksize: int) -> np.ndarray:
     return np.where(full >= ksize * ksize - 0.5, med, z)
 
 
+def _pair_breaks(z: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """(H, W-1) bool: the pair (i, i+1) along axis 1 is a depth discontinuity.
+
+    A pair whose depths differ by more than `tau` is a discontinuity unless either side's
+    surface, continued as a plane, predicts the other pixel within `tau`: inverse depth is
+    affine in the pixel coordinates on a plane, so a surface seen at a grazing angle (a desk
+    top 25 cm under the camera, 3 m away) steps by more than `tau` from row to row without
+    being cut into strips.
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = z[:, 1:] - z[:, :-1]
+        t = np.minimum(tau[:, 1:], tau[:, :-1])
+        jump = np.abs(d) > t
+        w = 1.0 / z
+        smooth = np.zeros(d.shape, dtype=bool)
+        if z.shape[1] >= 3:
+            # Predict z[i+1] from z[i-1], z[i]; and z[i] from z[i+1], z[i+2].
+            fwd = 1.0 / (2.0 * w[:, 1:-1] - w[:, :-2])
+            smooth[:, 1:] |= np.abs(z[:, 2:] - fwd) < t[:, 1:]
+            bwd = 1.0 / (2.0 * w[:, 1:-1] - w[:, 2:])
+            smooth[:, :-1] |= np.abs(z[:, :-2] - bwd) < t[:, :-1]
+    return jump & ~smooth
+
+
 def _jump_broken(z: np.ndarray, cfg: ExtractionConfig) -> np.ndarray:
     """Mask of the farther pixel of every neighbour pair with a depth discontinuity."""
     tau = cfg.depth_jump_m + cfg.depth_jump_per_m2 * z * z
     broken = np.zeros(z.shape, dtype=bool)
     with np.errstate(invalid="ignore"):
-        dr = z[:, 1:] - z[:, :-1]
-        tr = np.minimum(tau[:, 1:], tau[:, :-1])
-        broken[:, 1:] |= dr > tr
-        broken[:, :-1] |= -dr > tr
-        dd = z[1:, :] - z[:-1, :]
-        td = np.minimum(tau[1:, :], tau[:-1, :])
-        broken[1:, :] |= dd > td
-        broken[:-1, :] |= -dd > td
+        br = _pair_breaks(z, tau)
+        far = z[:, 1:] > z[:, :-1]
+        broken[:, 1:] |= br & far
+        broken[:, :-1] |= br & ~far
+        bd = _pair_breaks(z.T, tau.T).T
+        far = z[1:, :] > z[:-1, :]
+        broken[1:, :] |= bd & far
+        broken[:-1, :] |= bd & ~far
     return broken
-
-
-def _vertical_normals(p_level: np.ndarray, cos_max: float, k: int = 2) -> np.ndarray:
-    """Mask of organized points whose image-gradient normal is within the tilt of vertical."""
-    out = np.zeros(p_level.shape[:2], dtype=bool)
-    if p_level.shape[0] <= 2 * k or p_level.shape[1] <= 2 * k:
-        return out
-    du = p_level[k:-k, 2 * k :] - p_level[k:-k, : -2 * k]
-    dv = p_level[2 * k :, k:-k] - p_level[: -2 * k, k:-k]
-    n = np.cross(du, dv)
-    with np.errstate(invalid="ignore"):
-        norm = np.linalg.norm(n, axis=-1)
-        out[k:-k, k:-k] = np.abs(n[..., DOWN_AXIS]) >= cos_max * norm
-    return out
 
 
 def _support_height(
@@ -640,6 +773,310 @@ def _wall_band(p_level: np.ndarray, keep: np.ndarray, cfg: ExtractionConfig) -> 
         return keep & (dist < cfg.plane_band_m)
 
 
+def _unit_normals(p_level: np.ndarray, k: int = 3, max_bend_m: float = 0.0) -> np.ndarray:
+    """(H, W, 3) unit normals of an organized cloud by central differences `k` pixels apart.
+
+    NaN on the `k`-pixel border and wherever a neighbour has no reading. With `max_bend_m` > 0
+    also NaN where the surface bends by more than that over the stencil (second difference
+    along u or v): at an edge between two surfaces the normal is of neither. The sign is
+    arbitrary (only |n·axis| is used).
+    """
+    out = np.full(p_level.shape, np.nan, dtype=np.float64)
+    if p_level.shape[0] <= 2 * k or p_level.shape[1] <= 2 * k:
+        return out
+    c = p_level[k:-k, k:-k]
+    right, left = p_level[k:-k, 2 * k :], p_level[k:-k, : -2 * k]
+    down, up = p_level[2 * k :, k:-k], p_level[: -2 * k, k:-k]
+    n = np.cross(right - left, down - up)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n /= np.linalg.norm(n, axis=-1, keepdims=True)
+        if max_bend_m > 0:
+            bend = np.maximum(
+                np.linalg.norm(right + left - 2.0 * c, axis=-1),
+                np.linalg.norm(down + up - 2.0 * c, axis=-1),
+            )
+            n[~(bend <= max_bend_m)] = np.nan
+    out[k:-k, k:-k] = n
+    return out
+
+
+def _ring_strips(inside: np.ndarray) -> list[tuple[slice, slice]]:
+    """The parts of the grown region beyond each side of the quad (those that exist).
+
+    Args:
+        inside: (H, W) bool, the quad's pixels in the (strided) grown region.
+
+    Returns:
+        Up to four (rows, cols) slices: the left, right, top and bottom strips, each spanning
+        the quad's extent along its side.
+    """
+    rows = np.flatnonzero(inside.any(axis=1))
+    cols = np.flatnonzero(inside.any(axis=0))
+    if rows.size == 0 or cols.size == 0:
+        return []
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    h, w = inside.shape
+    out = []
+    for rs, cs in (
+        (slice(r0, r1), slice(0, c0)),
+        (slice(r0, r1), slice(c1, w)),
+        (slice(0, r0), slice(c0, c1)),
+        (slice(r1, h), slice(c0, c1)),
+    ):
+        if (rs.stop - rs.start) * (cs.stop - cs.start) >= 4:
+            out.append((rs, cs))
+    return out
+
+
+@dataclass
+class _Plane:
+    """A vertical plane: a ground line (level x, z), unit normal toward the camera."""
+
+    point_xz: np.ndarray
+    normal_xz: np.ndarray
+    n_inliers: int
+    background: bool
+    sides: int
+    behind_fraction: float
+
+
+def _background_planes(
+    p_level: np.ndarray,
+    z: np.ndarray,
+    keep: np.ndarray,
+    inside: np.ndarray,
+    cfg: ExtractionConfig,
+) -> tuple[np.ndarray, list[_Plane]]:
+    """Points of background vertical planes (walls behind the object) in an organized crop.
+
+    On a sub-grid of at most `background_max_points` points: RANSAC of lines on the ground
+    projection of the vertical-surface points (normal within `plane_max_tilt_deg` of
+    horizontal), `max_background_planes` rounds, each on the points no earlier plane
+    explained. A plane is background when almost nothing of the region lies behind it
+    (`background_max_behind`) and either its inliers are seen beyond at least
+    `background_min_sides` sides of the quad, or it fills a quarter of the quad with at least
+    15% of the quad's points standing in front of it. Its inliers are then removed on the full
+    grid, except those whose normal says they are not on the plane (a desk top or a cabinet
+    side reaching the wall).
+
+    Args:
+        p_level: (H, W, 3) level-frame points, metres (NaN = none).
+        z: (H, W) depth, metres, for the noise band.
+        keep: (H, W) bool, candidate points (floor already removed).
+        inside: (H, W) bool, the quad's pixels.
+        cfg: thresholds.
+
+    Returns:
+        ((H, W) bool mask of the points to remove, the planes examined).
+    """
+    removed = np.zeros(keep.shape, dtype=bool)
+    planes: list[_Plane] = []
+    n_keep = int(np.count_nonzero(keep))
+    if n_keep < 50:
+        return removed, planes
+    f = max(1, math.ceil(math.sqrt(n_keep / cfg.background_max_points)))
+    ps, zs, ks, ins = p_level[::f, ::f], z[::f, ::f], keep[::f, ::f], inside[::f, ::f]
+    # The edge test of the normals: 1 cm plus 3 filtered sigmas (about 0.6 sigma each).
+    bend_m = 0.01 + 1.8 * float(kinect_sigma_z_m(float(np.nanmedian(zs[ks]))))
+    normals = _unit_normals(ps, k=max(1, round(3 / f)), max_bend_m=bend_m)
+    sin_max = math.sin(math.radians(cfg.plane_max_tilt_deg))
+    with np.errstate(invalid="ignore"):
+        vert = ks & (np.abs(normals[..., DOWN_AXIS]) <= sin_max)
+    flat_idx = np.flatnonzero(vert)
+    if flat_idx.size < 50:
+        return removed, planes
+    g = ps[..., list(GROUND_AXES)]
+    gf = g.reshape(-1, 2)
+
+    def band_of(zz: np.ndarray) -> np.ndarray:
+        return np.maximum(cfg.background_band_m, cfg.background_band_sigmas * kinect_sigma_z_m(zz))
+
+    band = band_of(zs)
+    band_f = band.ravel()
+    band_full: np.ndarray | None = None
+    rng = np.random.default_rng(0)  # deterministic: the same frame gives the same cloud
+    sample = flat_idx if flat_idx.size <= 600 else rng.choice(flat_idx, 600, replace=False)
+    avail = np.ones(sample.size, dtype=bool)
+    strips = _ring_strips(ins)
+    kept_in = ks & ins
+    n_kept_in = int(np.count_nonzero(kept_in))
+    n_hyp = min(cfg.num_iterations, 100)
+    for _ in range(cfg.max_background_planes):
+        cand = sample[avail]
+        if cand.size < 30:
+            break
+        gc, bc = gf[cand], band_f[cand]
+        i = rng.integers(0, cand.size, n_hyp)
+        j = rng.integers(0, cand.size, n_hyp)
+        d = gc[j] - gc[i]
+        length = np.linalg.norm(d, axis=1)
+        good = length > 0.1
+        if not good.any():
+            break
+        nrm = np.stack([-d[good, 1], d[good, 0]], axis=1) / length[good, None]
+        off = np.sum(gc[i[good]] * nrm, axis=1)
+        # float32 and hypotheses along rows: ~8x faster than float64 column reductions.
+        res = nrm.astype(np.float32) @ gc.T.astype(np.float32)
+        res -= off.astype(np.float32)[:, None]
+        np.abs(res, out=res)
+        score = (res < bc.astype(np.float32)[None, :]).view(np.uint8).sum(axis=1, dtype=np.int32)
+        best = int(np.argmax(score))
+        if score[best] < 30:
+            break
+        pts = gc[np.abs(gc @ nrm[best] - off[best]) < bc]
+        centre = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+        n_w = np.array([-vt[0, 1], vt[0, 0]])
+        if float(n_w @ -centre) < 0:
+            n_w = -n_w  # toward the camera (the level origin)
+        with np.errstate(invalid="ignore"):
+            sd = (g - centre) @ n_w
+            inl = ks & (np.abs(sd) < band)
+            off_in = kept_in & ~inl
+            behind = int(np.count_nonzero(off_in & (sd < -band)))
+            front = int(np.count_nonzero(off_in & (sd > band)))
+        avail &= ~inl.ravel()[sample]
+        n_off = behind + front
+        behind_frac = behind / n_off if n_off else 0.0
+        sides = 0
+        for rs, cs in strips:
+            k_s = int(np.count_nonzero(ks[rs, cs]))
+            if k_s >= 8 and np.count_nonzero(inl[rs, cs]) >= cfg.background_side_fraction * k_s:
+                sides += 1
+        n_on_in = int(np.count_nonzero(inl & ins))
+        fills = n_on_in >= 0.25 * n_kept_in and front >= 0.15 * n_kept_in
+        is_bg = behind_frac <= cfg.background_max_behind and (
+            sides >= cfg.background_min_sides or (fills and (sides >= 1 or not strips))
+        )
+        planes.append(_Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac))
+        if not is_bg:
+            continue
+        # Not on the plane though within its band: horizontal surfaces (a desk top ending at
+        # the wall) and faces perpendicular to it (a cabinet side touching the wall). Normals
+        # are unreliable at edges: the inner half of the band goes whatever the normal says.
+        if band_full is None:
+            band_full = band_of(z)
+        with np.errstate(invalid="ignore"):
+            sd_full = np.abs(
+                (p_level[..., GROUND_AXES[0]] - centre[0]) * n_w[0]
+                + (p_level[..., GROUND_AXES[1]] - centre[1]) * n_w[1]
+            )
+            # Hysteresis: points within twice the band connected to the inliers go too (the
+            # wall under a desk's modesty panel, pulled toward it by the filters).
+            weak = keep & (sd_full < 2.0 * band_full)
+            strong = weak & (sd_full < band_full)
+            maybe = weak & (sd_full > 0.5 * band_full)
+        rr, cc = np.nonzero(maybe)
+        nrm_p = normals[rr // f, cc // f]
+        with np.errstate(invalid="ignore"):
+            prot = (np.abs(nrm_p[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (
+                np.abs(nrm_p[:, GROUND_AXES[0]] * n_w[0] + nrm_p[:, GROUND_AXES[1]] * n_w[1]) < 0.3
+            )
+        weak[rr[prot], cc[prot]] = False
+        strong &= weak
+        n_lab, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=4)
+        hit = np.zeros(n_lab, dtype=bool)
+        hit[lab[strong]] = True
+        hit[0] = False
+        removed |= hit[lab]
+    return removed, planes
+
+
+def _select_iou(
+    labels: np.ndarray,
+    n_labels: int,
+    inside: np.ndarray,
+    g_level: np.ndarray,
+    counts: np.ndarray,
+    cfg: ExtractionConfig,
+) -> tuple[list[int], int]:
+    """'iou' selection: the group of clusters whose pixels best match the quadrilateral.
+
+    Each admissible cluster (size within the limits, touching the quad) forms a group with the
+    clusters at least `footprint_merge_fraction` of whose ground cells lie in its footprint
+    (what the image separates but stands on one footprint: a desk's back legs under its top);
+    the group whose pixel mask has the largest intersection-over-union with the quad is the
+    seed. Clusters whose footprint comes within `footprint_reach_m` of the group's are then
+    added one at a time while that raises the IoU (a leg the image cut off at a thin, partly
+    unseen edge). A neighbour partly inside the quad loses by what it has outside; the
+    background planes were removed before.
+
+    Args:
+        labels: (H, W) int component labels, 0 = none.
+        n_labels: number of labels including 0.
+        inside: (H, W) bool, the quad's pixels.
+        g_level: (H, W, 2) ground coordinates (level x, z), metres.
+        counts: (n_labels - 1,) voxel-equivalent points per component.
+        cfg: selection parameters.
+
+    Returns:
+        (chosen component indices — 0-based, the seed first — and the number admissible).
+    """
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=n_labels)[1:].astype(np.float64)
+    area_in = np.bincount(flat[inside.ravel()], minlength=n_labels)[1:].astype(np.float64)
+    seed_ok = (counts >= cfg.min_cluster_size) & (counts <= cfg.max_cluster_size) & (area_in > 0)
+    if not seed_ok.any():
+        return [], 0
+    # Candidates: the admissible clusters and smaller pieces that may belong to them.
+    cand_ok = (counts >= min(cfg.merge_min_points, cfg.min_cluster_size)) & (area_in > 0)
+    cand_ok &= counts <= cfg.max_cluster_size
+    idx = np.flatnonzero(cand_ok)
+    is_seed = seed_ok[idx]
+    a_in, a_all = area_in[idx], area[idx]
+    q_area = float(np.count_nonzero(inside))
+    if idx.size == 1:
+        return [int(idx[0])], 1
+    remap = np.full(n_labels, -1, dtype=np.int64)
+    remap[idx + 1] = np.arange(idx.size)
+    kk_all = remap[flat]
+    # Footprints: every 4th pixel is plenty for 4 cm cells at about 1 cm spacing.
+    pix = np.flatnonzero(kk_all >= 0)[::4]
+    kk = kk_all[pix]
+    g = g_level.reshape(-1, 2)[pix]
+    lo = g.min(axis=0)
+    ij = ((g - lo) / cfg.footprint_cell_m).astype(np.int64)
+    nx, nz = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    cells_u, inv = np.unique(ij[:, 0] * nz + ij[:, 1], return_inverse=True)
+    occ = np.zeros((idx.size, cells_u.size), dtype=np.float32)
+    occ[kk, inv.ravel()] = 1.0
+    shared = occ @ occ.T  # (K, K) ground cells in common
+    n_cells = np.maximum(np.diag(shared), 1.0)
+    member = shared / n_cells[None, :] >= cfg.footprint_merge_fraction  # [a, b]: b under a
+    inter = member @ a_in
+    iou = inter / (member @ a_all + q_area - inter)
+    iou[~is_seed] = -1.0
+    best = int(np.argmax(iou))
+    group = member[best].copy()
+    group[best] = True
+    g_in, g_all = float(a_in[group].sum()), float(a_all[group].sum())
+    reach = math.ceil(cfg.footprint_reach_m / cfg.footprint_cell_m)
+    kernel = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
+    while not group.all():
+        new_iou = (g_in + a_in) / (g_all + a_all + q_area - g_in - a_in)
+        gain = np.where(~group, new_iou - g_in / (g_all + q_area - g_in), -1.0)
+        if gain.max() <= 0:
+            break
+        foot = np.zeros(nx * nz, dtype=np.uint8)
+        foot[cells_u[occ[group].max(axis=0) > 0]] = 1
+        dil = cv2.dilate(foot.reshape(nx, nz), kernel).ravel()[cells_u].astype(np.float32)
+        gain[(occ @ dil) <= 0] = -1.0
+        c = int(np.argmax(gain))
+        if gain[c] <= 0:
+            break
+        group[c] = True
+        g_in, g_all = g_in + a_in[c], g_all + a_all[c]
+    chosen = [int(idx[best])] + [int(idx[b]) for b in np.flatnonzero(group) if b != best]
+    log.debug(
+        "event=select_iou clusters=%d best=%d iou=%.3f merged=%d",
+        idx.size,
+        int(idx[best]),
+        g_in / (g_all + q_area - g_in),
+        len(chosen) - 1,
+    )
+    return chosen, int(np.count_nonzero(is_seed))
+
+
 def _extract_image(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
@@ -656,7 +1093,9 @@ def _extract_image(
         probe = probe[np.isfinite(probe) & (probe > 0)]
     if probe.size == 0:
         raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
-    z_med = float(np.median(probe))
+    # The object's depth: the nearer part of the quad (the wall behind a desk fills much of
+    # its quad and would halve the stride).
+    z_med = float(np.percentile(probe, 30.0))
     # The pixel stride that gives about one point per voxel_size at the object's depth.
     step = max(1, int(cfg.voxel_size * intrinsics.fx / z_med))
     z = np.array(crop[::step, ::step], dtype=np.float32)
@@ -670,8 +1109,10 @@ def _extract_image(
     if cfg.median_ksize_px:
         z = np.where(valid, _median_depth(z, valid, cfg.median_ksize_px), np.nan).astype(np.float32)
     timer.lap("downsample")
-    keep = valid & inside
-    if not keep.any():
+    grown = cfg.selection == "iou"
+    # Only the 'iou' selection looks beyond the quadrilateral (its region is grown).
+    keep = valid if grown else valid & inside
+    if not (keep & inside).any():
         raise ExtractionError(
             f"no depth within the pass-through [{cfg.passthrough_min_m}, "
             f"{cfg.passthrough_max_m}] m inside the quadrilateral",
@@ -687,10 +1128,15 @@ def _extract_image(
                 keep &= height > cfg.distance_threshold
         timer.lap("plane")
         if cfg.remove_support_plane and keep.any():
-            cos_max = math.cos(math.radians(cfg.plane_max_tilt_deg))
-            horiz = _vertical_normals(p_level, cos_max) & keep
+            normals = _unit_normals(p_level, k=2)
+            with np.errstate(invalid="ignore"):
+                horiz = keep & (
+                    np.abs(normals[..., DOWN_AXIS])
+                    >= math.cos(math.radians(cfg.plane_max_tilt_deg))
+                )
             timer.lap("normals")
-            h_support = _support_height(height[keep], horiz[keep], cfg)
+            k_in = keep & inside
+            h_support = _support_height(height[k_in], horiz[k_in], cfg)
             if h_support is not None:
                 with np.errstate(invalid="ignore"):
                     keep &= height > h_support + cfg.distance_threshold
@@ -699,7 +1145,7 @@ def _extract_image(
     else:
         timer.lap("plane")
     if cfg.selection == "plane":
-        wall = _wall_band(p_level, keep, cfg)
+        wall = _wall_band(p_level, keep & inside, cfg)
         if wall is not None:
             rows, cols = np.nonzero(wall)
             timer.lap("cluster")
@@ -707,6 +1153,17 @@ def _extract_image(
             uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
             timer.lap("select")
             return out, uv, support_y, 1, step
+    if cfg.remove_background_planes and cfg.max_background_planes > 0 and keep.any():
+        bg, planes = _background_planes(p_level, z, keep, inside, cfg)
+        keep &= ~bg
+        if planes:
+            log.debug(
+                "event=background_planes examined=%d removed=%d points=%d",
+                len(planes),
+                sum(pl.background for pl in planes),
+                int(np.count_nonzero(bg)),
+            )
+        timer.lap("background")
     keep &= ~_jump_broken(z, cfg)
     if cfg.min_neighbors > 0:
         k8 = keep.astype(np.uint8)
@@ -723,18 +1180,23 @@ def _extract_image(
     flat = labels.ravel()
     zsum = np.bincount(flat, weights=np.nan_to_num(z.ravel()), minlength=n_labels)
     area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
-    bbox = (stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT]).astype(np.float64)
-    fill = (bbox / float(keep.size)) * np.sqrt(area / np.maximum(bbox, 1.0))
     mean_z = zsum[1:] / np.maximum(area[1:], 1.0)
     # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
     counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
-    w_crop = keep.shape[1]
-    left = stats[1:, cv2.CC_STAT_LEFT]
-    right = left + stats[1:, cv2.CC_STAT_WIDTH]
-    sides = np.stack(
-        [left < cfg.side_fraction * w_crop, right > (1 - cfg.side_fraction) * w_crop], axis=1
-    )
-    chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg, sides)
+    if grown:
+        chosen, n_ok = _select_iou(
+            labels, n_labels, inside, p_level[..., list(GROUND_AXES)], counts, cfg
+        )
+    else:
+        bbox = (stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT]).astype(np.float64)
+        fill = (bbox / float(keep.size)) * np.sqrt(area / np.maximum(bbox, 1.0))
+        w_crop = keep.shape[1]
+        left = stats[1:, cv2.CC_STAT_LEFT]
+        right = left + stats[1:, cv2.CC_STAT_WIDTH]
+        sides = np.stack(
+            [left < cfg.side_fraction * w_crop, right > (1 - cfg.side_fraction) * w_crop], axis=1
+        )
+        chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg, sides)
     timer.lap("cluster")
     if not chosen:
         n_kept = int(np.count_nonzero(keep))
@@ -744,8 +1206,9 @@ def _extract_image(
             "after filtering)",
             reason="too_few_points",
         )
-    sel = np.isin(labels, np.asarray(chosen) + 1)
-    rows, cols = np.nonzero(sel)
+    lut = np.zeros(n_labels, dtype=bool)
+    lut[np.asarray(chosen) + 1] = True
+    rows, cols = np.nonzero(lut[labels])
     out = pts[rows, cols]
     uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
     timer.lap("select")

@@ -337,10 +337,11 @@ def rect_footprint(
         # points on both sides of the true face, so the extreme is biased toward the camera by
         # ~2-3 sigma while the median of the face's points is not.
         cam = -mean
-        u0 = _face_side(u, u0, +1, float(cam @ e1) < u0, face_band_m)
-        u1 = _face_side(u, u1, -1, float(cam @ e1) > u1, face_band_m)
-        v0 = _face_side(v, v0, +1, float(cam @ e2) < v0, face_band_m)
-        v1 = _face_side(v, v1, -1, float(cam @ e2) > v1, face_band_m)
+        ext_u, ext_v = (u0, u1), (v0, v1)
+        u0 = _face_side(u, u0, +1, float(cam @ e1) < u0, face_band_m, v, ext_v)
+        u1 = _face_side(u, u1, -1, float(cam @ e1) > u1, face_band_m, v, ext_v)
+        v0 = _face_side(v, v0, +1, float(cam @ e2) < v0, face_band_m, u, ext_u)
+        v1 = _face_side(v, v1, -1, float(cam @ e2) > v1, face_band_m, u, ext_u)
     centre = 0.5 * (u0 + u1) * e1 + 0.5 * (v0 + v1) * e2 + mean
     return _footprint(centre, best, u1 - u0, v1 - v0, "rect")
 
@@ -389,7 +390,15 @@ def _refine_orthogonal(g: np.ndarray, theta_deg: float, k: int, band_m: float) -
     return theta_deg
 
 
-def _face_side(s: np.ndarray, edge: float, inward: int, facing: bool, band_m: float) -> float:
+def _face_side(
+    s: np.ndarray,
+    edge: float,
+    inward: int,
+    facing: bool,
+    band_m: float,
+    t: np.ndarray | None = None,
+    t_extent: tuple[float, float] | None = None,
+) -> float:
     """Position of a rectangle side: the median of its face's points when it is a visible face.
 
     Args:
@@ -398,6 +407,11 @@ def _face_side(s: np.ndarray, edge: float, inward: int, facing: bool, band_m: fl
         inward: +1 when the inside of the rectangle is toward larger s, else -1.
         facing: the side faces the camera.
         band_m: half-width of the band searched for the face, metres (≈ 3 sigma of the noise).
+        t: (N,) the coordinates along the side itself, metres; with `t_extent`, only the
+            points of the middle 70% of the side count: near the corners the perpendicular
+            face lies within the band too, and a side seen as two 5 cm desk legs and a thin
+            top edge is no face (the median of the legs' points lies inside them).
+        t_extent: (start, end) of the side along t, metres.
 
     Returns:
         The side's position; `edge` unchanged when it is not a face (e.g. the sparse far edge
@@ -405,6 +419,10 @@ def _face_side(s: np.ndarray, edge: float, inward: int, facing: bool, band_m: fl
     """
     if not facing:
         return edge
+    if t is not None and t_extent is not None:
+        t0, t1 = t_extent
+        mid = (t >= t0 + 0.15 * (t1 - t0)) & (t <= t1 - 0.15 * (t1 - t0))
+        s = s[mid]
     d = (s - edge) * inward  # >= 0 inside
     near = d <= 2 * band_m
     behind = (d > 2 * band_m) & (d <= 4 * band_m)
