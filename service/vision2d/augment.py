@@ -196,6 +196,18 @@ def view_angles(
     return pairs
 
 
+def count_views(
+    *,
+    step_deg: float = 15.0,
+    max_deg: float = 45.0,
+    grid: bool = False,
+    betas: Sequence[float] = (-0.5, 0.5),
+    sigmas_px: Sequence[float] = (2.0,),
+) -> int:
+    """How many views :func:`synthesize_views` makes with these options (frontal included)."""
+    return len(view_angles(step_deg, max_deg, grid=grid)) + len(betas) + len(sigmas_px)
+
+
 def synthesize_views(
     image: np.ndarray,
     corners_px: np.ndarray | None = None,

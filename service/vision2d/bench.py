@@ -94,7 +94,7 @@ def settings(quick: bool, seed: int = 0) -> BenchSettings:
         test_per_class=20,
         negatives=50,
         k_values=[100, 500, 1000, 2000, 3000],
-        curve_reps=3,
+        curve_reps=2,
         pitch_values=[0.0, 15.0, 30.0, 45.0, 60.0, 75.0],
         yaw_values=[0.0, 15.0, 30.0, 45.0, 60.0, 75.0],
         beta_values=[-1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0],
@@ -472,12 +472,12 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
         for kernel, norm, c_svm in s.extra.get(
             "bof_variants",
             [
+                ("hellinger", "l1", 3.0),
                 ("hellinger", "l1", 1.0),
-                ("hellinger", "l1", 0.1),
                 ("hellinger", "l1", 10.0),
-                ("linear", "l1", 1.0),
-                ("linear", "l2", 1.0),
-                ("chi2", "l1", 1.0),
+                ("linear", "l1", 3.0),
+                ("linear", "l2", 3.0),
+                ("chi2", "l1", 3.0),
             ],
         ):
             variant = refit_svm(bof, bof_x, bof_y, kernel=kernel, norm=norm, svm_c=c_svm)
@@ -520,7 +520,11 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
         for desc in s.descriptors:
             t0 = time.perf_counter()
             x, y = bof_training(photos, train, cache, desc)
-            b = BagOfFeatures(chosen, descriptor=desc, random_state=s.seed).fit(x, y)
+            b = (
+                bof
+                if desc == "sift"
+                else BagOfFeatures(chosen, descriptor=desc, random_state=s.seed).fit(x, y)
+            )
             d = MultiViewDetector().fit(photo_views(photos, cache, desc, True))
             model = Recognizer(cache.config(desc), b, d)
             fit_s = time.perf_counter() - t0

@@ -127,7 +127,7 @@ class BagOfFeatures:
         descriptor: str = "sift",
         kernel: Kernel = "hellinger",
         norm: Norm = "l1",
-        svm_c: float = 1.0,
+        svm_c: float = 3.0,
         max_kmeans_samples: int = 150_000,
         calibration_folds: int = 3,
         random_state: int = 0,

@@ -81,7 +81,7 @@ def train_main(argv: list[str] | None = None) -> int:
     def body() -> int:
         from tqdm import tqdm
 
-        from service.vision2d.augment import synthesize_views
+        from service.vision2d.augment import count_views
         from service.vision2d.bof import BagOfFeatures
         from service.vision2d.datasets import dataset_sha256, load_caltech
         from service.vision2d.features import FeatureConfig
@@ -94,7 +94,7 @@ def train_main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         samples = load_caltech(args.dataset)
         items = [TrainingImage(s.load(), s.label, s.corners_px, name=s.path.name) for s in samples]
-        per_image = len(synthesize_views(np.zeros((8, 8), np.uint8))) if args.augment else 1
+        per_image = count_views() if args.augment else 1
         config = FeatureConfig(descriptor=args.descriptor, max_features=args.max_features)
         meta = {
             "dataset": str(args.dataset),
