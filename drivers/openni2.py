@@ -140,11 +140,16 @@ def _device_loop(
             intr = intrinsics_from_fov(w, h, hfov, vfov)
         out.put(("intrinsics", intr.model_dump()))
         last_color: tuple[int, np.ndarray] | None = None
+        delivered = 0
         # Without hardware sync, a color frame pairs with the depth frame within one period.
         max_skew_us = 1e6 / max(dm.fps or 30, 1) + 1000
         while not stop.is_set():
             ready = openni2.wait_for_any_stream([depth, color], READ_TIMEOUT_MS / 1000.0)
             if ready is None:
+                if oni_file and not delivered:
+                    out.put(("error", f"{oni_file}: OpenNI2's file player delivered no frame "
+                             f"in {READ_TIMEOUT_MS} ms"))
+                    return
                 out.put(("timeout", f"no frame in {READ_TIMEOUT_MS} ms"))
                 if oni_file:
                     return
@@ -159,6 +164,7 @@ def _device_loop(
                 continue
             d = np.frombuffer(f.get_buffer_as_uint16(), np.uint16).reshape(h, w).copy()
             _put_latest(out, ("frame", time.time_ns(), last_color[1].tobytes(), d.tobytes()))
+            delivered += 1
             last_color = None
     except Exception as exc:
         out.put(("error", f"OpenNI2 stream failed: {exc}"))

@@ -83,3 +83,11 @@ def test_real_camera() -> None:
     except DeviceNotFound as exc:
         pytest.skip(f"no OpenNI2 camera attached: {exc}")
     assert f.depth_shape == (f.intrinsics.height, f.intrinsics.width)
+
+
+@needs_openni
+def test_unplayable_oni_file_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "empty.oni"
+    bad.write_bytes(b"not an oni file")
+    with pytest.raises(DriverError, match=r"empty\.oni|could not open"):
+        OpenNI2Source(oni_file=bad, read_timeout_s=15).connect()
