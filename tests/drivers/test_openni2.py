@@ -40,7 +40,7 @@ def test_intrinsics_from_fov() -> None:
 
 @needs_openni
 def test_no_device_is_a_clear_error() -> None:
-    with pytest.raises(DeviceNotFound, match="no devices found|could not open"):
+    with pytest.raises(DeviceNotFound, match=r"no devices found|could not open"):
         OpenNI2Source(read_timeout_s=15).connect()
 
 
