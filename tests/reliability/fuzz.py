@@ -161,7 +161,8 @@ class _Template:
 
     def fresh(self) -> dict[str, Any]:
         """A new mutable copy of the decoded message (unpacking is the fastest deep copy)."""
-        return msgpack.unpackb(self.payload, raw=False)  # type: ignore[no-any-return]
+        tree: dict[str, Any] = msgpack.unpackb(self.payload, raw=False)
+        return tree
 
 
 @dataclass

@@ -20,6 +20,7 @@ import pytest
 import zenoh
 
 from schemas import keys
+from schemas.base import WireModel
 from schemas.control import Odometry, UserCommand, VelocityCommand
 from schemas.detections import DetectionSet
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
@@ -301,10 +302,14 @@ def _fuzz_serve(
         outcome: dict[str, str] = {}
         for i, (label, f) in enumerate(edges.items()):
             seq = 1_000_000 + i if label != "seq_max" else f.seq
-            n_before = svc.hub.n_sets
+            n_before: int = svc.hub.n_sets
             svc.pub.put(encode(f.model_copy(update={"seq": seq, "stamp_ns": time.time_ns()})))
+
+            def published(n_before: int = n_before) -> bool:
+                return svc.hub.n_sets > n_before
+
             try:
-                wait_for(lambda n_before=n_before: svc.hub.n_sets > n_before, 8, label)
+                wait_for(published, 8, label)
                 outcome[label] = "published"
             except AssertionError:
                 outcome[label] = "not published"
@@ -374,7 +379,7 @@ def test_serve_survives_100k_fuzzed_frames(
 
 
 CONTROLLER_NODE = REPO / "clients" / "controller" / "node.py"
-CONTROLLER_INPUTS = {  # key → schema the controller decodes
+CONTROLLER_INPUTS: dict[str, tuple[str, type[WireModel]]] = {  # key → schema decoded
     "cmd_user": ("UserCommand", UserCommand),
     "odom": ("Odometry", Odometry),
     "detections": ("DetectionSet", DetectionSet),
