@@ -33,12 +33,18 @@ def _det(d: Detection) -> str:
     if d.yaw_deg is not None:
         parts.append(f"yaw={d.yaw_deg:+.0f}°")
     if d.door is not None:
-        parts.append(
-            f"door={d.door.opening_width_m:.2f}m {'passable' if d.door.passable else 'too narrow'}"
-        )
+        if d.door.closed:
+            verdict = "closed"
+        elif d.door.passable:
+            verdict = "passable"
+        else:
+            verdict = f"too narrow (needs {d.door.required_width_m:.2f}m)"
+        parts.append(f"door={d.door.opening_width_m:.2f}m {verdict}")
     if d.desk is not None:
+        verdict = "dockable" if d.desk.dockable else "not dockable"
         parts.append(
-            f"knee={d.desk.knee_height_m:.2f}m {'dockable' if d.desk.dockable else 'not dockable'}"
+            f"knee={d.desk.knee_width_m:.2f}x{d.desk.knee_height_m:.2f}m "
+            f"(needs {d.desk.required_width_m:.2f}x{d.desk.required_height_m:.2f}m) {verdict}"
         )
     if d.bed is not None:
         parts.append(f"bed free side={d.bed.free_side}")
