@@ -186,11 +186,15 @@ def summary(view: ConsoleView, duration_s: float) -> str:
     extra = [d for d in view.by_label.get("door", []) if d.door is not None]
     if extra:
         w = np.median([d.door.opening_width_m for d in extra if d.door is not None])
-        lines.append(f"door opening (median): {w:.2f} m")
+        closed = sum(1 for d in extra if d.door is not None and d.door.closed) / len(extra)
+        lines.append(f"door opening (median): {w:.2f} m, reported closed in {closed:.0%} of frames")
     desks = [d for d in view.by_label.get("desk", []) if d.desk is not None]
     if desks:
         kh = np.median([d.desk.knee_height_m for d in desks if d.desk is not None])
-        lines.append(f"desk knee height (median): {kh:.2f} m")
+        kw = np.median([d.desk.knee_width_m for d in desks if d.desk is not None])
+        dock = sum(1 for d in desks if d.desk is not None and d.desk.dockable) / len(desks)
+        lines.append(f"desk knee clearance (median): {kw:.2f} m wide × {kh:.2f} m high, "
+                     f"dockable in {dock:.0%} of frames")
     return "\n".join(lines)
 
 
