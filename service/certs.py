@@ -145,6 +145,13 @@ def issue(
     ``::1`` and ``sans`` (the hosts clients connect to); every other node's certificate is
     for client authentication only, so that a node's stolen key cannot pose as the router.
 
+    Args:
+        out_dir: the certificate directory (holds ``ca.pem`` and ``ca.key``).
+        node: node name (CN).
+        days: validity, days.
+        sans: extra host names / IPs (the router's).
+        server: also valid as a TLS server (implied for the router).
+
     Returns:
         (certificate path, key path).
     """
@@ -221,11 +228,29 @@ def write_configs(
     *,
     router: str = DEFAULT_ROUTER_ENDPOINT,
     listen: str = DEFAULT_LISTEN_ENDPOINT,
+    templates: Path = ZENOH_DIR,
 ) -> list[Path]:
-    """Write ``zenoh-<node>.json5`` for each node (the router's from its own template)."""
+    """Write ``zenoh-<node>.json5`` for each node (the router's from its own template).
+
+    Args:
+        out_dir: the certificate directory (the configs reference its files).
+        nodes: node names.
+        router: the router endpoint in the clients' configs.
+        listen: the router's listen endpoint.
+        templates: directory of ``lan-secure.json5`` and ``lan-secure-client.json5``.
+
+    Returns:
+        The paths written.
+    """
+    router_t, client_t = templates / ROUTER_TEMPLATE.name, templates / CLIENT_TEMPLATE.name
+    for t in (router_t, client_t):
+        if not t.is_file():
+            raise CertError(
+                f"template {t} not found (pass --templates DIR: the checkout's deploy/zenoh)"
+            )
     written = []
     for node in nodes:
-        template = ROUTER_TEMPLATE if node == ROUTER else CLIENT_TEMPLATE
+        template = router_t if node == ROUTER else client_t
         path = out_dir / f"zenoh-{node}.json5"
         path.write_text(
             render_config(template, certs_dir=out_dir, node=node, router=router, listen=listen)
@@ -251,6 +276,7 @@ def init(
     router: str = DEFAULT_ROUTER_ENDPOINT,
     listen: str = DEFAULT_LISTEN_ENDPOINT,
     force: bool = False,
+    templates: Path = ZENOH_DIR,
 ) -> list[NodeFiles]:
     """Make (or complete) a certificate directory: CA, node keys and certificates, configs.
 
@@ -266,6 +292,7 @@ def init(
         router: the router endpoint written in the clients' configs.
         listen: the endpoint written in the router's config.
         force: re-issue the node certificates (the CA is never replaced; delete it to do so).
+        templates: directory of the Zenoh config templates.
 
     Returns:
         The files of each node.
@@ -290,7 +317,7 @@ def init(
         else:
             log.info("event=cert_kept node=%s not_after=%s", node, not_after(cert).isoformat())
         files.append(NodeFiles(node, cert, key, out_dir / f"zenoh-{node}.json5"))
-    write_configs(out_dir, names, router=router, listen=listen)
+    write_configs(out_dir, names, router=router, listen=listen, templates=templates)
     return files
 
 
@@ -298,10 +325,19 @@ def _split(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
+def _add_log_arg(ap: argparse.ArgumentParser) -> None:
+    # The same option as service.bus.add_log_arg, without importing zenoh: this module needs the
+    # standard library and openssl only, so the installer can run it with the system Python.
+    ap.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging level",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception certs``."""
-    from service.bus import add_log_arg
-
     ap = argparse.ArgumentParser(prog="perception certs", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser(
@@ -340,19 +376,26 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"router listen endpoint ({DEFAULT_LISTEN_ENDPOINT})",
     )
     p.add_argument("--force", action="store_true", help="re-issue existing node certificates")
-    add_log_arg(p)
+    p.add_argument(
+        "--templates",
+        type=Path,
+        default=ZENOH_DIR,
+        help=f"directory of the Zenoh config templates (default {ZENOH_DIR})",
+    )
+    _add_log_arg(p)
     s = sub.add_parser("show", help="list the certificates of a directory and their expiry")
     s.add_argument("dir", type=Path)
-    add_log_arg(s)
+    _add_log_arg(s)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """``perception certs init DIR [--nodes …] [--days N]`` | ``perception certs show DIR``."""
-    from service.bus import setup_logging
-
     args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
+    logging.basicConfig(
+        level=getattr(logging, args.log_level),
+        format="%(asctime)s %(levelname)s %(name)s %(message)s",
+    )
     try:
         if args.command == "init":
             files = init(
@@ -363,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
                 router=args.router,
                 listen=args.listen,
                 force=args.force,
+                templates=args.templates,
             )
             print(f"certificates in {args.dir.resolve()} (keep ca.key offline once issued):")
             for f in files:
