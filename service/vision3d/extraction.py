@@ -190,7 +190,7 @@ class ExtractionConfig(BaseModel):
         "non-floor points in the strip beyond that side are its inliers.",
     )
     background_max_points: int = Field(
-        default=3000,
+        default=1500,
         ge=100,
         description="Background planes are searched on a sub-grid of about this many points.",
     )
@@ -228,6 +228,12 @@ class ExtractionConfig(BaseModel):
         default=30, ge=1, description="Smallest cluster merged, voxel-equivalent points."
     )
     # Image-space path.
+    max_region_points: int = Field(
+        default=40000,
+        ge=100,
+        description="Image path: the pixel stride grows beyond the voxel spacing until the "
+        "(grown) region has at most this many points (time budget).",
+    )
     median_ksize_px: int = Field(
         default=5, ge=0, description="Median filter on the depth crop (0, 3 or 5 px; 0 = off)."
     )
@@ -773,30 +779,41 @@ def _wall_band(p_level: np.ndarray, keep: np.ndarray, cfg: ExtractionConfig) -> 
         return keep & (dist < cfg.plane_band_m)
 
 
-def _unit_normals(p_level: np.ndarray, k: int = 3, max_bend_m: float = 0.0) -> np.ndarray:
+def _unit_normals(p_level: np.ndarray, k: int = 3) -> np.ndarray:
     """(H, W, 3) unit normals of an organized cloud by central differences `k` pixels apart.
 
-    NaN on the `k`-pixel border and wherever a neighbour has no reading. With `max_bend_m` > 0
-    also NaN where the surface bends by more than that over the stencil (second difference
-    along u or v): at an edge between two surfaces the normal is of neither. The sign is
-    arbitrary (only |n·axis| is used).
+    NaN on the `k`-pixel border and wherever a neighbour has no reading. The sign is arbitrary
+    (only |n·axis| is used).
     """
     out = np.full(p_level.shape, np.nan, dtype=np.float64)
     if p_level.shape[0] <= 2 * k or p_level.shape[1] <= 2 * k:
         return out
-    c = p_level[k:-k, k:-k]
-    right, left = p_level[k:-k, 2 * k :], p_level[k:-k, : -2 * k]
-    down, up = p_level[2 * k :, k:-k], p_level[: -2 * k, k:-k]
-    n = np.cross(right - left, down - up)
+    du = p_level[k:-k, 2 * k :] - p_level[k:-k, : -2 * k]
+    dv = p_level[2 * k :, k:-k] - p_level[: -2 * k, k:-k]
+    n = np.cross(du, dv)
     with np.errstate(invalid="ignore", divide="ignore"):
-        n /= np.linalg.norm(n, axis=-1, keepdims=True)
-        if max_bend_m > 0:
-            bend = np.maximum(
-                np.linalg.norm(right + left - 2.0 * c, axis=-1),
-                np.linalg.norm(down + up - 2.0 * c, axis=-1),
-            )
-            n[~(bend <= max_bend_m)] = np.nan
-    out[k:-k, k:-k] = n
+        out[k:-k, k:-k] = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return out
+
+
+def _bend_ok_at(
+    p: np.ndarray, rows: np.ndarray, cols: np.ndarray, k: int, max_bend_m: float
+) -> np.ndarray:
+    """(N,) bool: the surface bends by at most `max_bend_m` over the normals' stencil there.
+
+    The second difference along u and v, `k` pixels apart, at the given organized points: at
+    an edge between two surfaces the normal is of neither (False there and near the border).
+    """
+    h, w = p.shape[:2]
+    ok = (rows >= k) & (rows < h - k) & (cols >= k) & (cols < w - k)
+    out = np.zeros(rows.shape, dtype=bool)
+    r, c = rows[ok], cols[ok]
+    c2 = 2.0 * p[r, c]
+    bend = np.maximum(
+        np.linalg.norm(p[r, c + k] + p[r, c - k] - c2, axis=-1),
+        np.linalg.norm(p[r + k, c] + p[r - k, c] - c2, axis=-1),
+    )
+    out[ok] = bend <= max_bend_m
     return out
 
 
@@ -869,6 +886,17 @@ def _background_planes(
     Returns:
         ((H, W) bool mask of the points to remove, the planes examined).
     """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _background_planes_impl(p_level, z, keep, inside, cfg)
+
+
+def _background_planes_impl(
+    p_level: np.ndarray,
+    z: np.ndarray,
+    keep: np.ndarray,
+    inside: np.ndarray,
+    cfg: ExtractionConfig,
+) -> tuple[np.ndarray, list[_Plane]]:
     removed = np.zeros(keep.shape, dtype=bool)
     planes: list[_Plane] = []
     n_keep = int(np.count_nonzero(keep))
@@ -876,17 +904,16 @@ def _background_planes(
         return removed, planes
     f = max(1, math.ceil(math.sqrt(n_keep / cfg.background_max_points)))
     ps, zs, ks, ins = p_level[::f, ::f], z[::f, ::f], keep[::f, ::f], inside[::f, ::f]
-    # The edge test of the normals: 1 cm plus 3 filtered sigmas (about 0.6 sigma each).
-    bend_m = 0.01 + 1.8 * float(kinect_sigma_z_m(float(np.nanmedian(zs[ks]))))
-    normals = _unit_normals(ps, k=max(1, round(3 / f)), max_bend_m=bend_m)
-    sin_max = math.sin(math.radians(cfg.plane_max_tilt_deg))
-    with np.errstate(invalid="ignore"):
-        vert = ks & (np.abs(normals[..., DOWN_AXIS]) <= sin_max)
+    k_n = max(1, round(3 / f))
+    normals = _unit_normals(ps, k=k_n)
+    vert = ks & (np.abs(normals[..., DOWN_AXIS]) <= math.sin(math.radians(cfg.plane_max_tilt_deg)))
     flat_idx = np.flatnonzero(vert)
     if flat_idx.size < 50:
         return removed, planes
-    g = ps[..., list(GROUND_AXES)]
-    gf = g.reshape(-1, 2)
+    gx, gz = ps[..., GROUND_AXES[0]], ps[..., GROUND_AXES[1]]
+    gf = np.stack([gx.ravel(), gz.ravel()], axis=1)
+    ng = np.stack([normals[..., GROUND_AXES[0]].ravel(), normals[..., GROUND_AXES[1]].ravel()], 1)
+    ngf = ng / np.linalg.norm(ng, axis=1, keepdims=True)
 
     def band_of(zz: np.ndarray) -> np.ndarray:
         return np.maximum(cfg.background_band_m, cfg.background_band_sigmas * kinect_sigma_z_m(zz))
@@ -895,7 +922,7 @@ def _background_planes(
     band_f = band.ravel()
     band_full: np.ndarray | None = None
     rng = np.random.default_rng(0)  # deterministic: the same frame gives the same cloud
-    sample = flat_idx if flat_idx.size <= 600 else rng.choice(flat_idx, 600, replace=False)
+    sample = flat_idx if flat_idx.size <= 400 else rng.choice(flat_idx, 400, replace=False)
     avail = np.ones(sample.size, dtype=bool)
     strips = _ring_strips(ins)
     kept_in = ks & ins
@@ -905,16 +932,23 @@ def _background_planes(
         cand = sample[avail]
         if cand.size < 30:
             break
-        gc, bc = gf[cand], band_f[cand]
-        i = rng.integers(0, cand.size, n_hyp)
-        j = rng.integers(0, cand.size, n_hyp)
+        # Hypotheses are scored and refitted in half the band: a wall 6 cm behind a desk's
+        # modesty panel is 4 filtered sigmas away at 4 m, well inside the full band, and a
+        # line between them would gather more inliers than either.
+        gc, bc, ngc = gf[cand], 0.5 * band_f[cand], ngf[cand]
+        # Pairs whose line agrees with both points' normals (within 30°): one surface.
+        i = rng.integers(0, cand.size, 10 * n_hyp)
+        j = rng.integers(0, cand.size, 10 * n_hyp)
         d = gc[j] - gc[i]
-        length = np.linalg.norm(d, axis=1)
-        good = length > 0.1
-        if not good.any():
+        length = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+        u = d / length[:, None]
+        good = (length > 0.1) & (np.abs(u[:, 0] * ngc[i, 0] + u[:, 1] * ngc[i, 1]) < 0.5)
+        good &= np.abs(u[:, 0] * ngc[j, 0] + u[:, 1] * ngc[j, 1]) < 0.5
+        sel_h = np.flatnonzero(good)[:n_hyp]
+        if sel_h.size == 0:
             break
-        nrm = np.stack([-d[good, 1], d[good, 0]], axis=1) / length[good, None]
-        off = np.sum(gc[i[good]] * nrm, axis=1)
+        nrm = np.stack([-u[sel_h, 1], u[sel_h, 0]], axis=1)
+        off = np.sum(gc[i[sel_h]] * nrm, axis=1)
         # float32 and hypotheses along rows: ~8x faster than float64 column reductions.
         res = nrm.astype(np.float32) @ gc.T.astype(np.float32)
         res -= off.astype(np.float32)[:, None]
@@ -923,18 +957,23 @@ def _background_planes(
         best = int(np.argmax(score))
         if score[best] < 30:
             break
-        pts = gc[np.abs(gc @ nrm[best] - off[best]) < bc]
-        centre = pts.mean(axis=0)
-        _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
-        n_w = np.array([-vt[0, 1], vt[0, 0]])
+        n_w, c_off = nrm[best], float(off[best])
+        centre = np.zeros(2)
+        for _ in range(2):  # refit to the inliers (least squares), twice
+            pts = gc[np.abs(gc @ n_w - c_off) < bc]
+            if pts.shape[0] < 3:
+                break
+            centre = pts.mean(axis=0)
+            _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+            n_w = np.array([-vt[0, 1], vt[0, 0]])
+            c_off = float(n_w @ centre)
         if float(n_w @ -centre) < 0:
             n_w = -n_w  # toward the camera (the level origin)
-        with np.errstate(invalid="ignore"):
-            sd = (g - centre) @ n_w
-            inl = ks & (np.abs(sd) < band)
-            off_in = kept_in & ~inl
-            behind = int(np.count_nonzero(off_in & (sd < -band)))
-            front = int(np.count_nonzero(off_in & (sd > band)))
+        sd = (gx - centre[0]) * n_w[0] + (gz - centre[1]) * n_w[1]
+        inl = ks & (np.abs(sd) < band)
+        off_in = kept_in & ~inl
+        behind = int(np.count_nonzero(off_in & (sd < -band)))
+        front = int(np.count_nonzero(off_in & (sd > band)))
         avail &= ~inl.ravel()[sample]
         n_off = behind + front
         behind_frac = behind / n_off if n_off else 0.0
@@ -951,27 +990,28 @@ def _background_planes(
         planes.append(_Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac))
         if not is_bg:
             continue
-        # Not on the plane though within its band: horizontal surfaces (a desk top ending at
-        # the wall) and faces perpendicular to it (a cabinet side touching the wall). Normals
-        # are unreliable at edges: the inner half of the band goes whatever the normal says.
         if band_full is None:
             band_full = band_of(z)
-        with np.errstate(invalid="ignore"):
-            sd_full = np.abs(
-                (p_level[..., GROUND_AXES[0]] - centre[0]) * n_w[0]
-                + (p_level[..., GROUND_AXES[1]] - centre[1]) * n_w[1]
-            )
-            # Hysteresis: points within twice the band connected to the inliers go too (the
-            # wall under a desk's modesty panel, pulled toward it by the filters).
-            weak = keep & (sd_full < 2.0 * band_full)
-            strong = weak & (sd_full < band_full)
-            maybe = weak & (sd_full > 0.5 * band_full)
-        rr, cc = np.nonzero(maybe)
-        nrm_p = normals[rr // f, cc // f]
-        with np.errstate(invalid="ignore"):
-            prot = (np.abs(nrm_p[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (
-                np.abs(nrm_p[:, GROUND_AXES[0]] * n_w[0] + nrm_p[:, GROUND_AXES[1]] * n_w[1]) < 0.3
-            )
+        sd_full = np.abs(
+            (p_level[..., GROUND_AXES[0]] - centre[0]) * n_w[0]
+            + (p_level[..., GROUND_AXES[1]] - centre[1]) * n_w[1]
+        )
+        # Hysteresis: points within twice the band connected to the inliers go too (the wall
+        # under a desk's modesty panel, pulled toward it by the filters).
+        weak = keep & (sd_full < 2.0 * band_full)
+        strong = weak & (sd_full < band_full)
+        # Not on the plane though within its band: horizontal surfaces (a desk top ending at
+        # the wall) and faces perpendicular to it (a cabinet side touching the wall); only
+        # where the normal is not of an edge, and never in the inner half of the band.
+        rr, cc = np.nonzero(weak & (sd_full > 0.5 * band_full))
+        rs_, cs_ = rr // f, cc // f
+        nrm_p = normals[rs_, cs_]
+        prot = (np.abs(nrm_p[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (
+            np.abs(nrm_p[:, GROUND_AXES[0]] * n_w[0] + nrm_p[:, GROUND_AXES[1]] * n_w[1]) < 0.3
+        )
+        if prot.any():
+            bend_m = 0.01 + 1.8 * float(kinect_sigma_z_m(float(np.nanmedian(zs[ks]))))
+            prot[prot] = _bend_ok_at(ps, rs_[prot], cs_[prot], k_n, bend_m)
         weak[rr[prot], cc[prot]] = False
         strong &= weak
         n_lab, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=4)
@@ -979,6 +1019,8 @@ def _background_planes(
         hit[lab[strong]] = True
         hit[0] = False
         removed |= hit[lab]
+        if np.count_nonzero(avail) < 0.2 * avail.size:
+            break  # the walls explain (almost) every vertical point
     return removed, planes
 
 
@@ -1095,9 +1137,14 @@ def _extract_image(
         raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
     # The object's depth: the nearer part of the quad (the wall behind a desk fills much of
     # its quad and would halve the stride).
-    z_med = float(np.percentile(probe, 30.0))
+    z_med = float(np.percentile(probe, 10.0))
     # The pixel stride that gives about one point per voxel_size at the object's depth.
-    step = max(1, int(cfg.voxel_size * intrinsics.fx / z_med))
+    step_voxel = max(1, int(cfg.voxel_size * intrinsics.fx / z_med))
+    # ... and no more points than the budget allows (a desk 3 m away fills 250 x 170 px).
+    step = max(step_voxel, math.ceil(math.sqrt(crop.size / cfg.max_region_points)))
+    # The median's window in image pixels stays about the same when the budget coarsens the
+    # stride (5 px at stride 1 would be 10 px at stride 2: a far desk's legs are 8 px wide).
+    ksize = cfg.median_ksize_px if step == step_voxel else min(cfg.median_ksize_px, 3)
     z = np.array(crop[::step, ::step], dtype=np.float32)
     inside = roi.mask[::step, ::step]
     valid = np.isfinite(z) & (z > 0)
@@ -1106,8 +1153,8 @@ def _extract_image(
     valid &= (z <= cfg.passthrough_max_m) & (z >= cfg.passthrough_min_m)
     z = np.where(valid, z, np.nan).astype(np.float32)
     timer.lap("passthrough")
-    if cfg.median_ksize_px:
-        z = np.where(valid, _median_depth(z, valid, cfg.median_ksize_px), np.nan).astype(np.float32)
+    if ksize:
+        z = np.where(valid, _median_depth(z, valid, ksize), np.nan).astype(np.float32)
     timer.lap("downsample")
     grown = cfg.selection == "iou"
     # Only the 'iou' selection looks beyond the quadrilateral (its region is grown).

@@ -50,15 +50,15 @@ class GeometryConfig(BaseModel):
         description="A bottom within this of the floor/support plane rests "
         "on it (the plane removal cut the object's lowest centimetres).",
     )
-    max_points: int = Field(default=1500, ge=100, description="Points used (subsampled above).")
+    max_points: int = Field(default=1200, ge=100, description="Points used (subsampled above).")
     coarse_step_deg: float = Field(
-        default=3.0, gt=0, le=15, description="Rect heading search: coarse step over 0-90°."
+        default=4.5, gt=0, le=15, description="Rect heading search: coarse step over 0-90°."
     )
     closeness_m: float = Field(
         default=0.01, gt=0, description="Rect heading criterion: on-edge distance, metres."
     )
     search_points: int = Field(
-        default=600, ge=50, description="Rect heading search: points used (subsampled above)."
+        default=400, ge=50, description="Rect heading search: points used (subsampled above)."
     )
     face_band_sigmas: float = Field(
         default=3.0,
@@ -291,9 +291,9 @@ def rect_footprint(
     ground_xz: np.ndarray,
     *,
     trim_fraction: float = 0.002,
-    coarse_step_deg: float = 3.0,
+    coarse_step_deg: float = 4.5,
     closeness_m: float = 0.01,
-    search_points: int = 600,
+    search_points: int = 400,
     face_band_m: float = 0.0,
 ) -> Footprint:
     """A robust oriented rectangle of the ground projection (a minimum-area-rectangle variant).
