@@ -318,13 +318,12 @@ def test_router_process_notifies_systemd(tmp_path: Path) -> None:
         )
     try:
         got: list[str] = []
-        wait_for(
-            lambda: (
-                (got.extend(sock.recv(4096).decode().splitlines()), True)[1] and "WATCHDOG=1" in got
-            ),
-            20,
-            "READY and WATCHDOG from the router",
-        )
+
+        def pinged() -> bool:
+            got.extend(sock.recv(4096).decode().splitlines())
+            return "WATCHDOG=1" in got
+
+        wait_for(pinged, 20, "READY and WATCHDOG from the router")
         assert "READY=1" in got and got.index("READY=1") < got.index("WATCHDOG=1")
         assert any(g.startswith("STATUS=routing") for g in got)
     finally:
