@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import itertools
 import math
 import random
@@ -246,6 +247,11 @@ class PayloadFuzzer:
     def _pick(self, seq: list[Any]) -> Any:
         return seq[self.rng.randrange(len(seq))]
 
+    def _confuser(self) -> Any:
+        # A copy: a later mutation must never write into the shared list (a cycle).
+        value = self._pick(CONFUSERS)
+        return copy.deepcopy(value) if isinstance(value, list | dict) else value
+
     def _int(self, lo: int, hi: int) -> int:
         """An integer in [lo, hi) (randrange is 5x slower)."""
         return lo + int(self.rng.random() * (hi - lo))
@@ -261,7 +267,7 @@ class PayloadFuzzer:
         if r == 3:
             return self.rng.randbytes(self._int(0, 256))
         if r == 4:
-            return self._pick(CONFUSERS)
+            return self._confuser()
         if r == 5:
             return [self._random_value(depth + 1) for _ in range(self._int(0, 5))]
         keys = [
@@ -333,7 +339,7 @@ class PayloadFuzzer:
         tree = t.fresh()
         for _ in range(1 + int(self.rng.random() < 0.2)):
             path = self._pick(t.paths)
-            value = self._pick(CONFUSERS) if self.rng.random() < 0.7 else self._random_value()
+            value = self._confuser() if self.rng.random() < 0.7 else self._random_value()
             with contextlib.suppress(KeyError, IndexError, TypeError):
                 _set(tree, path, value)
         return msgpack.packb(tree, use_bin_type=True)
