@@ -97,8 +97,10 @@ def lane_control(st: LaneState, v: float, cfg: BehaviourConfig, omega_max: float
     th = st.heading_rad
     sinc = 1.0 if abs(th) < 1e-6 else math.sin(th) / th
     e = float(np.clip(st.lateral_m, -0.3, 0.3))
-    # The last term turns the heading even at a standstill (it only adds -k_turn θ² to dV/dt).
-    omega = -abs(v) * (cfg.k_heading * th) - v * cfg.k_lateral * e * sinc - cfg.k_turn * 0.5 * th
+    # The last term turns the heading at (nearly) a standstill, where the distance-based terms
+    # vanish; it fades out by 0.1 m/s so as not to overdamp the lateral convergence.
+    still = max(0.0, 1.0 - abs(v) / 0.1)
+    omega = -abs(v) * (cfg.k_heading * th) - v * cfg.k_lateral * e * sinc - cfg.k_turn * still * th
     return float(np.clip(omega, -omega_max, omega_max))
 
 
@@ -179,6 +181,9 @@ class Behaviour:
         """Sentence for the user while the behaviour drives."""
         return ""
 
+    def observe(self, points: np.ndarray, pose: Pose2, target: Target) -> None:
+        """See the depth camera's obstacle points (base frame, (N, 3)) before planning."""
+
     def command(self, pose: Pose2, target: Target, dt_s: float) -> PlanCommand:
         """The planned command for this tick.
 
@@ -246,8 +251,64 @@ class DoorPassing(Behaviour):
 
     label = "door"
 
-    def lane(self, target: Target) -> tuple[Pose2, Pose2]:
+    def __init__(self, target: Target, cfg: ControllerConfig) -> None:
+        super().__init__(target, cfg)
+        self.lateral_fix_m = 0.0
+        self.yaw_fix_rad = 0.0
+        self.measured_opening_m: float | None = None
+        self.n_fixes = 0
+
+    def centre_line(self, target: Target) -> Pose2:
+        """The door's centre line (opening centre, heading through), refined by depth."""
         o = target.anchor
+        yaw = o.yaw + self.yaw_fix_rad
+        return Pose2(
+            o.x - self.lateral_fix_m * math.sin(yaw), o.y + self.lateral_fix_m * math.cos(yaw), yaw
+        )
+
+    def observe(self, points: np.ndarray, pose: Pose2, target: Target) -> None:
+        """Refine the centre line from the depth points of the wall and the jambs.
+
+        The door's box comes from a few detections, and the door leaves the camera's view a
+        good metre before it; the depth camera still sees the wall's face and each jamb. A line
+        fitted to the points near the door's plane corrects the heading; the innermost points
+        left and right of the centre line (the jambs' inner faces) correct its lateral
+        position. Both are smoothed, and frozen once the chair's front nears the plane.
+        """
+        if points.shape[0] < 8 or self.phase == "pass":
+            return
+        line = self.centre_line(target)
+        st = lane_state(pose, line)
+        depth = max(target.width_m, 0.02)
+        if st.along_m + self.chair.front_m > -depth / 2 - 0.25:
+            return
+        loc = line.to_local(pose.to_world(points[:, :2]))
+        u, e = loc[:, 0], loc[:, 1]
+        opening = target.values.get("opening_width_m", 0.0)
+        if opening <= 0.0:
+            return
+        wall = (np.abs(u) < depth / 2 + 0.06) & (np.abs(e) < opening / 2 + 1.2)
+        if int(wall.sum()) >= 12:
+            q = loc[wall]
+            q = q - q.mean(axis=0)
+            _, _, vt = np.linalg.svd(q, full_matrices=False)
+            d = vt[0] if vt[0][1] >= 0 else -vt[0]  # along the wall (the door's axis)
+            dyaw = math.atan2(-d[0], d[1])  # the wall's normal vs the line's heading
+            if abs(dyaw) < math.radians(8):
+                self.yaw_fix_rad += 0.2 * dyaw
+        jamb = (np.abs(u) < depth / 2 + 0.03) & (np.abs(e) < opening / 2 + 0.25)
+        left = e[jamb & (e > 0.1)]
+        right = e[jamb & (e < -0.1)]
+        if left.size >= 2 and right.size >= 2:
+            inner_l, inner_r = float(left.min()), float(right.max())
+            width = inner_l - inner_r
+            if abs(width - opening) < 0.10:
+                self.lateral_fix_m += 0.2 * (inner_l + inner_r) / 2.0
+                self.measured_opening_m = width
+                self.n_fixes += 1
+
+    def lane(self, target: Target) -> tuple[Pose2, Pose2]:
+        o = self.centre_line(target)
         start = o.forward(-self.b.door_approach_m)
         # The "goal" is the lane origin at the door; done once the rear edge is through.
         return start, Pose2(o.x, o.y, o.yaw)
@@ -256,8 +317,10 @@ class DoorPassing(Behaviour):
         return "passing the door"
 
     def mask(self, points: np.ndarray, pose: Pose2, target: Target) -> np.ndarray:
-        if points.shape[0] == 0:
-            return points
+        # Lined up on the lane, the plan keeps the jambs clear (the gate checks it): their
+        # points would only make the governor balk at a 5 cm clearance. Elsewhere they count.
+        if points.shape[0] == 0 or self.phase not in ("lane", "pass"):
+            return _flagged(points)
         poly = pose.to_local(target.box_polygon(grow_m=0.06))
         keep = ~points_in_convex(points[:, :2], poly)
         return _flagged(points[keep])
@@ -273,6 +336,8 @@ class DoorPassing(Behaviour):
         c, b = self.chair, self.b
         depth = max(target.width_m, 0.02)
         opening = target.values.get("opening_width_m", 0.0)
+        if self.measured_opening_m is not None:
+            opening = min(opening, self.measured_opening_m)
         front_u = st.along_m + c.front_m
         rear_u = st.along_m - c.rear_overhang_m
         if rear_u > depth / 2 + b.door_exit_m:
@@ -319,7 +384,7 @@ class DeskDocking(Behaviour):
 
     def mask(self, points: np.ndarray, pose: Pose2, target: Target) -> np.ndarray:
         if points.shape[0] == 0:
-            return points
+            return _flagged(points)
         # The chair's low front reaches under the top: points above the knee height over the
         # desk's footprint (the top) only stop the armrests; its legs and panels stop it all.
         poly = pose.to_local(target.box_polygon(grow_m=0.15))  # the estimate's error, and more
@@ -394,9 +459,11 @@ class IntentionEstimator:
 
     The joystick's direction is the heading it would give within intent_horizon_s,
     yaw + clip(omega_user * T, ±90°), while the user pushes forward. A target within
-    intent_range_m whose anchor (door opening, desk knee space, bed parking spot) or box centre
-    lies within intent_angle_deg of that direction gains evidence at 1 s/s; otherwise its
-    evidence decays at 2 s/s. A target whose evidence reaches intent_dwell_s is intended.
+    intent_range_m whose angular extent (its box and its anchor: door opening, desk knee space,
+    bed parking spot), widened by intent_angle_deg, contains that direction gains evidence at
+    1 s/s; otherwise its evidence decays at 2 s/s. A target whose evidence reaches
+    intent_dwell_s is intended. A door is not taken over once the chair's front is within
+    0.3 m of it: the user is already passing.
 
     Args:
         cfg: thresholds.
@@ -409,16 +476,25 @@ class IntentionEstimator:
     def pointing_error(
         self, pose: Pose2, v_user: float, omega_user: float, target: Target
     ) -> float:
-        """Angle between the joystick's direction and the target, radians (inf: not pushing)."""
+        """Angle from the joystick's direction to the target, radians (inf: not pushing).
+
+        0 when the direction falls within the target's angular extent (its box and anchor as
+        seen from the chair), else the angle to the nearer edge of that extent.
+        """
         if v_user < self.cfg.intent_min_speed_mps:
             return math.inf
         lim = math.pi / 2
         direction = pose.yaw + float(np.clip(omega_user * self.cfg.intent_horizon_s, -lim, lim))
-        errs = []
-        for x, y in ((target.anchor.x, target.anchor.y), target.centre_xy):
-            if math.hypot(x - pose.x, y - pose.y) > 0.05:
-                errs.append(abs(wrap_angle(math.atan2(y - pose.y, x - pose.x) - direction)))
-        return min(errs) if errs else 0.0
+        pts = np.concatenate([target.box_polygon(), [[target.anchor.x, target.anchor.y]]])
+        rel = pts - [pose.x, pose.y]
+        far = np.hypot(rel[:, 0], rel[:, 1]) > 0.05
+        if not np.any(far):
+            return 0.0
+        ang = [wrap_angle(float(a) - direction) for a in np.arctan2(rel[far, 1], rel[far, 0])]
+        lo, hi = min(ang), max(ang)
+        if hi - lo > math.pi or lo <= 0.0 <= hi:  # inside its extent (or beside it)
+            return 0.0
+        return min(abs(lo), abs(hi))
 
     def update(
         self, dt_s: float, pose: Pose2, v_user: float, omega_user: float, targets: list[Target]
@@ -495,6 +571,7 @@ class BehaviourManager:
         self._released_s = 0.0
         self._last_refusal: str | None = None
         self.completed: list[tuple[str, str]] = []
+        self._moved_at: tuple[float, Pose2] | None = None
 
     @property
     def active_key(self) -> tuple[str, int] | None:
@@ -509,7 +586,32 @@ class BehaviourManager:
         self.cooldown_until[key] = now_s + (1e9 if why == "done" else self.b.cooldown_s)
         self.intention.reset(key)
         self.active = None
+        self._moved_at = None
         self._reverse_s = self._against_s = self._released_s = 0.0
+
+    def _blocked(self, now_s: float, pose: Pose2, plan: PlanCommand) -> bool:
+        """The plan wants to move but the chair has stood still for blocked_s."""
+        if abs(plan.v) < 0.03 and abs(plan.omega) < 0.05:
+            self._moved_at = (now_s, pose)
+            return False
+        if self._moved_at is None:
+            self._moved_at = (now_s, pose)
+            return False
+        t0, p0 = self._moved_at
+        if math.hypot(pose.x - p0.x, pose.y - p0.y) > 0.03 or abs(
+            wrap_angle(pose.yaw - p0.yaw)
+        ) > math.radians(3):
+            self._moved_at = (now_s, pose)
+            return False
+        return now_s - t0 > self.b.blocked_s
+
+    def _can_line_up(self, pose: Pose2, target: Target) -> bool:
+        """False once the chair's front is within 0.3 m of a door's plane (or past it)."""
+        if target.label != "door":
+            return True
+        st = lane_state(pose, target.anchor)
+        front = st.along_m + self.cfg.chair.front_m * math.cos(st.heading_rad)
+        return front < -(target.width_m / 2 + 0.3)
 
     def update(
         self,
@@ -562,6 +664,8 @@ class BehaviourManager:
                 self._end(now_s, "released" if not self.active.done else "left")
                 out.v_ref = out.omega_ref = 0.0
                 return out
+            if plan.failed is None and not plan.done and self._blocked(now_s, pose, plan):
+                plan.failed = "blocked: the way is not clear"
             if plan.failed is not None:
                 out.message = f"{label}: {plan.failed}; you drive"
                 out.refused = plan.failed
@@ -601,6 +705,8 @@ class BehaviourManager:
             self._last_refusal = None
             return out
         target = targets[key]
+        if not self._can_line_up(pose, target):
+            return out  # already in the doorway: the user drives through
         reason = refusal_reason(target, self.cfg.chair)
         out.target = target
         if reason is not None:

@@ -69,13 +69,13 @@ class SharedControlConfig(_Config):
     """Reactive control (VFH-style) and the minimax weight of thesis §2.2.1."""
 
     alpha_per_m: float = Field(
-        default=1.5, gt=0, description="Safety = 1 - exp(-alpha * dis); dis in metres."
+        default=0.8, gt=0, description="Safety = 1 - exp(-alpha * dis); dis in metres."
     )
     beta_s_per_rad: float = Field(
-        default=1.0, gt=0, description="Comfort = exp(-beta * |omega - omega0|); omega in rad/s."
+        default=0.8, gt=0, description="Comfort = exp(-beta * |omega - omega0|); omega in rad/s."
     )
     gamma_per_rad: float = Field(
-        default=1.5, gt=0, description="Obedience = exp(-gamma * |xi - xi*|); xi in radians."
+        default=0.7, gt=0, description="Obedience = exp(-gamma * |xi - xi*|); xi in radians."
     )
     heading_horizon_s: float = Field(
         default=1.0,
@@ -121,6 +121,9 @@ class SharedControlConfig(_Config):
         default=11, ge=3, description="Rough search: k on this many evenly spaced values."
     )
     golden_tol: float = Field(default=5e-3, gt=0, description="Golden-section tolerance on k.")
+    dis_subdivisions: int = Field(
+        default=5, ge=1, description="dis(k) is computed on a grid this much finer than the rough."
+    )
     min_geometry_speed_mps: float = Field(
         default=0.2,
         gt=0,
@@ -132,7 +135,7 @@ class BehaviourConfig(_Config):
     """Intention estimation and the target behaviours (thesis §6.6, Fig 6.18)."""
 
     intent_angle_deg: float = Field(
-        default=25.0, gt=0, le=90, description="Joystick direction within this of the target."
+        default=20.0, ge=0, le=90, description="Joystick direction within this of the target."
     )
     intent_dwell_s: float = Field(
         default=1.0, ge=0, description="... for this long (evidence decays twice as fast)."
@@ -142,7 +145,9 @@ class BehaviourConfig(_Config):
         default=0.05, ge=0, description="The user must push forward at least this much."
     )
     intent_horizon_s: float = Field(
-        default=1.5, gt=0, description="Joystick direction = omega_user * this (clipped to 90°)."
+        default=0.7,
+        gt=0,
+        description="Joystick direction = yaw + omega_user * this (clipped to 90°), seconds.",
     )
     cancel_omega_radps: float = Field(
         default=0.75, gt=0, description="Turning against the plan harder than this cancels."
@@ -178,7 +183,7 @@ class BehaviourConfig(_Config):
         default=0.5, gt=0, description="Slow down over the last this many metres, m."
     )
     door_approach_m: float = Field(
-        default=1.5, gt=0, description="Approach pose: axle this far before the door plane, m."
+        default=2.4, gt=0, description="Approach pose: axle this far before the door plane, m."
     )
     door_exit_m: float = Field(
         default=0.25, ge=0, description="Done when the rear edge is this far past the door, m."
@@ -193,7 +198,7 @@ class BehaviourConfig(_Config):
         default=1.5, gt=0, description="Straight final lane before the docking pose, metres."
     )
     bed_lane_m: float = Field(
-        default=1.2, gt=0, description="Straight final lane before the parking pose, metres."
+        default=2.0, gt=0, description="Straight final lane before the parking pose, metres."
     )
     goal_tolerance_m: float = Field(
         default=0.005, gt=0, description="Docking / parking done within this distance, m."
@@ -216,12 +221,17 @@ class BehaviourConfig(_Config):
     k_alpha: float = Field(default=8.0, gt=0, description="Pose controller gain on bearing.")
     k_beta: float = Field(default=-2.0, lt=0, description="Pose controller gain on goal heading.")
     k_lateral: float = Field(
-        default=25.0, gt=0, description="Lane: gain on lateral error per metre driven, 1/m²."
+        default=36.0, gt=0, description="Lane: gain on lateral error per metre driven, 1/m²."
     )
     k_heading: float = Field(
-        default=10.0, gt=0, description="Lane: gain on heading error per metre driven, 1/m."
+        default=12.0, gt=0, description="Lane: gain on heading error per metre driven, 1/m."
     )
     max_retries: int = Field(default=2, ge=0, description="Back-up-and-retry attempts at a door.")
+    blocked_s: float = Field(
+        default=4.0,
+        gt=0,
+        description="The plan drives but the chair has not moved this long: give up.",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> BehaviourConfig:
@@ -236,7 +246,9 @@ class BehaviourConfig(_Config):
 def _behaviour_shared() -> SharedControlConfig:
     # While a behaviour drives, the plan is the "user": obey it much more, and check the path
     # with a thinner inflation (the plan is already centred with cm accuracy).
-    return SharedControlConfig(gamma_per_rad=4.0, alpha_per_m=3.0, lateral_margin_m=0.01)
+    return SharedControlConfig(
+        gamma_per_rad=4.0, alpha_per_m=3.0, lateral_margin_m=0.01, front_margin_m=0.03
+    )
 
 
 class ControllerConfig(_Config):
@@ -263,7 +275,7 @@ class ControllerConfig(_Config):
         default=0.2, ge=0, description="Stamps this far in the future are accepted (clock skew)."
     )
     obstacle_memory_s: float = Field(
-        default=8.0, ge=0, description="Obstacle points are remembered (odom frame) this long."
+        default=15.0, ge=0, description="Obstacle points are remembered (odom frame) this long."
     )
     obstacles_from_boxes: bool = Field(
         default=True, description="Also treat detected 3D boxes as obstacles (door: its jambs)."
@@ -273,6 +285,11 @@ class ControllerConfig(_Config):
     )
     stop_margin_m: float = Field(
         default=0.05, ge=0, description="The speed governor stops this short of an obstacle."
+    )
+    behaviour_stop_margin_m: float = Field(
+        default=0.02,
+        ge=0,
+        description="... while a behaviour drives (docking ends 10 cm from the desk's edge), m.",
     )
     chair: ChairConfig = Field(default_factory=ChairConfig)
     shared: SharedControlConfig = Field(default_factory=SharedControlConfig)

@@ -21,10 +21,12 @@ from clients.controller.safety import (
 )
 from clients.controller.shared_control import blend, prepare_points
 from clients.controller.targets import (
+    TARGET_LABELS,
     ObstacleMemory,
     OdomHistory,
     TargetTracker,
     box_obstacle_points,
+    target_obstacle_points,
 )
 from schemas.control import (
     ControllerStatus,
@@ -43,7 +45,9 @@ class TickInfo:
     """Diagnostics of one control tick (for the simulation, logs and benchmarks).
 
     Attributes:
-        compute_ms: time spent in `step`, milliseconds.
+        compute_ms: wall time spent in `step`, milliseconds.
+        cpu_ms: CPU time of this thread in `step`, milliseconds (the cost without waiting for
+            a core on a busy machine).
         mode: the controller's mode.
         phase: the behaviour's phase ('' in shared control).
         v_ref: reference speed fed to shared control (the user's or the plan's), m/s.
@@ -62,6 +66,7 @@ class TickInfo:
     """
 
     compute_ms: float = 0.0
+    cpu_ms: float = 0.0
     mode: ControlMode = ControlMode.UNKNOWN
     phase: str = ""
     v_ref: float = 0.0
@@ -166,7 +171,13 @@ class Controller:
         if self.cfg.recognition:
             self.tracker.update(ds.detections, pose, ds.stamp_ns * 1e-9)
         if self.cfg.obstacles_from_boxes:
-            pts = [box_obstacle_points(d, self.cfg.chair) for d in ds.detections]
+            # Tracked targets stand for themselves (obstacle_points); other boxes, as seen.
+            tracked = TARGET_LABELS if self.cfg.recognition else ()
+            pts = [
+                box_obstacle_points(d, self.cfg.chair)
+                for d in ds.detections
+                if d.label not in tracked
+            ]
             pts_base = np.concatenate(pts) if pts else np.zeros((0, 3))
             xy = pose.to_world(pts_base[:, :2]) if pts_base.shape[0] else np.zeros((0, 2))
             self._box_points_odom = np.concatenate([xy, pts_base[:, 2:3]], 1)
@@ -203,11 +214,21 @@ class Controller:
         return out
 
     def obstacle_points(self, now_ns: int, pose: Pose2) -> np.ndarray:
-        """(N, 3) obstacle points in the current base frame: remembered scans and boxes."""
+        """(N, 3) obstacle points in the current base frame.
+
+        Remembered depth points, the latest frame's boxes of untracked classes, and the fused
+        boxes of the tracked targets (a door's jambs stay known when out of view).
+        """
         pts = self.obstacles.points(now_ns * 1e-9, pose)
-        if self._box_points_odom.shape[0]:
-            xy = pose.to_local(self._box_points_odom[:, :2])
-            pts = np.concatenate([pts, np.concatenate([xy, self._box_points_odom[:, 2:3]], 1)])
+        odom_pts = [self._box_points_odom]
+        if self.cfg.obstacles_from_boxes and self.cfg.recognition:
+            odom_pts += [
+                target_obstacle_points(t, self.cfg.chair) for t in self.tracker.targets.values()
+            ]
+        extra = np.concatenate(odom_pts)
+        if extra.shape[0]:
+            xy = pose.to_local(extra[:, :2])
+            pts = np.concatenate([pts, np.concatenate([xy, extra[:, 2:3]], 1)])
         return pts
 
     def step(self, now_ns: int) -> ControlOutput:
@@ -220,6 +241,7 @@ class Controller:
             The velocity command, the status and diagnostics.
         """
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         c = self.cfg
         dt = c.dt_s if self._last_step_ns is None else (now_ns - self._last_step_ns) * 1e-9
         dt = min(max(dt, 0.0), 0.25)
@@ -241,6 +263,11 @@ class Controller:
             self.tracker.expire(now_s, keep=self.manager.active_key)
             v_u, w_u = clamp_command(self.user.v_mps, self.user.omega_radps, c)
             if c.recognition:
+                active = self.manager.active
+                if active is not None and active.key in self.tracker.targets:
+                    active.observe(
+                        self.obstacles.points(now_s, pose), pose, self.tracker.targets[active.key]
+                    )
                 mo = self.manager.update(now_s, dt, pose, v_u, w_u, self.tracker.targets)
             else:
                 mo = ManagerOutput(ControlMode.SHARED, v_u, w_u)
@@ -253,6 +280,7 @@ class Controller:
         if self.odom is None:
             self._dead_reckoned = integrate_unicycle(self._dead_reckoned, v, w, dt)
         info.compute_ms = (time.perf_counter() - t0) * 1e3
+        info.cpu_ms = (time.thread_time() - c0) * 1e3
         return self._outputs(now_ns, v, w, mo, info)
 
     def _drive(
@@ -271,8 +299,9 @@ class Controller:
         info.n_points = int(pts.shape[0])
         omega0 = self.odom.omega_radps if self.odom is not None else self.limiter.omega
         res = blend(pts, mo.v_ref, mo.omega_ref, omega0, c.chair, shared, c.max_omega_radps)
+        margin = c.stop_margin_m if mo.behaviour is None else c.behaviour_stop_margin_m
         gov = speed_governor(
-            pts, res.v_mps, res.omega_radps, c.chair, shared, c.max_decel_mps2, dt, c.stop_margin_m
+            pts, res.v_mps, res.omega_radps, c.chair, shared, c.max_decel_mps2, dt, margin
         )
         info.k, info.omega_mach = res.k, res.omega_mach
         info.safety, info.comfort, info.obedience = res.safety, res.comfort, res.obedience

@@ -239,53 +239,41 @@ def _pseudo_to_angle(pa: np.ndarray) -> np.ndarray:
     return np.where(fin, ang, np.inf)
 
 
-def free_path_lengths(
-    points_xy: np.ndarray,
-    commands: np.ndarray,
+def _arc_contacts(
+    pts: np.ndarray,
+    flags: np.ndarray | None,
+    cmds: np.ndarray,
     chair: ChairConfig,
     cfg: SharedControlConfig,
-    lateral_margin_m: float | None = None,
-    front_margin_m: float | None = None,
+    lat: float,
+    lon: float,
 ) -> np.ndarray:
-    """How far each command's path is free: the thesis's `dis`, for many commands at once.
-
-    A command (v, omega) is followed as the arc it draws, measured by the generalized length
-    ds = sqrt(dx² + (r dθ)²) (r = rotation_radius_m) so that turning on the spot has a length
-    too. The first contact of the chair's rectangular footprint (inflated by the margins) with
-    each point is exact: in the frame of the arc's centre a point circles at a fixed radius, and
-    it first touches the rectangle where that circle crosses one of its edges. Points already
-    inside the inflated footprint at the start are tested against the bare footprint, so that
-    passing a door jamb at 3 cm is not a collision.
+    """Generalized length at which each constant command first meets a point (inf: never).
 
     Args:
-        points_xy: (N, 2) obstacle points, base frame, metres, or (N, 3) with a flag column
-            (prepare_points): flagged points only meet the footprint behind knee_depth_m.
-        commands: (M, 2) rows of (v_mps, omega_radps).
+        pts: (N, 2) points shared by all commands, or (M, N, 2) one set per command.
+        flags: (N,) or (M, N) high-part-only flags, or None.
+        cmds: (M, 2) (v, omega).
         chair: footprint.
-        cfg: path length and margins.
-        lateral_margin_m: overrides cfg.lateral_margin_m.
-        front_margin_m: overrides cfg.front_margin_m.
+        cfg: rotation radius.
+        lat: lateral margin, metres.
+        lon: front / rear margin, metres.
 
     Returns:
-        (M,) free length, metres, in [0, path_length_m] (path_length_m = nothing in the way).
+        (M,) contact lengths (0 for a point already inside).
     """
-    cmds = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
-    s_max = cfg.path_length_m
-    out = np.full(cmds.shape[0], s_max)
-    raw = np.asarray(points_xy, dtype=np.float64)
-    if raw.size == 0 or cmds.shape[0] == 0:
-        return out
-    raw = raw.reshape(raw.shape[0], -1)
-    pts = raw[:, :2]
-    lat = cfg.lateral_margin_m if lateral_margin_m is None else lateral_margin_m
-    lon = cfg.front_margin_m if front_margin_m is None else front_margin_m
+    p3 = pts if pts.ndim == 3 else pts[None]
     x0, x1s, hw = footprint_box(chair)
-    # Flagged points (third column) only meet the part behind the knees.
-    x1 = np.where(raw[:, 2] > 0, x1s - chair.knee_depth_m, x1s) if raw.shape[1] > 2 else x1s
-    near = (pts[:, 0] > x0 - lon) & (pts[:, 0] < x1 + lon) & (np.abs(pts[:, 1]) < hw + lat)
-    lo_x = np.where(near, x0, x0 - lon)[None, :]
-    hi_x = np.where(near, x1, x1 + lon)[None, :]
-    half = np.where(near, hw, hw + lat)[None, :]
+    if flags is not None:
+        f2 = flags if flags.ndim == 2 else flags[None]
+        x1 = np.where(f2 > 0, x1s - chair.knee_depth_m, x1s)
+    else:
+        x1 = np.full(p3.shape[:2], x1s)
+    bx, by = p3[..., 0], p3[..., 1]
+    near = (bx > x0 - lon) & (bx < x1 + lon) & (np.abs(by) < hw + lat)
+    lo_x = np.where(near, x0, x0 - lon)
+    hi_x = np.where(near, x1, x1 + lon)
+    half = np.where(near, hw, hw + lat)
 
     v, w = cmds[:, 0], cmds[:, 1]
     n = np.hypot(v, w * cfg.rotation_radius_m)
@@ -297,8 +285,8 @@ def free_path_lengths(
     sx = np.where(vh < 0, -1.0, 1.0)
     wl = wh * sx
     sy = np.where(wl < 0, -1.0, 1.0)
-    px = pts[None, :, 0] * sx
-    py = pts[None, :, 1] * sy
+    px = bx * sx
+    py = by * sy
     rx0 = np.where(sx > 0, lo_x, -hi_x)
     rx1 = np.where(sx > 0, hi_x, -lo_x)
     a_v, a_w = np.abs(vh), np.abs(wl)
@@ -309,9 +297,7 @@ def free_path_lengths(
     s_straight = np.where(
         (np.abs(py) <= half) & (px >= rx1), (px - rx1) / np.maximum(a_v, 1e-12), np.inf
     )
-    # Arc: centre at (0, R); in its frame a point at angle psi0 moves to psi0 - phi. The first
-    # edge crossing met is the one with the smallest counter-clockwise angle from the crossing
-    # point to the point; candidates are ranked by a cheap monotonic pseudo-angle.
+    # Arc: centre at (0, R); in its frame a point at angle psi0 moves to psi0 - phi.
     R = np.where(straight, 0.0, a_v / np.maximum(a_w, 1e-12))
     qy = py - R
     rho2 = px * px + qy * qy
@@ -344,8 +330,78 @@ def free_path_lengths(
     s_arc = best / np.maximum(a_w, 1e-12)
     contact = np.where(straight, s_straight, s_arc)
     contact = np.where(inside, 0.0, contact)
-    free = np.min(contact, axis=1)
-    return np.where(moving, np.clip(free, 0.0, s_max), s_max)
+    return np.where(moving, np.min(contact, axis=1), np.inf)
+
+
+def free_path_lengths(
+    points_xy: np.ndarray,
+    commands: np.ndarray,
+    chair: ChairConfig,
+    cfg: SharedControlConfig,
+    lateral_margin_m: float | None = None,
+    front_margin_m: float | None = None,
+    horizon_s: float | None = None,
+) -> np.ndarray:
+    """How far each command's path is free: the thesis's `dis`, for many commands at once.
+
+    A command (v, omega) is followed for the heading horizon T (it turns the chair by omega T,
+    as its orientation xi says), then straight on at v: a joystick held toward a direction
+    means "go that way", not "circle forever". Lengths are generalized,
+    ds = sqrt(dx² + (r dθ)²) (r = rotation_radius_m), so that turning on the spot has a
+    length too. The first contact of the chair's rectangular footprint (inflated by the
+    margins) with each point is exact: in the frame of an arc's centre a point circles at a
+    fixed radius, and it first touches the rectangle where that circle crosses one of its
+    edges. Points already inside the inflated footprint at the start are tested against the
+    bare footprint, so that passing a door jamb at 3 cm is not a collision.
+
+    Args:
+        points_xy: (N, 2) obstacle points, base frame, metres, or (N, 3) with a flag column
+            (prepare_points): flagged points only meet the footprint behind knee_depth_m.
+        commands: (M, 2) rows of (v_mps, omega_radps).
+        chair: footprint.
+        cfg: path length, heading horizon and margins.
+        lateral_margin_m: overrides cfg.lateral_margin_m.
+        front_margin_m: overrides cfg.front_margin_m.
+        horizon_s: overrides cfg.heading_horizon_s (inf: the arc only).
+
+    Returns:
+        (M,) free length, metres, in [0, path_length_m] (path_length_m = nothing in the way).
+    """
+    cmds = np.asarray(commands, dtype=np.float64).reshape(-1, 2)
+    s_max = cfg.path_length_m
+    out = np.full(cmds.shape[0], s_max)
+    raw = np.asarray(points_xy, dtype=np.float64)
+    if raw.size == 0 or cmds.shape[0] == 0:
+        return out
+    raw = raw.reshape(raw.shape[0], -1)
+    pts = raw[:, :2]
+    flags = raw[:, 2] if raw.shape[1] > 2 else None
+    lat = cfg.lateral_margin_m if lateral_margin_m is None else lateral_margin_m
+    lon = cfg.front_margin_m if front_margin_m is None else front_margin_m
+    T = cfg.heading_horizon_s if horizon_s is None else horizon_s
+    first = _arc_contacts(pts, flags, cmds, chair, cfg, lat, lon)
+    v, w = cmds[:, 0], cmds[:, 1]
+    n = np.hypot(v, w * cfg.rotation_radius_m)
+    l1 = n * T if math.isfinite(T) else np.full_like(n, math.inf)  # the turning part
+    free = np.minimum(first, l1)
+    go_on = (first > l1) & (l1 < s_max) & (np.abs(v) > 1e-9)
+    if np.any(go_on):
+        # Then straight on from where the turn ends.
+        idx = np.flatnonzero(go_on)
+        th = w[idx] * T
+        safe_w = np.where(np.abs(w[idx]) < 1e-9, 1.0, w[idx])
+        ex = np.where(np.abs(w[idx]) < 1e-9, v[idx] * T, v[idx] / safe_w * np.sin(th))
+        ey = np.where(np.abs(w[idx]) < 1e-9, 0.0, v[idx] / safe_w * (1.0 - np.cos(th)))
+        c, sn = np.cos(th)[:, None], np.sin(th)[:, None]
+        dx = pts[None, :, 0] - ex[:, None]
+        dy = pts[None, :, 1] - ey[:, None]
+        local = np.stack([c * dx + sn * dy, -sn * dx + c * dy], axis=-1)  # (K, N, 2)
+        fl = None if flags is None else np.broadcast_to(flags, local.shape[:2])
+        straight = np.stack([v[idx], np.zeros(idx.size)], 1)
+        second = _arc_contacts(local, fl, straight, chair, cfg, lat, lon)
+        free[idx] = l1[idx] + second
+    free = np.where(np.isfinite(free), free, s_max)
+    return np.where(n > 1e-9, np.clip(free, 0.0, s_max), s_max)
 
 
 # --------------------------------------------------------------------------------------------
@@ -419,7 +475,8 @@ def reactive_command(
         (the sensor looks ahead only).
     """
     T = cfg.heading_horizon_s
-    win = math.radians(cfg.window_deg)
+    # Headings beyond max_omega * T cannot be reached within the horizon.
+    win = min(math.radians(cfg.window_deg), max_omega * T)
     goal = float(np.clip(omega_ref * T, -win, win))
     if v_ref <= 0.0 or points_xy.shape[0] == 0:
         return VfhResult(omega_ref, goal, goal)
@@ -520,7 +577,8 @@ def blend(
     """Shared control: max over k in [0, 1] of min(safety, comfort, obedience).
 
     v = v_ref; omega = k * omega_ref + (1 - k) * omega_mach. k is found by a rough grid search
-    then golden-section search inside the best bracket (thesis §2.2.1).
+    then golden-section search inside the best bracket (thesis §2.2.1). The free path dis(k)
+    is computed for all k of a fine grid at once and interpolated in between.
 
     Args:
         points_xy: (N, 2) prepared obstacle points, base frame.
@@ -542,28 +600,39 @@ def blend(
         cmds = np.stack([np.full_like(omegas, v_ref), omegas], 1)
         return free_path_lengths(points_xy, cmds, chair, cfg)
 
-    grid = np.linspace(0.0, 1.0, cfg.grid_points)
     if abs(om - omega_ref) < 1e-9:
         # The reactive command agrees with the user: k does not change the command.
         d = float(dis_of(np.array([1.0]))[0])
         s, c, o = indicators(1.0, v_ref, omega_ref, om, omega0, d, cfg)
         return SharedResult(v_ref, omega_ref, 1.0, s, c, o, d, om, vfh)
-    dis_grid = dis_of(grid)
-
-    def objective_with(k: float, d: float) -> float:
-        return min(indicators(k, v_ref, omega_ref, om, omega0, d, cfg))
-
-    grid_vals = np.array(
-        [objective_with(float(k), float(d)) for k, d in zip(grid, dis_grid, strict=True)]
-    )
+    # dis(k) in one vectorized call on a fine grid that contains the rough grid; the golden
+    # section reads it by linear interpolation (a 1/(fine-1) step in k moves omega by at most
+    # that fraction of |omega_ref - omega_mach|).
+    n_fine = (cfg.grid_points - 1) * cfg.dis_subdivisions + 1
+    fine = np.linspace(0.0, 1.0, n_fine)
+    dis_fine = dis_of(fine)
 
     def objective(k: float) -> float:
-        return objective_with(k, float(dis_of(np.array([k]))[0]))
+        d = float(np.interp(k, fine, dis_fine))
+        return min(indicators(k, v_ref, omega_ref, om, omega0, d, cfg))
 
+    grid_vals = np.array([objective(float(k)) for k in fine[:: cfg.dis_subdivisions]])
     k, _ = rough_then_golden(objective, 0.0, 1.0, cfg.grid_points, cfg.golden_tol, grid_vals)
     k = float(np.clip(k, 0.0, 1.0))
     d = float(dis_of(np.array([k]))[0])
     s, c, o = indicators(k, v_ref, omega_ref, om, omega0, d, cfg)
+    # Interpolation can put k just across a jump of dis (where an arc starts to clip an
+    # obstacle): keep it only if, evaluated exactly, it beats every sampled k.
+    exact = np.array(
+        [
+            min(indicators(float(kk), v_ref, omega_ref, om, omega0, float(dd), cfg))
+            for kk, dd in zip(fine, dis_fine, strict=True)
+        ]
+    )
+    j = int(np.flatnonzero(exact >= exact.max() - 1e-12)[-1])
+    if exact[j] > min(s, c, o) + 1e-12:
+        k, d = float(fine[j]), float(dis_fine[j])
+        s, c, o = indicators(k, v_ref, omega_ref, om, omega0, d, cfg)
     omega = k * omega_ref + (1.0 - k) * om
     return SharedResult(v_ref, omega, k, s, c, o, d, om, vfh)
 

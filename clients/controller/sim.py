@@ -57,7 +57,8 @@ class SimConfig:
         scan_latency_s: capture-to-delivery delay of the obstacle points, seconds.
         timeout_s: a trial ends unfinished after this long, seconds.
         stall_s: ... or when the chair came no closer to its goal for this long while the user
-            pushed, seconds.
+            pushed and a behaviour drove (backing up to line up takes a while), seconds.
+        give_up_s: the same in plain shared control: the user gives up, seconds.
         record_every: keep every n-th pose in the trial's trajectory.
     """
 
@@ -67,7 +68,8 @@ class SimConfig:
     scan_rate_hz: float = 10.0
     scan_latency_s: float = 0.1
     timeout_s: float = 60.0
-    stall_s: float = 8.0
+    stall_s: float = 15.0
+    give_up_s: float = 8.0
     record_every: int = 2
 
 
@@ -92,6 +94,14 @@ class TrialSpec:
     user: dict[str, float]
 
 
+DISTANCES: dict[str, tuple[float, float]] = {
+    "door": (2.0, 5.0),
+    "desk": (2.0, 4.0),
+    "bed": (2.5, 4.0),
+}
+"""Start distances (footprint centre to the door's opening, the desk's knee space, or the bed's
+parking spot), metres."""
+
 SCENE_PARAMS: dict[str, dict[str, Any]] = {
     "door": {"distance_m": 5.5},
     "desk": {"distance_m": 4.5, "pedestal": False},
@@ -113,8 +123,9 @@ def trial_specs(
     cfg: ControllerConfig,
     opening_range: tuple[float, float] = (1.0, 1.4),
 ) -> list[TrialSpec]:
-    """Randomized starts: 2-5 m from the target (2-4 m for desk and bed), bearing within ±25°
-    of the target's approach direction, heading within ±30° of the target's direction.
+    """Randomized starts: DISTANCES from the target (door 2-5 m, desk 2-4 m, bed 2.5-4 m to
+    the parking spot), bearing within ±25° of the target's approach direction, heading within
+    ±30° of the direction to it.
 
     Args:
         task: door, desk or bed.
@@ -133,26 +144,29 @@ def trial_specs(
         params: dict[str, Any] = {}
         if task == "door":
             params["opening_width_m"] = round(float(rng.uniform(*opening_range)), 2)
-            dist = float(rng.uniform(2.0, 5.0))
-        else:
-            dist = float(rng.uniform(2.0, 4.0))
+        lo, hi = DISTANCES[task]
         world = make_world(task, params, cfg)
         tgt = world.objects[0]
-        ref = tgt.anchor if task != "bed" else tgt.anchor.forward(-1.0)
+        ref = tgt.anchor
         y_lim = world.bounds[3] - 0.12 - 0.8
-        for _ in range(100):
+        for _ in range(1000):  # rejection sampling: the start must lie in the room
+            dist = float(rng.uniform(lo, hi))
             phi = math.radians(float(rng.uniform(-25.0, 25.0)))
             back = wrap_angle(ref.yaw + math.pi + phi)
             cx, cy = ref.x + dist * math.cos(back), ref.y + dist * math.sin(back)
             if abs(cy) <= y_lim and cx > 1.2:
                 break
+        else:
+            raise RuntimeError(f"no valid start for {task} trial {i}")
         to_target = math.atan2(ref.y - cy, ref.x - cx)
+        lat = -math.sin(ref.yaw) * (cx - ref.x) + math.cos(ref.yaw) * (cy - ref.y)
         yaw = wrap_angle(to_target + math.radians(float(rng.uniform(-30.0, 30.0))))
         ax, ay = cx - co * math.cos(yaw), cy - co * math.sin(yaw)  # the axle behind the centre
         user = {
             "v_pref": float(rng.uniform(0.4, 0.6)),
             "bias_m": float(rng.uniform(0.10, 0.35)),
-            "side": float(rng.choice([-1.0, 1.0])),
+            # Cutting the corner: aiming at the near side, the one the user comes from.
+            "side": float(np.sign(lat)) if abs(lat) > 0.1 else float(rng.choice([-1.0, 1.0])),
             "noise_deg": float(rng.uniform(4.0, 10.0)),
             "tau_s": 1.0,
             "gain": float(rng.uniform(1.2, 2.0)),
@@ -170,8 +184,8 @@ def trial_specs(
 class ScriptedUser:
     """A user who wants to reach the target and drives roughly toward it.
 
-    The aim point is the target with a lateral bias toward one side (the user cuts the
-    corner: at a door, the jamb on the side they come from, until about a metre before it);
+    The aim point is the target with a lateral bias toward the side the user comes from (they
+    cut the corner: at a door, toward the near jamb, until about a metre before it);
     the heading carries Ornstein-Uhlenbeck noise (time constant tau_s) and a little tremor.
     omega = gain * heading error (clipped to 0.8 rad/s), v = v_pref * cos(heading error),
     slowing down near a docking or parking goal. While a behaviour drives, the user just holds
@@ -298,7 +312,8 @@ class TrialResult:
         behaviour_engaged: a behaviour took over at some point.
         events: behaviour events with times.
         refused: refusal reasons seen.
-        compute_ms: controller compute time per tick (p50, p95, max), milliseconds.
+        compute_ms: controller wall time per tick (p50, p95, max), milliseconds.
+        cpu_ms: controller CPU time per tick (p50, p95, max), milliseconds.
         mean_k: average user weight while moving.
         trajectory: [(t, x, y, yaw, v, omega, mode)], every record_every ticks.
     """
@@ -323,6 +338,7 @@ class TrialResult:
     events: list[tuple[float, str]]
     refused: list[str]
     compute_ms: tuple[float, float, float]
+    cpu_ms: tuple[float, float, float]
     mean_k: float
     trajectory: list[tuple[float, float, float, float, float, float, str]] = field(
         default_factory=list, repr=False
@@ -379,6 +395,7 @@ def run_trial(
     events: list[tuple[float, str]] = []
     refused: list[str] = []
     compute: list[float] = []
+    cpu: list[float] = []
     ks: list[float] = []
     traj: list[tuple[float, float, float, float, float, float, str]] = []
     best_dist, best_t = math.inf, 0.0
@@ -424,6 +441,7 @@ def run_trial(
         )
         out = ctrl.step(now_ns)
         compute.append(out.info.compute_ms)
+        cpu.append(out.info.cpu_ms)
         mode, status_msg = out.status.mode, out.status.message
         if mode in (ControlMode.DOOR, ControlMode.DESK, ControlMode.BED):
             engaged = True
@@ -481,7 +499,8 @@ def run_trial(
         dist = math.hypot(pose.x - goal_pt.x, pose.y - goal_pt.y)
         if dist < best_dist - 0.03:
             best_dist, best_t = dist, t
-        if abs(vu) > 0.05 and t - best_t > sim.stall_s:
+        patience = sim.stall_s if engaged else sim.give_up_s
+        if abs(vu) > 0.05 and t - best_t > patience:
             outcome = "stalled"
             break
     fe = fl = fa = fh = None
@@ -499,6 +518,7 @@ def run_trial(
             not collided and fe is not None and fe <= 0.05 and fh is not None and abs(fh) <= 5.0
         )
     c = np.asarray(compute)
+    cc = np.asarray(cpu)
     return TrialResult(
         task=spec.task,
         index=spec.index,
@@ -520,6 +540,7 @@ def run_trial(
         events=events,
         refused=refused,
         compute_ms=(float(np.percentile(c, 50)), float(np.percentile(c, 95)), float(c.max())),
+        cpu_ms=(float(np.percentile(cc, 50)), float(np.percentile(cc, 95)), float(cc.max())),
         mean_k=float(np.mean(ks)) if ks else 1.0,
         trajectory=traj,
     )
@@ -566,6 +587,9 @@ def summarize(results: list[TrialResult]) -> dict[str, Any]:
         "compute_ms_p50": float(np.median([r.compute_ms[0] for r in results])),
         "compute_ms_p95": float(np.percentile([r.compute_ms[1] for r in results], 95)),
         "compute_ms_max": float(max(r.compute_ms[2] for r in results)),
+        "cpu_ms_p50": float(np.median([r.cpu_ms[0] for r in results])),
+        "cpu_ms_p95": float(np.percentile([r.cpu_ms[1] for r in results], 95)),
+        "cpu_ms_max": float(max(r.cpu_ms[2] for r in results)),
         "mean_user_weight": float(np.mean([r.mean_k for r in results])),
     }
     if task == "door":
@@ -674,6 +698,10 @@ def _compute(d: dict[str, Any]) -> str:
     return f"{d['compute_ms_p50']:.1f} / {d['compute_ms_p95']:.1f} / {d['compute_ms_max']:.1f}"
 
 
+def _cpu(d: dict[str, Any]) -> str:
+    return f"{d['cpu_ms_p50']:.1f} / {d['cpu_ms_p95']:.1f} / {d['cpu_ms_max']:.1f}"
+
+
 def _outcomes(d: dict[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in d["outcomes"].items())
 
@@ -734,7 +762,8 @@ def results_markdown(
             )
         rows += [
             ("mean user weight k while moving", lambda d: f"{d['mean_user_weight']:.2f}"),
-            ("controller compute per tick, p50 / p95 / max (ms)", _compute),
+            ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
+            ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
         ]
         lines += ["### Door passing (opening 1.0–1.4 m, start 2–5 m, heading ±30°)", ""]
         lines += [*_table(rows, rec, sh), ""]
@@ -756,7 +785,8 @@ def results_markdown(
                 "final heading error, median / p90 / max (°)",
                 lambda d: _trio(d["final_heading_error_deg"], ("median", "p90", "max")),
             ),
-            ("controller compute per tick, p50 / p95 / max (ms)", _compute),
+            ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
+            ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
         ]
         lines += [f"### {title} (start 2–4 m, heading ±30°)", ""]
         lines += [*_table(rows, rec, sh), ""]
@@ -901,7 +931,7 @@ def main(argv: list[str] | None = None) -> int:
                 f" heading_err_median={s['final_heading_error_deg']['median']:.1f}deg"
                 f" within_5cm_5deg={100 * s['within_5cm_5deg_rate']:.0f}%"
             )
-        line += f" compute_p95={s['compute_ms_p95']:.1f}ms"
+        line += f" cpu_p95={s['cpu_ms_p95']:.1f}ms wall_p95={s['compute_ms_p95']:.1f}ms"
         print(line)
     print(
         f"wrote {args.out / f'sim_{args.task}.json'} and {', '.join(str(p) for p in pngs)} "

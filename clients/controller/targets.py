@@ -5,7 +5,6 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,31 +64,62 @@ class OdomHistory:
 class ObstacleMemory:
     """Obstacle points kept in the odometry frame for a while (the camera sees only ahead).
 
+    A sparse voxel map: one point per floor cell and height band, the newest, with the time it
+    was seen; cells not seen again within memory_s are dropped.
+
     Args:
-        memory_s: how long a scan is kept, seconds.
+        memory_s: how long a cell is kept, seconds.
+        cell_m: cell side, metres.
+        band_m: height band, metres.
     """
 
-    def __init__(self, memory_s: float) -> None:
+    def __init__(self, memory_s: float, cell_m: float = 0.025, band_m: float = 0.25) -> None:
         self.memory_s = memory_s
-        self._scans: deque[tuple[float, np.ndarray]] = deque()
+        self.cell_m = cell_m
+        self.band_m = band_m
+        self._cells: dict[tuple[int, int, int], tuple[float, float, float, float]] = {}
+        self._last_prune = -math.inf
 
     def add(self, t_s: float, points_odom: np.ndarray) -> None:
         """Store (N, 3) odom-frame points (x, y, height) seen at t."""
-        self._scans.append((t_s, np.asarray(points_odom, dtype=np.float64).reshape(-1, 3)))
+        p = np.asarray(points_odom, dtype=np.float64).reshape(-1, 3)
+        if p.shape[0] == 0:
+            return
+        ix = np.floor(p[:, 0] / self.cell_m).astype(np.int64)
+        iy = np.floor(p[:, 1] / self.cell_m).astype(np.int64)
+        iz = np.floor(p[:, 2] / self.band_m).astype(np.int64)
+        cells = self._cells
+        for k0, k1, k2, x, y, z in zip(
+            ix.tolist(),
+            iy.tolist(),
+            iz.tolist(),
+            p[:, 0].tolist(),
+            p[:, 1].tolist(),
+            p[:, 2].tolist(),
+            strict=True,
+        ):
+            cells[(k0, k1, k2)] = (x, y, z, t_s)
 
     def points(self, now_s: float, pose: Pose2) -> np.ndarray:
-        """(N, 3) remembered points in the base frame of `pose` (the newest scans)."""
-        while self._scans and now_s - self._scans[0][0] > self.memory_s:
-            self._scans.popleft()
-        if not self._scans:
+        """(N, 3) remembered points in the base frame of `pose`."""
+        if now_s - self._last_prune > 0.5:
+            old = now_s - self.memory_s
+            for k in [k for k, v in self._cells.items() if v[3] < old]:
+                del self._cells[k]
+            self._last_prune = now_s
+        if not self._cells:
             return np.zeros((0, 3))
-        pts = np.concatenate([p for _, p in self._scans])
-        xy = pose.to_local(pts[:, :2])
-        return np.concatenate([xy, pts[:, 2:3]], axis=1)
+        arr = np.array(list(self._cells.values()), dtype=np.float64)
+        arr = arr[arr[:, 3] >= now_s - self.memory_s]
+        xy = pose.to_local(arr[:, :2])
+        return np.concatenate([xy, arr[:, 2:3]], axis=1)
+
+    def __len__(self) -> int:
+        return len(self._cells)
 
     def clear(self) -> None:
         """Forget everything."""
-        self._scans.clear()
+        self._cells.clear()
 
 
 @dataclass
@@ -410,30 +440,53 @@ class TargetTracker:
         self.targets.clear()
 
 
-def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05) -> np.ndarray:
-    """Obstacle points (base frame) standing for a detected 3D box: its outline.
+def target_obstacle_points(target: Target, chair: ChairConfig, step_m: float = 0.05) -> np.ndarray:
+    """Obstacle points (odom frame) standing for a tracked target's fused box (door: jambs).
 
-    A door's box spans the whole frame, opening included: only its two jambs are obstacles.
+    The camera sees only ahead: a door's jambs leave the view in the last metre before it,
+    while the fused target is still known.
 
     Args:
-        det: a detection with base_position_m, base_yaw_deg and size_m.
-        chair: for the height of the points (clipped below the chair height).
+        target: a tracked target.
+        chair: for the height of the points.
         step_m: spacing of the outline points, metres.
 
     Returns:
-        (N, 3) points (x, y, height), metres; empty without a box.
+        (N, 3) points (x, y, height), odom frame.
     """
-    if det.base_position_m is None or det.size_m is None or det.base_yaw_deg is None:
-        return np.zeros((0, 3))
-    cx, cy, _ = det.base_position_m
-    length, width, height = det.size_m
-    yaw = math.radians(det.base_yaw_deg)
+    opening = target.values.get("opening_width_m") if target.label == "door" else None
+    return _outline_points(
+        target.label,
+        target.centre_xy[0],
+        target.centre_xy[1],
+        target.length_m,
+        target.width_m,
+        target.height_m,
+        target.axis_yaw,
+        opening,
+        chair,
+        step_m,
+    )
+
+
+def _outline_points(
+    label: str,
+    cx: float,
+    cy: float,
+    length: float,
+    width: float,
+    height: float,
+    yaw: float,
+    opening: float | None,
+    chair: ChairConfig,
+    step_m: float,
+) -> np.ndarray:
     if not _finite(cx, cy, length, width, height, yaw) or length <= 0 or width < 0:
         return np.zeros((0, 3))
     z = min(height, chair.height_m) - 0.01
     rects: list[tuple[float, float, float, float]] = []  # local x0, x1, y0, y1
-    if det.label == "door" and det.door is not None and det.door.opening_width_m > 0:
-        jamb = max(0.02, (length - det.door.opening_width_m) / 2.0)
+    if label == "door" and opening is not None and opening > 0:
+        jamb = max(0.02, (length - opening) / 2.0)
         rects += [
             (-length / 2, -length / 2 + jamb, -width / 2, width / 2),
             (length / 2 - jamb, length / 2, -width / 2, width / 2),
@@ -455,3 +508,35 @@ def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05
     c, s = math.cos(yaw), math.sin(yaw)
     xy = np.stack([cx + c * loc[:, 0] - s * loc[:, 1], cy + s * loc[:, 0] + c * loc[:, 1]], 1)
     return np.concatenate([xy, np.full((xy.shape[0], 1), z)], 1)
+
+
+def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05) -> np.ndarray:
+    """Obstacle points (base frame) standing for a detected 3D box: its outline.
+
+    A door's box spans the whole frame, opening included: only its two jambs are obstacles.
+
+    Args:
+        det: a detection with base_position_m, base_yaw_deg and size_m.
+        chair: for the height of the points (clipped below the chair height).
+        step_m: spacing of the outline points, metres.
+
+    Returns:
+        (N, 3) points (x, y, height), metres; empty without a box.
+    """
+    if det.base_position_m is None or det.size_m is None or det.base_yaw_deg is None:
+        return np.zeros((0, 3))
+    cx, cy, _ = det.base_position_m
+    length, width, height = det.size_m
+    opening = det.door.opening_width_m if det.label == "door" and det.door is not None else None
+    return _outline_points(
+        det.label,
+        cx,
+        cy,
+        length,
+        width,
+        height,
+        math.radians(det.base_yaw_deg),
+        opening,
+        chair,
+        step_m,
+    )

@@ -1,0 +1,185 @@
+"""The controller node over real Zenoh sessions on loopback (explicit endpoints, no scouting)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from clients.controller.config import ControllerConfig
+from clients.controller.node import ControllerNode
+from schemas import keys
+from schemas.control import ControllerStatus, ControlMode, UserCommand, VelocityCommand
+from schemas.detections import DetectionSet
+from schemas.wire import decode, encode
+from service.bus import zenoh_config
+
+from .conftest import door_detection, free_port
+
+REPO = Path(__file__).resolve().parents[3]
+
+
+def _wait(cond, timeout_s: float, what: str) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """(node side listening, test side connecting) on a free loopback port."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    a = zenoh.open(zenoh_config(listen=[endpoint]))
+    b = zenoh.open(zenoh_config(connect=[endpoint]))
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+class Probe:
+    """The test's side: publishes joystick and detections, collects the node's outputs."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.vel: list[VelocityCommand] = []
+        self.status: list[ControllerStatus] = []
+        self.subs = [
+            session.declare_subscriber(
+                keys.cmd_vel(),
+                lambda s: self.vel.append(decode(bytes(s.payload.to_bytes()), VelocityCommand)),
+            ),
+            session.declare_subscriber(
+                keys.controller_status(),
+                lambda s: self.status.append(decode(bytes(s.payload.to_bytes()), ControllerStatus)),
+            ),
+        ]
+        self.user = session.declare_publisher(keys.cmd_user())
+        self.det = session.declare_publisher(keys.detections())
+        self.seq = 0
+
+    def send(self, v: float = 0.4, omega: float = 0.0, door: bool = True) -> None:
+        now = time.time_ns()
+        self.user.put(encode(UserCommand(stamp_ns=now, v_mps=v, omega_radps=omega)))
+        dets = [door_detection(3.0, 1.2)] if door else []
+        self.det.put(encode(DetectionSet(seq=self.seq, stamp_ns=now, detections=dets)))
+        self.seq += 1
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        self.user.undeclare()
+        self.det.undeclare()
+
+
+def test_node_over_zenoh(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
+    node_side, test_side = sessions
+    node = ControllerNode(node_side, ControllerConfig(), use_depth=False)
+    stop = threading.Event()
+    loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    probe = Probe(test_side)
+    loop.start()
+    try:
+        # Liveliness: the node announces itself.
+        _wait(
+            lambda: any(
+                True
+                for _ in test_side.liveliness().get(keys.alive(component="controller"), timeout=0.3)
+            ),
+            5.0,
+            "liveliness token",
+        )
+        # Before any input: zero velocity, stale inputs named.
+        _wait(lambda: len(probe.status) > 0, 5.0, "a first status")
+        assert probe.vel[-1].v_mps == 0.0
+        assert "user" in probe.status[-1].stale_inputs
+        # A malformed payload on the joystick key is counted, not fatal.
+        test_side.put(keys.cmd_user(), b"\x93not-msgpack")
+        test_side.put(keys.cmd_user(), encode(DetectionSet(seq=0, stamp_ns=0)))  # wrong schema
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline:
+            probe.send()
+            if (
+                probe.vel
+                and probe.vel[-1].v_mps > 0.05
+                and probe.status[-1].mode in (ControlMode.SHARED, ControlMode.DOOR)
+            ):
+                break
+            time.sleep(0.05)
+        assert probe.vel[-1].v_mps > 0.05, probe.status[-1]
+        assert node.bad_messages.get("UserCommand") == 2
+        assert loop.is_alive()
+        # Keep pointing at the door: door passing takes over.
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline and probe.status[-1].mode != ControlMode.DOOR:
+            probe.send()
+            time.sleep(0.05)
+        assert probe.status[-1].mode == ControlMode.DOOR
+        assert probe.status[-1].target_label == "door"
+        # Inputs stop: the chair stops within the timeout.
+        time.sleep(0.8)
+        assert probe.vel[-1].v_mps == 0.0
+        assert probe.vel[-1].mode == ControlMode.STOP
+    finally:
+        stop.set()
+        loop.join(5.0)
+        node.close()
+        probe.close()
+    assert not loop.is_alive()
+    s = node.stats()
+    assert s["ticks"] > 20
+    assert s["compute_ms_p95"] < 50.0  # the 20 Hz budget
+
+
+def test_main_runs_and_stops_on_sigterm() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "clients.controller.node",
+            "--listen",
+            endpoint,
+            "--no-depth",
+            "--log-level",
+            "INFO",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    probe_session = zenoh.open(zenoh_config(connect=[endpoint]))
+    try:
+        _wait(
+            lambda: any(
+                True
+                for _ in probe_session.liveliness().get(
+                    keys.alive(component="controller"), timeout=0.3
+                )
+            ),
+            20.0,
+            "the node's token",
+        )
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        probe_session.close()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert rc == 0, out
+    assert "event=controller_closed" in out
