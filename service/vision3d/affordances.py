@@ -60,7 +60,18 @@ class AffordanceConfig(BaseModel):
     )
     jamb_min_height_m: float = Field(default=0.2, description="Door: jamb zone bottom, m.")
     jamb_max_height_m: float = Field(default=1.8, description="Door: jamb zone top, m.")
-    min_gap_m: float = Field(default=0.2, ge=0, description="Smallest gap that is an opening.")
+    min_gap_m: float = Field(
+        default=0.2,
+        ge=0,
+        description="Smallest gap in the door plane that is an opening, metres; without one "
+        "the door is closed.",
+    )
+    jamb_width_m: float = Field(
+        default=0.06,
+        ge=0,
+        description="Door: width of one jamb of the frame, metres (a closed door's clear "
+        "width is the frame's length less two jambs).",
+    )
     leg_zone_m: tuple[float, float] = Field(
         default=(0.05, 0.25), description="Desk: heights where only legs / pedestals stand, m."
     )
@@ -218,7 +229,14 @@ def largest_gap(
 def door_info(
     ex: ExtractedObject, box: BoxEstimate, *, chair: ChairConfig, config: AffordanceConfig
 ) -> DoorInfo:
-    """Clear opening between the jambs, measured in the cloud near the door plane."""
+    """Open or closed, and the clear width, measured in the cloud near the door plane.
+
+    Open: the widest gap between the points of the door plane at jamb heights (what is seen
+    through the opening lies behind it, a leaf swung toward the chair in front of it) is the
+    clear passage. Closed: no such gap; the leaf fills the frame and the clear width it would
+    leave is the frame's inner width (the box length less two `jamb_width_m`); a closed door is
+    never passable.
+    """
     ax = BoxAxes.of(box, ex.support_level_y_m)
     u, v, h = ax.local(ex.points_level)
     top = min(config.jamb_max_height_m, ax.height - 0.15)
@@ -228,17 +246,22 @@ def door_info(
         & (h <= top)
     )
     a, b = largest_gap(u[zone])
-    width = b - a if math.isfinite(a) and b - a >= config.min_gap_m else 0.0
+    closed = not (math.isfinite(a) and b - a >= config.min_gap_m)
     required = chair.required_width_m
-    approach = None
-    if width > 0.0:
-        n = ax.toward_camera()
+    n = ax.toward_camera()
+    if closed:
+        width = max(0.0, ax.length - 2.0 * config.jamb_width_m)
+        centre = ax.centre
+    else:
+        width = b - a
         centre = ax.centre + 0.5 * (a + b) * ax.e_len
-        approach = _pose(ex.level, ax.floor_y, centre + config.door_approach_m * n, -n)
+    approach = _pose(ex.level, ax.floor_y, centre + config.door_approach_m * n, -n)
+    log.debug("event=door closed=%s width_m=%.3f required_m=%.3f", closed, width, required)
     return DoorInfo(
         opening_width_m=float(width),
         required_width_m=float(required),
-        passable=bool(width >= required),
+        closed=bool(closed),
+        passable=bool(not closed and width >= required),
         approach=approach,
     )
 

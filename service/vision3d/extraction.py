@@ -44,6 +44,7 @@ DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
         "max_cluster_size": 200000,
         "merge_depth_m": 0.6,
         "selection": "plane",
+        "find_door_frame": True,
     },
     "box": {"min_cluster_size": 50},
 }
@@ -217,6 +218,22 @@ class ExtractionConfig(BaseModel):
     )
     plane_band_m: float = Field(
         default=0.15, gt=0, description="'plane' selection: half-width of the wall band, m."
+    )
+    find_door_frame: bool = Field(
+        default=False,
+        description="'plane' selection: bound the door by its frame's jambs and head, found "
+        "standing proud of the wall (doors: on).",
+    )
+    frame_jamb_width_m: float = Field(
+        default=0.06, gt=0, description="Door frame: width of a jamb (and of the search), m."
+    )
+    frame_min_length_m: float = Field(
+        default=0.7, gt=0, description="Door frame: least outer width of the two jambs, m."
+    )
+    frame_min_proud_m: float = Field(
+        default=0.004,
+        gt=0,
+        description="Door frame: least mean offset of a jamb from the wall, metres.",
     )
     merge_depth_m: float = Field(
         default=0.0,
@@ -554,7 +571,8 @@ def extract_object(
                 reason="bad_depth",
             )
         timer = _Timer(timings)
-        grow = cfg.grow_fraction if cfg.selection == "iou" else 0.0
+        grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
+        grow = cfg.grow_fraction if grown else 0.0
         roi = quad_roi(
             corners_px,
             intrinsics.width,
@@ -749,12 +767,23 @@ def select_clusters(
     return chosen, n_ok
 
 
-def _wall_band(p_level: np.ndarray, keep: np.ndarray, cfg: ExtractionConfig) -> np.ndarray | None:
+def _wall_band(
+    p_level: np.ndarray,
+    keep: np.ndarray,
+    cfg: ExtractionConfig,
+    apply_to: np.ndarray | None = None,
+) -> np.ndarray | None:
     """'plane' selection (doors): the points near the wall line through both side strips.
 
     A door's jambs stand at the quadrilateral's left and right sides; the line on the ground
     through the median points of the two side strips is the wall, and the points within
     `plane_band_m` of it are the door (what is seen through the opening is farther).
+
+    Args:
+        p_level: (H, W, 3) level-frame points.
+        keep: (H, W) bool, the candidate points whose side strips give the line.
+        cfg: band parameters.
+        apply_to: (H, W) bool, the points the band is taken from (default `keep`).
     """
     w = keep.shape[1]
     strip = max(1, int(cfg.side_fraction * w))
@@ -776,7 +805,121 @@ def _wall_band(p_level: np.ndarray, keep: np.ndarray, cfg: ExtractionConfig) -> 
     normal = np.array([-d[1], d[0]]) / n_len
     dist = np.abs((g - meds[0]) @ normal)
     with np.errstate(invalid="ignore"):
-        return keep & (dist < cfg.plane_band_m)
+        return (keep if apply_to is None else apply_to) & (dist < cfg.plane_band_m)
+
+
+def _proud_band(
+    coord: np.ndarray,
+    offset: np.ndarray,
+    lo: float,
+    hi: float,
+    width_m: float,
+    cfg: ExtractionConfig,
+) -> float | None:
+    """Where a band `width_m` wide standing proud of its surroundings begins, within [lo, hi].
+
+    A matched filter on the profile of median offsets (1 cm bins): the band's mean minus the
+    mean of the band's width on either side. Returns the band's start (its low-coordinate
+    edge), or None when no band stands out by `frame_min_proud_m` and by 3 noise levels.
+    """
+    b = 0.01
+    edges = np.arange(lo - 2 * width_m, hi + 2 * width_m + b, b)
+    if edges.size < 8:
+        return None
+    idx = np.clip(((coord - edges[0]) / b).astype(np.int64), 0, edges.size - 1)
+    order = np.argsort(idx, kind="stable")
+    bounds = np.searchsorted(idx[order], np.arange(edges.size + 1))
+    prof = np.full(edges.size, np.nan)
+    for i in range(edges.size):
+        seg = offset[order[bounds[i] : bounds[i + 1]]]
+        if seg.size >= 10:
+            prof[i] = np.median(seg)
+    w = max(2, round(width_m / b))
+    base = np.nanmedian(prof)
+    d = np.nan_to_num(prof - base)
+    cs = np.concatenate([[0.0], np.cumsum(d)])
+    starts = np.arange(w, edges.size - 2 * w)
+    if starts.size == 0:
+        return None
+    inner = (cs[starts + w] - cs[starts]) / w
+    flank = (cs[starts] - cs[starts - w] + cs[starts + 2 * w] - cs[starts + w]) / (2 * w)
+    score = inner - flank
+    ok = (edges[starts] >= lo - b) & (edges[starts] + width_m <= hi + b)
+    if not ok.any():
+        return None
+    score = np.where(ok, score, -np.inf)
+    i = int(np.argmax(score))
+    # The score's noise from the bins' spread about the wall (robust to the bands themselves):
+    # a mean of w bins less a mean of 2w.
+    inr = np.isfinite(prof) & (edges >= lo) & (edges <= hi)
+    noise = 1.4826 * float(np.median(np.abs(prof[inr] - base))) if inr.any() else math.inf
+    need = max(cfg.frame_min_proud_m, 3.0 * noise * math.sqrt(1.5 / w))
+    if not score[i] >= need:
+        return None
+    return float(edges[starts[i]])
+
+
+def _door_frame(
+    p_level: np.ndarray,
+    wall: np.ndarray,
+    inside: np.ndarray,
+    floor_y_m: float | None,
+    cfg: ExtractionConfig,
+) -> np.ndarray | None:
+    """The door-plane points between the outer edges of the frame's jambs.
+
+    A closed door is flush with its wall: only the frame, standing proud of the wall by a
+    centimetre or two, tells where the door ends. Its jambs are found as bands
+    `frame_jamb_width_m` wide standing proud of the wall in the outer thirds of the band
+    (profile of offsets toward the camera at 0.3-1.8 m height), its head as such a band in the
+    upper part; without a head the quad (`inside`) bounds the top. None when the two jambs
+    are not found.
+    """
+    rows, cols = np.nonzero(wall)
+    if rows.size < 200 or floor_y_m is None:
+        return None
+    p = p_level[rows, cols]
+    g = p[:, list(GROUND_AXES)]
+    c = g.mean(axis=0)
+    _, _, vt = np.linalg.svd(g - c, full_matrices=False)
+    e, n = vt[0], vt[1]
+    if float(n @ -c) < 0:
+        n = -n  # toward the camera
+    u, off = (g - c) @ e, (g - c) @ n
+    h = floor_y_m - p[:, DOWN_AXIS]
+    mid = (h > 0.3) & (h < 1.8)
+    if np.count_nonzero(mid) < 200:
+        return None
+    lo, hi = np.percentile(u[mid], [0.5, 99.5])
+    span = hi - lo
+    wj = cfg.frame_jamb_width_m
+    left = _proud_band(u[mid], off[mid], lo, lo + span / 3, wj, cfg)
+    right = _proud_band(u[mid], off[mid], hi - span / 3, hi, wj, cfg)
+    if left is None or right is None or right + wj - left < cfg.frame_min_length_m:
+        log.debug("event=door_frame_not_found left=%s right=%s", left, right)
+        return None
+    keep = (u >= left) & (u <= right + wj)
+    between = keep & (u > left + wj) & (u < right)
+    top = np.percentile(h[keep], 99.5)
+    head = None
+    if np.count_nonzero(between) > 200:
+        head = _proud_band(h[between], off[between], top - 0.6, top, 0.05, cfg)
+    if head is not None:
+        keep &= h <= head + 0.05
+    else:
+        in_q = inside[rows, cols]
+        if in_q.any():
+            keep &= h <= float(np.max(h[in_q]))
+    log.debug(
+        "event=door_frame left_m=%.3f right_m=%.3f kept=%d of=%d",
+        left,
+        right + wj,
+        int(np.count_nonzero(keep)),
+        keep.size,
+    )
+    out = np.zeros_like(wall)
+    out[rows[keep], cols[keep]] = True
+    return out
 
 
 def _unit_normals(p_level: np.ndarray, k: int = 3) -> np.ndarray:
@@ -1156,8 +1299,9 @@ def _extract_image(
     if ksize:
         z = np.where(valid, _median_depth(z, valid, ksize), np.nan).astype(np.float32)
     timer.lap("downsample")
-    grown = cfg.selection == "iou"
-    # Only the 'iou' selection looks beyond the quadrilateral (its region is grown).
+    grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
+    # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region
+    # is grown).
     keep = valid if grown else valid & inside
     if not (keep & inside).any():
         raise ExtractionError(
@@ -1193,6 +1337,16 @@ def _extract_image(
         timer.lap("plane")
     if cfg.selection == "plane":
         wall = _wall_band(p_level, keep & inside, cfg)
+        if wall is not None and cfg.find_door_frame:
+            # The frame is searched in the grown region (a quad may cut a jamb off); without
+            # both jambs the quad bounds the door as before.
+            band = _wall_band(p_level, keep & inside, cfg, apply_to=keep)
+            framed = (
+                _door_frame(p_level, band, inside, level.floor_y_m, cfg)
+                if band is not None
+                else None
+            )
+            wall = framed if framed is not None else wall
         if wall is not None:
             rows, cols = np.nonzero(wall)
             timer.lap("cluster")
@@ -1200,6 +1354,8 @@ def _extract_image(
             uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
             timer.lap("select")
             return out, uv, support_y, 1, step
+    if cfg.selection != "iou":
+        keep &= inside
     if cfg.remove_background_planes and cfg.max_background_planes > 0 and keep.any():
         bg, planes = _background_planes(p_level, z, keep, inside, cfg)
         keep &= ~bg
@@ -1230,7 +1386,7 @@ def _extract_image(
     mean_z = zsum[1:] / np.maximum(area[1:], 1.0)
     # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
     counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
-    if grown:
+    if cfg.selection == "iou":
         chosen, n_ok = _select_iou(
             labels, n_labels, inside, p_level[..., list(GROUND_AXES)], counts, cfg
         )
