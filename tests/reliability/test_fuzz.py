@@ -283,8 +283,8 @@ def _fuzz_serve(
             svc.pub.put(p)
             if oversize and i % max(1, n // oversize) == 0:
                 svc.pub.put(big)
-            if i % 20 == 19:
-                time.sleep(max(0.0, t0 + (i + 1) / PACE_HZ - time.monotonic()))
+            # One at a time: a burst arrives in one Zenoh batch and all but its last are dropped.
+            time.sleep(max(0.0, t0 + (i + 1) / PACE_HZ - time.monotonic()))
         sent = n + (oversize and len(range(0, n, max(1, n // oversize))))
         send_s = time.monotonic() - t0
         wait_for(
