@@ -33,8 +33,12 @@ Selection = Literal["iou", "largest", "fill", "farthest", "sides", "plane"]
 #: 25000-point cluster limit at 1 cm; small boxes may sit on a table whose top must go.
 DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
     # What is seen of a desk through its knee space (back legs, modesty panel) stands up to its
-    # depth behind the front.
-    "desk": {"remove_support_plane": False, "max_cluster_size": 200000, "footprint_reach_m": 0.7},
+    # depth behind the front, seen from the camera.
+    "desk": {
+        "remove_support_plane": False,
+        "max_cluster_size": 200000,
+        "footprint_reach_behind_m": 0.7,
+    },
     "bed": {"remove_support_plane": False, "max_cluster_size": 200000},
     "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
     # A door is part of its wall: no background-plane removal, the wall band is the door.
@@ -155,6 +159,12 @@ class ExtractionConfig(BaseModel):
         ge=0,
         description="'iou' selection: a cluster whose footprint comes this close to the "
         "object's joins it when that raises the IoU with the quad, metres.",
+    )
+    footprint_reach_behind_m: float = Field(
+        default=0.0,
+        ge=0,
+        description="'iou' selection: ... or this close behind it, seen from the camera "
+        "(a desk's back legs and modesty panel through its knee space), metres.",
     )
     # Background vertical planes (walls, the side of a wardrobe behind the object).
     remove_background_planes: bool = Field(
@@ -1167,6 +1177,30 @@ def _background_planes_impl(
     return removed, planes
 
 
+def _reach_kernel(cfg: ExtractionConfig, toward_xz: np.ndarray) -> np.ndarray:
+    """Dilation kernel of the 'iou' merge on the ground grid (axes level x, z).
+
+    Every cell within `footprint_reach_m`, and those up to `footprint_reach_behind_m` farther
+    away from the camera (along the direction of `toward_xz` from the level origin): what is
+    seen of a desk through its knee space stands behind its front, a neighbour beside it.
+    """
+    c = cfg.footprint_cell_m
+    r_lat = cfg.footprint_reach_m / c
+    r_far = max(cfg.footprint_reach_behind_m, cfg.footprint_reach_m) / c
+    big = math.ceil(max(r_lat, r_far))
+    o = np.arange(-big, big + 1, dtype=np.float64)
+    ox, oz = np.meshgrid(o, o, indexing="ij")
+    norm = float(np.hypot(*toward_xz))
+    d = np.asarray(toward_xz, dtype=np.float64) / norm if norm > 1e-9 else np.array([0.0, 1.0])
+    along = ox * d[0] + oz * d[1]
+    perp = np.abs(-ox * d[1] + oz * d[0])
+    # dst(p) = max src(p + o): a cell t behind the footprint is reached through o = -t d.
+    k = (np.maximum(np.abs(ox), np.abs(oz)) <= r_lat) | (
+        (perp <= r_lat) & (along >= -r_far) & (along <= r_lat)
+    )
+    return k.astype(np.uint8)
+
+
 def _select_iou(
     labels: np.ndarray,
     n_labels: int,
@@ -1235,8 +1269,9 @@ def _select_iou(
     group = member[best].copy()
     group[best] = True
     g_in, g_all = float(a_in[group].sum()), float(a_all[group].sum())
-    reach = math.ceil(cfg.footprint_reach_m / cfg.footprint_cell_m)
-    kernel = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
+    kernel = _reach_kernel(
+        cfg, g[np.isin(kk, np.flatnonzero(group))].mean(axis=0) if group.any() else lo
+    )
     while not group.all():
         new_iou = (g_in + a_in) / (g_all + a_all + q_area - g_in - a_in)
         gain = np.where(~group, new_iou - g_in / (g_all + q_area - g_in), -1.0)
@@ -1433,9 +1468,12 @@ def _extract_open3d(
     import open3d as o3d  # lazy: 0.5-1.2 s and ~210 MB
 
     crop = np.asarray(depth[roi.v0 : roi.v1, roi.u0 : roi.u1], dtype=np.float64)
-    sel = roi.mask & np.isfinite(crop) & (crop > 0)
-    if not sel.any():
+    valid = np.isfinite(crop) & (crop > 0)
+    if not (roi.mask & valid).any():
         raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
+    # 'iou' takes the grown region, the other selections the quadrilateral (thesis).
+    grown = cfg.selection == "iou"
+    sel = valid if grown else roi.mask & valid
     pts_img = backproject(crop, intrinsics, roi.u0, roi.v0, 1)
     pts = pts_img[sel]
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
@@ -1462,6 +1500,11 @@ def _extract_open3d(
     if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
         pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg)
     timer.lap("plane")
+    z_probe = crop[roi.mask & valid]
+    step = max(1, int(cfg.voxel_size * intrinsics.fx / float(np.percentile(z_probe, 10.0))))
+    if cfg.remove_background_planes and cfg.max_background_planes > 0 and len(pcd.points) > 50:
+        pcd = _remove_background_o3d(pcd, intrinsics, roi, level, step, cfg)
+    timer.lap("background")
     if cfg.nb_points > 0 and len(pcd.points) > 0:
         pcd, _ = pcd.remove_radius_outlier(nb_points=cfg.nb_points, radius=cfg.radius)
     timer.lap("outliers")
@@ -1496,7 +1539,13 @@ def _extract_open3d(
             uu = project(pts[labels == lab], intrinsics)[:, 0] - roi.u0
             sides[lab] = [uu.min() < cfg.side_fraction * w_roi,
                           uu.max() > (1 - cfg.side_fraction) * w_roi]  # fmt: skip
-    chosen, n_ok = select_clusters(counts, mean_z, fill, cfg, sides)
+    if cfg.selection == "iou":
+        grid = _Raster.of(pts, intrinsics, roi, level, step)
+        lab_grid = np.zeros(grid.shape, dtype=np.int32)
+        lab_grid[grid.rows, grid.cols] = labels + 1  # -1 (noise) → 0
+        chosen, n_ok = _select_iou(lab_grid, n_lab + 1, grid.inside, grid.ground(), counts, cfg)
+    else:
+        chosen, n_ok = select_clusters(counts, mean_z, fill, cfg, sides)
     if not chosen:
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
@@ -1506,8 +1555,89 @@ def _extract_open3d(
     out = pts[np.isin(labels, chosen)]
     uv = np.round(project(out, intrinsics)).astype(np.int32)
     timer.lap("select")
-    z_c = float(np.median(out[:, 2]))
-    return out, uv, support_y, n_ok, max(1, int(cfg.voxel_size * intrinsics.fx / z_c))
+    return out, uv, support_y, n_ok, step
+
+
+@dataclass
+class _Raster:
+    """Unorganized points laid back on the strided pixel grid of a region (last point wins).
+
+    Attributes:
+        shape: (H, W) of the grid (the region at `step`).
+        rows, cols: (N,) each point's cell.
+        p_level: (H, W, 3) level-frame points, NaN where no point.
+        z: (H, W) camera depth, NaN where no point.
+        inside: (H, W) bool, the quad's cells.
+    """
+
+    shape: tuple[int, int]
+    rows: np.ndarray
+    cols: np.ndarray
+    p_level: np.ndarray
+    z: np.ndarray
+    inside: np.ndarray
+
+    @classmethod
+    def of(
+        cls,
+        pts_cam: np.ndarray,
+        intrinsics: CameraIntrinsics,
+        roi: QuadRoi,
+        level: LevelFrame,
+        step: int,
+    ) -> _Raster:
+        inside = roi.mask[::step, ::step]
+        h, w = inside.shape
+        uv = project(pts_cam, intrinsics)
+        cols = np.clip(np.round((uv[:, 0] - roi.u0) / step).astype(np.int64), 0, w - 1)
+        rows = np.clip(np.round((uv[:, 1] - roi.v0) / step).astype(np.int64), 0, h - 1)
+        p_level = np.full((h, w, 3), np.nan)
+        p_level[rows, cols] = level.to_level(pts_cam)
+        z = np.full((h, w), np.nan)
+        z[rows, cols] = pts_cam[:, 2]
+        return cls((h, w), rows, cols, p_level, z, inside)
+
+    def ground(self) -> np.ndarray:
+        """(H, W, 2) ground coordinates (level x, z) of the cells."""
+        return self.p_level[..., list(GROUND_AXES)]
+
+
+def _remove_background_o3d(
+    pcd: Any,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    step: int,
+    cfg: ExtractionConfig,
+) -> Any:
+    """The Open3D path's background planes: found as in the image path on the points laid
+    back on the pixel grid, then removed point by point (within the band, unless the point's
+    own normal says it is a top or a face perpendicular to the wall, outside the band's inner
+    half)."""
+    pts = np.asarray(pcd.points)
+    grid = _Raster.of(pts, intrinsics, roi, level, step)
+    keep = np.isfinite(grid.z)
+    _, planes = _background_planes(grid.p_level, grid.z, keep, grid.inside, cfg)
+    bg = [pl for pl in planes if pl.background]
+    if not bg:
+        return pcd
+    pl_pts = level.to_level(pts)
+    g = pl_pts[:, list(GROUND_AXES)]
+    n_l = np.asarray(pcd.normals) @ level.rotation.T if pcd.has_normals() else None
+    band = np.maximum(
+        cfg.background_band_m, cfg.background_band_sigmas * kinect_sigma_z_m(pts[:, 2])
+    )
+    drop = np.zeros(pts.shape[0], dtype=bool)
+    for pl in bg:
+        sd = np.abs((g - pl.point_xz) @ pl.normal_xz)
+        inl = sd < band
+        if n_l is not None:
+            ng = n_l[:, list(GROUND_AXES)] @ pl.normal_xz
+            prot = (np.abs(n_l[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (np.abs(ng) < 0.3)
+            inl &= ~(prot & (sd > 0.5 * band))
+        drop |= inl
+    log.debug("event=background_o3d planes=%d removed=%d", len(bg), int(np.count_nonzero(drop)))
+    return pcd.select_by_index(np.flatnonzero(~drop).tolist())
 
 
 def _remove_horizontal_planes(

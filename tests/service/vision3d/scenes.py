@@ -170,3 +170,51 @@ def door_scene(
 
 def kinect() -> CameraIntrinsics:
     return CameraIntrinsics.kinect_v1()
+
+
+def wall(distance_m: float, *, width_m: float = 8.0, height_m: float = 2.6) -> Box:
+    """A wall facing the camera whose front face is `distance_m` ahead (level z)."""
+    return Box((0.0, distance_m + 0.05), (width_m, 0.1, height_m))
+
+
+def box_before_wall(gap_m: float = 0.04, distance_m: float = 2.0, yaw_deg: float = 30.0) -> Scene:
+    """A 0.8 x 0.5 x 0.6 box whose farthest corner is `gap_m` in front of a wall."""
+    box = Box((0.0, distance_m), (0.8, 0.5, 0.6), yaw_deg)
+    far_z = float(box.corners(0.0)[:, 2].max())
+    return Scene([box, wall(far_z + gap_m)])
+
+
+def desk_and_cabinet(
+    distance_m: float = 2.2, gap_m: float = 0.15, wall_gap_m: float = 0.05
+) -> Scene:
+    """A desk (top on four legs) with a cabinet standing `gap_m` to its right, both against a
+    wall `wall_gap_m` behind the desk's back; the object is the desk."""
+    desk = desk_scene(distance_m, 0.0, top_lwh=(1.2, 0.6, 0.04), height_m=0.75)
+    cab = Box((0.6 + gap_m + 0.4, distance_m + 0.1), (0.8, 0.4, 1.2), 0.0)
+    desk.boxes += [cab, wall(distance_m + 0.3 + wall_gap_m)]
+    return desk
+
+
+def closed_door_scene(
+    distance_m: float = 2.5, opening_m: float = 0.9, jamb_m: float = 0.06, proud_m: float = 0.01
+) -> Scene:
+    """A closed door in a wall seen head-on: the leaf flush with the wall's front face, the
+    frame (two jambs and a head, `jamb_m` wide) standing `proud_m` out of it; the object is
+    the frame with the leaf."""
+    wall_t = 0.1
+    outer = opening_m + 2 * jamb_m
+    side = 2.0
+    z_wall = distance_m + wall_t / 2  # the wall's centre; its front face at distance_m
+    boxes = [
+        Box((-(outer / 2 + side / 2), z_wall), (side, wall_t, 2.6)),
+        Box(((outer / 2 + side / 2), z_wall), (side, wall_t, 2.6)),
+        Box((0.0, z_wall), (outer, wall_t, 2.6 - 2.05), elevation_m=2.05),
+        # Leaf: flush with the wall's front face.
+        Box((0.0, distance_m + 0.02), (opening_m, 0.04, 2.0)),
+    ]
+    depth = wall_t + 2 * proud_m
+    frame_z = distance_m - proud_m + depth / 2
+    for sx in (-1, 1):
+        boxes.append(Box((sx * (outer - jamb_m) / 2, frame_z), (jamb_m, depth, 2.05)))
+    boxes.append(Box((0.0, frame_z), (opening_m, depth, 0.05), elevation_m=2.0))
+    return Scene(boxes, object_parts=[4, 5, 6])

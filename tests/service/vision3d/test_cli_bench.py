@@ -129,3 +129,36 @@ def test_bench_quick(tmp_path: Path) -> None:
     assert (out / "results_3d_error_vs_distance.png").exists()
     text = md.read_text()
     assert "keep me" in text and "<!-- BEGIN 3D -->" in text and "| method |" in text
+    # The clutter sweep: the room along its paths, GT and perturbed quads (no model: --quick
+    # does not train one).
+    rows = data["room_rows"]
+    assert rows and {r["quad"] for r in rows} == {"gt", "pert10"}
+    assert any(r.get("errors") for r in rows)
+    assert "In clutter: the synthetic room" in text
+    assert (out / "results_3d_room.png").exists()
+
+
+def test_room_poses_and_summary() -> None:
+    pytest.importorskip("drivers.synthetic.render", reason="drivers.synthetic is not importable")
+    from drivers.synthetic import build_scene
+    from service.vision3d import bench_room
+
+    scene = build_scene("room")
+    poses = bench_room.random_poses(scene, 10, seed=1)
+    assert len(poses) == 10
+    for x, y, _ in poses:
+        assert bench_room.ROOM_X_M[0] <= x <= bench_room.ROOM_X_M[1]
+        assert bench_room.ROOM_Y_M[0] <= y <= bench_room.ROOM_Y_M[1]
+    err = {m: 0.01 for m in bench_room.METRICS}
+    rows = [
+        {"sweep": "room", "method": "image", "quad": q, "label": "desk", "gt_distance_m": d,
+         "full_view": True, "detected_2d": True, "errors": err, "cpu_ms": 5.0, "ms": 6.0,
+         "reason": None}
+        for q in ("gt", "pert10") for d in (2.0, 3.5)
+    ]  # fmt: skip
+    rows.append(dict(rows[0], quad="model", detected_2d=False, reason="not_detected_2d"))
+    s = bench_room.summarize_room(rows)
+    assert s["groups"]["image|gt|le3m|full"]["size_l"]["median"] == pytest.approx(0.01)
+    assert s["detection_2d"]["desk"]["detected"] == 0.0
+    md = bench_room.room_markdown(s, {"room_frames": 3, "room_random": 1})
+    assert "| image | ground truth | le3m | full |" in md
