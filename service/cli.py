@@ -1,4 +1,4 @@
-"""The ``perception`` command: routes each subcommand to the ``main`` of the package that owns it."""
+"""The ``perception`` command: routes each subcommand to the ``main`` of the package owning it."""
 
 from __future__ import annotations
 

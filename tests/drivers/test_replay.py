@@ -74,10 +74,9 @@ def test_realtime_pacing_and_loop(tmp_path: Path) -> None:
 def test_missing_intrinsics_defaults_to_tum_fr1(tmp_path: Path) -> None:
     rec = make_tum(tmp_path / "rec", intrinsics=False)
     src = ReplaySource(rec, realtime=False)
-    with pytest.raises(Exception, match="color_shape"):
-        # TUM_FR1 is 640x480: a 64x48 folder without intrinsics.json is inconsistent.
-        with src:
-            src.read()
+    # TUM_FR1 is 640x480: a 64x48 folder without intrinsics.json is inconsistent.
+    with pytest.raises(Exception, match="color_shape"), src:
+        src.read()
     assert src.intrinsics in (None, TUM_FR1)
 
 
