@@ -252,6 +252,8 @@ def _room_row(
         "gt_distance_m": float(gt.distance_m),
         "visible_fraction": float(gt.visible_fraction),
         "full_view": bool(gt.visible_fraction >= FULL_VIEW_FRACTION),
+        # The sensor reads nothing past MAX_RANGE_M: a far desk's back is not seen at all.
+        "in_range": bool(np.max(np.asarray(gt.corners_cam)[:, 2]) <= MAX_RANGE_M),
         "detected_2d": quad is not None,
         "ms_2d_frame": t2d_ms,
         "reason": None,
@@ -305,6 +307,16 @@ def _stats(values: list[float]) -> dict[str, float]:
     }
 
 
+VIEWS = ("full", "occluded", "beyond_range")
+
+
+def view_of(r: dict[str, Any]) -> str:
+    """'full' (unoccluded, whole box within the sensor's range), 'occluded' or 'beyond_range'."""
+    if not r.get("in_range", True):
+        return "beyond_range"
+    return "full" if r["full_view"] else "occluded"
+
+
 def band(r: dict[str, Any]) -> str:
     """Range band of a row: 'le3m' or '3to4.5m' (GT nearest-corner distance)."""
     return "le3m" if r["gt_distance_m"] <= 3.0 + 1e-6 else "3to4.5m"
@@ -328,14 +340,14 @@ def summarize_room(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for method in sorted({r["method"] for r in room}):
         for kind in QUADS:
             for b in ("le3m", "3to4.5m"):
-                for view in ("full", "occluded"):
+                for view in VIEWS:
                     sel = [
                         r
                         for r in room
                         if r["method"] == method
                         and r["quad"] == kind
                         and band(r) == b
-                        and r["full_view"] == (view == "full")
+                        and view_of(r) == view
                         and r["detected_2d"]
                     ]
                     if not sel:
@@ -349,7 +361,7 @@ def summarize_room(rows: list[dict[str, Any]]) -> dict[str, Any]:
                                 out["by_class"][f"{key}|{label}"] = _group(s2)
         model_rows = [r for r in room if r["method"] == method and r["quad"] == "model"]
         for label in LABELS:
-            s3 = [r for r in model_rows if r["label"] == label and r["full_view"]]
+            s3 = [r for r in model_rows if r["label"] == label and view_of(r) == "full"]
             if s3:
                 out["detection_2d"][label] = {
                     "n": len(s3),
@@ -414,7 +426,9 @@ def room_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         "three 2D inputs: the ground-truth quad, the same with each corner moved by up to ±10% "
         "of its diagonal, and the quad of the trained 2D model "
         f"({meta.get('room_model') or 'none: no model'}). 'full' = at least "
-        f"{FULL_VIEW_FRACTION:.0%} of the object's pixels unoccluded; 'occluded' = the rest. "
+        f"{FULL_VIEW_FRACTION:.0%} of the object's pixels unoccluded and the whole box within "
+        f"the sensor's {MAX_RANGE_M} m; 'occluded' = less unoccluded; 'beyond_range' = part of "
+        "the box past 4.5 m, where the Kinect reads nothing (a far desk's back). "
         "Errors median / mean / max; size per dimension and centre in cm, yaw in degrees, "
         "distance to the nearest corner in cm; 'dist ok' = within 1 cm + 1%.",
         "",
@@ -497,7 +511,7 @@ def room_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:
     room = [
         r
         for r in rows
-        if r.get("sweep") == "room" and r.get("errors") and r["full_view"]
+        if r.get("sweep") == "room" and r.get("errors") and view_of(r) == "full"
         and r["method"] == "image"
     ]  # fmt: skip
     if not room:

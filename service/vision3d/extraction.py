@@ -123,13 +123,14 @@ class ExtractionConfig(BaseModel):
         default="iou",
         description="Which cluster is the object: 'iou' (default: the group of clusters — one "
         "and those standing on its ground footprint — whose pixel mask has the highest "
-        "intersection-over-union with the quadrilateral; clusters are grown in the region "
-        "dilated by grow_fraction), 'largest' (thesis), 'fill' (best fills the 2D "
+        "intersection-over-union with the quadrilateral, then the clusters within "
+        "footprint_reach_m that raise it; clusters grow into the region dilated by "
+        "grow_fraction), 'largest' (thesis), 'fill' (best fills the 2D "
         "region: bounding-box overlap times density), 'farthest' (the farthest of the "
         "clusters at least farthest_min_ratio of the largest — occluders stand in front), "
         "'sides' (the clusters reaching the region's left and right strips) or 'plane' "
-        "(doors: the band around the wall line through both side strips). Only 'iou' looks "
-        "beyond the quadrilateral.",
+        "(doors: the band around the wall line through both side strips). Only 'iou' (and "
+        "the door frame search) look beyond the quadrilateral.",
     )
     grow_fraction: float = Field(
         default=0.10,
@@ -388,7 +389,7 @@ class _Timer:
 class QuadRoi:
     """A quadrilateral's region: a box clipped to the image and the polygon mask in that box.
 
-    The box is the quad's bounding box grown by `grow_px` on each side (0 = the bounding box).
+    The box is the quad's bounding box, grown on each side when `quad_roi` is asked to.
 
     Attributes:
         u0, v0, u1, v1: the box, pixels (u1, v1 exclusive).
@@ -837,13 +838,12 @@ def _proud_band(
     if edges.size < 8:
         return None
     idx = np.clip(((coord - edges[0]) / b).astype(np.int64), 0, edges.size - 1)
-    order = np.argsort(idx, kind="stable")
-    bounds = np.searchsorted(idx[order], np.arange(edges.size + 1))
-    prof = np.full(edges.size, np.nan)
-    for i in range(edges.size):
-        seg = offset[order[bounds[i] : bounds[i + 1]]]
-        if seg.size >= 10:
-            prof[i] = np.median(seg)
+    # Median per bin, vectorized: sort by (bin, offset), take each bin's middle element.
+    order = np.lexsort((offset, idx))
+    counts = np.bincount(idx, minlength=edges.size)
+    starts_b = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    mid_val = offset[order][np.minimum(starts_b + counts // 2, max(offset.size - 1, 0))]
+    prof = np.where(counts >= 10, mid_val, np.nan)
     w = max(2, round(width_m / b))
     base = np.nanmedian(prof)
     d = np.nan_to_num(prof - base)
