@@ -4,8 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # Debian packages: libusb for `import open3d`, OpenNI2 (+ its Dummy device) for the capture
-# driver, Chromium for the dashboard's browser tests, iproute2 for network-namespace tests.
-DEB_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libopenni2-0 libopenni2-dev chromium iproute2 systemd
+# driver, Chromium for the dashboard's browser tests, iproute2 for network-namespace tests,
+# systemd for `systemd-analyze verify` of the units, openssl for `perception certs`.
+DEB_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libopenni2-0 libopenni2-dev chromium iproute2 systemd \
+  openssl
 SYSDEPS := $(VENV)/.sysdeps
 
 .PHONY: demo test test-all lint bench format schemas clean

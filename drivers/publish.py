@@ -14,6 +14,7 @@ from drivers.errors import DriverError, EndOfStream
 from schemas import keys
 from schemas.detections import Metrics
 from schemas.wire import encode
+from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,7 @@ def run_publisher(
     pub = session.declare_publisher(keys.camera_rgbd(robot))
     metrics_pub = session.declare_publisher(keys.metrics(robot, "capture"))
     token = session.liveliness().declare_token(keys.alive(robot, "capture"))
+    notify_ready("publishing frames")
     pacer = Pacer(rate_hz)
     sent, errors, t_start = 0, 0, time.monotonic()
     window_t, window_n = t_start, 0
@@ -75,6 +77,7 @@ def run_publisher(
             if frame.robot != robot:
                 frame = frame.model_copy(update={"robot": robot})
             pub.put(encode(frame))
+            watchdog_ping()  # a camera that stops delivering stops the pings
             sent += 1
             window_n += 1
             now = time.monotonic()
@@ -100,6 +103,7 @@ def run_publisher(
                 window_t, window_n = now, 0
             pacer.wait(stop)
     finally:
+        notify_stopping()
         token.undeclare()
         pub.undeclare()
         metrics_pub.undeclare()

@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
 DEFAULT_CONFIG = DEPLOY_DIR / "local.json5"
 LOCAL_PORT = 7447
+MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 
 _log_started = False
 
@@ -90,6 +91,9 @@ def zenoh_config(
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
+        # Zenoh reassembles a message before our size checks run: cap it near the largest
+        # frame we accept (16 MiB) instead of Zenoh's 1 GiB default.
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
         conf.insert_json5("mode", json.dumps(mode or "peer"))
         if not connect and not listen:
             hub = f"tcp/127.0.0.1:{LOCAL_PORT}"

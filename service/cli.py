@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "sim": ("clients.controller.sim", "main", "closed-loop door / desk / bed simulation"),
     "dashboard": ("clients.dashboard.server", "main", "live web dashboard fed from Zenoh"),
     "certs": ("service.certs", "main", "make a CA and per-node TLS certificates"),
+    "router": ("service.router", "main", "Zenoh router of the secure LAN (TLS, access control)"),
     "schemas": ("schemas.export", "main", "export (or --check) the JSON Schemas"),
 }
 

@@ -26,6 +26,7 @@ from schemas.detections import Detection, DetectionSet, Metrics, StageStats
 from schemas.frames import RgbdFrame
 from schemas.wire import WireError, decode, encode
 from service.pipeline import PipelineConfig
+from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from service.tracking import Tracker, TrackerConfig
 
 log = logging.getLogger(__name__)
@@ -228,6 +229,8 @@ class PerceptionService:
             )
             log.info("event=worker_ready index=%d pid=%s", w.index, body.decode())
             self._idle.set()
+            if all(x.ready for x in self.workers):
+                notify_ready(f"serving with {len(self.workers)} workers")
             return
         ticket, w.ticket = w.ticket, None
         self._idle.set()
@@ -361,6 +364,7 @@ class PerceptionService:
                 if self.tracker.expire(time.time_ns()):
                     self._latest = self.tracker.latest_by_label()
                 metrics_pub.put(encode(self.metrics(slot)))
+                watchdog_ping()  # from the loop whose progress matters
         finally:
             metrics_pub.undeclare()
 
@@ -462,6 +466,7 @@ class PerceptionService:
 
     def stop(self) -> None:
         """Ask the service to shut down."""
+        notify_stopping()
         self._stop.set()
         self._idle.set()
 

@@ -10,10 +10,13 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 
 import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+from tests.helpers import Listener, free_port  # noqa: E402
 
 
 def _crops(results, min_visible: float = 0.8):  # type: ignore[no-untyped-def]
@@ -61,3 +64,10 @@ def room_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for i, pose in enumerate(poses):
         writer.add_frame(renderer.render(pose, frame_index=i).frame(i, t0 + i * 33_333_333))
     return writer.close()
+
+
+@pytest.fixture()
+def hub() -> Iterator[Listener]:
+    listener = Listener(free_port())
+    yield listener
+    listener.close()

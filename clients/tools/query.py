@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+import time
+from typing import Any
 
 from clients.tools.common import payload_of, summarize, tool_parser
 from schemas import keys
@@ -23,7 +25,14 @@ def main(argv: list[str] | None = None) -> int:
     session = open_session(args)
     found: list[Detection] = []
     try:
-        for reply in session.get(keys.latest(args.robot, args.label), timeout=args.timeout):
+        # A fresh session may ask before the service's queryable is routed to it: ask again
+        # until an answer comes or the timeout is spent.
+        deadline = time.monotonic() + args.timeout
+        replies: list[Any] = []
+        while not replies and time.monotonic() < deadline:
+            step = max(0.05, min(0.5, deadline - time.monotonic()))
+            replies = list(session.get(keys.latest(args.robot, args.label), timeout=step))
+        for reply in replies:
             if reply.ok is None:
                 err = reply.err.payload.to_string() if reply.err is not None else "?"
                 print(f"error reply: {err}", file=sys.stderr)

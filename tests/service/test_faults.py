@@ -8,8 +8,7 @@ from pathlib import Path
 
 import psutil
 
-from tests.helpers import children_of, perception, stop, wait_for
-from tests.service.conftest import Listener, start_serve, wait_ready
+from tests.helpers import Listener, children_of, perception, start_serve, stop, wait_for, wait_ready
 
 
 def workers_of(pid: int) -> list[int]:

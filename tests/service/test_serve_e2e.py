@@ -16,8 +16,16 @@ from schemas import keys
 from schemas.detections import Detection
 from schemas.wire import decode
 from service.bus import zenoh_config
-from tests.helpers import REPO, children_of, perception, stop, wait_for
-from tests.service.conftest import Listener, start_serve, wait_ready
+from tests.helpers import (
+    REPO,
+    Listener,
+    children_of,
+    perception,
+    start_serve,
+    stop,
+    wait_for,
+    wait_ready,
+)
 
 
 def test_capture_serve_subscribe_query_and_clean_shutdown(
@@ -28,6 +36,7 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
     serve = start_serve(
         room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000", "--config", str(config)
     )
+    capture = None
     try:
         wait_ready(hub, 2, serve, tmp_path / "serve.log")
         ext = subprocess.Popen(
@@ -117,6 +126,8 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         workers = children_of(serve.pid)
         assert len(workers) >= 2
     finally:
+        if capture is not None and capture.poll() is None:
+            capture.kill()
         rc = stop(serve, signal.SIGTERM)
     assert rc == 0, (tmp_path / "serve.log").read_text()[-3000:]
     import psutil
