@@ -1,0 +1,21 @@
+"""The wheelchair's shared controller: shared control, target behaviours, node and simulation."""
+
+from __future__ import annotations
+
+from clients.controller.config import (
+    BehaviourConfig,
+    ChairConfig,
+    ControllerConfig,
+    SharedControlConfig,
+)
+from clients.controller.core import Controller, ControlOutput, TickInfo
+
+__all__ = [
+    "BehaviourConfig",
+    "ChairConfig",
+    "ControlOutput",
+    "Controller",
+    "ControllerConfig",
+    "SharedControlConfig",
+    "TickInfo",
+]

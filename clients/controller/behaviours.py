@@ -429,6 +429,8 @@ def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
     v, f = target.values, target.flags
     need_w = chair.required_width_m
     if target.label == "door":
+        if f.get("closed"):
+            return "door closed: open it first"
         w = v.get("opening_width_m", 0.0)
         if w < need_w or f.get("passable") is False:
             return f"door too narrow: {w:.2f} m opening, the chair needs {need_w:.2f} m"
@@ -463,7 +465,8 @@ class IntentionEstimator:
     bed parking spot), widened by intent_angle_deg, contains that direction gains evidence at
     1 s/s; otherwise its evidence decays at 2 s/s. A target whose evidence reaches
     intent_dwell_s is intended. A door is not taken over once the chair's front is within
-    0.3 m of it: the user is already passing.
+    0.3 m of its frame: the user is passing already (backing out of a half-entered doorway is
+    riskier than letting shared control go on).
 
     Args:
         cfg: thresholds.
@@ -606,7 +609,7 @@ class BehaviourManager:
         return now_s - t0 > self.b.blocked_s
 
     def _can_line_up(self, pose: Pose2, target: Target) -> bool:
-        """False once the chair's front is within 0.3 m of a door's plane (or past it)."""
+        """False once the chair's front is within 0.3 m of a door's frame (or past it)."""
         if target.label != "door":
             return True
         st = lane_state(pose, target.anchor)

@@ -191,6 +191,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         anchor_xy, heading = o, n
         values["opening_width_m"] = float(det.door.opening_width_m)
         flags["passable"] = bool(det.door.passable)
+        flags["closed"] = bool(getattr(det.door, "closed", False))
     elif det.label == "desk":
         if det.desk is None:
             return None

@@ -173,3 +173,35 @@ def test_controller_only_obeys_with_recognition_off() -> None:
     out = _drive(f, 60, v=0.5, detections=[door_detection(3.0, 0.8)])
     assert out.status.mode == ControlMode.SHARED
     assert out.status.refused is None
+
+
+def test_door_centre_line_is_refined_from_depth_points() -> None:
+    from clients.controller.behaviours import DoorPassing
+
+    # The fused door is 4 cm off to the right and turned 2°: the depth camera sees the truth.
+    tracker = TargetTracker(BehaviourConfig())
+    det = door_detection(3.0, 1.2, lateral_m=-0.04)
+    tracker.update([det], Pose2(0, 0, 0), 0.0)
+    (t,) = tracker.targets.values()
+    t.anchor = Pose2(t.anchor.x, t.anchor.y, math.radians(-2.0))
+    beh = DoorPassing(t, ControllerConfig())
+    # Truth: the door at x = 3.0, centred on y = 0, its wall's face at x = 2.94.
+    ys = np.round(np.arange(-1.8, 1.81, 0.02), 4)
+    wall = ys[np.abs(ys) >= 0.6]  # the jambs' inner faces at ±0.60 m
+    pts = np.stack([np.full_like(wall, 2.93), wall, np.full_like(wall, 0.35)], 1)
+    for _ in range(40):
+        beh.observe(pts, Pose2(0.0, 0.0, 0.0), t)
+    line = beh.centre_line(t)
+    assert line.y == pytest.approx(0.0, abs=0.01)
+    assert line.yaw == pytest.approx(0.0, abs=math.radians(0.3))
+    assert beh.measured_opening_m == pytest.approx(1.2, abs=0.05)
+
+
+def test_closed_door_is_refused(feeder: Feeder) -> None:
+    door = door_detection(3.0, 1.2)
+    assert door.door is not None
+    door = door.model_copy(update={"door": door.door.model_copy(
+        update={"closed": True, "passable": False})})
+    out = _drive(feeder, 40, v=0.5, detections=[door])
+    assert out.status.mode == ControlMode.SHARED
+    assert out.status.refused is not None and "closed" in out.status.refused
