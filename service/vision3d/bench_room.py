@@ -419,6 +419,17 @@ def room_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
     lines = [
         "### In clutter: the synthetic room",
         "",
+        "What the image path does about clutter (service/vision3d/extraction.py): the region "
+        "is the quad grown by 10% of its size on each side; vertical planes are fitted by "
+        "RANSAC on the ground projection and removed when they are background (seen past two "
+        "sides of the quad, or filling it with the rest in front, and almost nothing behind "
+        "them: a wall, never a cabinet front); the object is the group of clusters whose "
+        "pixel mask has the highest IoU with the quad (clusters on its footprint, then those "
+        "within 10 cm — for a desk up to 70 cm behind, seen through its knee space — while "
+        "they raise the IoU), not the farthest or the largest; depth breaks spare surfaces "
+        "seen at a grazing angle; a door is bounded by its frame's jambs and head, found "
+        "standing about a centimetre proud of the wall.",
+        "",
         f'{meta.get("room_frames", "?")} frames of `build_scene("room")` (Kinect noise): '
         "every 6th frame of `room_tour`, `drive_to_door` and `drive_to_desk` (300 frames each) "
         f"and {meta.get('room_random', '?')} random chair poses looking at an object. Every "
@@ -446,6 +457,7 @@ def room_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             f"| {_fmt(s, 'yaw', 1)} | {_fmt(s, 'distance', 100)} "
             f"| {'–' if ok is None else f'{ok:.0%}'} |"
         )
+    lines += ["", *_target_lines(summary)]
     lines += [
         "",
         "Per class (image path, fully in view):",
@@ -504,6 +516,35 @@ def room_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         ]
     lines += ["", "![room sweep](results_3d_room.png)", ""]
     return "\n".join(lines)
+
+
+#: The 3D stage's targets (≤ 3 m, fully in view): median size error per dimension and centre
+#: error, metres; median yaw error, degrees; distance within 1 cm + 1%.
+TARGETS = {"size_m": 0.02, "center_m": 0.02, "yaw_deg": 3.0}
+
+
+def _target_lines(summary: dict[str, Any]) -> list[str]:
+    """One line per 2D input: the ≤ 3 m fully-in-view medians against the targets."""
+    out = []
+    for kind in QUADS:
+        s = summary["groups"].get(f"image|{kind}|le3m|full")
+        if not s or not s.get("n_boxes"):
+            continue
+        med = {m: s[m]["median"] for m in METRICS}
+        ok = (
+            max(med["size_l"], med["size_w"], med["size_h"]) <= TARGETS["size_m"]
+            and med["center"] <= TARGETS["center_m"]
+            and med["yaw"] <= TARGETS["yaw_deg"]
+            and (s.get("distance_tolerance_pass") or 0.0) >= 0.5
+        )
+        out.append(
+            f"- Targets (≤ 3 m, fully in view, {QUAD_NAMES[kind]} quads): "
+            f"{'met' if ok else 'NOT met'} — median l / w / h {med['size_l'] * 100:.1f} / "
+            f"{med['size_w'] * 100:.1f} / {med['size_h'] * 100:.1f} cm (≤ 2), centre "
+            f"{med['center'] * 100:.1f} cm (≤ 2), yaw {med['yaw']:.2f}° (≤ 3), distance within "
+            f"1 cm + 1% for {(s.get('distance_tolerance_pass') or 0.0):.0%}."
+        )
+    return out
 
 
 def room_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:

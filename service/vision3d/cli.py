@@ -231,7 +231,12 @@ def _table(dets: list[Detection]) -> str:
         centre = ", ".join(f"{v:+.2f}" for v in d.center_m)
         note = ""
         if d.door is not None:
-            note = f"door opening {d.door.opening_width_m:.2f} m passable={d.door.passable}"
+            if d.door.closed:
+                note = f"door closed (frame clear width {d.door.opening_width_m:.2f} m)"
+            else:
+                note = (
+                    f"door open, opening {d.door.opening_width_m:.2f} m passable={d.door.passable}"
+                )
         elif d.desk is not None:
             note = (
                 f"knee h {d.desk.knee_height_m:.2f} w {d.desk.knee_width_m:.2f} m "
