@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from schemas.detections import Detection
-from service.vision3d.extraction import ExtractionConfig, extract_object
+from service.vision3d.extraction import ExtractionConfig, Method, extract_object
 from service.vision3d.locate import FrameArrays, LocateConfig, locate
 from tests.service.vision3d.scenes import (
     Box,
@@ -35,7 +35,7 @@ def _loose(quad: np.ndarray, grow: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize("method", ["image", "open3d"])
-def test_wall_behind_box_is_not_part_of_it(render, method: str) -> None:
+def test_wall_behind_box_is_not_part_of_it(render, method: Method) -> None:
     # The box's far corner 2 cm from the wall: within the depth-jump tolerance, so the wall is
     # one cluster with the box unless it is removed as a background plane.
     r = render(box_before_wall(gap_m=0.02), noise=True, seed=3)
