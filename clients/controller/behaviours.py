@@ -161,7 +161,6 @@ class Behaviour:
         self.phase = "approach"
         self.retries = 0
         self.done = False
-        self._gate_wait_s = 0.0
 
     # The lane: where the straight final part starts and where it ends (axle poses).
     def lane(self, target: Target) -> tuple[Pose2, Pose2]:

@@ -98,6 +98,16 @@ class SharedControlConfig(_Config):
     free_distance_m: float = Field(
         default=1.5, gt=0, description="A sector is free when its path is clear this far, m."
     )
+    view_half_angle_deg: float | None = Field(
+        default=28.5,
+        gt=0,
+        description="The obstacle sensor's half field of view (57° camera); None: all around.",
+    )
+    unseen_free_m: float = Field(
+        default=1.0,
+        gt=0,
+        description="VFH counts a sector outside the view as clear at most this far, metres.",
+    )
     valley_margin_sectors: int = Field(
         default=2, ge=0, description="Keep this many sectors away from a valley's edge."
     )
@@ -113,7 +123,10 @@ class SharedControlConfig(_Config):
     max_height_m: float = Field(
         default=1.05, description="... and below this (the chair height), metres."
     )
-    range_m: float = Field(default=4.0, gt=0, description="Points farther than this are ignored.")
+    range_m: float = Field(default=3.8, gt=0, description="Points farther than this are ignored.")
+    max_points: int = Field(
+        default=320, ge=1, description="At most this many points, the nearest (bounds the tick)."
+    )
     voxel_m: float = Field(
         default=0.05, gt=0, description="Points are thinned to one per floor cell this wide, m."
     )

@@ -120,22 +120,45 @@ def plot_task(
 
     modes = [m for m in ("recognition", "shared") if results.get(m)]
     ex = _example_index(results)
-    fig, axes = plt.subplots(1, len(modes), figsize=(7.2 * len(modes), 6.4), squeeze=False)
     chair = cfg.chair
+    world = make_world(task, specs[ex].params, cfg)
+    tgt = world.objects[0]
+    # One extent for both panels (every path, the target, a margin); the figure follows it.
+    xs = [tgt.center_xy[0] - 1.0, tgt.center_xy[0] + 1.2]
+    ys = [tgt.center_xy[1] - 1.0, tgt.center_xy[1] + 1.0]
+    for mode in modes:
+        for r in results[mode]:
+            xy = _trajectory_xy(r, chair.centre_offset_m)
+            if xy.shape[0]:
+                xs += [float(xy[:, 0].min()), float(xy[:, 0].max())]
+                ys += [float(xy[:, 1].min()), float(xy[:, 1].max())]
+    x0, x1 = max(world.bounds[0], min(xs) - 0.7), min(world.bounds[1], max(xs) + 0.7)
+    y0, y1 = max(world.bounds[2], min(ys) - 0.7), min(world.bounds[3], max(ys) + 0.7)
+    panel_w = 7.0
+    panel_h = panel_w * (y1 - y0) / max(x1 - x0, 1e-6)
+    fig_h = panel_h + 2.0
+    fig, axes = plt.subplots(1, len(modes), figsize=(panel_w * len(modes), fig_h), squeeze=False)
     for ax, mode in zip(axes[0], modes, strict=True):
         res = results[mode]
-        world = make_world(task, specs[ex].params, cfg)
         _world_axes(ax, world)
-        xs, ys = [], []
+        if task == "door":
+            c = tgt.anchor
+            ax.plot(
+                [c.x - 5.0 * math.cos(c.yaw), c.x + 2.0 * math.cos(c.yaw)],
+                [c.y - 5.0 * math.sin(c.yaw), c.y + 2.0 * math.sin(c.yaw)],
+                color="#555555",
+                lw=0.8,
+                ls=(0, (6, 4)),
+                zorder=3,
+            )
+        alpha = 0.5 if len(res) <= 30 else 0.3
         for r in res:
             xy = _trajectory_xy(r, chair.centre_offset_m)
             if xy.shape[0] == 0:
                 continue
             colour = "#2ca02c" if r.success else "#d62728"
-            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.7, alpha=0.45, zorder=4)
+            ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=0.7, alpha=alpha, zorder=4)
             ax.plot(xy[0, 0], xy[0, 1], "o", color=colour, ms=2.5, alpha=0.6, zorder=4)
-            xs += [xy[:, 0].min(), xy[:, 0].max()]
-            ys += [xy[:, 1].min(), xy[:, 1].max()]
         r = res[ex]
         dt_rec = r.trajectory[1][0] - r.trajectory[0][0] if len(r.trajectory) > 1 else 1.0
         step = max(1, round(footprint_every_s / max(1e-6, dt_rec)))
@@ -151,10 +174,18 @@ def plot_task(
                 continue  # standing still: one footprint is enough
             last = (x, y, yaw)
             poly = footprint_polygon(chair, Pose2(x, y, yaw))
-            c = MODE_COLOURS.get(m, "#7f7f7f")
-            ax.fill(poly[:, 0], poly[:, 1], facecolor=c, alpha=0.08, edgecolor=c, lw=0.9, zorder=5)
+            colour = MODE_COLOURS.get(m, "#7f7f7f")
+            ax.fill(
+                poly[:, 0],
+                poly[:, 1],
+                facecolor=colour,
+                alpha=0.08,
+                edgecolor=colour,
+                lw=0.9,
+                zorder=5,
+            )
             nose = Pose2(x, y, yaw).forward(chair.front_m)
-            ax.plot([x, nose.x], [y, nose.y], color=c, lw=0.6, zorder=5)
+            ax.plot([x, nose.x], [y, nose.y], color=colour, lw=0.6, zorder=5)
         xy = _trajectory_xy(r, chair.centre_offset_m)
         ax.plot(xy[:, 0], xy[:, 1], color="black", lw=1.4, zorder=6)
         n_ok = sum(q.success for q in res)
@@ -169,14 +200,10 @@ def plot_task(
             "bed": "parked within 5 cm / 5°",
         }[task]
         ax.set_title(
-            f"{title}\n{what}: {n_ok}/{len(res)}; highlighted: trial {ex} ({r.outcome})",
+            f"{title}\n{what}: {n_ok}/{len(res)}; highlighted (black, "
+            f"footprints): trial {ex}, {r.outcome}",
             fontsize=10,
         )
-        tgt = world.objects[0]
-        xs += [tgt.center_xy[0] - 1.0, tgt.center_xy[0] + 1.2]
-        ys += [tgt.center_xy[1] - 1.0, tgt.center_xy[1] + 1.0]
-        x0, x1 = max(world.bounds[0], min(xs) - 0.6), min(world.bounds[1], max(xs) + 0.6)
-        y0, y1 = max(world.bounds[2], min(ys) - 0.6), min(world.bounds[3], max(ys) + 0.6)
         ax.set_xlim(x0, x1)
         ax.set_ylim(y0, y1)
         ax.set_aspect("equal")
@@ -184,14 +211,17 @@ def plot_task(
         ax.set_ylabel("y (m)")
         ax.grid(True, lw=0.3, alpha=0.5)
     handles = [
-        Line2D([], [], color="#2ca02c", lw=1, label="trial path (success)"),
-        Line2D([], [], color="#d62728", lw=1, label="trial path (failure)"),
+        Line2D([], [], color="#2ca02c", lw=1, label="path of a trial (success)"),
+        Line2D([], [], color="#d62728", lw=1, label="path of a trial (failure)"),
         Line2D([], [], color="#1f77b4", lw=4, alpha=0.4, label="footprint, behaviour driving"),
         Line2D([], [], color="#ff7f0e", lw=4, alpha=0.4, label="footprint, shared control"),
-        Line2D([], [], color="#404040", lw=1, label="walls, legs (below 0.65 m)"),
+        Line2D([], [], color="#404040", lw=1, label="walls, legs (up to 0.65 m)"),
     ]
     if task == "door":
         handles.append(Line2D([], [], color="black", lw=5, label="door frame (jambs)"))
+        handles.append(
+            Line2D([], [], color="#555555", lw=0.8, ls=(0, (6, 4)), label="door centre line")
+        )
     else:
         handles.append(
             Line2D([], [], color="#8c6d31", lw=1, ls="--", label="above 0.65 m only (desk top)")
@@ -202,11 +232,11 @@ def plot_task(
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     names = {"door": "Door passing", "desk": "Desk docking", "bed": "Bed accosting"}
     fig.suptitle(
-        f"{names[task]}: {len(specs)} randomized starts (chair 1.10 × 0.90 m; "
-        "footprint every 1 s of the highlighted trial)",
+        f"{names[task]}: {len(specs)} randomized starts, the same for both "
+        "(chair 1.10 × 0.90 m, paths of the footprint centre)",
         fontsize=11,
     )
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.tight_layout(rect=(0, 0.95 / fig_h, 1, 1 - 0.35 / fig_h))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
@@ -240,18 +270,20 @@ def plot_door_stats(results: dict[str, list[Any]], out: Path) -> Path:
             label=f"{mode}: passed ({len(ok)})",
         )
         if bad:
+            y_bad = -1.5 if mode == "recognition" else -3.0
             a.scatter(
                 [r.params["opening_width_m"] for r in bad],
-                [100 * max(0.0, r.min_frame_clearance_m or 0.0) for r in bad],
+                [y_bad] * len(bad),
                 s=30,
                 marker="x",
                 color=colours[mode],
-                label=f"{mode}: failed ({len(bad)})",
+                label=f"{mode}: did not pass ({len(bad)}), drawn below 0",
             )
         lat = [100 * r.lateral_offset_m for r in res if r.lateral_offset_m is not None]
         offs.append((mode, lat))
     a.set_xlabel("door opening (m)")
     a.set_ylabel("smallest clearance to the door frame (cm)")
+    a.axhline(0.0, color="black", lw=0.6)
     a.set_title("Clearance to the frame while passing")
     a.legend(fontsize=8)
     a.grid(True, lw=0.3)

@@ -177,7 +177,7 @@ def prepare_points(points: np.ndarray, chair: ChairConfig, cfg: SharedControlCon
 
     Returns:
         (M, 3) floor points (x, y, flag), nearest first; at most one per `voxel_m` cell and
-        flag (the nearest).
+        flag (the nearest), at most `max_points`.
     """
     p = np.asarray(points, dtype=np.float64)
     if p.size == 0:
@@ -204,7 +204,7 @@ def prepare_points(points: np.ndarray, chair: ChairConfig, cfg: SharedControlCon
     cells = np.floor(xy / cfg.voxel_m).astype(np.int64)
     key = ((cells[:, 0] + (1 << 20)) * (1 << 21) + (cells[:, 1] + (1 << 20))) * 2 + (flag > 0)
     _, first = np.unique(key, return_index=True)
-    first = np.sort(first)
+    first = np.sort(first)[: cfg.max_points]  # nearest first
     return np.concatenate([xy[first], (flag[first] > 0)[:, None].astype(np.float64)], axis=1)
 
 
@@ -455,8 +455,9 @@ def reactive_command(
 ) -> VfhResult:
     """The reactive (machine) turn rate omega_mach: the free valley nearest the goal.
 
-    The polar histogram holds, for each sector direction θ, the free length of the arc that
-    turns the chair to θ within the heading horizon T (ω = θ / T) at the reference speed.
+    The polar histogram holds, for each sector direction θ, the free length of the path that
+    turns the chair to θ within the heading horizon T (ω = θ / T) at the reference speed, then
+    goes straight; outside the sensor's view it is capped at unseen_free_m.
     Sectors whose path is clear at least `free_distance_m` (or 95 % of the best sector, in a
     cluttered place) are free; runs of free sectors are valleys. The goal direction is the
     reference command's (θ* = ω_ref T); the chosen direction is the one nearest the goal inside
@@ -486,6 +487,11 @@ def reactive_command(
     v_geo = max(v_ref, cfg.min_geometry_speed_mps)
     cmds = np.stack([np.full_like(dirs, v_geo), dirs / T], 1)
     free = free_path_lengths(points_xy, cmds, chair, cfg)
+    if cfg.view_half_angle_deg is not None:
+        # Where the camera does not look now, no point is no evidence of free space: a valley
+        # there is trusted only a little way (else VFH steers into walls it never saw).
+        unseen = np.abs(dirs) > math.radians(cfg.view_half_angle_deg)
+        free = np.where(unseen, np.minimum(free, cfg.unseen_free_m), free)
     best = float(np.max(free))
     if best <= cfg.path_step_m:
         # Boxed in: nothing is free; turn toward the least bad direction.

@@ -788,8 +788,27 @@ def results_markdown(
             ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
             ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
         ]
-        lines += [f"### {title} (start 2–4 m, heading ±30°)", ""]
+        dist = "2–4 m" if task == "desk" else "2.5–4 m from the parking spot"
+        lines += [f"### {title} (start {dist}, heading ±30°)", ""]
         lines += [*_table(rows, rec, sh), ""]
+    lines += [
+        "Reading the figures:",
+        "",
+        "- A 0.90 m chair has at most (opening − 0.90)/2 a side: 5 cm at a 1.00 m door. "
+        "Clearance ≥ 5 cm at the narrowest doors needs centring within millimetres; the "
+        "behaviour gets there by re-measuring the door's centre line from the depth points of "
+        "the wall and the jambs while it lines up (the 57° camera loses the whole door about "
+        "1.5 m before it).",
+        "- A door whose measured opening is below the chair's 1.00 m requirement (0.90 m + "
+        "2 × 5 cm) is refused with a message; near 1.00 m the measurement noise decides.",
+        "- Without recognition the chair has the same camera and the same 15 s obstacle memory. "
+        "Its VFH-style shared control steers for the opening but keeps only its 3 cm planning "
+        "margin from what it sees; collisions are mostly a flank or the rear swinging into a "
+        "jamb that never was in the camera's view, stalls are the speed governor stopping "
+        "before a jamb the user keeps aiming at. Without recognition the desk top is an "
+        "obstacle like any other: the chair stops in front of the desk.",
+        "",
+    ]
     for p in pngs:
         lines += [f"![{Path(p).stem}]({p})", ""]
     return "\n".join(lines).rstrip() + "\n"

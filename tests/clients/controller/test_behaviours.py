@@ -200,8 +200,9 @@ def test_door_centre_line_is_refined_from_depth_points() -> None:
 def test_closed_door_is_refused(feeder: Feeder) -> None:
     door = door_detection(3.0, 1.2)
     assert door.door is not None
-    door = door.model_copy(update={"door": door.door.model_copy(
-        update={"closed": True, "passable": False})})
+    door = door.model_copy(
+        update={"door": door.door.model_copy(update={"closed": True, "passable": False})}
+    )
     out = _drive(feeder, 40, v=0.5, detections=[door])
     assert out.status.mode == ControlMode.SHARED
     assert out.status.refused is not None and "closed" in out.status.refused
