@@ -42,6 +42,23 @@ def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     )
 
 
+def start_capture(
+    recording: Path, hub: Listener, log: Path, *extra: str, rate_hz: float = 10
+) -> subprocess.Popen[bytes]:
+    """``perception capture replay RECORDING --rate R EXTRA…`` connected to the test's hub."""
+    return perception(
+        "capture",
+        "replay",
+        str(recording),
+        "--rate",
+        str(rate_hz),
+        *extra,
+        "--connect",
+        hub.endpoint,
+        log=log,
+    )
+
+
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, step_s: float = 0.1) -> None:
     """Poll ``cond`` until true, or fail the test naming ``what``."""
     deadline = time.monotonic() + timeout_s

@@ -9,7 +9,15 @@ import sys
 from pathlib import Path
 
 from drivers.replay import ReplaySource
-from tests.helpers import REPO, Listener, perception, start_serve, stop, wait_for, wait_ready
+from tests.helpers import (
+    REPO,
+    Listener,
+    start_capture,
+    start_serve,
+    stop,
+    wait_for,
+    wait_ready,
+)
 
 
 def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
@@ -27,22 +35,13 @@ def test_echo_query_and_record_against_a_live_service(
 ) -> None:
     config = tmp_path / "serve.json"
     config.write_text(json.dumps({"tracker": {"ttl_s": 5.0}}))
-    serve = start_serve(room_model, hub, tmp_path, "--workers", "1", "--max-age-ms", "3000",
-                        "--config", str(config))
+    serve = start_serve(
+        room_model, hub, tmp_path, "--workers", "1", "--max-age-ms", "3000", "--config", str(config)
+    )
     capture = None
     try:
         wait_ready(hub, 1, serve, tmp_path / "serve.log")
-        capture = perception(
-            "capture",
-            "replay",
-            str(room_recording),
-            "--rate",
-            "10",
-            "--loop",
-            "--connect",
-            hub.endpoint,
-            log=tmp_path / "capture.log",
-        )
+        capture = start_capture(room_recording, hub, tmp_path / "capture.log", "--loop")
         wait_for(lambda: len(hub.sets) >= 3, 60, "DetectionSets")
 
         echo = _run(

@@ -8,7 +8,15 @@ from pathlib import Path
 
 import psutil
 
-from tests.helpers import Listener, children_of, perception, start_serve, stop, wait_for, wait_ready
+from tests.helpers import (
+    Listener,
+    children_of,
+    start_capture,
+    start_serve,
+    stop,
+    wait_for,
+    wait_ready,
+)
 
 
 def workers_of(pid: int) -> list[int]:
@@ -33,17 +41,7 @@ def test_worker_killed_mid_stream_is_replaced(
     capture = None
     try:
         wait_ready(hub, 2, serve, tmp_path / "serve.log")
-        capture = perception(
-            "capture",
-            "replay",
-            str(room_recording),
-            "--rate",
-            "10",
-            "--loop",
-            "--connect",
-            hub.endpoint,
-            log=tmp_path / "capture.log",
-        )
+        capture = start_capture(room_recording, hub, tmp_path / "capture.log", "--loop")
         wait_for(lambda: len(hub.sets) >= 5, 60, "the first DetectionSets")
         victim = workers_of(serve.pid)[0]
         t_kill = time.time_ns()
@@ -94,17 +92,8 @@ def test_restarted_capture_is_picked_up(
         wait_ready(hub, 1, serve, tmp_path / "serve.log")
         for run in range(2):
             n = len(hub.sets)
-            capture = perception(
-                "capture",
-                "replay",
-                str(room_recording),
-                "--rate",
-                "10",
-                "--frames",
-                "10",
-                "--connect",
-                hub.endpoint,
-                log=tmp_path / f"capture{run}.log",
+            capture = start_capture(
+                room_recording, hub, tmp_path / f"capture{run}.log", "--frames", "10"
             )
             assert capture.wait(timeout=60) == 0
             wait_for(lambda n=n: len(hub.sets) >= n + 3, 30, f"DetectionSets of capture run {run}")

@@ -21,6 +21,7 @@ from tests.helpers import (
     Listener,
     children_of,
     perception,
+    start_capture,
     start_serve,
     stop,
     wait_for,
@@ -54,17 +55,7 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
             env={"PATH": "/usr/bin"},
         )
         time.sleep(1.0)
-        capture = perception(
-            "capture",
-            "replay",
-            str(room_recording),
-            "--rate",
-            "10",
-            "--loop",
-            "--connect",
-            hub.endpoint,
-            log=tmp_path / "capture.log",
-        )
+        capture = start_capture(room_recording, hub, tmp_path / "capture.log", "--loop")
         wait_for(lambda: len(hub.sets) >= 12, 90, "DetectionSets")
 
         # A late joiner asks for the latest detections by key while the stream runs.
@@ -152,16 +143,7 @@ def test_slow_worker_drops_frames_instead_of_queueing(
     serve = start_serve(room_model, hub, tmp_path, "--config", str(config))
     try:
         wait_ready(hub, 1, serve, tmp_path / "serve.log")
-        capture = perception(
-            "capture",
-            "replay",
-            str(room_recording),
-            "--rate",
-            "30",
-            "--connect",
-            hub.endpoint,
-            log=tmp_path / "capture.log",
-        )
+        capture = start_capture(room_recording, hub, tmp_path / "capture.log", rate_hz=30)
         assert capture.wait(timeout=60) == 0, (tmp_path / "capture.log").read_text()[-2000:]
         wait_for(
             lambda: len(hub.metrics) >= 1 and hub.metrics[-1].frames_in >= 25,
