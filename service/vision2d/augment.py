@@ -202,7 +202,7 @@ def count_views(
     max_deg: float = 45.0,
     grid: bool = False,
     betas: Sequence[float] = (-0.5, 0.5),
-    sigmas_px: Sequence[float] = (2.0,),
+    sigmas_px: Sequence[float] = (2.0, 4.0),
 ) -> int:
     """How many views :func:`synthesize_views` makes with these options (frontal included)."""
     return len(view_angles(step_deg, max_deg, grid=grid)) + len(betas) + len(sigmas_px)
@@ -216,7 +216,7 @@ def synthesize_views(
     max_deg: float = 45.0,
     grid: bool = False,
     betas: Sequence[float] = (-0.5, 0.5),
-    sigmas_px: Sequence[float] = (2.0,),
+    sigmas_px: Sequence[float] = (2.0, 4.0),
     focal_px: float | None = None,
 ) -> list[SyntheticView]:
     """Multi-view database of one photo of a planar object (thesis §6.3, 15° model).

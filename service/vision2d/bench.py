@@ -82,7 +82,7 @@ def settings(quick: bool, seed: int = 0) -> BenchSettings:
             yaw_values=[0.0, 45.0],
             beta_values=[-0.5, 0.5],
             sigma_values=[0.0, 3.0],
-            descriptors=["sift", "orb"],
+            descriptors=["rootsift", "orb"],
             timing_frames=3,
             renders=False,
             max_features=500,
@@ -292,13 +292,15 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
 
     with threadpool_limits(limits=1):
         # (a) error rate against the vocabulary size (thesis Fig 6.1)
-        bof_x, bof_y = bof_training(photos, train, cache, "sift")
-        tf = test_feats("sift")
+        main = FeatureConfig().descriptor
+        res["descriptor"] = main
+        bof_x, bof_y = bof_training(photos, train, cache, main)
+        tf = test_feats(main)
         sweep: list[dict[str, Any]] = []
         bofs: dict[int, BagOfFeatures] = {}
         for k in s.k_values:
             t0 = time.perf_counter()
-            bof = BagOfFeatures(k, descriptor="sift", random_state=s.seed).fit(bof_x, bof_y)
+            bof = BagOfFeatures(k, descriptor=main, random_state=s.seed).fit(bof_x, bof_y)
             fit_s = time.perf_counter() - t0
             guesses = [bof.predict(f) for f in tf]
             err = float(np.mean([p != sc.label for p, sc in zip(guesses, test, strict=True)]))
@@ -327,9 +329,9 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
         bar.update()
 
         # (b) confusion matrix at the chosen k (Table 6.1), BoF and the full recognizer
-        multi = MultiViewDetector().fit(photo_views(photos, cache, "sift", True))
-        single = MultiViewDetector().fit(photo_views(photos, cache, "sift", False))
-        cfg = cache.config("sift")
+        multi = MultiViewDetector().fit(photo_views(photos, cache, main, True))
+        single = MultiViewDetector().fit(photo_views(photos, cache, main, False))
+        cfg = cache.config(main)
         rec = Recognizer(cfg, bof, multi)
         rec_all = Recognizer(cfg, bof, multi, gate=0.0, max_classes=None)
         names = [str(c) for c in bof.classes_]
@@ -365,7 +367,7 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
                 **tally.as_dict(),
             },
         }
-        neg_tally = [len(rec.detect_features(f)) for f in neg_feats("sift")]
+        neg_tally = [len(rec.detect_features(f)) for f in neg_feats(main)]
         res["negatives"] = {
             "frames": len(negs),
             "frames_with_detections": int(sum(n > 0 for n in neg_tally)),
@@ -496,7 +498,7 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
             "RANSAC instead of MAGSAC": {"method": "ransac"},
             "no stricter second ratio": {"strict_ratio": None},
         }
-        mv = photo_views(photos, cache, "sift", True)
+        mv = photo_views(photos, cache, main, True)
         for name, kw in variants.items():
             det = MultiViewDetector(**kw).fit(mv)
             model = Recognizer(cfg, bof, det)
@@ -506,7 +508,7 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
                 stage_t: dict[str, float] = {}
                 g.add(model.detect_features(f, timings=stage_t), sc)
                 spent.append(stage_t.get("matching", 0.0) + stage_t.get("homography", 0.0))
-            fp = sum(len(model.detect_features(f)) for f in neg_feats("sift"))
+            fp = sum(len(model.detect_features(f)) for f in neg_feats(main))
             res["detector_variants"][name] = {
                 **g.as_dict(),
                 "negative_false_detections": int(fp),
@@ -522,7 +524,7 @@ def run_bench(s: BenchSettings, progress: bool = True) -> dict[str, Any]:
             x, y = bof_training(photos, train, cache, desc)
             b = (
                 bof
-                if desc == "sift"
+                if desc == main
                 else BagOfFeatures(chosen, descriptor=desc, random_state=s.seed).fit(x, y)
             )
             d = MultiViewDetector().fit(photo_views(photos, cache, desc, True))
@@ -733,7 +735,8 @@ def results_markdown(res: dict[str, Any], command: str) -> str:
     lines = [
         "## 2D module: recognition and detection (thesis §6.2–6.3)",
         "",
-        f"Produced by `{command}` ({res['seconds'] / 60:.1f} min, one core for timings). "
+        f"Produced by `{command}` ({res['seconds'] / 60:.1f} min, one core for timings; "
+        f"descriptor {res['descriptor']}, ≤ {res['settings']['max_features']} keypoints). "
         f"Benchmark: {len(res['objects'])} planar objects made from skimage photos "
         f"({', '.join(res['objects'])}) pasted by random perspective homographies (pitch/yaw "
         "±45°, scale, roll, position, occluders up to 20 % of the box) into clutter made from "
@@ -741,7 +744,7 @@ def results_markdown(res: dict[str, Any], command: str) -> str:
         f"{res['settings']['train_per_class']} training and {res['settings']['test_per_class']} "
         "test renders per object from different seeds, plus "
         f"{res['negatives']['frames']} background-only frames. Each object is trained from ONE "
-        "photo: its 15° multi-view set (pitch/yaw ±45°, β ±0.5, σ 2 px) plus the training "
+        "photo: its 15° multi-view set (pitch/yaw ±45°, β ±0.5, σ 2 and 4 px) plus the training "
         "renders for the BoF.",
         "",
         "A detection is **correct** when its label is right and its mean corner error is ≤ 5 % "

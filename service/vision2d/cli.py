@@ -66,7 +66,12 @@ def train_main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", type=Path, help="dataset folder, one sub-folder per class")
     p.add_argument("--out", type=Path, required=True, help="model directory to write")
     p.add_argument("--vocab-size", type=int, default=2000, help="visual words K (default 2000)")
-    p.add_argument("--descriptor", choices=["sift", "rootsift", "orb", "akaze"], default="sift")
+    p.add_argument(
+        "--descriptor",
+        choices=["sift", "rootsift", "orb", "akaze"],
+        default="rootsift",
+        help="default rootsift: best precision/recall and BoF error in `perception bench 2d`",
+    )
     p.add_argument("--max-features", type=int, default=1000, help="keypoints per image")
     p.add_argument(
         "--augment",

@@ -23,11 +23,13 @@ logger = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 #: The 10 benchmark objects: skimage.data photos with many, distinct keypoints (all bundled).
+#: ``rocket`` was tried and dropped: ≈ 120 SIFT keypoints at 400 px (sky and a thin tower) made it
+#: the benchmark's weakest object and the BoF's attractor class (docs/RESULTS.md).
 BENCHMARK_OBJECTS: tuple[str, ...] = (
     "astronaut",
     "chelsea",
     "coffee",
-    "rocket",
+    "hubble_deep_field",
     "camera",
     "coins",
     "page",
@@ -45,7 +47,7 @@ BACKGROUND_SOURCES: tuple[str, ...] = (
     "moon",
     "cell",
     "retina",
-    "hubble_deep_field",
+    "rocket",
     "immunohistochemistry",
     "colorwheel",
     "microaneurysms",

@@ -13,7 +13,12 @@ import cv2
 import numpy as np
 
 from service.vision2d.errors import DatasetError, NotFittedError
-from service.vision2d.features import FeatureConfig, Features, extract_features
+from service.vision2d.features import (
+    FeatureConfig,
+    Features,
+    extract_features,
+    quantize_rootsift,
+)
 from service.vision2d.geometry import (
     points_in_quad,
     polygon_area,
@@ -323,7 +328,10 @@ class MultiViewDetector:
             descs, kps, view_of = [], [], []
             for i, v in enumerate(vs):
                 keep = points_in_quad(v.features.xy, v.corners_px, margin_px=1.0)
-                descs.append(np.ascontiguousarray(v.features.descriptors[keep]))
+                d = v.features.descriptors[keep]
+                if v.features.descriptor == "rootsift":
+                    d = quantize_rootsift(d)
+                descs.append(np.ascontiguousarray(d))
                 kps.append(np.ascontiguousarray(v.features.xy[keep], np.float32))
                 view_of.append(np.full(int(keep.sum()), i, np.int32))
             groups = self._groups([v.source for v in vs])

@@ -37,7 +37,10 @@ class FeatureConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    descriptor: Descriptor = Field(default="sift", description="Keypoint detector + descriptor.")
+    descriptor: Descriptor = Field(
+        default="rootsift",
+        description="Keypoint detector + descriptor (rootsift: best in `perception bench 2d`).",
+    )
     max_features: int = Field(
         default=1000, ge=16, le=20000, description="Keep at most this many keypoints, strongest."
     )
@@ -46,7 +49,12 @@ class FeatureConfig(BaseModel):
         ge=64,
         description="Downscale wider images to this width before detection (None: never).",
     )
-    sift_contrast_threshold: float = Field(default=0.04, gt=0, description="SIFT DoG threshold.")
+    sift_contrast_threshold: float = Field(
+        default=0.01,
+        gt=0,
+        description="SIFT DoG contrast threshold (OpenCV's default 0.04 loses the blurred, "
+        "low-contrast keypoints: recall at σ = 3 px blur 0.68 → 0.95, docs/RESULTS.md).",
+    )
     sift_edge_threshold: float = Field(default=10.0, gt=0, description="SIFT edge rejection.")
     orb_fast_threshold: int = Field(default=20, ge=1, description="ORB FAST threshold.")
     akaze_threshold: float = Field(default=0.001, gt=0, description="AKAZE detector threshold.")
@@ -185,6 +193,20 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     return np.sqrt(d, out=d)
 
 
+#: RootSIFT components lie in [0, 1]; model databases keep them on a 1/255 grid (8 bits).
+ROOTSIFT_LEVELS = 255
+
+
+def quantize_rootsift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT descriptors rounded to multiples of 1/255 (float32, storable as uint8 exactly).
+
+    Model views are quantized so a model file holds one byte per value (4× smaller) and a
+    reloaded model matches bit for bit; the 1/255 step is far below descriptor noise.
+    """
+    q = np.round(np.asarray(descriptors, np.float32) * ROOTSIFT_LEVELS).astype(np.uint8)
+    return np.asarray(q.astype(np.float32) / np.float32(ROOTSIFT_LEVELS))
+
+
 def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> Features:
     """Detect keypoints and compute descriptors.
 
@@ -193,7 +215,7 @@ def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> 
 
     Args:
         image: (H, W) gray or (H, W, 3) BGR image (see :func:`to_gray` for accepted dtypes).
-        config: feature settings; ``FeatureConfig()`` (SIFT, 1000 keypoints) when None.
+        config: feature settings; ``FeatureConfig()`` (RootSIFT, 1000 keypoints) when None.
 
     Returns:
         The :class:`Features` of the image (possibly empty).

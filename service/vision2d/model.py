@@ -214,7 +214,7 @@ def train_recognizer(
 
     Args:
         images: the training images.
-        feature_config: features (default SIFT, 1000 keypoints).
+        feature_config: features (default RootSIFT, 1000 keypoints).
         bof: an unfitted BagOfFeatures (default ``BagOfFeatures(2000)``; its descriptor is set).
         detector: an unfitted MultiViewDetector (default parameters).
         augment: synthesise multi-view training data.

@@ -21,7 +21,7 @@ from pydantic import ValidationError
 from service.vision2d.bof import BagOfFeatures
 from service.vision2d.detector import MultiViewDetector
 from service.vision2d.errors import ModelError
-from service.vision2d.features import DESCRIPTOR_SHAPES, FeatureConfig
+from service.vision2d.features import DESCRIPTOR_SHAPES, ROOTSIFT_LEVELS, FeatureConfig
 from service.vision2d.model import Recognizer
 
 logger = logging.getLogger(__name__)
@@ -60,17 +60,26 @@ def _library_versions() -> dict[str, str]:
     return versions
 
 
+def _on_grid(a: np.ndarray, scale: float) -> bool:
+    s = a * np.float32(scale)
+    return bool(a.size == 0 or (s.min() >= 0 and s.max() <= 255 and np.all(s == np.round(s))))
+
+
 def _pack_descriptors(arrays: dict[str, np.ndarray]) -> str:
-    """Store integer-valued SIFT descriptors as uint8 (lossless, 4× smaller); returns how."""
+    """Store float descriptors as uint8 when that is lossless (4× smaller); returns how.
+
+    ``"uint8"``: integer-valued SIFT; ``"uint8/255"``: RootSIFT on its 1/255 grid
+    (:func:`service.vision2d.features.quantize_rootsift`); ``"native"``: as they are.
+    """
     keys = [k for k in arrays if k.endswith("_descriptors")]
     floats = [arrays[k] for k in keys if arrays[k].dtype == np.float32]
-    if floats and all(
-        a.size == 0 or (a.min() >= 0 and a.max() <= 255 and np.all(a == np.round(a)))
-        for a in floats
-    ):
-        for k in keys:
-            arrays[k] = arrays[k].astype(np.uint8)
-        return "uint8"
+    if not floats:
+        return "native"
+    for storage, scale in (("uint8", 1.0), ("uint8/255", float(ROOTSIFT_LEVELS))):
+        if all(_on_grid(a, scale) for a in floats):
+            for k in keys:
+                arrays[k] = np.round(arrays[k] * np.float32(scale)).astype(np.uint8)
+            return storage
     return "native"
 
 
@@ -213,6 +222,7 @@ def load_model(directory: str | Path) -> Recognizer:
         det_params = dict(manifest["detector"])
         rec_params = dict(manifest.get("recognizer", {}))
         files = dict(manifest.get("files", {}))
+        storage = str(manifest.get("descriptor_storage", "native"))
         classes = [str(c) for c in manifest["classes"]]
     except (KeyError, TypeError, ValueError, ValidationError) as exc:
         raise ModelError(f"{mpath}: missing or invalid entry ({exc}); {_RETRAIN}") from exc
@@ -229,7 +239,10 @@ def load_model(directory: str | Path) -> Recognizer:
                 f"{_RETRAIN}"
             )
         if key.endswith("_descriptors"):
-            det_arrays[key] = arr.astype(dtype, copy=False)
+            if storage == "uint8/255" and arr.dtype == np.uint8:
+                det_arrays[key] = arr.astype(np.float32) / np.float32(ROOTSIFT_LEVELS)
+            else:
+                det_arrays[key] = arr.astype(dtype, copy=False)
     word_dim = dim * 8 if dtype == "uint8" else dim
     vocab = bof_arrays.get("vocabulary")
     if vocab is None or vocab.ndim != 2 or vocab.shape[1] != word_dim:

@@ -49,7 +49,8 @@ def test_view_angles_of_the_15_degree_model() -> None:
 def test_synthetic_views_carry_their_corners(photos: dict[str, np.ndarray]) -> None:
     img = photos["coins"]
     views = synthesize_views(img, betas=(-0.5,), sigmas_px=(2.0,))
-    assert len(views) == 13 + 2 == count_views(betas=(-0.5,))
+    assert len(views) == 13 + 2 == count_views(betas=(-0.5,), sigmas_px=(2.0,))
+    assert count_views() == 13 + 2 + 2
     src = rect_corners(img.shape[1], img.shape[0])
     for v in views:
         assert v.corners_px.shape == (4, 2)

@@ -72,9 +72,9 @@ def test_benchmark_is_deterministic_and_never_uses_objects_as_background(
     assert len(BENCHMARK_OBJECTS) == 10 == len(set(BENCHMARK_OBJECTS))
     assert not set(BENCHMARK_OBJECTS) & set(BACKGROUND_SOURCES)
     assert "cat" not in BACKGROUND_SOURCES  # skimage's cat is chelsea
-    a = list(benchmark_scenes(4, 1, objects=photos, labels=["coins", "rocket"]))
-    b = list(benchmark_scenes(4, 1, objects=photos, labels=["coins", "rocket"]))
-    assert [s.label for s in a] == ["coins", "rocket"]
+    a = list(benchmark_scenes(4, 1, objects=photos, labels=["coins", "hubble_deep_field"]))
+    b = list(benchmark_scenes(4, 1, objects=photos, labels=["coins", "hubble_deep_field"]))
+    assert [s.label for s in a] == ["coins", "hubble_deep_field"]
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x.image, y.image)
         assert x.corners_px is not None and y.corners_px is not None

@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.vision2d.bof import BagOfFeatures
 from service.vision2d.datasets import render_scene
 from service.vision2d.errors import ModelError
-from service.vision2d.model import Recognizer
+from service.vision2d.features import FeatureConfig
+from service.vision2d.model import Recognizer, TrainingImage, train_recognizer
 from service.vision2d.store import (
     BOF_FILE,
     DETECTOR_FILE,
@@ -50,10 +52,33 @@ def test_round_trip_gives_identical_detections(
             assert x.inliers == y.inliers and x.score == y.score
     manifest = json.loads((saved / MANIFEST).read_text())
     assert manifest["format_version"] == FORMAT_VERSION
-    assert manifest["descriptor"] == "sift" and manifest["classes"] == model.classes
+    assert manifest["descriptor"] == model.feature_config.descriptor
+    assert manifest["classes"] == model.classes
     assert {"numpy", "opencv", "scikit-learn"} <= set(manifest["libraries"])
     assert manifest["detector"]["min_inliers"] == 12
-    assert manifest["descriptor_storage"] == "uint8"
+    assert manifest["descriptor_storage"] == "uint8/255"  # RootSIFT on its 1/255 grid
+
+
+def test_sift_model_stored_as_bytes_round_trips(
+    photos: dict[str, np.ndarray], tmp_path: Path
+) -> None:
+    cfg = FeatureConfig(descriptor="sift", max_features=400)
+    items = [TrainingImage(photos[lb], lb) for lb in ("astronaut", "coins")]
+    rec, _ = train_recognizer(items, feature_config=cfg, bof=BagOfFeatures(40), augment=False)
+    out = save_model(rec, tmp_path / "sift")
+    assert json.loads((out / MANIFEST).read_text())["descriptor_storage"] == "uint8"
+    loaded = load_model(out)
+    scene = render_scene(
+        photos["coins"],
+        "coins",
+        np.random.default_rng(4),
+        pitch_deg=10,
+        yaw_deg=-10,
+        occlusion_prob=0.0,
+    )
+    a, b = rec.detect(scene.image), loaded.detect(scene.image)
+    assert [d.label for d in a] == [d.label for d in b] == ["coins"]
+    np.testing.assert_array_equal(a[0].corners_px, b[0].corners_px)
 
 
 def test_save_replaces_atomically(model: Recognizer, saved: Path) -> None:
