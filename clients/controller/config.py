@@ -99,9 +99,11 @@ class SharedControlConfig(_Config):
         default=1.5, gt=0, description="A sector is free when its path is clear this far, m."
     )
     view_half_angle_deg: float | None = Field(
-        default=28.5,
+        default=None,
         gt=0,
-        description="The obstacle sensor's half field of view (57° camera); None: all around.",
+        description="Cap sectors outside this half field of view (28.5 for the 57° camera) at "
+        "unseen_free_m; None: no cap (tried: it kept VFH out of unseen corridors but also "
+        "turned it away from targets it could not see, a net loss).",
     )
     unseen_free_m: float = Field(
         default=1.0,

@@ -25,7 +25,7 @@ MODE_COLOURS = {
 TARGET_FILL = {"desk": "#c8a26b", "bed": "#9ecae1"}
 
 
-def _world_axes(ax: Any, world: Any) -> None:
+def _world_axes(ax: Any, world: Any, centre_offset_m: float = 0.0) -> None:
     from clients.controller.geometry import segment_distances
 
     low = world.low
@@ -55,7 +55,7 @@ def _world_axes(ax: Any, world: Any) -> None:
                 zorder=4,
             )
         if o.label != "door":
-            g = o.goal
+            g = o.goal.forward(centre_offset_m)  # the paths are the footprint centre's
             ax.plot([g.x], [g.y], marker="+", color="black", ms=9, mew=1.5, zorder=6)
 
 
@@ -140,7 +140,7 @@ def plot_task(
     fig, axes = plt.subplots(1, len(modes), figsize=(panel_w * len(modes), fig_h), squeeze=False)
     for ax, mode in zip(axes[0], modes, strict=True):
         res = results[mode]
-        _world_axes(ax, world)
+        _world_axes(ax, world, chair.centre_offset_m)
         if task == "door":
             c = tgt.anchor
             ax.plot(
@@ -227,7 +227,15 @@ def plot_task(
             Line2D([], [], color="#8c6d31", lw=1, ls="--", label="above 0.65 m only (desk top)")
         )
         handles.append(
-            Line2D([], [], color="black", marker="+", lw=0, ms=9, label="ideal final axle position")
+            Line2D(
+                [],
+                [],
+                color="black",
+                marker="+",
+                lw=0,
+                ms=9,
+                label="ideal final position (footprint centre)",
+            )
         )
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     names = {"door": "Door passing", "desk": "Desk docking", "bed": "Bed accosting"}

@@ -803,10 +803,17 @@ def results_markdown(
         "2 × 5 cm) is refused with a message; near 1.00 m the measurement noise decides.",
         "- Without recognition the chair has the same camera and the same 15 s obstacle memory. "
         "Its VFH-style shared control steers for the opening but keeps only its 3 cm planning "
-        "margin from what it sees; collisions are mostly a flank or the rear swinging into a "
-        "jamb that never was in the camera's view, stalls are the speed governor stopping "
-        "before a jamb the user keeps aiming at. Without recognition the desk top is an "
-        "obstacle like any other: the chair stops in front of the desk.",
+        "margin from what it sees, so it passes close to one side and at an angle (the "
+        "thesis's Fig 6.20). Most of its collisions (17 of the first 19 examined in the "
+        "100-start door run) are its front corner meeting a side wall of the 2 m wide corridor "
+        "behind the door while its rear is still in the frame: the reactive command turns "
+        "toward space the camera has not seen or that is nearer than its 0.5 m minimum range. "
+        "Stalls are the speed governor stopping before a jamb the user keeps aiming at. "
+        "Without recognition the desk top is an obstacle like any other: the chair stops in "
+        "front of the desk (Fig 6.22).",
+        "- CPU time is the controller's own cost per 50 ms tick; wall times were taken on a "
+        "2-core machine shared with other jobs (load 5–10) while two simulations ran, and "
+        "include waiting for a core.",
         "",
     ]
     for p in pngs:

@@ -183,3 +183,50 @@ def test_main_runs_and_stops_on_sigterm() -> None:
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert rc == 0, out
     assert "event=controller_closed" in out
+
+
+def test_node_turns_depth_frames_into_obstacles(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    import numpy as np
+
+    from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+
+    node_side, test_side = sessions
+    node = ControllerNode(node_side, ControllerConfig(), use_depth=True, depth_stride=2)
+    stop = threading.Event()
+    loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
+    probe = Probe(test_side)
+    cam = test_side.declare_publisher(keys.camera_rgbd())
+    k = CameraIntrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48,
+                         depth_scale=1000.0)
+    mount = CameraMount(height_m=0.8, tilt_deg=0.0, x_m=0.5)
+    # A wall 0.9 m ahead of the camera: depth = 0.9 m everywhere (an untilted camera).
+    depth = np.full((48, 64), 900, dtype=np.uint16)
+    color = np.zeros((48, 64, 3), dtype=np.uint8)
+    loop.start()
+    try:
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline:
+            probe.send(v=0.6, door=False)
+            cam.put(encode(RgbdFrame.from_arrays(color, depth, k, seq=1, stamp_ns=time.time_ns(),
+                                                 mount=mount)))
+            if node.controller.obstacles_stamp_ns is not None and probe.vel and \
+                    probe.status[-1].mode == ControlMode.SHARED:
+                break
+            time.sleep(0.05)
+        time.sleep(0.3)
+        probe.send(v=0.6, door=False)
+        time.sleep(0.1)
+        assert node.controller.obstacles_stamp_ns is not None
+        # The wall, 0.9 m from a camera 0.5 m ahead of the axle, is 0.6 m from the chair's
+        # front: straight on is unsafe, shared control turns away (the user's weight drops).
+        assert probe.status[-1].user_weight < 0.9, probe.status[-1]
+        assert abs(probe.vel[-1].omega_radps) > 0.05, probe.vel[-1]
+        assert node.bad_messages == {}
+    finally:
+        stop.set()
+        loop.join(5.0)
+        node.close()
+        probe.close()
+        cam.undeclare()
