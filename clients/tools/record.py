@@ -115,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             try:
                 if kind == "frame":
+                    if args.frames and writer.frames >= args.frames:
+                        continue  # frames still queued when the limit was reached
                     writer.add_frame(decode(payload, RgbdFrame))
                     if args.frames and writer.frames >= args.frames:
                         stop.set()

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import zenoh
 
 from drivers.replay import read_tum_list
@@ -114,14 +115,18 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
         wait_for(lambda: len(hub.metrics) >= 2, 10, "Metrics")
         m = hub.metrics[-1]
         assert m.frames_out >= 10 and m.latency_ms is not None and "total" in m.stages
-        workers = children_of(serve.pid)
+        # Worker processes only: multiprocessing's resource tracker exits by itself later.
+        workers = [
+            p
+            for p in children_of(serve.pid)
+            if "spawn_main" in " ".join(psutil.Process(p).cmdline())
+        ]
         assert len(workers) >= 2
     finally:
         if capture is not None and capture.poll() is None:
             capture.kill()
         rc = stop(serve, signal.SIGTERM)
     assert rc == 0, (tmp_path / "serve.log").read_text()[-3000:]
-    import psutil
 
     assert not [
         p
