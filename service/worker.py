@@ -292,7 +292,7 @@ class PerceptionService:
         now = time.time_ns()
         tracked = self.tracker.update(list(ds.detections), ds.stamp_ns)
         ds = ds.model_copy(update={"detections": tracked, "published_ns": now})
-        self._det_pub.put(encode(ds))
+        self._emit(ds)
         self._latest = self.tracker.latest_by_label()
         self.stats.frames_out += 1
         self.stats.window_out += 1
@@ -300,7 +300,15 @@ class PerceptionService:
         for k, v in ds.timings_ms.items():
             self.stats.stages.setdefault(k, deque(maxlen=600)).append(v)
 
+    def _emit(self, ds: DetectionSet) -> None:
+        """Put one ordered, tracked DetectionSet on the detections key."""
+        self._det_pub.put(encode(ds))
+
     # -- Zenoh side (callbacks on Zenoh threads) ---------------------------------------------
+
+    def _on_frame_payload(self, payload: bytes, slot: Any) -> None:
+        """A camera sample (Zenoh thread): into the latest-frame slot."""
+        slot.put_threadsafe(payload)
 
     def _on_query(self, query: Any) -> None:
         import zenoh
@@ -429,7 +437,7 @@ class PerceptionService:
         sub = subscribe_threadsafe(
             self.session,
             keys.camera_rgbd(self.robot),
-            lambda payload, _key: slot.put_threadsafe(payload),
+            lambda payload, _key: self._on_frame_payload(payload, slot),
         )
         log.info(
             "event=serve_start robot=%s workers=%d model=%s",
