@@ -23,6 +23,7 @@ from schemas.control import Odometry, UserCommand
 from schemas.detections import DetectionSet
 from schemas.frames import RgbdFrame
 from schemas.wire import WireError, decode, encode
+from service import sdnotify
 from service.bus import (
     add_log_arg,
     add_zenoh_args,
@@ -218,6 +219,9 @@ class ControllerNode:
         last_stats = nxt
         while not stop.is_set() and (max_ticks is None or self.ticks < max_ticks):
             self.tick()
+            # From the loop itself: a stalled control loop stops the pings and systemd
+            # restarts the process (rate-limited inside, cheap every tick).
+            sdnotify.watchdog_ping()
             nxt += period
             now = time.monotonic()
             if now > nxt:
@@ -262,6 +266,7 @@ class ControllerNode:
         if self._closed:
             return
         self._closed = True
+        sdnotify.notify_stopping()
         try:
             from schemas.control import ControlMode, VelocityCommand
 
@@ -362,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
             use_depth=not args.no_depth,
             depth_stride=args.depth_stride,
         )
+        # Subscribed and publishing: dependents (a drive bridge) may start.
+        sdnotify.notify_ready(status=f"controlling robot={args.robot} rate_hz={cfg.rate_hz:.0f}")
         node.run(stop)
     finally:
         if node is not None:

@@ -198,8 +198,9 @@ def test_node_turns_depth_frames_into_obstacles(
     loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
     probe = Probe(test_side)
     cam = test_side.declare_publisher(keys.camera_rgbd())
-    k = CameraIntrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48,
-                         depth_scale=1000.0)
+    k = CameraIntrinsics(
+        fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48, depth_scale=1000.0
+    )
     mount = CameraMount(height_m=0.8, tilt_deg=0.0, x_m=0.5)
     # A wall 0.9 m ahead of the camera: depth = 0.9 m everywhere (an untilted camera).
     depth = np.full((48, 64), 900, dtype=np.uint16)
@@ -209,10 +210,18 @@ def test_node_turns_depth_frames_into_obstacles(
         deadline = time.monotonic() + 6.0
         while time.monotonic() < deadline:
             probe.send(v=0.6, door=False)
-            cam.put(encode(RgbdFrame.from_arrays(color, depth, k, seq=1, stamp_ns=time.time_ns(),
-                                                 mount=mount)))
-            if node.controller.obstacles_stamp_ns is not None and probe.vel and \
-                    probe.status[-1].mode == ControlMode.SHARED:
+            cam.put(
+                encode(
+                    RgbdFrame.from_arrays(
+                        color, depth, k, seq=1, stamp_ns=time.time_ns(), mount=mount
+                    )
+                )
+            )
+            if (
+                node.controller.obstacles_stamp_ns is not None
+                and probe.vel
+                and probe.status[-1].mode == ControlMode.SHARED
+            ):
                 break
             time.sleep(0.05)
         time.sleep(0.3)
@@ -230,3 +239,63 @@ def test_node_turns_depth_frames_into_obstacles(
         node.close()
         probe.close()
         cam.undeclare()
+
+
+def test_main_notifies_systemd(tmp_path: Path) -> None:
+    """Under a fake systemd: READY=1 once subscribed, WATCHDOG=1 from the loop, STOPPING=1."""
+    import socket
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = tmp_path / "notify.sock"
+    sock.bind(str(path))
+    sock.settimeout(20.0)
+    env = {
+        **os.environ,
+        "PYTHONUNBUFFERED": "1",
+        "NOTIFY_SOCKET": str(path),
+        "WATCHDOG_USEC": "400000",  # a ping at most every 0.1 s
+    }
+    env.pop("WATCHDOG_PID", None)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "clients.controller.node",
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+            "--no-depth",
+            "--log-level",
+            "INFO",
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
+    got: list[str] = []
+    try:
+        while got.count("WATCHDOG=1") < 3:
+            got.extend(sock.recv(4096).decode().splitlines())
+        assert "READY=1" in got
+        assert got.index("READY=1") < got.index("WATCHDOG=1")
+        assert f"MAINPID={proc.pid}" in got
+        assert any(g.startswith("STATUS=controlling robot=") for g in got)
+        assert "STOPPING=1" not in got
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    assert rc == 0, out
+    sock.settimeout(2.0)
+    rest: list[str] = []
+    while True:
+        try:
+            rest.extend(sock.recv(4096).decode().splitlines())
+        except TimeoutError:
+            break
+    sock.close()
+    assert "STOPPING=1" in rest
+    assert "READY=1" not in rest  # once only
