@@ -316,6 +316,8 @@ class TrialResult:
         cpu_ms: controller CPU time per tick (p50, p95, max), milliseconds.
         mean_k: average user weight while moving.
         trajectory: [(t, x, y, yaw, v, omega, mode)], every record_every ticks.
+        detection_stats: what the detection source reports about the trial (the service
+            source: frames, sets, timeouts, frames with the target, times), or empty.
     """
 
     task: str
@@ -343,6 +345,7 @@ class TrialResult:
     trajectory: list[tuple[float, float, float, float, float, float, str]] = field(
         default_factory=list, repr=False
     )
+    detection_stats: dict[str, Any] = field(default_factory=dict)
 
 
 def run_trial(
@@ -519,6 +522,8 @@ def run_trial(
         )
     c = np.asarray(compute)
     cc = np.asarray(cpu)
+    summary_of = getattr(src, "summary", None)
+    det_stats = summary_of() if callable(summary_of) else {}
     return TrialResult(
         task=spec.task,
         index=spec.index,
@@ -543,6 +548,7 @@ def run_trial(
         cpu_ms=(float(np.percentile(cc, 50)), float(np.percentile(cc, 95)), float(cc.max())),
         mean_k=float(np.mean(ks)) if ks else 1.0,
         trajectory=traj,
+        detection_stats=det_stats,
     )
 
 
@@ -635,6 +641,25 @@ def summarize(results: list[TrialResult]) -> dict[str, Any]:
         out["final_heading_error_deg"] = _stats(he)
         out["within_5cm_5deg_rate"] = sum(r.success for r in results) / n
         out["min_clearance_m"] = _stats([r.min_clearance_m for r in results])
+    det = [r.detection_stats for r in results if r.detection_stats.get("frames")]
+    if det:
+        frames = sum(d["frames"] for d in det)
+        sets = sum(d["sets"] for d in det)
+
+        def med(key: str) -> float | None:
+            xs = [d[key] for d in det if d.get(key) is not None]
+            return float(np.median(xs)) if xs else None
+
+        out["service"] = {
+            "frames": frames,
+            "sets": sets,
+            "timeouts": sum(d["timeouts"] for d in det),
+            "target_seen_rate": sum(d["with_target"] for d in det) / max(sets, 1),
+            "target_usable_rate": sum(d["target_usable"] for d in det) / max(sets, 1),
+            "render_ms_p50": med("render_ms_p50"),
+            "round_trip_ms_p50": med("round_trip_ms_p50"),
+            "round_trip_ms_p95": med("round_trip_ms_p95"),
+        }
     return out
 
 
@@ -670,6 +695,49 @@ def run_trials(
             return list(tqdm(it, total=len(work), desc=desc, disable=not progress, file=sys.stderr))
     it = (_run_one(w) for w in work)
     return list(tqdm(it, total=len(work), desc=desc, disable=not progress, file=sys.stderr))
+
+
+def _demo_model() -> Path:
+    from service.demo import demo_model
+
+    return demo_model()
+
+
+def run_service_trials(
+    specs: list[TrialSpec],
+    cfg: ControllerConfig,
+    sim: SimConfig,
+    model: Path,
+    log_path: Path,
+    frame_timeout_s: float = 10.0,
+    progress: bool = True,
+    desc: str = "",
+) -> list[TrialResult]:
+    """Run trials one after another with detections from a real `perception serve`.
+
+    Args:
+        specs: the trials.
+        cfg: controller configuration (recognition on).
+        sim: simulation settings.
+        model: the service's 2D model directory.
+        log_path: the service's output.
+        frame_timeout_s: lockstep timeout per frame (a missed frame after it), seconds.
+        progress: show a progress bar.
+        desc: its label.
+
+    Returns:
+        The results, in the order of `specs`.
+    """
+    from tqdm import tqdm
+
+    from clients.controller.service_source import ServiceDetections, ServiceLink
+
+    out = []
+    with ServiceLink(model, log_path) as link:
+        src = ServiceDetections(link, timeout_s=frame_timeout_s)
+        for spec in tqdm(specs, desc=desc, disable=not progress, file=sys.stderr):
+            out.append(run_trial(spec, cfg, sim, source=src))
+    return out
 
 
 def _fmt(x: float | None, scale: float = 1.0, nd: int = 1) -> str:
@@ -863,8 +931,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--detections",
         choices=("gt", "service"),
         default="gt",
-        help="gt: ground truth with noise (default); service: the perception "
-        "pipeline on rendered frames (not available yet)",
+        help="gt: ground truth with noise (default); service: frames rendered at the "
+        "chair's pose by the synthetic driver through a real `perception serve` over Zenoh "
+        "on loopback, in lockstep (a handful of trials: ~0.3 s a frame)",
+    )
+    ap.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="service mode: the 2D model (default: the demo's, trained on first use)",
+    )
+    ap.add_argument(
+        "--frame-timeout",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="service mode: seconds to wait for a frame's DetectionSet before counting it "
+        "missed (default 10)",
     )
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--config", type=Path, default=None, help="controller config JSON")
@@ -886,43 +969,55 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     setup_logging(args.log_level if args.log_level != "INFO" else "WARNING")
-    if args.detections == "service":
-        print(
-            "perception sim: --detections service is not available yet; the pipeline plugs "
-            "in as a clients.controller.world.DetectionSource",
-            file=sys.stderr,
-        )
-        return 2
     if args.trials < 1:
         ap.error("--trials must be >= 1")
+    service = args.detections == "service"
+    if service and args.no_recognition:
+        ap.error("--detections service needs recognition (shared control uses no detections)")
     base = ControllerConfig.load(args.config)
     modes = [True, False] if args.compare else [not args.no_recognition]
     sim = SimConfig()
     specs = trial_specs(args.task, args.trials, args.seed, base)
     args.out.mkdir(parents=True, exist_ok=True)
+    stem = f"sim_{args.task}_service" if service else f"sim_{args.task}"
     t0 = time.perf_counter()
     all_results: dict[str, list[TrialResult]] = {}
     summaries: dict[str, dict[str, Any]] = {}
+    model: Path | None = None
     for rec in modes:
         name = "recognition" if rec else "shared"
         cfg = base.model_copy(update={"recognition": rec, "obstacles_from_boxes": rec})
-        res = run_trials(
-            specs,
-            cfg,
-            sim,
-            jobs=args.jobs,
-            progress=not args.no_progress,
-            desc=f"{args.task} {name}",
-        )
+        if service and rec:
+            model = args.model or _demo_model()
+            res = run_service_trials(
+                specs,
+                cfg,
+                sim,
+                model,
+                args.out / f"serve_{args.task}.log",
+                frame_timeout_s=args.frame_timeout,
+                progress=not args.no_progress,
+                desc=f"{args.task} {name} (service)",
+            )
+        else:
+            # Without recognition the controller gets empty sets: no service needed.
+            res = run_trials(
+                specs,
+                cfg,
+                sim,
+                jobs=1 if service else args.jobs,
+                progress=not args.no_progress,
+                desc=f"{args.task} {name}",
+            )
         all_results[name] = res
         summaries[name] = summarize(res)
     wall = time.perf_counter() - t0
     from clients.controller.plots import plot_task
 
-    png = args.out / f"sim_{args.task}.png"
+    png = args.out / f"{stem}.png"
     plot_task(args.task, specs, all_results, base, png)
     pngs = [png]
-    if args.task == "door":
+    if args.task == "door" and not service:
         from clients.controller.plots import plot_door_stats
 
         stats_png = args.out / "sim_door_stats.png"
@@ -935,13 +1030,15 @@ def main(argv: list[str] | None = None) -> int:
         "trials": args.trials,
         "seed": args.seed,
         "wall_s": wall,
+        "detections": args.detections,
+        "model": str(model) if model else None,
         "sim": asdict(sim),
         "config": base.model_dump(),
         "summary": summaries,
         "results": {k: [asdict(r) for r in v] for k, v in all_results.items()},
     }
     report["pngs"] = [p.name for p in pngs]
-    (args.out / f"sim_{args.task}.json").write_text(json.dumps(report, indent=1, default=float))
+    (args.out / f"{stem}.json").write_text(json.dumps(report, indent=1, default=float))
     for name, s in summaries.items():
         line = f"{args.task} {name}: trials={s['trials']} success={100 * s['success_rate']:.0f}%"
         if args.task == "door" and s.get("frame_clearance_m"):
@@ -958,11 +1055,15 @@ def main(argv: list[str] | None = None) -> int:
                 f" within_5cm_5deg={100 * s['within_5cm_5deg_rate']:.0f}%"
             )
         line += f" cpu_p95={s['cpu_ms_p95']:.1f}ms wall_p95={s['compute_ms_p95']:.1f}ms"
+        if s.get("service"):
+            sv = s["service"]
+            line += (
+                f" frames={sv['frames']} sets={sv['sets']} timeouts={sv['timeouts']}"
+                f" target_seen={100 * sv['target_seen_rate']:.0f}%"
+                f" target_usable={100 * sv['target_usable_rate']:.0f}%"
+            )
         print(line)
-    print(
-        f"wrote {args.out / f'sim_{args.task}.json'} and {', '.join(str(p) for p in pngs)} "
-        f"({wall:.0f} s)"
-    )
+    print(f"wrote {args.out / f'{stem}.json'} and {', '.join(str(p) for p in pngs)} ({wall:.0f} s)")
     if args.docs is not None:
         import shutil
 
