@@ -72,10 +72,24 @@ def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
         parents=[_common(), _publish_opts()],
         help="Kinect / Xtion / Astra through OpenNI2 (or an .oni file)",
         description="Publish registered, synchronized color + depth pairs from an OpenNI2 "
-        "device. The device runs in a child process.",
+        "device (run in a child process) or from an .oni recording (--file).",
     )
     p.add_argument("--uri", default=None, help="device URI (default: the first device)")
-    p.add_argument("--oni", default=None, help="play an .oni recording through the same path")
+    p.add_argument(
+        "--file",
+        "--oni",
+        dest="oni",
+        default=None,
+        metavar="X.oni",
+        help="play an .oni recording (read by drivers/oni.py, not OpenNI2's player)",
+    )
+    p.add_argument(
+        "--fast", action="store_true", help="with --file: as fast as possible (default: real time)"
+    )
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="with --file: playback speed factor (real time)"
+    )
+    p.add_argument("--loop", action="store_true", help="with --file: start again at the end")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--rate", type=float, default=30.0, help="device frame rate, Hz")
@@ -105,8 +119,11 @@ def _run_openni2(args: argparse.Namespace) -> int:
         calibration=args.calibration,
         mount=mount,
         robot=args.robot,
+        realtime=not args.fast,
+        speed=args.speed,
+        loop=args.loop,
     )
-    # The device paces itself: the publisher forwards frames as they come.
+    # The device (or the recording's own timing) paces: the publisher forwards frames as they come.
     return int(publish_source(source, args, pace=False))
 
 

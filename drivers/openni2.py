@@ -1,4 +1,18 @@
-"""Kinect / Xtion / Astra through OpenNI2, and .oni playback, in an isolated child process."""
+"""Kinect / Xtion / Astra through OpenNI2 in an isolated child process, and ``.oni`` playback.
+
+A device runs in a child process (``_device_loop``): the vendor driver can crash or hang without
+taking the publisher down. An ``.oni`` recording does not go through OpenNI2's file player:
+``drivers/oni.py`` reads it in this process, and the frames are built by the same code as a
+device's (pairing window, intrinsics from calibration or the recorded field of view, RgbdFrame).
+Why: OpenNI2's player (libOniFile, the same in Debian's 2.2.0.33 build and upstream) drops every
+frame of a stream whose recording has no ``xnCropping`` property (``PlayerStream``'s new-data
+callback returns early when the source has no cropping property), and its recorder writes
+that property only for streams that support cropping, which the Dummy device's do not: its
+recordings play nothing, forever. Its seek waits without a timeout on an event the player thread
+may never set. The bindings' ``PlaybackSupport.set_speed(-1)`` also sends an int where a float
+is read (speed NaN). Depth in a recording is as the device delivered it: registered only if
+registration was on while recording.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +30,7 @@ import numpy as np
 
 from drivers.base import RgbdSource
 from drivers.errors import DeviceNotFound, DriverError, EndOfStream
+from drivers.oni import OniFile, OniFrameRef, OniStream, pair_frames
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -53,6 +68,29 @@ def intrinsics_from_fov(
     )
 
 
+def pairing_window_us(fps: int | None) -> float:
+    """Largest color/depth stamp difference of a pair: one frame period, plus 1 ms of jitter.
+
+    Without hardware sync a color frame pairs with the depth frame within one period; the same
+    window pairs the frames of an ``.oni`` recording.
+    """
+    return 1e6 / max(fps or 30, 1) + 1000
+
+
+def intrinsics_for(
+    width: int,
+    height: int,
+    calibration: dict[str, Any] | None,
+    fov_rad: tuple[float, float | None] | None,
+    depth_scale: float = 1000.0,
+) -> CameraIntrinsics:
+    """The calibration file when given, else the device's (or recording's) field of view."""
+    if calibration:
+        return CameraIntrinsics(**calibration)
+    hfov, vfov = fov_rad if fov_rad else (DEFAULT_HFOV_RAD, None)
+    return intrinsics_from_fov(width, height, hfov, vfov, depth_scale)
+
+
 def _put_latest(q: Any, item: Any) -> None:
     # Latest-frame-wins between the child and the parent: never block the device loop.
     try:
@@ -66,7 +104,6 @@ def _put_latest(q: Any, item: Any) -> None:
 
 def _device_loop(
     uri: str | None,
-    oni_file: str | None,
     width: int,
     height: int,
     fps: int,
@@ -82,14 +119,9 @@ def _device_loop(
         return
     try:
         openni2.initialize(find_openni2_lib())
-        if oni_file:
-            dev = openni2.Device.open_file(oni_file.encode())
-        elif uri:
-            dev = openni2.Device(uri.encode())
-        else:
-            dev = openni2.Device.open_any()
+        dev = openni2.Device(uri.encode()) if uri else openni2.Device.open_any()
     except Exception as exc:
-        out.put(("notfound", f"OpenNI2 could not open {oni_file or uri or 'any device'}: {exc}"))
+        out.put(("notfound", f"OpenNI2 could not open {uri or 'any device'}: {exc}"))
         return
     try:
         if not (dev.has_sensor(openni2.SENSOR_DEPTH) and dev.has_sensor(openni2.SENSOR_COLOR)):
@@ -97,32 +129,29 @@ def _device_loop(
             return
         depth = dev.create_depth_stream()
         color = dev.create_color_stream()
-        if not oni_file:
-            for stream, fmt in (
-                (depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
-                (color, openni2.PIXEL_FORMAT_RGB888),
-            ):
-                try:
-                    stream.set_video_mode(
-                        openni2.VideoMode(
-                            pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps
-                        )
+        for stream, fmt in (
+            (depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
+            (color, openni2.PIXEL_FORMAT_RGB888),
+        ):
+            try:
+                stream.set_video_mode(
+                    openni2.VideoMode(
+                        pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps
                     )
-                except Exception as exc:  # keep the device's own mode
-                    out.put(("warning", f"video mode {width}x{height}@{fps} refused: {exc}"))
-            try:
-                if dev.is_image_registration_mode_supported(
-                    openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR
-                ):
-                    dev.set_image_registration_mode(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR)
-                else:
-                    out.put(("warning", "depth-to-color registration not supported"))
-            except Exception as exc:
-                out.put(("warning", f"registration: {exc}"))
-            try:
-                dev.set_depth_color_sync_enabled(True)
-            except Exception as exc:
-                out.put(("warning", f"hardware sync unavailable ({exc}); pairing by stamp"))
+                )
+            except Exception as exc:  # keep the device's own mode
+                out.put(("warning", f"video mode {width}x{height}@{fps} refused: {exc}"))
+        try:
+            if dev.is_image_registration_mode_supported(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR):
+                dev.set_image_registration_mode(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR)
+            else:
+                out.put(("warning", "depth-to-color registration not supported"))
+        except Exception as exc:
+            out.put(("warning", f"registration: {exc}"))
+        try:
+            dev.set_depth_color_sync_enabled(True)
+        except Exception as exc:
+            out.put(("warning", f"hardware sync unavailable ({exc}); pairing by stamp"))
         depth.start()
         color.start()
         dm, cm = depth.get_video_mode(), color.get_video_mode()
@@ -130,29 +159,19 @@ def _device_loop(
         if (cm.resolutionX, cm.resolutionY) != (w, h):
             out.put(("error", f"color {cm.resolutionX}x{cm.resolutionY} != depth {w}x{h}"))
             return
-        if calibration:
-            intr = CameraIntrinsics(**calibration)
-        else:
-            try:
-                hfov, vfov = color.get_horizontal_fov(), color.get_vertical_fov()
-            except Exception:
-                hfov, vfov = DEFAULT_HFOV_RAD, None
-            intr = intrinsics_from_fov(w, h, hfov, vfov)
+        fov: tuple[float, float | None] | None
+        try:
+            fov = (color.get_horizontal_fov(), color.get_vertical_fov())
+        except Exception:
+            fov = None
+        intr = intrinsics_for(w, h, calibration, fov)
         out.put(("intrinsics", intr.model_dump()))
         last_color: tuple[int, np.ndarray] | None = None
-        delivered = 0
-        # Without hardware sync, a color frame pairs with the depth frame within one period.
-        max_skew_us = 1e6 / max(dm.fps or 30, 1) + 1000
+        max_skew_us = pairing_window_us(dm.fps)
         while not stop.is_set():
             ready = openni2.wait_for_any_stream([depth, color], READ_TIMEOUT_MS / 1000.0)
             if ready is None:
-                if oni_file and not delivered:
-                    out.put(("error", f"{oni_file}: OpenNI2's file player delivered no frame "
-                             f"in {READ_TIMEOUT_MS} ms"))
-                    return
                 out.put(("timeout", f"no frame in {READ_TIMEOUT_MS} ms"))
-                if oni_file:
-                    return
                 continue
             if ready is color:
                 f = color.read_frame()
@@ -164,7 +183,6 @@ def _device_loop(
                 continue
             d = np.frombuffer(f.get_buffer_as_uint16(), np.uint16).reshape(h, w).copy()
             _put_latest(out, ("frame", time.time_ns(), last_color[1].tobytes(), d.tobytes()))
-            delivered += 1
             last_color = None
     except Exception as exc:
         out.put(("error", f"OpenNI2 stream failed: {exc}"))
@@ -174,18 +192,73 @@ def _device_loop(
         # leave it to the process exit; the parent only needs the frames.
 
 
+class _OniPlayback:
+    """Paired frames of an ``.oni`` recording, read in this process (see the module docstring)."""
+
+    def __init__(self, path: str, calibration: dict[str, Any] | None) -> None:
+        self.file = OniFile(path)
+        try:
+            depth, color = self.file.stream("depth"), self.file.stream("color")
+            if depth is None or color is None:
+                kinds = sorted(f"{s.kind}:{len(s.frames)}" for s in self.file.streams.values())
+                raise DriverError(
+                    f"{path}: needs a depth and a color stream with frames, has {kinds}"
+                )
+            self.depth: OniStream = depth
+            self.color: OniStream = color
+            w, h = depth.width, depth.height
+            if (color.width, color.height) != (w, h):
+                raise DriverError(
+                    f"{path}: color {color.width}x{color.height} != depth {w}x{h} "
+                    "(record with depth registered to color at one resolution)"
+                )
+            self.fps = depth.fps or color.fps or 30
+            self.pairs: list[tuple[OniFrameRef, OniFrameRef]] = pair_frames(
+                depth.frames, color.frames, pairing_window_us(self.fps)
+            )
+            if not self.pairs:
+                raise DriverError(
+                    f"{path}: no depth frame has a color frame within "
+                    f"{pairing_window_us(self.fps) / 1000:.1f} ms"
+                )
+            scale = 10000.0 if depth.pixel_format == 101 else 1000.0
+            self.intrinsics = intrinsics_for(
+                w, h, calibration, color.fov_rad or depth.fov_rad, depth_scale=scale
+            )
+        except Exception:
+            self.file.close()
+            raise
+
+    def read_pair(self, i: int) -> tuple[int, np.ndarray, np.ndarray]:
+        """(recorded depth stamp in µs, BGR color, uint16 depth) of pair ``i``."""
+        d_ref, c_ref = self.pairs[i]
+        color = self.file.read_color(self.color, c_ref)
+        depth = self.file.read_depth(self.depth, d_ref)
+        return d_ref.timestamp_us, color, depth
+
+
 class OpenNI2Source(RgbdSource):
-    """Frames from an OpenNI2 device (or an ``.oni`` file) running in a child process.
+    """Frames from an OpenNI2 device in a child process, or from an ``.oni`` recording.
 
     The device lives in its own process: a crash in the vendor driver cannot take the
-    capture's publisher down, and a hung read is detected by a timeout.
+    capture's publisher down, and a hung read is detected by a timeout. A recording is read
+    by ``drivers/oni.py`` (OpenNI2's own player cannot play every recording: see the module
+    docstring) and its frames are built the same way.
 
     Args:
         uri: device URI (``None`` = the first device; ``"Dummy"`` = OpenNI2's test device).
-        oni_file: play a recording through the same path instead of a device.
+        oni_file: play this recording instead of a device.
         calibration: a JSON file with ``fx, fy, cx, cy, width, height, depth_scale``; otherwise
-            the device's field of view gives the intrinsics.
+            the device's (or the recording's) field of view gives the intrinsics.
         mount: camera-to-base transform to put in every frame.
+        realtime: recordings only: reproduce the recorded timing (divided by ``speed``);
+            False = as fast as possible.
+        loop: recordings only: start again at the end instead of raising EndOfStream.
+
+    Frames of a recording are stamped with the recorded timing: ``stamp_ns`` is the wall
+    clock when a pass over the file (a start, a loop, a seek) began plus the recorded time
+    since that pass's first frame, so stamps are fresh in real time and their spacing is the
+    recorded one in every mode.
     """
 
     def __init__(
@@ -200,7 +273,12 @@ class OpenNI2Source(RgbdSource):
         mount: CameraMount | None = None,
         robot: str = "jiaolong",
         read_timeout_s: float = 3.0,
+        realtime: bool = True,
+        speed: float = 1.0,
+        loop: bool = False,
     ) -> None:
+        if not speed > 0:
+            raise ValueError(f"playback speed must be > 0, got {speed}")
         self.uri = uri
         self.oni_file = str(oni_file) if oni_file else None
         self.width, self.height, self.fps = width, height, fps
@@ -208,24 +286,46 @@ class OpenNI2Source(RgbdSource):
         self.mount = mount
         self.robot = robot
         self.read_timeout_s = read_timeout_s
+        self.realtime = realtime
+        self.speed = speed
+        self.loop = loop
         self.intrinsics: CameraIntrinsics | None = None
+        self.recorded_us: int | None = None
         self._proc: Any = None
         self._queue: Any = None
         self._stop: Any = None
         self._seq = 0
+        self._oni: _OniPlayback | None = None
+        self._i = 0
+        self._pass_wall_ns = 0
+        self._pass_mono = 0.0
+        self._pass_rec_us = 0
 
     @property
     def rate_hz(self) -> float | None:
+        if self._oni is not None:
+            return float(self._oni.fps)
         return float(self.fps)
 
+    def __len__(self) -> int:
+        """Paired frames in the recording (0 for a device or before connect)."""
+        return len(self._oni.pairs) if self._oni is not None else 0
+
+    def _load_calibration(self) -> dict[str, Any] | None:
+        if self.calibration is None:
+            return None
+        try:
+            calib: dict[str, Any] = json.loads(self.calibration.read_text())
+            CameraIntrinsics(**calib)
+        except Exception as exc:
+            raise DriverError(f"{self.calibration}: bad calibration file ({exc})") from None
+        return calib
+
     def connect(self) -> None:
-        calib = None
-        if self.calibration is not None:
-            try:
-                calib = json.loads(self.calibration.read_text())
-                CameraIntrinsics(**calib)
-            except Exception as exc:
-                raise DriverError(f"{self.calibration}: bad calibration file ({exc})") from None
+        calib = self._load_calibration()
+        if self.oni_file is not None:
+            self._connect_file(calib)
+            return
         find_openni2_lib()
         ctx = mp.get_context("spawn")
         self._queue = ctx.Queue(maxsize=4)
@@ -236,7 +336,6 @@ class OpenNI2Source(RgbdSource):
             daemon=True,
             args=(
                 self.uri,
-                self.oni_file,
                 self.width,
                 self.height,
                 self.fps,
@@ -251,12 +350,43 @@ class OpenNI2Source(RgbdSource):
             if kind == "intrinsics":
                 self.intrinsics = CameraIntrinsics(**payload)
         log.info(
-            "event=openni2_open uri=%s file=%s size=%dx%d",
+            "event=openni2_open uri=%s size=%dx%d",
             self.uri,
-            self.oni_file,
             self.intrinsics.width,
             self.intrinsics.height,
         )
+
+    def _connect_file(self, calib: dict[str, Any] | None) -> None:
+        assert self.oni_file is not None
+        if not Path(self.oni_file).exists():
+            raise DeviceNotFound(f"recording {self.oni_file} does not exist")
+        self._oni = _OniPlayback(self.oni_file, calib)
+        self.intrinsics = self._oni.intrinsics
+        self.seek(0)
+        log.info(
+            "event=oni_open file=%s pairs=%d depth_frames=%d color_frames=%d size=%dx%d "
+            "codecs=%s/%s",
+            self.oni_file,
+            len(self._oni.pairs),
+            len(self._oni.depth.frames),
+            len(self._oni.color.frames),
+            self.intrinsics.width,
+            self.intrinsics.height,
+            self._oni.depth.codec,
+            self._oni.color.codec,
+        )
+
+    def seek(self, index: int) -> None:
+        """Recordings only: the next read returns pair ``index`` (0-based), timing restarts."""
+        if self._oni is None:
+            raise DriverError("seek needs an open .oni recording")
+        n = len(self._oni.pairs)
+        if not 0 <= index < n:
+            raise DriverError(f"{self.oni_file}: seek to {index} outside 0..{n - 1}")
+        self._i = index
+        self._pass_wall_ns = time.time_ns()
+        self._pass_mono = time.monotonic()
+        self._pass_rec_us = self._oni.pairs[index][0].timestamp_us
 
     def _next(self, timeout_s: float) -> tuple[str, Any]:
         deadline = time.monotonic() + timeout_s
@@ -281,19 +411,15 @@ class OpenNI2Source(RgbdSource):
                 log.warning("event=openni2_warning msg=%r", rest[0])
                 continue
             if kind == "timeout":
-                if self.oni_file:
-                    raise EndOfStream(f"end of {self.oni_file}")
                 log.warning("event=openni2_timeout msg=%r", rest[0])
                 continue
             if kind == "closed":
                 raise EndOfStream("OpenNI2 stream closed")
             return kind, rest if kind == "frame" else rest[0]
 
-    def read(self) -> RgbdFrame:
-        if self._proc is None or self.intrinsics is None:
-            raise DriverError("OpenNI2 source is not connected")
-        _, (stamp_ns, color, depth) = self._next(self.read_timeout_s)
+    def _frame(self, stamp_ns: int, color: bytes, depth: bytes) -> RgbdFrame:
         k = self.intrinsics
+        assert k is not None
         frame = RgbdFrame(
             robot=self.robot,
             seq=self._seq,
@@ -308,7 +434,33 @@ class OpenNI2Source(RgbdSource):
         self._seq += 1
         return frame
 
+    def read(self) -> RgbdFrame:
+        if self._oni is not None:
+            return self._read_file(self._oni)
+        if self._proc is None or self.intrinsics is None:
+            raise DriverError("OpenNI2 source is not connected")
+        _, (stamp_ns, color, depth) = self._next(self.read_timeout_s)
+        return self._frame(stamp_ns, color, depth)
+
+    def _read_file(self, oni: _OniPlayback) -> RgbdFrame:
+        if self._i >= len(oni.pairs):
+            if not self.loop:
+                raise EndOfStream(f"end of {self.oni_file} after {len(oni.pairs)} frames")
+            self.seek(0)
+        rec_us, color, depth = oni.read_pair(self._i)
+        self._i += 1
+        since_us = max(rec_us - self._pass_rec_us, 0)
+        if self.realtime:
+            delay = self._pass_mono + since_us / 1e6 / self.speed - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        self.recorded_us = rec_us
+        return self._frame(self._pass_wall_ns + since_us * 1000, color.tobytes(), depth.tobytes())
+
     def disconnect(self) -> None:
+        if self._oni is not None:
+            self._oni.file.close()
+            self._oni = None
         if self._stop is not None:
             self._stop.set()
         if self._proc is not None:
