@@ -60,6 +60,18 @@ def alive(robot: str = DEFAULT_ROBOT, component: str = "**") -> str:
     return f"{robot_prefix(robot)}/alive/{tail}"
 
 
+def member(robot: str = DEFAULT_ROBOT, member_id: str = "*") -> str:
+    """Liveliness token of a live ``perception serve --cluster`` member (``*`` to watch all)."""
+    tail = member_id if member_id == "*" else _chunk(member_id, "member id")
+    return f"{robot_prefix(robot)}/perception/member/{tail}"
+
+
+def shard(robot: str = DEFAULT_ROBOT, member_id: str = "*") -> str:
+    """One cluster member's untracked DetectionSets, to the sequencer (``*`` for all members)."""
+    tail = member_id if member_id == "*" else _chunk(member_id, "member id")
+    return f"{robot_prefix(robot)}/perception/shard/{tail}"
+
+
 def cmd_user(robot: str = DEFAULT_ROBOT) -> str:
     """UserCommand: the user's joystick."""
     return f"{robot_prefix(robot)}/cmd/user"
@@ -87,6 +99,8 @@ LAYOUT: list[tuple[str, str, str]] = [
     ("wheelchair/<robot>/perception/latest/<label>", "Detection", "queryable, latest per label"),
     ("wheelchair/<robot>/perception/metrics", "Metrics", "service health, 1 Hz"),
     ("wheelchair/<robot>/alive/<component>", "liveliness", "one token per running process"),
+    ("wheelchair/<robot>/perception/member/<member>", "liveliness", "a live cluster member"),
+    ("wheelchair/<robot>/perception/shard/<member>", "DetectionSet", "a member's raw results"),
     ("wheelchair/<robot>/cmd/user", "UserCommand", "the user's joystick"),
     ("wheelchair/<robot>/cmd/vel", "VelocityCommand", "commands to the motors"),
     ("wheelchair/<robot>/odom", "Odometry", "wheel odometry"),

@@ -25,6 +25,7 @@ from schemas import keys
 from schemas.detections import Detection, DetectionSet, Metrics, StageStats
 from schemas.frames import RgbdFrame
 from schemas.wire import WireError, decode, encode
+from service.cluster import Cluster, ClusterConfig
 from service.pipeline import PipelineConfig
 from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from service.tracking import Tracker, TrackerConfig
@@ -57,6 +58,10 @@ class ServeConfig(BaseModel):
     )
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    cluster: ClusterConfig = Field(
+        default_factory=ClusterConfig,
+        description="Scale-out: share the camera's frames with other members (service/cluster.py).",
+    )
 
     @classmethod
     def load(cls, path: Path | None) -> ServeConfig:
@@ -302,12 +307,17 @@ class PerceptionService:
 
     def _emit(self, ds: DetectionSet) -> None:
         """Put one ordered, tracked DetectionSet on the detections key."""
+        if self._cluster is not None:
+            self._cluster.send_result(ds)  # untracked, to the sequencer
+            return
         self._det_pub.put(encode(ds))
 
     # -- Zenoh side (callbacks on Zenoh threads) ---------------------------------------------
 
     def _on_frame_payload(self, payload: bytes, slot: Any) -> None:
         """A camera sample (Zenoh thread): into the latest-frame slot."""
+        if self._cluster is not None and not self._cluster.accept_frame(payload):
+            return  # another member's share
         slot.put_threadsafe(payload)
 
     def _on_query(self, query: Any) -> None:
@@ -429,11 +439,14 @@ class PerceptionService:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 self._loop.add_signal_handler(sig, self.stop)
-        slot = LatestSlot(self._loop)
+        self._cluster = Cluster(self, self.config.cluster) if self.config.cluster.enabled else None
+        slot = self._cluster.make_slot(self._loop) if self._cluster else LatestSlot(self._loop)
         self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
         token = self.session.liveliness().declare_token(keys.alive(self.robot, "serve"))
         queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
         self.workers = [self._spawn(i) for i in range(self.config.workers)]
+        if self._cluster is not None:
+            self._cluster.start()
         sub = subscribe_threadsafe(
             self.session,
             keys.camera_rgbd(self.robot),
@@ -452,6 +465,8 @@ class PerceptionService:
         try:
             await self._stop.wait()
         finally:
+            if self._cluster is not None:
+                self._cluster.close()  # leave first: the other members take over at once
             sub.undeclare()
             for t in tasks:
                 t.cancel()
@@ -506,6 +521,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--robot", help=f"robot id (default {keys.DEFAULT_ROBOT})")
     ap.add_argument("--workers", type=int, help="worker processes (default 2)")
     ap.add_argument("--max-age-ms", type=float, help="skip frames older than this (500)")
+    ap.add_argument(
+        "--cluster",
+        action="store_true",
+        default=None,
+        help="share the camera with the other live members (scale-out; mode full)",
+    )
+    ap.add_argument("--member-id", help="cluster member id (default <hostname>-<pid>)")
     add_zenoh_args(ap)
     add_log_arg(ap)
     return ap
@@ -524,6 +546,14 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
         }.items()
         if v is not None
     }
+    cluster = {"enabled": args.cluster, "member_id": args.member_id}
+    if any(v is not None for v in cluster.values()):
+        update["cluster"] = {
+            **config.cluster.model_dump(),
+            **{k: v for k, v in cluster.items() if v is not None},
+        }
+        if args.cluster and "mode" in ServeConfig.model_fields:
+            update.setdefault("mode", "full")  # scale-out runs the whole pipeline on each frame
     return ServeConfig.model_validate({**config.model_dump(), **update})
 
 

@@ -1,0 +1,575 @@
+"""Scale-out: several ``perception serve`` members share one camera; one sequencer orders them."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import logging
+import os
+import re
+import socket
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas import keys
+from schemas.detections import Detection, DetectionSet
+from schemas.wire import WireError, decode, encode
+from service.tracking import Track, Tracker
+
+if TYPE_CHECKING:
+    from service.worker import PerceptionService
+
+log = logging.getLogger(__name__)
+
+TICK_S = 0.05  # timeouts of the sequencer are checked this often
+
+
+def default_member_id() -> str:
+    """``<hostname>-<pid>``, reduced to the characters a key chunk allows."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
+    return f"{host}-{os.getpid()}"
+
+
+class ClusterConfig(BaseModel):
+    """Scale-out on the LAN: members, partition, ordering and takeover."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = Field(
+        default=False,
+        description="Share the camera's frames with the other live members of this robot.",
+    )
+    member_id: str = Field(
+        default_factory=default_member_id,
+        pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
+        description="This member's id (default <hostname>-<pid>); the lowest live id sequences.",
+    )
+    reorder_timeout_ms: float = Field(
+        default=1000.0,
+        gt=0,
+        description="How long the sequencer holds newer results waiting for a missing frame, "
+        "ms; the wait restarts when a member leaves, so that takeover can fill the gap.",
+    )
+    ring_frames: int = Field(
+        default=16,
+        ge=0,
+        le=256,
+        description="Recent frames of the other members' shares kept for takeover (frames are "
+        "also dropped from it when older than max_age_ms).",
+    )
+    max_buffered: int = Field(
+        default=512,
+        ge=8,
+        description="Results and expected frames the sequencer keeps at most.",
+    )
+
+
+# ----------------------------------------------------------------------------- pure logic
+
+
+def peek_frame(payload: bytes | memoryview) -> tuple[int, int] | None:
+    """``(seq, stamp_ns)`` of an RgbdFrame payload without unpacking its images.
+
+    ``schemas.wire.encode`` writes ``seq`` and ``stamp_ns`` before the bulk bytes, so this
+    reads a few dozen bytes; a payload written in another order is read further, still without
+    a full decode. Returns None when the payload is not such a map.
+    """
+    try:
+        up = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False, max_bin_len=1 << 25)
+        n = up.read_map_header()
+        seq = stamp = None
+        for _ in range(n):
+            k = up.unpack()
+            if k == "seq" or k == "stamp_ns":
+                v = up.unpack()
+                if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                    return None
+                if k == "seq":
+                    seq = v
+                else:
+                    stamp = v
+                if seq is not None and stamp is not None:
+                    return seq, stamp
+            else:
+                up.skip()
+    except Exception:  # a malformed payload: the service's full decode will count it
+        return None
+    return None
+
+
+def owner(members: tuple[str, ...], seq: int) -> str | None:
+    """The member that processes frame ``seq``: ``members[seq % n]`` of the sorted live ids."""
+    return members[seq % len(members)] if members else None
+
+
+def mirror_tracks(tracker: Tracker, ds: DetectionSet) -> None:
+    """Make ``tracker`` hold the sequencer's tracks as published in one tracked DetectionSet.
+
+    A follower keeps its tracker in step this way, so that on failover it goes on with the same
+    ids and smoothed boxes instead of starting new tracks.
+    """
+    tracker.expire(ds.stamp_ns)
+    for d in ds.detections:
+        if d.id <= 0:
+            continue
+        t = tracker.tracks.get(d.id)
+        if t is None:
+            t = tracker.tracks[d.id] = Track(
+                id=d.id, label=d.label, last=d, last_seen_ns=ds.stamp_ns, hits=0
+            )
+        t.last, t.last_seen_ns, t.hits = d, ds.stamp_ns, t.hits + 1
+        if d.center_m is not None and d.size_m is not None:
+            t.center, t.size, t.yaw_deg = np.asarray(d.center_m), np.asarray(d.size_m), d.yaw_deg
+        tracker._next_id = max(tracker._next_id, d.id + 1)
+
+
+@dataclass
+class Expected:
+    """A frame the sequencer saw on the camera key and expects a result for."""
+
+    owner: str
+    stamp_ns: int
+    takeover: bool = False
+
+
+class Sequencer:
+    """Orders the members' results by frame seq; pure (times are passed in, no I/O).
+
+    Every member keeps one: the leader releases from it, the others keep it in step with what
+    the leader published (``sync``) so that any of them can take over. A missing frame holds
+    back newer results until its result arrives, its owner has delivered a newer frame of its
+    own share (owners process their share in order, so it was dropped or refused there), or
+    ``reorder_timeout_ms`` has passed since it started holding the stream back.
+    """
+
+    def __init__(self, reorder_timeout_ms: float = 1000.0, max_buffered: int = 512) -> None:
+        self.timeout_ns = int(reorder_timeout_ms * 1e6)
+        self.max_buffered = max_buffered
+        self.released_seq: int | None = None
+        self.released_stamp_ns = 0
+        self.buffer: dict[int, DetectionSet] = {}
+        self.expected: dict[int, Expected] = {}
+        self.watermark: dict[str, int] = {}
+        self.counts: Counter[str] = Counter()
+        self._recent: deque[int] = deque(maxlen=256)
+        self._blocked_since: int | None = None
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def expect(self, seq: int, stamp_ns: int, member: str | None) -> None:
+        """A camera frame was seen; ``member`` is its owner under the current view."""
+        if self.released_seq is None:
+            self.released_seq, self.released_stamp_ns = seq - 1, stamp_ns - 1
+        elif seq <= self.released_seq and stamp_ns > self.released_stamp_ns:
+            self._restart(seq)
+        if member is None or seq <= self.released_seq or seq in self.buffer:
+            return
+        self.expected[seq] = Expected(member, stamp_ns)
+        while len(self.expected) > self.max_buffered:
+            self.expected.pop(min(self.expected))
+            self.counts["overflow"] += 1
+
+    def add(self, member: str, ds: DetectionSet) -> bool:
+        """A member's result; False when it comes too late or twice."""
+        seq = ds.seq
+        if self.released_seq is None:
+            self.released_seq, self.released_stamp_ns = seq - 1, ds.stamp_ns - 1
+        self.watermark[member] = max(self.watermark.get(member, -1), seq)
+        if seq <= self.released_seq:
+            self.counts["duplicate" if seq in self._recent else "late"] += 1
+            return False
+        if seq in self.buffer:
+            self.counts["duplicate"] += 1
+            return False
+        self.buffer[seq] = ds
+        while len(self.buffer) > self.max_buffered:
+            self.buffer.pop(min(self.buffer))
+            self.counts["overflow"] += 1
+        return True
+
+    def sync(self, seq: int, stamp_ns: int) -> None:
+        """The leader published frame ``seq`` (followers call this)."""
+        if self.released_seq is not None and seq <= self.released_seq:
+            if stamp_ns <= self.released_stamp_ns:
+                return
+            self._restart(seq)
+        self._advance(seq, stamp_ns)
+
+    def reassign(
+        self, departed: Iterable[str], members: tuple[str, ...], now_ns: int, max_age_ns: int
+    ) -> list[tuple[int, str]]:
+        """Members left: their expected frames go to the survivors (``owner`` of the new view).
+
+        Frames older than ``max_age_ns`` would be refused at dispatch: they are given up now.
+        Returns ``(seq, new owner)`` of each frame to take over, in seq order.
+        """
+        gone = set(departed)
+        out: list[tuple[int, str]] = []
+        for seq in sorted(self.expected):
+            e = self.expected[seq]
+            if e.owner not in gone:
+                continue
+            new = owner(members, seq)
+            if new is None or now_ns - e.stamp_ns > max_age_ns:
+                del self.expected[seq]
+                self.counts["gap"] += 1
+                continue
+            e.owner, e.takeover = new, True
+            out.append((seq, new))
+        for m in gone:
+            self.watermark.pop(m, None)
+        self._blocked_since = None  # a fresh wait for the takeover results
+        return out
+
+    # -- output --------------------------------------------------------------------------------
+
+    def release(self, now_ns: int) -> list[DetectionSet]:
+        """The results that may leave now, in seq order (the leader calls this)."""
+        out: list[DetectionSet] = []
+        while self.buffer:
+            seq = min(self.buffer)
+            blockers = [u for u in self.expected if u < seq]
+            live = []
+            for u in blockers:
+                e = self.expected[u]
+                if not e.takeover and self.watermark.get(e.owner, -1) > u:
+                    del self.expected[u]  # its owner moved past it: dropped or refused there
+                    self.counts["passed"] += 1
+                else:
+                    live.append(u)
+            if live:
+                if self._blocked_since is None:
+                    self._blocked_since = now_ns
+                if now_ns - self._blocked_since < self.timeout_ns:
+                    break
+                for u in live:
+                    del self.expected[u]
+                self.counts["gap"] += len(live)
+            ds = self.buffer.pop(seq)
+            self._advance(seq, ds.stamp_ns)
+            out.append(ds)
+        return out
+
+    def waiting(self) -> int:
+        """Results held back now."""
+        return len(self.buffer)
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _advance(self, seq: int, stamp_ns: int) -> None:
+        self.released_seq, self.released_stamp_ns = seq, stamp_ns
+        self._recent.append(seq)
+        self._blocked_since = None
+        for s in [s for s in self.buffer if s <= seq]:
+            del self.buffer[s]
+        for s in [s for s in self.expected if s <= seq]:
+            del self.expected[s]
+
+    def _restart(self, seq: int) -> None:
+        # A newer frame with a lower seq: the capture restarted and counts from 0 again.
+        log.info("event=cluster_capture_restart seq=%d after=%s", seq, self.released_seq)
+        self.counts["restart"] += 1
+        self.buffer.clear()
+        self.expected.clear()
+        self.watermark.clear()
+        self._recent.clear()
+        self.released_seq, self.released_stamp_ns = seq - 1, 0
+        self._blocked_since = None
+
+
+class TakeoverSlot:
+    """``service.bus.LatestSlot``'s contract (latest-frame-wins) plus a FIFO of takeover frames.
+
+    Frames taken over from a departed member are served first: they are older than anything in
+    the slot, and the sequencer holds newer results back until they are done.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._item: Any = None
+        self._has = False
+        self._takeover: deque[Any] = deque()
+        self._event = asyncio.Event()
+        self.dropped = 0
+        self.received = 0
+
+    def put_threadsafe(self, item: Any) -> None:
+        """Called from any thread (a Zenoh callback): never blocks."""
+        self._loop.call_soon_threadsafe(self._put, item)
+
+    def _put(self, item: Any) -> None:
+        self.received += 1
+        if self._has:
+            self.dropped += 1
+        self._item, self._has = item, True
+        self._event.set()
+
+    def put_takeover(self, item: Any) -> None:
+        """Queue a taken-over frame (event-loop thread)."""
+        self._takeover.append(item)
+        self._event.set()
+
+    @property
+    def depth(self) -> int:
+        """Items waiting."""
+        return (1 if self._has else 0) + len(self._takeover)
+
+    async def get(self) -> Any:
+        """A taken-over frame, else the newest frame, waiting for one."""
+        while not self._has and not self._takeover:
+            self._event.clear()
+            await self._event.wait()
+        if self._takeover:
+            return self._takeover.popleft()
+        item, self._item, self._has = self._item, None, False
+        return item
+
+
+# ----------------------------------------------------------------------------- the collaborator
+
+
+class _TrackerView:
+    """What ``PerceptionService`` sees as its tracker in cluster mode.
+
+    Members send untracked results: tracking happens once, in the sequencer, on the merged
+    ordered stream. ``latest_by_label`` is the sequencer's view on the leader and empty on the
+    others, so only the leader answers ``…/perception/latest/**``.
+    """
+
+    def __init__(self, cluster: Cluster) -> None:
+        self._cluster = cluster
+
+    def update(self, detections: list[Detection], stamp_ns: int) -> list[Detection]:
+        return detections
+
+    def expire(self, now_ns: int) -> list[Track]:
+        return self._cluster.tracker.expire(now_ns)
+
+    def latest_by_label(self) -> dict[str, Detection]:
+        return self._cluster.tracker.latest_by_label() if self._cluster.leader else {}
+
+
+class Cluster:
+    """One member's share of the cluster: membership, the frame filter, the sequencer.
+
+    Built by ``PerceptionService.run`` when ``cluster.enabled``; the service calls
+    ``accept_frame`` for each camera sample (Zenoh thread) and ``send_result`` for each result.
+    Everything else runs on the event loop.
+    """
+
+    def __init__(self, service: PerceptionService, config: ClusterConfig) -> None:
+        self.service = service
+        self.config = config
+        self.me = config.member_id
+        self.robot = service.robot
+        if getattr(service.config, "mode", "full") != "full":
+            # A member sees every n-th frame only: frame-to-frame modes have nothing to follow.
+            log.info("event=cluster_mode_full was=%s", service.config.mode)
+            service.config = service.config.model_copy(update={"mode": "full"})
+        self.tracker = Tracker(service.config.tracker)
+        service.tracker = _TrackerView(self)  # type: ignore[assignment]
+        self.sequencer = Sequencer(config.reorder_timeout_ms, config.max_buffered)
+        self.members: tuple[str, ...] = ()
+        self.leader = False
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self._ring: deque[tuple[int, int, bytes]] = deque(maxlen=max(config.ring_frames, 1))
+        self._max_age_ns = int(service.config.max_age_ms * 1e6)
+        self._token: Any = None
+        self._subs: list[Any] = []
+        self._shard_pub: Any = None
+        self._task: asyncio.Task[None] | None = None
+        self.slot: TakeoverSlot | None = None
+        self._loop = asyncio.get_running_loop()  # built by PerceptionService.run
+        self.published = 0
+        self.taken_over = 0
+
+    # -- life cycle ----------------------------------------------------------------------------
+
+    def make_slot(self, loop: asyncio.AbstractEventLoop) -> TakeoverSlot:
+        """The frame slot the service dispatches from."""
+        self._loop = loop
+        self.slot = TakeoverSlot(loop)
+        return self.slot
+
+    def start(self) -> None:
+        """Declare the subscribers; the member token follows once the workers are ready."""
+        from service.bus import payload_bytes
+
+        session = self.service.session
+        self._shard_pub = session.declare_publisher(keys.shard(self.robot, self.me))
+
+        def on_shard(sample: Any) -> None:
+            member = str(sample.key_expr).rsplit("/", 1)[-1]
+            try:
+                ds = decode(payload_bytes(sample), DetectionSet)
+            except WireError as exc:
+                log.warning("event=bad_shard_result member=%s error=%r", member, str(exc))
+                return
+            self._loop.call_soon_threadsafe(self._on_result, member, ds)
+
+        def on_detections(sample: Any) -> None:
+            try:
+                ds = decode(payload_bytes(sample), DetectionSet)
+            except WireError:
+                return
+            self._loop.call_soon_threadsafe(self._on_published, ds)
+
+        self._subs = [
+            session.liveliness().declare_subscriber(
+                keys.member(self.robot), self._on_member, history=True
+            ),
+            session.declare_subscriber(keys.shard(self.robot), on_shard),
+            session.declare_subscriber(keys.detections(self.robot), on_detections),
+        ]
+        self._task = self._loop.create_task(self._tick())
+        log.info("event=cluster_start member=%s", self.me)
+
+    def close(self) -> None:
+        """Leave first (the survivors take over at once), then undeclare the rest."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        if self._task is not None:
+            self._task.cancel()
+        for s in self._subs:
+            with contextlib.suppress(Exception):
+                s.undeclare()
+        self._subs = []
+        if self._shard_pub is not None:
+            self._shard_pub.undeclare()
+            self._shard_pub = None
+        log.info(
+            "event=cluster_stop member=%s published=%d taken_over=%d counts=%s",
+            self.me,
+            self.published,
+            self.taken_over,
+            dict(self.sequencer.counts),
+        )
+
+    async def _tick(self) -> None:
+        while True:
+            await asyncio.sleep(TICK_S)
+            if self._token is None and self._workers_ready():
+                self._token = self.service.session.liveliness().declare_token(
+                    keys.member(self.robot, self.me)
+                )
+                log.info("event=cluster_join member=%s", self.me)
+            if self.leader:
+                self._release()
+            for k, v in self.sequencer.counts.items():
+                self.service.stats.errors[f"cluster_{k}"] = v
+            if self.taken_over:
+                self.service.stats.errors["cluster_taken_over"] = self.taken_over
+
+    def _workers_ready(self) -> bool:
+        workers = self.service.workers
+        return bool(workers) and all(w.ready for w in workers)
+
+    # -- Zenoh threads -------------------------------------------------------------------------
+
+    def accept_frame(self, payload: bytes) -> bool:
+        """A camera sample (Zenoh thread): True when it is this member's to process."""
+        head = peek_frame(payload)
+        if head is None:
+            return self.leader  # malformed: counted once, by the leader's full decode
+        seq, stamp_ns = head
+        members = self.members  # one atomic read of the view
+        mine = owner(members, seq)
+        if mine != self.me and self.config.ring_frames:
+            with self._lock:
+                self._ring.append((seq, stamp_ns, payload))
+        self._loop.call_soon_threadsafe(self.sequencer.expect, seq, stamp_ns, mine)
+        return mine == self.me
+
+    def _on_member(self, sample: Any) -> None:
+        import zenoh
+
+        member = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._live.add(member)
+            else:
+                self._live.discard(member)
+            old, new = self.members, tuple(sorted(self._live))
+            self.members = new
+        if old != new:
+            self._loop.call_soon_threadsafe(self._on_view, old, new)
+
+    # -- event loop ----------------------------------------------------------------------------
+
+    def send_result(self, ds: DetectionSet) -> None:
+        """This member's (untracked) result for one frame of its share."""
+        if self._shard_pub is not None:
+            self._shard_pub.put(encode(ds))
+
+    def _on_result(self, member: str, ds: DetectionSet) -> None:
+        self.sequencer.add(member, ds)
+        if self.leader:
+            self._release()
+
+    def _on_published(self, ds: DetectionSet) -> None:
+        if self.leader:
+            return  # our own publication
+        self.sequencer.sync(ds.seq, ds.stamp_ns)
+        mirror_tracks(self.tracker, ds)
+
+    def _on_view(self, old: tuple[str, ...], new: tuple[str, ...]) -> None:
+        was = self.leader
+        self.leader = bool(new) and new[0] == self.me
+        departed = set(old) - set(new)
+        log.info(
+            "event=cluster_view members=%s leader=%s departed=%s",
+            ",".join(new),
+            new[0] if new else None,
+            ",".join(sorted(departed)) or "-",
+        )
+        if departed and self.me in new:
+            self._take_over(departed, new)
+        if self.leader and not was:
+            log.info(
+                "event=cluster_sequencer member=%s released=%s",
+                self.me,
+                self.sequencer.released_seq,
+            )
+            self._release()
+        self.service._latest = self.service.tracker.latest_by_label()
+
+    def _take_over(self, departed: set[str], members: tuple[str, ...]) -> None:
+        now = time.time_ns()
+        todo = self.sequencer.reassign(departed, members, now, self._max_age_ns)
+        mine = {seq for seq, who in todo if who == self.me}
+        with self._lock:
+            frames = {seq: p for seq, stamp, p in self._ring if now - stamp <= self._max_age_ns}
+        queued = [seq for seq in sorted(mine) if seq in frames]
+        for seq in queued:
+            assert self.slot is not None
+            self.slot.put_takeover(frames[seq])
+        self.taken_over += len(queued)
+        log.info(
+            "event=cluster_takeover member=%s departed=%s frames=%d seqs=%s",
+            self.me,
+            ",".join(sorted(departed)),
+            len(queued),
+            queued[:16],
+        )
+
+    def _release(self) -> None:
+        ready = self.sequencer.release(time.time_ns())
+        for ds in ready:
+            now = time.time_ns()
+            tracked = self.tracker.update(list(ds.detections), ds.stamp_ns)
+            out = ds.model_copy(update={"detections": tracked, "published_ns": now})
+            self.service._det_pub.put(encode(out))
+            self.published += 1
+        if ready:
+            self.service._latest = self.tracker.latest_by_label()
