@@ -1,4 +1,4 @@
-"""``perception bench 2d|3d|pipeline``: routes to each module's benchmark."""
+"""``perception bench 2d|3d|pipeline|controller``: routes to each module's benchmark."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ BENCHES = {
     "2d": "service.vision2d.bench",
     "3d": "service.vision3d.bench",
     "pipeline": "service.bench_pipeline",
+    # Imported only when asked for: the service does not depend on the clients.
+    "controller": "clients.controller.bench",
 }
 
 

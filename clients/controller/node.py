@@ -57,6 +57,11 @@ class Inbox:
         with self._lock:
             self.bad[what] = self.bad.get(what, 0) + 1
 
+    def reset_counts(self) -> None:
+        """Start counting received messages afresh (a benchmark's measured window)."""
+        with self._lock:
+            self.received.clear()
+
     def _got(self, what: str) -> None:
         self.received[what] = self.received.get(what, 0) + 1
 

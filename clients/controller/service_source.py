@@ -100,18 +100,21 @@ class ServiceLink:
     Args:
         model: 2D model directory for `perception serve --model`.
         log_path: where the service's output goes.
-        workers: service worker processes (one is enough in lockstep).
+        workers: service worker processes (lockstep keeps one frame in flight, so one would do;
+            two is the service's default and what every version of `serve` accepts).
         robot: robot id (key prefix).
         ready_timeout_s: how long to wait for the service's liveliness.
+        serve_args: extra `perception serve` options (e.g. a config file).
     """
 
     def __init__(
         self,
         model: Path,
         log_path: Path,
-        workers: int = 1,
+        workers: int = 2,
         robot: str = keys.DEFAULT_ROBOT,
         ready_timeout_s: float = 120.0,
+        serve_args: list[str] | None = None,
     ) -> None:
         import zenoh
 
@@ -149,6 +152,7 @@ class ServiceLink:
             self.endpoint,
             "--log-level",
             "WARNING",
+            *(serve_args or []),
         ]
         self.proc = subprocess.Popen(
             cmd,

@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import re
 import sys
 import time
 from collections.abc import Iterator
@@ -710,6 +711,7 @@ def run_service_trials(
     model: Path,
     log_path: Path,
     frame_timeout_s: float = 10.0,
+    serve_args: list[str] | None = None,
     progress: bool = True,
     desc: str = "",
 ) -> list[TrialResult]:
@@ -722,6 +724,7 @@ def run_service_trials(
         model: the service's 2D model directory.
         log_path: the service's output.
         frame_timeout_s: lockstep timeout per frame (a missed frame after it), seconds.
+        serve_args: extra `perception serve` arguments.
         progress: show a progress bar.
         desc: its label.
 
@@ -733,7 +736,7 @@ def run_service_trials(
     from clients.controller.service_source import ServiceDetections, ServiceLink
 
     out = []
-    with ServiceLink(model, log_path) as link:
+    with ServiceLink(model, log_path, serve_args=serve_args) as link:
         src = ServiceDetections(link, timeout_s=frame_timeout_s)
         for spec in tqdm(specs, desc=desc, disable=not progress, file=sys.stderr):
             out.append(run_trial(spec, cfg, sim, source=src))
@@ -889,17 +892,43 @@ def results_markdown(
     return "\n".join(lines).rstrip() + "\n"
 
 
-def write_results_section(path: Path, text: str) -> None:
-    """Replace the text between the SIM markers of docs/RESULTS.md (create the file if needed)."""
+_NESTED = re.compile(r"<!-- BEGIN (SIM-[A-Z0-9-]+) -->.*?<!-- END \1 -->", re.DOTALL)
+"""A block inside the SIM section written by another command (service mode, the loop bench)."""
+
+
+def _sim_section(path: Path) -> tuple[str, int, int]:
+    """(file text, start, end) of the SIM section's inside (created when missing)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if not path.exists():
         path.write_text(f"{RESULTS_BEGIN}\n{RESULTS_END}\n")
     body = path.read_text()
     if RESULTS_BEGIN not in body or RESULTS_END not in body:
         body = body.rstrip("\n") + f"\n\n{RESULTS_BEGIN}\n{RESULTS_END}\n"
-    a = body.index(RESULTS_BEGIN) + len(RESULTS_BEGIN)
-    b = body.index(RESULTS_END)
-    path.write_text(body[:a] + "\n" + text + body[b:])
+    return body, body.index(RESULTS_BEGIN) + len(RESULTS_BEGIN), body.index(RESULTS_END)
+
+
+def write_results_section(path: Path, text: str) -> None:
+    """Replace the text between the SIM markers of docs/RESULTS.md (create the file if needed).
+
+    Nested blocks (`<!-- BEGIN SIM-… -->`) that other commands wrote are kept, after `text`.
+    """
+    body, a, b = _sim_section(path)
+    kept = [m.group(0) for m in _NESTED.finditer(body[a:b])]
+    tail = "".join(f"\n{k}\n" for k in kept)
+    path.write_text(body[:a] + "\n" + text + tail + body[b:])
+
+
+def write_results_block(path: Path, name: str, text: str) -> None:
+    """Replace (or append) the nested block `name` inside the SIM section of docs/RESULTS.md."""
+    body, a, b = _sim_section(path)
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    block = f"{begin}\n{text.rstrip()}\n{end}"
+    sec = body[a:b]
+    if begin in sec and end in sec:
+        sec = sec[: sec.index(begin)] + block + sec[sec.index(end) + len(end) :]
+    else:
+        sec = sec.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(body[:a] + sec + body[b:])
 
 
 # --------------------------------------------------------------------------------------------
@@ -940,6 +969,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="service mode: the 2D model (default: the demo's, trained on first use)",
+    )
+    ap.add_argument(
+        "--serve-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="service mode: extra `perception serve` argument (repeatable, e.g. "
+        "--serve-arg=--config --serve-arg=serve.json)",
     )
     ap.add_argument(
         "--frame-timeout",
@@ -996,6 +1033,7 @@ def main(argv: list[str] | None = None) -> int:
                 model,
                 args.out / f"serve_{args.task}.log",
                 frame_timeout_s=args.frame_timeout,
+                serve_args=args.serve_arg,
                 progress=not args.no_progress,
                 desc=f"{args.task} {name} (service)",
             )
@@ -1012,6 +1050,13 @@ def main(argv: list[str] | None = None) -> int:
         all_results[name] = res
         summaries[name] = summarize(res)
     wall = time.perf_counter() - t0
+    gt_same: dict[str, Any] | None = None
+    if service:
+        # The same starts with ground-truth detections, beside the service's figures.
+        cfg = base.model_copy(update={"recognition": True, "obstacles_from_boxes": True})
+        gt_same = summarize(
+            run_trials(specs, cfg, sim, jobs=1, progress=not args.no_progress, desc="gt")
+        )
     from clients.controller.plots import plot_task
 
     png = args.out / f"{stem}.png"
@@ -1035,6 +1080,7 @@ def main(argv: list[str] | None = None) -> int:
         "sim": asdict(sim),
         "config": base.model_dump(),
         "summary": summaries,
+        "gt_same_starts": gt_same,
         "results": {k: [asdict(r) for r in v] for k, v in all_results.items()},
     }
     report["pngs"] = [p.name for p in pngs]
@@ -1070,8 +1116,78 @@ def main(argv: list[str] | None = None) -> int:
         args.docs.mkdir(parents=True, exist_ok=True)
         for p in pngs:
             shutil.copyfile(p, args.docs / p.name)
-        _update_docs(args.docs, args.out)
+        if service:
+            _update_service_docs(args.docs, args.out)
+        else:
+            _update_docs(args.docs, args.out)
     return 0
+
+
+SERVICE_BLOCK = "SIM-SERVICE"
+
+
+def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
+    """The service-mode block of the SIM section: each task with the real service beside
+    ground-truth detections on the same starts."""
+    lines = [
+        "### With the real service (`--detections service`)",
+        "",
+        "Produced by `"
+        + "`; `".join(r["command"] for r in reports)
+        + "`. Every 5 Hz detection frame is rendered at the chair's pose by the synthetic driver "
+        "(Kinect v1 noise, the sim's camera mount) and run through a real `perception serve` "
+        "(two workers, model `"
+        + str(Path(reports[0].get("model") or "?").name)
+        + "`: the demo's) over Zenoh on loopback, in lockstep: the sim waits for each frame's "
+        "DetectionSet (a set not back within the frame timeout counts as missed), so the "
+        "figures do not depend on machine speed. The rendered scene is the one the sim world "
+        "is built from; the door is rendered without its leaf, as the open doorway the world "
+        "models. Obstacles still come from the sim's 10 Hz scan. *gt* = the same starts with "
+        "ground-truth detections.",
+        "",
+        "| task | detections | trials | success | outcomes | frames with the target "
+        "detected | … passable / dockable | missed (timeout) | render / service round trip "
+        "p50 (ms) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in reports:
+        task = r["task"]
+        sv = r["summary"].get("recognition", {})
+        gt = r.get("gt_same_starts") or {}
+        crit = "passed" if task == "door" else "≤ 5 cm, ≤ 5°"
+        for name, d in (("service", sv), ("gt", gt)):
+            if not d:
+                continue
+            x = d.get("service")
+            seen = f"{_pct(x['target_seen_rate'])} of {x['sets']}" if x else "–"
+            usable = _pct(x["target_usable_rate"]) if x else "–"
+            missed = f"{x['timeouts']} of {x['frames']}" if x else "–"
+            times = (
+                f"{_fmt(x['render_ms_p50'], 1, 0)} / {_fmt(x['round_trip_ms_p50'], 1, 0)}"
+                if x
+                else "–"
+            )
+            lines.append(
+                f"| {task} | {name} | {d['trials']} | {_pct(d['success_rate'])} {crit} | "
+                f"{_outcomes(d)} | {seen} | {usable} | {missed} | {times} |"
+            )
+    lines.append("")
+    for p in pngs:
+        lines += [f"![{Path(p).stem}]({p})", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _update_service_docs(docs: Path, out: Path) -> None:
+    """Rebuild the service block of DOCS/RESULTS.md from every sim_<task>_service.json."""
+    reps, pngs = [], []
+    for task in TASKS:
+        f = out / f"sim_{task}_service.json"
+        if f.exists():
+            rep = json.loads(f.read_text())
+            reps.append(rep)
+            pngs += [p for p in rep.get("pngs", []) if (docs / p).exists()]
+    if reps:
+        write_results_block(docs / "RESULTS.md", SERVICE_BLOCK, service_markdown(reps, pngs))
 
 
 def _update_docs(docs: Path, out: Path) -> None:

@@ -29,11 +29,12 @@ def test_fresh_inputs_drive(feeder: Feeder) -> None:
 def test_stale_input_stops_the_chair(feeder: Feeder, missing: str) -> None:
     for _ in range(40):
         feeder.tick(v=0.5)
-    kw = {missing: False}
     out = None
     # 0.5 s timeout at 20 Hz: still driving at first, stopped once the input is older.
     for i in range(15):
-        out = feeder.tick(v=0.5, **kw)
+        out = feeder.tick(
+            v=0.5, user=missing != "user", dets=missing != "dets", odom=missing != "odom"
+        )
         if i < 8:
             assert out.command.v_mps > 0.0
     assert out is not None

@@ -153,9 +153,12 @@ def test_results_section_replaces_only_its_own_part(tmp_path) -> None:
     assert p.read_text() == f"head\n{RESULTS_BEGIN}\nnew\n{RESULTS_END}\ntail\n"
 
 
-def test_service_detections_are_refused_for_now(capsys) -> None:
-    assert main(["door", "--detections", "service", "--no-progress"]) == 2
-    assert "DetectionSource" in capsys.readouterr().err
+def test_service_detections_need_recognition(capsys) -> None:
+    """Shared control alone uses no detections: service mode refuses it before starting."""
+    with pytest.raises(SystemExit) as exc:
+        main(["door", "--detections", "service", "--no-recognition", "--no-progress"])
+    assert exc.value.code == 2
+    assert "needs recognition" in capsys.readouterr().err
 
 
 @pytest.mark.slow
