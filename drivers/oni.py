@@ -18,6 +18,9 @@ The format, as far as this module uses it (all integers little-endian):
   count, u64 min and max timestamps, u64 seek-table position), Int/Real/General property (name,
   u32 size, value: i64, f64 or bytes), NodeDataBegin, NewData (u64 timestamp in µs, u32 frame
   number, payload = one compressed frame), SeekTable, NodeRemoved, End.
+- OpenNI2's recorder renumbers frames from 1 and restarts each stream's clock at 0 on that
+  stream's first recorded frame, so depth and color pair by equal recorded time (as OpenNI2's
+  own player would deliver them); the offset between the streams' first frames is not kept.
 - Codecs: ``NONE`` (raw pixels), ``16zP``/``16z`` and ``16zT`` (delta coding of 16-bit depth, the
   latter over a table of the distinct values that precedes the stream), ``JPEG`` (color).
 """
@@ -107,6 +110,7 @@ class OniStream:
     codec: str
     properties: dict[str, Any] = field(default_factory=dict)
     frames: list[OniFrameRef] = field(default_factory=list)
+    declared_frames: int | None = None
 
     @property
     def width(self) -> int:
@@ -351,6 +355,9 @@ class OniFile:
                 raise OniError(f"{where}: NodeAdded record too short")
             node_type, codec_raw = struct.unpack_from("<I4s", fields, p)
             codec = codec_raw.rstrip(b"\x00").decode("latin-1")
+            declared = None
+            if rtype != NODE_ADDED_1_0_0_4 and p + 12 <= len(fields):
+                (declared,) = struct.unpack_from("<I", fields, p + 8)
             old = self.streams.get(node)
             self.streams[node] = OniStream(
                 node_id=node,
@@ -359,6 +366,8 @@ class OniFile:
                 codec=codec,
                 properties=old.properties if old else {},
                 frames=old.frames if old else [],
+                # The recorder writes 0xFFFFFFFF until it is stopped.
+                declared_frames=declared if declared != 0xFFFFFFFF else None,
             )
             return
         if rtype in (INT_PROPERTY, REAL_PROPERTY, STRING_PROPERTY, GENERAL_PROPERTY):

@@ -257,8 +257,8 @@ class OpenNI2Source(RgbdSource):
 
     Frames of a recording are stamped with the recorded timing: ``stamp_ns`` is the wall
     clock when a pass over the file (a start, a loop, a seek) began plus the recorded time
-    since that pass's first frame, so stamps are fresh in real time and their spacing is the
-    recorded one in every mode.
+    since that pass's first frame (never before the previous frame), so stamps are fresh in
+    real time and their spacing within a pass is the recorded one in every mode.
     """
 
     def __init__(
@@ -300,6 +300,7 @@ class OpenNI2Source(RgbdSource):
         self._pass_wall_ns = 0
         self._pass_mono = 0.0
         self._pass_rec_us = 0
+        self._last_stamp_ns = 0
 
     @property
     def rate_hz(self) -> float | None:
@@ -310,6 +311,20 @@ class OpenNI2Source(RgbdSource):
     def __len__(self) -> int:
         """Paired frames in the recording (0 for a device or before connect)."""
         return len(self._oni.pairs) if self._oni is not None else 0
+
+    def __enter__(self) -> OpenNI2Source:
+        self.connect()
+        return self
+
+    @property
+    def recorded_stamps_us(self) -> list[int]:
+        """Recordings: the recorded depth stamp of every pair, in playback order, µs."""
+        return [d.timestamp_us for d, _ in self._oni.pairs] if self._oni is not None else []
+
+    @property
+    def codecs(self) -> tuple[str, str] | None:
+        """Recordings: the (depth, color) codecs, e.g. ("16zT", "JPEG")."""
+        return (self._oni.depth.codec, self._oni.color.codec) if self._oni is not None else None
 
     def _load_calibration(self) -> dict[str, Any] | None:
         if self.calibration is None:
@@ -384,7 +399,9 @@ class OpenNI2Source(RgbdSource):
         if not 0 <= index < n:
             raise DriverError(f"{self.oni_file}: seek to {index} outside 0..{n - 1}")
         self._i = index
-        self._pass_wall_ns = time.time_ns()
+        # A new pass never stamps before the last frame (fast playback runs ahead of the clock).
+        after_last = self._last_stamp_ns + int(1e9 / self._oni.fps) if self._last_stamp_ns else 0
+        self._pass_wall_ns = max(time.time_ns(), after_last)
         self._pass_mono = time.monotonic()
         self._pass_rec_us = self._oni.pairs[index][0].timestamp_us
 
@@ -455,7 +472,8 @@ class OpenNI2Source(RgbdSource):
             if delay > 0:
                 time.sleep(delay)
         self.recorded_us = rec_us
-        return self._frame(self._pass_wall_ns + since_us * 1000, color.tobytes(), depth.tobytes())
+        self._last_stamp_ns = self._pass_wall_ns + since_us * 1000
+        return self._frame(self._last_stamp_ns, color.tobytes(), depth.tobytes())
 
     def disconnect(self) -> None:
         if self._oni is not None:
