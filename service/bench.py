@@ -9,6 +9,7 @@ BENCHES = {
     "2d": "service.vision2d.bench",
     "3d": "service.vision3d.bench",
     "pipeline": "service.bench_pipeline",
+    "cluster": "service.bench_cluster",
     # Imported only when asked for: the service does not depend on the clients.
     "controller": "clients.controller.bench",
 }

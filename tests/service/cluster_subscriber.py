@@ -10,6 +10,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 import zenoh
@@ -38,6 +39,7 @@ def main() -> int:
                 "k": "det",
                 "seq": ds.seq,
                 "stamp": ds.stamp_ns,
+                "latency_ms": (time.time_ns() - ds.stamp_ns) / 1e6,
                 "dets": [[d.label, d.id] for d in ds.detections],
             }
         )

@@ -308,3 +308,33 @@ def test_two_hosts_in_network_namespaces(
         )
     listed = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
     assert ns_a not in listed and ns_b not in listed, "namespaces cleaned up"
+
+
+def _bench(model: Path, recording: Path, out: Path, *extra: str) -> dict[str, Any]:
+    from service.bench_cluster import main
+
+    args = ["--out", str(out), "--model", str(model), "--recording", str(recording)]
+    assert main([*args, "--log-level", "WARNING", *extra]) == 0
+    r: dict[str, Any] = json.loads((out / "cluster.json").read_text())
+    one, two = r["runs"]
+    assert one["members"] == 1 and two["members"] == 2
+    assert one["ordered"] and two["ordered"]
+    assert one["fps_out"] > 0 and set(one["per_member_fps"]) == {"m-a"}
+    assert set(two["per_member_fps"]) == {"m-a", "m-b"}
+    assert all(v > 0 for v in two["per_member_fps"].values()), two
+    assert "taskset" in r["note"] and r["machine"]["load_before"]
+    return r
+
+
+def test_bench_cluster_quick(room_model: Path, room_recording: Path, tmp_path: Path) -> None:
+    _bench(room_model, room_recording, tmp_path / "bench", "--quick")
+
+
+@pytest.mark.slow
+def test_bench_cluster_full_on_two_namespaces(
+    room_model: Path, room_recording: Path, tmp_path: Path
+) -> None:
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root (ip netns add)")
+    r = _bench(room_model, room_recording, tmp_path / "bench", "--netns", "--duration", "30")
+    assert r["transport"].startswith("veth")
