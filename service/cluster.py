@@ -533,7 +533,7 @@ class Cluster:
             new[0] if new else None,
             ",".join(sorted(departed)) or "-",
         )
-        if departed and self.me in new:
+        if departed:
             self._take_over(departed, new)
         if self.leader and not was:
             log.info(
@@ -546,7 +546,10 @@ class Cluster:
 
     def _take_over(self, departed: set[str], members: tuple[str, ...]) -> None:
         now = time.time_ns()
+        # Every member moves the bookkeeping on; only members process (a joining one does not).
         todo = self.sequencer.reassign(departed, members, now, self._max_age_ns)
+        if self.me not in members:
+            return
         mine = {seq for seq, who in todo if who == self.me}
         with self._lock:
             frames = {seq: p for seq, stamp, p in self._ring if now - stamp <= self._max_age_ns}
