@@ -272,7 +272,8 @@ def markdown(r: dict[str, Any], command: str) -> str:
             f"| period p50 / p95 / p99 / max | {p['p50']:.1f} / {p['p95']:.1f} / "
             f"{p['p99']:.1f} / {p['max']:.1f} ms |",
             f"| overruns (tick ended past its slot) | {r['overruns']} |",
-            f"| periods > 1.5 × 50 ms | {r['periods_over_1p5x']} |",
+            f"| periods > 1.5 × {1e3 / r['rate_hz_configured']:.0f} ms | "
+            f"{r['periods_over_1p5x']} |",
             f"| compute per tick p50 / p95 / max | {c['p50']:.2f} / {c['p95']:.2f} / "
             f"{c['max']:.2f} ms |",
             f"| node process CPU | {100 * r['cpu_s_node_process'] / r['duration_s']:.0f} % "

@@ -237,14 +237,20 @@ def plot_task(
                 label="ideal final position (footprint centre)",
             )
         )
-    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    one = len(modes) == 1
+    fig.legend(handles=handles, loc="lower center", ncol=2 if one else 4, fontsize=8, frameon=False)
     names = {"door": "Door passing", "desk": "Desk docking", "bed": "Bed accosting"}
+    both = "" if one else ", the same for both"
     fig.suptitle(
-        f"{names[task]}: {len(specs)} randomized starts, the same for both "
+        f"{names[task]}: {len(specs)} randomized starts{both}\n"
+        "(chair 1.10 × 0.90 m, paths of the footprint centre)"
+        if one
+        else f"{names[task]}: {len(specs)} randomized starts{both} "
         "(chair 1.10 × 0.90 m, paths of the footprint centre)",
         fontsize=11,
     )
-    fig.tight_layout(rect=(0, 0.95 / fig_h, 1, 1 - 0.35 / fig_h))
+    bottom = (1.4 if one else 0.95) / fig_h
+    fig.tight_layout(rect=(0, bottom, 1, 1 - (0.6 if one else 0.35) / fig_h))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)

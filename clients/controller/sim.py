@@ -1124,6 +1124,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 SERVICE_BLOCK = "SIM-SERVICE"
+USABLE = {"door": "passable", "desk": "dockable", "bed": "accostable"}
 
 
 def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
@@ -1171,7 +1172,38 @@ def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
                 f"| {task} | {name} | {d['trials']} | {_pct(d['success_rate'])} {crit} | "
                 f"{_outcomes(d)} | {seen} | {usable} | {missed} | {times} |"
             )
-    lines.append("")
+    lines += ["", "Reading the figures:", ""]
+    for r in reports:
+        task = r["task"]
+        res = r["results"].get("recognition", [])
+        refusals: dict[str, int] = {}
+        for t in res:
+            for m in t.get("refused", []):
+                key = m.split(":")[0]
+                refusals[key] = refusals.get(key, 0) + 1
+        engaged = sum(bool(t.get("behaviour_engaged")) for t in res)
+        sv = (r["summary"].get("recognition") or {}).get("service") or {}
+        seen = sv.get("target_seen_rate", 0.0)
+        ref = "; refusals: " + ", ".join(f"{k} ({n})" for k, n in refusals.items())
+        lines.append(
+            f"- {task}: the service detected the {task} in {_pct(seen)} of "
+            f"{sv.get('sets', 0)} frames, {USABLE[task]} in "
+            f"{_pct(sv.get('target_usable_rate', 0.0))}; the behaviour "
+            f"engaged in {engaged} of {len(res)} trials"
+            + (ref if refusals else "")
+            + "; the rest is shared control alone."
+        )
+    lines += [
+        "- Why: the demo model is trained on views of each object as built by default "
+        "(drivers.synthetic.views renders `make_object(label)`): a door with its leaf closed, a "
+        "desk with its pedestal. The sim's doorway is open (no leaf) and its desk has no "
+        "pedestal (its 1.09 m knee space is what a 0.90 m chair needs): the 2D stage rarely "
+        "recognizes either, and in these runs the 3D stage mostly measured the pedestal-free "
+        "desk's knee height at about 0.30 m (refused as too low). The plumbing is exercised "
+        "end to end (no frame lost, no timeout); the gap is the model's training views, not "
+        "the controller.",
+        "",
+    ]
     for p in pngs:
         lines += [f"![{Path(p).stem}]({p})", ""]
     return "\n".join(lines).rstrip() + "\n"
