@@ -207,6 +207,7 @@ def end_to_end(
         "cpu_percent": cpu,
         "rss_mb_peak": rss_peak,
         "errors": m1.errors,
+        "service_stages": {k: v.model_dump() for k, v in sorted(m1.stages.items())},
     }
 
 

@@ -41,11 +41,12 @@ class Pipeline:
     """Recognition, detection, extraction and estimation for one frame.
 
     Args:
-        recognizer: the 2D module (features → BoF → multi-view verification).
+        recognizer: the 2D module (features → BoF → multi-view verification); None for a
+            pipeline that only runs the 3D stage of 2D results it is given (the tracked path).
         config: pipeline options.
     """
 
-    def __init__(self, recognizer: Detector2D, config: PipelineConfig | None = None) -> None:
+    def __init__(self, recognizer: Detector2D | None, config: PipelineConfig | None = None) -> None:
         from service.vision3d.locate import LocateConfig
 
         self.recognizer = recognizer
@@ -62,6 +63,8 @@ class Pipeline:
     def detect_2d(self, frame: RgbdFrame, timings: dict[str, float]) -> list[Any]:
         """The 2D stage: every trained object verified in the color image."""
         stage: dict[str, float] = {}
+        if self.recognizer is None:
+            raise RuntimeError("this pipeline has no 2D model (it only runs the 3D stage)")
         dets = self.recognizer.detect(frame.color_array(), timings=stage)
         for k, v in stage.items():
             timings[f"2d.{k}"] = v
@@ -102,6 +105,21 @@ class Pipeline:
             dets2d = self.detect_2d(frame, timings)
             prepared, t_prep = self._timed_prepare(frame) if dets2d else (None, 0.0)
         timings["3d.prepare"] = t_prep
+        return self.finish(frame, dets2d, timings, t0, executor, prepared)
+
+    def finish(
+        self,
+        frame: RgbdFrame,
+        dets2d: list[Any],
+        timings: dict[str, float],
+        t0: float,
+        executor: Executor | None = None,
+        prepared: Any = None,
+    ) -> DetectionSet:
+        """The 3D stage of a frame's 2D results, and the frame's DetectionSet."""
+        if dets2d and prepared is None:
+            prepared, timings["3d.prepare"] = self._timed_prepare(frame)
+        timings.setdefault("3d.prepare", 0.0)
         t3 = time.perf_counter()
         detections: list[Detection] = []
         if dets2d:
@@ -128,3 +146,37 @@ class Pipeline:
         t = time.perf_counter()
         prepared = self.prepare_3d(frame)
         return prepared, (time.perf_counter() - t) * 1e3
+
+
+class TrackedPipeline:
+    """The per-frame fast path: recognized objects carried by optical flow, then the 3D stage.
+
+    Full recognition runs elsewhere (another process, a few frames behind) and hands its
+    results to :meth:`recognized`; :meth:`process` runs on every frame in order and costs the
+    tracking (a few ms) plus the 3D stage of the objects in view.
+
+    Args:
+        pipeline: the full pipeline (its 3D stage and configuration are reused).
+        tracker: the optical-flow tracker (``service.vision2d.quadtrack.QuadTracker``).
+    """
+
+    def __init__(self, pipeline: Pipeline, tracker: Any = None) -> None:
+        from service.vision2d.quadtrack import QuadTracker
+
+        self.pipeline = pipeline
+        self.tracker = tracker if tracker is not None else QuadTracker()
+
+    def recognized(self, seq: int, detections: list[Any]) -> None:
+        """A recognition result of frame ``seq`` (an earlier or the latest processed frame)."""
+        self.tracker.recognized(seq, detections)
+
+    def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
+        """Carry the live objects into this frame and locate them in 3D."""
+        from service.vision2d.quadtrack import as_dicts
+
+        t0 = time.perf_counter()
+        tracks = self.tracker.step(frame.seq, frame.color_array())
+        dets2d = as_dicts(tracks)[: self.pipeline.config.max_objects]
+        t1 = time.perf_counter()
+        timings: dict[str, float] = {"2d.track": (t1 - t0) * 1e3}
+        return self.pipeline.finish(frame, dets2d, timings, t0, executor)

@@ -16,10 +16,10 @@ from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from schemas import keys
 from schemas.detections import Detection, DetectionSet, Metrics, StageStats
@@ -29,10 +29,17 @@ from service.cluster import Cluster, ClusterConfig
 from service.pipeline import PipelineConfig
 from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from service.tracking import Tracker, TrackerConfig
+from service.vision2d.quadtrack import QuadTrackerConfig
 
 log = logging.getLogger(__name__)
 
 TAG_READY, TAG_RESULT, TAG_ERROR = b"O", b"R", b"E"
+#: A recognition result (recognizer → parent → tracker); never the first byte of a frame
+#: payload, which is a msgpack map (0x80–0x8f, 0xde, 0xdf).
+TAG_RECOGNIZED = b"K"
+#: Jobs: the parent sends one of these, then the frame payload as the next message.
+JOB_FULL, JOB_TRACK, JOB_RECOGNIZE = b"F", b"T", b"R"
+Role = Literal["full", "track", "recognize"]
 
 
 class ServeConfig(BaseModel):
@@ -56,12 +63,44 @@ class ServeConfig(BaseModel):
     simulate_work_ms: float = Field(
         default=0.0, ge=0, description="Extra work per frame, ms (load tests only)."
     )
+    mode: Literal["auto", "tracked", "full"] = Field(
+        default="auto",
+        description=(
+            "tracked: one worker carries recognized objects from frame to frame (optical flow) "
+            "and runs the 3D stage on every frame; the others recognize the newest frame "
+            "whenever they are free. full: every worker runs the whole pipeline on a frame. "
+            "auto: tracked with 2 workers or more, else full."
+        ),
+    )
+    recognition_hz: float = Field(
+        default=0.0, ge=0, description="tracked mode: recognitions per second at most (0: free)."
+    )
+    recognizer_nice: int = Field(
+        default=5, ge=0, le=19, description="tracked mode: niceness of recognizer processes."
+    )
+    quadtrack: QuadTrackerConfig = Field(default_factory=QuadTrackerConfig)
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     cluster: ClusterConfig = Field(
         default_factory=ClusterConfig,
         description="Scale-out: share the camera's frames with other members (service/cluster.py).",
     )
+
+    @property
+    def effective_mode(self) -> Literal["tracked", "full"]:
+        """The mode that runs (``auto`` resolved)."""
+        if self.mode == "auto":
+            return "tracked" if self.workers >= 2 else "full"
+        return self.mode
+
+    @model_validator(mode="after")
+    def _tracked_needs_two(self) -> ServeConfig:
+        if self.mode == "tracked" and self.workers < 2:
+            raise ValueError(
+                "mode 'tracked' needs workers >= 2 (one tracks, the others recognize); "
+                "use mode 'full' for a single worker"
+            )
+        return self
 
     @classmethod
     def load(cls, path: Path | None) -> ServeConfig:
@@ -95,18 +134,38 @@ def _limit_threads() -> None:
         pass
 
 
-def worker_main(conn: Any, model_dir: str, config_json: str, index: int) -> None:
-    """Child process: load the pipeline, then process frames sent as wire payloads."""
+def worker_main(
+    conn: Any, model_dir: str, config_json: str, index: int, role: Role = "full"
+) -> None:
+    """Child process: load the pipeline, then process frames sent as wire payloads.
+
+    Each frame comes as two messages, a job letter then the payload: ``JOB_FULL`` answers
+    with the frame's DetectionSet (the whole pipeline), ``JOB_TRACK`` with the tracked fast
+    path's, ``JOB_RECOGNIZE`` with the 2D recognition result (``TAG_RECOGNIZED``). Recognition
+    results for the tracker come as one ``TAG_RECOGNIZED`` message. An empty message stops.
+    Roles: ``track`` holds no 2D model (tracking and 3D only); ``recognize`` is niced so the
+    per-frame path goes first, and runs full frames while the tracker is being replaced.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts us down
-    from service.pipeline import Pipeline
+    from service.pipeline import Pipeline, TrackedPipeline
+    from service.vision2d.quadtrack import QuadTracker
 
     config = ServeConfig.model_validate_json(config_json)
     _limit_threads()
+    if role == "recognize" and config.recognizer_nice:
+        with contextlib.suppress(OSError):
+            os.nice(config.recognizer_nice)  # the per-frame path goes first
     try:
-        pipeline = Pipeline.from_model(model_dir, config.pipeline)
+        # The tracking worker never recognizes: it does not need (nor hold) the 2D model.
+        pipeline = (
+            Pipeline(None, config.pipeline)
+            if role == "track"
+            else Pipeline.from_model(model_dir, config.pipeline)
+        )
     except Exception as exc:
         conn.send_bytes(TAG_ERROR + json.dumps({"kind": "model", "error": str(exc)}).encode())
         return
+    tracked = TrackedPipeline(pipeline, QuadTracker(config.quadtrack))
     executor = (
         ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 else None
     )
@@ -119,10 +178,35 @@ def worker_main(conn: Any, model_dir: str, config_json: str, index: int) -> None
         if not msg:
             return
         try:
+            if msg[:1] == TAG_RECOGNIZED:
+                rec = json.loads(msg[1:])
+                tracked.recognized(int(rec["seq"]), rec["detections"])
+                continue
+            job, msg = msg, conn.recv_bytes()
             frame = decode(msg, RgbdFrame)
             if config.simulate_work_ms:
                 time.sleep(config.simulate_work_ms / 1e3)
-            result = pipeline.process(frame, executor)
+            if job == JOB_RECOGNIZE:
+                timings: dict[str, float] = {}
+                t = time.perf_counter()
+                dets = pipeline.detect_2d(frame, timings)
+                timings["2d.total"] = (time.perf_counter() - t) * 1e3
+                body = {
+                    "seq": frame.seq,
+                    "detections": [
+                        {
+                            "label": d.label,
+                            "score": float(d.score),
+                            "corners_px": np.asarray(d.corners_px, float).tolist(),
+                            "inliers": int(d.inliers),
+                        }
+                        for d in dets
+                    ],
+                    "timings_ms": timings,
+                }
+                conn.send_bytes(TAG_RECOGNIZED + json.dumps(body).encode())
+                continue
+            result = (tracked if job == JOB_TRACK else pipeline).process(frame, executor)
             conn.send_bytes(TAG_RESULT + encode(result))
         except Exception as exc:  # a bug on one frame must not kill the worker
             log.exception("event=frame_failed worker=%d", index)
@@ -138,6 +222,7 @@ class WorkerHandle:
     index: int
     proc: Any
     conn: Any
+    role: Role = "full"
     ready: bool = False
     ticket: int | None = None
     sent_at: float = 0.0
@@ -196,6 +281,8 @@ class PerceptionService:
         self.pending: deque[Pending] = deque()
         self._latest: dict[str, Detection] = {}
         self._ticket = 0
+        self._last_seq = 0
+        self._last_keyframe = 0.0
         self._ctx = mp.get_context("spawn")
         self._stop = asyncio.Event()
         self._idle = asyncio.Event()
@@ -205,20 +292,51 @@ class PerceptionService:
 
     # -- workers -----------------------------------------------------------------------------
 
+    def role_of(self, index: int) -> Role:
+        """Worker 0 tracks and the others recognize (tracked mode); else all run everything."""
+        if self.config.effective_mode == "full":
+            return "full"
+        return "track" if index == 0 else "recognize"
+
     def _spawn(self, index: int) -> WorkerHandle:
         parent, child = self._ctx.Pipe(duplex=True)
+        role = self.role_of(index)
         proc = self._ctx.Process(
             target=worker_main,
             name=f"perception-worker-{index}",
             daemon=True,
-            args=(child, str(self.config.model), self.config.model_dump_json(), index),
+            args=(child, str(self.config.model), self.config.model_dump_json(), index, role),
         )
         proc.start()
         child.close()
-        w = WorkerHandle(index=index, proc=proc, conn=parent)
+        w = WorkerHandle(index=index, proc=proc, conn=parent, role=role)
         self._loop.add_reader(parent.fileno(), self._on_worker_readable, w)
-        log.info("event=worker_start index=%d pid=%d", index, proc.pid)
+        log.info("event=worker_start index=%d role=%s pid=%d", index, role, proc.pid)
         return w
+
+    def _on_recognized(self, w: WorkerHandle, msg: bytes) -> None:
+        """A recognizer's result: to the tracking worker (in the pipe's order), and stats."""
+        w.ticket = None
+        self._idle.set()
+        try:
+            body = json.loads(msg[1:])
+            seq = int(body["seq"])
+            timings = body.get("timings_ms", {})
+        except (ValueError, KeyError, TypeError) as exc:
+            self.stats.errors["worker_result"] += 1
+            log.error("event=bad_recognition error=%r", str(exc))
+            return
+        # Recognizer stages in the metrics; "lag_frames" is in frames, not milliseconds.
+        values = {f"recognize.{k.removeprefix('2d.')}": float(v) for k, v in timings.items()}
+        values["recognize.lag_frames"] = float(self._last_seq - seq)
+        for k, v in values.items():
+            self.stats.stages.setdefault(k, deque(maxlen=600)).append(v)
+        for t in self.workers:
+            if t.role == "track" and t.ready:
+                try:
+                    t.conn.send_bytes(msg)
+                except (BrokenPipeError, OSError):
+                    self._worker_lost(t, "pipe")
 
     def _on_worker_readable(self, w: WorkerHandle) -> None:
         try:
@@ -236,6 +354,9 @@ class PerceptionService:
             self._idle.set()
             if all(x.ready for x in self.workers):
                 notify_ready(f"serving with {len(self.workers)} workers")
+            return
+        if tag == TAG_RECOGNIZED:
+            self._on_recognized(w, msg)
             return
         ticket, w.ticket = w.ticket, None
         self._idle.set()
@@ -334,10 +455,21 @@ class PerceptionService:
 
     # -- main loop ---------------------------------------------------------------------------
 
+    def _next_worker(self) -> tuple[WorkerHandle | None, bytes]:
+        """Who processes the next published frame, and with which job (None: all busy)."""
+        idle = [w for w in self.workers if w.ready and w.ticket is None]
+        if self.config.effective_mode == "full":
+            return (idle[0] if idle else None), JOB_FULL
+        tracker = next((w for w in self.workers if w.role == "track"), None)
+        if tracker is not None and tracker.ready:
+            return (tracker if tracker.ticket is None else None), JOB_TRACK
+        # The tracker is being replaced: recognizers run whole frames meanwhile.
+        return (idle[0] if idle else None), JOB_FULL
+
     async def _dispatch(self, slot: Any) -> None:
         while not self._stop.is_set():
-            idle = [w for w in self.workers if w.ready and w.ticket is None]
-            if not idle:
+            w, job = self._next_worker()
+            if w is None:
                 self._idle.clear()
                 await self._idle.wait()
                 continue
@@ -357,14 +489,38 @@ class PerceptionService:
                 self.stats.stale += 1
                 log.debug("event=stale_frame seq=%d age_ms=%.0f", frame.seq, age_ms)
                 continue
-            w = idle[0]
+            w, job = self._next_worker()  # again: workers may have changed while we waited
+            if w is None:
+                self.stats.errors["no_worker"] += 1
+                continue
             self._ticket += 1
             w.ticket, w.sent_at = self._ticket, time.monotonic()
             self.pending.append(Pending(self._ticket, frame.seq, frame.stamp_ns))
+            self._last_seq = frame.seq
             try:
+                w.conn.send_bytes(job)
                 w.conn.send_bytes(payload)
             except (BrokenPipeError, OSError):
                 self._worker_lost(w, "pipe")
+            if job == JOB_TRACK:
+                self._maybe_recognize(payload)
+
+    def _maybe_recognize(self, payload: bytes) -> None:
+        """tracked mode: the newest frame to a free recognizer (at most recognition_hz)."""
+        now = time.monotonic()
+        hz = self.config.recognition_hz
+        if hz and now - self._last_keyframe < 1.0 / hz:
+            return
+        for r in self.workers:
+            if r.role == "recognize" and r.ready and r.ticket is None:
+                r.ticket, r.sent_at = 0, now  # busy; 0 is no publication ticket
+                self._last_keyframe = now
+                try:
+                    r.conn.send_bytes(JOB_RECOGNIZE)
+                    r.conn.send_bytes(payload)
+                except (BrokenPipeError, OSError):
+                    self._worker_lost(r, "pipe")
+                return
 
     async def _housekeeping(self, slot: Any) -> None:
         metrics_pub = self.session.declare_publisher(keys.metrics(self.robot))
@@ -453,9 +609,10 @@ class PerceptionService:
             lambda payload, _key: self._on_frame_payload(payload, slot),
         )
         log.info(
-            "event=serve_start robot=%s workers=%d model=%s",
+            "event=serve_start robot=%s workers=%d mode=%s model=%s",
             self.robot,
             self.config.workers,
+            self.config.effective_mode,
             self.config.model,
         )
         tasks = [
@@ -522,6 +679,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, help="worker processes (default 2)")
     ap.add_argument("--max-age-ms", type=float, help="skip frames older than this (500)")
     ap.add_argument(
+        "--pipeline-mode",
+        choices=("auto", "tracked", "full"),
+        help="tracked: recognize when free, track every frame; full: every frame; "
+        "auto (default): tracked with 2+ workers",
+    )
+    ap.add_argument(
         "--cluster",
         action="store_true",
         default=None,
@@ -543,6 +706,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             "robot": args.robot,
             "workers": args.workers,
             "max_age_ms": args.max_age_ms,
+            "mode": args.pipeline_mode,
         }.items()
         if v is not None
     }
