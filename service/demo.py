@@ -193,8 +193,10 @@ def summary(view: ConsoleView, duration_s: float) -> str:
         kh = np.median([d.desk.knee_height_m for d in desks if d.desk is not None])
         kw = np.median([d.desk.knee_width_m for d in desks if d.desk is not None])
         dock = sum(1 for d in desks if d.desk is not None and d.desk.dockable) / len(desks)
-        lines.append(f"desk knee clearance (median): {kw:.2f} m wide × {kh:.2f} m high, "
-                     f"dockable in {dock:.0%} of frames")
+        lines.append(
+            f"desk knee clearance (median): {kw:.2f} m wide × {kh:.2f} m high, "
+            f"dockable in {dock:.0%} of frames"
+        )
     return "\n".join(lines)
 
 
