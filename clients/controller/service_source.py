@@ -100,8 +100,7 @@ class ServiceLink:
     Args:
         model: 2D model directory for `perception serve --model`.
         log_path: where the service's output goes.
-        workers: service worker processes (lockstep keeps one frame in flight, so one would do;
-            two is the service's default and what every version of `serve` accepts).
+        workers: service worker processes (lockstep keeps one frame in flight: one does).
         robot: robot id (key prefix).
         ready_timeout_s: how long to wait for the service's liveliness.
         serve_args: extra `perception serve` options (e.g. a config file).
@@ -111,7 +110,7 @@ class ServiceLink:
         self,
         model: Path,
         log_path: Path,
-        workers: int = 2,
+        workers: int = 1,
         robot: str = keys.DEFAULT_ROBOT,
         ready_timeout_s: float = 120.0,
         serve_args: list[str] | None = None,
@@ -150,6 +149,10 @@ class ServiceLink:
             robot,
             "--connect",
             self.endpoint,
+            # Every frame through the whole pipeline: the tracked mode recognizes only when a
+            # worker is free, which would make the results depend on machine speed.
+            "--pipeline-mode",
+            "full",
             "--log-level",
             "WARNING",
             *(serve_args or []),

@@ -1137,7 +1137,7 @@ def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
         + "`; `".join(r["command"] for r in reports)
         + "`. Every 5 Hz detection frame is rendered at the chair's pose by the synthetic driver "
         "(Kinect v1 noise, the sim's camera mount) and run through a real `perception serve` "
-        "(two workers, model `"
+        "(the full pipeline on every frame, model `"
         + str(Path(reports[0].get("model") or "?").name)
         + "`: the demo's) over Zenoh on loopback, in lockstep: the sim waits for each frame's "
         "DetectionSet (a set not back within the frame timeout counts as missed), so the "
