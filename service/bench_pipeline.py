@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import logging
 import signal
@@ -101,9 +102,20 @@ def stage_costs(
 
 
 def end_to_end(
-    model: Path, recording: Path, duration_s: float, rate_hz: float | None, workers: int
+    model: Path,
+    recording: Path,
+    duration_s: float,
+    rate_hz: float | None,
+    workers: int,
+    mode: str = "auto",
+    warmup_s: float = 3.0,
 ) -> dict[str, Any]:
-    """Replay → ``perception serve`` → this process's subscriber, all real processes."""
+    """Replay → ``perception serve`` → this process's subscriber, all real processes.
+
+    The subscriber keeps every DetectionSet of the measured window (for the accuracy check)
+    and the latency capture → reception; RSS of the service (all its processes) is sampled
+    every second.
+    """
     import subprocess
     import sys
 
@@ -115,13 +127,16 @@ def end_to_end(
     hub = f"tcp/127.0.0.1:{free_port()}"
     session = zenoh.open(zenoh_config(listen=[hub]))
     lat: list[float] = []
+    sets: list[DetectionSet] = []
     metrics: list[Metrics] = []
     lock = threading.Lock()
 
     def on_sets(sample: Any) -> None:
         ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
+        now = time.time_ns()
         with lock:
-            lat.append((time.time_ns() - ds.stamp_ns) / 1e6)
+            lat.append((now - ds.stamp_ns) / 1e6)
+            sets.append(ds)
 
     def on_metrics(sample: Any) -> None:
         with lock:
@@ -141,6 +156,8 @@ def end_to_end(
             str(model),
             "--workers",
             str(workers),
+            "--pipeline-mode",
+            mode,
             "--max-age-ms",
             "1000",
             *common,
@@ -160,21 +177,25 @@ def end_to_end(
         capture = subprocess.Popen(
             [*exe, "capture", "replay", str(recording), *rate, "--loop", *common]
         )
-        time.sleep(3.0)  # warm-up: first frames, caches
+        time.sleep(warmup_s)  # warm-up: first frames, first recognitions, caches
         with lock:
             lat.clear()
+            sets.clear()
             m0 = metrics[-1] if metrics else None
         cpu0 = _cpu_seconds(serve.pid)
+        cap0 = _cpu_seconds(capture.pid)
         t0 = time.monotonic()
-        rss_peak = 0.0
+        rss: list[float] = []
         while time.monotonic() - t0 < duration_s:
             time.sleep(1.0)
-            rss_peak = max(rss_peak, _rss_mb(serve.pid))
+            rss.append(_rss_mb(serve.pid))
         elapsed = time.monotonic() - t0
         cpu = (_cpu_seconds(serve.pid) - cpu0) / elapsed * 100.0
+        cpu_capture = (_cpu_seconds(capture.pid) - cap0) / elapsed * 100.0
         with lock:
             m1 = metrics[-1] if metrics else None
             latency = list(lat)
+            window = list(sets)
         capture.send_signal(signal.SIGINT)
         capture.wait(timeout=15)
     finally:
@@ -183,32 +204,127 @@ def end_to_end(
             serve.wait(timeout=20)
         except subprocess.TimeoutExpired:
             serve.kill()
-        for s in subs:
-            s.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
     if m0 is None or m1 is None:
         raise RuntimeError("the service published no metrics")
     frames_in = m1.frames_in - m0.frames_in
     frames_out = m1.frames_out - m0.frames_out
     arr = np.asarray(latency or [np.nan])
+    seqs = [ds.seq for ds in window]
+    n_obj = np.bincount([min(len(ds.detections), 4) for ds in window], minlength=5)
+    k = max(1, len(rss) // 6)
     return {
         "rate_hz": rate_hz,
         "workers": workers,
+        "mode": mode,
         "duration_s": elapsed,
         "fps_in": frames_in / elapsed,
         "fps_out": frames_out / elapsed,
         "dropped": m1.dropped - m0.dropped,
         "stale": m1.stale - m0.stale,
+        "received_sets": len(window),
+        "seq_gaps": int(sum(1 for a, b in itertools.pairwise(seqs) if b != a + 1)),
+        "out_of_order": int(sum(1 for a, b in itertools.pairwise(seqs) if b <= a)),
         "latency_ms": {
             "p50": float(np.nanpercentile(arr, 50)),
             "p95": float(np.nanpercentile(arr, 95)),
             "p99": float(np.nanpercentile(arr, 99)),
+            "max": float(np.nanmax(arr)),
         },
+        "detections_per_frame": {str(i): int(c) for i, c in enumerate(n_obj) if c},
         "cpu_percent": cpu,
-        "rss_mb_peak": rss_peak,
+        "cpu_percent_capture": cpu_capture,
+        "rss_mb_peak": max(rss) if rss else float("nan"),
+        "rss_mb_first": float(np.mean(rss[:k])) if rss else float("nan"),
+        "rss_mb_last": float(np.mean(rss[-k:])) if rss else float("nan"),
         "errors": m1.errors,
         "service_stages": {k: v.model_dump() for k, v in sorted(m1.stages.items())},
+        "_sets": window,
+        "_latency": latency,
     }
+
+
+def tracked_stage_costs(
+    model: Path, recording: Path, frames: int, recognize_every: int = 6
+) -> dict[str, Any]:
+    """Per-stage time of the tracked per-frame path, one core (recognition not timed).
+
+    The recognition of frame k is handed over before frame k + recognize_every, as the
+    recognizer process does in the service (there it runs on the other core).
+    """
+    from drivers.replay import ReplaySource
+    from service.pipeline import Pipeline, TrackedPipeline
+
+    pipeline = Pipeline.from_model(model)
+    tracked = TrackedPipeline(Pipeline(None, pipeline.config))
+    per_stage: dict[str, list[float]] = {}
+    wall: list[float] = []
+    n_objects: list[int] = []
+    pending: list[tuple[int, tuple[int, list[Any]]]] = []
+    with ReplaySource(recording, realtime=False) as src:
+        for i, f in zip(range(frames), src, strict=False):
+            while pending and pending[0][0] <= i:
+                _, (seq, dets) = pending.pop(0)
+                tracked.recognized(seq, dets)
+            if i % recognize_every == 0:
+                pending.append((i + recognize_every, (f.seq, pipeline.detect_2d(f, {}))))
+            t = time.perf_counter()
+            ds = tracked.process(f)
+            wall.append((time.perf_counter() - t) * 1e3)
+            n_objects.append(len(ds.detections))
+            for key, v in ds.timings_ms.items():
+                per_stage.setdefault(key, []).append(v)
+    skip = min(recognize_every, len(wall) - 1)  # before the first recognition: nothing
+    return {
+        "frames": len(wall) - skip,
+        "recognize_every": recognize_every,
+        "objects_per_frame": float(np.mean(n_objects[skip:])),
+        "frame_ms": {
+            "mean": float(np.mean(wall[skip:])),
+            "p50": float(np.percentile(wall[skip:], 50)),
+            "p95": float(np.percentile(wall[skip:], 95)),
+        },
+        "stages": {
+            key: {
+                "mean_ms": float(np.mean(v[skip:])),
+                "p50_ms": float(np.percentile(v[skip:], 50)),
+                "p95_ms": float(np.percentile(v[skip:], 95)),
+            }
+            for key, v in per_stage.items()
+            if len(v) > skip
+        },
+    }
+
+
+def slow_mode_sets(model: Path, recording: Path, seqs: list[int]) -> list[DetectionSet]:
+    """The full pipeline on the given frames of a recording (the slow-mode reference)."""
+    from tqdm import tqdm
+
+    from drivers.replay import ReplaySource
+    from service.pipeline import Pipeline
+
+    pipeline = Pipeline.from_model(model)
+    wanted = set(seqs)
+    out: list[DetectionSet] = []
+    with ReplaySource(recording, realtime=False) as src:
+        frames = [f for i, f in zip(range(max(seqs) + 1), src, strict=False) if i in wanted]
+    for f in tqdm(frames, desc="slow mode (full pipeline, every frame)", leave=False):
+        out.append(pipeline.process(f))
+    return out
+
+
+def bench_recording(frames: int = 900) -> Path:
+    """The room tour with ground truth (``groundtruth.json``), rendered once and cached."""
+    from drivers.synthetic import write_recording
+    from service.demo import cache_dir
+
+    out = cache_dir() / "recordings" / f"bench-room_tour-{frames}-seed0"
+    if not (out / "groundtruth.json").exists():
+        print(f"rendering the benchmark recording into {out} (first use only) …", flush=True)
+        write_recording(out, "room", "room_tour", seed=0, frames=frames, overwrite=True)
+    return out
 
 
 def _procs(pid: int) -> list[Any]:
@@ -240,68 +356,171 @@ def _rss_mb(pid: int) -> float:
     return total
 
 
+STAGE_ORDER_TRACKED = ("2d.track", "3d.prepare", "3d.objects")
+
+
 def plot(results: dict[str, Any], out: Path) -> None:
-    """A stage bar chart: where one frame's time goes, ours vs the thesis baseline."""
+    """Where one frame's time goes: the thesis baseline, the full pipeline, the tracked path."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 4))
-    names = [s for s in STAGE_ORDER if s != "total"]
-    for row, key in enumerate(("thesis_baseline", "ours")):
+    names = [s for s in (*STAGE_ORDER, "2d.track") if s != "total"]
+    rows = [
+        ("thesis_baseline", "thesis baseline"),
+        ("ours", "ours, full (every frame)"),
+        ("tracked", "ours, tracked (per frame)"),
+    ]
+    rows = [(k, lab) for k, lab in rows if k in results]
+    for row, (key, _) in enumerate(rows):
         stages = results[key]["stages"]
         left = 0.0
         for i, s in enumerate(names):
             w = stages.get(s, {}).get("mean_ms", 0.0)
-            ax.barh(row, w, left=left, color=plt.cm.tab10(i), label=s if row == 0 else None)
+            ax.barh(row, w, left=left, color=plt.cm.tab10(i % 10), label=s if row == 0 else None)
             left += w
-    ax.set_yticks([0, 1], ["thesis baseline", "ours"])
+        ax.text(left + 5, row, f"{left:.0f} ms", va="center", fontsize=8)
+    ax.set_yticks(range(len(rows)), [lab for _, lab in rows])
     ax.set_xlabel("mean time per frame, ms (one core)")
-    ax.legend(ncol=4, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+    ax.axvline(1000 / 30, color="k", lw=0.8, ls="--")
+    ax.text(1000 / 30, len(rows) - 0.5, " 33 ms (30 Hz)", fontsize=8)
+    handles, labels = ax.get_legend_handles_labels()
+    if "tracked" in results:
+        handles.append(plt.Rectangle((0, 0), 1, 1, color=plt.cm.tab10(len(names) - 1)))
+        labels.append("2d.track")
+    ax.legend(handles, labels, ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
 
 
+def plot_latency(results: dict[str, Any], out: Path) -> None:
+    """Capture-to-detection latency, one curve per end-to-end run (CDF)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, run in results.get("e2e_30hz", {}).items():
+        lat = np.sort(np.asarray(run.get("_latency", []), float))
+        if lat.size:
+            ax.plot(lat, np.linspace(0, 1, lat.size), label=f"30 Hz, {name} classes")
+    ax.axvline(100, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("capture → subscriber latency, ms")
+    ax.set_ylabel("fraction of frames")
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def accuracy(
+    model: Path, recording: Path, window: list[DetectionSet], max_frames: int
+) -> dict[str, Any] | None:
+    """Slow mode (full pipeline on every frame) against the service's stream, same frames."""
+    from service.bench_accuracy import compare, load_truth, score_stream
+
+    if not (recording / "groundtruth.json").exists():
+        return None
+    truth, size = load_truth(recording)
+    n = len(truth)
+    by_frame: dict[int, list[DetectionSet]] = {}
+    for ds in window:
+        by_frame.setdefault(ds.seq % n, []).append(ds)
+    frames = sorted(by_frame)
+    step = max(1, len(frames) // max_frames)
+    chosen = frames[::step][:max_frames]
+    slow = slow_mode_sets(model, recording, chosen)
+    fast = [ds for f in chosen for ds in by_frame[f]]
+    s, f = score_stream(slow, truth, size), score_stream(fast, truth, size)
+    return {"frames": len(chosen), "slow": s, "fast": f, "fast_minus_slow": compare(s, f)}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the pipeline benchmark; writes DIR/pipeline.json and DIR/pipeline_stages.png."""
+    """Run the pipeline benchmark; writes DIR/pipeline.json and the PNG plots."""
+    from service.bench_models import bench_model
     from service.bus import add_log_arg, setup_logging
 
     ap = argparse.ArgumentParser(prog="perception bench pipeline", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="output directory")
-    ap.add_argument("--model", type=Path, help="2D model (default: the demo's)")
-    ap.add_argument("--recording", type=Path, help="recording (default: the demo's room tour)")
+    ap.add_argument(
+        "--model", type=Path, help="one 2D model for every run (default: 1, 5, 10 classes)"
+    )
+    ap.add_argument(
+        "--recording",
+        type=Path,
+        help="recording (default: the room tour with ground truth, 900 frames, cached)",
+    )
+    ap.add_argument("--classes", default="1,5,10", help="class counts of the 30 Hz runs")
     ap.add_argument("--frames", type=int, default=60, help="frames for the stage costs")
     ap.add_argument("--duration", type=float, default=60.0, help="seconds per end-to-end run")
+    ap.add_argument("--accuracy-frames", type=int, default=300, help="slow-mode frames")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--pipeline-mode", default="auto", choices=("auto", "tracked", "full"), help="serve mode"
+    )
     ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
     add_log_arg(ap)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
-    from service.demo import demo_model, demo_recording
 
-    model = args.model or demo_model()
-    recording = args.recording or demo_recording()
+    counts = [int(c) for c in args.classes.split(",") if c.strip()]
+    if args.quick:
+        counts = counts[-1:]
+    models = {str(n): args.model or bench_model(n) for n in counts}
+    target = str(counts[-1])  # the largest class count: the figures the targets are about
+    recording = args.recording or bench_recording()
     frames, duration = (6, 4.0) if args.quick else (args.frames, args.duration)
+    acc_frames = 6 if args.quick else args.accuracy_frames
     args.out.mkdir(parents=True, exist_ok=True)
     _single_thread()
-    every = max(1, 300 // max(frames, 1)) if args.recording is None else 1
-    results: dict[str, Any] = {"machine": _machine()}
-    print("stage costs (ours) …", flush=True)
-    results["ours"] = stage_costs(model, recording, frames, every=every)
+    results: dict[str, Any] = {"machine": _machine(), "classes": counts}
+    results["machine"]["load_avg_at_start"] = list(__import__("os").getloadavg())
+    print(f"stage costs (ours, full pipeline, {target} classes) …", flush=True)
+    results["ours"] = stage_costs(models[target], recording, frames)
+    print("stage costs (ours, tracked per-frame path) …", flush=True)
+    results["tracked"] = tracked_stage_costs(models[target], recording, frames)
     print("stage costs (thesis baseline: Open3D 3D path, thesis parameters) …", flush=True)
-    results["thesis_baseline"] = stage_costs(model, recording, frames, THESIS_LOCATE, every=every)
-    print("end to end at 30 Hz …", flush=True)
-    results["e2e_30hz"] = end_to_end(model, recording, duration, 30.0, args.workers)
-    print("end to end, as fast as possible …", flush=True)
-    results["e2e_fast"] = end_to_end(model, recording, duration, None, args.workers)
+    results["thesis_baseline"] = stage_costs(models[target], recording, frames, THESIS_LOCATE)
+    results["e2e_30hz"] = {}
+    windows: dict[str, list[DetectionSet]] = {}
+    for n in counts:
+        print(f"end to end at 30 Hz, {n} classes, {duration:.0f} s …", flush=True)
+        run = end_to_end(
+            models[str(n)], recording, duration, 30.0, args.workers, args.pipeline_mode
+        )
+        windows[str(n)] = run.pop("_sets")
+        results["e2e_30hz"][str(n)] = run
+    print(f"end to end, as fast as possible, {target} classes …", flush=True)
+    fast = end_to_end(models[target], recording, duration, None, args.workers, args.pipeline_mode)
+    results["e2e_fast"] = {k: v for k, v in fast.items() if not k.startswith("_")}
     base_fps = results["thesis_baseline"]["fps_one_core"]
     results["capacity_ratio_vs_thesis"] = results["e2e_fast"]["fps_out"] / base_fps
-    (args.out / "pipeline.json").write_text(json.dumps(results, indent=2))
+    print(f"accuracy: slow mode on up to {acc_frames} frames vs the 30 Hz stream …", flush=True)
+    results["accuracy"] = {
+        n: accuracy(models[n], recording, windows[n], acc_frames) for n in (target,)
+    }
+    results["machine"]["load_avg_at_end"] = list(__import__("os").getloadavg())
+    (args.out / "pipeline.json").write_text(json.dumps(_public(results), indent=2))
     plot(results, args.out / "pipeline_stages.png")
+    plot_latency(results, args.out / "pipeline_latency.png")
     print(report(results))
     return 0
+
+
+def _public(results: dict[str, Any]) -> dict[str, Any]:
+    """The results without the raw per-frame arrays."""
+    out = dict(results)
+    out["e2e_30hz"] = {
+        n: {k: v for k, v in run.items() if not k.startswith("_")}
+        for n, run in results["e2e_30hz"].items()
+    }
+    return out
 
 
 def _machine() -> dict[str, Any]:
@@ -316,33 +535,72 @@ def _machine() -> dict[str, Any]:
 
 
 def report(r: dict[str, Any]) -> str:
-    """The figures as a Markdown table."""
+    """The figures as Markdown tables, with the targets."""
     lines = [
-        "| stage | ours mean ms | ours p95 ms | thesis baseline mean ms |",
-        "|---|---|---|---|",
+        "| stage | full mean ms | full p95 ms | tracked mean ms | tracked p95 ms "
+        "| thesis baseline mean ms |",
+        "|---|---|---|---|---|---|",
     ]
-    for s in STAGE_ORDER:
+    for s in (*STAGE_ORDER[:-1], "2d.track", "total"):
         a = r["ours"]["stages"].get(s)
+        t = r.get("tracked", {}).get("stages", {}).get(s)
         b = r["thesis_baseline"]["stages"].get(s)
-        if a is None or b is None:
+        if a is None and t is None:
             continue
-        lines.append(f"| {s} | {a['mean_ms']:.1f} | {a['p95_ms']:.1f} | {b['mean_ms']:.1f} |")
-    e, f = r["e2e_30hz"], r["e2e_fast"]
+
+        def cell(x: dict[str, float] | None, key: str) -> str:
+            return f"{x[key]:.1f}" if x else "–"
+
+        lines.append(
+            f"| {s} | {cell(a, 'mean_ms')} | {cell(a, 'p95_ms')} | {cell(t, 'mean_ms')} | "
+            f"{cell(t, 'p95_ms')} | {cell(b, 'mean_ms')} |"
+        )
     lines += [
         "",
-        "| end to end | fps in | fps out | dropped | p50 ms | p95 ms | p99 ms | CPU % | RSS MB |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| end to end | classes | fps in | fps out | dropped | stale | p50 ms | p95 ms | p99 ms "
+        "| CPU % service | CPU % capture | RSS MB first → last (peak) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, x in (("30 Hz replay", e), ("as fast as possible", f)):
+    runs = [("30 Hz replay", n, x) for n, x in r["e2e_30hz"].items()]
+    runs.append(("as fast as possible", str(r["classes"][-1]), r["e2e_fast"]))
+    for name, n, x in runs:
         lines.append(
-            f"| {name} | {x['fps_in']:.1f} | {x['fps_out']:.1f} | {x['dropped']} | "
-            f"{x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
+            f"| {name} | {n} | {x['fps_in']:.1f} | {x['fps_out']:.1f} | {x['dropped']} | "
+            f"{x['stale']} | {x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
             f"{x['latency_ms']['p99']:.0f} | {x['cpu_percent']:.0f} | "
-            f"{x['rss_mb_peak']:.0f} |"
+            f"{x.get('cpu_percent_capture', float('nan')):.0f} | "
+            f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) |"
         )
     lines.append(
-        f"\ncapacity vs the sequential thesis baseline: "
+        f"\ncapacity vs the sequential thesis baseline "
+        f"({r['thesis_baseline']['fps_one_core']:.2f} fps): "
         f"{r['capacity_ratio_vs_thesis']:.1f}× (load average at start "
         f"{r['machine']['load_avg_1m']:.1f})"
     )
+    for n, acc in r.get("accuracy", {}).items():
+        if acc is None:
+            lines.append("\naccuracy: the recording has no ground truth")
+            continue
+        sl, fa, d = acc["slow"], acc["fast"], acc["fast_minus_slow"]
+
+        def fig(x: dict[str, Any], k: str, scale: float = 1.0) -> str:
+            v = x.get(k)
+            if v is None:
+                return "–"
+            return f"{v['mean'] * scale:.1f}" if isinstance(v, dict) else f"{v:.3f}"
+
+        lines += [
+            "",
+            f"accuracy against ground truth, {n} classes, {acc['frames']} frames:",
+            "",
+            "| mode | precision | recall | centre mm | size mm | distance mm | yaw ° |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, x in (("slow (full, every frame)", sl), ("service at 30 Hz", fa)):
+            lines.append(
+                f"| {name} | {fig(x, 'precision')} | {fig(x, 'recall')} | "
+                f"{fig(x, 'center_m', 1e3)} | {fig(x, 'size_m', 1e3)} | "
+                f"{fig(x, 'distance_m', 1e3)} | {fig(x, 'yaw_deg')} |"
+            )
+        lines.append("\nservice minus slow: " + ", ".join(f"{k} {v:+.1f}" for k, v in d.items()))
     return "\n".join(lines)
