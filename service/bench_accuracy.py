@@ -8,7 +8,8 @@ Rules. A ground-truth object is *in view* when every box corner is in front of t
 least half of its pixels are visible and it is within ``MAX_RANGE_M``. A detection *matches* an
 in-view object of its label when its quadrilateral's centre falls inside the object's image
 box (clipped to the image); each object and each detection match at most once. Precision =
-matched / detections (of the labels in the scene), recall = matched / in-view objects. On
+matched / detections (every detection: one of a class that is not in the scene is false),
+recall = matched / in-view objects. On
 matched detections with a 3D box: centre error (3D distance, metres), size error (mean of the
 |length|, |width|, |height| errors), yaw error (modulo the box's symmetry) and distance error.
 """
@@ -67,9 +68,8 @@ def score_frame(
     ds: DetectionSet, truth: list[dict[str, Any]], size: tuple[int, int]
 ) -> tuple[int, int, int, list[dict[str, float]]]:
     """(detections, in-view objects, matches, per-match 3D errors) of one frame."""
-    labels = {o["label"] for o in truth}
     gts = [o for o in truth if in_view(o)]
-    dets = [d for d in ds.detections if d.label in labels]
+    dets = list(ds.detections)
     used: set[int] = set()
     errors: list[dict[str, float]] = []
     matched = 0
