@@ -1,9 +1,11 @@
 """Models with 1, 5 and 10 trained classes for ``perception bench pipeline`` (cached).
 
 The demo's five furniture classes come from the synthetic driver's training views; the other
-five are photos bundled with scikit-image (``service.vision2d.datasets.BENCHMARK_OBJECTS``),
-each expanded into its 15° multi-view set. They are never in the room, so with 10 classes the
-extra five only cost what they cost (vocabulary, SVM, the verification of wrong candidates).
+five are photos bundled with scikit-image, each expanded into its 15° multi-view set. None of
+them is a texture of the synthetic room (``drivers.synthetic.scene.TEXTURES`` puts astronaut on
+the door, coffee on the desk, chelsea on the cabinet …), so with 10 classes the extra five only
+cost what they cost (vocabulary, SVM, verification of wrong candidates) and any detection of
+them is false.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ log = logging.getLogger(__name__)
 
 #: The classes of each benchmark model, in the order they are added.
 ONE_CLASS = ("door",)
-PHOTO_CLASSES = ("astronaut", "chelsea", "coffee", "hubble_deep_field", "motorcycle")
+PHOTO_CLASSES = ("page", "logo", "brick", "retina", "horse")
 
 
 def labels_for(n_classes: int) -> tuple[str, ...]:
@@ -52,12 +54,14 @@ def bench_model(n_classes: int, progress: bool = True) -> Path:
 
 
 def _train(labels: tuple[str, ...], out: Path) -> None:
+    import cv2
     import numpy as np
     from tqdm import tqdm
 
+    from drivers.synthetic.scene import TEXTURES
     from service.vision2d.augment import synthesize_views
     from service.vision2d.bof import BagOfFeatures
-    from service.vision2d.datasets import benchmark_objects, load_caltech
+    from service.vision2d.datasets import load_caltech, skimage_photo
     from service.vision2d.features import FeatureConfig
     from service.vision2d.model import TrainingImage, train_recognizer
     from service.vision2d.store import save_model
@@ -75,11 +79,15 @@ def _train(labels: tuple[str, ...], out: Path) -> None:
                 TrainingImage(s.load(), s.label, s.corners_px, name=s.path.name)
                 for s in load_caltech(tmp)
             ]
-    photos = benchmark_objects()
+    in_room = {photo for photo, _ in TEXTURES.values()}
     for lab in labels:
         if lab in DEMO_LABELS:
             continue
-        for i, v in enumerate(synthesize_views(photos[lab])):
+        assert lab not in in_room, f"{lab} is a texture of the room"
+        photo = skimage_photo(lab)
+        s = 400 / max(photo.shape[:2])
+        photo = cv2.resize(photo, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        for i, v in enumerate(synthesize_views(photo)):
             items.append(TrainingImage(v.image, lab, np.asarray(v.corners_px), name=f"{lab}_{i}"))
     config = FeatureConfig(descriptor="sift", max_features=1000)  # as MODEL_RECIPE
     with tqdm(total=len(items), desc="features", unit="img", file=sys.stderr) as bar:

@@ -124,7 +124,10 @@ def end_to_end(
     from service.bus import zenoh_config
     from service.demo import free_port
 
+    # Frames go capture → serve directly (serve listens on its own endpoint); this process
+    # only receives what a subscriber receives, so it routes no frames.
     hub = f"tcp/127.0.0.1:{free_port()}"
+    serve_ep = f"tcp/127.0.0.1:{free_port()}"
     session = zenoh.open(zenoh_config(listen=[hub]))
     lat: list[float] = []
     sets: list[DetectionSet] = []
@@ -147,7 +150,7 @@ def end_to_end(
         session.declare_subscriber(keys.metrics(), on_metrics),
     ]
     exe = [sys.executable, "-m", "service.cli"]
-    common = ["--connect", hub, "--log-level", "WARNING"]
+    common = ["--log-level", "WARNING"]
     serve = subprocess.Popen(
         [
             *exe,
@@ -160,6 +163,10 @@ def end_to_end(
             mode,
             "--max-age-ms",
             "1000",
+            "--connect",
+            hub,
+            "--listen",
+            serve_ep,
             *common,
         ]
     )
@@ -175,7 +182,17 @@ def end_to_end(
                 break
         rate = ["--rate", str(rate_hz)] if rate_hz else ["--fast"]
         capture = subprocess.Popen(
-            [*exe, "capture", "replay", str(recording), *rate, "--loop", *common]
+            [
+                *exe,
+                "capture",
+                "replay",
+                str(recording),
+                *rate,
+                "--loop",
+                "--connect",
+                serve_ep,
+                *common,
+            ]
         )
         time.sleep(warmup_s)  # warm-up: first frames, first recognitions, caches
         with lock:
