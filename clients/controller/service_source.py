@@ -26,9 +26,11 @@ from schemas.wire import WireError, decode, encode
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
-TRACK_TTL_GAP_S = 1.7
-"""Wall time left between two trials: more than the service tracker's 1.5 s time-to-live, so a
+TRACK_TTL_GAP_S = 2.0
+"""Virtual time between two trials: more than the service tracker's 1.5 s time-to-live, so a
 new trial's first frame never inherits the previous trial's smoothed boxes."""
+CLOCK_LEAD_NS = 86_400 * 10**9
+"""How far ahead of the wall clock the frames' virtual clock starts (one day)."""
 
 
 def _free_port() -> int:
@@ -252,9 +254,14 @@ class ServiceDetections:
 
     Each `detect` renders the RGB-D frame at the chair's pose with the synthetic driver (the
     camera mount of `camera`, Kinect v1 noise) and sends it through `link`; a DetectionSet that
-    does not come back within `timeout_s` counts as a missed frame (an empty set). The frame
-    goes out stamped with the wall clock (the service skips frames older than its max age);
-    the set handed to the controller carries the simulated capture stamp.
+    does not come back within `timeout_s` counts as a missed frame (an empty set).
+
+    The frames carry a virtual clock that advances with simulated time (and TRACK_TTL_GAP_S
+    between trials): the service's tracker (association gates, smoothing, time-to-live) then
+    sees the simulated 0.2 s between frames however long a frame took, so the results do not
+    depend on machine speed. The clock starts a day ahead of the wall clock and, the sim
+    running slower than real time, stays ahead: the service's max-age check and its wall-clock
+    track expiry never fire. The set handed to the controller carries the simulated stamp.
 
     Args:
         link: the running service.
@@ -272,7 +279,8 @@ class ServiceDetections:
         self._seed = 0
         self._frame = 0
         self._wire_seq = 0
-        self._last_frame_t = -math.inf
+        self._clock_ns = time.time_ns() + CLOCK_LEAD_NS
+        self._last_sim_ns: int | None = None
         self.stats: dict[str, Any] = {}
 
     def reset(self, world: SimWorld, seed: int) -> None:
@@ -287,9 +295,9 @@ class ServiceDetections:
             self._scene_id = id(world.scene)
         self._seed = seed
         self._frame = 0
-        gap = self._last_frame_t + TRACK_TTL_GAP_S - time.monotonic()
-        if gap > 0:
-            time.sleep(gap)
+        if self._last_sim_ns is not None:
+            self._clock_ns += round(TRACK_TTL_GAP_S * 1e9)
+        self._last_sim_ns = None
         self.stats = {
             "frames": 0,
             "sets": 0,
@@ -307,12 +315,14 @@ class ServiceDetections:
         self._renderer.seed = abs(self._seed) % (2**31)
         res = self._renderer.render(pose.as_tuple(), frame_index=self._frame)
         self._frame += 1
-        frame = res.frame(self._wire_seq, time.time_ns(), robot=self.link.robot)
+        if self._last_sim_ns is not None:
+            self._clock_ns += max(0, stamp_ns - self._last_sim_ns)
+        self._last_sim_ns = stamp_ns
+        frame = res.frame(self._wire_seq, self._clock_ns, robot=self.link.robot)
         self._wire_seq += 1
         t1 = time.perf_counter()
         ds = self.link.request(frame, self.timeout_s)
         t2 = time.perf_counter()
-        self._last_frame_t = time.monotonic()
         st = self.stats
         st["frames"] += 1
         st["render_ms"].append((t1 - t0) * 1e3)

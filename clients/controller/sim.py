@@ -882,6 +882,14 @@ def results_markdown(
         "Stalls are the speed governor stopping before a jamb the user keeps aiming at. "
         "Without recognition the desk top is an obstacle like any other: the chair stops in "
         "front of the desk (Fig 6.22).",
+        "- Bed: of the 18 failures in the 40-start run (seed 0), 13 are starts from which the "
+        "bed is never ≥ 90 % inside the camera's 57° view along the whole drive (the user "
+        "heads down the parking lane beside the bed, which stays off to the side): nothing is "
+        "detected, the behaviour never engages, and the user stops on their own; the other 5 "
+        "engaged and ended 5–7 cm along the bed from the spot (3: beside the bed, at the end, "
+        "the chair no longer sees it, so the stop rests on earlier sightings) or were "
+        "blocked (2). Not a controller bug; a wider view or a sighting from further back "
+        "would change it.",
         "- CPU time is the controller's own cost per 50 ms tick; wall times were taken on a "
         "2-core machine shared with other jobs (load 5–10) while two simulations ran, and "
         "include waiting for a core.",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -91,3 +92,44 @@ def test_one_short_service_trial_end_to_end(link: ServiceLink) -> None:
     s = summarize([res])
     assert s["service"]["frames"] == n_frames
     assert 0.0 <= s["service"]["target_seen_rate"] <= 1.0
+
+
+class _EchoLink:
+    """Stands in for ServiceLink: records the frames, answers each with an empty set."""
+
+    robot = "jiaolong"
+
+    def __init__(self) -> None:
+        self.stamps: list[int] = []
+
+    def request(self, frame: Any, timeout_s: float) -> Any:
+        from schemas.detections import DetectionSet
+
+        self.stamps.append(frame.stamp_ns)
+        return DetectionSet(seq=frame.seq, stamp_ns=frame.stamp_ns)
+
+
+def test_frames_run_on_a_virtual_clock_ahead_of_the_wall() -> None:
+    """The service sees simulated time between frames (0.2 s), a gap longer than its tracker's
+    time-to-live between trials, and stamps that its max-age check never finds stale."""
+    import time
+
+    from clients.controller.service_source import CLOCK_LEAD_NS, TRACK_TTL_GAP_S
+
+    cfg = ControllerConfig()
+    world = world_for("desk", cfg.chair, distance_m=4.5, pedestal=False)
+    link = _EchoLink()
+    t_wall = time.time_ns()
+    src = ServiceDetections(link, timeout_s=1.0)  # type: ignore[arg-type]
+    pose = world.objects[0].anchor.forward(-2.5)
+    for trial in range(2):
+        src.reset(world, trial)
+        for i in range(3):
+            ds = src.detect(pose, 1_000_000_000 + i * 200_000_000, seq=i)
+            assert ds.stamp_ns == 1_000_000_000 + i * 200_000_000  # the sim's stamp back
+    d = np.diff(link.stamps)
+    assert list(d[:2]) == [200_000_000, 200_000_000]
+    assert d[2] == round(TRACK_TTL_GAP_S * 1e9)
+    assert list(d[3:]) == [200_000_000, 200_000_000]
+    assert link.stamps[0] >= t_wall + CLOCK_LEAD_NS
+    assert src.summary()["frames"] == 3
