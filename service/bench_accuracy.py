@@ -97,6 +97,7 @@ def score_frame(
                         )
                     if d.distance_m is not None:
                         err["distance_m"] = abs(d.distance_m - float(g["distance_m"]))
+                    err["_object"] = float(g.get("instance_id", i))
                     errors.append(err)
                 break
     return len(dets), len(gts), matched, errors
@@ -108,10 +109,13 @@ def score_stream(
     """Precision, recall and 3D errors over a stream (frame ``seq`` ↦ truth[seq % len])."""
     n_det = n_gt = n_match = frames = 0
     errs: dict[str, list[float]] = {}
+    per_match: dict[str, dict[str, float]] = {}
     for ds in sets:
         d, g, m, e = score_frame(ds, truth[ds.seq % len(truth)], size)
         n_det, n_gt, n_match, frames = n_det + d, n_gt + g, n_match + m, frames + 1
         for row in e:
+            obj = row.pop("_object")
+            per_match[f"{ds.seq % len(truth)}/{obj:.0f}"] = row
             for k, v in row.items():
                 errs.setdefault(k, []).append(v)
     out: dict[str, Any] = {
@@ -125,12 +129,26 @@ def score_stream(
     }
     for k, values in errs.items():
         out[k] = {"mean": float(np.mean(values)), "median": float(np.median(values))}
+    out["_per_match"] = per_match  # frame/object → errors, for the paired comparison
     return out
 
 
 def compare(slow: Mapping[str, Any], fast: Mapping[str, Any]) -> dict[str, Any]:
-    """Fast minus slow: points of precision/recall, millimetres of the mean 3D errors."""
+    """Fast minus slow: points of precision/recall, millimetres of the mean 3D errors.
+
+    The 3D errors are compared twice: over each mode's own matches (``center_mm`` …), and over
+    the objects both modes matched in the same frames (``paired_center_mm`` …, with the count
+    ``paired``): a mode that finds more objects also finds harder ones, which moves its mean.
+    """
     out: dict[str, Any] = {}
+    a, b = slow.get("_per_match", {}), fast.get("_per_match", {})
+    common = sorted(set(a) & set(b))
+    out["paired"] = len(common)
+    for k in ("center_m", "size_m", "distance_m"):
+        pairs = [(a[c][k], b[c][k]) for c in common if k in a[c] and k in b[c]]
+        if pairs:
+            d = np.mean([y - x for x, y in pairs])
+            out[f"paired_{k.removesuffix('_m')}_mm"] = 1000.0 * float(d)
     for k in ("precision", "recall"):
         if slow.get(k) is not None and fast.get(k) is not None:
             out[f"{k}_points"] = 100.0 * (fast[k] - slow[k])

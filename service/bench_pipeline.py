@@ -201,6 +201,7 @@ def end_to_end(
             m0 = metrics[-1] if metrics else None
         cpu0 = _cpu_seconds(serve.pid)
         cap0 = _cpu_seconds(capture.pid)
+        per0 = _cpu_by_process(serve.pid)
         t0 = time.monotonic()
         rss: list[float] = []
         while time.monotonic() - t0 < duration_s:
@@ -209,6 +210,8 @@ def end_to_end(
         elapsed = time.monotonic() - t0
         cpu = (_cpu_seconds(serve.pid) - cpu0) / elapsed * 100.0
         cpu_capture = (_cpu_seconds(capture.pid) - cap0) / elapsed * 100.0
+        per1 = _cpu_by_process(serve.pid)
+        cpu_by = {name: (per1[name] - per0.get(name, 0.0)) / elapsed * 100.0 for name in per1}
         with lock:
             m1 = metrics[-1] if metrics else None
             latency = list(lat)
@@ -253,6 +256,7 @@ def end_to_end(
         "detections_per_frame": {str(i): int(c) for i, c in enumerate(n_obj) if c},
         "cpu_percent": cpu,
         "cpu_percent_capture": cpu_capture,
+        "cpu_percent_by_process": cpu_by,
         "rss_mb_peak": max(rss) if rss else float("nan"),
         "rss_mb_first": float(np.mean(rss[:k])) if rss else float("nan"),
         "rss_mb_last": float(np.mean(rss[-k:])) if rss else float("nan"),
@@ -365,6 +369,27 @@ def _cpu_seconds(pid: int) -> float:
     return total
 
 
+def _cpu_by_process(pid: int) -> dict[str, float]:
+    """CPU seconds of the service's parent and of each worker (workers in spawn order)."""
+    out: dict[str, float] = {}
+    procs = _procs(pid)
+    workers = sorted(
+        (p for p in procs[1:] if "spawn_main" in " ".join(_cmdline(p))), key=lambda p: p.pid
+    )
+    for name, p in [("serve", procs[0]), *((f"worker-{i}", w) for i, w in enumerate(workers))]:
+        with contextlib.suppress(Exception):
+            t = p.cpu_times()
+            out[name] = t.user + t.system
+    return out
+
+
+def _cmdline(p: Any) -> list[str]:
+    try:
+        return list(p.cmdline())
+    except Exception:
+        return []
+
+
 def _rss_mb(pid: int) -> float:
     total = 0.0
     for p in _procs(pid):
@@ -455,7 +480,10 @@ def accuracy(
     slow = slow_mode_sets(model, recording, chosen)
     fast = [ds for f in chosen for ds in by_frame[f]]
     s, f = score_stream(slow, truth, size), score_stream(fast, truth, size)
-    return {"frames": len(chosen), "slow": s, "fast": f, "fast_minus_slow": compare(s, f)}
+    diff = compare(s, f)
+    for x in (s, f):
+        x.pop("_per_match", None)
+    return {"frames": len(chosen), "slow": s, "fast": f, "fast_minus_slow": diff}
 
 
 def main(argv: list[str] | None = None) -> int:

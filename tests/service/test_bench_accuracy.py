@@ -86,3 +86,23 @@ def test_in_view_and_compare() -> None:
     assert d["precision_points"] == pytest.approx(6.0)
     assert d["recall_points"] == pytest.approx(20.0)
     assert d["center_mm"] == pytest.approx(-3.0)
+
+
+def test_paired_comparison_uses_the_objects_both_modes_matched() -> None:
+    truth = [[_gt("desk", (100, 100, 300, 300)), _gt("door", (400, 0, 600, 470))]]
+    box = {"size_m": (1.2, 0.6, 0.74), "yaw_deg": 10.0, "distance_m": 1.8}
+    slow = DetectionSet(
+        seq=0, stamp_ns=1, detections=[_det("desk", (200, 200), center_m=(0, 0, 2.01), **box)]
+    )
+    fast = DetectionSet(
+        seq=0,
+        stamp_ns=1,
+        detections=[
+            _det("desk", (200, 200), center_m=(0, 0, 2.02), **box),
+            _det("door", (500, 200), center_m=(0, 0, 2.5), **box),  # a harder extra match
+        ],
+    )
+    d = compare(score_stream([slow], truth, SIZE), score_stream([fast], truth, SIZE))
+    assert d["paired"] == 1
+    assert d["paired_center_mm"] == pytest.approx(10.0)
+    assert d["center_mm"] == pytest.approx((0.02 + 0.5) / 2 * 1e3 - 10.0)
