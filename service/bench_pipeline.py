@@ -370,13 +370,17 @@ def _cpu_seconds(pid: int) -> float:
 
 
 def _cpu_by_process(pid: int) -> dict[str, float]:
-    """CPU seconds of the service's parent and of each worker (workers in spawn order)."""
+    """CPU seconds of the service's parent, each worker (in spawn order) and their helpers."""
     out: dict[str, float] = {}
     procs = _procs(pid)
-    workers = sorted(
-        (p for p in procs[1:] if "spawn_main" in " ".join(_cmdline(p))), key=lambda p: p.pid
-    )
-    for name, p in [("serve", procs[0]), *((f"worker-{i}", w) for i, w in enumerate(workers))]:
+    if not procs:
+        return out
+    spawned = [p for p in procs[1:] if "spawn_main" in " ".join(_cmdline(p))]
+    workers = sorted((p for p in spawned if p.ppid() == pid), key=lambda p: p.pid)
+    named = [("serve", procs[0]), *((f"worker-{i}", w) for i, w in enumerate(workers))]
+    for i, w in enumerate(workers):
+        named += [(f"worker-{i}-helper", h) for h in spawned if h.ppid() == w.pid]
+    for name, p in named:
         with contextlib.suppress(Exception):
             t = p.cpu_times()
             out[name] = t.user + t.system

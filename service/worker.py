@@ -79,6 +79,12 @@ class ServeConfig(BaseModel):
         default=5, ge=0, le=19, description="tracked mode: niceness of recognizer processes."
     )
     quadtrack: QuadTrackerConfig = Field(default_factory=QuadTrackerConfig)
+    split_3d: bool = Field(
+        default=True,
+        description="tracked mode: the tracking worker hands every second object's 3D stage to "
+        "a helper process of its own (the 3D stage holds the GIL; two objects take the time "
+        "of one).",
+    )
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     cluster: ClusterConfig = Field(
@@ -134,6 +140,133 @@ def _limit_threads() -> None:
         pass
 
 
+def locate_helper_main(conn: Any, config_json: str) -> None:
+    """The tracking worker's helper process: the 3D stage of the objects it is handed.
+
+    Messages: a JSON head (intrinsics, mount, 2D results) then the raw depth bytes; the answer
+    is a JSON list of [Detection, timings]. An empty head, or the pipe closing (the worker
+    died), ends it.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from schemas.frames import CameraIntrinsics, CameraMount
+    from service.pipeline import Pipeline
+    from service.vision3d.locate import FrameArrays
+
+    config = ServeConfig.model_validate_json(config_json)
+    _limit_threads()
+    pipeline = Pipeline(None, config.pipeline)
+    conn.send_bytes(TAG_READY)
+    while True:
+        try:
+            head = conn.recv_bytes()
+            if not head:
+                return
+            depth = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        try:
+            h = json.loads(head)
+            intr = CameraIntrinsics.model_validate(h["intrinsics"])
+            mount = CameraMount.model_validate(h["mount"]) if h["mount"] else None
+            arr = np.frombuffer(depth, dtype="<u2").reshape(intr.height, intr.width)
+            prepared = pipeline.prepare_3d(FrameArrays(arr, intr, mount))  # type: ignore[arg-type]
+            out = [
+                [det.model_dump(mode="json"), t]
+                for det, t in (pipeline.locate_one(prepared, d) for d in h["detections"])
+            ]
+            conn.send_bytes(json.dumps(out).encode())
+        except Exception:  # answer anyway: the worker then does them itself
+            log.exception("event=locate_helper_failed")
+            conn.send_bytes(b"null")
+
+
+class LocateHelper:
+    """The tracking worker's side of its helper process (a ``RemoteLocator``).
+
+    The helper is started with the worker, and again after it died (at most every 5 s); until
+    it has said it is ready (its imports take seconds), and while it is not there, the worker
+    locates every object itself.
+    """
+
+    def __init__(self, config_json: str) -> None:
+        self._config_json = config_json
+        self._ctx = mp.get_context("spawn")
+        self._proc: Any = None
+        self._conn: Any = None
+        self._next_start = 0.0
+        self._waiting = False
+        self._ready = False
+        self._ensure()
+
+    def _ensure(self) -> bool:
+        if self._proc is not None and self._proc.is_alive():
+            if not self._ready and self._conn.poll():
+                self._ready = self._conn.recv_bytes() == TAG_READY
+            return self._ready
+        if time.monotonic() < self._next_start:
+            return False
+        self._next_start = time.monotonic() + 5.0
+        self.close()
+        parent, child = self._ctx.Pipe(duplex=True)
+        self._proc = self._ctx.Process(
+            target=locate_helper_main, args=(child, self._config_json), daemon=True
+        )
+        self._proc.start()
+        child.close()
+        self._conn = parent
+        self._ready = False
+        return False
+
+    def submit(self, frame: RgbdFrame, dets2d: list[Any]) -> bool:
+        if not self._ensure():
+            return False
+        head = {
+            "intrinsics": frame.intrinsics.model_dump(mode="json"),
+            "mount": frame.mount.model_dump(mode="json") if frame.mount else None,
+            "detections": [
+                {**d, "corners_px": np.asarray(d["corners_px"], float).tolist()} for d in dets2d
+            ],
+        }
+        try:
+            self._conn.send_bytes(json.dumps(head).encode())
+            self._conn.send_bytes(frame.depth)
+        except (BrokenPipeError, OSError):
+            self.close()
+            return False
+        self._waiting = True
+        return True
+
+    def collect(self) -> list[tuple[Detection, dict[str, float]]] | None:
+        if not self._waiting:
+            return None
+        self._waiting = False
+        try:
+            if not self._conn.poll(2.0):  # a helper stuck this long is replaced
+                self.close()
+                return None
+            rows = json.loads(self._conn.recv_bytes())
+        except (EOFError, OSError, ValueError):
+            self.close()
+            return None
+        if rows is None:
+            return None
+        return [(Detection.model_validate(d), {k: float(v) for k, v in t.items()}) for d, t in rows]
+
+    def close(self) -> None:
+        """Stop the helper (it also stops by itself when this process dies)."""
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.send_bytes(b"")
+            self._conn.close()
+            self._conn = None
+        if self._proc is not None and self._proc.pid is not None:
+            self._proc.join(timeout=1.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+        self._proc = None
+        self._ready = False
+
+
 def worker_main(
     conn: Any, model_dir: str, config_json: str, index: int, role: Role = "full"
 ) -> None:
@@ -169,7 +302,24 @@ def worker_main(
     executor = (
         ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 else None
     )
+    helper = LocateHelper(config_json) if role == "track" and config.split_3d else None
     conn.send_bytes(TAG_READY + str(os.getpid()).encode())
+    try:
+        _serve_jobs(conn, config, index, pipeline, tracked, executor, helper)
+    finally:
+        if helper is not None:
+            helper.close()
+
+
+def _serve_jobs(
+    conn: Any,
+    config: ServeConfig,
+    index: int,
+    pipeline: Any,
+    tracked: Any,
+    executor: Any,
+    helper: LocateHelper | None,
+) -> None:
     while True:
         try:
             msg = conn.recv_bytes()
@@ -206,7 +356,10 @@ def worker_main(
                 }
                 conn.send_bytes(TAG_RECOGNIZED + json.dumps(body).encode())
                 continue
-            result = (tracked if job == JOB_TRACK else pipeline).process(frame, executor)
+            if job == JOB_TRACK:
+                result = tracked.process(frame, executor, remote=helper)
+            else:
+                result = pipeline.process(frame, executor)
             conn.send_bytes(TAG_RESULT + encode(result))
         except Exception as exc:  # a bug on one frame must not kill the worker
             log.exception("event=frame_failed worker=%d", index)
@@ -304,7 +457,9 @@ class PerceptionService:
         proc = self._ctx.Process(
             target=worker_main,
             name=f"perception-worker-{index}",
-            daemon=True,
+            # A daemonic process may not start children: the tracking worker starts its 3D
+            # helper. Every worker ends when its pipe to this process closes, daemon or not.
+            daemon=role != "track",
             args=(child, str(self.config.model), self.config.model_dump_json(), index, role),
         )
         proc.start()
@@ -399,6 +554,7 @@ class PerceptionService:
             self.workers[i] = self._spawn(w.index)
         else:
             self.workers.pop(i)
+        self._idle.set()  # dispatch looks again: another worker may take over its frames
 
     # -- ordered publication -----------------------------------------------------------------
 

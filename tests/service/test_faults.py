@@ -20,11 +20,13 @@ from tests.helpers import (
 
 
 def workers_of(pid: int) -> list[int]:
-    """The worker processes of a service (not multiprocessing's resource tracker)."""
+    """The worker processes of a service: its direct children (not multiprocessing's resource
+    tracker, nor the tracking worker's own 3D helper)."""
     out = []
     for c in children_of(pid):
         try:
-            if "spawn_main" in " ".join(psutil.Process(c).cmdline()):
+            p = psutil.Process(c)
+            if p.ppid() == pid and "spawn_main" in " ".join(p.cmdline()):
                 out.append(c)
         except psutil.NoSuchProcess:
             pass
