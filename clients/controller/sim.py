@@ -1148,8 +1148,10 @@ def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
         "(the full pipeline on every frame, model `"
         + str(Path(reports[0].get("model") or "?").name)
         + "`: the demo's) over Zenoh on loopback, in lockstep: the sim waits for each frame's "
-        "DetectionSet (a set not back within the frame timeout counts as missed), so the "
-        "figures do not depend on machine speed. The rendered scene is the one the sim world "
+        "DetectionSet (a set not back within the frame timeout counts as missed), and the "
+        "frames carry a virtual clock that advances with simulated time, so the service's "
+        "tracker sees the simulated 0.2 s between frames and the figures do not depend on "
+        "machine speed. The rendered scene is the one the sim world "
         "is built from; the door is rendered without its leaf, as the open doorway the world "
         "models. Obstacles still come from the sim's 10 Hz scan. *gt* = the same starts with "
         "ground-truth detections.",
