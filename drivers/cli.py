@@ -53,6 +53,12 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     p.add_argument("--fast", action="store_true", help="as fast as possible (capacity tests)")
     p.add_argument("--loop", action="store_true", help="start again at the end")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.add_argument(
+        "--preload",
+        action="store_true",
+        help="decode every image once at start and replay from memory (benchmarks: PNG "
+        "decoding costs ~12 ms a 640x480 pair, which a camera driver does not spend)",
+    )
     p.set_defaults(run=_run_replay)
 
 
@@ -62,7 +68,9 @@ def _run_replay(args: argparse.Namespace) -> int:
 
     # Pacing: --rate → the publisher paces; --fast → nobody does; else the recorded timing.
     realtime = args.rate is None and not args.fast
-    source = ReplaySource(args.path, realtime=realtime, loop=args.loop, robot=args.robot)
+    source = ReplaySource(
+        args.path, realtime=realtime, loop=args.loop, robot=args.robot, preload=args.preload
+    )
     return int(publish_source(source, args, pace=args.rate is not None and not args.fast))
 
 

@@ -97,6 +97,10 @@ def load_intrinsics(path: Path) -> CameraIntrinsics:
     return CameraIntrinsics(**data)
 
 
+#: The most memory --preload may use (decoded color + depth).
+PRELOAD_MAX_BYTES = 4 * 2**30
+
+
 class ReplaySource(RgbdSource):
     """Frames from a recording on disk: a TUM RGB-D folder or a ROS 1/2 bag.
 
@@ -107,6 +111,8 @@ class ReplaySource(RgbdSource):
             as fast as possible.
         loop: start again at the end instead of raising EndOfStream.
         robot: robot id put in the frames.
+        preload: decode every image of a TUM folder when connecting and replay from memory
+            (at most ``PRELOAD_MAX_BYTES``); a DriverError names the size when it is larger.
     """
 
     def __init__(
@@ -117,8 +123,11 @@ class ReplaySource(RgbdSource):
         speed: float = 1.0,
         loop: bool = False,
         robot: str = "jiaolong",
+        preload: bool = False,
     ) -> None:
         self.path = Path(path)
+        self.preload = preload
+        self._cache: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.realtime = realtime
         self.speed = speed
         self.loop = loop
@@ -152,9 +161,30 @@ class ReplaySource(RgbdSource):
             raise DeviceNotFound(
                 f"{self.path}: not a TUM folder (rgb.txt + depth.txt) nor a ROS bag"
             )
+        if self.preload:
+            self._preload()
         self._i = 0
         self._t0_wall = time.monotonic()
         log.info("event=replay_open path=%s frames=%d", self.path, len(self))
+
+    def _preload(self) -> None:
+        if not self._pairs:
+            raise DriverError(f"{self.path}: --preload works on TUM folders, not bags")
+        first = self._load_pair(self._pairs[0])
+        need = len(self._pairs) * (first[0].nbytes + first[1].nbytes)
+        if need > PRELOAD_MAX_BYTES:
+            raise DriverError(
+                f"{self.path}: preloading {len(self._pairs)} frames needs "
+                f"{need / 2**30:.1f} GiB, more than {PRELOAD_MAX_BYTES / 2**30:.0f} GiB"
+            )
+        t = time.monotonic()
+        self._cache = [first, *(self._load_pair(p) for p in self._pairs[1:])]
+        log.info(
+            "event=replay_preloaded frames=%d mib=%.0f s=%.1f",
+            len(self._cache),
+            need / 2**20,
+            time.monotonic() - t,
+        )
 
     def _open_tum(self) -> None:
         rgb = read_tum_list(self.path / "rgb.txt")
@@ -176,6 +206,7 @@ class ReplaySource(RgbdSource):
             self._rate_hz = (len(self._pairs) - 1) / span
 
     def disconnect(self) -> None:
+        self._cache = None
         self._pairs = []
         self._bag = None
 
@@ -203,7 +234,7 @@ class ReplaySource(RgbdSource):
         else:
             pair = self._pairs[self._i]
             stamp_s = pair.stamp_s
-            color, depth = self._load_pair(pair)
+            color, depth = self._cache[self._i] if self._cache else self._load_pair(pair)
             intr = self.intrinsics
         assert intr is not None
         self._i += 1

@@ -109,6 +109,7 @@ def end_to_end(
     workers: int,
     mode: str = "auto",
     warmup_s: float = 3.0,
+    serve_config: Path | None = None,
 ) -> dict[str, Any]:
     """Replay → ``perception serve`` → this process's subscriber, all real processes.
 
@@ -161,6 +162,7 @@ def end_to_end(
             str(workers),
             "--pipeline-mode",
             mode,
+            *(["--config", str(serve_config)] if serve_config else []),
             "--max-age-ms",
             "1000",
             "--connect",
@@ -189,11 +191,17 @@ def end_to_end(
                 str(recording),
                 *rate,
                 "--loop",
+                "--preload",  # decoded once: the capture then costs what a camera driver does
                 "--connect",
                 serve_ep,
                 *common,
             ]
         )
+        first = time.monotonic() + 180
+        while time.monotonic() < first and not sets and capture.poll() is None:
+            time.sleep(0.2)  # preloading the recording (about 12 ms a frame)
+        if not sets:
+            raise RuntimeError("no DetectionSet arrived: the capture or the service failed")
         time.sleep(warmup_s)  # warm-up: first frames, first recognitions, caches
         with lock:
             lat.clear()

@@ -1,30 +1,39 @@
-"""2D module: which trained object is in the frame and where its four corners are."""
+"""2D module: which trained object is in the frame and where its four corners are.
+
+Public names are imported on first use, so that ``service.vision2d.quadtrack`` (what the
+tracking worker needs) does not load scikit-learn and SciPy into every process.
+"""
 
 from __future__ import annotations
 
-from service.vision2d.bof import BagOfFeatures
-from service.vision2d.detector import Detection2D, MultiViewDetector, View
-from service.vision2d.errors import DatasetError, ImageError, ModelError, Vision2DError
-from service.vision2d.features import FeatureConfig, Features, extract_features
-from service.vision2d.model import Model2D, Recognizer, TrainingImage, train_recognizer
-from service.vision2d.store import load_model, save_model
+import importlib
+from typing import Any
 
-__all__ = [
-    "BagOfFeatures",
-    "DatasetError",
-    "Detection2D",
-    "FeatureConfig",
-    "Features",
-    "ImageError",
-    "Model2D",
-    "ModelError",
-    "MultiViewDetector",
-    "Recognizer",
-    "TrainingImage",
-    "View",
-    "Vision2DError",
-    "extract_features",
-    "load_model",
-    "save_model",
-    "train_recognizer",
-]
+_EXPORTS = {
+    "BagOfFeatures": "bof",
+    "DatasetError": "errors",
+    "Detection2D": "detector",
+    "FeatureConfig": "features",
+    "Features": "features",
+    "ImageError": "errors",
+    "Model2D": "model",
+    "ModelError": "errors",
+    "MultiViewDetector": "detector",
+    "Recognizer": "model",
+    "TrainingImage": "model",
+    "View": "detector",
+    "Vision2DError": "errors",
+    "extract_features": "features",
+    "load_model": "store",
+    "save_model": "store",
+    "train_recognizer": "model",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'service.vision2d' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"service.vision2d.{module}"), name)

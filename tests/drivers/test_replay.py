@@ -99,3 +99,25 @@ def test_end_of_stream(tmp_path: Path) -> None:
         src.read()
         with pytest.raises(EndOfStream):
             src.read()
+
+
+def test_preload_replays_the_same_frames_from_memory(tmp_path: Path) -> None:
+    rec = make_tum(tmp_path / "rec")
+    with ReplaySource(rec, realtime=False) as src:
+        disk = [(f.color, f.depth) for f in src]
+    src = ReplaySource(rec, realtime=False, loop=True, preload=True)
+    with src:
+        for p in rec.joinpath("rgb").iterdir():  # the images are read once, when connecting
+            p.unlink()
+        frames = [src.read() for _ in range(7)]
+    assert [(f.color, f.depth) for f in frames[:5]] == disk
+    assert [(f.color, f.depth) for f in frames[5:]] == disk[:2]  # the loop, still from memory
+    assert [f.seq for f in frames] == list(range(7))
+
+
+def test_preload_refuses_what_does_not_fit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import drivers.replay
+
+    monkeypatch.setattr(drivers.replay, "PRELOAD_MAX_BYTES", 1000)
+    with pytest.raises(DriverError, match=r"needs .* GiB"):
+        ReplaySource(make_tum(tmp_path / "rec"), preload=True).connect()
