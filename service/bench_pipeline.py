@@ -387,7 +387,8 @@ def _cpu_by_process(pid: int) -> dict[str, float]:
     workers = sorted((p for p in spawned if p.ppid() == pid), key=lambda p: p.pid)
     named = [("serve", procs[0]), *((f"worker-{i}", w) for i, w in enumerate(workers))]
     for i, w in enumerate(workers):
-        named += [(f"worker-{i}-helper", h) for h in spawned if h.ppid() == w.pid]
+        helpers = sorted((h for h in spawned if h.ppid() == w.pid), key=lambda p: p.pid)
+        named += [(f"worker-{i}-helper-{j}", h) for j, h in enumerate(helpers)]
     for name, p in named:
         with contextlib.suppress(Exception):
             t = p.cpu_times()

@@ -25,18 +25,6 @@ class Detector2D(Protocol):
     def detect(self, image_bgr: Any, *, timings: dict[str, float] | None = None) -> list[Any]: ...
 
 
-class RemoteLocator(Protocol):
-    """Another process that runs the 3D stage of some of a frame's objects (GIL-free split).
-
-    ``submit`` hands it the frame and 2D results (False: not available now); ``collect`` waits
-    for its (Detection, timings) per object, in order (None: it failed; do them here).
-    """
-
-    def submit(self, frame: RgbdFrame, dets2d: list[Any]) -> bool: ...
-
-    def collect(self) -> list[tuple[Detection, dict[str, float]]] | None: ...
-
-
 class PipelineConfig(BaseModel):
     """Per-frame processing options."""
 
@@ -127,42 +115,37 @@ class Pipeline:
         t0: float,
         executor: Executor | None = None,
         prepared: Any = None,
-        remote: RemoteLocator | None = None,
     ) -> DetectionSet:
-        """The 3D stage of a frame's 2D results, and the frame's DetectionSet.
-
-        With ``remote`` and two objects or more, every second object is located in the other
-        process while this one does the rest (the 3D stage holds the GIL: threads do not
-        overlap it, processes do).
-        """
-        t3 = time.perf_counter()
-        shared = remote is not None and len(dets2d) > 1 and remote.submit(frame, dets2d[1::2])
-        prep_here = 0.0
+        """The 3D stage of a frame's 2D results, and the frame's DetectionSet."""
         if dets2d and prepared is None:
-            prepared, prep_here = self._timed_prepare(frame)
-            timings["3d.prepare"] = prep_here
+            prepared, timings["3d.prepare"] = self._timed_prepare(frame)
         timings.setdefault("3d.prepare", 0.0)
-        detections: list[Detection] = []
+        t3 = time.perf_counter()
         results: list[tuple[Detection, dict[str, float]]]
-        if dets2d:
-            if shared:
-                assert remote is not None
-                mine = [self.locate_one(prepared, d) for d in dets2d[0::2]]
-                theirs = remote.collect()
-                if theirs is None or len(theirs) != len(dets2d[1::2]):
-                    theirs = [self.locate_one(prepared, d) for d in dets2d[1::2]]
-                results = [r for pair in zip(mine, theirs, strict=False) for r in pair]
-                results += mine[len(theirs) :]
-            elif executor is not None and len(dets2d) > 1:
-                results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
-            else:
-                results = [self.locate_one(prepared, d) for d in dets2d]
-            for det, obj_t in results:
-                detections.append(det)
-                for k, v in obj_t.items():
-                    timings[f"3d.{k}"] = timings.get(f"3d.{k}", 0.0) + v
-        timings["3d.objects"] = (time.perf_counter() - t3) * 1e3 - prep_here
-        timings["total"] = (time.perf_counter() - t0) * 1e3
+        if executor is not None and len(dets2d) > 1:
+            results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
+        else:
+            results = [self.locate_one(prepared, d) for d in dets2d]
+        return self.assemble(frame, results, timings, t0, t3)
+
+    def assemble(
+        self,
+        frame: RgbdFrame,
+        results: list[tuple[Detection, dict[str, float]]],
+        timings: dict[str, float],
+        t0: float,
+        t3: float,
+    ) -> DetectionSet:
+        """The DetectionSet of located objects: ``3d.objects`` is the time since ``t3`` (the
+        3D stage's start, wherever the objects were located), ``total`` since ``t0``."""
+        now = time.perf_counter()
+        detections: list[Detection] = []
+        for det, obj_t in results:
+            detections.append(det)
+            for k, v in obj_t.items():
+                timings[f"3d.{k}"] = timings.get(f"3d.{k}", 0.0) + v
+        timings["3d.objects"] = (now - t3) * 1e3
+        timings["total"] = (now - t0) * 1e3
         return DetectionSet(
             robot=frame.robot,
             frame_id=frame.frame_id,
@@ -200,18 +183,16 @@ class TrackedPipeline:
         """A recognition result of frame ``seq`` (an earlier or the latest processed frame)."""
         self.tracker.recognized(seq, detections)
 
-    def process(
-        self,
-        frame: RgbdFrame,
-        executor: Executor | None = None,
-        remote: RemoteLocator | None = None,
-    ) -> DetectionSet:
-        """Carry the live objects into this frame and locate them in 3D."""
+    def track(self, frame: RgbdFrame) -> list[dict[str, Any]]:
+        """The live objects carried into this frame (2D results for the 3D stage)."""
         from service.vision2d.quadtrack import as_dicts
 
-        t0 = time.perf_counter()
         tracks = self.tracker.step(frame.seq, frame.color_array())
-        dets2d = as_dicts(tracks)[: self.pipeline.config.max_objects]
-        t1 = time.perf_counter()
-        timings: dict[str, float] = {"2d.track": (t1 - t0) * 1e3}
-        return self.pipeline.finish(frame, dets2d, timings, t0, executor, remote=remote)
+        return as_dicts(tracks)[: self.pipeline.config.max_objects]
+
+    def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
+        """Carry the live objects into this frame and locate them in 3D."""
+        t0 = time.perf_counter()
+        dets2d = self.track(frame)
+        timings: dict[str, float] = {"2d.track": (time.perf_counter() - t0) * 1e3}
+        return self.pipeline.finish(frame, dets2d, timings, t0, executor)

@@ -76,14 +76,29 @@ class ServeConfig(BaseModel):
         default=0.0, ge=0, description="tracked mode: recognitions per second at most (0: free)."
     )
     recognizer_nice: int = Field(
-        default=5, ge=0, le=19, description="tracked mode: niceness of recognizer processes."
+        default=19,
+        ge=0,
+        le=19,
+        description="tracked mode: niceness of recognizer processes (19: they get the CPU the "
+        "per-frame path leaves; measured 0 drops at 30 Hz against 27 at niceness 5 without "
+        "helpers).",
     )
     quadtrack: QuadTrackerConfig = Field(default_factory=QuadTrackerConfig)
-    split_3d: bool = Field(
-        default=True,
-        description="tracked mode: the tracking worker hands every second object's 3D stage to "
-        "a helper process of its own (the 3D stage holds the GIL; two objects take the time "
-        "of one).",
+    locate_helpers: int = Field(
+        default=2,
+        ge=0,
+        le=8,
+        description="tracked mode: helper processes of the tracking worker that run the 3D "
+        "stage of its objects, so that tracking frame N+1 overlaps the 3D stage of frame N and "
+        "objects overlap each other (the 3D stage holds the GIL: threads do not overlap it). "
+        "0: the tracking worker runs the 3D stage itself.",
+    )
+    track_in_flight: int = Field(
+        default=3,
+        ge=1,
+        le=8,
+        description="tracked mode: frames the tracking worker may hold at once (with helpers): "
+        "one slow 3D stage then delays the next frames instead of dropping them.",
     )
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
@@ -181,7 +196,7 @@ def locate_helper_main(conn: Any, config_json: str) -> None:
 
 
 class LocateHelper:
-    """The tracking worker's side of its helper process (a ``RemoteLocator``).
+    """The tracking worker's side of one helper process.
 
     The helper is started with the worker, and again after it died (at most every 5 s); until
     it has said it is ready (its imports take seconds), and while it is not there, the worker
@@ -217,7 +232,17 @@ class LocateHelper:
         self._ready = False
         return False
 
-    def submit(self, frame: RgbdFrame, dets2d: list[Any]) -> bool:
+    @property
+    def conn(self) -> Any:
+        """The pipe to wait on (None while there is no helper)."""
+        return self._conn
+
+    def ready(self) -> bool:
+        """True when the helper can take work now (starts or restarts it when due)."""
+        return self._ensure()
+
+    def send(self, frame: RgbdFrame, dets2d: list[Any]) -> bool:
+        """Hand it the 3D stage of some objects of a frame; False: do them yourself."""
         if not self._ensure():
             return False
         head = {
@@ -233,19 +258,13 @@ class LocateHelper:
         except (BrokenPipeError, OSError):
             self.close()
             return False
-        self._waiting = True
         return True
 
-    def collect(self) -> list[tuple[Detection, dict[str, float]]] | None:
-        if not self._waiting:
-            return None
-        self._waiting = False
+    def receive(self) -> list[tuple[Detection, dict[str, float]]] | None:
+        """Its answer to the oldest request (None: it failed or died; do them yourself)."""
         try:
-            if not self._conn.poll(2.0):  # a helper stuck this long is replaced
-                self.close()
-                return None
             rows = json.loads(self._conn.recv_bytes())
-        except (EOFError, OSError, ValueError):
+        except (EOFError, OSError, ValueError, AttributeError):
             self.close()
             return None
         if rows is None:
@@ -302,23 +321,140 @@ def worker_main(
     executor = (
         ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 else None
     )
-    helper = LocateHelper(config_json) if role == "track" and config.split_3d else None
+    n_helpers = config.locate_helpers if role == "track" else 0
+    helpers = [LocateHelper(config_json) for _ in range(n_helpers)]
     conn.send_bytes(TAG_READY + str(os.getpid()).encode())
     try:
-        _serve_jobs(conn, config, index, pipeline, tracked, executor, helper)
+        if helpers:
+            _track_loop(conn, config, index, tracked, helpers)
+        else:
+            _serve_jobs(conn, config, index, pipeline, tracked, executor)
     finally:
-        if helper is not None:
-            helper.close()
+        for h in helpers:
+            h.close()
+
+
+@dataclass
+class _TrackJob:
+    """A frame in the tracking worker: tracked, its objects' 3D stage under way."""
+
+    frame: RgbdFrame
+    dets2d: list[Any]
+    timings: dict[str, float]
+    t0: float
+    results: list[Any]
+    t3: float = 0.0
+    waiting: int = 0
+    prepared: Any = None
+    error: str | None = None
+
+
+def _track_loop(
+    conn: Any, config: ServeConfig, index: int, tracked: Any, helpers: list[LocateHelper]
+) -> None:
+    """The tracking worker with helpers: frames tracked in order, 3D stages in parallel.
+
+    A frame is tracked as soon as it arrives; its objects go to the least busy ready helpers
+    (or are located here when none is ready); results leave in frame order when all of a
+    frame's objects are back. A helper that fails or dies hands its objects back to this
+    process, which locates them itself.
+    """
+    from multiprocessing.connection import wait
+
+    pipeline = tracked.pipeline
+    jobs: deque[_TrackJob] = deque()
+    parts: dict[int, deque[tuple[_TrackJob, list[int]]]] = {id(h): deque() for h in helpers}
+
+    def local(job: _TrackJob, idxs: list[int]) -> None:
+        if job.prepared is None:
+            t = time.perf_counter()
+            job.prepared = pipeline.prepare_3d(job.frame)
+            job.timings["3d.prepare"] = (time.perf_counter() - t) * 1e3
+        for i in idxs:
+            job.results[i] = pipeline.locate_one(job.prepared, job.dets2d[i])
+
+    def start(frame: RgbdFrame) -> None:
+        t0 = time.perf_counter()
+        dets2d = tracked.track(frame)
+        t3 = time.perf_counter()
+        timings = {"2d.track": (t3 - t0) * 1e3, "3d.prepare": 0.0}
+        job = _TrackJob(frame, dets2d, timings, t0, [None] * len(dets2d), t3)
+        jobs.append(job)
+        mine: list[int] = []
+        assign: dict[int, list[int]] = {}
+        live = [h for h in helpers if h.ready()]
+        for i in range(len(dets2d)):
+            if not live:
+                mine.append(i)
+                continue
+            h = min(live, key=lambda h: len(parts[id(h)]) + len(assign.get(id(h), [])))
+            assign.setdefault(id(h), []).append(i)
+        for h in live:
+            idxs = assign.get(id(h))
+            if not idxs:
+                continue
+            if h.send(frame, [dets2d[i] for i in idxs]):
+                parts[id(h)].append((job, idxs))
+                job.waiting += 1
+            else:
+                mine += idxs
+        local(job, mine)
+
+    while True:
+        busy = [h for h in helpers if parts[id(h)] and h.conn is not None]
+        for c in wait([conn, *(h.conn for h in busy)]):
+            if id(c) == id(conn):  # (not `is`: mypy would narrow conn to wait()'s type)
+                try:
+                    msg = conn.recv_bytes()
+                    if not msg:
+                        return
+                    if msg[:1] == TAG_RECOGNIZED:
+                        rec = json.loads(msg[1:])
+                        tracked.recognized(int(rec["seq"]), rec["detections"])
+                        continue
+                    payload = conn.recv_bytes()
+                except (EOFError, OSError):
+                    return
+                try:
+                    frame = decode(payload, RgbdFrame)
+                    if config.simulate_work_ms:
+                        time.sleep(config.simulate_work_ms / 1e3)
+                    start(frame)
+                except Exception as exc:  # a bug on one frame must not kill the worker
+                    log.exception("event=frame_failed worker=%d", index)
+                    bad = _TrackJob(None, [], {}, 0.0, [])  # type: ignore[arg-type]
+                    bad.error = json.dumps({"kind": type(exc).__name__, "error": str(exc)})
+                    jobs.append(bad)
+                continue
+            h = next(x for x in busy if x.conn is c)
+            job, idxs = parts[id(h)].popleft()
+            rows = h.receive()
+            job.waiting -= 1
+            try:
+                if rows is None or len(rows) != len(idxs):
+                    local(job, idxs)
+                    if h.conn is None:  # it died: take back everything it still had
+                        for other, more in parts[id(h)]:
+                            local(other, more)
+                            other.waiting -= 1
+                        parts[id(h)].clear()
+                else:
+                    for i, r in zip(idxs, rows, strict=True):
+                        job.results[i] = r
+            except Exception as exc:
+                log.exception("event=frame_failed worker=%d", index)
+                job.error = json.dumps({"kind": type(exc).__name__, "error": str(exc)})
+        while jobs and jobs[0].waiting == 0:
+            job = jobs.popleft()
+            if job.error is not None:
+                conn.send_bytes(TAG_ERROR + job.error.encode())
+                continue
+            result = pipeline.assemble(job.frame, job.results, job.timings, job.t0, job.t3)
+            conn.send_bytes(TAG_RESULT + encode(result))
 
 
 def _serve_jobs(
-    conn: Any,
-    config: ServeConfig,
-    index: int,
-    pipeline: Any,
-    tracked: Any,
-    executor: Any,
-    helper: LocateHelper | None,
+    conn: Any, config: ServeConfig, index: int, pipeline: Any, tracked: Any, executor: Any
 ) -> None:
     while True:
         try:
@@ -357,7 +493,7 @@ def _serve_jobs(
                 conn.send_bytes(TAG_RECOGNIZED + json.dumps(body).encode())
                 continue
             if job == JOB_TRACK:
-                result = tracked.process(frame, executor, remote=helper)
+                result = tracked.process(frame, executor)
             else:
                 result = pipeline.process(frame, executor)
             conn.send_bytes(TAG_RESULT + encode(result))
@@ -377,9 +513,30 @@ class WorkerHandle:
     conn: Any
     role: Role = "full"
     ready: bool = False
-    ticket: int | None = None
+    ticket: int | None = None  # the oldest frame it holds (None: idle)
     sent_at: float = 0.0
     token: Any = None
+    more: deque[int] = field(default_factory=deque)  # later frames it holds (tracking worker)
+
+    def take(self) -> int | None:
+        """The oldest frame's ticket, answered now; the next one becomes the oldest."""
+        ticket = self.ticket
+        self.ticket = self.more.popleft() if self.more else None
+        if self.ticket is not None:
+            self.sent_at = time.monotonic()
+        return ticket
+
+    def give(self, ticket: int) -> None:
+        """One more frame sent to it."""
+        if self.ticket is None:
+            self.ticket, self.sent_at = ticket, time.monotonic()
+        else:
+            self.more.append(ticket)
+
+    @property
+    def held(self) -> int:
+        """Frames it holds."""
+        return (self.ticket is not None) + len(self.more)
 
 
 @dataclass
@@ -513,7 +670,7 @@ class PerceptionService:
         if tag == TAG_RECOGNIZED:
             self._on_recognized(w, msg)
             return
-        ticket, w.ticket = w.ticket, None
+        ticket = w.take()
         self._idle.set()
         if tag == TAG_RESULT:
             try:
@@ -548,7 +705,8 @@ class PerceptionService:
             "event=worker_lost index=%d why=%s exitcode=%s ticket=%s", w.index, why, code, w.ticket
         )
         # Its frame is abandoned, never reprocessed: a late result would be stale.
-        self._complete(w.ticket, None)
+        while w.held:  # every frame it held is abandoned (in order)
+            self._complete(w.take(), None)
         i = self.workers.index(w)
         if not self._stop.is_set():
             self.workers[i] = self._spawn(w.index)
@@ -618,7 +776,8 @@ class PerceptionService:
             return (idle[0] if idle else None), JOB_FULL
         tracker = next((w for w in self.workers if w.role == "track"), None)
         if tracker is not None and tracker.ready:
-            return (tracker if tracker.ticket is None else None), JOB_TRACK
+            room = self.config.track_in_flight if self.config.locate_helpers else 1
+            return (tracker if tracker.held < room else None), JOB_TRACK
         # The tracker is being replaced: recognizers run whole frames meanwhile.
         return (idle[0] if idle else None), JOB_FULL
 
@@ -650,7 +809,7 @@ class PerceptionService:
                 self.stats.errors["no_worker"] += 1
                 continue
             self._ticket += 1
-            w.ticket, w.sent_at = self._ticket, time.monotonic()
+            w.give(self._ticket)
             self.pending.append(Pending(self._ticket, frame.seq, frame.stamp_ns))
             self._last_seq = frame.seq
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import time
 from pathlib import Path
@@ -101,3 +102,56 @@ def test_restarted_capture_is_picked_up(
             wait_for(lambda n=n: len(hub.sets) >= n + 3, 30, f"DetectionSets of capture run {run}")
     finally:
         assert stop(serve, signal.SIGTERM) == 0
+
+
+def test_a_killed_3d_helper_is_covered_and_replaced(
+    room_model: Path,
+    room_recording: Path,
+    hub: Listener,
+    tmp_path: Path,
+) -> None:
+    """Tracked mode: the tracking worker's 3D helpers die → it locates the objects itself."""
+    serve = start_serve(room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000")
+    capture = None
+    try:
+        wait_ready(hub, 2, serve, tmp_path / "serve.log")
+
+        def helpers() -> list[int]:
+            out = []
+            for w in workers_of(serve.pid):
+                with contextlib.suppress(psutil.NoSuchProcess):
+                    out += [c.pid for c in psutil.Process(w).children()]
+            return out
+
+        wait_for(lambda: len(helpers()) == 2, 30, "the tracking worker's two 3D helpers")
+        capture = start_capture(room_recording, hub, tmp_path / "capture.log", "--loop")
+        wait_for(lambda: any(s.detections for s in hub.sets), 60, "DetectionSets with detections")
+        victims = helpers()
+        t_kill = time.time_ns()
+        for pid in victims:
+            psutil.Process(pid).send_signal(signal.SIGKILL)
+        wait_for(
+            lambda: sum(1 for s in hub.sets if s.published_ns > t_kill and s.detections) >= 5,
+            5.0,
+            "located detections published after the helpers died",
+        )
+        wait_for(
+            lambda: len(helpers()) == 2 and not set(helpers()) & set(victims),
+            30,
+            "two new helpers",
+        )
+        with hub.lock:
+            seqs = [s.seq for s in hub.sets]
+        assert seqs == sorted(seqs) and len(seqs) == len(set(seqs))
+        assert not hub.metrics[-1].errors.get("worker_died"), hub.metrics[-1].errors
+        last = helpers()
+    finally:
+        if capture is not None:
+            stop(capture, signal.SIGINT)
+        assert stop(serve, signal.SIGTERM) == 0, (tmp_path / "serve.log").read_text()[-3000:]
+    alive = [
+        p
+        for p in last
+        if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+    ]
+    assert not alive, "orphan helpers"
