@@ -212,9 +212,11 @@ def end_to_end(
         per0 = _cpu_by_process(serve.pid)
         t0 = time.monotonic()
         rss: list[float] = []
+        pss: list[float] = []
         while time.monotonic() - t0 < duration_s:
             time.sleep(1.0)
             rss.append(_rss_mb(serve.pid))
+            pss.append(_pss_mb(serve.pid))
         elapsed = time.monotonic() - t0
         cpu = (_cpu_seconds(serve.pid) - cpu0) / elapsed * 100.0
         cpu_capture = (_cpu_seconds(capture.pid) - cap0) / elapsed * 100.0
@@ -268,6 +270,12 @@ def end_to_end(
         "rss_mb_peak": max(rss) if rss else float("nan"),
         "rss_mb_first": float(np.mean(rss[:k])) if rss else float("nan"),
         "rss_mb_last": float(np.mean(rss[-k:])) if rss else float("nan"),
+        # PSS: each process's private memory plus its share of what it shares (the libraries
+        # every worker maps): the sum is what the daemon uses; the RSS sum counts shared
+        # pages once per process.
+        "pss_mb_peak": max(pss) if pss else float("nan"),
+        "pss_mb_first": float(np.mean(pss[:k])) if pss else float("nan"),
+        "pss_mb_last": float(np.mean(pss[-k:])) if pss else float("nan"),
         "errors": m1.errors,
         "service_stages": {k: v.model_dump() for k, v in sorted(m1.stages.items())},
         "_sets": window,
@@ -401,6 +409,14 @@ def _cmdline(p: Any) -> list[str]:
         return list(p.cmdline())
     except Exception:
         return []
+
+
+def _pss_mb(pid: int) -> float:
+    total = 0.0
+    for p in _procs(pid):
+        with contextlib.suppress(Exception):
+            total += p.memory_full_info().pss / 2**20
+    return total
 
 
 def _rss_mb(pid: int) -> float:
@@ -564,11 +580,82 @@ def main(argv: list[str] | None = None) -> int:
         n: accuracy(models[n], recording, windows[n], acc_frames) for n in (target,)
     }
     results["machine"]["load_avg_at_end"] = list(__import__("os").getloadavg())
+    results["targets"] = targets(results)
     (args.out / "pipeline.json").write_text(json.dumps(_public(results), indent=2))
     plot(results, args.out / "pipeline_stages.png")
     plot_latency(results, args.out / "pipeline_latency.png")
     print(report(results))
     return 0
+
+
+def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """The performance issue's targets, each with the measured figure and whether it is met."""
+    n = str(r["classes"][-1])
+    run = r["e2e_30hz"][n]
+    acc = (r.get("accuracy") or {}).get(n) or {}
+    d = acc.get("fast_minus_slow", {})
+    growth = run["pss_mb_last"] - run["pss_mb_first"]
+    rows = [
+        (
+            f"30 Hz, {n} classes: every frame processed",
+            run["dropped"] + run["stale"] + run["seq_gaps"],
+            "frames lost",
+            lambda v: v == 0,
+        ),
+        (
+            "p95 capture → detection latency ≤ 100 ms",
+            run["latency_ms"]["p95"],
+            "ms",
+            lambda v: v <= 100,
+        ),
+        (
+            "capacity ≥ 10× the sequential thesis baseline",
+            r["capacity_ratio_vs_thesis"],
+            "×",
+            lambda v: v >= 10,
+        ),
+        (
+            "daemon memory ≤ 1.5 GB (PSS, all processes)",
+            run["pss_mb_peak"],
+            "MB",
+            lambda v: v <= 1536,
+        ),
+        (
+            "daemon memory ≤ 1.5 GB (RSS summed over processes)",
+            run["rss_mb_peak"],
+            "MB",
+            lambda v: v <= 1536,
+        ),
+        ("no memory growth over the run (PSS last − first)", growth, "MB", lambda v: v <= 20),
+    ]
+    if d:
+        rows += [
+            (
+                "precision not below slow mode by > 2 points",
+                d.get("precision_points"),
+                "points",
+                lambda v: v is not None and v >= -2,
+            ),
+            (
+                "recall not below slow mode by > 2 points",
+                d.get("recall_points"),
+                "points",
+                lambda v: v is not None and v >= -2,
+            ),
+            (
+                "3D centre error within 5 mm of slow mode (same objects)",
+                d.get("paired_center_mm"),
+                "mm",
+                lambda v: v is not None and v <= 5,
+            ),
+            (
+                "3D size error within 5 mm of slow mode (same objects)",
+                d.get("paired_size_mm"),
+                "mm",
+                lambda v: v is not None and v <= 5,
+            ),
+        ]
+    return [{"target": t, "measured": v, "unit": u, "met": bool(ok(v))} for t, v, u, ok in rows]
 
 
 def _public(results: dict[str, Any]) -> dict[str, Any]:
@@ -616,8 +703,9 @@ def report(r: dict[str, Any]) -> str:
     lines += [
         "",
         "| end to end | classes | fps in | fps out | dropped | stale | p50 ms | p95 ms | p99 ms "
-        "| CPU % service | CPU % capture | RSS MB first → last (peak) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| CPU % service | CPU % capture | RSS MB first → last (peak) | PSS MB first → last "
+        "(peak) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     runs = [("30 Hz replay", n, x) for n, x in r["e2e_30hz"].items()]
     runs.append(("as fast as possible", str(r["classes"][-1]), r["e2e_fast"]))
@@ -627,7 +715,8 @@ def report(r: dict[str, Any]) -> str:
             f"{x['stale']} | {x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
             f"{x['latency_ms']['p99']:.0f} | {x['cpu_percent']:.0f} | "
             f"{x.get('cpu_percent_capture', float('nan')):.0f} | "
-            f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) |"
+            f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) | "
+            f"{x['pss_mb_first']:.0f} → {x['pss_mb_last']:.0f} ({x['pss_mb_peak']:.0f}) |"
         )
     lines.append(
         f"\ncapacity vs the sequential thesis baseline "
@@ -661,4 +750,10 @@ def report(r: dict[str, Any]) -> str:
                 f"{fig(x, 'distance_m', 1e3)} | {fig(x, 'yaw_deg')} |"
             )
         lines.append("\nservice minus slow: " + ", ".join(f"{k} {v:+.1f}" for k, v in d.items()))
+    if r.get("targets"):
+        lines += ["", "| target | measured | met |", "|---|---|---|"]
+        for t in r["targets"]:
+            v = t["measured"]
+            shown = "–" if v is None else f"{v:.1f} {t['unit']}"
+            lines.append(f"| {t['target']} | {shown} | {'yes' if t['met'] else 'NO'} |")
     return "\n".join(lines)
