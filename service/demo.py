@@ -217,11 +217,26 @@ def main(argv: list[str] | None = None) -> int:
     recording = demo_recording()
     port = free_port()
     hub = f"tcp/127.0.0.1:{port}"
+    # Frames go capture → serve directly (serve listens on its own endpoint): this process
+    # receives only what a subscriber receives, and routes no frames.
+    serve_ep = f"tcp/127.0.0.1:{free_port()}"
     exe = [sys.executable, "-m", "service.cli"]
-    common = ["--connect", hub, "--log-level", "WARNING"]
+    common = ["--log-level", "WARNING"]
     procs = [
         subprocess.Popen(
-            [*exe, "serve", "--model", str(model), "--workers", str(args.workers), *common]
+            [
+                *exe,
+                "serve",
+                "--model",
+                str(model),
+                "--workers",
+                str(args.workers),
+                "--connect",
+                hub,
+                "--listen",
+                serve_ep,
+                *common,
+            ]
         ),
     ]
     zenoh.init_log_from_env_or("error")
@@ -245,11 +260,13 @@ def main(argv: list[str] | None = None) -> int:
             print("perception serve exited early", file=sys.stderr)
             return 1
         time.sleep(0.3)
-    procs.append(
-        subprocess.Popen(
-            [*exe, "capture", "replay", str(recording), "--rate", str(args.rate), "--loop", *common]
-        )
-    )
+    # --preload: the recording is decoded once (about 4 s), so the capture then costs what a
+    # camera driver costs instead of 12 ms of PNG decoding a frame.
+    capture = [*exe, "capture", "replay", str(recording), "--rate", str(args.rate), "--loop"]
+    procs.append(subprocess.Popen([*capture, "--preload", "--connect", serve_ep, *common]))
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and view.sets == 0 and procs[-1].poll() is None:
+        time.sleep(0.2)  # the clock starts with the first DetectionSet
     print(
         f"demo running for {args.duration:.0f} s (Ctrl-C to stop); the service publishes on "
         f"{keys.detections()}. Watch it live: `perception dashboard --connect {hub}` then "
