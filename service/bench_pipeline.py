@@ -597,8 +597,8 @@ def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
     growth = run["pss_mb_last"] - run["pss_mb_first"]
     rows = [
         (
-            f"30 Hz, {n} classes: every frame processed",
-            run["dropped"] + run["stale"] + run["seq_gaps"],
+            f"30 Hz, {n} classes: every frame processed (dropped + stale, or gaps in seq)",
+            max(run["dropped"] + run["stale"], run["seq_gaps"]),
             "frames lost",
             lambda v: v == 0,
         ),
