@@ -94,12 +94,12 @@ class ServeConfig(BaseModel):
         "0: the tracking worker runs the 3D stage itself.",
     )
     track_in_flight: int = Field(
-        default=4,
+        default=6,
         ge=1,
-        le=8,
+        le=12,
         description="tracked mode: frames the tracking worker may hold at once (with helpers): "
-        "one slow 3D stage then delays the next frames instead of dropping them (measured, 60 s "
-        "at 30 Hz with 10 classes: 0 drops with 4, 1 with 3).",
+        "a stall of the 3D stage then delays the next frames instead of dropping them (60 s "
+        "at 30 Hz with 10 classes, measured: 1 drop with 3, 0 or 1 with 4, 0 with 6).",
     )
     pipeline: PipelineConfig = Field(default_factory=PipelineConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
