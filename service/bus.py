@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import json
 import logging
 import socket
@@ -147,16 +148,20 @@ def payload_bytes(sample: Any) -> bytes:
 
 
 class LatestSlot:
-    """An asyncio slot holding only the newest item: a put over an unread item drops it.
+    """An asyncio slot holding only the newest items: a put over a full slot drops the oldest.
 
     Fed from Zenoh threads with ``put_threadsafe``; the event loop awaits ``get``. This is the
-    latest-frame-wins buffer: it never queues without bound.
+    latest-frame-wins buffer: it never queues without bound. ``capacity`` 1 keeps one frame;
+    2 also keeps a frame that arrives in the same loop iteration as the previous one (samples
+    delivered back to back), which would otherwise replace it before the dispatcher runs.
     """
 
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int = 1) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity}: expected >= 1")
         self._loop = loop
-        self._item: Any = None
-        self._has = False
+        self._items: collections.deque[Any] = collections.deque()
+        self._capacity = capacity
         self._event = asyncio.Event()
         self.dropped = 0
         self.received = 0
@@ -167,23 +172,23 @@ class LatestSlot:
 
     def _put(self, item: Any) -> None:
         self.received += 1
-        if self._has:
+        if len(self._items) >= self._capacity:
+            self._items.popleft()
             self.dropped += 1
-        self._item, self._has = item, True
+        self._items.append(item)
         self._event.set()
 
     @property
     def depth(self) -> int:
-        """Items waiting: 0 or 1."""
-        return 1 if self._has else 0
+        """Items waiting."""
+        return len(self._items)
 
     async def get(self) -> Any:
-        """The newest item, waiting for one."""
-        while not self._has:
+        """The oldest waiting item (the newest when capacity is 1), waiting for one."""
+        while not self._items:
             self._event.clear()
             await self._event.wait()
-        item, self._item, self._has = self._item, None, False
-        return item
+        return self._items.popleft()
 
 
 def subscribe_threadsafe(

@@ -84,6 +84,15 @@ class ServeConfig(BaseModel):
         "helpers).",
     )
     quadtrack: QuadTrackerConfig = Field(default_factory=QuadTrackerConfig)
+    slot_frames: int | None = Field(
+        default=None,
+        ge=1,
+        le=8,
+        description="Frames waiting for a worker at most (latest-frame-wins beyond). Default: "
+        "2 in tracked mode, which keeps a frame that arrives back to back with the previous one "
+        "(delivered in the same event-loop turn, it would replace it before dispatch runs); 1 "
+        "in full mode, where workers are slower than the camera anyway.",
+    )
     locate_helpers: int = Field(
         default=2,
         ge=0,
@@ -451,6 +460,13 @@ def _track_loop(
                 conn.send_bytes(TAG_ERROR + job.error.encode())
                 continue
             result = pipeline.assemble(job.frame, job.results, job.timings, job.t0, job.t3)
+            if result.timings_ms["total"] > 150:
+                log.warning(
+                    "event=slow_frame seq=%d held=%d timings=%s",
+                    result.seq,
+                    len(jobs) + 1,
+                    json.dumps(result.timings_ms),
+                )
             conn.send_bytes(TAG_RESULT + encode(result))
 
 
@@ -912,7 +928,14 @@ class PerceptionService:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 self._loop.add_signal_handler(sig, self.stop)
         self._cluster = Cluster(self, self.config.cluster) if self.config.cluster.enabled else None
-        slot = self._cluster.make_slot(self._loop) if self._cluster else LatestSlot(self._loop)
+        slot = (
+            self._cluster.make_slot(self._loop)
+            if self._cluster
+            else LatestSlot(
+                self._loop,
+                self.config.slot_frames or (2 if self.config.effective_mode == "tracked" else 1),
+            )
+        )
         self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
         token = self.session.liveliness().declare_token(keys.alive(self.robot, "serve"))
         queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
