@@ -457,11 +457,8 @@ def plot(results: dict[str, Any], out: Path) -> None:
     ax.set_xlabel("mean time per frame, ms (one core)")
     ax.axvline(1000 / 30, color="k", lw=0.8, ls="--")
     ax.text(1000 / 30, len(rows) - 0.5, " 33 ms (30 Hz)", fontsize=8)
-    handles, labels = ax.get_legend_handles_labels()
-    if "tracked" in results:
-        handles.append(plt.Rectangle((0, 0), 1, 1, color=plt.cm.tab10(len(names) - 1)))
-        labels.append("2d.track")
-    ax.legend(handles, labels, ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+    ax.set_xlim(0, max(ax.get_xlim()[1], 1.0) * 1.1)
+    ax.legend(ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)

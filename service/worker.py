@@ -242,6 +242,15 @@ class LocateHelper:
         self._ready = False
         return False
 
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Block until the helper said it is ready (False: not within ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while not self._ensure():
+            if time.monotonic() > deadline or self._conn is None:
+                return False
+            self._conn.poll(0.05)
+        return True
+
     @property
     def conn(self) -> Any:
         """The pipe to wait on (None while there is no helper)."""
@@ -333,6 +342,8 @@ def worker_main(
     )
     n_helpers = config.locate_helpers if role == "track" else 0
     helpers = [LocateHelper(config_json) for _ in range(n_helpers)]
+    for h in helpers:  # ready means the whole per-frame path is warm (imports take seconds)
+        h.wait_ready(60.0)
     conn.send_bytes(TAG_READY + str(os.getpid()).encode())
     try:
         if helpers:
@@ -887,8 +898,10 @@ class PerceptionService:
         for w in self.workers:
             try:
                 p = psutil.Process(w.proc.pid)
-                child_cpu += sum(p.cpu_times()[:2])
-                rss += p.memory_info().rss
+                # The worker and its own helpers (the tracking worker's 3D helpers).
+                for q in [p, *p.children()]:
+                    child_cpu += sum(q.cpu_times()[:2])
+                    rss += q.memory_info().rss
             except (psutil.Error, TypeError):
                 pass
         total_cpu = cpu.user + cpu.system + child_cpu
