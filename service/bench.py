@@ -1,4 +1,4 @@
-"""``perception bench 2d|3d|pipeline|controller``: routes to each module's benchmark."""
+"""``perception bench 2d|3d|pipeline|cluster|controller``: routes to each module's benchmark."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "detect": ("service.vision2d.cli", "detect_main", "2D detection on one image"),
     "evaluate": ("service.vision2d.cli", "evaluate_main", "confusion matrix, error rate"),
     "locate": ("service.vision3d.cli", "locate_main", "2D + 3D on one color/depth pair"),
-    "bench": ("service.bench", "main", "benchmarks: 2d | 3d | pipeline"),
+    "bench": ("service.bench", "main", "benchmarks: 2d | 3d | pipeline | cluster | controller"),
     "echo": ("clients.tools.echo", "main", "print decoded messages live"),
     "query": ("clients.tools.query", "main", "query the latest detections by label"),
     "record": ("clients.tools.record", "main", "record frames and detections for replay"),
