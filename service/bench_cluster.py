@@ -47,12 +47,20 @@ class Host:
         return [*ns, "taskset", "-c", str(self.core)]
 
 
+class NetnsError(RuntimeError):
+    """The two network namespaces could not be built (names the command and its error)."""
+
+
 @contextlib.contextmanager
-def network_namespaces(tag: str) -> Iterator[tuple[str, str, str, str]]:
-    """Two namespaces joined by a veth pair: ``(ns_a, ns_b, addr_a, addr_b)``; removed after."""
+def network_namespaces(tag: str, subnet: int = 214) -> Iterator[tuple[str, str, str, str]]:
+    """Two namespaces joined by a veth pair: ``(ns_a, ns_b, addr_a, addr_b)``; removed after.
+
+    Addresses are ``10.<subnet>.x.1`` and ``.2``. A failing step raises NetnsError, after
+    whatever was built is removed.
+    """
     ns_a, ns_b = f"{tag}a", f"{tag}b"
     x = os.getpid() % 250 + 1
-    addr_a, addr_b = f"10.214.{x}.1", f"10.214.{x}.2"
+    addr_a, addr_b = f"10.{subnet}.{x}.1", f"10.{subnet}.{x}.2"
     steps = [
         ["ip", "netns", "add", ns_a],
         ["ip", "netns", "add", ns_b],
@@ -68,7 +76,9 @@ def network_namespaces(tag: str) -> Iterator[tuple[str, str, str, str]]:
     ]
     try:
         for cmd in steps:
-            subprocess.run(cmd, check=True, capture_output=True)
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise NetnsError(f"{' '.join(cmd)}: {r.stderr.strip()}")
         yield ns_a, ns_b, addr_a, addr_b
     finally:
         for ns in (ns_a, ns_b):

@@ -261,34 +261,18 @@ def test_two_members_on_loopback_one_ordered_stream_takeover_and_failover(
 @contextlib.contextmanager
 def two_hosts() -> Iterator[tuple[str, str, str, str]]:
     """Network namespaces ``…a`` and ``…b`` joined by a veth pair (10.213.x.1 and .2)."""
+    from service.bench_cluster import NetnsError, network_namespaces
+
     if os.geteuid() != 0:
         pytest.skip("network namespaces need root (ip netns add)")
-    tag = f"wcp{os.getpid() % 100000}"
-    ns_a, ns_b = f"{tag}a", f"{tag}b"
-    x = os.getpid() % 250 + 1
-    addr_a, addr_b = f"10.213.{x}.1", f"10.213.{x}.2"
-    steps = [
-        ["ip", "netns", "add", ns_a],
-        ["ip", "netns", "add", ns_b],
-        ["ip", "link", "add", f"{tag}va", "type", "veth", "peer", "name", f"{tag}vb"],
-        ["ip", "link", "set", f"{tag}va", "netns", ns_a],
-        ["ip", "link", "set", f"{tag}vb", "netns", ns_b],
-        ["ip", "-n", ns_a, "addr", "add", f"{addr_a}/24", "dev", f"{tag}va"],
-        ["ip", "-n", ns_b, "addr", "add", f"{addr_b}/24", "dev", f"{tag}vb"],
-        ["ip", "-n", ns_a, "link", "set", f"{tag}va", "up"],
-        ["ip", "-n", ns_b, "link", "set", f"{tag}vb", "up"],
-        ["ip", "-n", ns_a, "link", "set", "lo", "up"],
-        ["ip", "-n", ns_b, "link", "set", "lo", "up"],
-    ]
-    try:
-        for cmd in steps:
-            r = subprocess.run(cmd, capture_output=True, text=True)
-            if r.returncode != 0:
-                pytest.skip(f"cannot build the two hosts: {' '.join(cmd)}: {r.stderr.strip()}")
-        yield ns_a, ns_b, addr_a, addr_b
-    finally:
-        for ns in (ns_a, ns_b):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+    with contextlib.ExitStack() as stack:
+        try:
+            built = stack.enter_context(
+                network_namespaces(f"wcp{os.getpid() % 100000}", subnet=213)
+            )
+        except NetnsError as exc:
+            pytest.skip(f"cannot build the two hosts: {exc}")
+        yield built
 
 
 def test_two_hosts_in_network_namespaces(
