@@ -7,6 +7,7 @@ import contextlib
 import itertools
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -215,8 +216,9 @@ def end_to_end(
         pss: list[float] = []
         while time.monotonic() - t0 < duration_s:
             time.sleep(1.0)
-            rss.append(_rss_mb(serve.pid))
-            pss.append(_pss_mb(serve.pid))
+            r, q = _memory_mb(serve.pid)
+            rss.append(r)
+            pss.append(q)
         elapsed = time.monotonic() - t0
         cpu = (_cpu_seconds(serve.pid) - cpu0) / elapsed * 100.0
         cpu_capture = (_cpu_seconds(capture.pid) - cap0) / elapsed * 100.0
@@ -411,23 +413,19 @@ def _cmdline(p: Any) -> list[str]:
         return []
 
 
-def _pss_mb(pid: int) -> float:
-    total = 0.0
+def _memory_mb(pid: int) -> tuple[float, float]:
+    """RSS and PSS of a process and its descendants, summed, MiB (one smaps read each)."""
+    rss = pss = 0.0
     for p in _procs(pid):
         with contextlib.suppress(Exception):
-            total += p.memory_full_info().pss / 2**20
-    return total
+            m = p.memory_full_info()
+            rss, pss = rss + m.rss / 2**20, pss + m.pss / 2**20
+    return rss, pss
 
 
-def _rss_mb(pid: int) -> float:
-    total = 0.0
-    for p in _procs(pid):
-        with contextlib.suppress(Exception):
-            total += p.memory_info().rss / 2**20
-    return total
-
-
-STAGE_ORDER_TRACKED = ("2d.track", "3d.prepare", "3d.objects")
+def _without_raw(run: dict[str, Any]) -> dict[str, Any]:
+    """An end-to-end run without its raw per-frame arrays (the ``_`` keys)."""
+    return {k: v for k, v in run.items() if not k.startswith("_")}
 
 
 def plot(results: dict[str, Any], out: Path) -> None:
@@ -551,7 +549,6 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     _single_thread()
     results: dict[str, Any] = {"machine": _machine(), "classes": counts}
-    results["machine"]["load_avg_at_start"] = list(__import__("os").getloadavg())
     print(f"stage costs (ours, full pipeline, {target} classes) …", flush=True)
     results["ours"] = stage_costs(models[target], recording, frames)
     print("stage costs (ours, tracked per-frame path) …", flush=True)
@@ -569,14 +566,14 @@ def main(argv: list[str] | None = None) -> int:
         results["e2e_30hz"][str(n)] = run
     print(f"end to end, as fast as possible, {target} classes …", flush=True)
     fast = end_to_end(models[target], recording, duration, None, args.workers, args.pipeline_mode)
-    results["e2e_fast"] = {k: v for k, v in fast.items() if not k.startswith("_")}
+    results["e2e_fast"] = _without_raw(fast)
     base_fps = results["thesis_baseline"]["fps_one_core"]
     results["capacity_ratio_vs_thesis"] = results["e2e_fast"]["fps_out"] / base_fps
     print(f"accuracy: slow mode on up to {acc_frames} frames vs the 30 Hz stream …", flush=True)
     results["accuracy"] = {
         n: accuracy(models[n], recording, windows[n], acc_frames) for n in (target,)
     }
-    results["machine"]["load_avg_at_end"] = list(__import__("os").getloadavg())
+    results["machine"]["load_avg_at_end"] = list(os.getloadavg())
     results["targets"] = targets(results)
     (args.out / "pipeline.json").write_text(json.dumps(_public(results), indent=2))
     plot(results, args.out / "pipeline_stages.png")
@@ -658,21 +655,19 @@ def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
 def _public(results: dict[str, Any]) -> dict[str, Any]:
     """The results without the raw per-frame arrays."""
     out = dict(results)
-    out["e2e_30hz"] = {
-        n: {k: v for k, v in run.items() if not k.startswith("_")}
-        for n, run in results["e2e_30hz"].items()
-    }
+    out["e2e_30hz"] = {n: _without_raw(run) for n, run in results["e2e_30hz"].items()}
     return out
 
 
 def _machine() -> dict[str, Any]:
-    import os
     import platform
 
+    load = list(os.getloadavg())
     return {
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
-        "load_avg_1m": os.getloadavg()[0],
+        "load_avg_1m": load[0],
+        "load_avg_at_start": load,
     }
 
 

@@ -367,7 +367,7 @@ class _TrackJob:
     t3: float = 0.0
     waiting: int = 0
     prepared: Any = None
-    error: str | None = None
+    error: bytes | None = None
 
 
 def _track_loop(
@@ -430,21 +430,17 @@ def _track_loop(
                     if not msg:
                         return
                     if msg[:1] == TAG_RECOGNIZED:
-                        rec = json.loads(msg[1:])
-                        tracked.recognized(int(rec["seq"]), rec["detections"])
+                        _apply_recognition(tracked, msg, index)
                         continue
                     payload = conn.recv_bytes()
                 except (EOFError, OSError):
                     return
                 try:
-                    frame = decode(payload, RgbdFrame)
-                    if config.simulate_work_ms:
-                        time.sleep(config.simulate_work_ms / 1e3)
-                    start(frame)
+                    start(_job_frame(payload, config))
                 except Exception as exc:  # a bug on one frame must not kill the worker
                     log.exception("event=frame_failed worker=%d", index)
                     bad = _TrackJob(None, [], {}, 0.0, [])  # type: ignore[arg-type]
-                    bad.error = json.dumps({"kind": type(exc).__name__, "error": str(exc)})
+                    bad.error = _error_body(exc)
                     jobs.append(bad)
                 continue
             h = next(x for x in busy if x.conn is c)
@@ -464,11 +460,11 @@ def _track_loop(
                         job.results[i] = r
             except Exception as exc:
                 log.exception("event=frame_failed worker=%d", index)
-                job.error = json.dumps({"kind": type(exc).__name__, "error": str(exc)})
+                job.error = _error_body(exc)
         while jobs and jobs[0].waiting == 0:
             job = jobs.popleft()
             if job.error is not None:
-                conn.send_bytes(TAG_ERROR + job.error.encode())
+                conn.send_bytes(TAG_ERROR + job.error)
                 continue
             result = pipeline.assemble(job.frame, job.results, job.timings, job.t0, job.t3)
             if result.timings_ms["total"] > 150:
@@ -491,15 +487,12 @@ def _serve_jobs(
             return
         if not msg:
             return
+        if msg[:1] == TAG_RECOGNIZED:
+            _apply_recognition(tracked, msg, index)
+            continue
         try:
-            if msg[:1] == TAG_RECOGNIZED:
-                rec = json.loads(msg[1:])
-                tracked.recognized(int(rec["seq"]), rec["detections"])
-                continue
             job, msg = msg, conn.recv_bytes()
-            frame = decode(msg, RgbdFrame)
-            if config.simulate_work_ms:
-                time.sleep(config.simulate_work_ms / 1e3)
+            frame = _job_frame(msg, config)
             if job == JOB_RECOGNIZE:
                 timings: dict[str, float] = {}
                 t = time.perf_counter()
@@ -527,9 +520,29 @@ def _serve_jobs(
             conn.send_bytes(TAG_RESULT + encode(result))
         except Exception as exc:  # a bug on one frame must not kill the worker
             log.exception("event=frame_failed worker=%d", index)
-            conn.send_bytes(
-                TAG_ERROR + json.dumps({"kind": type(exc).__name__, "error": str(exc)}).encode()
-            )
+            conn.send_bytes(TAG_ERROR + _error_body(exc))
+
+
+def _error_body(exc: BaseException) -> bytes:
+    """A worker's TAG_ERROR body: the exception's kind and text."""
+    return json.dumps({"kind": type(exc).__name__, "error": str(exc)}).encode()
+
+
+def _job_frame(payload: bytes, config: ServeConfig) -> RgbdFrame:
+    """A job's frame, decoded (and the load tests' simulated work done)."""
+    frame = decode(payload, RgbdFrame)
+    if config.simulate_work_ms:
+        time.sleep(config.simulate_work_ms / 1e3)
+    return frame
+
+
+def _apply_recognition(tracked: Any, msg: bytes, index: int) -> None:
+    """Merge a forwarded recognition result (a bad one is logged, never fatal)."""
+    try:
+        rec = json.loads(msg[1:])
+        tracked.recognized(int(rec["seq"]), rec["detections"])
+    except Exception:
+        log.exception("event=bad_recognition worker=%d", index)
 
 
 @dataclass
