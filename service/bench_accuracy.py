@@ -66,12 +66,12 @@ def _clipped_box(corners: Any, size: tuple[int, int]) -> tuple[float, float, flo
 
 def score_frame(
     ds: DetectionSet, truth: list[dict[str, Any]], size: tuple[int, int]
-) -> tuple[int, int, int, list[dict[str, float]]]:
-    """(detections, in-view objects, matches, per-match 3D errors) of one frame."""
+) -> tuple[int, int, int, list[tuple[int, dict[str, float]]]]:
+    """(detections, in-view objects, matches, per match (object id, its 3D errors))."""
     gts = [o for o in truth if in_view(o)]
     dets = list(ds.detections)
     used: set[int] = set()
-    errors: list[dict[str, float]] = []
+    errors: list[tuple[int, dict[str, float]]] = []
     matched = 0
     for d in sorted(dets, key=lambda d: -d.score):
         u, v = np.asarray(d.corners_px, np.float64).mean(axis=0)
@@ -97,8 +97,7 @@ def score_frame(
                         )
                     if d.distance_m is not None:
                         err["distance_m"] = abs(d.distance_m - float(g["distance_m"]))
-                    err["_object"] = float(g.get("instance_id", i))
-                    errors.append(err)
+                    errors.append((int(g.get("instance_id", i)), err))
                 break
     return len(dets), len(gts), matched, errors
 
@@ -113,9 +112,8 @@ def score_stream(
     for ds in sets:
         d, g, m, e = score_frame(ds, truth[ds.seq % len(truth)], size)
         n_det, n_gt, n_match, frames = n_det + d, n_gt + g, n_match + m, frames + 1
-        for row in e:
-            obj = row.pop("_object")
-            per_match[f"{ds.seq % len(truth)}/{obj:.0f}"] = row
+        for obj, row in e:
+            per_match[f"{ds.seq % len(truth)}/{obj}"] = row
             for k, v in row.items():
                 errs.setdefault(k, []).append(v)
     out: dict[str, Any] = {
