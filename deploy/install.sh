@@ -145,6 +145,9 @@ run install -d -m 0755 "$ETC" "$STATE"
 install_config "$SRC_DIR/deploy/systemd/perception.env" "$ETC/perception.env" 0644
 write_json_if_missing "$ETC/serve.json"
 write_json_if_missing "$ETC/controller.json"
+# The camera's pose on the chair ({} = CameraMount's defaults: 1.0 m high, 10° down): measure
+# and edit it; the capture unit passes it (WHEELCHAIR_CAPTURE), the controller needs it.
+write_json_if_missing "$ETC/mount.json"
 [ -e "$STATE/model" ] || say "no model in $STATE/model yet: copy one (perception train … --out)"
 
 # --- certificates --------------------------------------------------------------------------------

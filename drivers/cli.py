@@ -102,7 +102,6 @@ def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--rate", type=float, default=30.0, help="device frame rate, Hz")
     p.add_argument("--calibration", default=None, help="intrinsics JSON (fx, fy, cx, cy, …)")
-    p.add_argument("--mount", default=None, help="camera mount JSON (height_m, tilt_deg, …)")
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
     p.set_defaults(run=_run_openni2)
 
@@ -117,7 +116,24 @@ def _run_openni2(args: argparse.Namespace) -> int:
 
     mount = None
     if args.mount:
-        mount = CameraMount(**json.loads(Path(args.mount).read_text()))
+        try:
+            mount = CameraMount(**json.loads(Path(args.mount).read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            why = " ".join(str(exc).split())  # pydantic's message spans several lines
+            print(
+                f"perception capture openni2: error: --mount {args.mount}: {why}", file=sys.stderr
+            )
+            return 2
+    elif args.oni is None and not args.no_mount:
+        # A live camera without its mount publishes frames the controller cannot turn into
+        # obstacles: refuse, instead of a chair whose depth layer silently does nothing.
+        print(
+            "perception capture openni2: error: --mount FILE is required for a live device "
+            "(the camera's height and tilt on the chair; /etc/wheelchair/mount.json when "
+            "installed), or --no-mount to publish frames without it",
+            file=sys.stderr,
+        )
+        return 2
     source = OpenNI2Source(
         args.uri,
         oni_file=args.oni,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any, TypeVar
 
 import msgpack
@@ -49,6 +50,47 @@ class WireError(ValueError):
         self.schema = schema
         where = f"{schema}." if schema else ""
         super().__init__(f"{where}{field}: {problem}")
+
+
+# How far ahead of the receiver's clock a stamp may be (clock skew between hosts on one LAN).
+DEFAULT_FUTURE_TOLERANCE_S = 0.5
+
+
+class StampError(WireError):
+    """A message stamped too far ahead of the receiver's clock (a wrong clock, or forged)."""
+
+
+def check_stamp(
+    stamp_ns: int,
+    *,
+    now_ns: int | None = None,
+    future_tolerance_s: float = DEFAULT_FUTURE_TOLERANCE_S,
+    schema: str | None = None,
+) -> None:
+    """Refuse a stamp more than ``future_tolerance_s`` ahead of this host's wall clock.
+
+    Every ingress (serve, controller, dashboard, record) calls this before it uses a message, so
+    that one message from a host with a wrong clock never becomes the "newest" stamp that makes
+    every later, correct message look old.
+
+    Args:
+        stamp_ns: the message's stamp, UNIX epoch ns.
+        now_ns: the receiver's wall clock, ns (default: ``time.time_ns()``).
+        future_tolerance_s: accepted clock skew, seconds.
+        schema: the message's schema name, for the error.
+
+    Raises:
+        StampError: the stamp is too far in the future.
+    """
+    now = time.time_ns() if now_ns is None else now_ns
+    ahead_s = (stamp_ns - now) * 1e-9
+    if ahead_s > future_tolerance_s:
+        raise StampError(
+            "stamp_ns",
+            f"{ahead_s:.3f} s ahead of this host's clock (tolerance {future_tolerance_s:g} s): "
+            "check the sender's clock (NTP)",
+            schema,
+        )
 
 
 _local = threading.local()

@@ -287,7 +287,31 @@ class ControllerConfig(_Config):
         default=0.5, gt=0, description="Older obstacle points (once seen): stop, seconds."
     )
     future_tolerance_s: float = Field(
-        default=0.2, ge=0, description="Stamps this far in the future are accepted (clock skew)."
+        default=0.2,
+        ge=0,
+        description="Messages stamped further ahead of this host's clock are refused (skew), s.",
+    )
+    odom_max_abs_m: float = Field(
+        default=1.0e5, gt=0, description="Odometry positions beyond this are refused, metres."
+    )
+    odom_max_speed_mps: float = Field(
+        default=5.0, gt=0, description="Odometry speeds (reported or implied) beyond: refused."
+    )
+    odom_max_omega_radps: float = Field(
+        default=10.0, gt=0, description="Odometry turn rates beyond this are refused, rad/s."
+    )
+    odom_jump_margin_m: float = Field(
+        default=0.3,
+        ge=0,
+        description="Odometry may move this much more than its speed limit allows between two "
+        "messages (jitter); a larger jump is refused, metres (radians for yaw).",
+    )
+    odom_reset_after: int = Field(
+        default=10,
+        ge=2,
+        description="This many consecutive odometry messages consistent with each other but not "
+        "with the last accepted pose are taken as a re-zeroed odometry (remembered obstacles "
+        "and targets are dropped).",
     )
     obstacle_memory_s: float = Field(
         default=15.0, ge=0, description="Obstacle points are remembered (odom frame) this long."

@@ -13,6 +13,8 @@ from clients.controller.behaviours import BehaviourManager, ManagerOutput
 from clients.controller.config import ControllerConfig
 from clients.controller.geometry import Pose2, integrate_unicycle
 from clients.controller.safety import (
+    Arrival,
+    OdometryGate,
     RateLimiter,
     all_finite,
     clamp_command,
@@ -102,12 +104,21 @@ class Controller:
 
     Not thread-safe: call every method from one thread (the node's control loop).
 
+    Freshness is judged on the receiver's clock: each ``on_*`` call may say when its message
+    arrived (an `Arrival` on the receiver's monotonic clock) and ``step`` when it runs
+    (``mono_s``). Without them (the simulation, tests) the message's stamp is its arrival and
+    ``now_ns`` the monotonic clock: one clock for everything.
+
     Args:
         config: the validated configuration.
         robot: robot id written into the outputs.
+        require_obstacles: depth obstacles are on: with no usable obstacle points within
+            ``obstacles_timeout_s`` (none ever, or none lately) the chair stops.
     """
 
-    def __init__(self, config: ControllerConfig, robot: str = "jiaolong") -> None:
+    def __init__(
+        self, config: ControllerConfig, robot: str = "jiaolong", require_obstacles: bool = False
+    ) -> None:
         self.cfg = config
         self.robot = robot
         self.tracker = TargetTracker(config.behaviour)
@@ -117,14 +128,21 @@ class Controller:
         )
         self.odom_history = OdomHistory(horizon_s=5.0)
         self.obstacles = ObstacleMemory(config.obstacle_memory_s)
+        self.require_obstacles = require_obstacles
         self.user: UserCommand | None = None
         self.odom: Odometry | None = None
-        self.detections_stamp_ns: int | None = None
+        self.odom_gate = OdometryGate(config)
+        # When each input last arrived (receiver's clock); freshness comes from these.
+        self.arrivals: dict[str, Arrival] = {}
         self.obstacles_stamp_ns: int | None = None
+        # Why the last depth frame gave no obstacle points (no mount, undecodable), for the
+        # message the user sees when obstacles go stale; cleared by usable points.
+        self.obstacles_problem: str | None = None
         self._box_points_odom = np.zeros((0, 3))
         self._dead_reckoned = Pose2(0.0, 0.0, 0.0)
         self._last_step_ns: int | None = None
         self.rejected: dict[str, int] = {}
+        self._last_stale: list[str] = []
         self.ticks = 0
 
     # ---------------------------------------------------------------- inputs
@@ -135,21 +153,38 @@ class Controller:
             "event=input_rejected input=%s reason=%s count=%d", what, why, self.rejected[what]
         )
 
-    def on_user(self, cmd: UserCommand) -> None:
+    @staticmethod
+    def _arrival(stamp_ns: int, arrival: Arrival | None) -> Arrival:
+        return Arrival(stamp_ns * 1e-9) if arrival is None else arrival
+
+    def on_user(self, cmd: UserCommand, arrival: Arrival | None = None) -> None:
         """A joystick command (non-finite values are rejected and counted)."""
         if not all_finite(cmd.v_mps, cmd.omega_radps):
             self._reject("user", "non-finite")
             return
         self.user = cmd
+        self.arrivals["user"] = self._arrival(cmd.stamp_ns, arrival)
 
-    def on_odom(self, odom: Odometry) -> None:
-        """An odometry message."""
-        if not all_finite(odom.x_m, odom.y_m, odom.yaw_rad, odom.v_mps, odom.omega_radps):
-            self._reject("odom", "non-finite")
+    def on_odom(self, odom: Odometry, arrival: Arrival | None = None) -> None:
+        """An odometry message: the newest received wins (never the highest stamp).
+
+        Values out of bounds and jumps no chair makes are refused and counted (`OdometryGate`);
+        a re-zeroed odometry (a consistent run of jumped poses) drops what was kept in the old
+        frame: remembered obstacles, box points, pose history and targets.
+        """
+        arr = self._arrival(odom.stamp_ns, arrival)
+        verdict = self.odom_gate.check(odom, arr.recv_s)
+        if not verdict.ok:
+            self._reject("odom", verdict.why)
             return
-        if self.odom is not None and odom.stamp_ns < self.odom.stamp_ns:
-            return  # out of order
+        if verdict.reset:
+            self.obstacles.clear()
+            self.odom_history = OdomHistory(horizon_s=self.odom_history.horizon_s)
+            self._box_points_odom = np.zeros((0, 3))
+            self.tracker.clear()
+            self.manager = BehaviourManager(self.cfg)  # its target lived in the old frame
         self.odom = odom
+        self.arrivals["odom"] = arr
         self.odom_history.add(odom.stamp_ns * 1e-9, Pose2(odom.x_m, odom.y_m, odom.yaw_rad))
 
     @property
@@ -163,10 +198,9 @@ class Controller:
         p = self.odom_history.at(stamp_ns * 1e-9)
         return self.pose if p is None else p
 
-    def on_detections(self, ds: DetectionSet) -> None:
+    def on_detections(self, ds: DetectionSet, arrival: Arrival | None = None) -> None:
         """A DetectionSet: targets are fused (odom frame); boxes become obstacle points."""
-        if self.detections_stamp_ns is None or ds.stamp_ns >= self.detections_stamp_ns:
-            self.detections_stamp_ns = ds.stamp_ns
+        self.arrivals["detections"] = self._arrival(ds.stamp_ns, arrival)
         pose = self._pose_at(ds.stamp_ns)
         if self.cfg.recognition:
             self.tracker.update(ds.detections, pose, ds.stamp_ns * 1e-9)
@@ -182,36 +216,55 @@ class Controller:
             xy = pose.to_world(pts_base[:, :2]) if pts_base.shape[0] else np.zeros((0, 2))
             self._box_points_odom = np.concatenate([xy, pts_base[:, 2:3]], 1)
 
-    def on_obstacles(self, points_base: np.ndarray, stamp_ns: int) -> None:
+    def on_obstacles(
+        self, points_base: np.ndarray, stamp_ns: int, arrival: Arrival | None = None
+    ) -> None:
         """Obstacle points of one depth frame or scan: (N, 3) base frame (x, y, height), metres."""
         p = np.asarray(points_base, dtype=np.float64).reshape(-1, 3)
         p = p[np.all(np.isfinite(p), axis=1)]
         pose = self._pose_at(stamp_ns)
         xy = pose.to_world(p[:, :2])
         self.obstacles.add(stamp_ns * 1e-9, np.concatenate([xy, p[:, 2:3]], 1))
-        if self.obstacles_stamp_ns is None or stamp_ns >= self.obstacles_stamp_ns:
-            self.obstacles_stamp_ns = stamp_ns
+        self.obstacles_stamp_ns = stamp_ns
+        self.obstacles_problem = None
+        self.arrivals["obstacles"] = self._arrival(stamp_ns, arrival)
+
+    def on_unusable_obstacles(self, why: str) -> None:
+        """A depth frame arrived that gave no obstacle points (``why`` goes to the status)."""
+        self.obstacles_problem = why
 
     # ---------------------------------------------------------------- the tick
 
-    def stale_inputs(self, now_ns: int) -> list[str]:
-        """Inputs too old (or never received, for the joystick and the detections)."""
+    def stale_inputs(self, now_s: float) -> list[str]:
+        """Inputs too old, judged on the receiver's clock (``now_s``, the monotonic clock).
+
+        Never received counts as stale for the joystick, the detections and, when depth
+        obstacles are required, the obstacles; odometry and unrequired obstacles count once
+        they have been seen.
+        """
         c = self.cfg
         fut = c.future_tolerance_s
+        timeouts = {
+            "user": (c.user_timeout_s, True),
+            "detections": (c.detections_timeout_s, True),
+            "odom": (c.odom_timeout_s, False),
+            "obstacles": (c.obstacles_timeout_s, self.require_obstacles),
+        }
         out = []
-        if is_stale(
-            now_ns, None if self.user is None else self.user.stamp_ns, c.user_timeout_s, fut
-        ):
-            out.append("user")
-        if is_stale(now_ns, self.detections_stamp_ns, c.detections_timeout_s, fut):
-            out.append("detections")
-        if self.odom is not None and is_stale(now_ns, self.odom.stamp_ns, c.odom_timeout_s, fut):
-            out.append("odom")
-        if self.obstacles_stamp_ns is not None and is_stale(
-            now_ns, self.obstacles_stamp_ns, c.obstacles_timeout_s, fut
-        ):
-            out.append("obstacles")
+        for name, (timeout, required) in timeouts.items():
+            arrival = self.arrivals.get(name)
+            if (arrival is not None or required) and is_stale(now_s, arrival, timeout, fut):
+                out.append(name)
         return out
+
+    def _stale_message(self, stale: list[str]) -> str:
+        msg = "stopped: no fresh " + ", ".join(stale)
+        if "obstacles" in stale:
+            why = self.obstacles_problem or (
+                "no depth frame received" if "obstacles" not in self.arrivals else "depth stopped"
+            )
+            msg += f" (depth obstacles: {why})"
+        return msg
 
     def obstacle_points(self, now_ns: int, pose: Pose2) -> np.ndarray:
         """(N, 3) obstacle points in the current base frame.
@@ -231,11 +284,13 @@ class Controller:
             pts = np.concatenate([pts, np.concatenate([xy, extra[:, 2:3]], 1)])
         return pts
 
-    def step(self, now_ns: int) -> ControlOutput:
+    def step(self, now_ns: int, mono_s: float | None = None) -> ControlOutput:
         """One control tick.
 
         Args:
-            now_ns: the current time, ns (the clock the input stamps use).
+            now_ns: the current wall-clock time, ns (stamps the outputs).
+            mono_s: the receiver's monotonic clock, seconds, the clock of the `Arrival`s
+                (default: ``now_ns`` in seconds, for callers with one clock).
 
         Returns:
             The velocity command, the status and diagnostics.
@@ -243,32 +298,44 @@ class Controller:
         t0 = time.perf_counter()
         c0 = time.thread_time()
         c = self.cfg
+        now_s = now_ns * 1e-9 if mono_s is None else mono_s
         dt = c.dt_s if self._last_step_ns is None else (now_ns - self._last_step_ns) * 1e-9
         dt = min(max(dt, 0.0), 0.25)
         self._last_step_ns = now_ns
         self.ticks += 1
         info = TickInfo()
-        stale = self.stale_inputs(now_ns)
+        stale = self.stale_inputs(now_s)
+        if stale != self._last_stale:
+            # One line per change, not per tick: the log says when and why the chair stopped.
+            if stale:
+                log.warning(
+                    "event=inputs_stale inputs=%s message=%r",
+                    ",".join(stale),
+                    self._stale_message(stale),
+                )
+            else:
+                log.info("event=inputs_fresh")
+            self._last_stale = stale
         pose = self.pose
         if stale:
             v = w = 0.0
             self.limiter.reset()
             info.mode = ControlMode.STOP
             info.stale = stale
-            msg = "stopped: no fresh " + ", ".join(stale)
+            msg = self._stale_message(stale)
             mo = ManagerOutput(ControlMode.STOP, 0.0, 0.0, message=msg)
         else:
             assert self.user is not None
-            now_s = now_ns * 1e-9
-            self.tracker.expire(now_s, keep=self.manager.active_key)
+            wall_s = now_ns * 1e-9  # targets and obstacles are kept by their stamps
+            self.tracker.expire(wall_s, keep=self.manager.active_key)
             v_u, w_u = clamp_command(self.user.v_mps, self.user.omega_radps, c)
             if c.recognition:
                 active = self.manager.active
                 if active is not None and active.key in self.tracker.targets:
                     active.observe(
-                        self.obstacles.points(now_s, pose), pose, self.tracker.targets[active.key]
+                        self.obstacles.points(wall_s, pose), pose, self.tracker.targets[active.key]
                     )
-                mo = self.manager.update(now_s, dt, pose, v_u, w_u, self.tracker.targets)
+                mo = self.manager.update(wall_s, dt, pose, v_u, w_u, self.tracker.targets)
             else:
                 mo = ManagerOutput(ControlMode.SHARED, v_u, w_u)
             info.mode, info.phase, info.events = mo.mode, mo.phase, mo.events

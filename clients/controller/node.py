@@ -17,14 +17,16 @@ import numpy as np
 from clients.controller.config import ControllerConfig
 from clients.controller.core import Controller, ControlOutput
 from clients.controller.errors import ConfigError
+from clients.controller.safety import Arrival
 from clients.controller.shared_control import points_from_depth
 from schemas import keys
 from schemas.control import Odometry, UserCommand
 from schemas.detections import DetectionSet
 from schemas.frames import RgbdFrame
-from schemas.wire import WireError, decode, encode
+from schemas.wire import StampError, WireError, check_stamp, decode, encode
 from service import sdnotify
 from service.bus import (
+    BadInputLog,
     add_log_arg,
     add_zenoh_args,
     open_session,
@@ -37,25 +39,37 @@ log = logging.getLogger(__name__)
 STATS_INTERVAL_S = 5.0
 
 
+def arrival_now(stamp_ns: int) -> Arrival:
+    """An input arriving now: the receiver's monotonic clock, and the age its stamp gives it."""
+    return Arrival(time.monotonic(), (time.time_ns() - stamp_ns) * 1e-9)
+
+
 class Inbox:
     """What the Zenoh callbacks hand to the control loop; they never block on the loop.
 
     Joystick and odometry: the newest wins. DetectionSets: the last few, in order (each one is
     fused). Depth frames: the newest raw payload, decoded by the loop (at most one per tick).
+    Each comes with its `Arrival` (when it was received), so that freshness is judged on this
+    host's monotonic clock.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self.user: UserCommand | None = None
-        self.odom: Odometry | None = None
-        self.detections: deque[DetectionSet] = deque(maxlen=8)
-        self.depth_payload: bytes | None = None
-        self.bad: dict[str, int] = {}
+        self.user: tuple[UserCommand, Arrival] | None = None
+        self.odom: tuple[Odometry, Arrival] | None = None
+        self.detections: deque[tuple[DetectionSet, Arrival]] = deque(maxlen=8)
+        self.depth_payload: tuple[bytes, float] | None = None
+        self.bad_log = BadInputLog(log)
         self.received: dict[str, int] = {}
 
-    def count_bad(self, what: str) -> None:
-        with self._lock:
-            self.bad[what] = self.bad.get(what, 0) + 1
+    @property
+    def bad(self) -> dict[str, int]:
+        """Bad inputs by kind since start."""
+        return dict(self.bad_log.counts)
+
+    def count_bad(self, what: str, detail: object = "") -> None:
+        """Count (and log, rate-limited) one bad input."""
+        self.bad_log.report(what, detail)
 
     def reset_counts(self) -> None:
         """Start counting received messages afresh (a benchmark's measured window)."""
@@ -66,26 +80,37 @@ class Inbox:
         self.received[what] = self.received.get(what, 0) + 1
 
     def put_user(self, m: UserCommand) -> None:
+        a = arrival_now(m.stamp_ns)
         with self._lock:
-            self.user = m
+            self.user = (m, a)
             self._got("user")
 
     def put_odom(self, m: Odometry) -> None:
+        a = arrival_now(m.stamp_ns)
         with self._lock:
-            self.odom = m
+            self.odom = (m, a)
             self._got("odom")
 
     def put_detections(self, m: DetectionSet) -> None:
+        a = arrival_now(m.stamp_ns)
         with self._lock:
-            self.detections.append(m)
+            self.detections.append((m, a))
             self._got("detections")
 
     def put_depth(self, payload: bytes) -> None:
+        recv_s = time.monotonic()
         with self._lock:
-            self.depth_payload = payload
+            self.depth_payload = (payload, recv_s)
             self._got("depth")
 
-    def take(self) -> tuple[UserCommand | None, Odometry | None, list[DetectionSet], bytes | None]:
+    def take(
+        self,
+    ) -> tuple[
+        tuple[UserCommand, Arrival] | None,
+        tuple[Odometry, Arrival] | None,
+        list[tuple[DetectionSet, Arrival]],
+        tuple[bytes, float] | None,
+    ]:
         """Everything new since the last call."""
         with self._lock:
             u, o, d, p = self.user, self.odom, list(self.detections), self.depth_payload
@@ -118,7 +143,8 @@ class ControllerNode:
         self.cfg = config
         self.robot = robot
         self.depth_stride = depth_stride
-        self.controller = Controller(config, robot=robot)
+        self.use_depth = use_depth
+        self.controller = Controller(config, robot=robot, require_obstacles=use_depth)
         self.inbox = Inbox()
         self.ticks = 0
         self.overruns = 0
@@ -151,17 +177,17 @@ class ControllerNode:
     def _subscribe(self, key: str, cls: type[Any], put: Any) -> Any:
         name = cls.__name__
 
+        tolerance = self.cfg.future_tolerance_s
+
         def on_payload(payload: bytes, _key: str) -> None:
             try:
                 msg = decode(payload, cls)
+                check_stamp(msg.stamp_ns, future_tolerance_s=tolerance, schema=name)
+            except StampError as exc:
+                self.inbox.count_bad(f"{name}.future_stamp", exc)
+                return
             except WireError as exc:
-                self.inbox.count_bad(name)
-                log.warning(
-                    "event=bad_message schema=%s error=%s count=%d",
-                    name,
-                    exc,
-                    self.inbox.bad.get(name, 0),
-                )
+                self.inbox.count_bad(name, exc)
                 return
             if getattr(msg, "robot", self.robot) != self.robot:
                 return
@@ -178,38 +204,60 @@ class ControllerNode:
         user, odom, dets, depth = self.inbox.take()
         c = self.controller
         if odom is not None:
-            c.on_odom(odom)
+            c.on_odom(*odom)
         if user is not None:
-            c.on_user(user)
+            c.on_user(*user)
         for d in dets:
-            c.on_detections(d)
+            c.on_detections(*d)
         if depth is not None:
-            try:
-                frame = decode(depth, RgbdFrame)
-            except WireError as exc:
-                self.inbox.count_bad("RgbdFrame")
-                log.warning("event=bad_message schema=RgbdFrame error=%s", exc)
-                return
-            if frame.mount is None:
-                self.inbox.count_bad("RgbdFrame.mount")
-                return
-            k = frame.intrinsics
-            pts = points_from_depth(
-                frame.depth_m(),
-                k.fx,
-                k.fy,
-                k.cx,
-                k.cy,
-                frame.mount.camera_to_base(),
-                self.depth_stride,
+            self._feed_depth(*depth)
+
+    def _feed_depth(self, payload: bytes, recv_s: float) -> None:
+        """Turn the newest depth frame into obstacle points, or say why it gave none."""
+        c = self.controller
+        try:
+            frame = decode(payload, RgbdFrame)
+            check_stamp(
+                frame.stamp_ns, future_tolerance_s=self.cfg.future_tolerance_s, schema="RgbdFrame"
             )
-            c.on_obstacles(pts, frame.stamp_ns)
+        except StampError as exc:
+            self.inbox.count_bad("RgbdFrame.future_stamp", exc)
+            c.on_unusable_obstacles("a depth frame stamped in the future was refused")
+            return
+        except WireError as exc:
+            self.inbox.count_bad("RgbdFrame", exc)
+            c.on_unusable_obstacles("a malformed depth frame was refused")
+            return
+        if getattr(frame, "robot", self.robot) != self.robot:
+            return
+        if frame.mount is None:
+            # Without the camera's pose on the chair, depth cannot become obstacles: with depth
+            # obstacles on this is a stale input (the chair stops and says why), never a
+            # silent drive without them.
+            self.inbox.count_bad(
+                "RgbdFrame.mount", "frame carries no camera mount (capture --mount FILE)"
+            )
+            c.on_unusable_obstacles("frames carry no camera mount: start the capture with --mount")
+            return
+        k = frame.intrinsics
+        pts = points_from_depth(
+            frame.depth_m(),
+            k.fx,
+            k.fy,
+            k.cx,
+            k.cy,
+            frame.mount.camera_to_base(),
+            self.depth_stride,
+        )
+        c.on_obstacles(
+            pts, frame.stamp_ns, Arrival(recv_s, (time.time_ns() - frame.stamp_ns) * 1e-9)
+        )
 
     def tick(self) -> ControlOutput:
         """One control period: feed the inputs, step the core, publish."""
         t0 = time.perf_counter()
         self._feed()
-        out = self.controller.step(time.time_ns())
+        out = self.controller.step(time.time_ns(), time.monotonic())
         self._pub_vel.put(encode(out.command))
         self._pub_status.put(encode(out.status))
         self.compute_ms.append((time.perf_counter() - t0) * 1e3)

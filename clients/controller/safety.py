@@ -9,7 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from clients.controller.config import ChairConfig, ControllerConfig, SharedControlConfig
+from clients.controller.geometry import wrap_angle
 from clients.controller.shared_control import free_path_lengths
+from schemas.control import Odometry
 
 log = logging.getLogger(__name__)
 
@@ -22,17 +24,115 @@ def all_finite(*values: float) -> bool:
         return False
 
 
-def input_age_s(now_ns: int, stamp_ns: int | None) -> float:
-    """Age of an input, seconds (inf when never received)."""
-    if stamp_ns is None:
+@dataclass(frozen=True)
+class Arrival:
+    """When an input arrived, on the receiver's monotonic clock, and how old it was then.
+
+    Freshness is judged on the receiver's clock: the time since arrival plus the age the
+    message already had when it came (its stamp against the receiver's wall clock). So a
+    sender's clock that jumps, or one outlier stamp, never makes later messages look old.
+
+    Attributes:
+        recv_s: receiver's monotonic clock at arrival, seconds.
+        age_s: the message's age when it arrived (receiver's wall clock minus its stamp), s.
+    """
+
+    recv_s: float
+    age_s: float = 0.0
+
+
+def input_age_s(now_s: float, arrival: Arrival | None) -> float:
+    """Age of an input now, seconds (inf when never received)."""
+    if arrival is None:
         return math.inf
-    return (now_ns - stamp_ns) * 1e-9
+    return now_s - arrival.recv_s + arrival.age_s
 
 
-def is_stale(now_ns: int, stamp_ns: int | None, timeout_s: float, future_s: float) -> bool:
+def is_stale(now_s: float, arrival: Arrival | None, timeout_s: float, future_s: float) -> bool:
     """An input is stale when never seen, older than the timeout, or too far in the future."""
-    age = input_age_s(now_ns, stamp_ns)
+    age = input_age_s(now_s, arrival)
     return not (-future_s <= age <= timeout_s)
+
+
+@dataclass(frozen=True)
+class OdomVerdict:
+    """What the odometry gate decided: accepted or not, why, and whether the frame reset."""
+
+    ok: bool
+    why: str = ""
+    reset: bool = False
+
+
+class OdometryGate:
+    """Refuses absurd odometry: values out of bounds, and jumps no chair can make.
+
+    Finite but absurd poses (1e308 m) would carry remembered obstacles out of the chair's
+    frame in the transform, so they must never be accepted. A jump is judged against the last
+    accepted pose and the time between arrivals; ``reset_after`` consecutive messages that
+    agree with each other but not with it are taken as a re-zeroed odometry (the verdict says
+    ``reset``: the caller drops what it kept in the old frame).
+
+    Args:
+        cfg: the controller configuration (odom_* fields).
+    """
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        self.cfg = cfg
+        self.last: tuple[float, float, float, float] | None = None  # x, y, yaw, recv_s
+        self._candidate: tuple[float, float, float, float] | None = None
+        self._agreeing = 0
+
+    def bounds_problem(self, odom: Odometry) -> str | None:
+        """Why a message's values are out of bounds, or None."""
+        c = self.cfg
+        if not all_finite(odom.x_m, odom.y_m, odom.yaw_rad, odom.v_mps, odom.omega_radps):
+            return "non-finite"
+        if max(abs(odom.x_m), abs(odom.y_m)) > c.odom_max_abs_m:
+            return f"position ({odom.x_m:.3g}, {odom.y_m:.3g}) m beyond ±{c.odom_max_abs_m:g} m"
+        if abs(odom.yaw_rad) > 1e6:
+            return f"yaw {odom.yaw_rad:.3g} rad out of range"
+        if abs(odom.v_mps) > c.odom_max_speed_mps:
+            return f"speed {odom.v_mps:.3g} m/s beyond {c.odom_max_speed_mps:g} m/s"
+        if abs(odom.omega_radps) > c.odom_max_omega_radps:
+            return f"turn rate {odom.omega_radps:.3g} rad/s beyond {c.odom_max_omega_radps:g}"
+        return None
+
+    def _jump(self, ref: tuple[float, float, float, float], p: tuple[float, ...]) -> str | None:
+        c = self.cfg
+        dt = max(0.0, p[3] - ref[3])
+        d = math.hypot(p[0] - ref[0], p[1] - ref[1])
+        d_max = c.odom_max_speed_mps * dt + c.odom_jump_margin_m
+        if d > d_max:
+            return f"jumped {d:.3g} m in {dt:.3f} s (at most {d_max:.3g} m)"
+        a = abs(wrap_angle(p[2] - ref[2]))
+        a_max = c.odom_max_omega_radps * dt + c.odom_jump_margin_m
+        if a > a_max:
+            return f"turned {a:.3g} rad in {dt:.3f} s (at most {a_max:.3g} rad)"
+        return None
+
+    def check(self, odom: Odometry, recv_s: float) -> OdomVerdict:
+        """Whether to accept a message that arrived at ``recv_s`` (receiver's monotonic s)."""
+        bad = self.bounds_problem(odom)
+        if bad is not None:
+            return OdomVerdict(False, bad)
+        p = (odom.x_m, odom.y_m, odom.yaw_rad, recv_s)
+        if self.last is None:
+            self.last = p
+            return OdomVerdict(True)
+        jump = self._jump(self.last, p)
+        if jump is None:
+            self.last, self._candidate, self._agreeing = p, None, 0
+            return OdomVerdict(True)
+        if self._candidate is not None and self._jump(self._candidate, p) is None:
+            self._agreeing += 1
+        else:
+            self._agreeing = 1
+        self._candidate = p
+        if self._agreeing >= self.cfg.odom_reset_after:
+            log.warning("event=odometry_reset after=%d messages %s", self._agreeing, jump)
+            self.last, self._candidate, self._agreeing = p, None, 0
+            return OdomVerdict(True, jump, reset=True)
+        return OdomVerdict(False, jump)
 
 
 def clamp_command(v: float, omega: float, cfg: ControllerConfig) -> tuple[float, float]:
