@@ -102,6 +102,18 @@ def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--rate", type=float, default=30.0, help="device frame rate, Hz")
     p.add_argument("--calibration", default=None, help="intrinsics JSON (fx, fy, cx, cy, …)")
+    p.add_argument(
+        "--mount",
+        default=None,
+        help="camera mount JSON (height_m, tilt_deg, …): required for a live device, since "
+        "the controller turns depth into obstacles only with the camera's pose on the chair",
+    )
+    p.add_argument(
+        "--no-mount",
+        action="store_true",
+        help="publish a live device's frames without a mount (no depth obstacles downstream: "
+        "a controller with depth obstacles on will stop)",
+    )
     p.add_argument("--frames", type=int, default=None, help="stop after N frames")
     p.set_defaults(run=_run_openni2)
 
