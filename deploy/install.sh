@@ -7,7 +7,9 @@
 #
 # Running it again upgrades the source and the venv and keeps everything else: an existing
 # environment file or config is never overwritten (a changed template lands beside it as
-# *.new), the CA and the node certificates are kept (missing ones are issued).
+# *.new), the CA and the node certificates are kept (missing ones are issued). The CA and the
+# router's access rules are bound to WHEELCHAIR_ROBOT of /etc/wheelchair/perception.env; for
+# another robot id, or to revoke a lost key, move /etc/wheelchair/certs away and run it again.
 #
 # Options:
 #   --dry-run          print what would be done, change nothing
@@ -152,8 +154,14 @@ write_json_if_missing "$ETC/mount.json"
 
 # --- certificates --------------------------------------------------------------------------------
 # Idempotent: keeps the CA and the existing certificates, issues missing ones, rewrites the
-# per-node Zenoh configs from the templates.
-CERTS_CMD=("$PYTHON" -m service.certs init "$CERTS" --nodes "$NODES"
+# per-node Zenoh configs from the templates. The router's access rules are bound to the robot
+# id the units run with (WHEELCHAIR_ROBOT of the installed environment file).
+ENV_FILE="$ETC/perception.env"
+[ -e "$ENV_FILE" ] || ENV_FILE="$SRC_DIR/deploy/systemd/perception.env"
+ROBOT="$(sed -n 's/^WHEELCHAIR_ROBOT=//p' "$ENV_FILE" | tail -n 1)"
+[ -n "$ROBOT" ] || { echo "install.sh: no WHEELCHAIR_ROBOT in $ENV_FILE" >&2; exit 1; }
+say "robot id $ROBOT (from $ENV_FILE)"
+CERTS_CMD=("$PYTHON" -m service.certs init "$CERTS" --nodes "$NODES" --robot "$ROBOT"
            --templates "$SRC/deploy/zenoh" --log-level WARNING)
 [ -n "$ROUTER_SAN" ] && CERTS_CMD+=(--router-san "$ROUTER_SAN")
 echo "+ (cd $SRC && ${CERTS_CMD[*]})"

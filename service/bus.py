@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import ipaddress
 import json
 import logging
+import re
 import socket
 import threading
 import time
@@ -128,6 +130,63 @@ class BadInputLog:
         return True
 
 
+class BusError(RuntimeError):
+    """A Zenoh session could not be set up; the message says why (one line for the user)."""
+
+
+class ZenohConfigError(BusError):
+    """The Zenoh options are unusable: a config file missing or invalid, a malformed endpoint.
+
+    The ``perception`` dispatcher prints it as ``perception <command>: error: …`` and exits 2.
+    """
+
+
+class SessionError(BusError):
+    """Zenoh refused to open the session (router unreachable, a certificate refused, port busy).
+
+    The ``perception`` dispatcher prints it as ``perception <command>: error: …`` and exits 1
+    (a runtime failure, not a usage error: systemd restarts the unit).
+    """
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """The host part of ``proto/host:port[?meta][#cfg]`` (brackets of an IPv6 address removed)."""
+    locator = endpoint.split("?", 1)[0].split("#", 1)[0]
+    address = locator.split("/", 1)[1] if "/" in locator else locator
+    if address.startswith("["):
+        return address[1:].split("]", 1)[0]
+    return address.rsplit(":", 1)[0] if ":" in address else address
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` names a literal loopback address (127.0.0.0/8 or ``::1``).
+
+    A host *name* (``localhost`` included) is not loopback here: it may resolve to anything.
+    """
+    try:
+        return ipaddress.ip_address(_endpoint_host(endpoint)).is_loopback
+    except ValueError:
+        return False
+
+
+def _insert(conf: zenoh.Config, key: str, value: str, what: str) -> None:
+    try:
+        conf.insert_json5(key, value)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"{what}: {_zenoh_message(exc)}") from exc
+
+
+def _zenoh_message(exc: BaseException) -> str:
+    # Zenoh appends " at /root/.cargo/…/file.rs:86." to its messages and wraps JSON5 errors in
+    # a Rust debug print: keep the part meant for the user.
+    text = str(exc)
+    inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
+    if inner:
+        text = inner.group(1)
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+    return " ".join(text.split())  # one line: parse errors come with a multi-line excerpt
+
+
 def zenoh_config(
     config_file: Path | None = None,
     *,
@@ -140,18 +199,32 @@ def zenoh_config(
     With no file and no endpoints, the session is a loopback peer with multicast scouting off
     that listens on ``tcp/127.0.0.1:7447`` when that port is free and connects to it otherwise,
     so that processes started on one machine find each other without any configuration.
+
+    Never listen beyond what was asked: with ``connect`` endpoints, no ``listen`` and no file,
+    the session listens on an ephemeral loopback port when every endpoint is a literal loopback
+    address (so that gossip can link local peers directly) and nowhere otherwise. Zenoh's own
+    default (``tcp/[::]:0``, every interface) is never left in place by this function.
+
+    Raises:
+        ZenohConfigError: the file does not exist or Zenoh cannot read it, or an endpoint or
+            mode is malformed.
     """
     if config_file is not None:
         if not config_file.exists():
-            raise FileNotFoundError(f"zenoh config {config_file} does not exist")
-        conf = zenoh.Config.from_file(str(config_file))
+            raise ZenohConfigError(f"zenoh config {config_file} does not exist")
+        if not config_file.is_file():
+            raise ZenohConfigError(f"zenoh config {config_file} is not a file")
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise ZenohConfigError(f"zenoh config {config_file}: {_zenoh_message(exc)}") from exc
     else:
         conf = zenoh.Config()
         conf.insert_json5("scouting/multicast/enabled", "false")
         # Zenoh reassembles a message before our size checks run: cap it near the largest
         # frame we accept (16 MiB) instead of Zenoh's 1 GiB default.
         conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
-        conf.insert_json5("mode", json.dumps(mode or "peer"))
+        _insert(conf, "mode", json.dumps(mode or "peer"), f"--mode {mode}")
         if not connect and not listen:
             hub = f"tcp/127.0.0.1:{LOCAL_PORT}"
             if _port_free(LOCAL_PORT):
@@ -162,19 +235,44 @@ def zenoh_config(
                 conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
                 conf.insert_json5("connect/endpoints", json.dumps([hub]))
     if mode:
-        conf.insert_json5("mode", json.dumps(mode))
+        _insert(conf, "mode", json.dumps(mode), f"--mode {mode}")
     if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        if (
-            not listen
-            and config_file is None
-            and all("127.0.0.1" in e or "[::1]" in e for e in connect)
-        ):
-            # A loopback-only setup stays on loopback (never bind every interface).
-            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+        _insert(
+            conf, "connect/endpoints", json.dumps(list(connect)), "--connect " + " ".join(connect)
+        )
+        if not listen and config_file is None:
+            # Nobody asked this process to accept connections: Zenoh's default would listen on
+            # every interface (an unauthenticated endpoint on the LAN). Loopback-only setups keep
+            # a loopback listener (peers link directly); anything else listens nowhere.
+            local = all(is_loopback_endpoint(e) for e in connect)
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"] if local else []))
     if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        _insert(conf, "listen/endpoints", json.dumps(list(listen)), "--listen " + " ".join(listen))
+    if config_file is not None and not listen:
+        _warn_default_listener(conf, config_file)
     return conf
+
+
+def _warn_default_listener(conf: zenoh.Config, config_file: Path) -> None:
+    """Warn when a file sets no listener, so Zenoh's every-interface default applies."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+        endpoints = json.loads(conf.get_json("listen/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return
+    if not isinstance(endpoints, dict):  # the file names its listeners: what was asked
+        return
+    # Not set by the file: Zenoh's per-mode default applies (every interface for a peer or a
+    # router). Kept (the file is the user's), but said, since nobody asked for it.
+    wide = [e for e in endpoints.get(mode, []) if _endpoint_host(e) in ("0.0.0.0", "::", "")]
+    if wide:
+        log.warning(
+            "event=zenoh_listen_all_interfaces config=%s mode=%s endpoints=%s "
+            "hint=set listen/endpoints in the file to what this node must accept",
+            config_file,
+            mode,
+            ",".join(wide),
+        )
 
 
 def _port_free(port: int) -> bool:
@@ -187,13 +285,21 @@ def _port_free(port: int) -> bool:
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:
-    """Open a Zenoh session from parsed ``add_zenoh_args`` options."""
+    """Open a Zenoh session from parsed ``add_zenoh_args`` options.
+
+    Raises:
+        ZenohConfigError: the options are unusable (see ``zenoh_config``).
+        SessionError: Zenoh could not open the session.
+    """
     global _log_started
     if not _log_started:
         zenoh.init_log_from_env_or("error")
         _log_started = True
     conf = zenoh_config(args.zenoh_config, mode=args.mode, connect=args.connect, listen=args.listen)
-    session = zenoh.open(conf)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise SessionError(f"cannot open the Zenoh session: {_zenoh_message(exc)}") from exc
     log.info("event=zenoh_open zid=%s", session.info.zid())
     return session
 

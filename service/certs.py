@@ -37,12 +37,19 @@ DEFAULT_NODES: tuple[str, ...] = (
 )
 DEFAULT_DAYS = 825
 CA_DAYS = 3650
+# schemas.keys.DEFAULT_ROBOT, repeated: this module must not import the schemas package (it
+# needs pydantic), so that the installer can run it with the system Python (a test checks).
+DEFAULT_ROBOT = "jiaolong"
+# The CA's common name; a robot-bound CA is "wheelchair-ca-<robot>".
+CA_NAME = "wheelchair-ca"
 DEFAULT_ROUTER_ENDPOINT = "tls/localhost:7447"
 DEFAULT_LISTEN_ENDPOINT = "tls/0.0.0.0:7447"
 # The router's certificate also names the local host, so that loopback endpoints verify.
 LOCAL_SANS: tuple[str, ...] = ("localhost", "127.0.0.1", "::1")
 
 _NODE = re.compile(r"^[a-z][a-z0-9-]{0,62}$")
+# A robot id is one key-expression chunk (schemas.keys): no '/', '*', '$', '?', quotes.
+_ROBOT = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 
 
 class CertError(RuntimeError):
@@ -96,7 +103,42 @@ def check_node_name(name: str) -> str:
     return name
 
 
-def make_ca(out_dir: Path, *, days: int = CA_DAYS, name: str = "wheelchair-ca") -> None:
+def check_robot(robot: str) -> str:
+    """A robot id goes into every ACL key expression: one key chunk (letters, digits, _ - .)."""
+    if not _ROBOT.match(robot):
+        raise CertError(
+            f"robot id {robot!r}: use 1-64 letters, digits, '_', '-' or '.' "
+            "(it becomes a key-expression chunk of every access rule)"
+        )
+    return robot
+
+
+def ca_name(robot: str) -> str:
+    """The common name of the CA of ``robot``'s certificates."""
+    return f"{CA_NAME}-{check_robot(robot)}"
+
+
+def subject_cn(cert: Path) -> str:
+    """The common name of a certificate's subject."""
+    out = _run(["x509", "-in", str(cert), "-noout", "-subject", "-nameopt", "multiline"])
+    for line in out.splitlines():
+        key, sep, value = line.strip().partition("=")
+        if sep and key.strip() == "commonName":
+            return value.strip()
+    raise CertError(f"{cert}: no common name in its subject")
+
+
+def ca_robot(out_dir: Path) -> str | None:
+    """The robot the CA of ``out_dir`` was made for (None: a CA made before CAs named one)."""
+    cn = subject_cn(out_dir / "ca.pem")
+    if cn == CA_NAME:
+        return None
+    if not cn.startswith(CA_NAME + "-"):
+        raise CertError(f"{out_dir / 'ca.pem'}: CN {cn!r} is not a wheelchair CA")
+    return cn[len(CA_NAME) + 1 :]
+
+
+def make_ca(out_dir: Path, *, days: int = CA_DAYS, name: str = CA_NAME) -> None:
     """Create ``ca.key`` (0600) and the self-signed ``ca.pem`` (EC P-256) in ``out_dir``."""
     _run(
         [
@@ -204,14 +246,26 @@ def issue(
     return cert, key
 
 
-def render_config(template: Path, *, certs_dir: Path, node: str, router: str, listen: str) -> str:
-    """A node's Zenoh config: the template with the placeholders filled in."""
+def render_config(
+    template: Path,
+    *,
+    certs_dir: Path,
+    node: str,
+    router: str,
+    listen: str,
+    robot: str = DEFAULT_ROBOT,
+) -> str:
+    """A node's Zenoh config: the template with the placeholders filled in.
+
+    ``@ROBOT@`` (the router's access rules: ``wheelchair/<robot>/…``) must be a valid robot id.
+    """
     text = template.read_text()
     for placeholder, value in (
         ("@CERTS@", str(certs_dir.resolve())),
         ("@NODE@", node),
         ("@ROUTER@", router),
         ("@LISTEN@", listen),
+        ("@ROBOT@", check_robot(robot)),
     ):
         if '"' in value or "\\" in value:
             raise CertError(f"{placeholder} value {value!r} must not contain quotes or '\\'")
@@ -229,6 +283,7 @@ def write_configs(
     router: str = DEFAULT_ROUTER_ENDPOINT,
     listen: str = DEFAULT_LISTEN_ENDPOINT,
     templates: Path = ZENOH_DIR,
+    robot: str = DEFAULT_ROBOT,
 ) -> list[Path]:
     """Write ``zenoh-<node>.json5`` for each node (the router's from its own template).
 
@@ -238,6 +293,7 @@ def write_configs(
         router: the router endpoint in the clients' configs.
         listen: the router's listen endpoint.
         templates: directory of ``lan-secure.json5`` and ``lan-secure-client.json5``.
+        robot: the robot id the router's access rules are bound to.
 
     Returns:
         The paths written.
@@ -253,7 +309,9 @@ def write_configs(
         template = router_t if node == ROUTER else client_t
         path = out_dir / f"zenoh-{node}.json5"
         path.write_text(
-            render_config(template, certs_dir=out_dir, node=node, router=router, listen=listen)
+            render_config(
+                template, certs_dir=out_dir, node=node, router=router, listen=listen, robot=robot
+            )
         )
         os.chmod(path, 0o644)
         written.append(path)
@@ -277,11 +335,17 @@ def init(
     listen: str = DEFAULT_LISTEN_ENDPOINT,
     force: bool = False,
     templates: Path = ZENOH_DIR,
+    robot: str = DEFAULT_ROBOT,
 ) -> list[NodeFiles]:
     """Make (or complete) a certificate directory: CA, node keys and certificates, configs.
 
     Idempotent: an existing CA is kept and an existing node certificate is not re-issued
     unless ``force``; the configs are always rewritten from the templates.
+
+    One directory, one CA, one robot: the CA's name says which robot it is for
+    (``wheelchair-ca-<robot>``) and the router's access rules name that robot's keys only, so
+    a certificate of this CA acts for this robot only. Completing a directory for another robot
+    is refused (its certificates would then be trusted for both): make a new directory.
 
     Args:
         out_dir: the directory (created 0700).
@@ -293,12 +357,14 @@ def init(
         listen: the endpoint written in the router's config.
         force: re-issue the node certificates (the CA is never replaced; delete it to do so).
         templates: directory of the Zenoh config templates.
+        robot: the robot id the CA is made for and the router's access rules name.
 
     Returns:
         The files of each node.
     """
     if days <= 0:
         raise CertError(f"--days {days}: must be positive")
+    check_robot(robot)
     names = list(dict.fromkeys([ROUTER, *(check_node_name(n) for n in nodes)]))
     out_dir.mkdir(parents=True, exist_ok=True)
     os.chmod(out_dir, 0o700)
@@ -308,7 +374,24 @@ def init(
                 f"{out_dir}: node certificates without a CA; remove them or restore "
                 "ca.pem and ca.key"
             )
-        make_ca(out_dir)
+        make_ca(out_dir, name=ca_name(robot))
+    else:
+        owner = ca_robot(out_dir)
+        if owner is None:
+            # A CA from before CAs named their robot: kept (re-keying is the operator's call),
+            # and the rules are still bound to `robot`.
+            log.warning(
+                "event=ca_not_robot_bound dir=%s robot=%s hint=re-key the CA to bind it "
+                "(see deploy/README.md, revocation)",
+                out_dir,
+                robot,
+            )
+        elif owner != robot:
+            raise CertError(
+                f"{out_dir} holds the CA of robot {owner!r}, not {robot!r}: one CA per robot "
+                "(its certificates would act for both); use another directory, or re-key: "
+                "move this one away and run init again"
+            )
     files = []
     for node in names:
         cert, key = out_dir / f"{node}.pem", out_dir / f"{node}.key"
@@ -317,7 +400,8 @@ def init(
         else:
             log.info("event=cert_kept node=%s not_after=%s", node, not_after(cert).isoformat())
         files.append(NodeFiles(node, cert, key, out_dir / f"zenoh-{node}.json5"))
-    write_configs(out_dir, names, router=router, listen=listen, templates=templates)
+    write_configs(out_dir, names, router=router, listen=listen, templates=templates, robot=robot)
+    log.info("event=certs_ready dir=%s robot=%s nodes=%s", out_dir, robot, ",".join(names))
     return files
 
 
@@ -375,6 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_LISTEN_ENDPOINT,
         help=f"router listen endpoint ({DEFAULT_LISTEN_ENDPOINT})",
     )
+    p.add_argument(
+        "--robot",
+        default=DEFAULT_ROBOT,
+        help=f"robot id the CA is made for and the router's access rules are bound to "
+        f"(wheelchair/<robot>/…; default {DEFAULT_ROBOT})",
+    )
     p.add_argument("--force", action="store_true", help="re-issue existing node certificates")
     p.add_argument(
         "--templates",
@@ -407,8 +497,12 @@ def main(argv: list[str] | None = None) -> int:
                 listen=args.listen,
                 force=args.force,
                 templates=args.templates,
+                robot=args.robot,
             )
-            print(f"certificates in {args.dir.resolve()} (keep ca.key offline once issued):")
+            print(
+                f"certificates of robot {args.robot} in {args.dir.resolve()} "
+                "(keep ca.key offline once issued):"
+            )
             for f in files:
                 print(f"  {f.name:<12} {f.cert.name}  {f.key.name}  {f.config.name}")
             return 0
@@ -416,12 +510,14 @@ def main(argv: list[str] | None = None) -> int:
         if not certs:
             print(f"perception certs: no certificates in {args.dir}", file=sys.stderr)
             return 1
+        if (args.dir / "ca.pem").exists():
+            print(f"robot: {ca_robot(args.dir) or '(CA not bound to a robot: re-key it)'}")
         for cert in certs:
             print(f"{cert.name:<20} not after {not_after(cert).isoformat()}")
         return 0
     except CertError as exc:
-        print(f"perception certs: {exc}", file=sys.stderr)
-        return 1
+        print(f"perception certs: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -29,6 +29,25 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
 }
 
 
+# Typed errors a command may let through to the dispatcher, which prints them as one line
+# ``perception <command>: error: …`` with the exit status given here (module, class, status).
+# Looked up only among modules already imported: an error of service.bus can only come from a
+# command that imported it, and `perception certs` must not import Zenoh to handle its errors.
+KNOWN_ERRORS: tuple[tuple[str, str, int], ...] = (
+    ("service.bus", "ZenohConfigError", 2),
+    ("service.bus", "SessionError", 1),
+)
+
+
+def _known_status(exc: BaseException) -> int | None:
+    """The exit status of a known typed error, None for anything else (it propagates)."""
+    for module, cls_name, status in KNOWN_ERRORS:
+        cls = getattr(sys.modules.get(module), cls_name, None)
+        if isinstance(cls, type) and isinstance(exc, cls):
+            return status
+    return None
+
+
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = ["usage: perception <command> [options]", "", "commands:"]
@@ -53,10 +72,26 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"perception: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    return run(name, rest)
+
+
+def run(name: str, argv: list[str]) -> int:
+    """Run subcommand ``name`` with ``argv``; a known typed error becomes one line on stderr.
+
+    Returns:
+        The command's exit status (2 for a usage error such as a missing ``--zenoh-config``,
+        130 after Ctrl-C).
+    """
     try:
-        return int(resolve(name)(rest) or 0)
+        return int(resolve(name)(argv) or 0)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        status = _known_status(exc)
+        if status is None:
+            raise  # a bug: its traceback is the report
+        print(f"perception {name}: error: {exc}", file=sys.stderr)
+        return status
 
 
 if __name__ == "__main__":

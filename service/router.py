@@ -7,7 +7,6 @@ import logging
 import signal
 import sys
 import threading
-from pathlib import Path
 from typing import Any
 
 from schemas import keys
@@ -65,10 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode is None:
         args.mode = "router"
     elif args.mode != "router":
-        print("perception router: --mode must be router", file=sys.stderr)
-        return 2
-    if args.zenoh_config is not None and not Path(args.zenoh_config).exists():
-        print(f"perception router: {args.zenoh_config} does not exist", file=sys.stderr)
+        print("perception router: error: --mode must be router", file=sys.stderr)
         return 2
     stop = threading.Event()
 
@@ -78,11 +74,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
-    try:
-        session = open_session(args)
-    except Exception as exc:  # zenoh raises ZError on a bad config, a busy port, a bad cert
-        print(f"perception router: cannot open the router: {exc}", file=sys.stderr)
-        return 1
+    # A missing or invalid config (ZenohConfigError, exit 2) and a session Zenoh refuses to
+    # open (SessionError: a busy port, a bad certificate; exit 1) reach the dispatcher, which
+    # prints them as one line.
+    session = open_session(args)
     try:
         run(session, stop, robot=args.robot, status_period_s=args.status_period)
     finally:
@@ -92,4 +87,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Through the dispatcher, so that `python -m service.router` reports errors as
+    # `perception router` does.
+    from service.cli import run as _run
+
+    sys.exit(_run("router", sys.argv[1:]))

@@ -210,8 +210,37 @@ def test_certs_init_is_idempotent_and_completes(tmp_path: Path) -> None:
         certs.main(["init", str(d), "--nodes", "capture", "--force", "--log-level", "WARNING"]) == 0
     )
     assert (d / "ca.pem").read_bytes() == ca and (d / "capture.pem").read_bytes() != cap
-    assert certs.main(["init", str(d), "--nodes", "Bad/Name", "--log-level", "WARNING"]) == 1
+    assert certs.main(["init", str(d), "--nodes", "Bad/Name", "--log-level", "WARNING"]) == 2
     assert certs.main(["show", str(d), "--log-level", "WARNING"]) == 0
+
+
+def test_certs_bind_a_directory_to_one_robot(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The CA names its robot, the router's rules name only its keys, another robot is refused."""
+    assert certs.DEFAULT_ROBOT == keys.DEFAULT_ROBOT
+    d = tmp_path / "c"
+    quiet = ["--log-level", "WARNING"]
+    assert certs.main(["init", str(d), "--nodes", "capture", "--robot", "chair-2", *quiet]) == 0
+    assert certs.subject_cn(d / "ca.pem") == "wheelchair-ca-chair-2"
+    assert certs.ca_robot(d) == "chair-2"
+    acl = json.loads(
+        zenoh.Config.from_file(str(d / "zenoh-router.json5")).get_json("access_control")
+    )
+    key_exprs = [k for rule in acl["rules"] for k in rule["key_exprs"]]
+    assert key_exprs and all(k.startswith("wheelchair/chair-2/") for k in key_exprs), key_exprs
+    capsys.readouterr()
+    # Completing it for another robot would make its certificates act for both: refused.
+    ca = (d / "ca.pem").read_bytes()
+    assert certs.main(["init", str(d), "--robot", keys.DEFAULT_ROBOT, *quiet]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("perception certs: error: ") and "'chair-2'" in err, err
+    assert (d / "ca.pem").read_bytes() == ca
+    assert "wheelchair/chair-2/" in (d / "zenoh-router.json5").read_text()
+    assert certs.main(["init", str(tmp_path / "x"), "--robot", "a/*", *quiet]) == 2
+    assert not (tmp_path / "x").exists(), "a bad robot id is refused before anything is made"
+    assert certs.main(["show", str(d), *quiet]) == 0
+    assert "robot: chair-2" in capsys.readouterr().out
 
 
 def test_templates_are_not_usable_unfilled() -> None:
@@ -332,6 +361,8 @@ def nodes(router: Router, pki: dict[str, Any]) -> Iterator[dict[str, zenoh.Sessi
 FLOWS = [
     (keys.cmd_vel(), "base", "controller", ["dashboard", "perception", "joystick", "stranger"]),
     (keys.camera_rgbd(), "perception", "capture", ["dashboard", "controller", "stranger"]),
+    # The controller's depth-obstacle layer (the first ACL had no rule for it: 0 frames).
+    (keys.camera_rgbd(), "controller", "capture", ["dashboard", "perception", "stranger"]),
     (keys.cmd_user(), "controller", "joystick", ["dashboard", "capture"]),
     (keys.detections(), "controller", "perception", ["dashboard", "capture"]),
     (keys.odom(), "controller", "base", ["dashboard"]),
@@ -341,7 +372,7 @@ FLOWS = [
 @pytest.mark.parametrize(
     ("key", "receiver", "allowed", "denied"),
     FLOWS,
-    ids=[f[0].rsplit("/", 2)[-2] + "/" + f[0].rsplit("/", 1)[-1] for f in FLOWS],
+    ids=[f[0].rsplit("/", 2)[-2] + "/" + f[0].rsplit("/", 1)[-1] + "->" + f[1] for f in FLOWS],
 )
 def test_only_the_authorized_node_reaches_the_subscriber(
     nodes: dict[str, zenoh.Session], key: str, receiver: str, allowed: str, denied: list[str]
@@ -399,6 +430,207 @@ def test_liveliness_tokens_cannot_be_forged(nodes: dict[str, zenoh.Session]) -> 
     finally:
         forged.undeclare()
         real.undeclare()
+
+
+# ----------------------------------------------------------------------------- robot binding
+
+OTHER_ROBOT = "other-chair"
+
+# (key of a robot, publishing node, subscribing node): each an authorized flow for its own robot.
+ROBOT_FLOWS = [
+    (keys.camera_rgbd, "capture", "perception"),
+    (keys.camera_rgbd, "capture", "controller"),
+    (keys.cmd_user, "joystick", "controller"),
+    (keys.detections, "perception", "controller"),
+    (keys.odom, "base", "controller"),
+    (keys.cmd_vel, "controller", "base"),
+    (keys.metrics, "perception", "dashboard"),
+]
+ROBOT_FLOW_IDS = [f"{f[1]}->{f[2]}:{f[0].__name__}" for f in ROBOT_FLOWS]
+
+
+@pytest.fixture(scope="module")
+def open_router(pki: dict[str, Any]) -> Iterator[dict[str, zenoh.Session]]:
+    """The generated router policy plus one test subject, "stranger", allowed anything anywhere.
+
+    A probe on both sides of each flow: the stranger receives what a node may publish, and
+    publishes what a node may receive, for this robot and for another, so that each direction
+    of the robot binding is tested on its own. In-process (Zenoh enforces the ACL on the
+    router's links whatever process holds it), on its own port.
+    """
+    good = pki["good"]
+    conf = zenoh.Config.from_file(str(good / "zenoh-router.json5"))
+    acl = json.loads(conf.get_json("access_control"))
+    anything = {"permission": "allow", "key_exprs": ["wheelchair/**"]}
+    acl["rules"] += [
+        {**anything, "id": "t-in", "flows": ["ingress"], "messages": ["put", "declare_subscriber"]},
+        {**anything, "id": "t-out", "flows": ["egress"], "messages": ["put", "declare_subscriber"]},
+    ]
+    acl["subjects"] = [{k: v for k, v in s.items() if v is not None} for s in acl["subjects"]]
+    acl["subjects"].append({"id": "t-stranger", "cert_common_names": ["stranger"]})
+    acl["policies"].append({"id": "t", "rules": ["t-in", "t-out"], "subjects": ["t-stranger"]})
+    conf.insert_json5("access_control", json.dumps(acl))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    router_session = zenoh.open(conf)
+    opened: dict[str, zenoh.Session] = {}
+    try:
+        for n in (
+            "capture",
+            "perception",
+            "controller",
+            "joystick",
+            "base",
+            "dashboard",
+            "stranger",
+        ):
+            c = node_config(good, n)
+            c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            opened[n] = zenoh.open(c)
+        yield opened
+    finally:
+        for s in opened.values():
+            s.close()
+        router_session.close()
+
+
+def _both_robots(
+    key: Any, sender: zenoh.Session, receiver: zenoh.Session
+) -> tuple[list[bytes], list[bytes]]:
+    """``sender`` publishes 5 samples on this robot's and 5 on another's ``key``; what arrives."""
+    own, other = Inbox(receiver, key()), Inbox(receiver, key(OTHER_ROBOT))
+    try:
+        time.sleep(SETTLE_S)
+        _publish({"own": sender}, key())
+        _publish({"other": sender}, key(OTHER_ROBOT))
+        wait_for(lambda: len(own.got()) == 5, 5, f"this robot's samples on {key()}")
+        return own.got(), other.got()
+    finally:
+        own.sub.undeclare()
+        other.sub.undeclare()
+
+
+@pytest.mark.parametrize(("key", "publisher", "subscriber"), ROBOT_FLOWS, ids=ROBOT_FLOW_IDS)
+def test_a_certificate_cannot_publish_for_another_robot(
+    open_router: dict[str, zenoh.Session], key: Any, publisher: str, subscriber: str
+) -> None:
+    own, other = _both_robots(key, open_router[publisher], open_router["stranger"])
+    assert len(own) == 5
+    assert other == [], f"{publisher} published on {key(OTHER_ROBOT)}"
+
+
+@pytest.mark.parametrize(("key", "publisher", "subscriber"), ROBOT_FLOWS, ids=ROBOT_FLOW_IDS)
+def test_a_certificate_cannot_subscribe_for_another_robot(
+    open_router: dict[str, zenoh.Session], key: Any, publisher: str, subscriber: str
+) -> None:
+    own, other = _both_robots(key, open_router["stranger"], open_router[subscriber])
+    assert len(own) == 5
+    assert other == [], f"{subscriber} received {key(OTHER_ROBOT)}"
+
+
+# ----------------------------------------------------------------------------- the controller
+
+
+def test_controller_depth_obstacles_through_the_secure_router(
+    nodes: dict[str, zenoh.Session], pki: dict[str, Any]
+) -> None:
+    """The controller, on its certificate, gets the capture's frames and brakes for a wall.
+
+    The user asks 0.8 m/s straight at a wall 0.2 m ahead of the chair's front, seen only by
+    the depth camera (no detections): the speed stays at or below the speed from which the
+    chair can stop before the wall. Through the first ACL the controller received no frame.
+    """
+    import numpy as np
+
+    from clients.controller.config import ControllerConfig
+    from clients.controller.node import ControllerNode
+    from clients.controller.safety import stopping_speed
+    from schemas.control import ControlMode, Odometry, UserCommand, VelocityCommand
+    from schemas.detections import DetectionSet
+    from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+    from schemas.wire import decode, encode
+
+    cfg = ControllerConfig()
+    wall_ahead_m = 0.2  # from the chair's front edge
+    mount = CameraMount(height_m=0.8, tilt_deg=0.0, x_m=0.5)  # level, 0.5 m ahead of the axle
+    k = CameraIntrinsics(fx=30.0, fy=30.0, cx=31.5, cy=23.5, width=64, height=48)
+    depth_mm = round((cfg.chair.front_m + wall_ahead_m - mount.x_m) * 1000)
+    depth = np.full((48, 64), depth_mm, dtype=np.uint16)  # a wall across the whole view
+    color = np.zeros((48, 64, 3), dtype=np.uint8)
+    # What the governor may allow at most: stopping before the wall, less its margin.
+    v_safe = stopping_speed(wall_ahead_m - cfg.stop_margin_m, cfg.max_decel_mps2, cfg.dt_s)
+    assert v_safe < 0.8 - 0.1, "the wall must be close enough to govern 0.8 m/s"
+
+    session = zenoh.open(node_config(pki["good"], "controller"))
+    node = ControllerNode(session, cfg, use_depth=True, depth_stride=4)
+    stop_loop = threading.Event()
+    loop = threading.Thread(target=node.run, args=(stop_loop,), daemon=True)
+    vel: list[VelocityCommand] = []
+    vel_sub = nodes["base"].declare_subscriber(
+        keys.cmd_vel(), lambda s: vel.append(decode(bytes(s.payload.to_bytes()), VelocityCommand))
+    )
+    pubs = {
+        "user": nodes["joystick"].declare_publisher(keys.cmd_user()),
+        "odom": nodes["base"].declare_publisher(keys.odom()),
+        "det": nodes["perception"].declare_publisher(keys.detections()),
+        "cam": nodes["capture"].declare_publisher(keys.camera_rgbd()),
+    }
+
+    def send(seq: int) -> None:
+        now = time.time_ns()
+        pubs["user"].put(encode(UserCommand(stamp_ns=now, v_mps=0.8, omega_radps=0.0)))
+        pubs["odom"].put(encode(Odometry(stamp_ns=now, x_m=0.0, y_m=0.0, yaw_rad=0.0)))
+        pubs["det"].put(encode(DetectionSet(seq=seq, stamp_ns=now)))
+        frame = RgbdFrame.from_arrays(color, depth, k, seq=seq, stamp_ns=now, mount=mount)
+        pubs["cam"].put(encode(frame))
+
+    # Long enough for an ungoverned command to reach the user's 0.8 m/s (acceleration limit),
+    # twice over.
+    ramp_s = 2.0 * 0.8 / cfg.max_accel_mps2
+    period_s = 1.0 / cfg.rate_hz
+    loop.start()
+    try:
+        seq = 0
+        # Until inputs flow: a generous bound for TLS links on a loaded machine.
+        deadline = time.monotonic() + 30.0
+        while node.inbox.received.get("depth", 0) < 3 and time.monotonic() < deadline:
+            send(seq)
+            seq += 1
+            time.sleep(period_s)
+        assert node.inbox.received.get("depth", 0) >= 3, (
+            f"the controller received {node.inbox.received} through the router"
+        )
+        t_end = time.monotonic() + ramp_s
+        while time.monotonic() < t_end:
+            send(seq)
+            seq += 1
+            time.sleep(period_s)
+        n_vel = len(vel)
+        watched = time.monotonic() + 1.0
+        while time.monotonic() < watched:
+            send(seq)
+            seq += 1
+            time.sleep(period_s)
+        out = node.last_output
+        assert out is not None
+        assert "obstacles" not in out.status.stale_inputs, out.status
+        assert out.status.mode != ControlMode.STOP, out.status  # driving, not stopped blind
+        recent = vel[n_vel:]
+        assert len(recent) >= 5, "cmd/vel reaches the base through the router"
+        assert all(0.0 <= c.v_mps <= v_safe + 1e-6 for c in recent), (
+            f"v {[round(c.v_mps, 3) for c in recent]} m/s with a wall {wall_ahead_m} m ahead "
+            f"(safe: {v_safe:.3f} m/s)"
+        )
+        assert node.inbox.received["depth"] >= 3 + int(ramp_s / period_s) // 4
+        assert node.bad_messages == {}, node.bad_messages
+    finally:
+        stop_loop.set()
+        loop.join(5.0)
+        node.close()
+        for p in pubs.values():
+            p.undeclare()
+        vel_sub.undeclare()
+        session.close()
 
 
 def test_clients_reconnect_after_a_router_restart(router: Router, pki: dict[str, Any]) -> None:

@@ -364,6 +364,7 @@ def test_install_dry_run_changes_nothing(tmp_path: Path) -> None:
         f"{root}/opt/wheelchair/venv",
         "pip install",
         "service.certs init",
+        f"--robot {_env()['WHEELCHAIR_ROBOT']}",  # the ACL names the units' robot id
         f"{root}/etc/wheelchair/perception.env",
         "wheelchair-perception.service",
         "enable wheelchair.target",
@@ -399,6 +400,9 @@ def test_install_into_a_root_is_idempotent(tmp_path: Path) -> None:
     certs = etc / "wheelchair/certs"
     ca, key = (certs / "ca.pem").read_bytes(), (certs / "controller.key").read_bytes()
     assert (certs / "zenoh-controller.json5").exists()
+    robot = _env()["WHEELCHAIR_ROBOT"]
+    router_conf = (certs / "zenoh-router.json5").read_text()
+    assert f'"wheelchair/{robot}/cmd/vel"' in router_conf and '"wheelchair/*/' not in router_conf
     assert (root / "opt/wheelchair/src/service/worker.py").exists()
     assert not (root / "opt/wheelchair/src/.venv").exists()
     env = etc / "wheelchair/perception.env"
@@ -413,3 +417,10 @@ def test_install_into_a_root_is_idempotent(tmp_path: Path) -> None:
     assert "Creating user" not in second.stdout + second.stderr
     assert "Created symlink" not in second.stdout + second.stderr
     assert (etc / "passwd").read_text() == passwd
+
+    # The admin renames the robot: the CA of the old one is not reused for it (refused, named).
+    env.write_text(env.read_text() + "WHEELCHAIR_ROBOT=chair-2\n")
+    third = _install("--skip-venv", root=root)
+    assert third.returncode != 0
+    assert f"holds the CA of robot '{robot}', not 'chair-2'" in third.stderr, third.stderr
+    assert (certs / "ca.pem").read_bytes() == ca
