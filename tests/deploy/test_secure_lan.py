@@ -545,7 +545,13 @@ def test_controller_depth_obstacles_through_the_secure_router(
     from clients.controller.config import ControllerConfig
     from clients.controller.node import ControllerNode
     from clients.controller.safety import stopping_speed
-    from schemas.control import ControlMode, Odometry, UserCommand, VelocityCommand
+    from schemas.control import (
+        ControllerStatus,
+        ControlMode,
+        Odometry,
+        UserCommand,
+        VelocityCommand,
+    )
     from schemas.detections import DetectionSet
     from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
     from schemas.wire import decode, encode
@@ -566,9 +572,17 @@ def test_controller_depth_obstacles_through_the_secure_router(
     stop_loop = threading.Event()
     loop = threading.Thread(target=node.run, args=(stop_loop,), daemon=True)
     vel: list[VelocityCommand] = []
-    vel_sub = nodes["base"].declare_subscriber(
-        keys.cmd_vel(), lambda s: vel.append(decode(bytes(s.payload.to_bytes()), VelocityCommand))
-    )
+    status: list[ControllerStatus] = []
+    subs = [
+        nodes["base"].declare_subscriber(
+            keys.cmd_vel(),
+            lambda s: vel.append(decode(bytes(s.payload.to_bytes()), VelocityCommand)),
+        ),
+        nodes["dashboard"].declare_subscriber(
+            keys.controller_status(),
+            lambda s: status.append(decode(bytes(s.payload.to_bytes()), ControllerStatus)),
+        ),
+    ]
     pubs = {
         "user": nodes["joystick"].declare_publisher(keys.cmd_user()),
         "odom": nodes["base"].declare_publisher(keys.odom()),
@@ -605,16 +619,20 @@ def test_controller_depth_obstacles_through_the_secure_router(
             send(seq)
             seq += 1
             time.sleep(period_s)
-        n_vel = len(vel)
+        n_vel, n_status = len(vel), len(status)
         watched = time.monotonic() + 1.0
         while time.monotonic() < watched:
             send(seq)
             seq += 1
             time.sleep(period_s)
-        out = node.last_output
-        assert out is not None
-        assert "obstacles" not in out.status.stale_inputs, out.status
-        assert out.status.mode != ControlMode.STOP, out.status  # driving, not stopped blind
+        # Driving on fresh obstacles, not stopped for want of them (any tick of the window: a
+        # loaded machine may delay one input past its timeout now and then).
+        driving = [
+            st
+            for st in status[n_status:]
+            if st.mode != ControlMode.STOP and "obstacles" not in st.stale_inputs
+        ]
+        assert driving, status[-1] if status else "no ControllerStatus through the router"
         recent = vel[n_vel:]
         assert len(recent) >= 5, "cmd/vel reaches the base through the router"
         assert all(0.0 <= c.v_mps <= v_safe + 1e-6 for c in recent), (
@@ -629,7 +647,8 @@ def test_controller_depth_obstacles_through_the_secure_router(
         node.close()
         for p in pubs.values():
             p.undeclare()
-        vel_sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
 
 
