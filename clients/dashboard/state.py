@@ -18,7 +18,8 @@ from schemas.base import WireModel
 from schemas.control import ControllerStatus, VelocityCommand
 from schemas.detections import DetectionSet, Metrics
 from schemas.frames import RgbdFrame
-from schemas.wire import WireError, decode
+from schemas.wire import StampError, WireError, check_stamp, decode
+from service.bus import BadInputLog
 
 log = logging.getLogger(__name__)
 
@@ -98,16 +99,30 @@ class DashboardState:
     Nothing grows with uptime. Images are encoded lazily, when a page asks, at most once per
     new frame and at most ``update_hz`` times a second whatever the number of pages.
 
+    Freshness (every ``age_s``, the health of components) is judged by this process's
+    monotonic clock at receipt, never by the senders' stamps: a sender whose clock is wrong
+    cannot make correct messages look old. A message stamped more than
+    ``config.future_tolerance_s`` ahead of this host's wall clock is refused and counted as
+    bad input (kind ``<source>.future_stamp``).
+
     Args:
         config: the dashboard's settings.
         clock: monotonic clock, seconds (tests pass their own).
+        wall_ns: wall clock, UNIX epoch ns, that stamps are checked against (tests pass their
+            own).
     """
 
     def __init__(
-        self, config: DashboardConfig | None = None, *, clock: Callable[[], float] = time.monotonic
+        self,
+        config: DashboardConfig | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         self.config = config or DashboardConfig()
         self._clock = clock
+        self._wall_ns = wall_ns
+        self.bad_input = BadInputLog(log, interval_s=self.config.bad_input_log_interval_s)
         self._t0 = clock()
         self._lock = threading.Lock()
         self._frame: RgbdFrame | None = None
@@ -140,19 +155,33 @@ class DashboardState:
     # ---------------------------------------------------------------- ingestion (any thread)
 
     def count_error(self, source: str, message: str) -> None:
-        """Count one bad message (or failed step) from ``source``, keeping its text."""
+        """Count one bad message (or failed step) of kind ``source``, keeping its text.
+
+        The page shows the counts by kind and the last few texts; the log gets one line per
+        kind per ``bad_input_log_interval_s`` (`BadInputLog`), so a flood never floods the
+        journal.
+        """
         text = message[:MAX_ERROR_TEXT]
         with self._lock:
             self._errors[source] += 1
-            n = self._errors[source]
             self._recent_errors.append((self._clock(), source, text))
-        # The first of each source, then every 100th: a flood must not flood the journal.
-        if n == 1 or n % 100 == 0:
-            log.warning("event=bad_message source=%s count=%d error=%s", source, n, text)
+        self.bad_input.report(source, text)
 
     def _decode(self, payload: bytes, cls: type[M], source: str) -> M | None:
         try:
-            return decode(payload, cls)
+            msg = decode(payload, cls)
+            stamp = getattr(msg, "stamp_ns", None)
+            if stamp is not None:
+                check_stamp(
+                    stamp,
+                    now_ns=self._wall_ns(),
+                    future_tolerance_s=self.config.future_tolerance_s,
+                    schema=cls.__name__,
+                )
+            return msg
+        except StampError as exc:
+            self.count_error(f"{source}.future_stamp", str(exc))
+            return None
         except WireError as exc:
             self.count_error(source, str(exc))
             return None
@@ -173,7 +202,7 @@ class DashboardState:
     def on_detections(self, payload: bytes) -> None:
         """A DetectionSet payload."""
         dets = self._decode(payload, DetectionSet, "detections")
-        now, wall_ns = self._clock(), time.time_ns()
+        now, wall_ns = self._clock(), self._wall_ns()
         with self._lock:
             self._received["detections"] += 1
             if dets is None:
@@ -350,7 +379,7 @@ class DashboardState:
     def snapshot(self) -> dict[str, Any]:
         """Everything the page shows except the histories, as JSON-ready data."""
         now = self._clock()
-        wall = time.time()
+        wall = self._wall_ns() / 1e9
         cfg = self.config
         with self._lock:
             frame, frame_t, frame_rev = self._frame, self._frame_t, self._frame_rev

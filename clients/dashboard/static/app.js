@@ -45,6 +45,29 @@
     connected: false, state: null, history: null,
   });
 
+  // The access token, when the dashboard has one: given once in the address
+  // (#token=… is never sent to the server; ?token=… works too), then kept for this tab and
+  // taken out of the address bar. Every API call and the event stream carry it.
+  const TOKEN = (() => {
+    const fromUrl = new URLSearchParams(location.hash.slice(1)).get("token")
+      || new URLSearchParams(location.search).get("token");
+    let t = fromUrl;
+    try {
+      if (fromUrl) sessionStorage.setItem("dashboard-token", fromUrl);
+      else t = sessionStorage.getItem("dashboard-token");
+    } catch (e) { /* storage disabled: the token lives in this page only */ }
+    if (fromUrl && history.replaceState) {
+      const u = new URL(location.href);
+      u.hash = ""; u.searchParams.delete("token");
+      history.replaceState(null, "", u.pathname + u.search);
+    }
+    return t || null;
+  })();
+  const authHeaders = TOKEN ? { Authorization: `Bearer ${TOKEN}` } : {};
+  const withToken = (url) => (TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url);
+  const api = (url) => fetch(url, { cache: "no-store", headers: authHeaders });
+  dash.hasToken = TOKEN !== null;
+
   const updateMeter = new RateMeter();
   const imageMeter = new RateMeter();
   let lastMessageAt = 0;
@@ -102,7 +125,7 @@
       if (this.busy || this.wanted <= 0 || this.wanted <= this.rev) return;
       this.busy = true;
       const asked = this.wanted;
-      fetch(`/api/frame/${this.kind}.jpg?rev=${asked}`, { cache: "no-store" })
+      api(`/api/frame/${this.kind}.jpg?rev=${asked}`)
         .then(async (r) => {
           if (r.status !== 200) return;
           const gotRev = Number(r.headers.get("X-Frame-Rev"));
@@ -695,20 +718,39 @@
     const p = $("conn");
     if (p.dataset.state === state) return;
     p.dataset.state = state;
-    p.textContent = { live: "live", stale: "stalled", down: "reconnecting", connecting: "connecting" }[state];
+    p.textContent = {
+      live: "live", stale: "stalled", down: "reconnecting", connecting: "connecting",
+      auth: TOKEN ? "wrong token" : "token needed", busy: "server busy",
+    }[state];
+    p.title = state === "auth"
+      ? "This dashboard needs its access token: add #token=TOKEN to its address" : "";
     dash.connected = state === "live";
   }
 
+  // The browser retries a dropped stream by itself; a refused one (401, 503) it does not:
+  // then ask why, say it, and try again a little later.
+  let retryMs = 1000;
   function connect() {
-    const es = new EventSource("/api/events");
-    es.addEventListener("state", (ev) => onState(JSON.parse(ev.data)));
+    const es = new EventSource(withToken("/api/events"));
+    es.addEventListener("state", (ev) => { retryMs = 1000; onState(JSON.parse(ev.data)); });
     es.addEventListener("history", (ev) => {
       const h = JSON.parse(ev.data);
       h.receivedAt = performance.now();
       dash.history = h;
       drawCharts();
     });
-    es.onerror = () => setConn("down");
+    es.onerror = () => {
+      if (es.readyState !== EventSource.CLOSED) { setConn("down"); return; }
+      es.close();
+      // The API answering while the stream was refused means the pages limit (503).
+      api("/api/state")
+        .then((r) => setConn(r.status === 401 ? "auth" : r.ok || r.status === 503 ? "busy" : "down"))
+        .catch(() => setConn("down"))
+        .finally(() => {
+          setTimeout(connect, retryMs);
+          retryMs = Math.min(retryMs * 2, 15000);
+        });
+    };
   }
 
   setInterval(() => {

@@ -1,4 +1,8 @@
-"""`perception dashboard` end to end: a real process, real Zenoh on loopback, headless Chromium."""
+"""`perception dashboard` end to end: a real process, real Zenoh on loopback, headless Chromium.
+
+The dashboard runs with an access token (from ``WHEELCHAIR_DASHBOARD_TOKEN``), so every test of
+the page also shows that the page carries the token to its API calls and its event stream.
+"""
 
 from __future__ import annotations
 
@@ -16,6 +20,7 @@ from typing import Any
 import pytest
 import zenoh
 
+from clients.dashboard.config import TOKEN_ENV
 from clients.dashboard.feed import Feed
 from clients.dashboard.screenshot import CHROMIUM, CHROMIUM_ARGS
 from schemas import keys
@@ -29,6 +34,8 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright not ins
 
 HISTORY_LEN = 20
 SOAK_S = 20.0
+TOKEN = "browser-test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @dataclass
@@ -40,10 +47,14 @@ class Running:
     endpoint: str
     log: Path
 
-    def state(self) -> dict[str, Any]:
-        with urllib.request.urlopen(self.url + "api/state", timeout=5) as r:
+    def get_json(self, path: str) -> dict[str, Any]:
+        req = urllib.request.Request(self.url + path, headers=AUTH)
+        with urllib.request.urlopen(req, timeout=5) as r:
             data: dict[str, Any] = json.loads(r.read())
             return data
+
+    def state(self) -> dict[str, Any]:
+        return self.get_json("api/state")
 
     def rss_mb(self) -> float:
         for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
@@ -60,18 +71,20 @@ def dashboard(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Running]:
     config.write_text(json.dumps({"history_len": HISTORY_LEN}))
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     log = tmp / "dashboard.log"
-    proc = perception(
-        "dashboard",
-        "--port",
-        "0",
-        "--config",
-        str(config),
-        "--listen",
-        endpoint,
-        "--log-level",
-        "INFO",
-        log=log,
-    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(TOKEN_ENV, TOKEN)  # read by the child at its start
+        proc = perception(
+            "dashboard",
+            "--port",
+            "0",
+            "--config",
+            str(config),
+            "--listen",
+            endpoint,
+            "--log-level",
+            "INFO",
+            log=log,
+        )
     url: list[str] = []
 
     def started() -> bool:
@@ -117,8 +130,9 @@ def page(dashboard: Running, feed: Feed, tmp_path_factory: pytest.TempPathFactor
             pg = ctx.pages[0] if ctx.pages else ctx.new_page()
             errors: list[str] = []
             pg.on("pageerror", lambda exc: errors.append(str(exc)))
-            pg.goto(dashboard.url)
+            pg.goto(f"{dashboard.url}#token={TOKEN}")
             pg.wait_for_function("window.dashboard && dashboard.updates > 0", timeout=15_000)
+            assert TOKEN not in pg.url, "the token is taken out of the address bar"
             yield pg
             assert not errors, f"JavaScript errors on the page: {errors}"
         finally:
@@ -177,12 +191,7 @@ def test_memory_stays_bounded(page: Any, dashboard: Running) -> None:
         f"JPEG encodes {state['server']['encodes']}, updates shown "
         f"{page.evaluate('dashboard.updates')}"
     )
-    lengths = {
-        c: len(h["t"])
-        for c, h in json.loads(
-            urllib.request.urlopen(dashboard.url + "api/history", timeout=5).read()
-        )["components"].items()
-    }
+    lengths = {c: len(h["t"]) for c, h in dashboard.get_json("api/history")["components"].items()}
     assert lengths and all(n == HISTORY_LEN for n in lengths.values()), lengths
     assert last - first < 12.0, f"RSS grew {last - first:.1f} MiB in {SOAK_S} s: {figures}"
 
@@ -194,3 +203,22 @@ def test_health_turns_red_when_the_token_goes(page: Any, feed: Feed) -> None:
     feed.undeclare_token("capture")
     page.wait_for_selector(f'{comp}[data-health="bad"]', timeout=10_000)
     assert "liveliness lost" in page.inner_text(comp)
+
+
+def test_a_reload_keeps_the_token(page: Any) -> None:
+    page.reload()  # the address no longer holds it: the tab's session storage does
+    page.wait_for_function("dashboard.updates > 0 && dashboard.connected", timeout=15_000)
+    assert page.evaluate("dashboard.hasToken")
+
+
+def test_a_page_without_the_token_says_so(page: Any, dashboard: Running) -> None:
+    other = page.context.new_page()  # a new tab: no token in its address nor its storage
+    try:
+        other.goto(dashboard.url)
+        other.wait_for_selector('#conn[data-state="auth"]', timeout=15_000)
+        assert other.inner_text("#conn").strip() == "token needed"
+        assert other.evaluate("dashboard.updates") == 0
+    finally:
+        other.close()
+    assert page.evaluate("dashboard.connected"), "the page with the token stays live"
+    assert dashboard.state()["errors"]["by_source"].get("http.auth", 0) >= 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import tracemalloc
 from pathlib import Path
@@ -251,3 +252,103 @@ def test_config_file_and_overrides(tmp_path: Path) -> None:
         DashboardConfig.load(robot="bad/robot")
     with pytest.raises(ConfigError, match="does not exist"):
         DashboardConfig.load(tmp_path / "missing.json")
+
+
+HOUR_NS = 3600 * 10**9
+
+
+class FakeWall:
+    """A wall clock (UNIX ns) the test moves by hand."""
+
+    def __init__(self) -> None:
+        self.ns = 1_700_000_000 * 10**9
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+def detection_set(seq: int, stamp_ns: int) -> bytes:
+    frame = numpy_frame(seq)
+    dets = demo_detections(seq, frame)
+    return encode(dets.model_copy(update={"stamp_ns": stamp_ns, "published_ns": stamp_ns}))
+
+
+def test_a_future_stamp_is_refused_and_never_makes_later_messages_look_old() -> None:
+    clock, wall = FakeClock(), FakeWall()
+    cfg = DashboardConfig(future_tolerance_s=0.5)
+    state = DashboardState(cfg, clock=clock, wall_ns=wall)
+    state.on_detections(detection_set(1, wall.ns + HOUR_NS))  # a sender's clock 1 h ahead
+    snap = state.snapshot()
+    assert snap["detections"]["seq"] is None and snap["detections"]["count"] == 0
+    assert snap["errors"]["by_source"] == {"detections.future_stamp": 1}
+    assert "3600.000 s ahead" in snap["errors"]["recent"][0]["message"]
+    assert state.bad_input.counts == {"detections.future_stamp": 1}
+
+    # Normal sets at 20 Hz follow: every one is taken, fresh by this host's receive time.
+    for seq in range(2, 22):
+        clock.t += 0.05
+        wall.ns += 50_000_000
+        state.on_detections(detection_set(seq, wall.ns - 30_000_000))
+        snap = state.snapshot()
+        assert snap["detections"]["seq"] == seq
+        assert snap["detections"]["age_s"] == 0.0
+    assert snap["detections"]["count"] == 20
+    assert snap["detections"]["e2e_ms"] == pytest.approx(30.0)
+    clock.t += 0.4
+    assert state.snapshot()["detections"]["age_s"] == pytest.approx(0.4)
+
+    # A sender whose clock stepped back 30 s: still the newest message, judged by receipt.
+    state.on_detections(detection_set(22, wall.ns - 30 * 10**9))
+    snap = state.snapshot()
+    assert snap["detections"]["seq"] == 22 and snap["detections"]["age_s"] == 0.0
+    assert snap["errors"]["total"] == 1
+
+    # Within the tolerance is clock skew between hosts, not an error.
+    state.on_detections(detection_set(23, wall.ns + 400_000_000))
+    assert state.snapshot()["detections"]["seq"] == 23
+
+
+def test_every_stream_refuses_future_stamps() -> None:
+    wall = FakeWall()
+    state = DashboardState(wall_ns=wall)
+    ahead = wall.ns + 10 * 365 * 24 * HOUR_NS  # +10 years
+    frame = numpy_frame(5).model_copy(update={"stamp_ns": ahead})
+    state.on_frame(encode(frame))
+    m = Metrics(
+        component="capture",
+        stamp_ns=ahead,
+        uptime_s=1.0,
+        fps_in=1.0,
+        fps_out=1.0,
+        dropped=0,
+        queue_depth=0,
+    )
+    state.on_metrics(encode(m))
+    state.on_controller_status(encode(ControllerStatus(stamp_ns=ahead, mode=ControlMode.DOOR)))
+    state.on_velocity(encode(VelocityCommand(stamp_ns=ahead, v_mps=0.5, omega_radps=0.0)))
+    snap = state.snapshot()
+    assert snap["errors"]["by_source"] == {
+        "camera_rgbd.future_stamp": 1,
+        "metrics.future_stamp": 1,
+        "controller_status.future_stamp": 1,
+        "cmd_vel.future_stamp": 1,
+    }
+    assert snap["frame"]["seq"] is None and state.frame_rev == 0
+    assert snap["components"] == [] and state.history_lengths() == {}
+    assert snap["controller"] == {"status": None, "velocity": None}
+
+
+def test_a_flood_of_bad_input_logs_one_line_per_kind(caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="clients.dashboard")
+    wall = FakeWall()
+    state = DashboardState(DashboardConfig(bad_input_log_interval_s=60.0), wall_ns=wall)
+    for _ in range(500):
+        state.on_detections(b"\xc1 not msgpack")
+        state.on_detections(detection_set(1, wall.ns + HOUR_NS))
+    lines = [r.getMessage() for r in caplog.records if r.name == "clients.dashboard.state"]
+    assert len(lines) == 2, lines  # one per kind, not 1000 (nor one per 100th)
+    assert all(r.levelno == logging.WARNING for r in caplog.records)
+    assert lines[0].startswith("event=bad_input kind=detections error=")
+    assert lines[1].startswith("event=bad_input kind=detections.future_stamp error=")
+    assert state.bad_input.counts == {"detections": 500, "detections.future_stamp": 500}
+    assert state.snapshot()["errors"]["by_source"] == state.bad_input.counts
