@@ -46,17 +46,16 @@ def _run(prog: str, body: Callable[[], int]) -> int:
     """Run a command body; domain and file errors become one stderr line and exit code 2."""
     try:
         return body()
-    except Vision2DError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except OSError as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
+    except (Vision2DError, OSError) as exc:
+        # One line, whatever the message holds (a library's text may span several).
+        message = " ".join(str(exc).split())
+        print(f"{prog}: error: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 
 # ---------------------------------------------------------------------------- train
 def train_main(argv: list[str] | None = None) -> int:
-    """``perception train DATASET --out MODEL [--vocab-size K] [--descriptor D] [--augment]``."""
+    """``perception train DATASET --out MODEL [--force] [--vocab-size K] [--descriptor D] …``."""
     p = argparse.ArgumentParser(
         prog="perception train",
         description="Train the 2D model (BoF recognizer + multi-view detector) from "
@@ -65,6 +64,12 @@ def train_main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("dataset", type=Path, help="dataset folder, one sub-folder per class")
     p.add_argument("--out", type=Path, required=True, help="model directory to write")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace --out even when it is not a model (its files are deleted); without it "
+        "only a model folder, an empty folder or a new path is accepted",
+    )
     p.add_argument("--vocab-size", type=int, default=2000, help="visual words K (default 2000)")
     p.add_argument(
         "--descriptor",
@@ -84,6 +89,7 @@ def train_main(argv: list[str] | None = None) -> int:
     setup_logging(args.log_level)
 
     def body() -> int:
+        from pydantic import ValidationError
         from tqdm import tqdm
 
         from service.vision2d.augment import count_views
@@ -91,16 +97,26 @@ def train_main(argv: list[str] | None = None) -> int:
         from service.vision2d.datasets import dataset_sha256, load_caltech
         from service.vision2d.features import FeatureConfig
         from service.vision2d.model import TrainingImage, train_recognizer
-        from service.vision2d.store import save_model
+        from service.vision2d.store import MAX_WORDS, check_model_destination, save_model
 
-        if args.vocab_size < 2:
-            print("perception train: error: --vocab-size must be at least 2", file=sys.stderr)
+        if not 2 <= args.vocab_size <= MAX_WORDS:
+            print(
+                f"perception train: error: --vocab-size must be between 2 and {MAX_WORDS}",
+                file=sys.stderr,
+            )
             return EXIT_BAD_INPUT
+        try:
+            config = FeatureConfig(descriptor=args.descriptor, max_features=args.max_features)
+        except ValidationError as exc:
+            bounds = "; ".join(e["msg"] for e in exc.errors())
+            print(f"perception train: error: --max-features: {bounds}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        # Before the minutes of training: --out must not be a folder of the user's files.
+        check_model_destination(args.out, force=args.force)
         t0 = time.perf_counter()
         samples = load_caltech(args.dataset)
         items = [TrainingImage(s.load(), s.label, s.corners_px, name=s.path.name) for s in samples]
         per_image = count_views() if args.augment else 1
-        config = FeatureConfig(descriptor=args.descriptor, max_features=args.max_features)
         meta = {
             "dataset": str(args.dataset),
             "dataset_sha256": dataset_sha256([s.path for s in samples], args.dataset),
@@ -118,7 +134,7 @@ def train_main(argv: list[str] | None = None) -> int:
                 progress=bar.update,
                 metadata=meta,
             )
-        save_model(model, args.out)
+        save_model(model, args.out, force=args.force)
         width = max(len(c) for c in summary.classes)
         print(f"model      {args.out}")
         print(f"descriptor {args.descriptor} (≤ {args.max_features} keypoints per image)")
