@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 from service.vision2d.augment import apply_blur, apply_illumination, plane_rotation_homography
 from service.vision2d.errors import DatasetError, ImageError
 from service.vision2d.geometry import rect_corners
@@ -62,15 +63,27 @@ SCENE_SIZE = (640, 480)
 
 
 # ---------------------------------------------------------------------------- image files
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as BGR uint8.
+def read_image(path: str | Path, *, max_pixels: int | None = None) -> np.ndarray:
+    """Read an image file as BGR uint8, its size checked from the header before decoding.
+
+    Args:
+        path: a PNG or JPEG file.
+        max_pixels: the pixel cap (default: :func:`schemas.images.max_image_pixels`, 50 MP).
 
     Raises:
-        ImageError: the file is missing or not a decodable image (the message names it).
+        ImageError: the file is missing, not a decodable PNG/JPEG, or has more pixels than the
+            cap (the message names the file).
     """
     p = Path(path)
     try:
-        data = np.fromfile(p, dtype=np.uint8)
+        with p.open("rb") as fh:
+            # The header first: a small file can claim a size whose decoding exhausts memory.
+            check_image_pixels(fh, max_pixels=max_pixels)
+            data = np.fromfile(fh, dtype=np.uint8)
+    except ImageTooLarge as exc:
+        raise ImageError(f"image {p} is too large: {exc}") from exc
+    except ImageHeaderError as exc:
+        raise ImageError(f"cannot decode image {p}: {exc}; replace it") from exc
     except OSError as exc:
         raise ImageError(f"cannot read image {p}: {exc.strerror or exc}") from exc
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None

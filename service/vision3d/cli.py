@@ -13,6 +13,7 @@ import numpy as np
 
 from schemas.detections import Detection
 from schemas.frames import CameraIntrinsics, CameraMount
+from schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 from service.vision3d.extraction import ExtractionConfig
 from service.vision3d.locate import (
     FrameArrays,
@@ -73,16 +74,39 @@ def load_mount(path: Path) -> CameraMount:
         raise CliError(f"mount {path}: {exc}") from exc
 
 
+def _image_header(path: Path, what: str, intrinsics: CameraIntrinsics) -> None:
+    """Check an image's size from its header, before decoding: the pixel cap, then the size."""
+    try:
+        width, height = check_image_pixels(path)
+    except ImageTooLarge as exc:
+        raise CliError(f"{what} {path}: too large: {exc}") from exc
+    except ImageHeaderError as exc:
+        raise CliError(f"{what} {path}: not a readable image ({exc})") from exc
+    except OSError as exc:
+        raise CliError(f"{what} {path}: cannot read ({exc.strerror or exc})") from exc
+    if (width, height) != (intrinsics.width, intrinsics.height):
+        raise CliError(
+            f"{what} {path}: {width}x{height} does not match the intrinsics "
+            f"{intrinsics.width}x{intrinsics.height}"
+        )
+
+
 def load_images(
     color_path: Path, depth_path: Path, intrinsics: CameraIntrinsics
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The BGR color image and the 16-bit depth image, checked against the intrinsics."""
+    """The BGR color image and the 16-bit depth image, checked against the intrinsics.
+
+    Both sizes are read from the file headers first (:func:`schemas.images.check_image_pixels`),
+    so an image claiming a huge size is refused before it is decoded.
+    """
     import cv2
 
     if not color_path.is_file():
         raise CliError(f"color {color_path}: no such file")
     if not depth_path.is_file():
         raise CliError(f"depth {depth_path}: no such file")
+    _image_header(color_path, "color", intrinsics)
+    _image_header(depth_path, "depth", intrinsics)
     color = cv2.imread(str(color_path), cv2.IMREAD_COLOR)
     if color is None:
         raise CliError(f"color {color_path}: not a readable image")
