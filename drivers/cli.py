@@ -71,7 +71,14 @@ def _run_replay(args: argparse.Namespace) -> int:
     source = ReplaySource(
         args.path, realtime=realtime, loop=args.loop, robot=args.robot, preload=args.preload
     )
-    return int(publish_source(source, args, pace=args.rate is not None and not args.fast))
+    rc = int(publish_source(source, args, pace=args.rate is not None and not args.fast))
+    if source.failure is not None:
+        # The publisher ends on it like on the end of the recording: say why, and fail.
+        print(f"perception capture replay: error: {source.failure}", file=sys.stderr)
+        return 2
+    if source.skipped:
+        log.warning("event=replay_skipped_pairs count=%d", source.skipped)
+    return rc
 
 
 def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

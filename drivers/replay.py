@@ -15,6 +15,7 @@ import numpy as np
 from drivers.base import RgbdSource
 from drivers.errors import DeviceNotFound, DriverError, EndOfStream
 from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from schemas.images import ImageHeaderError, check_image_pixels
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,20 @@ def load_intrinsics(path: Path) -> CameraIntrinsics:
 
 #: The most memory --preload may use (decoded color + depth).
 PRELOAD_MAX_BYTES = 4 * 2**30
+#: Unreadable pairs in a row after which the replay stops (fewer when the recording is shorter:
+#: a recording none of whose pairs can be read stops after one pass).
+MAX_CONSECUTIVE_UNREADABLE = 100
+#: At most one log line per this many seconds about skipped pairs (the rest are counted).
+SKIP_LOG_INTERVAL_S = 10.0
+
+
+class UnreadableRecording(EndOfStream):
+    """The replay stopped: too many image pairs in a row could not be read.
+
+    An :class:`EndOfStream` (the publisher stops reading, instead of retrying the same pair
+    forever), but a failure: ``ReplaySource.failure`` keeps the reason and ``perception capture
+    replay`` exits with status 2.
+    """
 
 
 class ReplaySource(RgbdSource):
@@ -113,6 +128,11 @@ class ReplaySource(RgbdSource):
         robot: robot id put in the frames.
         preload: decode every image of a TUM folder when connecting and replay from memory
             (at most ``PRELOAD_MAX_BYTES``); a DriverError names the size when it is larger.
+        max_consecutive_unreadable: stop (:class:`UnreadableRecording`) after this many
+            unreadable pairs in a row, or after every pair of a shorter recording.
+
+    An unreadable pair (missing, corrupt or oversized image, 8-bit depth, sizes that differ) is
+    skipped and counted in ``skipped``, with one log line per ``SKIP_LOG_INTERVAL_S``.
     """
 
     def __init__(
@@ -124,9 +144,20 @@ class ReplaySource(RgbdSource):
         loop: bool = False,
         robot: str = "jiaolong",
         preload: bool = False,
+        max_consecutive_unreadable: int = MAX_CONSECUTIVE_UNREADABLE,
     ) -> None:
+        if max_consecutive_unreadable < 1:
+            raise ValueError("max_consecutive_unreadable must be at least 1")
         self.path = Path(path)
         self.preload = preload
+        self.max_consecutive_unreadable = max_consecutive_unreadable
+        #: Unreadable pairs skipped so far (every pass counts).
+        self.skipped = 0
+        #: Why the replay stopped early, when it did (None otherwise).
+        self.failure: str | None = None
+        self._consecutive_bad = 0
+        self._skip_logged_s = -float("inf")
+        self._skip_suppressed = 0
         self._cache: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.realtime = realtime
         self.speed = speed
@@ -170,18 +201,31 @@ class ReplaySource(RgbdSource):
     def _preload(self) -> None:
         if not self._pairs:
             raise DriverError(f"{self.path}: --preload works on TUM folders, not bags")
-        first = self._load_pair(self._pairs[0])
-        need = len(self._pairs) * (first[0].nbytes + first[1].nbytes)
-        if need > PRELOAD_MAX_BYTES:
-            raise DriverError(
-                f"{self.path}: preloading {len(self._pairs)} frames needs "
-                f"{need / 2**30:.1f} GiB, more than {PRELOAD_MAX_BYTES / 2**30:.0f} GiB"
-            )
         t = time.monotonic()
-        self._cache = [first, *(self._load_pair(p) for p in self._pairs[1:])]
+        cache: list[tuple[np.ndarray, np.ndarray]] = []
+        pairs: list[RecordedPair] = []
+        need = 0
+        for pair in self._pairs:
+            loaded = self._try_pair(pair)
+            if loaded is None:
+                continue
+            if not cache:
+                # The first readable pair sizes them all (every pair has the intrinsics' size).
+                need = len(self._pairs) * (loaded[0].nbytes + loaded[1].nbytes)
+                if need > PRELOAD_MAX_BYTES:
+                    raise DriverError(
+                        f"{self.path}: preloading {len(self._pairs)} frames needs "
+                        f"{need / 2**30:.1f} GiB, more than {PRELOAD_MAX_BYTES / 2**30:.0f} GiB"
+                    )
+            cache.append(loaded)
+            pairs.append(pair)
+        # Only the readable pairs are replayed: the skipped ones were counted once, here.
+        self._pairs = pairs
+        self._cache = cache
         log.info(
-            "event=replay_preloaded frames=%d mib=%.0f s=%.1f",
+            "event=replay_preloaded frames=%d skipped=%d mib=%.0f s=%.1f",
             len(self._cache),
+            self.skipped,
             need / 2**20,
             time.monotonic() - t,
         )
@@ -221,21 +265,34 @@ class ReplaySource(RgbdSource):
     def read(self) -> RgbdFrame:
         n = len(self)
         if n == 0:
+            if self.failure is not None:
+                raise UnreadableRecording(self.failure)
             raise DriverError("replay source is not connected")
-        if self._i >= n:
-            if not self.loop:
-                raise EndOfStream(f"end of {self.path} after {n} frames")
-            self._i = 0
-            self._t0_wall = time.monotonic()
-        if self._bag is not None:
-            stamp_s, color, depth, bag_intr = self._bag.frame(self._i)
-            intr: CameraIntrinsics | None = bag_intr
-            self._t0_rec = self._t0_rec or stamp_s
-        else:
+        while True:
+            if self._i >= n:
+                if not self.loop:
+                    raise EndOfStream(
+                        f"end of {self.path} after {n} pairs ({self.skipped} unreadable skipped)"
+                    )
+                self._i = 0
+                self._t0_wall = time.monotonic()
+            if self._bag is not None:
+                stamp_s, color, depth, bag_intr = self._bag.frame(self._i)
+                intr: CameraIntrinsics | None = bag_intr
+                self._t0_rec = self._t0_rec or stamp_s
+                break
             pair = self._pairs[self._i]
             stamp_s = pair.stamp_s
-            color, depth = self._cache[self._i] if self._cache else self._load_pair(pair)
             intr = self.intrinsics
+            if self._cache:
+                color, depth = self._cache[self._i]
+                break
+            loaded = self._try_pair(pair)
+            if loaded is not None:
+                color, depth = loaded
+                break
+            # Skip it: retrying the same pair would never deliver a frame.
+            self._i += 1
         assert intr is not None
         self._i += 1
         self._pace(stamp_s)
@@ -251,7 +308,55 @@ class ReplaySource(RgbdSource):
         self._seq += 1
         return frame
 
+    def _try_pair(self, pair: RecordedPair) -> tuple[np.ndarray, np.ndarray] | None:
+        """Load a pair; on failure count it, log (rate-limited) and return None.
+
+        Raises:
+            UnreadableRecording: ``max_consecutive_unreadable`` failures in a row, or every pair
+                of a shorter recording.
+        """
+        try:
+            loaded = self._load_pair(pair)
+        except DriverError as exc:
+            self._skip(str(exc))
+            return None
+        self._consecutive_bad = 0
+        return loaded
+
+    def _skip(self, reason: str) -> None:
+        self.skipped += 1
+        self._consecutive_bad += 1
+        now = time.monotonic()
+        if now - self._skip_logged_s >= SKIP_LOG_INTERVAL_S:
+            log.warning(
+                "event=replay_pair_skipped error=%r skipped=%d suppressed=%d",
+                reason,
+                self.skipped,
+                self._skip_suppressed,
+            )
+            self._skip_logged_s = now
+            self._skip_suppressed = 0
+        else:
+            self._skip_suppressed += 1
+        limit = min(self.max_consecutive_unreadable, max(len(self._pairs), 1))
+        if self._consecutive_bad >= limit:
+            whole = limit == len(self._pairs)
+            what = (
+                f"none of its {limit} image pairs is readable"
+                if whole
+                else f"{self._consecutive_bad} image pairs in a row are unreadable"
+            )
+            self.failure = f"{self.path}: {what} (last: {reason})"
+            log.error("event=replay_unreadable reason=%r skipped=%d", self.failure, self.skipped)
+            raise UnreadableRecording(self.failure)
+
     def _load_pair(self, pair: RecordedPair) -> tuple[np.ndarray, np.ndarray]:
+        for path in (pair.color_path, pair.depth_path):
+            try:
+                # The header before decoding: a small PNG can claim a size that exhausts memory.
+                check_image_pixels(path)
+            except (ImageHeaderError, OSError) as exc:
+                raise DriverError(f"{path}: unreadable image ({exc})") from None
         color = cv2.imread(str(pair.color_path), cv2.IMREAD_COLOR)
         if color is None:
             raise DriverError(f"{pair.color_path}: unreadable color image")
