@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -14,23 +15,92 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from clients.tools.common import payload_of, tool_parser, wait_until_stopped
 from schemas import keys
 from schemas.detections import DetectionSet
 from schemas.frames import RgbdFrame
-from schemas.wire import WireError, decode
-from service.bus import open_session, setup_logging
+from schemas.wire import DEFAULT_FUTURE_TOLERANCE_S, StampError, WireError, check_stamp, decode
+from service.bus import BadInputLog, open_session, setup_logging
 
 log = logging.getLogger(__name__)
 
 TUM_HEADER = "# {what}\n# file: '{name}'\n# timestamp filename\n"
 
 
+class RecordingError(Exception):
+    """A write of the recording failed (disk full, unwritable folder…); the message says which."""
+
+
+def _reason(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+class _LineFile:
+    """An append-only text file written a whole line at a time, or not at all.
+
+    Unbuffered, so a full disk fails the write that hit it (not a later flush), and a line
+    written in part is truncated away: the file always ends with a complete line.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._f = open(path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
+        self._size = 0
+
+    def write(self, text: str) -> None:
+        data = memoryview(text.encode("utf-8"))
+        done = 0
+        try:
+            while done < len(data):
+                n = self._f.write(data[done:])
+                if not n:
+                    raise OSError(f"no byte written to {self.path}")
+                done += n
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self._f.truncate(self._size)
+            raise RecordingError(f"cannot write {self.path}: {_reason(exc)}") from exc
+        self._size += done
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    """Write a new file whole; a partial file (a full disk) is removed."""
+    try:
+        with open(path, "xb") as fh:
+            fh.write(data)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise RecordingError(f"cannot write {path}: {_reason(exc)}") from exc
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    # Encoded in memory, written by Python: a failed write raises with the OS's reason, where
+    # cv2.imwrite only returns False (a full disk once recorded "25 frames" and 0 images).
+    try:
+        ok, buf = cv2.imencode(".png", image)
+    except cv2.error as exc:
+        raise RecordingError(f"cannot encode {path.name}: {exc}") from exc
+    if not ok:
+        raise RecordingError(f"cannot encode {path.name} as PNG")
+    _write_file(path, buf.tobytes())
+
+
 class RecordingWriter:
     """Writes the TUM RGB-D layout (+ intrinsics.json, detections.jsonl) into a temp dir.
 
-    ``close()`` renames it into place, so an interrupted recording is never half-written.
+    ``close()`` renames it into place, so an interrupted recording is never half-written. Every
+    write is checked: a failed one raises :class:`RecordingError` and leaves what was written
+    before it consistent (a pair is listed only once both images are on disk).
+
+    Raises:
+        FileExistsError: ``out_dir`` exists.
+        RecordingError: the temporary folder or its files cannot be created.
     """
 
     def __init__(self, out_dir: Path) -> None:
@@ -38,65 +108,128 @@ class RecordingWriter:
         self.tmp = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")
         if out_dir.exists():
             raise FileExistsError(f"{out_dir} already exists")
-        (self.tmp / "rgb").mkdir(parents=True)
-        (self.tmp / "depth").mkdir()
-        self._rgb = open(self.tmp / "rgb.txt", "w")  # noqa: SIM115 - closed in close()
-        self._depth = open(self.tmp / "depth.txt", "w")  # noqa: SIM115
-        self._dets = open(self.tmp / "detections.jsonl", "w")  # noqa: SIM115
-        self._rgb.write(TUM_HEADER.format(what="color images", name=out_dir.name))
-        self._depth.write(TUM_HEADER.format(what="depth images", name=out_dir.name))
+        self._files: list[_LineFile] = []
         self.frames = 0
         self.detection_sets = 0
         self._intrinsics_written = False
+        try:
+            (self.tmp / "rgb").mkdir(parents=True)
+            (self.tmp / "depth").mkdir()
+            self._rgb = self._open("rgb.txt")
+            self._depth = self._open("depth.txt")
+            self._dets = self._open("detections.jsonl")
+            self._rgb.write(TUM_HEADER.format(what="color images", name=out_dir.name))
+            self._depth.write(TUM_HEADER.format(what="depth images", name=out_dir.name))
+        except OSError as exc:
+            self.abort()
+            raise RecordingError(f"cannot create the recording {out_dir}: {_reason(exc)}") from exc
+        except RecordingError:
+            self.abort()
+            raise
+
+    def _open(self, name: str) -> _LineFile:
+        f = _LineFile(self.tmp / name)
+        self._files.append(f)
+        return f
+
+    def _close_files(self) -> None:
+        for f in self._files:
+            with contextlib.suppress(OSError):
+                f.close()
+        self._files = []
+
+    def abort(self) -> None:
+        """Close and remove the temporary folder (nothing was recorded that should be kept)."""
+        self._close_files()
+        shutil.rmtree(self.tmp, ignore_errors=True)
 
     def add_frame(self, frame: RgbdFrame) -> None:
-        """Write one color/depth pair."""
+        """Write one color/depth pair.
+
+        Raises:
+            RecordingError: a file could not be written (the pair is then not listed).
+        """
         stamp = f"{frame.stamp_ns / 1e9:.6f}"
-        cv2.imwrite(str(self.tmp / "rgb" / f"{stamp}.png"), frame.color_array())
-        cv2.imwrite(str(self.tmp / "depth" / f"{stamp}.png"), frame.depth_array())
-        self._rgb.write(f"{stamp} rgb/{stamp}.png\n")
-        self._depth.write(f"{stamp} depth/{stamp}.png\n")
         if not self._intrinsics_written:
-            (self.tmp / "intrinsics.json").write_text(
-                json.dumps(frame.intrinsics.model_dump(), indent=2)
+            _write_file(
+                self.tmp / "intrinsics.json",
+                json.dumps(frame.intrinsics.model_dump(), indent=2).encode(),
             )
             if frame.mount is not None:
-                (self.tmp / "mount.json").write_text(json.dumps(frame.mount.model_dump()))
+                _write_file(self.tmp / "mount.json", json.dumps(frame.mount.model_dump()).encode())
             self._intrinsics_written = True
+        color = self.tmp / "rgb" / f"{stamp}.png"
+        _write_png(color, frame.color_array())
+        try:
+            _write_png(self.tmp / "depth" / f"{stamp}.png", frame.depth_array())
+        except RecordingError:
+            with contextlib.suppress(OSError):
+                color.unlink()  # a colour image without its depth is no pair
+            raise
+        self._rgb.write(f"{stamp} rgb/{stamp}.png\n")
+        self._depth.write(f"{stamp} depth/{stamp}.png\n")
         self.frames += 1
 
     def add_detections(self, ds: DetectionSet) -> None:
-        """Append one DetectionSet as a JSON line."""
+        """Append one DetectionSet as a JSON line.
+
+        Raises:
+            RecordingError: the line could not be written.
+        """
         self._dets.write(ds.model_dump_json() + "\n")
         self.detection_sets += 1
 
     def close(self) -> Path:
-        """Finish and move the recording into place."""
-        for f in (self._rgb, self._depth, self._dets):
-            f.close()
+        """Finish and move the recording into place (also after a failed write: what was
+        written is kept).
+
+        Raises:
+            RuntimeError: no frame was recorded (the temporary folder is removed).
+            RecordingError: the recording could not be moved into place (it stays in ``tmp``).
+        """
+        self._close_files()
         if self.frames == 0:
-            shutil.rmtree(self.tmp)
+            shutil.rmtree(self.tmp, ignore_errors=True)
             raise RuntimeError("no frame received: nothing recorded")
-        self.tmp.rename(self.out_dir)
+        try:
+            self.tmp.rename(self.out_dir)
+        except OSError as exc:
+            raise RecordingError(
+                f"cannot move the recording into {self.out_dir} ({_reason(exc)}); "
+                f"its {self.frames} frames are in {self.tmp}"
+            ) from exc
         return self.out_dir
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Record until Ctrl-C, ``--duration`` or ``--frames``."""
+    """Record until Ctrl-C, ``--duration`` or ``--frames``.
+
+    Returns:
+        0; 2 when the recording cannot be created or a write fails (what was written before is
+        kept), or on bad arguments; 1 when no frame came.
+    """
     ap = tool_parser("perception record", __doc__)
     ap.add_argument("out", type=Path, help="recording directory to create")
     ap.add_argument("--duration", type=float, help="stop after S seconds")
     ap.add_argument("--frames", type=int, help="stop after N frames")
+    ap.add_argument(
+        "--future-tolerance-s",
+        type=float,
+        default=DEFAULT_FUTURE_TOLERANCE_S,
+        help="refuse messages stamped more than this far ahead of this host's clock "
+        f"(default {DEFAULT_FUTURE_TOLERANCE_S:g} s)",
+    )
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     try:
         writer = RecordingWriter(args.out)
-    except FileExistsError as exc:
-        print(f"perception record: {exc}", file=sys.stderr)
+    except (FileExistsError, RecordingError) as exc:
+        print(f"perception record: error: {exc}", file=sys.stderr)
         return 2
     items: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=256)
     stop = threading.Event()
-    bad = {"n": 0}
+    bad = BadInputLog(log)
+    failed: list[RecordingError] = []
 
     def feed(kind: str) -> Any:
         def cb(sample: Any) -> None:
@@ -113,28 +246,44 @@ def main(argv: list[str] | None = None) -> int:
                 kind, payload = items.get(timeout=0.1)
             except queue.Empty:
                 continue
+            if failed:
+                continue  # drain: nothing more is written after a failed write
             try:
                 if kind == "frame":
                     if args.frames and writer.frames >= args.frames:
                         continue  # frames still queued when the limit was reached
-                    writer.add_frame(decode(payload, RgbdFrame))
+                    frame = decode(payload, RgbdFrame)
+                    check_stamp(frame.stamp_ns, future_tolerance_s=args.future_tolerance_s)
+                    writer.add_frame(frame)
                     if args.frames and writer.frames >= args.frames:
                         stop.set()
                 else:
-                    writer.add_detections(decode(payload, DetectionSet))
+                    ds = decode(payload, DetectionSet)
+                    check_stamp(ds.stamp_ns, future_tolerance_s=args.future_tolerance_s)
+                    writer.add_detections(ds)
+            except StampError as exc:
+                # A stamp from the future would sort after every later frame of the recording.
+                bad.report("future_stamp", exc, message=kind)
             except WireError as exc:
-                bad["n"] += 1
-                log.warning("event=record_rejected error=%r", str(exc))
+                bad.report("malformed", exc, message=kind)
+            except RecordingError as exc:
+                log.error("event=record_write_failed error=%r", str(exc))
+                failed.append(exc)
+                stop.set()
 
-    session = open_session(args)
+    try:
+        session = open_session(args)
+    except BaseException:
+        writer.abort()  # the dispatcher reports the error; leave no empty partial folder
+        raise
     thread = threading.Thread(target=write_loop, name="record-writer")
+    t0 = time.monotonic()
     thread.start()
     try:
         subs = [
             session.declare_subscriber(keys.camera_rgbd(args.robot), feed("frame")),
             session.declare_subscriber(keys.detections(args.robot), feed("dets")),
         ]
-        t0 = time.monotonic()
         wait_until_stopped(stop, args.duration)
         for s in subs:
             s.undeclare()
@@ -143,12 +292,25 @@ def main(argv: list[str] | None = None) -> int:
         thread.join()
         session.close()
     try:
-        out = writer.close()
+        out: Path | None = writer.close()
     except RuntimeError as exc:
-        print(f"perception record: {exc}", file=sys.stderr)
-        return 1
+        if not failed:
+            print(f"perception record: error: {exc}", file=sys.stderr)
+            return 1
+        out = None
+    except RecordingError as exc:
+        failed.append(exc)
+        out = None
+    rejected = (
+        f"{bad.counts.get('malformed', 0)} malformed and "
+        f"{bad.counts.get('future_stamp', 0)} future-stamped rejected"
+    )
+    if failed:
+        kept = f"kept {writer.frames} frames in {out}" if out is not None else "nothing kept"
+        print(f"perception record: error: {failed[0]}; {kept}", file=sys.stderr)
+        return 2
     print(
         f"recorded {writer.frames} frames and {writer.detection_sets} detection sets "
-        f"in {time.monotonic() - t0:.1f} s to {out} ({bad['n']} malformed rejected)"
+        f"in {time.monotonic() - t0:.1f} s to {out} ({rejected})"
     )
     return 0
