@@ -44,8 +44,9 @@ class _LineFile:
     written in part is truncated away: the file always ends with a complete line.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, shown: Path | None = None) -> None:
         self.path = path
+        self.shown = shown or path  # the name in messages: where the file ends up
         self._f = open(path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
         self._size = 0
 
@@ -56,30 +57,30 @@ class _LineFile:
             while done < len(data):
                 n = self._f.write(data[done:])
                 if not n:
-                    raise OSError(f"no byte written to {self.path}")
+                    raise OSError(f"no byte written to {self.shown}")
                 done += n
         except OSError as exc:
             with contextlib.suppress(OSError):
                 self._f.truncate(self._size)
-            raise RecordingError(f"cannot write {self.path}: {_reason(exc)}") from exc
+            raise RecordingError(f"cannot write {self.shown}: {_reason(exc)}") from exc
         self._size += done
 
     def close(self) -> None:
         self._f.close()
 
 
-def _write_file(path: Path, data: bytes) -> None:
-    """Write a new file whole; a partial file (a full disk) is removed."""
+def _write_file(path: Path, data: bytes, shown: Path) -> None:
+    """Write a file whole; a partial file (a full disk) is removed. ``shown``: its final name."""
     try:
-        with open(path, "xb") as fh:
+        with open(path, "wb") as fh:
             fh.write(data)
     except OSError as exc:
         with contextlib.suppress(OSError):
             path.unlink()
-        raise RecordingError(f"cannot write {path}: {_reason(exc)}") from exc
+        raise RecordingError(f"cannot write {shown}: {_reason(exc)}") from exc
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
+def _write_png(path: Path, image: np.ndarray, shown: Path) -> None:
     # Encoded in memory, written by Python: a failed write raises with the OS's reason, where
     # cv2.imwrite only returns False (a full disk once recorded "25 frames" and 0 images).
     try:
@@ -88,7 +89,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
         raise RecordingError(f"cannot encode {path.name}: {exc}") from exc
     if not ok:
         raise RecordingError(f"cannot encode {path.name} as PNG")
-    _write_file(path, buf.tobytes())
+    _write_file(path, buf.tobytes(), shown)
 
 
 class RecordingWriter:
@@ -128,7 +129,7 @@ class RecordingWriter:
             raise
 
     def _open(self, name: str) -> _LineFile:
-        f = _LineFile(self.tmp / name)
+        f = _LineFile(self.tmp / name, self.out_dir / name)
         self._files.append(f)
         return f
 
@@ -143,32 +144,42 @@ class RecordingWriter:
         self._close_files()
         shutil.rmtree(self.tmp, ignore_errors=True)
 
-    def add_frame(self, frame: RgbdFrame) -> None:
+    def _write(self, name: str, data: bytes) -> None:
+        _write_file(self.tmp / name, data, self.out_dir / name)
+
+    def add_frame(self, frame: RgbdFrame) -> bool:
         """Write one color/depth pair.
+
+        Returns:
+            False when a pair with the same stamp (microseconds, the file name) was already
+            recorded: this one is skipped, the first kept.
 
         Raises:
             RecordingError: a file could not be written (the pair is then not listed).
         """
         stamp = f"{frame.stamp_ns / 1e9:.6f}"
+        rgb, depth = f"rgb/{stamp}.png", f"depth/{stamp}.png"
+        color = self.tmp / rgb
+        if color.exists():
+            return False
         if not self._intrinsics_written:
-            _write_file(
-                self.tmp / "intrinsics.json",
-                json.dumps(frame.intrinsics.model_dump(), indent=2).encode(),
+            self._write(
+                "intrinsics.json", json.dumps(frame.intrinsics.model_dump(), indent=2).encode()
             )
             if frame.mount is not None:
-                _write_file(self.tmp / "mount.json", json.dumps(frame.mount.model_dump()).encode())
+                self._write("mount.json", json.dumps(frame.mount.model_dump()).encode())
             self._intrinsics_written = True
-        color = self.tmp / "rgb" / f"{stamp}.png"
-        _write_png(color, frame.color_array())
+        _write_png(color, frame.color_array(), self.out_dir / rgb)
         try:
-            _write_png(self.tmp / "depth" / f"{stamp}.png", frame.depth_array())
+            _write_png(self.tmp / depth, frame.depth_array(), self.out_dir / depth)
         except RecordingError:
             with contextlib.suppress(OSError):
                 color.unlink()  # a colour image without its depth is no pair
             raise
-        self._rgb.write(f"{stamp} rgb/{stamp}.png\n")
-        self._depth.write(f"{stamp} depth/{stamp}.png\n")
+        self._rgb.write(f"{stamp} {rgb}\n")
+        self._depth.write(f"{stamp} {depth}\n")
         self.frames += 1
+        return True
 
     def add_detections(self, ds: DetectionSet) -> None:
         """Append one DetectionSet as a JSON line.
@@ -254,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
                         continue  # frames still queued when the limit was reached
                     frame = decode(payload, RgbdFrame)
                     check_stamp(frame.stamp_ns, future_tolerance_s=args.future_tolerance_s)
-                    writer.add_frame(frame)
+                    if not writer.add_frame(frame):
+                        bad.report("duplicate_stamp", f"seq={frame.seq}", message=kind)
                     if args.frames and writer.frames >= args.frames:
                         stop.set()
                 else:
@@ -305,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{bad.counts.get('malformed', 0)} malformed and "
         f"{bad.counts.get('future_stamp', 0)} future-stamped rejected"
     )
+    if bad.counts.get("duplicate_stamp"):
+        rejected += f", {bad.counts['duplicate_stamp']} duplicate-stamp frames skipped"
     if failed:
         kept = f"kept {writer.frames} frames in {out}" if out is not None else "nothing kept"
         print(f"perception record: error: {failed[0]}; {kept}", file=sys.stderr)

@@ -28,6 +28,7 @@ from schemas.frames import CameraIntrinsics, RgbdFrame
 from schemas.wire import encode
 from tests.helpers import REPO
 
+BASE_NS = time.time_ns() - 10_000_000_000  # stamps in the recent past
 K = CameraIntrinsics(fx=52.5, fy=52.5, cx=31.5, cy=23.5, width=64, height=48, depth_scale=1000.0)
 
 
@@ -35,7 +36,7 @@ def _frame(i: int, *, ahead_s: float = 0.0) -> RgbdFrame:
     rng = np.random.default_rng(i)  # noise: PNGs that do not compress, so a small disk fills
     color = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
     depth = np.full((48, 64), 1000 + i, np.uint16)
-    stamp = time.time_ns() - 10_000_000_000 + i * 33_000_000 + int(ahead_s * 1e9)
+    stamp = BASE_NS + i * 33_000_000 + int(ahead_s * 1e9)
     return RgbdFrame.from_arrays(color, depth, K, seq=i, stamp_ns=stamp)
 
 
@@ -217,12 +218,13 @@ def test_record_refuses_future_stamps_and_counts_them(
         ("dets", encode(DetectionSet(seq=1, stamp_ns=now + 10 * 365 * 86400 * 10**9))),
         ("dets", b"\x81\xa6schema\xa4junk"),  # malformed
         ("frame", encode(_frame(2))),
+        ("frame", encode(_frame(2))),  # the same stamp again: the first is kept
         ("frame", encode(_frame(3))),
     ]
     assert _record(tmp_path / "rec", samples, 3, monkeypatch) == 0
     out = capsys.readouterr()
     assert "recorded 3 frames and 1 detection sets" in out.out
-    assert "1 malformed and 2 future-stamped rejected" in out.out
+    assert "1 malformed and 2 future-stamped rejected, 1 duplicate-stamp frames skipped" in out.out
     future = [r for r in caplog.records if "kind=future_stamp" in r.getMessage()]
     assert len(future) == 1, "rate-limited: one line for the two"
     assert "ahead of this host's clock" in future[0].getMessage()
