@@ -289,6 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args))
     except (FileExistsError, ValueError, DriverError) as exc:
         log.error("event=capture_failed error=%r", str(exc))
+        print(f"perception capture: error: {exc}", file=sys.stderr)
         return 2
 
 

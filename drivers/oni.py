@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from drivers.errors import DriverError
+from schemas.images import ImageHeaderError, check_image_pixels
 
 log = logging.getLogger(__name__)
 
@@ -434,6 +435,14 @@ class OniFile:
         data = self._payload(ref)
         fmt = stream.pixel_format
         if stream.codec == "JPEG" or fmt == PIXEL_JPEG:
+            # The size from the JPEG header first: a crafted frame must not make the decoder
+            # allocate more than the stream's own resolution.
+            try:
+                jw, jh = check_image_pixels(bytes(data))
+            except ImageHeaderError as exc:
+                raise OniError(f"{where}: JPEG header: {exc}") from None
+            if (jw, jh) != (w, h):
+                raise OniError(f"{where}: JPEG header says {jw}x{jh}, expected {w}x{h}")
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if img is None:
                 raise OniError(f"{where}: JPEG data does not decode")

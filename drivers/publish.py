@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 import time
 from typing import Any
@@ -136,8 +137,10 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
     rate = getattr(args, "rate", None) if pace else None
     robot = getattr(args, "robot", keys.DEFAULT_ROBOT)
     session = open_session(args)
+    opened = False
     try:
         with source:
+            opened = True
             n = run_publisher(
                 session,
                 source,
@@ -149,7 +152,10 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
         log.info("event=capture_done frames=%d", n)
         return 0
     except DriverError as exc:
+        # Nothing to open (a missing recording, no device): a usage error, exit 2. A failure
+        # once streaming (the device went away): exit 1, and systemd restarts the unit.
         log.error("event=capture_failed error=%r", str(exc))
-        return 1
+        print(f"perception capture: error: {exc}", file=sys.stderr)
+        return 1 if opened else 2
     finally:
         session.close()

@@ -319,7 +319,7 @@ def locate_main(argv: list[str] | None = None) -> int:
                 raise CliError("give --model MODEL or at least one --corners")
             dets2d = detect_2d(args.model, color)
     except CliError as exc:
-        print(f"perception locate: {exc}", file=sys.stderr)
+        print(f"perception locate: error: {exc}", file=sys.stderr)
         return 2
     config = LocateConfig()
     if args.method:
@@ -333,7 +333,7 @@ def locate_main(argv: list[str] | None = None) -> int:
         if args.annotate:
             annotate(args.annotate, color, located, intr)
     except (OSError, CliError) as exc:
-        print(f"perception locate: {exc}", file=sys.stderr)
+        print(f"perception locate: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps({"detections": [d.model_dump(mode="json") for d in dets]}, indent=1))

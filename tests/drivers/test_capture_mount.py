@@ -46,3 +46,10 @@ def test_installed_capture_unit_passes_the_mount_file() -> None:
     assert words[words.index("--mount") + 1] == "/etc/wheelchair/mount.json"
     install = (REPO / "deploy" / "install.sh").read_text()
     assert 'write_json_if_missing "$ETC/mount.json"' in install
+
+
+def test_capture_of_a_missing_recording_is_a_usage_error(tmp_path: Path) -> None:
+    r = _perception("capture", "replay", str(tmp_path / "nothing"), "--connect", "tcp/127.0.0.1:9")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("perception capture: error: recording")
+    assert "Traceback" not in r.stderr

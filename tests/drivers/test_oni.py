@@ -320,3 +320,26 @@ def test_capture_openni2_file_publishes_on_zenoh(
         want = expected[f.seq % len(expected)]
         assert f.robot == "onitest" and f.depth == want.depth and f.color == want.color
     assert "event=oni_open" in log.read_text()
+
+
+def test_a_jpeg_frame_claiming_a_huge_size_is_refused_before_decoding(
+    lossy: tuple[Path, dict[str, Any]], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A crafted .oni colour frame whose JPEG header claims 20000 x 20000 never reaches imdecode."""
+    from drivers import oni
+    from tests.service.vision2d.crafted import jpeg_header
+
+    path, _ = lossy
+    with oni.OniFile(path) as f:
+        stream = f.stream("color")
+        assert stream is not None and stream.frames
+        ref = stream.frames[0]
+        assert f.read_color(stream, ref).shape[:2] == (stream.height, stream.width)
+        monkeypatch.setattr(f, "_payload", lambda _ref: jpeg_header(20000, 20000) + b"\0" * 64)
+
+        def no_decode(*_a: Any, **_k: Any) -> None:
+            raise AssertionError("imdecode called on a crafted frame")
+
+        monkeypatch.setattr(oni.cv2, "imdecode", no_decode)
+        with pytest.raises(oni.OniError, match="20000x20000"):
+            f.read_color(stream, ref)

@@ -162,3 +162,22 @@ def test_room_poses_and_summary() -> None:
     assert s["detection_2d"]["desk"]["detected"] == 0.0
     md = bench_room.room_markdown(s, {"room_frames": 3, "room_random": 1})
     assert "| image | ground truth | le3m | full |" in md
+
+
+def test_locate_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nothing.png"
+    rc = locate_main(
+        [
+            "--color",
+            str(missing),
+            "--depth",
+            str(missing),
+            "--intrinsics",
+            str(tmp_path / "k.json"),
+            "--corners",
+            "x:0,0,10,0,10,10,0,10",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("perception locate: error:"), err
