@@ -247,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 items.put_nowait((kind, payload_of(sample)))
             except queue.Full:
-                log.warning("event=record_overflow kind=%s", kind)
+                # The writer is behind (a slow disk): counted, one line per interval.
+                bad.report(f"{kind}.overflow", "writer behind, message dropped")
 
         return cb
 
