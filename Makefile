@@ -10,7 +10,7 @@ DEB_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libopenni2-0 libopenni2-dev chromiu
   openssl
 SYSDEPS := $(VENV)/.sysdeps
 
-.PHONY: demo test test-all lint bench format schemas clean
+.PHONY: demo test test-all test-loaded lint bench format schemas clean
 
 $(SYSDEPS):
 	@missing=""; for p in $(DEB_PACKAGES); do \
@@ -36,6 +36,25 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -m ''
+
+# `make test` beside LOAD_PROCS CPU-bound processes (the 2-core machine at load average 3-4
+# where tests that assumed a quiet machine failed); they are stopped however the run ends. Each
+# runs in its own session, as other work on the machine does: LOAD_SAME_SESSION=1 puts them in
+# this one, where the niced recognizers get ~1 % of a core. See tests/README.md.
+LOAD_PROCS ?= 2
+LOAD_MAX_S ?= 7200
+LOAD_SAME_SESSION ?=
+test-loaded: $(STAMP)
+	@pids=""; \
+	for i in $$(seq $(LOAD_PROCS)); do \
+	  $(if $(LOAD_SAME_SESSION),,setsid )timeout $(LOAD_MAX_S) sh -c 'while :; do :; done' & \
+	  pids="$$pids $$!"; \
+	done; \
+	trap 'kill $$pids 2>/dev/null' EXIT INT TERM; \
+	echo "test-loaded: $(LOAD_PROCS) CPU-bound processes (pids$$pids), load $$(cut -d' ' -f1-3 /proc/loadavg)"; \
+	$(MAKE) --no-print-directory test; rc=$$?; \
+	echo "test-loaded: load at the end $$(cut -d' ' -f1-3 /proc/loadavg)"; \
+	exit $$rc
 
 lint: $(STAMP)
 	$(BIN)/ruff check schemas service drivers clients tests

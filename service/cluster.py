@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import io
 import logging
 import os
@@ -22,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from schemas import keys
 from schemas.detections import Detection, DetectionSet
-from schemas.wire import WireError, decode, encode
+from schemas.wire import StampError, WireError, check_stamp, decode, encode
 from service.tracking import Track, Tracker
 
 if TYPE_CHECKING:
@@ -127,6 +128,7 @@ def mirror_tracks(tracker: Tracker, ds: DetectionSet) -> None:
                 id=d.id, label=d.label, last=d, last_seen_ns=ds.stamp_ns, hits=0
             )
         t.last, t.last_seen_ns, t.hits = d, ds.stamp_ns, t.hits + 1
+        t.seen_mono_s = time.monotonic()
         if d.center_m is not None and d.size_m is not None:
             t.center, t.size, t.yaw_deg = np.asarray(d.center_m), np.asarray(d.size_m), d.yaw_deg
         tracker._next_id = max(tracker._next_id, d.id + 1)
@@ -233,7 +235,11 @@ class Sequencer:
     # -- output --------------------------------------------------------------------------------
 
     def release(self, now_ns: int) -> list[DetectionSet]:
-        """The results that may leave now, in seq order (the leader calls this)."""
+        """The results that may leave now, in seq order (the leader calls this).
+
+        Args:
+            now_ns: a monotonic clock, ns (the reorder timeout never follows wall-clock steps).
+        """
         out: list[DetectionSet] = []
         while self.buffer:
             seq = min(self.buffer)
@@ -351,8 +357,8 @@ class _TrackerView:
     def update(self, detections: list[Detection], stamp_ns: int) -> list[Detection]:
         return detections
 
-    def expire(self, now_ns: int) -> list[Track]:
-        return self._cluster.tracker.expire(now_ns)
+    def expire(self, now_ns: int, future_tolerance_ns: int | None = None) -> list[Track]:
+        return self._cluster.tracker.expire(now_ns, future_tolerance_ns)
 
     def latest_by_label(self) -> dict[str, Detection]:
         return self._cluster.tracker.latest_by_label() if self._cluster.leader else {}
@@ -403,26 +409,19 @@ class Cluster:
 
     def start(self) -> None:
         """Declare the subscribers; the member token follows once the workers are ready."""
-        from service.bus import payload_bytes
-
         session = self.service.session
         self._shard_pub = session.declare_publisher(keys.shard(self.robot, self.me))
 
         def on_shard(sample: Any) -> None:
             member = str(sample.key_expr).rsplit("/", 1)[-1]
-            try:
-                ds = decode(payload_bytes(sample), DetectionSet)
-            except WireError as exc:
-                log.warning("event=bad_shard_result member=%s error=%r", member, str(exc))
-                return
-            self._loop.call_soon_threadsafe(self._on_result, member, ds)
+            ds = self._checked(sample, "shard", member)
+            if ds is not None:
+                self._loop.call_soon_threadsafe(self._on_result, member, ds)
 
         def on_detections(sample: Any) -> None:
-            try:
-                ds = decode(payload_bytes(sample), DetectionSet)
-            except WireError:
-                return
-            self._loop.call_soon_threadsafe(self._on_published, ds)
+            ds = self._checked(sample, "detections", None)
+            if ds is not None:
+                self._loop.call_soon_threadsafe(self._on_published, ds)
 
         self._subs = [
             session.liveliness().declare_subscriber(
@@ -477,11 +476,40 @@ class Cluster:
 
     # -- Zenoh threads -------------------------------------------------------------------------
 
-    def accept_frame(self, payload: bytes) -> bool:
-        """A camera sample (Zenoh thread): True when it is this member's to process."""
-        head = peek_frame(payload)
+    def _checked(self, sample: Any, source: str, member: str | None) -> DetectionSet | None:
+        """A shard result or a published set (Zenoh thread), decoded; None: refused, counted.
+
+        A set stamped ahead of this host's clock is refused like a frame: taken in, its stamp
+        would become the sequencer's newest and hide a capture restart behind it.
+        """
+        from service.bus import payload_bytes
+
+        try:
+            ds = decode(payload_bytes(sample), DetectionSet)
+            check_stamp(
+                ds.stamp_ns,
+                future_tolerance_s=self.service.config.future_tolerance_s,
+                schema="DetectionSet",
+            )
+        except WireError as exc:
+            kind = f"{source}_{'future_stamp' if isinstance(exc, StampError) else 'wire'}"
+            fields = () if member is None else (("member", member),)
+            self._loop.call_soon_threadsafe(
+                functools.partial(self.service.bad_input, kind, exc, *fields)
+            )
+            return None
+        return ds
+
+    def accept_frame(self, payload: bytes, head: tuple[int, int] | None = None) -> bool:
+        """A camera sample (Zenoh thread): True when it is this member's to process.
+
+        Args:
+            payload: the RgbdFrame payload.
+            head: its ``(seq, stamp_ns)`` when the caller has read them (``peek_frame``).
+        """
+        head = head if head is not None else peek_frame(payload)
         if head is None:
-            return self.leader  # malformed: counted once, by the leader's full decode
+            return self.leader  # malformed: counted once, by the leader
         seq, stamp_ns = head
         members = self.members  # one atomic read of the view
         mine = owner(members, seq)
@@ -567,9 +595,19 @@ class Cluster:
         )
 
     def _release(self) -> None:
-        ready = self.sequencer.release(time.time_ns())
+        # The reorder timeout runs on the monotonic clock: a wall clock set back while the
+        # stream is held would hold it for as long again.
+        ready = self.sequencer.release(time.monotonic_ns())
         for ds in ready:
             now = time.time_ns()
+            if now - ds.stamp_ns > self._max_age_ns:
+                # In order, but too old to act on: not published (the stream moves past it).
+                self.service.stats.stale += 1
+                self.service.stats.stale_results += 1
+                log.debug(
+                    "event=stale_result seq=%d age_ms=%.0f", ds.seq, (now - ds.stamp_ns) / 1e6
+                )
+                continue
             tracked = self.tracker.update(list(ds.detections), ds.stamp_ns)
             out = ds.model_copy(update={"detections": tracked, "published_ns": now})
             self.service._det_pub.put(encode(out))

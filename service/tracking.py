@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +46,9 @@ class Track:
     size: np.ndarray | None = None
     yaw_deg: float | None = None
     history: list[int] = field(default_factory=list)
+    #: When it was last updated, by this host's monotonic clock, s: the age of a track whose
+    #: stamp is ahead of the wall clock (the clock was set back) cannot be read from stamps.
+    seen_mono_s: float = field(default_factory=time.monotonic)
 
 
 def _center_px(d: Detection) -> np.ndarray:
@@ -60,10 +65,13 @@ def _yaw_blend(old: float, new: float, alpha: float) -> float:
 class Tracker:
     """Greedy nearest-neighbour association per label, by 3D box centre and by 2D quad centre."""
 
-    def __init__(self, config: TrackerConfig | None = None) -> None:
+    def __init__(
+        self, config: TrackerConfig | None = None, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.config = config or TrackerConfig()
         self.tracks: dict[int, Track] = {}
         self._next_id = 1
+        self._clock = clock
 
     def _distance(self, t: Track, d: Detection, stamp_ns: int) -> float:
         """Distance in units of the gate (≤ 1 may associate)."""
@@ -141,13 +149,30 @@ class Tracker:
                     ]
         smoothed = d.model_copy(update=update)
         t.last, t.last_seen_ns = smoothed, stamp_ns
+        t.seen_mono_s = self._clock()
         t.hits += 1
         return smoothed
 
-    def expire(self, now_ns: int) -> list[Track]:
-        """Withdraw tracks unseen for ``ttl_s``; returns them."""
+    def expire(self, now_ns: int, future_tolerance_ns: int | None = None) -> list[Track]:
+        """Withdraw tracks unseen for ``ttl_s``; returns them.
+
+        Args:
+            now_ns: the time to judge by, ns since epoch: a frame's stamp (the stream's own
+                timeline) or this host's wall clock.
+            future_tolerance_ns: given with the wall clock: a track last seen more than this
+                ahead of ``now_ns`` (the clock was set back after it was seen) is judged by the
+                monotonic clock instead, so that it is withdrawn ``ttl_s`` after its last update
+                and does not outlive the jump.
+        """
         ttl_ns = int(self.config.ttl_s * 1e9)
-        gone = [t for t in self.tracks.values() if now_ns - t.last_seen_ns > ttl_ns]
+        mono = self._clock()
+
+        def unseen(t: Track) -> bool:
+            if future_tolerance_ns is not None and t.last_seen_ns - now_ns > future_tolerance_ns:
+                return mono - t.seen_mono_s > self.config.ttl_s
+            return now_ns - t.last_seen_ns > ttl_ns
+
+        gone = [t for t in self.tracks.values() if unseen(t)]
         for t in gone:
             del self.tracks[t.id]
         return gone

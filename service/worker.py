@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import json
 import logging
 import multiprocessing as mp
@@ -24,8 +25,15 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from schemas import keys
 from schemas.detections import Detection, DetectionSet, Metrics, StageStats
 from schemas.frames import RgbdFrame
-from schemas.wire import WireError, decode, encode
-from service.cluster import Cluster, ClusterConfig
+from schemas.wire import (
+    DEFAULT_FUTURE_TOLERANCE_S,
+    StampError,
+    WireError,
+    check_stamp,
+    decode,
+    encode,
+)
+from service.cluster import Cluster, ClusterConfig, peek_frame
 from service.pipeline import PipelineConfig
 from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from service.tracking import Tracker, TrackerConfig
@@ -54,10 +62,31 @@ class ServeConfig(BaseModel):
         default=2, ge=1, le=8, description="Threads inside a worker (2D ∥ 3D, objects ∥)."
     )
     max_age_ms: float = Field(
-        default=500.0, gt=0, description="Frames older than this at dispatch are not processed."
+        default=500.0,
+        gt=0,
+        description="Frames older than this at dispatch are not processed, and results older "
+        "than this when their turn to be published comes are not published (both counted in "
+        "Metrics.stale), ms.",
+    )
+    future_tolerance_s: float = Field(
+        default=DEFAULT_FUTURE_TOLERANCE_S,
+        ge=0,
+        description="Frames stamped more than this ahead of this host's clock are refused when "
+        "they arrive (errors future_stamp), s: one frame from a wrong clock must not be "
+        "published as the newest (the controller would then find every later set old).",
+    )
+    bad_input_log_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="Bad input is logged at most once per kind per this many seconds, with "
+        "counts (a flood must not make journald rate-limit the unit and drown real errors).",
     )
     result_timeout_s: float = Field(
-        default=10.0, gt=0, description="A worker silent this long on a frame is replaced."
+        default=10.0,
+        gt=0,
+        description="A worker silent this long on a frame is replaced, s. Time it spent waiting "
+        "for a CPU does not count: a niced recognizer beside busy processes is slow, not hung "
+        "(killed on wall time, it was restarted every 20 s and never finished a recognition).",
     )
     metrics_period_s: float = Field(default=1.0, gt=0, description="Metrics period, s.")
     simulate_work_ms: float = Field(
@@ -163,6 +192,22 @@ def _limit_threads() -> None:
         o3d.utility.set_max_threads(1)
     except Exception:  # Open3D is optional for the image-space path
         pass
+
+
+def _renice(increment: int) -> None:
+    """Raise the niceness of every thread of this process by ``increment`` (capped at 19).
+
+    Linux nices threads one by one (``os.nice`` changes the calling thread only), and the
+    imports may have started threads of their own; threads started later inherit it.
+    """
+    target = min(19, os.getpriority(os.PRIO_PROCESS, 0) + increment)
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:  # no procfs: the calling thread at least
+        tids = [0]
+    for tid in tids:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, max(target, os.getpriority(os.PRIO_PROCESS, tid)))
 
 
 def locate_helper_main(conn: Any, config_json: str) -> None:
@@ -323,9 +368,6 @@ def worker_main(
 
     config = ServeConfig.model_validate_json(config_json)
     _limit_threads()
-    if role == "recognize" and config.recognizer_nice:
-        with contextlib.suppress(OSError):
-            os.nice(config.recognizer_nice)  # the per-frame path goes first
     try:
         # The tracking worker never recognizes: it does not need (nor hold) the 2D model.
         pipeline = (
@@ -336,6 +378,11 @@ def worker_main(
     except Exception as exc:
         conn.send_bytes(TAG_ERROR + json.dumps({"kind": "model", "error": str(exc)}).encode())
         return
+    if role == "recognize" and config.recognizer_nice:
+        # The per-frame path goes first, once the model is loaded: niced before, the imports
+        # and the model load got ~1 % of a core beside two busy processes and the worker was
+        # not ready after 90 s (the service never declared itself ready).
+        _renice(config.recognizer_nice)
     tracked = TrackedPipeline(pipeline, QuadTracker(config.quadtrack))
     executor = (
         ThreadPoolExecutor(config.threads_per_worker) if config.threads_per_worker > 1 else None
@@ -545,6 +592,37 @@ def _apply_recognition(tracked: Any, msg: bytes, index: int) -> None:
         log.exception("event=bad_recognition worker=%d", index)
 
 
+def run_delay_s(pid: int | None) -> float:
+    """Time process ``pid`` and its children spent runnable but waiting for a CPU, s.
+
+    Summed over every thread (Linux ``schedstat``; a thread or child that ended takes its
+    share with it). 0 where it cannot be read, so timeouts fall back to wall time. The
+    children are the tracking worker's 3D helpers, which do its work while it waits.
+    """
+    if pid is None:
+        return 0.0
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return 0.0
+    total = 0
+    children: list[str] = []
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                total += int(f.read().split()[1])
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                children += f.read().split()
+        except (OSError, ValueError, IndexError):  # a thread that just ended
+            continue
+    for child in children:
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            for tid in os.listdir(f"/proc/{child}/task"):
+                with open(f"/proc/{child}/task/{tid}/schedstat") as f:
+                    total += int(f.read().split()[1])
+    return total / 1e9
+
+
 @dataclass
 class WorkerHandle:
     """The parent's view of one worker process."""
@@ -556,6 +634,8 @@ class WorkerHandle:
     ready: bool = False
     ticket: int | None = None  # the oldest frame it holds (None: idle)
     sent_at: float = 0.0
+    delay_at_send: float = 0.0  # its threads' CPU wait at sent_at (run_delay_s), s
+    killed: bool = False
     token: Any = None
     more: deque[int] = field(default_factory=deque)  # later frames it holds (tracking worker)
 
@@ -564,15 +644,26 @@ class WorkerHandle:
         ticket = self.ticket
         self.ticket = self.more.popleft() if self.more else None
         if self.ticket is not None:
-            self.sent_at = time.monotonic()
+            self.mark_sent()
         return ticket
 
     def give(self, ticket: int) -> None:
         """One more frame sent to it."""
         if self.ticket is None:
-            self.ticket, self.sent_at = ticket, time.monotonic()
+            self.ticket = ticket
+            self.mark_sent()
         else:
             self.more.append(ticket)
+
+    def mark_sent(self) -> None:
+        """Its oldest frame's clock starts now."""
+        self.sent_at = time.monotonic()
+        self.delay_at_send = run_delay_s(self.proc.pid)
+
+    def silent_s(self, now: float) -> float:
+        """How long it has been on its oldest frame, less the time it waited for a CPU, s."""
+        waited = max(0.0, run_delay_s(self.proc.pid) - self.delay_at_send)
+        return now - self.sent_at - waited
 
     @property
     def held(self) -> int:
@@ -597,7 +688,9 @@ class Stats:
 
     frames_in: int = 0
     frames_out: int = 0
-    stale: int = 0
+    stale: int = 0  # frames too old at dispatch, and results too old to publish
+    stale_results: int = 0  # of which results
+    refused_in: int = 0  # frames refused on arrival (never in the slot): still frames in
     errors: Counter[str] = field(default_factory=Counter)
     latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=600))
     stages: dict[str, deque[float]] = field(default_factory=dict)
@@ -621,6 +714,8 @@ class PerceptionService:
     """The daemon: one bridge from Zenoh into the event loop, a pool, ordered publication."""
 
     def __init__(self, session: Any, config: ServeConfig) -> None:
+        from service.bus import BadInputLog  # (not at import: worker processes need no Zenoh)
+
         if config.model is None:
             raise ValueError("a model directory is required (--model)")
         self.session = session
@@ -628,6 +723,7 @@ class PerceptionService:
         self.robot = config.robot
         self.tracker = Tracker(config.tracker)
         self.stats = Stats()
+        self.bad_input_log = BadInputLog(log, config.bad_input_log_s)
         self.workers: list[WorkerHandle] = []
         self.pending: deque[Pending] = deque()
         self._latest: dict[str, Detection] = {}
@@ -771,6 +867,15 @@ class PerceptionService:
 
     def _publish(self, ds: DetectionSet) -> None:
         now = time.time_ns()
+        age_ms = (now - ds.stamp_ns) / 1e6
+        if self._cluster is None and age_ms > self.config.max_age_ms:
+            # Dispatched fresh but done late (a loaded machine, frames held behind a dead
+            # worker's): a detection that old would be acted on as if it were current. In a
+            # cluster the sequencer publishes, and drops it there (it still orders the stream).
+            self.stats.stale += 1
+            self.stats.stale_results += 1
+            log.debug("event=stale_result seq=%d age_ms=%.0f", ds.seq, age_ms)
+            return
         tracked = self.tracker.update(list(ds.detections), ds.stamp_ns)
         ds = ds.model_copy(update={"detections": tracked, "published_ns": now})
         self._emit(ds)
@@ -790,9 +895,44 @@ class PerceptionService:
 
     # -- Zenoh side (callbacks on Zenoh threads) ---------------------------------------------
 
+    def bad_input(self, kind: str, detail: object, *fields: tuple[str, object]) -> None:
+        """Count one bad input in ``Metrics.errors[kind]`` and log it, rate-limited.
+
+        Event-loop thread only (Zenoh threads hand it over with ``call_soon_threadsafe``).
+        """
+        self.stats.errors[kind] += 1
+        self.bad_input_log.report(kind, detail, **dict(fields))
+
+    def _refuse_frame(self, kind: str, detail: object, *fields: tuple[str, object]) -> None:
+        self.stats.refused_in += 1
+        self.bad_input(kind, detail, *fields)
+
     def _on_frame_payload(self, payload: bytes, slot: Any) -> None:
-        """A camera sample (Zenoh thread): into the latest-frame slot."""
-        if self._cluster is not None and not self._cluster.accept_frame(payload):
+        """A camera sample (Zenoh thread): into the latest-frame slot, unless refused.
+
+        The head (``seq``, ``stamp_ns``) is read without decoding the images, so a frame
+        stamped in the future, or one whose head cannot be read, is refused here and never
+        takes a good frame's place in the latest-frame slot.
+        """
+        head = peek_frame(payload)
+        if head is None:
+            # Malformed. In a cluster every member sees it: the leader alone counts it.
+            if self._cluster is None or self._cluster.leader:
+                self._loop.call_soon_threadsafe(
+                    self._refuse_frame, "wire", "RgbdFrame: payload: no readable seq and stamp_ns"
+                )
+            return
+        seq, stamp_ns = head
+        try:
+            check_stamp(
+                stamp_ns, future_tolerance_s=self.config.future_tolerance_s, schema="RgbdFrame"
+            )
+        except WireError as exc:
+            self._loop.call_soon_threadsafe(
+                functools.partial(self._refuse_frame, "future_stamp", exc, ("seq", seq))
+            )
+            return
+        if self._cluster is not None and not self._cluster.accept_frame(payload, head):
             return  # another member's share
         slot.put_threadsafe(payload)
 
@@ -830,15 +970,24 @@ class PerceptionService:
                 await self._idle.wait()
                 continue
             payload = await slot.get()
-            self.stats.frames_in = slot.received
+            self.stats.frames_in = slot.received + self.stats.refused_in
             try:
                 frame = decode(payload, RgbdFrame)
+                # Again on the decoded frame: the head read on arrival is the first of the
+                # map's keys, a decoded map keeps the last.
+                check_stamp(
+                    frame.stamp_ns,
+                    future_tolerance_s=self.config.future_tolerance_s,
+                    schema="RgbdFrame",
+                )
             except WireError as exc:
-                self.stats.errors["wire"] += 1
-                log.warning("event=bad_frame error=%r", str(exc))
+                kind = "future_stamp" if isinstance(exc, StampError) else "wire"
+                self.bad_input(kind, exc)
                 continue
             if frame.robot != self.robot:
-                self.stats.errors["wrong_robot"] += 1
+                self.bad_input(
+                    "wrong_robot", f"frame for robot {frame.robot!r}", ("seq", frame.seq)
+                )
                 continue
             age_ms = (time.time_ns() - frame.stamp_ns) / 1e6
             if age_ms > self.config.max_age_ms:
@@ -869,7 +1018,8 @@ class PerceptionService:
             return
         for r in self.workers:
             if r.role == "recognize" and r.ready and r.ticket is None:
-                r.ticket, r.sent_at = 0, now  # busy; 0 is no publication ticket
+                r.ticket = 0  # busy; 0 is no publication ticket
+                r.mark_sent()
                 self._last_keyframe = now
                 try:
                     r.conn.send_bytes(JOB_RECOGNIZE)
@@ -888,10 +1038,21 @@ class PerceptionService:
                 for w in list(self.workers):
                     if not w.proc.is_alive():
                         self._worker_lost(w, "dead")
-                    elif w.ticket is not None and now - w.sent_at > self.config.result_timeout_s:
-                        log.error("event=worker_timeout index=%d", w.index)
+                    elif (
+                        w.ticket is not None
+                        and not w.killed
+                        and w.silent_s(now) > self.config.result_timeout_s
+                    ):
+                        log.error(
+                            "event=worker_timeout index=%d silent_s=%.1f wall_s=%.1f",
+                            w.index,
+                            w.silent_s(now),
+                            now - w.sent_at,
+                        )
+                        w.killed = True  # once: a starved process takes a while to die
                         w.proc.kill()
-                if self.tracker.expire(time.time_ns()):
+                ahead_ns = int(self.config.future_tolerance_s * 1e9)
+                if self.tracker.expire(time.time_ns(), ahead_ns):
                     self._latest = self.tracker.latest_by_label()
                 metrics_pub.put(encode(self.metrics(slot)))
                 watchdog_ping()  # from the loop whose progress matters
@@ -921,7 +1082,7 @@ class PerceptionService:
         dt = max(now - wall_t, 1e-6)
         cpu_pct = max(0.0, (total_cpu - cpu_t) / dt * 100.0)
         self._cpu_t = (total_cpu, now)
-        received = slot.received
+        received = slot.received + self.stats.refused_in
         fps_in = (received - self.stats.window_in) / dt
         fps_out = self.stats.window_out / dt
         self.stats.window_in, self.stats.window_out = received, 0
@@ -998,11 +1159,14 @@ class PerceptionService:
             token.undeclare()
             self._det_pub.undeclare()
             log.info(
-                "event=serve_stop frames_in=%d frames_out=%d dropped=%d stale=%d",
-                slot.received,
+                "event=serve_stop frames_in=%d frames_out=%d dropped=%d stale=%d "
+                "stale_results=%d errors=%s",
+                slot.received + self.stats.refused_in,
                 self.stats.frames_out,
                 slot.dropped,
                 self.stats.stale,
+                self.stats.stale_results,
+                json.dumps(dict(self.stats.errors), sort_keys=True, separators=(",", ":")),
             )
         if self.fatal:
             log.error("event=serve_fatal error=%r", self.fatal)
@@ -1044,6 +1208,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--workers", type=int, help="worker processes (default 2)")
     ap.add_argument("--max-age-ms", type=float, help="skip frames older than this (500)")
     ap.add_argument(
+        "--future-tolerance-s",
+        type=float,
+        help="refuse frames stamped more than this ahead of this host's clock "
+        f"(default {DEFAULT_FUTURE_TOLERANCE_S:g})",
+    )
+    ap.add_argument(
         "--pipeline-mode",
         choices=("auto", "tracked", "full"),
         help="tracked: recognize when free, track every frame; full: every frame; "
@@ -1071,6 +1241,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
             "robot": args.robot,
             "workers": args.workers,
             "max_age_ms": args.max_age_ms,
+            "future_tolerance_s": args.future_tolerance_s,
             "mode": args.pipeline_mode,
         }.items()
         if v is not None

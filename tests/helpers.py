@@ -16,10 +16,15 @@ import zenoh
 
 from schemas import keys
 from schemas.detections import DetectionSet, Metrics
+from schemas.frames import RgbdFrame
 from schemas.wire import decode
 from service.bus import zenoh_config
 
 REPO = Path(__file__).resolve().parent.parent
+#: How long a serve worker may take to start (imports, the model load, its 3D helpers), s: the
+#: harness's bound for a start, so also for a replacement. Measured 15-25 s beside two busy
+#: processes on two cores; the unit gives systemd 180 s (TimeoutStartSec).
+WORKER_START_S = 90.0
 
 
 def free_port() -> int:
@@ -57,6 +62,15 @@ def start_capture(
         hub.endpoint,
         log=log,
     )
+
+
+def good_frames(recording: Path, n: int) -> list[RgbdFrame]:
+    """The first ``n`` frames of a recording, decoded once (for tests that publish them)."""
+    from drivers.replay import ReplaySource
+
+    src = ReplaySource(recording, realtime=False)
+    with src:
+        return [src.read() for _ in range(min(n, len(src)))]
 
 
 def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, step_s: float = 0.1) -> None:
@@ -151,4 +165,4 @@ def wait_ready(hub: Listener, workers: int, proc: subprocess.Popen[bytes], log: 
         assert proc.poll() is None, log.read_text()[-3000:]
         return {"serve", *(f"serve-worker-{i}" for i in range(workers))} <= hub.alive
 
-    wait_for(ready, 90, "the service and its workers to declare liveliness")
+    wait_for(ready, WORKER_START_S, "the service and its workers to declare liveliness")

@@ -155,6 +155,10 @@ class ServiceLink:
             # worker is free, which would make the results depend on machine speed.
             "--pipeline-mode",
             "full",
+            # The frames' virtual clock runs a day ahead of the wall clock (CLOCK_LEAD_NS):
+            # serve refuses frames stamped ahead of its clock beyond this tolerance.
+            "--future-tolerance-s",
+            str(2 * CLOCK_LEAD_NS // 10**9),
             "--log-level",
             "WARNING",
             *(serve_args or []),

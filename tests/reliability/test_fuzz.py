@@ -294,7 +294,10 @@ def _fuzz_serve(
         )
         m1 = svc.metrics_after(time.time_ns())
         assert m1.frames_in == sent
-        assert m1.errors.get("wire", 0) + m1.dropped == sent, m1
+        # Refused on arrival (head unreadable: "wire"; stamped in the future: "future_stamp"),
+        # refused by the full decode ("wire"), or dropped unread by latest-frame-wins.
+        refused = m1.errors.get("wire", 0) + m1.errors.get("future_stamp", 0)
+        assert refused + m1.dropped == sent, m1
         assert m1.frames_out == 0 and m1.stale == 0 and "worker_died" not in m1.errors, m1
 
         # Phase 2: frames that decode but carry extreme (finite) numbers, one at a time.
@@ -338,6 +341,7 @@ def _fuzz_serve(
             "send_s": round(send_s, 2),
             "frames_in": m1.frames_in,
             "wire_errors": m1.errors.get("wire", 0),
+            "future_stamp_errors": m1.errors.get("future_stamp", 0),
             "dropped_latest_wins": m1.dropped,
             "generator": gen.as_dict(),
             "edge_frames": outcome,

@@ -19,9 +19,15 @@ from typing import Any
 import psutil
 import pytest
 
+from service.worker import ServeConfig
 from tests.helpers import REPO, children_of, free_port, stop, wait_for
 
 LABELS = {"desk", "door", "bed", "cabinet", "box"}
+#: A worker answers each frame within this (or it is replaced), s; so it also sees its parent
+#: gone within it (it reads the pipe between frames).
+RESULT_TIMEOUT_S = ServeConfig().result_timeout_s
+#: Zenoh's default lease, s: a peer that vanished without closing its links is dropped after it.
+ZENOH_LEASE_S = 10.0
 
 
 class Stream:
@@ -138,6 +144,17 @@ def continues_after(stream: Stream, seq: int, n: int) -> bool:
     return len([d for d in stream.dets() if d["seq"] > seq]) >= n
 
 
+def processes_share_of(stream: Stream, member: str, parity: int, after: int) -> bool:
+    """``member`` has processed a frame of the other member's share (``seq % 2 == parity``).
+
+    Its own share has the other parity, so any such frame after ``after`` was taken over
+    from the ring or is its own under the new view. Waited for, not checked once: with a
+    single worker taking the newest frame, the seqs it picks advance by how many frames its
+    processing took, and a run of 2, 2, 2 (or 4…) keeps to one parity for a while.
+    """
+    return any(s % 2 == parity and s > after for s in stream.shard(member))
+
+
 def run_scenario(
     model: Path,
     recording: Path,
@@ -199,9 +216,12 @@ def run_scenario(
             wait_for(lambda: gone(workers), 10, "m-b's workers to exit")
             wait_for(lambda: stream.members() == {"m-a"}, 10, "m-b's token to go")
             wait_for(lambda: continues_after(stream, last, 6), 60, "the stream to go on")
-            mine = [s for s in stream.shard("m-a") if s > last + 2]
             # m-b had the odd frames (members sorted: m-a, m-b; seq % 2).
-            assert any(s % 2 == 1 for s in mine), f"m-a processes m-b's share: {mine}"
+            wait_for(
+                lambda: processes_share_of(stream, "m-a", 1, last),
+                5 * RESULT_TIMEOUT_S,
+                "m-a to process m-b's share (an odd seq)",
+            )
             check_stream(stream.dets())
             b = member(ns_b, model, "m-b", hub, listen_b, tmp / "b2.log")
             procs.append(b)
@@ -214,11 +234,14 @@ def run_scenario(
         last = stream.dets()[-1]["seq"]
         a.send_signal(signal.SIGKILL)
         a.wait(timeout=10)
-        wait_for(lambda: gone(workers), 15, "m-a's workers to exit (no orphans)")
-        wait_for(lambda: "m-a" not in stream.members(), 15, "m-a's token to go")
+        wait_for(lambda: gone(workers), RESULT_TIMEOUT_S + 5, "m-a's workers to exit (no orphans)")
+        wait_for(lambda: "m-a" not in stream.members(), ZENOH_LEASE_S + 5, "m-a's token to go")
         wait_for(lambda: continues_after(stream, last, 6), 60, "the stream after failover")
-        mine = [s for s in stream.shard("m-b") if s > last + 2]
-        assert any(s % 2 == 0 for s in mine), f"m-b processes m-a's share: {mine}"
+        wait_for(
+            lambda: processes_share_of(stream, "m-b", 0, last),
+            5 * RESULT_TIMEOUT_S,
+            "m-b to process m-a's share (an even seq)",
+        )
         check_stream(stream.dets())
         b_log = tmp / ("b2.log" if restart_b else "b.log")
         assert "event=cluster_sequencer member=m-b" in b_log.read_text(), log_of(b_log)

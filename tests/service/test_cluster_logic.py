@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import asyncio
+import time
+from collections import Counter
+from pathlib import Path
+from types import SimpleNamespace
 
 import msgpack
 import numpy as np
 
 from schemas.detections import Detection, DetectionSet
 from schemas.frames import CameraIntrinsics, RgbdFrame
-from schemas.wire import encode
+from schemas.wire import decode, encode
 from service.cluster import (
+    Cluster,
     ClusterConfig,
     Sequencer,
     TakeoverSlot,
@@ -19,6 +24,7 @@ from service.cluster import (
     peek_frame,
 )
 from service.tracking import Tracker
+from service.worker import ServeConfig
 
 MS = 1_000_000
 A, B = "a-host-1", "b-host-2"
@@ -231,3 +237,74 @@ def test_cluster_keys() -> None:
         assert "member id" in str(exc)
     else:
         raise AssertionError("a '/' in a member id was accepted")
+
+
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr = key
+
+        class _P:
+            def to_bytes(self) -> bytes:
+                return payload
+
+        self.payload = _P()
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[DetectionSet] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(decode(payload, DetectionSet))
+
+
+def _cluster() -> tuple[Cluster, SimpleNamespace]:
+    """A Cluster on a stand-in service (no Zenoh: only what these paths touch)."""
+    config = ServeConfig(model=Path("m"), workers=1, mode="full", max_age_ms=500)
+    service = SimpleNamespace(
+        config=config,
+        robot="jiaolong",
+        stats=SimpleNamespace(errors=Counter(), stale=0, stale_results=0),
+        _det_pub=_Pub(),
+        _latest={},
+    )
+    service.bad_input = lambda kind, detail, *fields: service.stats.errors.update([kind])
+    return Cluster(service, ClusterConfig(member_id=A)), service  # type: ignore[arg-type]
+
+
+def test_cluster_refuses_sets_stamped_in_the_future_and_malformed_ones() -> None:
+    async def run() -> tuple[list[DetectionSet | None], Counter[str]]:
+        cluster, service = _cluster()
+        now = time.time_ns()
+        good = DetectionSet(seq=1, stamp_ns=now)
+        ahead = DetectionSet(seq=2, stamp_ns=now + 3600 * 10**9)
+        got = [
+            cluster._checked(_Sample("x/shard/b", encode(good)), "shard", B),
+            cluster._checked(_Sample("x/shard/b", encode(ahead)), "shard", B),
+            cluster._checked(_Sample("x/detections", encode(ahead)), "detections", None),
+            cluster._checked(_Sample("x/detections", b"\xc1"), "detections", None),
+        ]
+        await asyncio.sleep(0)  # the counts are handed to the loop
+        await asyncio.sleep(0)
+        return got, service.stats.errors
+
+    got, errors = asyncio.run(run())
+    assert got[0] is not None and got[0].seq == 1 and got[1:] == [None, None, None]
+    assert errors == {"shard_future_stamp": 1, "detections_future_stamp": 1, "detections_wire": 1}
+
+
+def test_the_sequencer_drops_a_result_too_old_to_publish_and_goes_on() -> None:
+    async def run() -> tuple[list[int], SimpleNamespace, int | None]:
+        cluster, service = _cluster()
+        cluster.leader = True
+        now = time.time_ns()
+        old = DetectionSet(seq=1, stamp_ns=now - 2 * 10**9)  # max_age_ms 500
+        fresh = DetectionSet(seq=2, stamp_ns=now)
+        cluster.sequencer.add(A, old)
+        cluster.sequencer.add(A, fresh)
+        cluster._release()
+        return [d.seq for d in service._det_pub.sent], service.stats, cluster.sequencer.released_seq
+
+    sent, stats, released = asyncio.run(run())
+    assert sent == [2] and released == 2
+    assert stats.stale == 1 and stats.stale_results == 1 and not stats.errors

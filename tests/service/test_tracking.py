@@ -78,3 +78,30 @@ def test_gate_grows_with_time_since_last_seen() -> None:
     # 0.9 m after 0.5 s: within 0.5 + 1.0 * 0.5 = 1.0 m.
     b = tr.update([det("box", 0.9)], stamp_ns=500_000_000)
     assert a[0].id == b[0].id
+
+
+def test_a_clock_set_back_does_not_keep_a_track_alive() -> None:
+    """A track seen before the wall clock went back an hour is withdrawn after ttl_s anyway."""
+    mono = [100.0]
+    tr = Tracker(TrackerConfig(ttl_s=1.5), clock=lambda: mono[0])
+    t0 = 1_800_000_000 * 10**9
+    tr.update([det("desk", 0.0)], stamp_ns=t0)
+    tolerance = 500_000_000
+    back = t0 - 3600 * 10**9  # the wall clock after the step: the track is an hour "ahead"
+    assert tr.expire(back, tolerance) == []  # just seen, by the monotonic clock
+    mono[0] += 1.6
+    assert [t.label for t in tr.expire(back + 1_600_000_000, tolerance)] == ["desk"]
+    assert tr.latest_by_label() == {}
+
+
+def test_stamps_within_the_tolerance_age_by_stamp() -> None:
+    """A virtual clock ahead of the wall (the sim's, with a tolerance that allows it): the
+    stamps alone decide, however long the receiver waited between frames."""
+    mono = [0.0]
+    tr = Tracker(TrackerConfig(ttl_s=1.5), clock=lambda: mono[0])
+    day = 86_400 * 10**9
+    t0 = 1_800_000_000 * 10**9
+    tr.update([det("desk", 0.0)], stamp_ns=t0 + day)
+    mono[0] += 60.0
+    assert tr.expire(t0 + 60 * 10**9, 2 * day) == []
+    assert tr.expire(t0 + day + 1_600_000_000) != []  # 1.6 s later on its own timeline
