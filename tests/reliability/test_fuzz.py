@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 import zenoh
 
@@ -494,18 +495,32 @@ def _fuzz_controller(tmp: Path, n_per_input: int, name: str) -> dict[str, Any]:
         figures["phase1_commands_all_zero"] = len(phase1)
 
         # Phase 2: a valid joystick stream with garbage interleaved: the chair follows the
-        # user, never faster, never backwards.
+        # user, never faster, never backwards. Depth obstacles are on (the default), so valid
+        # depth frames with the camera's mount come too (no reading: nothing in the way).
         t2 = time.monotonic()
         j = 0
+        k_small = CameraIntrinsics(
+            fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48, depth_scale=1000.0
+        )
+        no_depth = np.zeros((48, 64), np.uint16)
+        black = np.zeros((48, 64, 3), np.uint8)
         while time.monotonic() < t2 + 3.0:
-            now = time.time_ns()
-            pubs["cmd_user"].put(encode(UserCommand(stamp_ns=now, v_mps=0.4, omega_radps=0.0)))
-            pubs["odom"].put(encode(Odometry(stamp_ns=now, x_m=0.0, y_m=0.0, yaw_rad=0.0)))
-            pubs["detections"].put(encode(DetectionSet(seq=j, stamp_ns=now)))
             for _ in range(10):
                 for k in pubs:
                     put_garbage(k, j)
                 j += 1
+            # The valid messages last: the controller keeps the newest depth frame of a tick.
+            now = time.time_ns()
+            pubs["cmd_user"].put(encode(UserCommand(stamp_ns=now, v_mps=0.4, omega_radps=0.0)))
+            pubs["odom"].put(encode(Odometry(stamp_ns=now, x_m=0.0, y_m=0.0, yaw_rad=0.0)))
+            pubs["detections"].put(encode(DetectionSet(seq=j, stamp_ns=now)))
+            pubs["camera_rgbd"].put(
+                encode(
+                    RgbdFrame.from_arrays(
+                        black, no_depth, k_small, seq=j, stamp_ns=now, mount=CameraMount()
+                    )
+                )
+            )
             time.sleep(0.05)
         phase2 = vel.since(t2)
         assert all(0.0 <= c.v_mps <= 0.4 + 1e-9 for c in phase2), [c.v_mps for c in phase2]
