@@ -129,6 +129,7 @@ def run_members(
     warmup_s: float,
     rate_hz: float | None,
     workdir: Path,
+    max_age_ms: float = 1000.0,
 ) -> dict[str, Any]:
     """Capture + one member per host; this process subscribes on host A's side."""
     import zenoh
@@ -202,7 +203,7 @@ def run_members(
                         "--workers",
                         "1",
                         "--max-age-ms",
-                        "1000",
+                        str(max_age_ms),
                         "--connect",
                         hub,
                         "--listen",
@@ -354,6 +355,12 @@ def main(argv: list[str] | None = None) -> int:
         "--netns", action="store_true", help="each host in its own network namespace (root)"
     )
     ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
+    ap.add_argument(
+        "--max-age-ms",
+        type=float,
+        default=1000.0,
+        help="the members' max_age_ms: older results are not published (default 1000)",
+    )
     add_log_arg(ap)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
@@ -389,6 +396,7 @@ def main(argv: list[str] | None = None) -> int:
                     warmup_s=warmup,
                     rate_hz=args.rate,
                     workdir=work,
+                    max_age_ms=args.max_age_ms,
                 )
             )
     results = {

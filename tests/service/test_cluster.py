@@ -334,7 +334,12 @@ def _bench(model: Path, recording: Path, out: Path, *extra: str) -> dict[str, An
 
 
 def test_bench_cluster_quick(room_model: Path, room_recording: Path, tmp_path: Path) -> None:
-    _bench(room_model, room_recording, tmp_path / "bench", "--quick")
+    # A smoke run of the benchmark: every result a member answers in time (result_timeout_s)
+    # is published. With the benchmark's max_age_ms of 1000, members pinned to one core each
+    # beside other work published nothing in the 3 s window (load average 10: every result
+    # older than 1 s, so not published).
+    max_age_ms = str(RESULT_TIMEOUT_S * 1e3)
+    _bench(room_model, room_recording, tmp_path / "bench", "--quick", "--max-age-ms", max_age_ms)
 
 
 @pytest.mark.slow
