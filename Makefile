@@ -10,7 +10,7 @@ DEB_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libopenni2-0 libopenni2-dev chromiu
   openssl
 SYSDEPS := $(VENV)/.sysdeps
 
-.PHONY: demo test test-all test-loaded lint bench format schemas clean
+.PHONY: typing-tree demo test test-all test-loaded lint bench format schemas clean
 
 $(SYSDEPS):
 	@missing=""; for p in $(DEB_PACKAGES); do \
@@ -56,12 +56,21 @@ test-loaded: $(STAMP)
 	echo "test-loaded: load at the end $$(cut -d' ' -f1-3 /proc/loadavg)"; \
 	exit $$rc
 
-lint: $(STAMP)
-	$(BIN)/ruff check schemas service drivers clients tests
+# mypy and import-linter see the package as installed (one import root over the folders)
+# through a tree of symlinks mirroring pyproject's package-dir.
+TYPING_TREE := .typing/wheelchair_perception
+typing-tree:
+	@mkdir -p $(TYPING_TREE)
+	@for d in schemas plumbing drivers service clients bench deploy; do ln -sfn ../../$$d $(TYPING_TREE)/$$d; done
+	@for f in wheelchair_perception/*.py; do ln -sfn ../../$$f $(TYPING_TREE)/$$(basename $$f); done
+
+lint: $(STAMP) typing-tree
+	$(BIN)/ruff check wheelchair_perception schemas plumbing service drivers clients bench tests
 	$(BIN)/mypy
+	cd .typing && ../$(BIN)/lint-imports ../pyproject.toml
 
 format: $(STAMP)
-	$(BIN)/ruff format schemas service drivers clients tests
+	$(BIN)/ruff format wheelchair_perception schemas plumbing service drivers clients bench tests
 
 schemas: $(STAMP)
 	$(BIN)/perception schemas
@@ -72,4 +81,4 @@ bench: $(STAMP)
 	$(BIN)/perception bench pipeline --out out/benchpipeline
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .typing

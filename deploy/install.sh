@@ -161,7 +161,11 @@ ENV_FILE="$ETC/perception.env"
 ROBOT="$(sed -n 's/^WHEELCHAIR_ROBOT=//p' "$ENV_FILE" | tail -n 1)"
 [ -n "$ROBOT" ] || { echo "install.sh: no WHEELCHAIR_ROBOT in $ENV_FILE" >&2; exit 1; }
 say "robot id $ROBOT (from $ENV_FILE)"
-CERTS_CMD=("$PYTHON" -m service.certs init "$CERTS" --nodes "$NODES" --robot "$ROBOT"
+# The installed package makes the certificates (with --skip-venv: the --python given, which
+# must have it installed).
+CERTS_PY="$VENV/bin/python"
+[ -x "$CERTS_PY" ] || CERTS_PY="$PYTHON"
+CERTS_CMD=("$CERTS_PY" -m wheelchair_perception.service.certs init "$CERTS" --nodes "$NODES" --robot "$ROBOT"
            --templates "$SRC/deploy/zenoh" --log-level WARNING)
 [ -n "$ROUTER_SAN" ] && CERTS_CMD+=(--router-san "$ROUTER_SAN")
 echo "+ (cd $SRC && ${CERTS_CMD[*]})"

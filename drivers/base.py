@@ -7,8 +7,9 @@ import time
 from collections.abc import Iterator
 from types import TracebackType
 
-from drivers.errors import EndOfStream, StaleFrame
-from schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.frames import RgbdFrame
+
+from .errors import EndOfStream, StaleFrame
 
 
 class RgbdSource(abc.ABC):

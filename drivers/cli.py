@@ -7,7 +7,7 @@ import logging
 import sys
 from collections.abc import Callable
 
-from drivers.errors import DriverError
+from .errors import DriverError
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +28,7 @@ def _common() -> argparse.ArgumentParser:
 
 def _publish_opts() -> argparse.ArgumentParser:
     """Options of publishing drivers: robot id, rate and the Zenoh session."""
-    from service.bus import add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_zenoh_args
 
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--robot", default="jiaolong", help="robot id in the key space")
@@ -63,8 +63,8 @@ def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
 
 
 def _run_replay(args: argparse.Namespace) -> int:
-    from drivers.publish import publish_source
-    from drivers.replay import ReplaySource
+    from .publish import publish_source
+    from .replay import ReplaySource
 
     # Pacing: --rate → the publisher paces; --fast → nobody does; else the recorded timing.
     realtime = args.rate is None and not args.fast
@@ -129,9 +129,10 @@ def _run_openni2(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from drivers.openni2 import OpenNI2Source
-    from drivers.publish import publish_source
-    from schemas.frames import CameraMount
+    from wheelchair_perception.schemas.frames import CameraMount
+
+    from .openni2 import OpenNI2Source
+    from .publish import publish_source
 
     mount = None
     if args.mount:
@@ -171,8 +172,8 @@ def _run_openni2(args: argparse.Namespace) -> int:
 
 
 def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from drivers.synthetic.paths import PATH_NAMES
-    from drivers.synthetic.scene import LABELS, SCENE_NAMES
+    from .synthetic.paths import PATH_NAMES
+    from .synthetic.scene import LABELS, SCENE_NAMES
 
     p = sub.add_parser(
         "synthetic",
@@ -200,7 +201,7 @@ def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
 
 def _run_synthetic(args: argparse.Namespace) -> int:
     if args.training_views:
-        from drivers.synthetic.views import write_training_views
+        from .synthetic.views import write_training_views
 
         recs = write_training_views(
             args.training_views,
@@ -212,7 +213,7 @@ def _run_synthetic(args: argparse.Namespace) -> int:
         print(f"wrote {len(recs)} training views to {args.training_views}")
         return 0
     if args.record:
-        from drivers.synthetic.record import make_montage, write_recording
+        from .synthetic.record import make_montage, write_recording
 
         frames = args.frames if args.frames is not None else 90
         out = write_recording(
@@ -232,8 +233,8 @@ def _run_synthetic(args: argparse.Namespace) -> int:
     if args.montage:
         log.error("event=bad_arguments reason=--montage needs --record")
         return 2
-    from drivers.publish import publish_source
-    from drivers.synthetic.source import SyntheticSource
+    from .publish import publish_source
+    from .synthetic.source import SyntheticSource
 
     source = SyntheticSource(
         args.scene,

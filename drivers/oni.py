@@ -36,9 +36,9 @@ from typing import Any, BinaryIO
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.images import ImageHeaderError, check_image_pixels
 
-from drivers.errors import DriverError
-from schemas.images import ImageHeaderError, check_image_pixels
+from .errors import DriverError
 
 log = logging.getLogger(__name__)
 

@@ -27,11 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
-from drivers.base import RgbdSource
-from drivers.errors import DeviceNotFound, DriverError, EndOfStream
-from drivers.oni import OniFile, OniFrameRef, OniStream, pair_frames
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from .base import RgbdSource
+from .errors import DeviceNotFound, DriverError, EndOfStream
+from .oni import OniFile, OniFrameRef, OniStream, pair_frames
 
 log = logging.getLogger(__name__)
 

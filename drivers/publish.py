@@ -10,12 +10,13 @@ import threading
 import time
 from typing import Any
 
-from drivers.base import RgbdSource
-from drivers.errors import DriverError, EndOfStream
-from schemas import keys
-from schemas.detections import Metrics
-from schemas.wire import encode
-from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
+from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Metrics
+from wheelchair_perception.schemas.wire import encode
+
+from .base import RgbdSource
+from .errors import DriverError, EndOfStream
 
 log = logging.getLogger(__name__)
 
@@ -130,7 +131,7 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
         args: parsed options (``--rate``, ``--robot``, ``--frames`` and the Zenoh options).
         pace: publish at ``args.rate`` (False: as the source delivers frames).
     """
-    from service.bus import open_session
+    from wheelchair_perception.plumbing.bus import open_session
 
     stop = threading.Event()
     install_stop_handlers(stop)

@@ -11,11 +11,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.images import ImageHeaderError, check_image_pixels
 
-from drivers.base import RgbdSource
-from drivers.errors import DeviceNotFound, DriverError, EndOfStream
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from schemas.images import ImageHeaderError, check_image_pixels
+from .base import RgbdSource
+from .errors import DeviceNotFound, DriverError, EndOfStream
 
 log = logging.getLogger(__name__)
 

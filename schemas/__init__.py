@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from schemas.control import (
+from .control import (
     ControllerStatus,
     ControlMode,
     Odometry,
     UserCommand,
     VelocityCommand,
 )
-from schemas.detections import (
+from .detections import (
     BedInfo,
     DeskInfo,
     Detection,
@@ -19,8 +19,8 @@ from schemas.detections import (
     Pose2D,
     StageStats,
 )
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from schemas.wire import WireError, decode, encode
+from .frames import CameraIntrinsics, CameraMount, RgbdFrame
+from .wire import WireError, decode, encode
 
 __all__ = [
     "BedInfo",

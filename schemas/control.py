@@ -6,7 +6,7 @@ from enum import Enum
 
 from pydantic import Field
 
-from schemas.base import WireModel
+from .base import WireModel
 
 
 class ControlMode(str, Enum):

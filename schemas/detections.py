@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from schemas.base import WireModel
+from .base import WireModel
 
 Vec3 = tuple[float, float, float]
 Point2 = tuple[float, float]

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-from schemas.wire import MESSAGES, SCHEMA_KEY, VERSION_KEY, WIRE_VERSION, max_payload_bytes
+from .wire import MESSAGES, SCHEMA_KEY, VERSION_KEY, WIRE_VERSION, max_payload_bytes
 
-JSON_DIR = Path(__file__).resolve().parent / "json"
+JSON_DIR = Path(str(files("wheelchair_perception.schemas") / "json"))
 
 
 def wire_schema(name: str) -> dict[str, Any]:

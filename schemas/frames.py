@@ -8,7 +8,7 @@ from typing import Literal
 import numpy as np
 from pydantic import ConfigDict, Field, model_validator
 
-from schemas.base import WireModel
+from .base import WireModel
 
 MAX_SIDE_PX = 4096
 

@@ -9,10 +9,10 @@ from typing import Any, TypeVar
 import msgpack
 from pydantic import ValidationError
 
-from schemas.base import WireModel
-from schemas.control import ControllerStatus, Odometry, UserCommand, VelocityCommand
-from schemas.detections import Detection, DetectionSet, Metrics
-from schemas.frames import RgbdFrame
+from .base import WireModel
+from .control import ControllerStatus, Odometry, UserCommand, VelocityCommand
+from .detections import Detection, DetectionSet, Metrics
+from .frames import RgbdFrame
 
 WIRE_VERSION = 1
 SCHEMA_KEY = "schema"

@@ -15,11 +15,12 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from importlib.resources import files
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-ZENOH_DIR = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"
+ZENOH_DIR = Path(str(files("wheelchair_perception.deploy") / "zenoh"))
 ROUTER_TEMPLATE = ZENOH_DIR / "lan-secure.json5"
 CLIENT_TEMPLATE = ZENOH_DIR / "lan-secure-client.json5"
 
@@ -410,7 +411,7 @@ def _split(value: str) -> list[str]:
 
 
 def _add_log_arg(ap: argparse.ArgumentParser) -> None:
-    # The same option as service.bus.add_log_arg, without importing zenoh: this module needs the
+    # The same option as plumbing.bus.add_log_arg, without importing zenoh: this module needs the
     # standard library and openssl only, so the installer can run it with the system Python.
     ap.add_argument(
         "--log-level",

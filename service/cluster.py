@@ -20,14 +20,14 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Detection, DetectionSet
+from wheelchair_perception.schemas.wire import StampError, WireError, check_stamp, decode, encode
 
-from schemas import keys
-from schemas.detections import Detection, DetectionSet
-from schemas.wire import StampError, WireError, check_stamp, decode, encode
-from service.tracking import Track, Tracker
+from .tracking import Track, Tracker
 
 if TYPE_CHECKING:
-    from service.worker import PerceptionService
+    from .worker import PerceptionService
 
 log = logging.getLogger(__name__)
 
@@ -293,7 +293,7 @@ class Sequencer:
 
 
 class TakeoverSlot:
-    """``service.bus.LatestSlot``'s contract (latest-frame-wins) plus a FIFO of takeover frames.
+    """``plumbing.bus.LatestSlot``'s contract (latest-frame-wins) plus a FIFO of takeover frames.
 
     Frames taken over from a departed member are served first: they are older than anything in
     the slot, and the sequencer holds newer results back until they are done.
@@ -482,7 +482,7 @@ class Cluster:
         A set stamped ahead of this host's clock is refused like a frame: taken in, its stamp
         would become the sequencer's newest and hide a capture restart behind it.
         """
-        from service.bus import payload_bytes
+        from wheelchair_perception.plumbing.bus import payload_bytes
 
         try:
             ds = decode(payload_bytes(sample), DetectionSet)

@@ -9,9 +9,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
-
-from schemas.detections import Detection, DetectionSet
-from schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.detections import Detection, DetectionSet
+from wheelchair_perception.schemas.frames import RgbdFrame
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +46,7 @@ class Pipeline:
     """
 
     def __init__(self, recognizer: Detector2D | None, config: PipelineConfig | None = None) -> None:
-        from service.vision3d.locate import LocateConfig
+        from .vision3d.locate import LocateConfig
 
         self.recognizer = recognizer
         self.config = config or PipelineConfig()
@@ -56,7 +55,7 @@ class Pipeline:
     @classmethod
     def from_model(cls, model_dir: Path | str, config: PipelineConfig | None = None) -> Pipeline:
         """Load a trained 2D model directory (``perception train``) into a pipeline."""
-        from service.vision2d.store import load_model
+        from .vision2d.store import load_model
 
         return cls(load_model(Path(model_dir)), config)
 
@@ -73,13 +72,13 @@ class Pipeline:
 
     def prepare_3d(self, frame: RgbdFrame) -> Any:
         """The per-frame part of the 3D stage (depth in metres, level frame)."""
-        from service.vision3d.locate import prepare_frame
+        from .vision3d.locate import prepare_frame
 
         return prepare_frame(frame, config=self.locate_config)
 
     def locate_one(self, prepared: Any, det2d: Any) -> tuple[Detection, dict[str, float]]:
         """The per-object part of the 3D stage; never raises (a reason instead)."""
-        from service.vision3d.locate import locate_object
+        from .vision3d.locate import locate_object
 
         timings: dict[str, float] = {}
         return locate_object(prepared, det2d, config=self.locate_config, timings=timings), timings
@@ -174,7 +173,7 @@ class TrackedPipeline:
     """
 
     def __init__(self, pipeline: Pipeline, tracker: Any = None) -> None:
-        from service.vision2d.quadtrack import QuadTracker
+        from .vision2d.quadtrack import QuadTracker
 
         self.pipeline = pipeline
         self.tracker = tracker if tracker is not None else QuadTracker()
@@ -185,7 +184,7 @@ class TrackedPipeline:
 
     def track(self, frame: RgbdFrame) -> list[dict[str, Any]]:
         """The live objects carried into this frame (2D results for the 3D stage)."""
-        from service.vision2d.quadtrack import as_dicts
+        from .vision2d.quadtrack import as_dicts
 
         tracks = self.tracker.step(frame.seq, frame.color_array())
         return as_dicts(tracks)[: self.pipeline.config.max_objects]

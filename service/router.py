@@ -9,15 +9,15 @@ import sys
 import threading
 from typing import Any
 
-from schemas import keys
-from service import sdnotify
+from wheelchair_perception.plumbing import sdnotify
+from wheelchair_perception.schemas import keys
 
 log = logging.getLogger(__name__)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception router``."""
-    from service.bus import add_log_arg, add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
 
     ap = argparse.ArgumentParser(prog="perception router", description=__doc__)
     ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (liveliness token)")
@@ -57,7 +57,7 @@ def run(session: Any, stop: threading.Event, *, robot: str, status_period_s: flo
 
 def main(argv: list[str] | None = None) -> int:
     """``perception router --zenoh-config CERTS/zenoh-router.json5``."""
-    from service.bus import open_session, setup_logging
+    from wheelchair_perception.plumbing.bus import open_session, setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
@@ -87,8 +87,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Through the dispatcher, so that `python -m service.router` reports errors as
-    # `perception router` does.
-    from service.cli import run as _run
-
-    sys.exit(_run("router", sys.argv[1:]))
+    sys.exit(main())

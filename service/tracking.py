@@ -9,8 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from schemas.detections import Detection
+from wheelchair_perception.schemas.detections import Detection
 
 
 class TrackerConfig(BaseModel):

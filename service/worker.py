@@ -21,11 +21,11 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-from schemas import keys
-from schemas.detections import Detection, DetectionSet, Metrics, StageStats
-from schemas.frames import RgbdFrame
-from schemas.wire import (
+from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics, StageStats
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import (
     DEFAULT_FUTURE_TOLERANCE_S,
     StampError,
     WireError,
@@ -33,11 +33,11 @@ from schemas.wire import (
     decode,
     encode,
 )
-from service.cluster import Cluster, ClusterConfig, peek_frame
-from service.pipeline import PipelineConfig
-from service.sdnotify import notify_ready, notify_stopping, watchdog_ping
-from service.tracking import Tracker, TrackerConfig
-from service.vision2d.quadtrack import QuadTrackerConfig
+
+from .cluster import Cluster, ClusterConfig, peek_frame
+from .pipeline import PipelineConfig
+from .tracking import Tracker, TrackerConfig
+from .vision2d.quadtrack import QuadTrackerConfig
 
 log = logging.getLogger(__name__)
 
@@ -218,9 +218,10 @@ def locate_helper_main(conn: Any, config_json: str) -> None:
     died), ends it.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from schemas.frames import CameraIntrinsics, CameraMount
-    from service.pipeline import Pipeline
-    from service.vision3d.locate import FrameArrays
+    from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
+
+    from .pipeline import Pipeline
+    from .vision3d.locate import FrameArrays
 
     config = ServeConfig.model_validate_json(config_json)
     _limit_threads()
@@ -363,8 +364,8 @@ def worker_main(
     per-frame path goes first, and runs full frames while the tracker is being replaced.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts us down
-    from service.pipeline import Pipeline, TrackedPipeline
-    from service.vision2d.quadtrack import QuadTracker
+    from .pipeline import Pipeline, TrackedPipeline
+    from .vision2d.quadtrack import QuadTracker
 
     config = ServeConfig.model_validate_json(config_json)
     _limit_threads()
@@ -714,7 +715,9 @@ class PerceptionService:
     """The daemon: one bridge from Zenoh into the event loop, a pool, ordered publication."""
 
     def __init__(self, session: Any, config: ServeConfig) -> None:
-        from service.bus import BadInputLog  # (not at import: worker processes need no Zenoh)
+        from wheelchair_perception.plumbing.bus import (
+            BadInputLog,  # (not at import: worker processes need no Zenoh)
+        )
 
         if config.model is None:
             raise ValueError("a model directory is required (--model)")
@@ -1107,7 +1110,7 @@ class PerceptionService:
 
     async def run(self) -> int:
         """Serve until SIGINT/SIGTERM (or ``stop()``)."""
-        from service.bus import LatestSlot, subscribe_threadsafe
+        from wheelchair_perception.plumbing.bus import LatestSlot, subscribe_threadsafe
 
         self._loop = asyncio.get_running_loop()
         self.fatal = None
@@ -1199,7 +1202,7 @@ class PerceptionService:
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception serve``."""
-    from service.bus import add_log_arg, add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
 
     ap = argparse.ArgumentParser(prog="perception serve", description=__doc__)
     ap.add_argument("--model", type=Path, help="2D model directory (perception train --out)")
@@ -1259,7 +1262,7 @@ def config_from_args(args: argparse.Namespace) -> ServeConfig:
 
 def main(argv: list[str] | None = None) -> int:
     """``perception serve --model MODEL [--config FILE]``."""
-    from service.bus import open_session, setup_logging
+    from wheelchair_perception.plumbing.bus import open_session, setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)

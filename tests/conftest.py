@@ -20,7 +20,7 @@ from tests.helpers import Listener, free_port  # noqa: E402
 
 
 def _crops(results, min_visible: float = 0.8):  # type: ignore[no-untyped-def]
-    from service.vision2d.model import TrainingImage
+    from wheelchair_perception.service.vision2d.model import TrainingImage
 
     images = []
     for rr in results:
@@ -38,10 +38,10 @@ def _crops(results, min_visible: float = 0.8):  # type: ignore[no-untyped-def]
 @pytest.fixture(scope="session")
 def room_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small 2D model of the room's furniture, trained on views the tests never see."""
-    from drivers.synthetic import Renderer, build_scene, camera_path
-    from service.vision2d.bof import BagOfFeatures
-    from service.vision2d.model import train_recognizer
-    from service.vision2d.store import save_model
+    from wheelchair_perception.drivers.synthetic import Renderer, build_scene, camera_path
+    from wheelchair_perception.service.vision2d.bof import BagOfFeatures
+    from wheelchair_perception.service.vision2d.model import train_recognizer
+    from wheelchair_perception.service.vision2d.store import save_model
 
     renderer = Renderer(build_scene("room"), seed=11)
     poses = camera_path("room_tour", 24, seed=5) + camera_path("drive_to_desk", 12, seed=5)
@@ -53,8 +53,8 @@ def room_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def room_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A short TUM-layout recording of the room tour (with noise), written by the recorder."""
-    from clients.tools.record import RecordingWriter
-    from drivers.synthetic import Renderer, build_scene, camera_path
+    from wheelchair_perception.clients.tools.record import RecordingWriter
+    from wheelchair_perception.drivers.synthetic import Renderer, build_scene, camera_path
 
     renderer = Renderer(build_scene("room"), seed=0)
     out = tmp_path_factory.mktemp("rec") / "room"

@@ -13,12 +13,11 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from schemas import keys
-from schemas.detections import DetectionSet, Metrics
-from schemas.frames import RgbdFrame
-from schemas.wire import decode
-from service.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import DetectionSet, Metrics
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import decode
 
 REPO = Path(__file__).resolve().parent.parent
 #: How long a serve worker may take to start (imports, the model load, its 3D helpers), s: the
@@ -39,7 +38,7 @@ def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115 - owned by the child
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "service.cli", *args],
+        [sys.executable, "-m", "wheelchair_perception.cli", *args],
         cwd=REPO,
         env=env,
         stdout=out,
@@ -66,7 +65,7 @@ def start_capture(
 
 def good_frames(recording: Path, n: int) -> list[RgbdFrame]:
     """The first ``n`` frames of a recording, decoded once (for tests that publish them)."""
-    from drivers.replay import ReplaySource
+    from wheelchair_perception.drivers.replay import ReplaySource
 
     src = ReplaySource(recording, realtime=False)
     with src:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from clients.controller.config import (
+from .config import (
     BehaviourConfig,
     ChairConfig,
     ControllerConfig,
     SharedControlConfig,
 )
-from clients.controller.core import Controller, ControlOutput, TickInfo
+from .core import Controller, ControlOutput, TickInfo
 
 __all__ = [
     "BehaviourConfig",

@@ -7,12 +7,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from wheelchair_perception.schemas.control import ControlMode
 
-from clients.controller.config import BehaviourConfig, ChairConfig, ControllerConfig
-from clients.controller.geometry import Pose2, points_in_convex, wrap_angle
-from clients.controller.safety import scale_to_limits
-from clients.controller.targets import Target
-from schemas.control import ControlMode
+from .config import BehaviourConfig, ChairConfig, ControllerConfig
+from .geometry import Pose2, points_in_convex, wrap_angle
+from .safety import scale_to_limits
+from .targets import Target
 
 log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from clients.controller.errors import ConfigError
+from .errors import ConfigError
 
 
 class _Config(BaseModel):

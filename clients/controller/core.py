@@ -8,11 +8,19 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from wheelchair_perception.schemas.control import (
+    ControllerStatus,
+    ControlMode,
+    Odometry,
+    UserCommand,
+    VelocityCommand,
+)
+from wheelchair_perception.schemas.detections import DetectionSet
 
-from clients.controller.behaviours import BehaviourManager, ManagerOutput
-from clients.controller.config import ControllerConfig
-from clients.controller.geometry import Pose2, integrate_unicycle
-from clients.controller.safety import (
+from .behaviours import BehaviourManager, ManagerOutput
+from .config import ControllerConfig
+from .geometry import Pose2, integrate_unicycle
+from .safety import (
     Arrival,
     OdometryGate,
     RateLimiter,
@@ -21,8 +29,8 @@ from clients.controller.safety import (
     is_stale,
     speed_governor,
 )
-from clients.controller.shared_control import blend, prepare_points
-from clients.controller.targets import (
+from .shared_control import blend, prepare_points
+from .targets import (
     TARGET_LABELS,
     ObstacleMemory,
     OdomHistory,
@@ -30,14 +38,6 @@ from clients.controller.targets import (
     box_obstacle_points,
     target_obstacle_points,
 )
-from schemas.control import (
-    ControllerStatus,
-    ControlMode,
-    Odometry,
-    UserCommand,
-    VelocityCommand,
-)
-from schemas.detections import DetectionSet
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clients.controller.config import ChairConfig
+from .config import ChairConfig
 
 
 def wrap_angle(a: float) -> float:

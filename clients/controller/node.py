@@ -13,19 +13,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from clients.controller.config import ControllerConfig
-from clients.controller.core import Controller, ControlOutput
-from clients.controller.errors import ConfigError
-from clients.controller.safety import Arrival
-from clients.controller.shared_control import points_from_depth
-from schemas import keys
-from schemas.control import Odometry, UserCommand
-from schemas.detections import DetectionSet
-from schemas.frames import RgbdFrame
-from schemas.wire import StampError, WireError, check_stamp, decode, encode
-from service import sdnotify
-from service.bus import (
+from wheelchair_perception.plumbing import sdnotify
+from wheelchair_perception.plumbing.bus import (
     BadInputLog,
     add_log_arg,
     add_zenoh_args,
@@ -33,6 +22,17 @@ from service.bus import (
     setup_logging,
     subscribe_threadsafe,
 )
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import Odometry, UserCommand
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import StampError, WireError, check_stamp, decode, encode
+
+from .config import ControllerConfig
+from .core import Controller, ControlOutput
+from .errors import ConfigError
+from .safety import Arrival
+from .shared_control import points_from_depth
 
 log = logging.getLogger(__name__)
 
@@ -321,7 +321,7 @@ class ControllerNode:
         self._closed = True
         sdnotify.notify_stopping()
         try:
-            from schemas.control import ControlMode, VelocityCommand
+            from wheelchair_perception.schemas.control import ControlMode, VelocityCommand
 
             self._pub_vel.put(
                 encode(

@@ -7,11 +7,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from wheelchair_perception.schemas.control import Odometry
 
-from clients.controller.config import ChairConfig, ControllerConfig, SharedControlConfig
-from clients.controller.geometry import wrap_angle
-from clients.controller.shared_control import free_path_lengths
-from schemas.control import Odometry
+from .config import ChairConfig, ControllerConfig, SharedControlConfig
+from .geometry import wrap_angle
+from .shared_control import free_path_lengths
 
 log = logging.getLogger(__name__)
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from clients.controller.config import ChairConfig, SharedControlConfig
-from clients.controller.geometry import footprint_box, wrap_angle
+from .config import ChairConfig, SharedControlConfig
+from .geometry import footprint_box, wrap_angle
 
 log = logging.getLogger(__name__)
 

@@ -9,10 +9,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.schemas.detections import Detection
 
-from clients.controller.config import BehaviourConfig, ChairConfig
-from clients.controller.geometry import Pose2, wrap_angle
-from schemas.detections import Detection
+from .config import BehaviourConfig, ChairConfig
+from .geometry import Pose2, wrap_angle
 
 log = logging.getLogger(__name__)
 

@@ -14,10 +14,10 @@ from pydantic import (
     ValidationError,
     field_validator,
 )
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.wire import DEFAULT_FUTURE_TOLERANCE_S
 
-from clients.dashboard.errors import ConfigError
-from schemas import keys
-from schemas.wire import DEFAULT_FUTURE_TOLERANCE_S
+from .errors import ConfigError
 
 TOKEN_ENV = "WHEELCHAIR_DASHBOARD_TOKEN"
 """Environment variable that may hold the access token (kept out of ``ps`` and unit files)."""

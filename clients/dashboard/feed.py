@@ -11,10 +11,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from schemas import keys
-from schemas.control import ControllerStatus, ControlMode, VelocityCommand
-from schemas.detections import (
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import ControllerStatus, ControlMode, VelocityCommand
+from wheelchair_perception.schemas.detections import (
     DeskInfo,
     Detection,
     DetectionSet,
@@ -23,8 +22,8 @@ from schemas.detections import (
     Pose2D,
     StageStats,
 )
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from schemas.wire import encode
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.wire import encode
 
 log = logging.getLogger(__name__)
 

@@ -24,11 +24,12 @@ from types import FrameType
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from clients.dashboard import views
-from clients.dashboard.config import LOOPBACK_NAMES, DashboardConfig, parse_host, token_from_env
-from clients.dashboard.errors import ConfigError, DashboardError
-from clients.dashboard.state import DashboardState
-from schemas import keys
+from wheelchair_perception.schemas import keys
+
+from . import views
+from .config import LOOPBACK_NAMES, DashboardConfig, parse_host, token_from_env
+from .errors import ConfigError, DashboardError
+from .state import DashboardState
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ def metrics_key(robot: str) -> str:
 
 def load_static() -> dict[str, bytes]:
     """The page's files, read once from the installed package."""
-    root = resources.files("clients.dashboard") / "static"
+    root = resources.files("wheelchair_perception.clients.dashboard") / "static"
     return {name: (root / name).read_bytes() for name, _ in set(STATIC_FILES.values())}
 
 
@@ -749,7 +750,7 @@ class Dashboard:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``perception dashboard``."""
-    from service.bus import add_log_arg, add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
 
     ap = argparse.ArgumentParser(prog="perception dashboard", description=__doc__)
     ap.add_argument("--config", type=Path, default=None, help="DashboardConfig JSON file")
@@ -807,7 +808,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Serve the dashboard until SIGINT/SIGTERM."""
-    from service.bus import open_session, setup_logging
+    from wheelchair_perception.plumbing.bus import open_session, setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)

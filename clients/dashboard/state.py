@@ -12,14 +12,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from clients.dashboard import views
-from clients.dashboard.config import DashboardConfig
-from schemas.base import WireModel
-from schemas.control import ControllerStatus, VelocityCommand
-from schemas.detections import DetectionSet, Metrics
-from schemas.frames import RgbdFrame
-from schemas.wire import StampError, WireError, check_stamp, decode
-from service.bus import BadInputLog
+from wheelchair_perception.plumbing.bus import BadInputLog
+from wheelchair_perception.schemas.base import WireModel
+from wheelchair_perception.schemas.control import ControllerStatus, VelocityCommand
+from wheelchair_perception.schemas.detections import DetectionSet, Metrics
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import StampError, WireError, check_stamp, decode
+
+from . import views
+from .config import DashboardConfig
 
 log = logging.getLogger(__name__)
 

@@ -7,9 +7,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-
-from schemas.detections import Detection
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 NO_DEPTH_BGR = (38, 34, 30)
 """Colour of depth pixels without a reading."""

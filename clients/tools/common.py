@@ -7,12 +7,12 @@ import contextlib
 import threading
 from typing import Any
 
-from schemas import keys
-from schemas.base import WireModel
-from schemas.control import ControllerStatus, UserCommand, VelocityCommand
-from schemas.detections import Detection, DetectionSet, Metrics
-from schemas.frames import RgbdFrame
-from service.bus import add_log_arg, add_zenoh_args
+from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.base import WireModel
+from wheelchair_perception.schemas.control import ControllerStatus, UserCommand, VelocityCommand
+from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics
+from wheelchair_perception.schemas.frames import RgbdFrame
 
 
 def tool_parser(prog: str, description: str | None) -> argparse.ArgumentParser:

@@ -9,10 +9,11 @@ import threading
 import time
 from typing import Any
 
-from clients.tools.common import payload_of, summarize, tool_parser, wait_until_stopped
-from schemas import keys
-from schemas.wire import WireError, decode_any
-from service.bus import open_session, setup_logging
+from wheelchair_perception.plumbing.bus import open_session, setup_logging
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.wire import WireError, decode_any
+
+from .common import payload_of, summarize, tool_parser, wait_until_stopped
 
 log = logging.getLogger(__name__)
 

@@ -7,11 +7,12 @@ import sys
 import time
 from typing import Any
 
-from clients.tools.common import payload_of, summarize, tool_parser
-from schemas import keys
-from schemas.detections import Detection
-from schemas.wire import WireError, decode
-from service.bus import open_session, setup_logging
+from wheelchair_perception.plumbing.bus import open_session, setup_logging
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.wire import WireError, decode
+
+from .common import payload_of, summarize, tool_parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,13 +16,19 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing.bus import BadInputLog, open_session, setup_logging
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import (
+    DEFAULT_FUTURE_TOLERANCE_S,
+    StampError,
+    WireError,
+    check_stamp,
+    decode,
+)
 
-from clients.tools.common import payload_of, tool_parser, wait_until_stopped
-from schemas import keys
-from schemas.detections import DetectionSet
-from schemas.frames import RgbdFrame
-from schemas.wire import DEFAULT_FUTURE_TOLERANCE_S, StampError, WireError, check_stamp, decode
-from service.bus import BadInputLog, open_session, setup_logging
+from .common import payload_of, tool_parser, wait_until_stopped
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 # Public names -> defining module; imported on first use so that `import drivers.synthetic`
@@ -34,4 +33,6 @@ def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'drivers.synthetic' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"drivers.synthetic.{module}"), name)
+    from . import _modules
+
+    return getattr(_modules.load(module), name)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from drivers.synthetic.scene import ROOM, Scene
+from .scene import ROOM, Scene
 
 log = logging.getLogger(__name__)
 

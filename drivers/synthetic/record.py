@@ -14,8 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from drivers.synthetic.noise import ColorEffects
-from drivers.synthetic.source import SyntheticSource
+from .noise import ColorEffects
+from .source import SyntheticSource
 
 log = logging.getLogger(__name__)
 

@@ -12,10 +12,10 @@ from typing import Any
 import cv2
 import numpy as np
 import open3d as o3d
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
-from drivers.synthetic.noise import ColorEffects, KinectNoise
-from drivers.synthetic.scene import Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from .noise import ColorEffects, KinectNoise
+from .scene import Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
 
 log = logging.getLogger(__name__)
 

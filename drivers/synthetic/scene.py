@@ -12,8 +12,7 @@ from typing import Any, Literal
 
 import cv2
 import numpy as np
-
-from schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 log = logging.getLogger(__name__)
 
@@ -1354,7 +1353,7 @@ def _fit_occluder(
     cam = T_wc[:3, 3]
     K = intrinsics.matrix()
     # The target's silhouette when rendered alone (the renderer that later measures it).
-    from drivers.synthetic.render import Renderer
+    from .render import Renderer
 
     alone = Scene("alone", Mesh.empty(), [target], lib, Light())
     res = Renderer(alone, intrinsics=intrinsics, mount=mount, noise=None).render((0.0, 0.0, 0.0))

@@ -7,13 +7,14 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-from drivers.base import RgbdSource
-from drivers.errors import DriverError, EndOfStream
-from drivers.synthetic.noise import ColorEffects, KinectNoise
-from drivers.synthetic.paths import ChairPose, camera_path
-from drivers.synthetic.render import KINECT_V1, GroundTruthObject, Renderer, RenderResult
-from drivers.synthetic.scene import build_scene
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+
+from ..base import RgbdSource
+from ..errors import DriverError, EndOfStream
+from .noise import ColorEffects, KinectNoise
+from .paths import ChairPose, camera_path
+from .render import KINECT_V1, GroundTruthObject, Renderer, RenderResult
+from .scene import build_scene
 
 log = logging.getLogger(__name__)
 

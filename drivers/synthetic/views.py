@@ -13,11 +13,11 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
-from drivers.synthetic.noise import ColorEffects
-from drivers.synthetic.render import Renderer
-from drivers.synthetic.scene import LABELS, Light, MaterialLibrary, Mesh, Scene, make_object
-from schemas.frames import CameraIntrinsics, CameraMount
+from .noise import ColorEffects
+from .render import Renderer
+from .scene import LABELS, Light, MaterialLibrary, Mesh, Scene, make_object
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,6 @@ tracking worker needs) does not load scikit-learn and SciPy into every process.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 _EXPORTS = {
@@ -36,4 +35,6 @@ def __getattr__(name: str) -> Any:
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module 'service.vision2d' has no attribute {name!r}")
-    return getattr(importlib.import_module(f"service.vision2d.{module}"), name)
+    from . import _modules
+
+    return getattr(_modules.load(module), name)

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from service.vision2d.geometry import rect_corners
+from .geometry import rect_corners
 
 logger = logging.getLogger(__name__)
 

@@ -15,8 +15,8 @@ from sklearn.model_selection import StratifiedKFold
 from sklearn.svm import LinearSVC
 from threadpoolctl import threadpool_limits
 
-from service.vision2d.errors import DatasetError, NotFittedError
-from service.vision2d.features import DESCRIPTOR_SHAPES, Features
+from .errors import DatasetError, NotFittedError
+from .features import DESCRIPTOR_SHAPES, Features
 
 logger = logging.getLogger(__name__)
 

@@ -13,11 +13,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 
-from schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
-from service.vision2d.augment import apply_blur, apply_illumination, plane_rotation_homography
-from service.vision2d.errors import DatasetError, ImageError
-from service.vision2d.geometry import rect_corners
+from .augment import apply_blur, apply_illumination, plane_rotation_homography
+from .errors import DatasetError, ImageError
+from .geometry import rect_corners
 
 logger = logging.getLogger(__name__)
 

@@ -12,14 +12,14 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from service.vision2d.errors import DatasetError, NotFittedError
-from service.vision2d.features import (
+from .errors import DatasetError, NotFittedError
+from .features import (
     FeatureConfig,
     Features,
     extract_features,
     quantize_rootsift,
 )
-from service.vision2d.geometry import (
+from .geometry import (
     points_in_quad,
     polygon_area,
     quad_iou,

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.vision2d.errors import ImageError
+from .errors import ImageError
 
 logger = logging.getLogger(__name__)
 

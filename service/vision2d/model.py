@@ -10,12 +10,12 @@ from typing import Any
 
 import numpy as np
 
-from service.vision2d.augment import synthesize_views
-from service.vision2d.bof import BagOfFeatures
-from service.vision2d.detector import Detection2D, MultiViewDetector, View
-from service.vision2d.errors import DatasetError
-from service.vision2d.features import FeatureConfig, Features, extract_features
-from service.vision2d.geometry import rect_corners
+from .augment import synthesize_views
+from .bof import BagOfFeatures
+from .detector import Detection2D, MultiViewDetector, View
+from .errors import DatasetError
+from .features import FeatureConfig, Features, extract_features
+from .geometry import rect_corners
 
 logger = logging.getLogger(__name__)
 

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.vision2d.geometry import interior_angles_deg, is_convex_quad
+from .geometry import interior_angles_deg, is_convex_quad
 
 
 class QuadTrackerConfig(BaseModel):

@@ -29,16 +29,16 @@ from typing import Annotated, Any, Final, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, StringConstraints, ValidationError
 
-from service.vision2d.bof import BagOfFeatures
-from service.vision2d.detector import MultiViewDetector
-from service.vision2d.errors import ModelError
-from service.vision2d.features import (
+from .bof import BagOfFeatures
+from .detector import MultiViewDetector
+from .errors import ModelError
+from .features import (
     DESCRIPTOR_SHAPES,
     ROOTSIFT_LEVELS,
     Descriptor,
     FeatureConfig,
 )
-from service.vision2d.model import Recognizer
+from .model import Recognizer
 
 logger = logging.getLogger(__name__)
 

@@ -9,15 +9,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.detections import BedInfo, DeskInfo, DoorInfo, Pose2D
+from wheelchair_perception.schemas.frames import CameraIntrinsics
 
-from schemas.detections import BedInfo, DeskInfo, DoorInfo, Pose2D
-from schemas.frames import CameraIntrinsics
-from service.vision3d.transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
+from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
 if TYPE_CHECKING:
-    from service.vision3d.extraction import ExtractedObject
-    from service.vision3d.geometry import BoxEstimate
-    from service.vision3d.locate import PreparedFrame
+    from .extraction import ExtractedObject
+    from .geometry import BoxEstimate
+    from .locate import PreparedFrame
 
 log = logging.getLogger(__name__)
 

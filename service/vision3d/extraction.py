@@ -11,10 +11,10 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
-from schemas.frames import CameraIntrinsics, CameraMount
-from service.vision3d.errors import BadInputError, ExtractionError, Vision3dError
-from service.vision3d.transforms import (
+from .errors import BadInputError, ExtractionError, Vision3dError
+from .transforms import (
     DOWN_AXIS,
     GROUND_AXES,
     LevelFrame,

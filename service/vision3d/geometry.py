@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.vision3d.errors import GeometryError
-from service.vision3d.transforms import (
+from .errors import GeometryError
+from .transforms import (
     DOWN_AXIS,
     GROUND_AXES,
     LevelFrame,

@@ -11,20 +11,20 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
-from schemas.detections import Detection
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from service.vision3d import affordances
-from service.vision3d.affordances import AffordanceConfig, ChairConfig
-from service.vision3d.errors import BadInputError, Vision3dError
-from service.vision3d.extraction import (
+from . import affordances
+from .affordances import AffordanceConfig, ChairConfig
+from .errors import BadInputError, Vision3dError
+from .extraction import (
     ExtractedObject,
     ExtractionConfig,
     extract_object,
     fit_floor_plane,
 )
-from service.vision3d.geometry import BoxEstimate, GeometryConfig, estimate_box
-from service.vision3d.transforms import LevelFrame
+from .geometry import BoxEstimate, GeometryConfig, estimate_box
+from .transforms import LevelFrame
 
 log = logging.getLogger(__name__)
 

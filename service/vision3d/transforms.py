@@ -5,8 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 # The coordinate flips, defined once.
 #

@@ -19,13 +19,13 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+import wheelchair_perception.clients.tools.record as record
+from wheelchair_perception.clients.tools.record import RecordingError, RecordingWriter, _LineFile
+from wheelchair_perception.drivers.replay import ReplaySource
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
+from wheelchair_perception.schemas.wire import encode
 
-import clients.tools.record as record
-from clients.tools.record import RecordingError, RecordingWriter, _LineFile
-from drivers.replay import ReplaySource
-from schemas.detections import DetectionSet
-from schemas.frames import CameraIntrinsics, RgbdFrame
-from schemas.wire import encode
 from tests.helpers import REPO
 
 BASE_NS = time.time_ns() - 10_000_000_000  # stamps in the recent past
@@ -209,7 +209,7 @@ def test_record_refuses_future_stamps_and_counts_them(
     capsys: pytest.CaptureFixture[str],
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    caplog.set_level(logging.WARNING, logger="clients.tools.record")
+    caplog.set_level(logging.WARNING, logger="wheelchair_perception.clients.tools.record")
     now = time.time_ns()
     samples = [
         ("frame", encode(_frame(0))),
@@ -250,7 +250,13 @@ def test_record_exits_2_on_a_failed_write_and_keeps_what_was_written(
 def test_record_to_an_unwritable_path_is_one_line_exit_2(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "record", str(tmp_path / "afile" / "rec")],
+        [
+            sys.executable,
+            "-m",
+            "wheelchair_perception.cli",
+            "record",
+            str(tmp_path / "afile" / "rec"),
+        ],
         cwd=REPO,
         capture_output=True,
         text=True,

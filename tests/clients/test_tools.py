@@ -8,7 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from drivers.replay import ReplaySource
+from wheelchair_perception.drivers.replay import ReplaySource
+
 from tests.helpers import (
     REPO,
     Listener,
@@ -22,7 +23,7 @@ from tests.helpers import (
 
 def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args],
+        [sys.executable, "-m", "wheelchair_perception.cli", *args],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -17,9 +17,9 @@ from typing import Any
 
 import pytest
 import zenoh
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.service import certs
 
-from schemas import keys
-from service import certs
 from tests.helpers import REPO, free_port, stop, wait_for
 
 pytestmark = pytest.mark.skipif(
@@ -46,7 +46,8 @@ class Router:
                 [
                     sys.executable,
                     "-m",
-                    "service.router",
+                    "wheelchair_perception.cli",
+                    "router",
                     "--zenoh-config",
                     str(self.certs / "zenoh-router.json5"),
                     "--log-level",
@@ -541,20 +542,19 @@ def test_controller_depth_obstacles_through_the_secure_router(
     chair can stop before the wall. Through the first ACL the controller received no frame.
     """
     import numpy as np
-
-    from clients.controller.config import ControllerConfig
-    from clients.controller.node import ControllerNode
-    from clients.controller.safety import stopping_speed
-    from schemas.control import (
+    from wheelchair_perception.clients.controller.config import ControllerConfig
+    from wheelchair_perception.clients.controller.node import ControllerNode
+    from wheelchair_perception.clients.controller.safety import stopping_speed
+    from wheelchair_perception.schemas.control import (
         ControllerStatus,
         ControlMode,
         Odometry,
         UserCommand,
         VelocityCommand,
     )
-    from schemas.detections import DetectionSet
-    from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-    from schemas.wire import decode, encode
+    from wheelchair_perception.schemas.detections import DetectionSet
+    from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+    from wheelchair_perception.schemas.wire import decode, encode
 
     cfg = ControllerConfig()
     wall_ahead_m = 0.2  # from the chair's front edge

@@ -17,8 +17,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from wheelchair_perception.plumbing import sdnotify
 
-from service import sdnotify
 from tests.helpers import REPO, free_port, stop, wait_for
 
 UNITS = REPO / "deploy" / "systemd"
@@ -103,11 +103,11 @@ def test_unit_policy(unit: Path) -> None:
 # Where each unit's command line is parsed: (module, parser function); the capture's driver
 # options belong to its subparser.
 PARSERS = {
-    "router": ("service.router", "build_parser"),
-    "perception": ("service.worker", "build_parser"),
-    "controller": ("clients.controller.node", "build_parser"),
-    "dashboard": ("clients.dashboard.server", "build_parser"),
-    "capture": ("drivers.cli", "build_parser"),
+    "router": ("wheelchair_perception.service.router", "build_parser"),
+    "perception": ("wheelchair_perception.service.worker", "build_parser"),
+    "controller": ("wheelchair_perception.clients.controller.node", "build_parser"),
+    "dashboard": ("wheelchair_perception.clients.dashboard.server", "build_parser"),
+    "capture": ("wheelchair_perception.drivers.cli", "build_parser"),
 }
 
 
@@ -305,7 +305,8 @@ def test_router_process_notifies_systemd(tmp_path: Path) -> None:
             [
                 sys.executable,
                 "-m",
-                "service.router",
+                "wheelchair_perception.cli",
+                "router",
                 "--listen",
                 f"tcp/127.0.0.1:{free_port()}",
                 "--log-level",
@@ -345,7 +346,9 @@ def test_router_process_notifies_systemd(tmp_path: Path) -> None:
 
 def _install(*args: str, root: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        ["bash", str(INSTALL), "--root", str(root), *args],
+        # --python: with --skip-venv, the interpreter that has the package installed (this one)
+        # makes the certificates.
+        ["bash", str(INSTALL), "--root", str(root), "--python", sys.executable, *args],
         capture_output=True,
         text=True,
         timeout=120,

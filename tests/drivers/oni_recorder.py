@@ -18,8 +18,7 @@ import numpy as np
 
 def main(out: str, n_frames: int, lossy: bool) -> None:
     from openni import openni2
-
-    from drivers.openni2 import find_openni2_lib
+    from wheelchair_perception.drivers.openni2 import find_openni2_lib
 
     openni2.initialize(find_openni2_lib())
     dev = openni2.Device(b"Dummy")

@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _perception(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args],
+        [sys.executable, "-m", "wheelchair_perception.cli", *args],
         capture_output=True,
         text=True,
         timeout=120,

@@ -13,13 +13,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from wheelchair_perception.drivers.errors import DriverError, EndOfStream
+from wheelchair_perception.drivers.oni import FILE_HEADER, RECORD_HEADER, OniFile
+from wheelchair_perception.drivers.openni2 import OpenNI2Source
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import decode
 
-from drivers.errors import DriverError, EndOfStream
-from drivers.oni import FILE_HEADER, RECORD_HEADER, OniFile
-from drivers.openni2 import OpenNI2Source
-from schemas import keys
-from schemas.frames import RgbdFrame
-from schemas.wire import decode
 from tests.drivers.test_openni2 import needs_openni
 from tests.helpers import REPO, Listener, perception, stop, wait_for
 
@@ -243,7 +243,7 @@ def _end_record(path: Path) -> int:
 _PLAYER_PROBE = """
 import sys
 from openni import openni2
-from drivers.openni2 import find_openni2_lib
+from wheelchair_perception.drivers.openni2 import find_openni2_lib
 openni2.initialize(find_openni2_lib())
 dev = openni2.Device.open_file(sys.argv[1].encode())
 depth = dev.create_depth_stream()
@@ -326,7 +326,8 @@ def test_a_jpeg_frame_claiming_a_huge_size_is_refused_before_decoding(
     lossy: tuple[Path, dict[str, Any]], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A crafted .oni colour frame whose JPEG header claims 20000 x 20000 never reaches imdecode."""
-    from drivers import oni
+    from wheelchair_perception.drivers import oni
+
     from tests.service.vision2d.crafted import jpeg_header
 
     path, _ = lossy

@@ -7,9 +7,12 @@ import math
 from pathlib import Path
 
 import pytest
-
-from drivers.errors import DeviceNotFound, DriverError
-from drivers.openni2 import OpenNI2Source, find_openni2_lib, intrinsics_from_fov
+from wheelchair_perception.drivers.errors import DeviceNotFound, DriverError
+from wheelchair_perception.drivers.openni2 import (
+    OpenNI2Source,
+    find_openni2_lib,
+    intrinsics_from_fov,
+)
 
 
 def _openni_available() -> str | None:

@@ -9,9 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from drivers.errors import DeviceNotFound, DriverError, EndOfStream
-from drivers.replay import TUM_FR1, ReplaySource, associate, read_tum_list
+from wheelchair_perception.drivers.errors import DeviceNotFound, DriverError, EndOfStream
+from wheelchair_perception.drivers.replay import TUM_FR1, ReplaySource, associate, read_tum_list
 
 
 def make_tum(root: Path, n: int = 5, offset_s: float = 0.004, intrinsics: bool = True) -> Path:
@@ -116,8 +115,8 @@ def test_preload_replays_the_same_frames_from_memory(tmp_path: Path) -> None:
 
 
 def test_preload_refuses_what_does_not_fit(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import drivers.replay
+    from wheelchair_perception.drivers import replay as replay_module
 
-    monkeypatch.setattr(drivers.replay, "PRELOAD_MAX_BYTES", 1000)
+    monkeypatch.setattr(replay_module, "PRELOAD_MAX_BYTES", 1000)
     with pytest.raises(DriverError, match=r"needs .* GiB"):
         ReplaySource(make_tum(tmp_path / "rec"), preload=True).connect()

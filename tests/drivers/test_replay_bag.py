@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from drivers.replay import ReplaySource
+from wheelchair_perception.drivers.replay import ReplaySource
 
 rosbags = pytest.importorskip("rosbags")
 

@@ -11,9 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from wheelchair_perception.drivers.errors import EndOfStream
+from wheelchair_perception.drivers.replay import ReplaySource, UnreadableRecording
 
-from drivers.errors import EndOfStream
-from drivers.replay import ReplaySource, UnreadableRecording
 from tests.drivers.test_replay import make_tum
 from tests.helpers import REPO, free_port
 from tests.service.vision2d.crafted import huge_png
@@ -37,7 +37,7 @@ def test_unreadable_pairs_are_skipped_counted_and_logged_once(
     _break(pairs[1][0])
     pairs[2][1].unlink()  # a missing depth image
     huge_png(pairs[4][0], 20000, 20000)  # 400 MP claimed: refused from the header
-    caplog.set_level(logging.WARNING, logger="drivers.replay")
+    caplog.set_level(logging.WARNING, logger="wheelchair_perception.drivers.replay")
     with ReplaySource(rec, realtime=False) as src:
         frames = list(src)  # ends: the reads never stall on a bad pair
     assert [int(f.depth_array()[0, 0]) for f in frames] == [1000, 1003, 1005]
@@ -102,7 +102,7 @@ def test_capture_replay_exits_2_when_nothing_is_readable(tmp_path: Path) -> None
         [
             sys.executable,
             "-m",
-            "service.cli",
+            "wheelchair_perception.cli",
             "capture",
             "replay",
             str(rec),

@@ -9,15 +9,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from drivers.cli import main
-from drivers.errors import DriverError, EndOfStream
-from drivers.synthetic.paths import PATH_NAMES, camera_path
-from drivers.synthetic.record import RECORDING_START_NS, make_montage, write_recording
-from drivers.synthetic.render import GroundTruthObject, Renderer
-from drivers.synthetic.scene import build_scene
-from drivers.synthetic.source import SyntheticSource
-from drivers.synthetic.views import DEFAULT_LIGHTS, write_training_views
+from wheelchair_perception.drivers.cli import main
+from wheelchair_perception.drivers.errors import DriverError, EndOfStream
+from wheelchair_perception.drivers.synthetic.paths import PATH_NAMES, camera_path
+from wheelchair_perception.drivers.synthetic.record import (
+    RECORDING_START_NS,
+    make_montage,
+    write_recording,
+)
+from wheelchair_perception.drivers.synthetic.render import GroundTruthObject, Renderer
+from wheelchair_perception.drivers.synthetic.scene import build_scene
+from wheelchair_perception.drivers.synthetic.source import SyntheticSource
+from wheelchair_perception.drivers.synthetic.views import DEFAULT_LIGHTS, write_training_views
 
 # --------------------------------------------------------------------------------------------
 # Paths and source
@@ -132,7 +135,7 @@ def test_tum_recording_round_trip(tmp_path: Path) -> None:
 
 
 def test_recording_is_replayable(tmp_path: Path) -> None:
-    replay = pytest.importorskip("drivers.replay")
+    replay = pytest.importorskip("wheelchair_perception.drivers.replay")
     out = write_recording(tmp_path / "rec", scene="desk", path="static", frames=2, noise=False)
     src = replay.ReplaySource(out, realtime=False)
     with src:
@@ -142,7 +145,7 @@ def test_recording_is_replayable(tmp_path: Path) -> None:
 
 
 def test_recording_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import drivers.synthetic.record as record
+    import wheelchair_perception.drivers.synthetic.record as record
 
     calls = {"n": 0}
     real = record.cv2.imwrite

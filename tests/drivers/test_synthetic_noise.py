@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from drivers.synthetic.noise import ColorEffects, KinectNoise
-from drivers.synthetic.render import Renderer
-from drivers.synthetic.scene import build_scene, single_object_scene
-from schemas.frames import CameraMount
+from wheelchair_perception.drivers.synthetic.noise import ColorEffects, KinectNoise
+from wheelchair_perception.drivers.synthetic.render import Renderer
+from wheelchair_perception.drivers.synthetic.scene import build_scene, single_object_scene
+from wheelchair_perception.schemas.frames import CameraMount
 
 LEVEL = CameraMount(tilt_deg=0.0)  # optical axis perpendicular to the flat wall
 

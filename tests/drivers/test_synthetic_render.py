@@ -6,11 +6,16 @@ import math
 
 import numpy as np
 import pytest
-
-from drivers.synthetic.noise import ColorEffects
-from drivers.synthetic.render import Renderer, RenderResult
-from drivers.synthetic.scene import LABELS, Mesh, Scene, build_scene, single_object_scene
-from schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.drivers.synthetic.noise import ColorEffects
+from wheelchair_perception.drivers.synthetic.render import Renderer, RenderResult
+from wheelchair_perception.drivers.synthetic.scene import (
+    LABELS,
+    Mesh,
+    Scene,
+    build_scene,
+    single_object_scene,
+)
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 POSE = (2.0, -0.1, 0.0)  # sees door and desk in scene "room"
 

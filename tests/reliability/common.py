@@ -9,11 +9,10 @@ from typing import Any
 
 import psutil
 import zenoh
-
-from schemas import keys
-from schemas.detections import DetectionSet, Metrics
-from schemas.wire import WireError, decode
-from service.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import DetectionSet, Metrics
+from wheelchair_perception.schemas.wire import WireError, decode
 
 
 class Hub:
@@ -144,7 +143,7 @@ class LoopPublisher:
         rate_hz: float,
         robot: str = keys.DEFAULT_ROBOT,
     ) -> None:
-        from drivers.replay import ReplaySource
+        from wheelchair_perception.drivers.replay import ReplaySource
 
         src = ReplaySource(recording, realtime=False, robot=robot)
         with src:
@@ -162,7 +161,7 @@ class LoopPublisher:
         return self
 
     def _run(self) -> None:
-        from schemas.wire import encode
+        from wheelchair_perception.schemas.wire import encode
 
         period = 1.0 / self.rate_hz
         due = time.monotonic()

@@ -15,12 +15,11 @@ from typing import Any
 
 import msgpack
 import numpy as np
-
-from schemas.base import WireModel
-from schemas.control import Odometry, UserCommand, VelocityCommand
-from schemas.detections import Detection, DetectionSet
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from schemas.wire import WireError, decode, encode, max_payload_bytes
+from wheelchair_perception.schemas.base import WireModel
+from wheelchair_perception.schemas.control import Odometry, UserCommand, VelocityCommand
+from wheelchair_perception.schemas.detections import Detection, DetectionSet
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.wire import WireError, decode, encode, max_payload_bytes
 
 NAN, INF = math.nan, math.inf
 

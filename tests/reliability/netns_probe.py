@@ -12,11 +12,15 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-
-from schemas import keys
-from schemas.control import ControllerStatus, Odometry, UserCommand, VelocityCommand
-from schemas.detections import DetectionSet, Metrics
-from schemas.wire import WireError, decode, encode
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import (
+    ControllerStatus,
+    Odometry,
+    UserCommand,
+    VelocityCommand,
+)
+from wheelchair_perception.schemas.detections import DetectionSet, Metrics
+from wheelchair_perception.schemas.wire import WireError, decode, encode
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.schemas.detections import DetectionSet
 
-from schemas.detections import DetectionSet
 from tests.helpers import free_port, perception, stop, wait_for
 from tests.reliability.common import Hub, LoopPublisher, sample_tree
 

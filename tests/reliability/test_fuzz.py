@@ -19,14 +19,20 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.base import WireModel
+from wheelchair_perception.schemas.control import Odometry, UserCommand, VelocityCommand
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.wire import (
+    MAX_PAYLOAD_BYTES,
+    MESSAGES,
+    WireError,
+    decode,
+    encode,
+)
 
-from schemas import keys
-from schemas.base import WireModel
-from schemas.control import Odometry, UserCommand, VelocityCommand
-from schemas.detections import DetectionSet
-from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
-from schemas.wire import MAX_PAYLOAD_BYTES, MESSAGES, WireError, decode, encode
-from service.bus import zenoh_config
 from tests.helpers import REPO, children_of, free_port, perception, stop, wait_for
 from tests.reliability.common import Hub
 from tests.reliability.fuzz import (
@@ -177,7 +183,7 @@ def test_zenoh_max_message_size_drops_oversized_messages() -> None:
 
 
 def _good_frames(recording: Path, n: int = 6) -> list[RgbdFrame]:
-    from drivers.replay import ReplaySource
+    from wheelchair_perception.drivers.replay import ReplaySource
 
     src = ReplaySource(recording, realtime=False)
     with src:
@@ -383,7 +389,7 @@ def test_serve_survives_100k_fuzzed_frames(
 # ----------------------------------------------------------------------------- controller
 
 
-CONTROLLER_NODE = REPO / "clients" / "controller" / "node.py"
+CONTROLLER_NODE = REPO / "clients" / "controller" / "node.py"  # the source file
 CONTROLLER_INPUTS: dict[str, tuple[str, type[WireModel]]] = {  # key → schema decoded
     "cmd_user": ("UserCommand", UserCommand),
     "odom": ("Odometry", Odometry),

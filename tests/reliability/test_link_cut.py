@@ -172,7 +172,7 @@ def test_link_cut_and_restore(
     lab: Lab, room_model: Path, room_recording: Path, tmp_path: Path, lease_ms: int
 ) -> None:
     svc_ep = f"tcp/{ADDR['svc']}:{PORT}"
-    py = [sys.executable, "-m", "service.cli"]
+    py = [sys.executable, "-m", "wheelchair_perception.cli"]
     procs: dict[str, subprocess.Popen[bytes]] = {}
     logs = {n: tmp_path / f"{n}.log" for n in ("serve", "capture", "probe", "controller")}
     probe_out = tmp_path / "probe.jsonl"
@@ -306,7 +306,7 @@ def test_link_cut_and_restore(
         before = [e for e in svc_metrics if e["t"] < t_cut]
         after = [e for e in svc_metrics if e["t"] > t_restore]
         # During the cut the controller has no fresh detections: it must stop, not coast.
-        from clients.controller.config import ControllerConfig
+        from wheelchair_perception.clients.controller.config import ControllerConfig
 
         timeout_s = ControllerConfig().detections_timeout_s + 0.2
         during = [

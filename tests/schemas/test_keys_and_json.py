@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import pytest
-
-from schemas import keys
-from schemas.export import stale_files, wire_schema
-from schemas.wire import MESSAGES
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.export import stale_files, wire_schema
+from wheelchair_perception.schemas.wire import MESSAGES
 
 
 def test_key_layout() -> None:

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from schemas import (
+from wheelchair_perception.schemas import (
     CameraIntrinsics,
     CameraMount,
     ControllerStatus,
@@ -30,7 +29,7 @@ from schemas import (
     decode,
     encode,
 )
-from schemas.wire import MESSAGES, decode_any, max_payload_bytes
+from wheelchair_perception.schemas.wire import MESSAGES, decode_any, max_payload_bytes
 
 K = CameraIntrinsics(fx=60.0, fy=60.0, cx=15.5, cy=11.5, width=32, height=24, depth_scale=1000)
 

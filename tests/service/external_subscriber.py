@@ -92,9 +92,7 @@ def main():
     ok = done.wait(60)
     sub.undeclare()
     session.close()
-    mine = sorted(
-        m for m in sys.modules if m.split(".")[0] in ("schemas", "service", "drivers", "clients")
-    )
+    mine = sorted(m for m in sys.modules if m.split(".")[0] == "wheelchair_perception")
     print(json.dumps({"own_modules_imported": mine}), flush=True)
     sys.exit(0 if ok and not mine else 1)
 

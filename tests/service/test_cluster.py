@@ -18,8 +18,8 @@ from typing import Any
 
 import psutil
 import pytest
+from wheelchair_perception.service.worker import ServeConfig
 
-from service.worker import ServeConfig
 from tests.helpers import REPO, children_of, free_port, stop, wait_for
 
 LABELS = {"desk", "door", "bed", "cabinet", "box"}
@@ -57,10 +57,10 @@ class Stream:
 
 
 def launch(prefix: list[str], args: list[str], log: Path) -> subprocess.Popen[bytes]:
-    """``PREFIX python -m service.cli ARGS`` (PREFIX: ``ip netns exec NS`` or nothing)."""
+    """``PREFIX perception ARGS`` (PREFIX: ``ip netns exec NS`` or nothing)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [*prefix, sys.executable, "-m", "service.cli", *args],
+        [*prefix, sys.executable, "-m", "wheelchair_perception.cli", *args],
         cwd=REPO,
         env=env,
         stdout=open(log, "wb"),
@@ -69,10 +69,10 @@ def launch(prefix: list[str], args: list[str], log: Path) -> subprocess.Popen[by
 
 
 def subscriber(prefix: list[str], endpoint: str, out: Path, log: Path) -> subprocess.Popen[bytes]:
-    script = REPO / "tests/service/cluster_subscriber.py"
+    script = "wheelchair_perception.bench.cluster_subscriber"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [*prefix, sys.executable, str(script), endpoint, str(out)],
+        [*prefix, sys.executable, "-m", script, endpoint, str(out)],
         cwd=REPO,
         env=env,
         stdout=open(log, "wb"),  # noqa: SIM115 - owned by the child
@@ -284,7 +284,7 @@ def test_two_members_on_loopback_one_ordered_stream_takeover_and_failover(
 @contextlib.contextmanager
 def two_hosts() -> Iterator[tuple[str, str, str, str]]:
     """Network namespaces ``…a`` and ``…b`` joined by a veth pair (10.213.x.1 and .2)."""
-    from service.bench_cluster import NetnsError, network_namespaces
+    from wheelchair_perception.bench.cluster import NetnsError, network_namespaces
 
     if os.geteuid() != 0:
         pytest.skip("network namespaces need root (ip netns add)")
@@ -318,7 +318,7 @@ def test_two_hosts_in_network_namespaces(
 
 
 def _bench(model: Path, recording: Path, out: Path, *extra: str) -> dict[str, Any]:
-    from service.bench_cluster import main
+    from wheelchair_perception.bench.cluster import main
 
     args = ["--out", str(out), "--model", str(model), "--recording", str(recording)]
     assert main([*args, "--log-level", "WARNING", *extra]) == 0

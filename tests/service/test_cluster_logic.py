@@ -10,11 +10,10 @@ from types import SimpleNamespace
 
 import msgpack
 import numpy as np
-
-from schemas.detections import Detection, DetectionSet
-from schemas.frames import CameraIntrinsics, RgbdFrame
-from schemas.wire import decode, encode
-from service.cluster import (
+from wheelchair_perception.schemas.detections import Detection, DetectionSet
+from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
+from wheelchair_perception.schemas.wire import decode, encode
+from wheelchair_perception.service.cluster import (
     Cluster,
     ClusterConfig,
     Sequencer,
@@ -23,8 +22,8 @@ from service.cluster import (
     owner,
     peek_frame,
 )
-from service.tracking import Tracker
-from service.worker import ServeConfig
+from wheelchair_perception.service.tracking import Tracker
+from wheelchair_perception.service.worker import ServeConfig
 
 MS = 1_000_000
 A, B = "a-host-1", "b-host-2"
@@ -225,7 +224,7 @@ def test_cluster_config_defaults_and_refusals() -> None:
 
 
 def test_cluster_keys() -> None:
-    from schemas import keys
+    from wheelchair_perception.schemas import keys
 
     assert keys.member("r2", "m-a") == "wheelchair/r2/perception/member/m-a"
     assert keys.member() == "wheelchair/jiaolong/perception/member/*"

@@ -16,10 +16,10 @@ from pathlib import Path
 import msgpack
 import psutil
 import zenoh
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.wire import encode
+from wheelchair_perception.service.worker import ServeConfig
 
-from schemas import keys
-from schemas.wire import encode
-from service.worker import ServeConfig
 from tests.helpers import (
     WORKER_START_S,
     Listener,

@@ -13,7 +13,7 @@ from tests.helpers import REPO
 
 
 def test_locate_with_a_trained_model(room_model: Path, tmp_path: Path) -> None:
-    from drivers.synthetic import Renderer, build_scene, camera_path
+    from wheelchair_perception.drivers.synthetic import Renderer, build_scene, camera_path
 
     res = Renderer(build_scene("room"), seed=3).render(
         camera_path("room_tour", 300)[260], frame_index=260
@@ -28,7 +28,7 @@ def test_locate_with_a_trained_model(room_model: Path, tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "service.cli",
+            "wheelchair_perception.cli",
             "locate",
             "--model",
             str(room_model),

@@ -11,12 +11,12 @@ from pathlib import Path
 
 import psutil
 import zenoh
+from wheelchair_perception.drivers.replay import read_tum_list
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.wire import decode
 
-from drivers.replay import read_tum_list
-from schemas import keys
-from schemas.detections import Detection
-from schemas.wire import decode
-from service.bus import zenoh_config
 from tests.helpers import (
     REPO,
     Listener,

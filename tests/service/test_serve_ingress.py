@@ -15,12 +15,12 @@ from pathlib import Path
 
 import msgpack
 import zenoh
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import Metrics
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.schemas.wire import encode
+from wheelchair_perception.service.worker import ServeConfig
 
-from schemas import keys
-from schemas.detections import Metrics
-from schemas.frames import RgbdFrame
-from schemas.wire import encode
-from service.worker import ServeConfig
 from tests.helpers import Listener, good_frames, start_serve, stop, wait_for, wait_ready
 
 HOUR_NS = 3600 * 10**9

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from schemas.detections import Detection
-from service.tracking import Tracker, TrackerConfig
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.service.tracking import Tracker, TrackerConfig
 
 
 def det(label: str, x: float, z: float = 2.0, yaw: float = 10.0, u: float = 100.0) -> Detection:

@@ -6,11 +6,16 @@ import math
 import socket
 
 import pytest
-
-from clients.controller.config import ControllerConfig
-from clients.controller.core import Controller
-from schemas.control import Odometry, UserCommand
-from schemas.detections import DeskInfo, Detection, DetectionSet, DoorInfo, Pose2D
+from wheelchair_perception.clients.controller.config import ControllerConfig
+from wheelchair_perception.clients.controller.core import Controller
+from wheelchair_perception.schemas.control import Odometry, UserCommand
+from wheelchair_perception.schemas.detections import (
+    DeskInfo,
+    Detection,
+    DetectionSet,
+    DoorInfo,
+    Pose2D,
+)
 
 T0_NS = 1_700_000_000_000_000_000
 

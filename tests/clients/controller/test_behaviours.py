@@ -6,17 +6,20 @@ import math
 
 import numpy as np
 import pytest
-
-from clients.controller.behaviours import (
+from wheelchair_perception.clients.controller.behaviours import (
     lane_control,
     lane_state,
     pose_control,
     refusal_reason,
 )
-from clients.controller.config import BehaviourConfig, ChairConfig, ControllerConfig
-from clients.controller.geometry import Pose2, integrate_unicycle
-from clients.controller.targets import TargetTracker
-from schemas.control import ControlMode
+from wheelchair_perception.clients.controller.config import (
+    BehaviourConfig,
+    ChairConfig,
+    ControllerConfig,
+)
+from wheelchair_perception.clients.controller.geometry import Pose2, integrate_unicycle
+from wheelchair_perception.clients.controller.targets import TargetTracker
+from wheelchair_perception.schemas.control import ControlMode
 
 from .conftest import Feeder, desk_detection, door_detection
 
@@ -176,7 +179,7 @@ def test_controller_only_obeys_with_recognition_off() -> None:
 
 
 def test_door_centre_line_is_refined_from_depth_points() -> None:
-    from clients.controller.behaviours import DoorPassing
+    from wheelchair_perception.clients.controller.behaviours import DoorPassing
 
     # The fused door is 4 cm off to the right and turned 2°: the depth camera sees the truth.
     tracker = TargetTracker(BehaviourConfig())

@@ -9,16 +9,15 @@ import time
 import numpy as np
 import pytest
 import zenoh
-
-from clients.controller.config import ControllerConfig
-from clients.controller.core import Controller
-from clients.controller.node import ControllerNode
-from clients.controller.safety import Arrival
-from schemas import keys
-from schemas.control import ControlMode, Odometry, UserCommand
-from schemas.detections import DetectionSet
-from schemas.frames import CameraIntrinsics, RgbdFrame
-from schemas.wire import encode
+from wheelchair_perception.clients.controller.config import ControllerConfig
+from wheelchair_perception.clients.controller.core import Controller
+from wheelchair_perception.clients.controller.node import ControllerNode
+from wheelchair_perception.clients.controller.safety import Arrival
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import ControlMode, Odometry, UserCommand
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
+from wheelchair_perception.schemas.wire import encode
 
 from .conftest import T0_NS, Feeder
 from .test_node import Probe, _wait, sessions  # noqa: F401  (fixture)

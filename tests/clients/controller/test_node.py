@@ -13,14 +13,18 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
-from clients.controller.config import ControllerConfig
-from clients.controller.node import ControllerNode
-from schemas import keys
-from schemas.control import ControllerStatus, ControlMode, UserCommand, VelocityCommand
-from schemas.detections import DetectionSet
-from schemas.wire import decode, encode
-from service.bus import zenoh_config
+from wheelchair_perception.clients.controller.config import ControllerConfig
+from wheelchair_perception.clients.controller.node import ControllerNode
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import (
+    ControllerStatus,
+    ControlMode,
+    UserCommand,
+    VelocityCommand,
+)
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.wire import decode, encode
 
 from .conftest import door_detection, free_port
 
@@ -149,7 +153,7 @@ def test_main_runs_and_stops_on_sigterm() -> None:
         [
             sys.executable,
             "-m",
-            "clients.controller.node",
+            "wheelchair_perception.clients.controller.node",
             "--listen",
             endpoint,
             "--no-depth",
@@ -189,8 +193,7 @@ def test_node_turns_depth_frames_into_obstacles(
     sessions: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
     import numpy as np
-
-    from schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+    from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
     node_side, test_side = sessions
     node = ControllerNode(node_side, ControllerConfig(), use_depth=True, depth_stride=2)
@@ -260,7 +263,7 @@ def test_main_notifies_systemd(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "clients.controller.node",
+            "wheelchair_perception.clients.controller.node",
             "--listen",
             f"tcp/127.0.0.1:{free_port()}",
             "--no-depth",

@@ -6,11 +6,18 @@ import math
 
 import numpy as np
 import pytest
-
-from clients.controller.config import ChairConfig, ControllerConfig, SharedControlConfig
-from clients.controller.errors import ConfigError
-from clients.controller.safety import RateLimiter, speed_governor, stopping_speed
-from schemas.control import ControlMode, UserCommand
+from wheelchair_perception.clients.controller.config import (
+    ChairConfig,
+    ControllerConfig,
+    SharedControlConfig,
+)
+from wheelchair_perception.clients.controller.errors import ConfigError
+from wheelchair_perception.clients.controller.safety import (
+    RateLimiter,
+    speed_governor,
+    stopping_speed,
+)
+from wheelchair_perception.schemas.control import ControlMode, UserCommand
 
 from .conftest import Feeder
 

@@ -6,10 +6,9 @@ import math
 
 import numpy as np
 import pytest
-
-from clients.controller.config import ChairConfig, SharedControlConfig
-from clients.controller.geometry import footprint_box
-from clients.controller.shared_control import (
+from wheelchair_perception.clients.controller.config import ChairConfig, SharedControlConfig
+from wheelchair_perception.clients.controller.geometry import footprint_box
+from wheelchair_perception.clients.controller.shared_control import (
     SharedController,
     blend,
     comfort,
@@ -176,7 +175,7 @@ def test_prepare_points_height_band_and_thinning() -> None:
 
 
 def test_points_from_depth_flat_floor_is_at_height_zero() -> None:
-    from schemas.frames import CameraMount
+    from wheelchair_perception.schemas.frames import CameraMount
 
     mount = CameraMount(height_m=1.0, tilt_deg=20.0)
     fx = fy = 100.0

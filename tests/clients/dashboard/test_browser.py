@@ -19,12 +19,12 @@ from typing import Any
 
 import pytest
 import zenoh
+from wheelchair_perception.bench.screenshot import CHROMIUM, CHROMIUM_ARGS
+from wheelchair_perception.clients.dashboard.config import TOKEN_ENV
+from wheelchair_perception.clients.dashboard.feed import Feed
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.schemas import keys
 
-from clients.dashboard.config import TOKEN_ENV
-from clients.dashboard.feed import Feed
-from clients.dashboard.screenshot import CHROMIUM, CHROMIUM_ARGS
-from schemas import keys
-from service.bus import zenoh_config
 from tests.helpers import free_port, perception, stop, wait_for
 
 pytestmark = pytest.mark.skipif(

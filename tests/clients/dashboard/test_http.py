@@ -8,12 +8,11 @@ import threading
 from collections.abc import Iterator
 
 import pytest
-
-from clients.dashboard.config import DashboardConfig
-from clients.dashboard.feed import demo_detections, numpy_frame
-from clients.dashboard.server import DashboardHTTPServer, main
-from clients.dashboard.state import DashboardState
-from schemas.wire import encode
+from wheelchair_perception.clients.dashboard.config import DashboardConfig
+from wheelchair_perception.clients.dashboard.feed import demo_detections, numpy_frame
+from wheelchair_perception.clients.dashboard.server import DashboardHTTPServer, main
+from wheelchair_perception.clients.dashboard.state import DashboardState
+from wheelchair_perception.schemas.wire import encode
 
 
 @pytest.fixture()

@@ -23,16 +23,16 @@ from pathlib import Path
 
 import pytest
 from pydantic import SecretStr
-
-from clients.dashboard.config import TOKEN_ENV, DashboardConfig
-from clients.dashboard.errors import ConfigError
-from clients.dashboard.server import (
+from wheelchair_perception.clients.dashboard.config import TOKEN_ENV, DashboardConfig
+from wheelchair_perception.clients.dashboard.errors import ConfigError
+from wheelchair_perception.clients.dashboard.server import (
     STREAM_SNDBUF_BYTES,
     DashboardHTTPServer,
     exposure_warning,
     main,
 )
-from clients.dashboard.state import DashboardState
+from wheelchair_perception.clients.dashboard.state import DashboardState
+
 from tests.helpers import free_port, perception, stop, wait_for
 
 MARGIN_S = 5.0
@@ -292,7 +292,7 @@ def test_the_bind_name_and_any_host_are_accepted(serve: Serve) -> None:
 def test_the_token_guards_the_api_and_the_stream(
     serve: Serve, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.DEBUG, logger="clients.dashboard")
+    caplog.set_level(logging.DEBUG, logger="wheelchair_perception.clients.dashboard")
     srv = serve(token=SecretStr(TOKEN))
     # The page's own files carry no data: they load without it, and then carry it.
     for path in ("/", "/static/app.js", "/static/style.css", "/api/depth-legend.png", "/healthz"):
@@ -423,7 +423,10 @@ def test_a_dashboard_beyond_loopback_without_a_token_warns(tmp_path: Path) -> No
         text,
         re.M,
     ), text
-    assert re.search(r"WARNING clients\.dashboard\.server event=unauthenticated_exposure", text)
+    assert re.search(
+        r"WARNING \S*clients\.dashboard\.server event=unauthenticated_exposure",
+        text,
+    )
 
 
 def test_a_token_from_the_environment_guards_a_real_process(

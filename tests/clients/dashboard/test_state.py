@@ -10,16 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from clients.dashboard import views
-from clients.dashboard.config import DashboardConfig
-from clients.dashboard.errors import ConfigError
-from clients.dashboard.feed import box_detection, demo_detections, numpy_frame
-from clients.dashboard.state import DashboardState, RateMeter
-from schemas.control import ControllerStatus, ControlMode, VelocityCommand
-from schemas.detections import Metrics, StageStats
-from schemas.frames import CameraMount
-from schemas.wire import encode
+from wheelchair_perception.clients.dashboard import views
+from wheelchair_perception.clients.dashboard.config import DashboardConfig
+from wheelchair_perception.clients.dashboard.errors import ConfigError
+from wheelchair_perception.clients.dashboard.feed import box_detection, demo_detections, numpy_frame
+from wheelchair_perception.clients.dashboard.state import DashboardState, RateMeter
+from wheelchair_perception.schemas.control import ControllerStatus, ControlMode, VelocityCommand
+from wheelchair_perception.schemas.detections import Metrics, StageStats
+from wheelchair_perception.schemas.frames import CameraMount
+from wheelchair_perception.schemas.wire import encode
 
 
 class FakeClock:
@@ -339,13 +338,17 @@ def test_every_stream_refuses_future_stamps() -> None:
 
 
 def test_a_flood_of_bad_input_logs_one_line_per_kind(caplog: pytest.LogCaptureFixture) -> None:
-    caplog.set_level(logging.INFO, logger="clients.dashboard")
+    caplog.set_level(logging.INFO, logger="wheelchair_perception.clients.dashboard")
     wall = FakeWall()
     state = DashboardState(DashboardConfig(bad_input_log_interval_s=60.0), wall_ns=wall)
     for _ in range(500):
         state.on_detections(b"\xc1 not msgpack")
         state.on_detections(detection_set(1, wall.ns + HOUR_NS))
-    lines = [r.getMessage() for r in caplog.records if r.name == "clients.dashboard.state"]
+    lines = [
+        r.getMessage()
+        for r in caplog.records
+        if r.name == "wheelchair_perception.clients.dashboard.state"
+    ]
     assert len(lines) == 2, lines  # one per kind, not 1000 (nor one per 100th)
     assert all(r.levelno == logging.WARNING for r in caplog.records)
     assert lines[0].startswith("event=bad_input kind=detections error=")

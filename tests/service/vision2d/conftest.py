@@ -7,12 +7,11 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d.bof import BagOfFeatures
-from service.vision2d.datasets import benchmark_objects, benchmark_scenes
-from service.vision2d.detector import MultiViewDetector
-from service.vision2d.features import FeatureConfig
-from service.vision2d.model import Recognizer, TrainingImage, train_recognizer
+from wheelchair_perception.service.vision2d.bof import BagOfFeatures
+from wheelchair_perception.service.vision2d.datasets import benchmark_objects, benchmark_scenes
+from wheelchair_perception.service.vision2d.detector import MultiViewDetector
+from wheelchair_perception.service.vision2d.features import FeatureConfig
+from wheelchair_perception.service.vision2d.model import Recognizer, TrainingImage, train_recognizer
 
 LABELS = ("astronaut", "coffee", "coins")
 FEATURES = FeatureConfig(max_features=600)

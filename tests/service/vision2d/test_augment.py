@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-
-from service.vision2d.augment import (
+from wheelchair_perception.service.vision2d.augment import (
     apply_blur,
     apply_illumination,
     count_views,
@@ -14,7 +13,7 @@ from service.vision2d.augment import (
     synthesize_views,
     view_angles,
 )
-from service.vision2d.geometry import rect_corners
+from wheelchair_perception.service.vision2d.geometry import rect_corners
 
 
 def test_identity_at_zero_angles() -> None:

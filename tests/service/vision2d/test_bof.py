@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from service.vision2d.augment import synthesize_views
-from service.vision2d.bof import BagOfFeatures, assign_words, descriptors_as_float
-from service.vision2d.datasets import benchmark_scenes
-from service.vision2d.errors import DatasetError, NotFittedError
-from service.vision2d.features import FeatureConfig, Features, extract_features
+from wheelchair_perception.service.vision2d.augment import synthesize_views
+from wheelchair_perception.service.vision2d.bof import (
+    BagOfFeatures,
+    assign_words,
+    descriptors_as_float,
+)
+from wheelchair_perception.service.vision2d.datasets import benchmark_scenes
+from wheelchair_perception.service.vision2d.errors import DatasetError, NotFittedError
+from wheelchair_perception.service.vision2d.features import (
+    FeatureConfig,
+    Features,
+    extract_features,
+)
 
 from .conftest import LABELS
 

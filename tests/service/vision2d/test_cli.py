@@ -8,10 +8,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d import cli
-from service.vision2d.datasets import benchmark_scenes, negative_scenes, write_scenes
-from service.vision2d.store import MANIFEST
+from wheelchair_perception.service import cli2d as cli
+from wheelchair_perception.service.vision2d.datasets import (
+    benchmark_scenes,
+    negative_scenes,
+    write_scenes,
+)
+from wheelchair_perception.service.vision2d.store import MANIFEST
 
 LABELS = ["astronaut", "coins"]
 

@@ -8,8 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d.datasets import (
+from wheelchair_perception.service.vision2d.datasets import (
     BACKGROUND_SOURCES,
     BENCHMARK_OBJECTS,
     benchmark_scenes,
@@ -19,7 +18,7 @@ from service.vision2d.datasets import (
     read_image,
     write_scenes,
 )
-from service.vision2d.errors import DatasetError, ImageError
+from wheelchair_perception.service.vision2d.errors import DatasetError, ImageError
 
 
 def _image(path: Path, seed: int = 0) -> None:

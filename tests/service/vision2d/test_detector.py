@@ -5,14 +5,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d.augment import plane_rotation_homography
-from service.vision2d.datasets import make_background, negative_scenes, render_scene
-from service.vision2d.detector import MultiViewDetector
-from service.vision2d.errors import DatasetError
-from service.vision2d.features import FeatureConfig, extract_features
-from service.vision2d.geometry import corner_error_fraction, rect_corners
-from service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.augment import plane_rotation_homography
+from wheelchair_perception.service.vision2d.datasets import (
+    make_background,
+    negative_scenes,
+    render_scene,
+)
+from wheelchair_perception.service.vision2d.detector import MultiViewDetector
+from wheelchair_perception.service.vision2d.errors import DatasetError
+from wheelchair_perception.service.vision2d.features import FeatureConfig, extract_features
+from wheelchair_perception.service.vision2d.geometry import corner_error_fraction, rect_corners
+from wheelchair_perception.service.vision2d.model import Recognizer
 
 from .conftest import FEATURES
 

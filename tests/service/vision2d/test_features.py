@@ -5,9 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d.errors import ImageError
-from service.vision2d.features import (
+from wheelchair_perception.service.vision2d.errors import ImageError
+from wheelchair_perception.service.vision2d.features import (
     DESCRIPTOR_SHAPES,
     FeatureConfig,
     Features,

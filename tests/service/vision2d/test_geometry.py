@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from service.vision2d.geometry import (
+from wheelchair_perception.service.vision2d.geometry import (
     corner_error_fraction,
     is_convex_quad,
     points_in_quad,

@@ -16,8 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from schemas.images import (
+from wheelchair_perception.schemas.images import (
     DEFAULT_MAX_IMAGE_PIXELS,
     MAX_PIXELS_ENV,
     ImageHeaderError,
@@ -25,12 +24,13 @@ from schemas.images import (
     check_image_pixels,
     max_image_pixels,
 )
-from service.vision2d import cli
-from service.vision2d.datasets import read_image
-from service.vision2d.errors import ImageError
-from service.vision2d.model import Recognizer
-from service.vision2d.store import save_model
-from service.vision3d.cli import locate_main
+from wheelchair_perception.service import cli2d as cli
+from wheelchair_perception.service.cli3d import locate_main
+from wheelchair_perception.service.vision2d.datasets import read_image
+from wheelchair_perception.service.vision2d.errors import ImageError
+from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.store import save_model
+
 from tests.service.vision2d.crafted import huge_png, jpeg_header
 
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d.geometry import corner_error_fraction
-from service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig, box_iou
+from wheelchair_perception.service.vision2d.geometry import corner_error_fraction
+from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig, box_iou
 
 W, H = 640, 480
 

@@ -8,13 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from service.vision2d.bof import BagOfFeatures
-from service.vision2d.datasets import render_scene
-from service.vision2d.errors import ModelError
-from service.vision2d.features import FeatureConfig
-from service.vision2d.model import Recognizer, TrainingImage, train_recognizer
-from service.vision2d.store import (
+from wheelchair_perception.service.vision2d.bof import BagOfFeatures
+from wheelchair_perception.service.vision2d.datasets import render_scene
+from wheelchair_perception.service.vision2d.errors import ModelError
+from wheelchair_perception.service.vision2d.features import FeatureConfig
+from wheelchair_perception.service.vision2d.model import Recognizer, TrainingImage, train_recognizer
+from wheelchair_perception.service.vision2d.store import (
     BOF_FILE,
     DETECTOR_FILE,
     FORMAT_VERSION,

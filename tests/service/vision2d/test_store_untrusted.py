@@ -21,11 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from service.vision2d import cli
-from service.vision2d.errors import ModelError
-from service.vision2d.model import Recognizer
-from service.vision2d.store import (
+from wheelchair_perception.service import cli2d as cli
+from wheelchair_perception.service.vision2d.errors import ModelError
+from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.store import (
     BOF_FILE,
     DETECTOR_FILE,
     MANIFEST,
@@ -34,6 +33,7 @@ from service.vision2d.store import (
     load_model,
     save_model,
 )
+
 from tests.helpers import REPO
 
 
@@ -279,7 +279,15 @@ def test_the_pristine_copy_still_loads(saved: Path) -> None:
 def test_detect_process_exits_2_without_a_traceback(saved: Path, image: Path) -> None:
     header_claims_36_tib(saved)
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "detect", "--model", str(saved), str(image)],
+        [
+            sys.executable,
+            "-m",
+            "wheelchair_perception.cli",
+            "detect",
+            "--model",
+            str(saved),
+            str(image),
+        ],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -14,11 +14,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import wheelchair_perception.service.vision2d.store as store
+from wheelchair_perception.service import cli2d as cli
+from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.store import (
+    MANIFEST,
+    MODEL_FILES,
+    load_model,
+    save_model,
+)
 
-import service.vision2d.store as store
-from service.vision2d import cli
-from service.vision2d.model import Recognizer
-from service.vision2d.store import MANIFEST, MODEL_FILES, load_model, save_model
 from tests.helpers import REPO
 
 
@@ -109,7 +114,7 @@ def test_the_cli_process_refuses_in_one_line(dataset: Path, tmp_path: Path) -> N
     out = tmp_path / "documents"
     files = _user_folder(out)
     r = subprocess.run(
-        [sys.executable, "-m", "service.cli", "train", *_train(dataset, out)],
+        [sys.executable, "-m", "wheelchair_perception.cli", "train", *_train(dataset, out)],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.service.vision3d.transforms import LevelFrame
 
-from schemas.frames import CameraIntrinsics, CameraMount
-from service.vision3d.transforms import LevelFrame
 from tests.service.vision3d.scenes import Scene, quad_of, render_depth
 
 

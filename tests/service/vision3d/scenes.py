@@ -6,9 +6,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-
-from schemas.frames import CameraIntrinsics, CameraMount
-from service.vision3d.transforms import LevelFrame, kinect_sigma_z_m
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.service.vision3d.transforms import LevelFrame, kinect_sigma_z_m
 
 
 @dataclass

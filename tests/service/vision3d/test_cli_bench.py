@@ -8,8 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from wheelchair_perception.service.cli3d import locate_main
 
-from service.vision3d.cli import locate_main
 from tests.service.vision3d.scenes import box_scene
 
 K_JSON = {"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5, "width": 640, "height": 480,
@@ -116,8 +116,11 @@ def test_locate_cli_bad_input_exits_2(files, tmp_path: Path, capsys, break_it: s
 
 
 def test_bench_quick(tmp_path: Path) -> None:
-    pytest.importorskip("drivers.synthetic.render", reason="drivers.synthetic is not importable")
-    from service.vision3d.bench import main
+    pytest.importorskip(
+        "wheelchair_perception.drivers.synthetic.render",
+        reason="drivers.synthetic is not importable",
+    )
+    from wheelchair_perception.bench.vision3d import main
 
     out = tmp_path / "bench"
     md = tmp_path / "RESULTS.md"
@@ -139,9 +142,12 @@ def test_bench_quick(tmp_path: Path) -> None:
 
 
 def test_room_poses_and_summary() -> None:
-    pytest.importorskip("drivers.synthetic.render", reason="drivers.synthetic is not importable")
-    from drivers.synthetic import build_scene
-    from service.vision3d import bench_room
+    pytest.importorskip(
+        "wheelchair_perception.drivers.synthetic.render",
+        reason="drivers.synthetic is not importable",
+    )
+    from wheelchair_perception.bench import room3d as bench_room
+    from wheelchair_perception.drivers.synthetic import build_scene
 
     scene = build_scene("room")
     poses = bench_room.random_poses(scene, 10, seed=1)

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from service.vision3d.errors import BadInputError
-from service.vision3d.extraction import (
+from wheelchair_perception.service.vision3d.errors import BadInputError
+from wheelchair_perception.service.vision3d.extraction import (
     ExtractionConfig,
     extract_object,
     fit_floor_plane,
     quad_roi,
 )
-from service.vision3d.geometry import estimate_box
-from service.vision3d.transforms import LevelFrame
+from wheelchair_perception.service.vision3d.geometry import estimate_box
+from wheelchair_perception.service.vision3d.transforms import LevelFrame
+
 from tests.service.vision3d.scenes import Box, Scene, box_scene
 
 

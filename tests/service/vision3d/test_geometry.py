@@ -6,16 +6,16 @@ import math
 
 import numpy as np
 import pytest
-
-from service.vision3d.extraction import extract_object
-from service.vision3d.geometry import (
+from wheelchair_perception.service.vision3d.extraction import extract_object
+from wheelchair_perception.service.vision3d.geometry import (
     GeometryConfig,
     estimate_box,
     hidden_corner_cramer,
     rect_footprint,
     thesis_footprint,
 )
-from service.vision3d.transforms import wrap_yaw_deg
+from wheelchair_perception.service.vision3d.transforms import wrap_yaw_deg
+
 from tests.service.vision3d.scenes import box_scene
 
 
@@ -112,7 +112,7 @@ def test_box_on_floor(render, distance: float, yaw: float, noise: bool) -> None:
 
 
 def test_geometry_rejects_too_few_points() -> None:
-    from service.vision3d.errors import GeometryError
+    from wheelchair_perception.service.vision3d.errors import GeometryError
 
     with pytest.raises(GeometryError):
         estimate_box(np.zeros((5, 3)), config=GeometryConfig())

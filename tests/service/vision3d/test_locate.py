@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.frames import RgbdFrame
+from wheelchair_perception.service.vision3d.locate import (
+    FrameArrays,
+    locate,
+    locate_object,
+    prepare_frame,
+)
 
-from schemas.detections import Detection
-from schemas.frames import RgbdFrame
-from service.vision3d.locate import FrameArrays, locate, locate_object, prepare_frame
 from tests.service.vision3d.scenes import box_scene, desk_scene, door_scene
 
 THREE_D = ("center_m", "size_m", "yaw_deg", "distance_m", "corners_m", "base_position_m")

@@ -1,0 +1,1 @@
+"""What measures or demonstrates (benchmarks, demo, simulation); nothing imports it."""

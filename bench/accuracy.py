@@ -1,0 +1,158 @@
+"""Accuracy of a stream of DetectionSets against a synthetic recording's ground truth.
+
+Used by ``perception bench pipeline`` to check that the fast (tracked) service loses nothing
+against the slow mode (full recognition of every frame): both are scored frame by frame on the
+same recording with the same rules.
+
+Rules. A ground-truth object is *in view* when every box corner is in front of the camera, at
+least half of its pixels are visible and it is within ``MAX_RANGE_M``. A detection *matches* an
+in-view object of its label when its quadrilateral's centre falls inside the object's image
+box (clipped to the image); each object and each detection match at most once. Precision =
+matched / detections (every detection: one of a class that is not in the scene is false),
+recall = matched / in-view objects. On
+matched detections with a 3D box: centre error (3D distance, metres), size error (mean of the
+|length|, |width|, |height| errors), yaw error (modulo the box's symmetry) and distance error.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from wheelchair_perception.schemas.detections import DetectionSet
+
+from .vision3d import yaw_error_deg
+
+MAX_RANGE_M = 4.5
+MIN_VISIBLE = 0.5
+
+
+def load_truth(recording: Path) -> tuple[list[list[dict[str, Any]]], tuple[int, int]]:
+    """Per frame (in recording order) the ground-truth objects, and the image (width, height)."""
+    path = Path(recording) / "groundtruth.json"
+    try:
+        doc = json.loads(path.read_text())
+        intr = json.loads((Path(recording) / "intrinsics.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(
+            f"{recording}: no usable ground truth ({exc}); record it with "
+            "`perception capture synthetic --record`"
+        ) from exc
+    return [f["objects"] for f in doc["frames"]], (int(intr["width"]), int(intr["height"]))
+
+
+def in_view(obj: Mapping[str, Any]) -> bool:
+    """The object is in front of the camera, mostly visible, and in depth range."""
+    return (
+        bool(obj.get("in_front", True))
+        and float(obj.get("visible_fraction", 0.0)) >= MIN_VISIBLE
+        and float(obj.get("distance_m", np.inf)) <= MAX_RANGE_M
+    )
+
+
+def _clipped_box(corners: Any, size: tuple[int, int]) -> tuple[float, float, float, float]:
+    c = np.asarray(corners, np.float64).reshape(-1, 2)
+    w, h = size
+    return (
+        max(0.0, c[:, 0].min()),
+        max(0.0, c[:, 1].min()),
+        min(w - 1.0, c[:, 0].max()),
+        min(h - 1.0, c[:, 1].max()),
+    )
+
+
+def score_frame(
+    ds: DetectionSet, truth: list[dict[str, Any]], size: tuple[int, int]
+) -> tuple[int, int, int, list[tuple[int, dict[str, float]]]]:
+    """(detections, in-view objects, matches, per match (object id, its 3D errors))."""
+    gts = [o for o in truth if in_view(o)]
+    dets = list(ds.detections)
+    used: set[int] = set()
+    errors: list[tuple[int, dict[str, float]]] = []
+    matched = 0
+    for d in sorted(dets, key=lambda d: -d.score):
+        u, v = np.asarray(d.corners_px, np.float64).mean(axis=0)
+        for i, g in enumerate(gts):
+            if i in used or g["label"] != d.label:
+                continue
+            x0, y0, x1, y1 = _clipped_box(g["corners_px"], size)
+            if x0 <= u <= x1 and y0 <= v <= y1:
+                used.add(i)
+                matched += 1
+                if d.center_m is not None and d.size_m is not None:
+                    gt_size = np.asarray(g["size_lwh"], np.float64)
+                    est = np.asarray(d.size_m, np.float64)
+                    err = {
+                        "center_m": float(
+                            np.linalg.norm(np.asarray(d.center_m) - np.asarray(g["center_cam"]))
+                        ),
+                        "size_m": float(np.mean(np.abs(est - gt_size))),
+                    }
+                    if d.yaw_deg is not None:
+                        err["yaw_deg"] = yaw_error_deg(
+                            d.yaw_deg, float(g["yaw_deg"]), (gt_size[0], gt_size[1])
+                        )
+                    if d.distance_m is not None:
+                        err["distance_m"] = abs(d.distance_m - float(g["distance_m"]))
+                    errors.append((int(g.get("instance_id", i)), err))
+                break
+    return len(dets), len(gts), matched, errors
+
+
+def score_stream(
+    sets: Iterable[DetectionSet], truth: list[list[dict[str, Any]]], size: tuple[int, int]
+) -> dict[str, Any]:
+    """Precision, recall and 3D errors over a stream (frame ``seq`` ↦ truth[seq % len])."""
+    n_det = n_gt = n_match = frames = 0
+    errs: dict[str, list[float]] = {}
+    per_match: dict[str, dict[str, float]] = {}
+    for ds in sets:
+        d, g, m, e = score_frame(ds, truth[ds.seq % len(truth)], size)
+        n_det, n_gt, n_match, frames = n_det + d, n_gt + g, n_match + m, frames + 1
+        for obj, row in e:
+            per_match[f"{ds.seq % len(truth)}/{obj}"] = row
+            for k, v in row.items():
+                errs.setdefault(k, []).append(v)
+    out: dict[str, Any] = {
+        "frames": frames,
+        "detections": n_det,
+        "in_view": n_gt,
+        "matched": n_match,
+        "precision": n_match / n_det if n_det else None,
+        "recall": n_match / n_gt if n_gt else None,
+        "with_box": len(errs.get("center_m", [])),
+    }
+    for k, values in errs.items():
+        out[k] = {"mean": float(np.mean(values)), "median": float(np.median(values))}
+    out["_per_match"] = per_match  # frame/object → errors, for the paired comparison
+    return out
+
+
+def compare(slow: Mapping[str, Any], fast: Mapping[str, Any]) -> dict[str, Any]:
+    """Fast minus slow: points of precision/recall, millimetres of the mean 3D errors.
+
+    The 3D errors are compared twice: over each mode's own matches (``center_mm`` …), and over
+    the objects both modes matched in the same frames (``paired_center_mm`` …, with the count
+    ``paired``): a mode that finds more objects also finds harder ones, which moves its mean.
+    """
+    out: dict[str, Any] = {}
+    a, b = slow.get("_per_match", {}), fast.get("_per_match", {})
+    common = sorted(set(a) & set(b))
+    out["paired"] = len(common)
+    for k in ("center_m", "size_m", "distance_m"):
+        pairs = [(a[c][k], b[c][k]) for c in common if k in a[c] and k in b[c]]
+        if pairs:
+            d = np.mean([y - x for x, y in pairs])
+            out[f"paired_{k.removesuffix('_m')}_mm"] = 1000.0 * float(d)
+    for k in ("precision", "recall"):
+        if slow.get(k) is not None and fast.get(k) is not None:
+            out[f"{k}_points"] = 100.0 * (fast[k] - slow[k])
+    for k in ("center_m", "size_m", "distance_m"):
+        if k in slow and k in fast:
+            out[f"{k.removesuffix('_m')}_mm"] = 1000.0 * (fast[k]["mean"] - slow[k]["mean"])
+    if "yaw_deg" in slow and "yaw_deg" in fast:
+        out["yaw_deg"] = fast["yaw_deg"]["mean"] - slow["yaw_deg"]["mean"]
+    return out

@@ -1,0 +1,750 @@
+"""``perception bench pipeline``: stage costs, the thesis baseline, and the service end to end."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import itertools
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import DetectionSet, Metrics
+from wheelchair_perception.schemas.wire import decode
+
+log = logging.getLogger(__name__)
+
+# The thesis's 3D stage as written (§5.4.1) through Open3D, with the radius filter the GUIDE
+# measured as the thesis baseline (16 neighbours in 5 cm: 50 in 50 cm costs seconds a frame).
+THESIS_LOCATE: dict[str, Any] = {
+    "extraction": {
+        "method": "open3d",
+        "passthrough_max_m": 4.0,
+        "selection": "largest",
+        "nb_points": 16,
+        "radius": 0.05,
+    }
+}
+STAGE_ORDER = (
+    "2d.features",
+    "2d.quantization",
+    "2d.svm",
+    "2d.matching",
+    "2d.homography",
+    "3d.prepare",
+    "3d.objects",
+    "total",
+)
+
+
+def _single_thread() -> None:
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    cv2.setNumThreads(1)
+    threadpool_limits(1)
+    try:
+        import open3d as o3d
+
+        o3d.utility.set_max_threads(1)
+    except Exception:
+        pass
+
+
+def stage_costs(
+    model: Path, recording: Path, frames: int, locate: dict[str, Any] | None = None, every: int = 1
+) -> dict[str, Any]:
+    """Per-stage time of the pure pipeline, one frame at a time, one thread."""
+    from tqdm import tqdm
+    from wheelchair_perception.drivers.replay import ReplaySource
+    from wheelchair_perception.service.pipeline import Pipeline, PipelineConfig
+
+    pipeline = Pipeline.from_model(model, PipelineConfig(locate=locate or {}))
+    per_stage: dict[str, list[float]] = {}
+    n_objects: list[int] = []
+    wall: list[float] = []
+    with ReplaySource(recording, realtime=False) as src:
+        all_frames = [f for i, f in zip(range(frames * every), src, strict=False) if i % every == 0]
+    for f in tqdm(all_frames, desc="pipeline stages", leave=False):
+        t = time.perf_counter()
+        ds = pipeline.process(f)
+        wall.append((time.perf_counter() - t) * 1e3)
+        n_objects.append(len(ds.detections))
+        for k, v in ds.timings_ms.items():
+            per_stage.setdefault(k, []).append(v)
+    table = {
+        k: {
+            "mean_ms": float(np.mean(v)),
+            "p50_ms": float(np.percentile(v, 50)),
+            "p95_ms": float(np.percentile(v, 95)),
+        }
+        for k, v in per_stage.items()
+    }
+    return {
+        "frames": len(wall),
+        "objects_per_frame": float(np.mean(n_objects)),
+        "frame_ms": {
+            "mean": float(np.mean(wall)),
+            "p50": float(np.percentile(wall, 50)),
+            "p95": float(np.percentile(wall, 95)),
+        },
+        "fps_one_core": 1000.0 / float(np.mean(wall)),
+        "stages": table,
+    }
+
+
+def end_to_end(
+    model: Path,
+    recording: Path,
+    duration_s: float,
+    rate_hz: float | None,
+    workers: int,
+    mode: str = "auto",
+    warmup_s: float = 3.0,
+    serve_config: Path | None = None,
+) -> dict[str, Any]:
+    """Replay → ``perception serve`` → this process's subscriber, all real processes.
+
+    The subscriber keeps every DetectionSet of the measured window (for the accuracy check)
+    and the latency capture → reception; RSS of the service (all its processes) is sampled
+    every second.
+    """
+    import subprocess
+    import sys
+
+    import zenoh
+    from wheelchair_perception.plumbing.bus import zenoh_config
+
+    from .demo import free_port
+
+    # Frames go capture → serve directly (serve listens on its own endpoint); this process
+    # only receives what a subscriber receives, so it routes no frames.
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    serve_ep = f"tcp/127.0.0.1:{free_port()}"
+    session = zenoh.open(zenoh_config(listen=[hub]))
+    lat: list[float] = []
+    sets: list[DetectionSet] = []
+    metrics: list[Metrics] = []
+    lock = threading.Lock()
+
+    def on_sets(sample: Any) -> None:
+        ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
+        now = time.time_ns()
+        with lock:
+            lat.append((now - ds.stamp_ns) / 1e6)
+            sets.append(ds)
+
+    def on_metrics(sample: Any) -> None:
+        with lock:
+            metrics.append(decode(bytes(sample.payload.to_bytes()), Metrics))
+
+    subs = [
+        session.declare_subscriber(keys.detections(), on_sets),
+        session.declare_subscriber(keys.metrics(), on_metrics),
+    ]
+    exe = [sys.executable, "-m", "wheelchair_perception.cli"]
+    common = ["--log-level", "WARNING"]
+    serve = subprocess.Popen(
+        [
+            *exe,
+            "serve",
+            "--model",
+            str(model),
+            "--workers",
+            str(workers),
+            "--pipeline-mode",
+            mode,
+            *(["--config", str(serve_config)] if serve_config else []),
+            "--max-age-ms",
+            "1000",
+            "--connect",
+            hub,
+            "--listen",
+            serve_ep,
+            *common,
+        ]
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            names = {
+                str(r.ok.key_expr).rsplit("/", 1)[-1]
+                for r in session.liveliness().get(keys.alive(), timeout=0.5)
+                if r.ok
+            }
+            if {f"serve-worker-{i}" for i in range(workers)} <= names:
+                break
+        rate = ["--rate", str(rate_hz)] if rate_hz else ["--fast"]
+        capture = subprocess.Popen(
+            [
+                *exe,
+                "capture",
+                "replay",
+                str(recording),
+                *rate,
+                "--loop",
+                "--preload",  # decoded once: the capture then costs what a camera driver does
+                "--connect",
+                serve_ep,
+                *common,
+            ]
+        )
+        first = time.monotonic() + 180
+        while time.monotonic() < first and not sets and capture.poll() is None:
+            time.sleep(0.2)  # preloading the recording (about 12 ms a frame)
+        if not sets:
+            raise RuntimeError("no DetectionSet arrived: the capture or the service failed")
+        time.sleep(warmup_s)  # warm-up: first frames, first recognitions, caches
+        with lock:
+            lat.clear()
+            sets.clear()
+            m0 = metrics[-1] if metrics else None
+        cpu0 = _cpu_seconds(serve.pid)
+        cap0 = _cpu_seconds(capture.pid)
+        per0 = _cpu_by_process(serve.pid)
+        t0 = time.monotonic()
+        rss: list[float] = []
+        pss: list[float] = []
+        while time.monotonic() - t0 < duration_s:
+            time.sleep(1.0)
+            r, q = _memory_mb(serve.pid)
+            rss.append(r)
+            pss.append(q)
+        elapsed = time.monotonic() - t0
+        cpu = (_cpu_seconds(serve.pid) - cpu0) / elapsed * 100.0
+        cpu_capture = (_cpu_seconds(capture.pid) - cap0) / elapsed * 100.0
+        per1 = _cpu_by_process(serve.pid)
+        cpu_by = {name: (per1[name] - per0.get(name, 0.0)) / elapsed * 100.0 for name in per1}
+        with lock:
+            m1 = metrics[-1] if metrics else None
+            latency = list(lat)
+            window = list(sets)
+        capture.send_signal(signal.SIGINT)
+        capture.wait(timeout=15)
+    finally:
+        serve.send_signal(signal.SIGINT)
+        try:
+            serve.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            serve.kill()
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    if m0 is None or m1 is None:
+        raise RuntimeError("the service published no metrics")
+    frames_in = m1.frames_in - m0.frames_in
+    frames_out = m1.frames_out - m0.frames_out
+    arr = np.asarray(latency or [np.nan])
+    seqs = [ds.seq for ds in window]
+    n_obj = np.bincount([min(len(ds.detections), 4) for ds in window], minlength=5)
+    k = max(1, len(rss) // 6)
+    return {
+        "rate_hz": rate_hz,
+        "workers": workers,
+        "mode": mode,
+        "duration_s": elapsed,
+        "fps_in": frames_in / elapsed,
+        "fps_out": frames_out / elapsed,
+        "dropped": m1.dropped - m0.dropped,
+        "stale": m1.stale - m0.stale,
+        "received_sets": len(window),
+        "seq_gaps": int(sum(1 for a, b in itertools.pairwise(seqs) if b != a + 1)),
+        "out_of_order": int(sum(1 for a, b in itertools.pairwise(seqs) if b <= a)),
+        "latency_ms": {
+            "p50": float(np.nanpercentile(arr, 50)),
+            "p95": float(np.nanpercentile(arr, 95)),
+            "p99": float(np.nanpercentile(arr, 99)),
+            "max": float(np.nanmax(arr)),
+        },
+        "detections_per_frame": {str(i): int(c) for i, c in enumerate(n_obj) if c},
+        "cpu_percent": cpu,
+        "cpu_percent_capture": cpu_capture,
+        "cpu_percent_by_process": cpu_by,
+        "rss_mb_peak": max(rss) if rss else float("nan"),
+        "rss_mb_first": float(np.mean(rss[:k])) if rss else float("nan"),
+        "rss_mb_last": float(np.mean(rss[-k:])) if rss else float("nan"),
+        # PSS: each process's private memory plus its share of what it shares (the libraries
+        # every worker maps): the sum is what the daemon uses; the RSS sum counts shared
+        # pages once per process.
+        "pss_mb_peak": max(pss) if pss else float("nan"),
+        "pss_mb_first": float(np.mean(pss[:k])) if pss else float("nan"),
+        "pss_mb_last": float(np.mean(pss[-k:])) if pss else float("nan"),
+        "errors": m1.errors,
+        "service_stages": {k: v.model_dump() for k, v in sorted(m1.stages.items())},
+        "_sets": window,
+        "_latency": latency,
+    }
+
+
+def tracked_stage_costs(
+    model: Path, recording: Path, frames: int, recognize_every: int = 6
+) -> dict[str, Any]:
+    """Per-stage time of the tracked per-frame path, one core (recognition not timed).
+
+    The recognition of frame k is handed over before frame k + recognize_every, as the
+    recognizer process does in the service (there it runs on the other core).
+    """
+    from wheelchair_perception.drivers.replay import ReplaySource
+    from wheelchair_perception.service.pipeline import Pipeline, TrackedPipeline
+
+    pipeline = Pipeline.from_model(model)
+    tracked = TrackedPipeline(Pipeline(None, pipeline.config))
+    per_stage: dict[str, list[float]] = {}
+    wall: list[float] = []
+    n_objects: list[int] = []
+    pending: list[tuple[int, tuple[int, list[Any]]]] = []
+    with ReplaySource(recording, realtime=False) as src:
+        for i, f in zip(range(frames), src, strict=False):
+            while pending and pending[0][0] <= i:
+                _, (seq, dets) = pending.pop(0)
+                tracked.recognized(seq, dets)
+            if i % recognize_every == 0:
+                pending.append((i + recognize_every, (f.seq, pipeline.detect_2d(f, {}))))
+            t = time.perf_counter()
+            ds = tracked.process(f)
+            wall.append((time.perf_counter() - t) * 1e3)
+            n_objects.append(len(ds.detections))
+            for key, v in ds.timings_ms.items():
+                per_stage.setdefault(key, []).append(v)
+    skip = min(recognize_every, len(wall) - 1)  # before the first recognition: nothing
+    return {
+        "frames": len(wall) - skip,
+        "recognize_every": recognize_every,
+        "objects_per_frame": float(np.mean(n_objects[skip:])),
+        "frame_ms": {
+            "mean": float(np.mean(wall[skip:])),
+            "p50": float(np.percentile(wall[skip:], 50)),
+            "p95": float(np.percentile(wall[skip:], 95)),
+        },
+        "stages": {
+            key: {
+                "mean_ms": float(np.mean(v[skip:])),
+                "p50_ms": float(np.percentile(v[skip:], 50)),
+                "p95_ms": float(np.percentile(v[skip:], 95)),
+            }
+            for key, v in per_stage.items()
+            if len(v) > skip
+        },
+    }
+
+
+def slow_mode_sets(model: Path, recording: Path, seqs: list[int]) -> list[DetectionSet]:
+    """The full pipeline on the given frames of a recording (the slow-mode reference)."""
+    from tqdm import tqdm
+    from wheelchair_perception.drivers.replay import ReplaySource
+    from wheelchair_perception.service.pipeline import Pipeline
+
+    pipeline = Pipeline.from_model(model)
+    wanted = set(seqs)
+    out: list[DetectionSet] = []
+    with ReplaySource(recording, realtime=False) as src:
+        frames = [f for i, f in zip(range(max(seqs) + 1), src, strict=False) if i in wanted]
+    for f in tqdm(frames, desc="slow mode (full pipeline, every frame)", leave=False):
+        out.append(pipeline.process(f))
+    return out
+
+
+def bench_recording(frames: int = 900) -> Path:
+    """The room tour with ground truth (``groundtruth.json``), rendered once and cached."""
+    from wheelchair_perception.drivers.synthetic import write_recording
+
+    from .demo import cache_dir
+
+    out = cache_dir() / "recordings" / f"bench-room_tour-{frames}-seed0"
+    if not (out / "groundtruth.json").exists():
+        print(f"rendering the benchmark recording into {out} (first use only) …", flush=True)
+        write_recording(out, "room", "room_tour", seed=0, frames=frames, overwrite=True)
+    return out
+
+
+def _procs(pid: int) -> list[Any]:
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        return [p, *p.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _cpu_seconds(pid: int) -> float:
+    total = 0.0
+    for p in _procs(pid):
+        try:
+            t = p.cpu_times()
+            total += t.user + t.system
+        except Exception:
+            pass
+    return total
+
+
+def _cpu_by_process(pid: int) -> dict[str, float]:
+    """CPU seconds of the service's parent, each worker (in spawn order) and their helpers."""
+    out: dict[str, float] = {}
+    procs = _procs(pid)
+    if not procs:
+        return out
+    spawned = [p for p in procs[1:] if "spawn_main" in " ".join(_cmdline(p))]
+    workers = sorted((p for p in spawned if p.ppid() == pid), key=lambda p: p.pid)
+    named = [("serve", procs[0]), *((f"worker-{i}", w) for i, w in enumerate(workers))]
+    for i, w in enumerate(workers):
+        helpers = sorted((h for h in spawned if h.ppid() == w.pid), key=lambda p: p.pid)
+        named += [(f"worker-{i}-helper-{j}", h) for j, h in enumerate(helpers)]
+    for name, p in named:
+        with contextlib.suppress(Exception):
+            t = p.cpu_times()
+            out[name] = t.user + t.system
+    return out
+
+
+def _cmdline(p: Any) -> list[str]:
+    try:
+        return list(p.cmdline())
+    except Exception:
+        return []
+
+
+def _memory_mb(pid: int) -> tuple[float, float]:
+    """RSS and PSS of a process and its descendants, summed, MiB (one smaps read each)."""
+    rss = pss = 0.0
+    for p in _procs(pid):
+        with contextlib.suppress(Exception):
+            m = p.memory_full_info()
+            rss, pss = rss + m.rss / 2**20, pss + m.pss / 2**20
+    return rss, pss
+
+
+def _without_raw(run: dict[str, Any]) -> dict[str, Any]:
+    """An end-to-end run without its raw per-frame arrays (the ``_`` keys)."""
+    return {k: v for k, v in run.items() if not k.startswith("_")}
+
+
+def plot(results: dict[str, Any], out: Path) -> None:
+    """Where one frame's time goes: the thesis baseline, the full pipeline, the tracked path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    names = [s for s in (*STAGE_ORDER, "2d.track") if s != "total"]
+    rows = [
+        ("thesis_baseline", "thesis baseline"),
+        ("ours", "ours, full (every frame)"),
+        ("tracked", "ours, tracked (per frame)"),
+    ]
+    rows = [(k, lab) for k, lab in rows if k in results]
+    for row, (key, _) in enumerate(rows):
+        stages = results[key]["stages"]
+        left = 0.0
+        for i, s in enumerate(names):
+            w = stages.get(s, {}).get("mean_ms", 0.0)
+            ax.barh(row, w, left=left, color=plt.cm.tab10(i % 10), label=s if row == 0 else None)
+            left += w
+        ax.text(left + 5, row, f"{left:.0f} ms", va="center", fontsize=8)
+    ax.set_yticks(range(len(rows)), [lab for _, lab in rows])
+    ax.set_xlabel("mean time per frame, ms (one core)")
+    ax.axvline(1000 / 30, color="k", lw=0.8, ls="--")
+    ax.text(1000 / 30, len(rows) - 0.5, " 33 ms (30 Hz)", fontsize=8)
+    ax.set_xlim(0, max(ax.get_xlim()[1], 1.0) * 1.1)
+    ax.legend(ncol=5, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def plot_latency(results: dict[str, Any], out: Path) -> None:
+    """Capture-to-detection latency, one curve per end-to-end run (CDF)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, run in results.get("e2e_30hz", {}).items():
+        lat = np.sort(np.asarray(run.get("_latency", []), float))
+        if lat.size:
+            ax.plot(lat, np.linspace(0, 1, lat.size), label=f"30 Hz, {name} classes")
+    ax.axvline(100, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("capture → subscriber latency, ms")
+    ax.set_ylabel("fraction of frames")
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
+def accuracy(
+    model: Path, recording: Path, window: list[DetectionSet], max_frames: int
+) -> dict[str, Any] | None:
+    """Slow mode (full pipeline on every frame) against the service's stream, same frames."""
+    from .accuracy import compare, load_truth, score_stream
+
+    if not (recording / "groundtruth.json").exists():
+        return None
+    truth, size = load_truth(recording)
+    n = len(truth)
+    by_frame: dict[int, list[DetectionSet]] = {}
+    for ds in window:
+        by_frame.setdefault(ds.seq % n, []).append(ds)
+    frames = sorted(by_frame)
+    step = max(1, len(frames) // max_frames)
+    chosen = frames[::step][:max_frames]
+    slow = slow_mode_sets(model, recording, chosen)
+    fast = [ds for f in chosen for ds in by_frame[f]]
+    s, f = score_stream(slow, truth, size), score_stream(fast, truth, size)
+    diff = compare(s, f)
+    for x in (s, f):
+        x.pop("_per_match", None)
+    return {"frames": len(chosen), "slow": s, "fast": f, "fast_minus_slow": diff}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the pipeline benchmark; writes DIR/pipeline.json and the PNG plots."""
+    from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging
+
+    from .models import bench_model
+
+    ap = argparse.ArgumentParser(prog="perception bench pipeline", description=__doc__)
+    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument(
+        "--model", type=Path, help="one 2D model for every run (default: 1, 5, 10 classes)"
+    )
+    ap.add_argument(
+        "--recording",
+        type=Path,
+        help="recording (default: the room tour with ground truth, 900 frames, cached)",
+    )
+    ap.add_argument("--classes", default="1,5,10", help="class counts of the 30 Hz runs")
+    ap.add_argument("--frames", type=int, default=60, help="frames for the stage costs")
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds per end-to-end run")
+    ap.add_argument("--accuracy-frames", type=int, default=300, help="slow-mode frames")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--pipeline-mode", default="auto", choices=("auto", "tracked", "full"), help="serve mode"
+    )
+    ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
+    add_log_arg(ap)
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+
+    counts = [int(c) for c in args.classes.split(",") if c.strip()]
+    if args.quick:
+        counts = counts[-1:]
+    models = {str(n): args.model or bench_model(n) for n in counts}
+    target = str(counts[-1])  # the largest class count: the figures the targets are about
+    recording = args.recording or bench_recording()
+    frames, duration = (6, 4.0) if args.quick else (args.frames, args.duration)
+    acc_frames = 6 if args.quick else args.accuracy_frames
+    args.out.mkdir(parents=True, exist_ok=True)
+    _single_thread()
+    results: dict[str, Any] = {"machine": _machine(), "classes": counts}
+    print(f"stage costs (ours, full pipeline, {target} classes) …", flush=True)
+    results["ours"] = stage_costs(models[target], recording, frames)
+    print("stage costs (ours, tracked per-frame path) …", flush=True)
+    results["tracked"] = tracked_stage_costs(models[target], recording, frames)
+    print("stage costs (thesis baseline: Open3D 3D path, thesis parameters) …", flush=True)
+    results["thesis_baseline"] = stage_costs(models[target], recording, frames, THESIS_LOCATE)
+    results["e2e_30hz"] = {}
+    windows: dict[str, list[DetectionSet]] = {}
+    for n in counts:
+        print(f"end to end at 30 Hz, {n} classes, {duration:.0f} s …", flush=True)
+        run = end_to_end(
+            models[str(n)], recording, duration, 30.0, args.workers, args.pipeline_mode
+        )
+        windows[str(n)] = run.pop("_sets")
+        results["e2e_30hz"][str(n)] = run
+    print(f"end to end, as fast as possible, {target} classes …", flush=True)
+    fast = end_to_end(models[target], recording, duration, None, args.workers, args.pipeline_mode)
+    results["e2e_fast"] = _without_raw(fast)
+    base_fps = results["thesis_baseline"]["fps_one_core"]
+    results["capacity_ratio_vs_thesis"] = results["e2e_fast"]["fps_out"] / base_fps
+    print(f"accuracy: slow mode on up to {acc_frames} frames vs the 30 Hz stream …", flush=True)
+    results["accuracy"] = {
+        n: accuracy(models[n], recording, windows[n], acc_frames) for n in (target,)
+    }
+    results["machine"]["load_avg_at_end"] = list(os.getloadavg())
+    results["targets"] = targets(results)
+    (args.out / "pipeline.json").write_text(json.dumps(_public(results), indent=2))
+    plot(results, args.out / "pipeline_stages.png")
+    plot_latency(results, args.out / "pipeline_latency.png")
+    print(report(results))
+    return 0
+
+
+def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """The performance issue's targets, each with the measured figure and whether it is met."""
+    n = str(r["classes"][-1])
+    run = r["e2e_30hz"][n]
+    acc = (r.get("accuracy") or {}).get(n) or {}
+    d = acc.get("fast_minus_slow", {})
+    growth = run["pss_mb_last"] - run["pss_mb_first"]
+    rows = [
+        (
+            f"30 Hz, {n} classes: every frame processed (dropped + stale, or gaps in seq)",
+            max(run["dropped"] + run["stale"], run["seq_gaps"]),
+            "frames lost",
+            lambda v: v == 0,
+        ),
+        (
+            "p95 capture → detection latency ≤ 100 ms",
+            run["latency_ms"]["p95"],
+            "ms",
+            lambda v: v <= 100,
+        ),
+        (
+            "capacity ≥ 10× the sequential thesis baseline",
+            r["capacity_ratio_vs_thesis"],
+            "×",
+            lambda v: v >= 10,
+        ),
+        (
+            "daemon memory ≤ 1.5 GB (PSS, all processes)",
+            run["pss_mb_peak"],
+            "MB",
+            lambda v: v <= 1536,
+        ),
+        (
+            "daemon memory ≤ 1.5 GB (RSS summed over processes)",
+            run["rss_mb_peak"],
+            "MB",
+            lambda v: v <= 1536,
+        ),
+        ("no memory growth over the run (PSS last − first)", growth, "MB", lambda v: v <= 20),
+    ]
+    if d:
+        rows += [
+            (
+                "precision not below slow mode by > 2 points",
+                d.get("precision_points"),
+                "points",
+                lambda v: v is not None and v >= -2,
+            ),
+            (
+                "recall not below slow mode by > 2 points",
+                d.get("recall_points"),
+                "points",
+                lambda v: v is not None and v >= -2,
+            ),
+            (
+                "3D centre error within 5 mm of slow mode (same objects)",
+                d.get("paired_center_mm"),
+                "mm",
+                lambda v: v is not None and v <= 5,
+            ),
+            (
+                "3D size error within 5 mm of slow mode (same objects)",
+                d.get("paired_size_mm"),
+                "mm",
+                lambda v: v is not None and v <= 5,
+            ),
+        ]
+    return [{"target": t, "measured": v, "unit": u, "met": bool(ok(v))} for t, v, u, ok in rows]
+
+
+def _public(results: dict[str, Any]) -> dict[str, Any]:
+    """The results without the raw per-frame arrays."""
+    out = dict(results)
+    out["e2e_30hz"] = {n: _without_raw(run) for n, run in results["e2e_30hz"].items()}
+    return out
+
+
+def _machine() -> dict[str, Any]:
+    import platform
+
+    load = list(os.getloadavg())
+    return {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "load_avg_1m": load[0],
+        "load_avg_at_start": load,
+    }
+
+
+def report(r: dict[str, Any]) -> str:
+    """The figures as Markdown tables, with the targets."""
+    lines = [
+        "| stage | full mean ms | full p95 ms | tracked mean ms | tracked p95 ms "
+        "| thesis baseline mean ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in (*STAGE_ORDER[:-1], "2d.track", "total"):
+        a = r["ours"]["stages"].get(s)
+        t = r.get("tracked", {}).get("stages", {}).get(s)
+        b = r["thesis_baseline"]["stages"].get(s)
+        if a is None and t is None:
+            continue
+
+        def cell(x: dict[str, float] | None, key: str) -> str:
+            return f"{x[key]:.1f}" if x else "–"
+
+        lines.append(
+            f"| {s} | {cell(a, 'mean_ms')} | {cell(a, 'p95_ms')} | {cell(t, 'mean_ms')} | "
+            f"{cell(t, 'p95_ms')} | {cell(b, 'mean_ms')} |"
+        )
+    lines += [
+        "",
+        "| end to end | classes | fps in | fps out | dropped | stale | p50 ms | p95 ms | p99 ms "
+        "| CPU % service | CPU % capture | RSS MB first → last (peak) | PSS MB first → last "
+        "(peak) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    runs = [("30 Hz replay", n, x) for n, x in r["e2e_30hz"].items()]
+    runs.append(("as fast as possible", str(r["classes"][-1]), r["e2e_fast"]))
+    for name, n, x in runs:
+        lines.append(
+            f"| {name} | {n} | {x['fps_in']:.1f} | {x['fps_out']:.1f} | {x['dropped']} | "
+            f"{x['stale']} | {x['latency_ms']['p50']:.0f} | {x['latency_ms']['p95']:.0f} | "
+            f"{x['latency_ms']['p99']:.0f} | {x['cpu_percent']:.0f} | "
+            f"{x.get('cpu_percent_capture', float('nan')):.0f} | "
+            f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) | "
+            f"{x['pss_mb_first']:.0f} → {x['pss_mb_last']:.0f} ({x['pss_mb_peak']:.0f}) |"
+        )
+    lines.append(
+        f"\ncapacity vs the sequential thesis baseline "
+        f"({r['thesis_baseline']['fps_one_core']:.2f} fps): "
+        f"{r['capacity_ratio_vs_thesis']:.1f}× (load average at start "
+        f"{r['machine']['load_avg_1m']:.1f})"
+    )
+    for n, acc in r.get("accuracy", {}).items():
+        if acc is None:
+            lines.append("\naccuracy: the recording has no ground truth")
+            continue
+        sl, fa, d = acc["slow"], acc["fast"], acc["fast_minus_slow"]
+
+        def fig(x: dict[str, Any], k: str, scale: float = 1.0) -> str:
+            v = x.get(k)
+            if v is None:
+                return "–"
+            return f"{v['mean'] * scale:.1f}" if isinstance(v, dict) else f"{v:.3f}"
+
+        lines += [
+            "",
+            f"accuracy against ground truth, {n} classes, {acc['frames']} frames:",
+            "",
+            "| mode | precision | recall | centre mm | size mm | distance mm | yaw ° |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, x in (("slow (full, every frame)", sl), ("service at 30 Hz", fa)):
+            lines.append(
+                f"| {name} | {fig(x, 'precision')} | {fig(x, 'recall')} | "
+                f"{fig(x, 'center_m', 1e3)} | {fig(x, 'size_m', 1e3)} | "
+                f"{fig(x, 'distance_m', 1e3)} | {fig(x, 'yaw_deg')} |"
+            )
+        lines.append("\nservice minus slow: " + ", ".join(f"{k} {v:+.1f}" for k, v in d.items()))
+    if r.get("targets"):
+        lines += ["", "| target | measured | met |", "|---|---|---|"]
+        for t in r["targets"]:
+            v = t["measured"]
+            shown = "–" if v is None else f"{v:.1f} {t['unit']}"
+            lines.append(f"| {t['target']} | {shown} | {'yes' if t['met'] else 'NO'} |")
+    return "\n".join(lines)

@@ -1,0 +1,356 @@
+"""Detections from the real service: render at the chair's pose, `perception serve` over Zenoh."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from wheelchair_perception.clients.controller.geometry import Pose2
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.wire import WireError, decode, encode
+
+from .sim_world import SimCamera, SimWorld
+
+log = logging.getLogger(__name__)
+
+TRACK_TTL_GAP_S = 2.0
+"""Virtual time between two trials: more than the service tracker's 1.5 s time-to-live, so a
+new trial's first frame never inherits the previous trial's smoothed boxes."""
+CLOCK_LEAD_NS = 86_400 * 10**9
+"""How far ahead of the wall clock the frames' virtual clock starts (one day)."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def render_scene(world: SimWorld) -> Any:
+    """The drivers.synthetic Scene that looks like `world`.
+
+    `build_world` models a door as an open doorway (its jambs only; the builder's leaf, closed
+    by default, is left out): the rendered scene drops the leaf's triangles too, so what the
+    camera sees and what the chair can collide with are the same geometry. Desk and bed scenes
+    are rendered as built (the world is sliced from their meshes).
+
+    Args:
+        world: a SimWorld built by `world_for` (world.scene is its Scene).
+
+    Returns:
+        The Scene to render.
+    """
+    from wheelchair_perception.drivers.synthetic.scene import Mesh
+
+    scene = world.scene
+    objects = []
+    for obj in scene.objects:
+        if obj.label != "door":
+            objects.append(obj)
+            continue
+        box = obj.box
+        opening = float(obj.affordance["opening_width_m"])
+        height = float(obj.affordance["opening_height_m"])
+        c = np.asarray(box.center_m[:2], dtype=np.float64)
+        a = np.array([math.cos(box.yaw_rad), math.sin(box.yaw_rad)])
+        m = obj.mesh
+        tri = m.vertices[m.triangles]  # (T, 3, 3)
+        along = (tri[..., :2] - c) @ a
+        # The closed leaf (the scene's default, the only one build_world models): every corner
+        # between the jambs and under the head's underside (the leaf stops 4 mm below it).
+        leaf = np.all(np.abs(along) <= opening / 2 + 1e-6, axis=1) & np.all(
+            tri[..., 2] <= height - 0.002, axis=1
+        )
+        if int(leaf.sum()) != 12:  # one cuboid: 6 faces x 2 triangles
+            raise ValueError(f"door leaf: {int(leaf.sum())} triangles found, expected 12")
+        keep = ~leaf
+        face = m.face_ids()[keep]
+        _, face = np.unique(face, return_inverse=True)
+        frame = Mesh(
+            m.vertices,
+            m.triangles[keep],
+            m.uvs[keep],
+            m.material[keep],
+            m.texel_density[keep],
+            face.astype(np.int32),
+        )
+        aff = dict(obj.affordance, leaf_open_deg=90.0, passage_width_m=opening)
+        objects.append(dataclasses.replace(obj, mesh=frame, affordance=aff))
+        log.debug("event=door_leaf_removed triangles=%d", int(leaf.sum()))
+    return dataclasses.replace(scene, objects=objects)
+
+
+class ServiceLink:
+    """A `perception serve` child process and the sim's own Zenoh session (the loopback hub).
+
+    Lockstep: `request` publishes one RgbdFrame and waits for the DetectionSet of that seq, so
+    the simulated chair never outruns the service and results do not depend on machine speed.
+
+    Args:
+        model: 2D model directory for `perception serve --model`.
+        log_path: where the service's output goes.
+        workers: service worker processes (lockstep keeps one frame in flight: one does).
+        robot: robot id (key prefix).
+        ready_timeout_s: how long to wait for the service's liveliness.
+        serve_args: extra `perception serve` options (e.g. a config file).
+    """
+
+    def __init__(
+        self,
+        model: Path,
+        log_path: Path,
+        workers: int = 1,
+        robot: str = keys.DEFAULT_ROBOT,
+        ready_timeout_s: float = 120.0,
+        serve_args: list[str] | None = None,
+    ) -> None:
+        import zenoh
+        from wheelchair_perception.plumbing.bus import zenoh_config
+
+        self.robot = robot
+        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        zenoh.init_log_from_env_or("error")
+        self.session = zenoh.open(zenoh_config(listen=[self.endpoint]))
+        self._cond = threading.Condition()
+        self._results: dict[int, DetectionSet] = {}
+        self._waiting: int | None = None
+        self.bad = 0
+        self.late = 0
+        self._alive: set[str] = set()
+        self._sub = self.session.declare_subscriber(keys.detections(robot), self._on_set)
+        self._alive_sub = self.session.liveliness().declare_subscriber(
+            keys.alive(robot), self._on_alive, history=True
+        )
+        self._pub = self.session.declare_publisher(keys.camera_rgbd(robot))
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(log_path, "wb")  # noqa: SIM115 - closed in close()
+        cmd = [
+            sys.executable,
+            "-m",
+            "wheelchair_perception.cli",
+            "serve",
+            "--model",
+            str(model),
+            "--workers",
+            str(workers),
+            "--robot",
+            robot,
+            "--connect",
+            self.endpoint,
+            # Every frame through the whole pipeline: the tracked mode recognizes only when a
+            # worker is free, which would make the results depend on machine speed.
+            "--pipeline-mode",
+            "full",
+            # The frames' virtual clock runs a day ahead of the wall clock (CLOCK_LEAD_NS):
+            # serve refuses frames stamped ahead of its clock beyond this tolerance.
+            "--future-tolerance-s",
+            str(2 * CLOCK_LEAD_NS // 10**9),
+            "--log-level",
+            "WARNING",
+            *(serve_args or []),
+        ]
+        self.proc = subprocess.Popen(
+            cmd,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        need = {"serve", *(f"serve-worker-{i}" for i in range(workers))}
+        deadline = time.monotonic() + ready_timeout_s
+        try:
+            while True:
+                with self._cond:
+                    if need <= self._alive:
+                        break
+                if self.proc.poll() is not None:
+                    raise RuntimeError(
+                        f"perception serve exited with {self.proc.returncode}; see {log_path}"
+                    )
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"perception serve not ready in {ready_timeout_s:.0f} s")
+                time.sleep(0.2)
+        except BaseException:
+            self.close()
+            raise
+        log.info("event=service_ready endpoint=%s workers=%d", self.endpoint, workers)
+
+    def _on_alive(self, sample: Any) -> None:
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
+
+    def _on_set(self, sample: Any) -> None:
+        try:
+            ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
+        except WireError:
+            with self._cond:
+                self.bad += 1
+            return
+        with self._cond:
+            if ds.seq == self._waiting:
+                self._results[ds.seq] = ds
+                self._cond.notify_all()
+            else:
+                self.late += 1  # a set for a frame we stopped waiting for
+
+    def request(self, frame: Any, timeout_s: float) -> DetectionSet | None:
+        """Publish `frame` and wait for its DetectionSet (None after timeout_s)."""
+        with self._cond:
+            self._waiting = frame.seq
+        self._pub.put(encode(frame))
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while frame.seq not in self._results:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    self._waiting = None
+                    return None
+                self._cond.wait(left)
+            self._waiting = None
+            return self._results.pop(frame.seq)
+
+    def close(self) -> None:
+        """Stop the service (SIGINT, then kill) and close the session."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        for s in (self._sub, self._alive_sub, self._pub):
+            try:
+                s.undeclare()
+            except Exception:
+                log.debug("event=undeclare_failed")
+        self.session.close()
+        self._log.close()
+
+    def __enter__(self) -> ServiceLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ServiceDetections:
+    """A DetectionSource backed by the real perception service.
+
+    Each `detect` renders the RGB-D frame at the chair's pose with the synthetic driver (the
+    camera mount of `camera`, Kinect v1 noise) and sends it through `link`; a DetectionSet that
+    does not come back within `timeout_s` counts as a missed frame (an empty set).
+
+    The frames carry a virtual clock that advances with simulated time (and TRACK_TTL_GAP_S
+    between trials): the service's tracker (association gates, smoothing, time-to-live) then
+    sees the simulated 0.2 s between frames however long a frame took, so the results do not
+    depend on machine speed. The clock starts a day ahead of the wall clock and, the sim
+    running slower than real time, stays ahead: the service's max-age check and its wall-clock
+    track expiry never fire. The set handed to the controller carries the simulated stamp.
+
+    Args:
+        link: the running service.
+        camera: camera geometry (its mount is the renderer's).
+        timeout_s: lockstep timeout per frame, seconds.
+    """
+
+    def __init__(self, link: ServiceLink, camera: SimCamera | None = None, timeout_s: float = 10.0):
+        self.link = link
+        self.camera = camera or SimCamera()
+        self.timeout_s = timeout_s
+        self.world: SimWorld | None = None
+        self._renderer: Any = None
+        self._scene_id: int | None = None
+        self._seed = 0
+        self._frame = 0
+        self._wire_seq = 0
+        self._clock_ns = time.time_ns() + CLOCK_LEAD_NS
+        self._last_sim_ns: int | None = None
+        self.stats: dict[str, Any] = {}
+
+    def reset(self, world: SimWorld, seed: int) -> None:
+        from wheelchair_perception.drivers.synthetic.noise import KinectNoise
+        from wheelchair_perception.drivers.synthetic.render import Renderer
+
+        self.world = world
+        if self._scene_id != id(world.scene):
+            self._renderer = Renderer(
+                render_scene(world), mount=self.camera.mount, noise=KinectNoise(), seed=0
+            )
+            self._scene_id = id(world.scene)
+        self._seed = seed
+        self._frame = 0
+        if self._last_sim_ns is not None:
+            self._clock_ns += round(TRACK_TTL_GAP_S * 1e9)
+        self._last_sim_ns = None
+        self.stats = {
+            "frames": 0,
+            "sets": 0,
+            "timeouts": 0,
+            "with_target": 0,
+            "target_usable": 0,
+            "render_ms": [],
+            "round_trip_ms": [],
+        }
+
+    def detect(self, pose: Pose2, stamp_ns: int, seq: int) -> DetectionSet:
+        assert self.world is not None and self._renderer is not None, "reset() first"
+        t0 = time.perf_counter()
+        # Noise realisation per (trial seed, frame): reproducible, different across trials.
+        self._renderer.seed = abs(self._seed) % (2**31)
+        res = self._renderer.render(pose.as_tuple(), frame_index=self._frame)
+        self._frame += 1
+        if self._last_sim_ns is not None:
+            self._clock_ns += max(0, stamp_ns - self._last_sim_ns)
+        self._last_sim_ns = stamp_ns
+        frame = res.frame(self._wire_seq, self._clock_ns, robot=self.link.robot)
+        self._wire_seq += 1
+        t1 = time.perf_counter()
+        ds = self.link.request(frame, self.timeout_s)
+        t2 = time.perf_counter()
+        st = self.stats
+        st["frames"] += 1
+        st["render_ms"].append((t1 - t0) * 1e3)
+        if ds is None:
+            st["timeouts"] += 1
+            log.warning("event=service_timeout seq=%d timeout_s=%.1f", frame.seq, self.timeout_s)
+            return DetectionSet(seq=seq, stamp_ns=stamp_ns, published_ns=stamp_ns)
+        st["sets"] += 1
+        st["round_trip_ms"].append((t2 - t1) * 1e3)
+        label = self.world.objects[0].label
+        mine = [d for d in ds.detections if d.label == label]
+        if mine:
+            st["with_target"] += 1
+            d = mine[0]
+            usable = (
+                (d.door is not None and d.door.passable)
+                or (d.desk is not None and d.desk.dockable)
+                or (d.bed is not None and d.bed.accostable)
+            )
+            st["target_usable"] += int(bool(usable))
+        return ds.model_copy(update={"seq": seq, "stamp_ns": stamp_ns, "published_ns": stamp_ns})
+
+    def summary(self) -> dict[str, Any]:
+        """Per-trial figures: frames, sets, timeouts, target seen / usable, times (p50, p95)."""
+        st = dict(self.stats)
+        for k in ("render_ms", "round_trip_ms"):
+            xs = st.pop(k, [])
+            st[f"{k}_p50"] = float(np.percentile(xs, 50)) if xs else None
+            st[f"{k}_p95"] = float(np.percentile(xs, 95)) if xs else None
+        return st

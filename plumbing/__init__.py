@@ -1,0 +1,1 @@
+"""Process plumbing of every process (Zenoh, logging, sd_notify, slots); imports only schemas."""

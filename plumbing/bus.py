@@ -1,0 +1,371 @@
+"""Zenoh adapter: session options shared by every command, and the bridge into asyncio."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import collections
+import ipaddress
+import json
+import logging
+import re
+import socket
+import threading
+import time
+from collections.abc import Callable
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+DEPLOY_DIR = Path(str(files("wheelchair_perception.deploy") / "zenoh"))
+DEFAULT_CONFIG = DEPLOY_DIR / "local.json5"
+LOCAL_PORT = 7447
+MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+
+_log_started = False
+
+
+def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
+    """The Zenoh options every command takes: ``--zenoh-config``, ``--connect``, ``--listen``."""
+    g = ap.add_argument_group("zenoh")
+    g.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        help="Zenoh JSON5 config file (default: deploy/zenoh/local.json5 behaviour)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help="Zenoh mode (overrides the config file)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+
+
+def add_log_arg(ap: argparse.ArgumentParser) -> None:
+    """``--log-level`` for every command."""
+    ap.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging level",
+    )
+
+
+def setup_logging(level: str) -> None:
+    """One line per event, key=value fields: journald-friendly."""
+    logging.basicConfig(
+        level=getattr(logging, level), format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
+
+
+class BadInputLog:
+    """Rate-limited logging of bad input: one line per kind per interval, with counts.
+
+    A flood of malformed messages must not drown real errors (journald rate-limits a unit that
+    logs too much): the first occurrence of a kind is logged at once, later ones within
+    ``interval_s`` are only counted, and the next line of that kind says how many were
+    suppressed. ``counts`` holds every occurrence since start. Thread-safe (Zenoh callbacks).
+
+    Args:
+        logger: where the lines go.
+        interval_s: at most one line per kind per this many seconds.
+        level: the logging level of the lines.
+    """
+
+    def __init__(
+        self, logger: logging.Logger, interval_s: float = 10.0, level: int = logging.WARNING
+    ) -> None:
+        self._logger = logger
+        self.interval_s = interval_s
+        self._level = level
+        self._lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        self._suppressed: dict[str, int] = {}
+        self._last_s: dict[str, float] = {}
+
+    def report(self, kind: str, detail: object, **fields: object) -> bool:
+        """Count one bad input of ``kind``; log it unless one was logged within the interval.
+
+        Returns:
+            True when a line was written.
+        """
+        now = time.monotonic()
+        with self._lock:
+            self.counts[kind] = self.counts.get(kind, 0) + 1
+            last = self._last_s.get(kind)
+            if last is not None and now - last < self.interval_s:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return False
+            suppressed = self._suppressed.pop(kind, 0)
+            self._last_s[kind] = now
+            total = self.counts[kind]
+        extra = "".join(f" {k}={v}" for k, v in fields.items())
+        self._logger.log(
+            self._level,
+            "event=bad_input kind=%s error=%s count=%d suppressed=%d%s",
+            kind,
+            detail,
+            total,
+            suppressed,
+            extra,
+        )
+        return True
+
+
+class BusError(RuntimeError):
+    """A Zenoh session could not be set up; the message says why (one line for the user)."""
+
+
+class ZenohConfigError(BusError):
+    """The Zenoh options are unusable: a config file missing or invalid, a malformed endpoint.
+
+    The ``perception`` dispatcher prints it as ``perception <command>: error: …`` and exits 2.
+    """
+
+
+class SessionError(BusError):
+    """Zenoh refused to open the session (router unreachable, a certificate refused, port busy).
+
+    The ``perception`` dispatcher prints it as ``perception <command>: error: …`` and exits 1
+    (a runtime failure, not a usage error: systemd restarts the unit).
+    """
+
+
+def _endpoint_host(endpoint: str) -> str:
+    """The host part of ``proto/host:port[?meta][#cfg]`` (brackets of an IPv6 address removed)."""
+    locator = endpoint.split("?", 1)[0].split("#", 1)[0]
+    address = locator.split("/", 1)[1] if "/" in locator else locator
+    if address.startswith("["):
+        return address[1:].split("]", 1)[0]
+    return address.rsplit(":", 1)[0] if ":" in address else address
+
+
+def is_loopback_endpoint(endpoint: str) -> bool:
+    """True when ``endpoint`` names a literal loopback address (127.0.0.0/8 or ``::1``).
+
+    A host *name* (``localhost`` included) is not loopback here: it may resolve to anything.
+    """
+    try:
+        return ipaddress.ip_address(_endpoint_host(endpoint)).is_loopback
+    except ValueError:
+        return False
+
+
+def _insert(conf: zenoh.Config, key: str, value: str, what: str) -> None:
+    try:
+        conf.insert_json5(key, value)
+    except zenoh.ZError as exc:
+        raise ZenohConfigError(f"{what}: {_zenoh_message(exc)}") from exc
+
+
+def _zenoh_message(exc: BaseException) -> str:
+    # Zenoh appends " at /root/.cargo/…/file.rs:86." to its messages and wraps JSON5 errors in
+    # a Rust debug print: keep the part meant for the user.
+    text = str(exc)
+    inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"', text)
+    if inner:
+        text = inner.group(1)
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+    return " ".join(text.split())  # one line: parse errors come with a multi-line excerpt
+
+
+def zenoh_config(
+    config_file: Path | None = None,
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+) -> zenoh.Config:
+    """Build a Zenoh config: a file (or the loopback default), then command-line overrides.
+
+    With no file and no endpoints, the session is a loopback peer with multicast scouting off
+    that listens on ``tcp/127.0.0.1:7447`` when that port is free and connects to it otherwise,
+    so that processes started on one machine find each other without any configuration.
+
+    Never listen beyond what was asked: with ``connect`` endpoints, no ``listen`` and no file,
+    the session listens on an ephemeral loopback port when every endpoint is a literal loopback
+    address (so that gossip can link local peers directly) and nowhere otherwise. Zenoh's own
+    default (``tcp/[::]:0``, every interface) is never left in place by this function.
+
+    Raises:
+        ZenohConfigError: the file does not exist or Zenoh cannot read it, or an endpoint or
+            mode is malformed.
+    """
+    if config_file is not None:
+        if not config_file.exists():
+            raise ZenohConfigError(f"zenoh config {config_file} does not exist")
+        if not config_file.is_file():
+            raise ZenohConfigError(f"zenoh config {config_file} is not a file")
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except zenoh.ZError as exc:
+            raise ZenohConfigError(f"zenoh config {config_file}: {_zenoh_message(exc)}") from exc
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        # Zenoh reassembles a message before our size checks run: cap it near the largest
+        # frame we accept (16 MiB) instead of Zenoh's 1 GiB default.
+        conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
+        _insert(conf, "mode", json.dumps(mode or "peer"), f"--mode {mode}")
+        if not connect and not listen:
+            hub = f"tcp/127.0.0.1:{LOCAL_PORT}"
+            if _port_free(LOCAL_PORT):
+                conf.insert_json5("listen/endpoints", json.dumps([hub]))
+            else:
+                # Someone holds the hub: join it, and listen on an ephemeral loopback port so
+                # that gossip can link the peers directly.
+                conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+                conf.insert_json5("connect/endpoints", json.dumps([hub]))
+    if mode:
+        _insert(conf, "mode", json.dumps(mode), f"--mode {mode}")
+    if connect:
+        _insert(
+            conf, "connect/endpoints", json.dumps(list(connect)), "--connect " + " ".join(connect)
+        )
+        if not listen and config_file is None:
+            # Nobody asked this process to accept connections: Zenoh's default would listen on
+            # every interface (an unauthenticated endpoint on the LAN). Loopback-only setups keep
+            # a loopback listener (peers link directly); anything else listens nowhere.
+            local = all(is_loopback_endpoint(e) for e in connect)
+            conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"] if local else []))
+    if listen:
+        _insert(conf, "listen/endpoints", json.dumps(list(listen)), "--listen " + " ".join(listen))
+    if config_file is not None and not listen:
+        _warn_default_listener(conf, config_file)
+    return conf
+
+
+def _warn_default_listener(conf: zenoh.Config, config_file: Path) -> None:
+    """Warn when a file sets no listener, so Zenoh's every-interface default applies."""
+    try:
+        mode = json.loads(conf.get_json("mode"))
+        endpoints = json.loads(conf.get_json("listen/endpoints"))
+    except (zenoh.ZError, ValueError):
+        return
+    if not isinstance(endpoints, dict):  # the file names its listeners: what was asked
+        return
+    # Not set by the file: Zenoh's per-mode default applies (every interface for a peer or a
+    # router). Kept (the file is the user's), but said, since nobody asked for it.
+    wide = [e for e in endpoints.get(mode, []) if _endpoint_host(e) in ("0.0.0.0", "::", "")]
+    if wide:
+        log.warning(
+            "event=zenoh_listen_all_interfaces config=%s mode=%s endpoints=%s "
+            "hint=set listen/endpoints in the file to what this node must accept",
+            config_file,
+            mode,
+            ",".join(wide),
+        )
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def open_session(args: argparse.Namespace) -> zenoh.Session:
+    """Open a Zenoh session from parsed ``add_zenoh_args`` options.
+
+    Raises:
+        ZenohConfigError: the options are unusable (see ``zenoh_config``).
+        SessionError: Zenoh could not open the session.
+    """
+    global _log_started
+    if not _log_started:
+        zenoh.init_log_from_env_or("error")
+        _log_started = True
+    conf = zenoh_config(args.zenoh_config, mode=args.mode, connect=args.connect, listen=args.listen)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise SessionError(f"cannot open the Zenoh session: {_zenoh_message(exc)}") from exc
+    log.info("event=zenoh_open zid=%s", session.info.zid())
+    return session
+
+
+def payload_bytes(sample: Any) -> bytes:
+    """The payload of a sample or reply as bytes."""
+    return bytes(sample.payload.to_bytes())
+
+
+class LatestSlot:
+    """An asyncio slot holding only the newest items: a put over a full slot drops the oldest.
+
+    Fed from Zenoh threads with ``put_threadsafe``; the event loop awaits ``get``. This is the
+    latest-frame-wins buffer: it never queues without bound. ``capacity`` 1 keeps one frame;
+    2 also keeps a frame that arrives in the same loop iteration as the previous one (samples
+    delivered back to back), which would otherwise replace it before the dispatcher runs.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int = 1) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity}: expected >= 1")
+        self._loop = loop
+        self._items: collections.deque[Any] = collections.deque()
+        self._capacity = capacity
+        self._event = asyncio.Event()
+        self.dropped = 0
+        self.received = 0
+
+    def put_threadsafe(self, item: Any) -> None:
+        """Called from any thread (a Zenoh callback): never blocks."""
+        self._loop.call_soon_threadsafe(self._put, item)
+
+    def _put(self, item: Any) -> None:
+        self.received += 1
+        if len(self._items) >= self._capacity:
+            self._items.popleft()
+            self.dropped += 1
+        self._items.append(item)
+        self._event.set()
+
+    @property
+    def depth(self) -> int:
+        """Items waiting."""
+        return len(self._items)
+
+    async def get(self) -> Any:
+        """The oldest waiting item (the newest when capacity is 1), waiting for one."""
+        while not self._items:
+            self._event.clear()
+            await self._event.wait()
+        return self._items.popleft()
+
+
+def subscribe_threadsafe(
+    session: zenoh.Session, key: str, on_payload: Callable[[bytes, str], None]
+) -> Any:
+    """Declare a subscriber whose callback hands ``(payload, key)`` on without blocking.
+
+    Exceptions in Zenoh callbacks are swallowed by Zenoh; this wrapper logs them instead.
+    """
+
+    def _cb(sample: Any) -> None:
+        try:
+            on_payload(payload_bytes(sample), str(sample.key_expr))
+        except Exception:  # never let a callback die silently
+            log.exception("event=callback_error key=%s", key)
+
+    return session.declare_subscriber(key, _cb)

@@ -1,0 +1,107 @@
+"""Scoring a DetectionSet stream against ground truth (pure)."""
+
+from __future__ import annotations
+
+import pytest
+from wheelchair_perception.bench.accuracy import compare, in_view, score_stream
+from wheelchair_perception.schemas.detections import Detection, DetectionSet
+
+SIZE = (640, 480)
+
+
+def _gt(label: str, box: tuple[float, float, float, float], **kw: object) -> dict[str, object]:
+    x0, y0, x1, y1 = box
+    obj: dict[str, object] = {
+        "label": label,
+        "corners_px": [[x0, y0], [x1, y0], [x1, y1], [x0, y1]],
+        "center_cam": [0.0, 0.0, 2.0],
+        "size_lwh": [1.2, 0.6, 0.74],
+        "yaw_deg": 10.0,
+        "distance_m": 1.8,
+        "visible_fraction": 1.0,
+        "in_front": True,
+    }
+    obj.update(kw)
+    return obj
+
+
+def _det(label: str, centre: tuple[float, float], **kw: object) -> Detection:
+    u, v = centre
+    quad = [(u - 10, v - 10), (u + 10, v - 10), (u + 10, v + 10), (u - 10, v + 10)]
+    return Detection(label=label, score=0.9, corners_px=quad, **kw)  # type: ignore[arg-type]
+
+
+def test_matching_precision_recall_and_errors() -> None:
+    truth = [
+        [
+            _gt("desk", (100, 100, 300, 300)),
+            _gt("door", (400, 0, 600, 470)),
+            _gt("bed", (0, 0, 50, 50), visible_fraction=0.2),  # mostly hidden: not in view
+        ]
+    ]
+    ds = DetectionSet(
+        seq=0,
+        stamp_ns=1,
+        detections=[
+            _det(
+                "desk",
+                (200, 200),
+                center_m=(0.0, 0.0, 2.01),
+                size_m=(1.21, 0.58, 0.74),
+                yaw_deg=12.0,
+                distance_m=1.85,
+            ),
+            _det("desk", (210, 210)),  # a second desk at the same place: one object, one match
+            _det("astronaut", (450, 100)),  # a class that is not in the room: false
+            _det("door", (10, 10)),  # right label, wrong place
+        ],
+    )
+    s = score_stream([ds], truth, SIZE)
+    assert s["in_view"] == 2 and s["detections"] == 4 and s["matched"] == 1
+    assert s["precision"] == pytest.approx(0.25) and s["recall"] == pytest.approx(0.5)
+    assert s["center_m"]["mean"] == pytest.approx(0.01)
+    assert s["size_m"]["mean"] == pytest.approx((0.01 + 0.02 + 0.0) / 3)
+    assert s["yaw_deg"]["mean"] == pytest.approx(2.0)
+    assert s["distance_m"]["mean"] == pytest.approx(0.05)
+
+
+def test_stream_frames_wrap_around_the_recording() -> None:
+    truth = [[_gt("desk", (100, 100, 300, 300))], [_gt("desk", (400, 100, 600, 300))]]
+    sets = [
+        DetectionSet(seq=seq, stamp_ns=1, detections=[_det("desk", (500, 200))])
+        for seq in (1, 3, 2)  # seq 3 is frame 1 of the second loop, seq 2 frame 0
+    ]
+    s = score_stream(sets, truth, SIZE)
+    assert s["frames"] == 3 and s["matched"] == 2 and s["in_view"] == 3
+
+
+def test_in_view_and_compare() -> None:
+    assert in_view(_gt("desk", (0, 0, 1, 1)))
+    assert not in_view(_gt("desk", (0, 0, 1, 1), distance_m=6.0))
+    assert not in_view(_gt("desk", (0, 0, 1, 1), in_front=False))
+    slow = {"precision": 0.7, "recall": 0.6, "center_m": {"mean": 0.030}}
+    fast = {"precision": 0.76, "recall": 0.8, "center_m": {"mean": 0.027}}
+    d = compare(slow, fast)
+    assert d["precision_points"] == pytest.approx(6.0)
+    assert d["recall_points"] == pytest.approx(20.0)
+    assert d["center_mm"] == pytest.approx(-3.0)
+
+
+def test_paired_comparison_uses_the_objects_both_modes_matched() -> None:
+    truth = [[_gt("desk", (100, 100, 300, 300)), _gt("door", (400, 0, 600, 470))]]
+    box = {"size_m": (1.2, 0.6, 0.74), "yaw_deg": 10.0, "distance_m": 1.8}
+    slow = DetectionSet(
+        seq=0, stamp_ns=1, detections=[_det("desk", (200, 200), center_m=(0, 0, 2.01), **box)]
+    )
+    fast = DetectionSet(
+        seq=0,
+        stamp_ns=1,
+        detections=[
+            _det("desk", (200, 200), center_m=(0, 0, 2.02), **box),
+            _det("door", (500, 200), center_m=(0, 0, 2.5), **box),  # a harder extra match
+        ],
+    )
+    d = compare(score_stream([slow], truth, SIZE), score_stream([fast], truth, SIZE))
+    assert d["paired"] == 1
+    assert d["paired_center_mm"] == pytest.approx(10.0)
+    assert d["center_mm"] == pytest.approx((0.02 + 0.5) / 2 * 1e3 - 10.0)
