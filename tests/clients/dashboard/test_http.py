@@ -10,7 +10,8 @@ from collections.abc import Iterator
 import pytest
 from wheelchair_perception.clients.dashboard.config import DashboardConfig
 from wheelchair_perception.clients.dashboard.feed import demo_detections, numpy_frame
-from wheelchair_perception.clients.dashboard.server import DashboardHTTPServer, main
+from wheelchair_perception.clients.dashboard.httpd import DashboardHTTPServer
+from wheelchair_perception.clients.dashboard.server import main
 from wheelchair_perception.clients.dashboard.state import DashboardState
 from wheelchair_perception.schemas.wire import encode
 

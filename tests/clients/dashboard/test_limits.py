@@ -23,14 +23,12 @@ from pathlib import Path
 
 import pytest
 from pydantic import SecretStr
+from wheelchair_perception.clients.dashboard.access import exposure_warning
 from wheelchair_perception.clients.dashboard.config import TOKEN_ENV, DashboardConfig
 from wheelchair_perception.clients.dashboard.errors import ConfigError
-from wheelchair_perception.clients.dashboard.server import (
-    STREAM_SNDBUF_BYTES,
-    DashboardHTTPServer,
-    exposure_warning,
-    main,
-)
+from wheelchair_perception.clients.dashboard.handler import STREAM_SNDBUF_BYTES
+from wheelchair_perception.clients.dashboard.httpd import DashboardHTTPServer
+from wheelchair_perception.clients.dashboard.server import main
 from wheelchair_perception.clients.dashboard.state import DashboardState
 
 from tests.helpers import free_port, perception, stop, wait_for
