@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.service.vision3d.errors import GeometryError
-from wheelchair_perception.service.vision3d.extraction import ExtractionConfig
+from wheelchair_perception.service.vision3d.extraction_config import ExtractionConfig
 from wheelchair_perception.service.vision3d.geometry import BoxEstimate, Footprint
 from wheelchair_perception.service.vision3d.locate import (
     FrameArrays,

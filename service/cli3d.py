@@ -14,7 +14,7 @@ from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 
-from .vision3d.extraction import ExtractionConfig
+from .vision3d.extraction_config import ExtractionConfig
 from .vision3d.locate import (
     FrameArrays,
     LocateConfig,

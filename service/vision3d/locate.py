@@ -17,13 +17,10 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, 
 from . import affordances
 from .affordances import AffordanceConfig, ChairConfig
 from .errors import BadInputError, Vision3dError
-from .extraction import (
-    ExtractedObject,
-    ExtractionConfig,
-    extract_object,
-    fit_floor_plane,
-)
+from .extraction import ExtractedObject, extract_object
+from .extraction_config import ExtractionConfig
 from .geometry import BoxEstimate, GeometryConfig, estimate_box
+from .planes import fit_floor_plane
 from .transforms import LevelFrame
 
 log = logging.getLogger(__name__)

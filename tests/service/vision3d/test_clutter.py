@@ -5,11 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from wheelchair_perception.schemas.detections import Detection
-from wheelchair_perception.service.vision3d.extraction import (
-    ExtractionConfig,
-    Method,
-    extract_object,
-)
+from wheelchair_perception.service.vision3d.extraction import extract_object
+from wheelchair_perception.service.vision3d.extraction_config import ExtractionConfig, Method
 from wheelchair_perception.service.vision3d.locate import FrameArrays, LocateConfig, locate
 
 from tests.service.vision3d.scenes import (

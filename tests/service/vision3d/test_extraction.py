@@ -5,13 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from wheelchair_perception.service.vision3d.errors import BadInputError
-from wheelchair_perception.service.vision3d.extraction import (
-    ExtractionConfig,
-    extract_object,
-    fit_floor_plane,
-    quad_roi,
-)
+from wheelchair_perception.service.vision3d.extraction import extract_object
+from wheelchair_perception.service.vision3d.extraction_config import ExtractionConfig
 from wheelchair_perception.service.vision3d.geometry import estimate_box
+from wheelchair_perception.service.vision3d.planes import fit_floor_plane
+from wheelchair_perception.service.vision3d.region import quad_roi
 from wheelchair_perception.service.vision3d.transforms import LevelFrame
 
 from tests.service.vision3d.scenes import Box, Scene, box_scene

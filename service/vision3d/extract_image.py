@@ -1,0 +1,175 @@
+"""Image-space extraction path (default): every step on the organized depth crop, no kd-tree."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics
+
+from .errors import ExtractionError
+from .extraction_config import ExtractionConfig
+from .planes import _background_planes, _support_height, _unit_normals
+from .region import QuadRoi, _jump_broken, _median_depth, _Timer
+from .selection import _door_frame, _select_iou, _wall_band, select_clusters
+from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
+
+log = logging.getLogger(__name__)
+
+
+def _extract_image(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    crop = depth[roi.v0 : roi.v1, roi.u0 : roi.u1]
+    probe = crop[::4, ::4][roi.mask[::4, ::4]]
+    probe = probe[np.isfinite(probe) & (probe > 0)]
+    if probe.size == 0:
+        probe = crop[roi.mask]
+        probe = probe[np.isfinite(probe) & (probe > 0)]
+    if probe.size == 0:
+        raise ExtractionError("no depth reading inside the quadrilateral", reason="no_depth")
+    # The object's depth: the nearer part of the quad (the wall behind a desk fills much of
+    # its quad and would halve the stride).
+    z_med = float(np.percentile(probe, 10.0))
+    # The pixel stride that gives about one point per voxel_size at the object's depth.
+    step_voxel = max(1, int(cfg.voxel_size * intrinsics.fx / z_med))
+    # ... and no more points than the budget allows (a desk 3 m away fills 250 x 170 px).
+    step = max(step_voxel, math.ceil(math.sqrt(crop.size / cfg.max_region_points)))
+    # The median's window in image pixels stays about the same when the budget coarsens the
+    # stride (5 px at stride 1 would be 10 px at stride 2: a far desk's legs are 8 px wide).
+    ksize = cfg.median_ksize_px if step == step_voxel else min(cfg.median_ksize_px, 3)
+    z = np.array(crop[::step, ::step], dtype=np.float32)
+    inside = roi.mask[::step, ::step]
+    valid = np.isfinite(z) & (z > 0)
+    z[~valid] = np.nan
+    timer.lap("crop")
+    valid &= (z <= cfg.passthrough_max_m) & (z >= cfg.passthrough_min_m)
+    z = np.where(valid, z, np.nan).astype(np.float32)
+    timer.lap("passthrough")
+    if ksize:
+        z = np.where(valid, _median_depth(z, valid, ksize), np.nan).astype(np.float32)
+    timer.lap("downsample")
+    grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
+    # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region
+    # is grown).
+    keep = valid if grown else valid & inside
+    if not (keep & inside).any():
+        raise ExtractionError(
+            f"no depth within the pass-through [{cfg.passthrough_min_m}, "
+            f"{cfg.passthrough_max_m}] m inside the quadrilateral",
+            reason="no_depth",
+        )
+    pts = backproject(z, intrinsics, roi.u0, roi.v0, step)
+    p_level = pts @ level.rotation.T
+    support_y: float | None = None
+    if level.floor_y_m is not None:
+        height = level.floor_y_m - p_level[..., DOWN_AXIS]
+        if cfg.remove_floor:
+            with np.errstate(invalid="ignore"):
+                keep &= height > cfg.distance_threshold
+        timer.lap("plane")
+        if cfg.remove_support_plane and keep.any():
+            normals = _unit_normals(p_level, k=2)
+            with np.errstate(invalid="ignore"):
+                horiz = keep & (
+                    np.abs(normals[..., DOWN_AXIS])
+                    >= math.cos(math.radians(cfg.plane_max_tilt_deg))
+                )
+            timer.lap("normals")
+            k_in = keep & inside
+            h_support = _support_height(height[k_in], horiz[k_in], cfg)
+            if h_support is not None:
+                with np.errstate(invalid="ignore"):
+                    keep &= height > h_support + cfg.distance_threshold
+                support_y = level.floor_y_m - h_support
+            timer.lap("plane")
+    else:
+        timer.lap("plane")
+    if cfg.selection == "plane":
+        wall = _wall_band(p_level, keep & inside, cfg)
+        if wall is not None and cfg.find_door_frame:
+            # The frame is searched in the grown region (a quad may cut a jamb off); without
+            # both jambs the quad bounds the door as before.
+            band = _wall_band(p_level, keep & inside, cfg, apply_to=keep)
+            framed = (
+                _door_frame(p_level, band, inside, level.floor_y_m, cfg)
+                if band is not None
+                else None
+            )
+            wall = framed if framed is not None else wall
+        if wall is not None:
+            rows, cols = np.nonzero(wall)
+            timer.lap("cluster")
+            out = pts[rows, cols]
+            uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
+            timer.lap("select")
+            return out, uv, support_y, 1, step
+    if cfg.selection != "iou":
+        keep &= inside
+    if cfg.remove_background_planes and cfg.max_background_planes > 0 and keep.any():
+        bg, planes = _background_planes(p_level, z, keep, inside, cfg)
+        keep &= ~bg
+        if planes:
+            log.debug(
+                "event=background_planes examined=%d removed=%d points=%d",
+                len(planes),
+                sum(pl.background for pl in planes),
+                int(np.count_nonzero(bg)),
+            )
+        timer.lap("background")
+    keep &= ~_jump_broken(z, cfg)
+    if cfg.min_neighbors > 0:
+        k8 = keep.astype(np.uint8)
+        nbrs = cv2.boxFilter(
+            k8, cv2.CV_16S, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
+        keep &= (nbrs - k8) >= cfg.min_neighbors
+    timer.lap("outliers")
+    n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
+        keep.astype(np.uint8), connectivity=4, ltype=cv2.CV_32S
+    )
+    pixel_m = step * z_med / intrinsics.fx
+    n_eq_per_px = (pixel_m / cfg.voxel_size) ** 2
+    flat = labels.ravel()
+    zsum = np.bincount(flat, weights=np.nan_to_num(z.ravel()), minlength=n_labels)
+    area = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+    mean_z = zsum[1:] / np.maximum(area[1:], 1.0)
+    # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
+    counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
+    if cfg.selection == "iou":
+        chosen, n_ok = _select_iou(
+            labels, n_labels, inside, p_level[..., list(GROUND_AXES)], counts, cfg
+        )
+    else:
+        bbox = (stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT]).astype(np.float64)
+        fill = (bbox / float(keep.size)) * np.sqrt(area / np.maximum(bbox, 1.0))
+        w_crop = keep.shape[1]
+        left = stats[1:, cv2.CC_STAT_LEFT]
+        right = left + stats[1:, cv2.CC_STAT_WIDTH]
+        sides = np.stack(
+            [left < cfg.side_fraction * w_crop, right > (1 - cfg.side_fraction) * w_crop], axis=1
+        )
+        chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg, sides)
+    timer.lap("cluster")
+    if not chosen:
+        n_kept = int(np.count_nonzero(keep))
+        raise ExtractionError(
+            f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
+            f"({n_labels - 1} components, {n_kept * n_eq_per_px:.0f} voxel-equivalent points "
+            "after filtering)",
+            reason="too_few_points",
+        )
+    lut = np.zeros(n_labels, dtype=bool)
+    lut[np.asarray(chosen) + 1] = True
+    rows, cols = np.nonzero(lut[labels])
+    out = pts[rows, cols]
+    uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
+    timer.lap("select")
+    return out, uv, support_y, n_ok, step
