@@ -96,8 +96,9 @@ def train_main(argv: list[str] | None = None) -> int:
         from .vision2d.bof import BagOfFeatures
         from .vision2d.datasets import dataset_sha256, load_caltech
         from .vision2d.features import FeatureConfig
+        from .vision2d.manifest import MAX_WORDS
         from .vision2d.model import TrainingImage, train_recognizer
-        from .vision2d.store import MAX_WORDS, check_model_destination, save_model
+        from .vision2d.store import check_model_destination, save_model
 
         if not 2 <= args.vocab_size <= MAX_WORDS:
             print(

@@ -14,7 +14,7 @@ from wheelchair_perception.service.vision2d.datasets import (
     negative_scenes,
     write_scenes,
 )
-from wheelchair_perception.service.vision2d.store import MANIFEST
+from wheelchair_perception.service.vision2d.manifest import MANIFEST
 
 LABELS = ["astronaut", "coins"]
 

@@ -12,16 +12,15 @@ from wheelchair_perception.service.vision2d.bof import BagOfFeatures
 from wheelchair_perception.service.vision2d.datasets import render_scene
 from wheelchair_perception.service.vision2d.errors import ModelError
 from wheelchair_perception.service.vision2d.features import FeatureConfig
-from wheelchair_perception.service.vision2d.model import Recognizer, TrainingImage, train_recognizer
-from wheelchair_perception.service.vision2d.store import (
+from wheelchair_perception.service.vision2d.manifest import (
     BOF_FILE,
     DETECTOR_FILE,
     FORMAT_VERSION,
     MANIFEST,
-    _sha256,
-    load_model,
-    save_model,
 )
+from wheelchair_perception.service.vision2d.model import Recognizer, TrainingImage, train_recognizer
+from wheelchair_perception.service.vision2d.npzfiles import _sha256
+from wheelchair_perception.service.vision2d.store import load_model, save_model
 
 
 @pytest.fixture

@@ -23,16 +23,15 @@ import numpy as np
 import pytest
 from wheelchair_perception.service import cli2d as cli
 from wheelchair_perception.service.vision2d.errors import ModelError
-from wheelchair_perception.service.vision2d.model import Recognizer
-from wheelchair_perception.service.vision2d.store import (
+from wheelchair_perception.service.vision2d.manifest import (
     BOF_FILE,
     DETECTOR_FILE,
     MANIFEST,
     MAX_MANIFEST_BYTES,
-    _sha256,
-    load_model,
-    save_model,
 )
+from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.npzfiles import _sha256
+from wheelchair_perception.service.vision2d.store import load_model, save_model
 
 from tests.helpers import REPO
 

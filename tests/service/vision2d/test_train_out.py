@@ -16,13 +16,9 @@ import numpy as np
 import pytest
 import wheelchair_perception.service.vision2d.store as store
 from wheelchair_perception.service import cli2d as cli
+from wheelchair_perception.service.vision2d.manifest import MANIFEST, MODEL_FILES
 from wheelchair_perception.service.vision2d.model import Recognizer
-from wheelchair_perception.service.vision2d.store import (
-    MANIFEST,
-    MODEL_FILES,
-    load_model,
-    save_model,
-)
+from wheelchair_perception.service.vision2d.store import load_model, save_model
 
 from tests.helpers import REPO
 
