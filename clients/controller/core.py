@@ -17,9 +17,9 @@ from wheelchair_perception.schemas.control import (
 )
 from wheelchair_perception.schemas.detections import DetectionSet
 
-from .behaviours import BehaviourManager, ManagerOutput
 from .config import ControllerConfig
 from .geometry import Pose2, integrate_unicycle
+from .manager import BehaviourManager, ManagerOutput
 from .safety import (
     Arrival,
     OdometryGate,

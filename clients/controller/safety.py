@@ -10,8 +10,8 @@ import numpy as np
 from wheelchair_perception.schemas.control import Odometry
 
 from .config import ChairConfig, ControllerConfig, SharedControlConfig
+from .freepath import free_path_lengths
 from .geometry import wrap_angle
-from .shared_control import free_path_lengths
 
 log = logging.getLogger(__name__)
 

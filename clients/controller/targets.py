@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.schemas.detections import Detection
+from wheelchair_perception.schemas.detections import BedInfo, Detection
 
 from .config import BehaviourConfig, ChairConfig
 from .geometry import Pose2, wrap_angle
@@ -155,6 +155,33 @@ def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
 
+def _bed_anchor(
+    bed: BedInfo, c: np.ndarray, a: np.ndarray, values: dict[str, float], flags: dict[str, Any]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A bed's parking spot and driving direction (base frame); fills its values and flags.
+
+    Args:
+        bed: the bed's affordance.
+        c: the box's centre, (2,).
+        a: the box's long axis, (2,) unit.
+        values: the sighting's values, updated.
+        flags: the sighting's flags, updated.
+    """
+    values["free_space_m"] = float(bed.free_space_m)
+    flags["accostable"] = bool(bed.accostable)
+    flags["free_side"] = bed.free_side
+    if bed.approach is None:
+        flags["no_approach"] = True
+        return c, a
+    bp = bed.approach
+    anchor_xy = np.array([bp.x_m, bp.y_m])
+    h = math.radians(bp.yaw_deg)
+    heading = np.array([math.cos(h), math.sin(h)])
+    if float(heading @ anchor_xy) < 0:  # drive along the bed away from the chair
+        heading = -heading
+    return anchor_xy, heading
+
+
 def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     """Reduce a door / desk / bed detection to a Sighting in the odom frame.
 
@@ -207,19 +234,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     else:
         if det.bed is None:
             return None
-        values["free_space_m"] = float(det.bed.free_space_m)
-        flags["accostable"] = bool(det.bed.accostable)
-        flags["free_side"] = det.bed.free_side
-        if det.bed.approach is None:
-            anchor_xy, heading = c, a
-            flags["no_approach"] = True
-        else:
-            bp = det.bed.approach
-            anchor_xy = np.array([bp.x_m, bp.y_m])
-            h = math.radians(bp.yaw_deg)
-            heading = np.array([math.cos(h), math.sin(h)])
-            if float(heading @ anchor_xy) < 0:  # drive along the bed away from the chair
-                heading = -heading
+        anchor_xy, heading = _bed_anchor(det.bed, c, a, values, flags)
     local = Pose2(
         float(anchor_xy[0]), float(anchor_xy[1]), math.atan2(float(heading[1]), float(heading[0]))
     )

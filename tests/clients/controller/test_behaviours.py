@@ -6,18 +6,14 @@ import math
 
 import numpy as np
 import pytest
-from wheelchair_perception.clients.controller.behaviours import (
-    lane_control,
-    lane_state,
-    pose_control,
-    refusal_reason,
-)
+from wheelchair_perception.clients.controller.behaviours import refusal_reason
 from wheelchair_perception.clients.controller.config import (
     BehaviourConfig,
     ChairConfig,
     ControllerConfig,
 )
 from wheelchair_perception.clients.controller.geometry import Pose2, integrate_unicycle
+from wheelchair_perception.clients.controller.motion import lane_control, lane_state, pose_control
 from wheelchair_perception.clients.controller.targets import TargetTracker
 from wheelchair_perception.schemas.control import ControlMode
 

@@ -7,13 +7,13 @@ import math
 import numpy as np
 import pytest
 from wheelchair_perception.clients.controller.config import ChairConfig, SharedControlConfig
+from wheelchair_perception.clients.controller.freepath import free_path_lengths
 from wheelchair_perception.clients.controller.geometry import footprint_box
 from wheelchair_perception.clients.controller.shared_control import (
     SharedController,
     blend,
     comfort,
     command_orientation,
-    free_path_lengths,
     golden_section_max,
     obedience,
     points_from_depth,
