@@ -2,7 +2,7 @@
 
 The demo's five furniture classes come from the synthetic driver's training views; the other
 five are photos bundled with scikit-image, each expanded into its 15° multi-view set. None of
-them is a texture of the synthetic room (``drivers.synthetic.scene.TEXTURES`` puts astronaut on
+them is a texture of the synthetic room (``drivers.synthetic.materials.TEXTURES`` puts astronaut on
 the door, coffee on the desk, chelsea on the cabinet …), so with 10 classes the extra five only
 cost what they cost (vocabulary, SVM, verification of wrong candidates) and any detection of
 them is false.
@@ -57,7 +57,7 @@ def _train(labels: tuple[str, ...], out: Path) -> None:
     import cv2
     import numpy as np
     from tqdm import tqdm
-    from wheelchair_perception.drivers.synthetic.scene import TEXTURES
+    from wheelchair_perception.drivers.synthetic.materials import TEXTURES
     from wheelchair_perception.service.vision2d.augment import synthesize_views
     from wheelchair_perception.service.vision2d.bof import BagOfFeatures
     from wheelchair_perception.service.vision2d.datasets import load_caltech, skimage_photo

@@ -52,7 +52,7 @@ def render_scene(world: SimWorld) -> Any:
     Returns:
         The Scene to render.
     """
-    from wheelchair_perception.drivers.synthetic.scene import Mesh
+    from wheelchair_perception.drivers.synthetic.mesh import Mesh
 
     scene = world.scene
     objects = []

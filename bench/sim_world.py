@@ -224,7 +224,7 @@ def build_world(scene: Any, chair: ChairConfig, dock_insert_m: float = 0.30) -> 
     room, where it would narrow the opening by its thickness).
 
     Args:
-        scene: a drivers.synthetic.scene.Scene.
+        scene: a drivers.synthetic.mesh.Scene.
         chair: the chair (for the bed's parking pose and the desk's docking pose).
         dock_insert_m: how far the chair's front goes under the desk when docked, metres.
 

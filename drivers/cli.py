@@ -173,7 +173,8 @@ def _run_openni2(args: argparse.Namespace) -> int:
 
 def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     from .synthetic.paths import PATH_NAMES
-    from .synthetic.scene import LABELS, SCENE_NAMES
+    from .synthetic.furniture import LABELS
+    from .synthetic.scene import SCENE_NAMES
 
     p = sub.add_parser(
         "synthetic",

@@ -7,16 +7,16 @@ from typing import Any
 # Public names -> defining module; imported on first use so that `import drivers.synthetic`
 # stays cheap (Open3D is loaded only when a renderer is needed).
 _EXPORTS = {
-    "Scene": "scene",
-    "SceneObject": "scene",
-    "GroundTruthBox": "scene",
-    "Light": "scene",
-    "TEXTURES": "scene",
+    "Scene": "mesh",
+    "SceneObject": "mesh",
+    "GroundTruthBox": "mesh",
+    "Light": "mesh",
+    "TEXTURES": "materials",
     "build_scene": "scene",
     "single_object_scene": "scene",
     "Renderer": "render",
-    "RenderResult": "render",
-    "GroundTruthObject": "render",
+    "RenderResult": "truth",
+    "GroundTruthObject": "truth",
     "KinectNoise": "noise",
     "ColorEffects": "noise",
     "camera_path": "paths",

@@ -7,6 +7,18 @@ from types import ModuleType
 
 def load(name: str) -> ModuleType:
     """The submodule ``name``, imported on first use."""
+    if name == "furniture":
+        from . import furniture
+
+        return furniture
+    if name == "materials":
+        from . import materials
+
+        return materials
+    if name == "mesh":
+        from . import mesh
+
+        return mesh
     if name == "noise":
         from . import noise
 
@@ -31,6 +43,10 @@ def load(name: str) -> ModuleType:
         from . import source
 
         return source
+    if name == "truth":
+        from . import truth
+
+        return truth
     if name == "views":
         from . import views
 

@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 
-from .scene import ROOM, Scene
+from .mesh import Scene
+from .scene import ROOM
 
 log = logging.getLogger(__name__)
 

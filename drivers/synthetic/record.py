@@ -13,6 +13,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 from .noise import ColorEffects
 from .source import SyntheticSource
@@ -43,6 +44,96 @@ def _quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
         math.sqrt(max(0.0, 1.0 - R[0, 0] - R[1, 1] + R[2, 2])) / 2.0, R[1, 0] - R[0, 1]
     )
     return x, y, z, w
+
+
+def _write_frame(tmp: Path, src: SyntheticSource, seq: int) -> tuple[str, str, str, dict[str, Any]]:
+    """Render frame seq and write its images under tmp: its rgb, depth and pose lines, its truth."""
+    res = src.render(seq)
+    stamp = _stamp_text(src.stamp_ns(seq))
+    rgb_rel, depth_rel = f"rgb/{stamp}.png", f"depth/{stamp}.png"
+    if not cv2.imwrite(str(tmp / rgb_rel), res.color):
+        raise OSError(f"cannot write {tmp / rgb_rel}")
+    if not cv2.imwrite(str(tmp / depth_rel), res.depth):
+        raise OSError(f"cannot write {tmp / depth_rel}")
+    T = res.world_from_camera
+    q = _quaternion(T[:3, :3])
+    pose_line = (
+        f"{stamp} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} "
+        f"{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n"
+    )
+    x, y, yaw = res.chair_pose
+    gt_frame = {
+        "seq": seq,
+        "stamp": stamp,
+        "stamp_ns": src.stamp_ns(seq),
+        "rgb": rgb_rel,
+        "depth": depth_rel,
+        "chair_pose": {"x_m": x, "y_m": y, "yaw_rad": yaw},
+        "world_from_camera": T.tolist(),
+        "objects": [o.to_dict() for o in res.objects],
+    }
+    return f"{stamp} {rgb_rel}\n", f"{stamp} {depth_rel}\n", pose_line, gt_frame
+
+
+def _write_tum_lists(
+    tmp: Path, name: str, rgb_lines: list[str], depth_lines: list[str], pose_lines: list[str]
+) -> None:
+    """rgb.txt, depth.txt and groundtruth.txt in the TUM layout."""
+    (tmp / "rgb.txt").write_text(_TUM_HEADER.format(kind="color", name=name) + "".join(rgb_lines))
+    (tmp / "depth.txt").write_text(
+        _TUM_HEADER.format(kind="depth", name=name) + "".join(depth_lines)
+    )
+    (tmp / "groundtruth.txt").write_text(
+        f"# ground truth trajectory\n# file: '{name}'\n# timestamp tx ty tz qx qy qz qw\n"
+        + "".join(pose_lines)
+    )
+
+
+_INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height", "depth_scale")
+
+
+def _write_json(
+    tmp: Path, intr: CameraIntrinsics, mount: CameraMount, truth: dict[str, Any]
+) -> None:
+    """intrinsics.json, mount.json and groundtruth.json."""
+    (tmp / "intrinsics.json").write_text(
+        json.dumps({k: getattr(intr, k) for k in _INTRINSICS_KEYS}, indent=1)
+    )
+    (tmp / "mount.json").write_text(json.dumps(mount.model_dump(), indent=1))
+    (tmp / "groundtruth.json").write_text(json.dumps(truth))
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Rename the finished folder tmp to out, replacing an existing out."""
+    if out.exists():
+        trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+        os.replace(out, trash / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def _write_sequence(
+    tmp: Path, src: SyntheticSource, frames: int, name: str, header: dict[str, Any]
+) -> None:
+    """Render the frames of src and write the whole recording into the folder tmp."""
+    (tmp / "rgb").mkdir()
+    (tmp / "depth").mkdir()
+    rgb_lines, depth_lines, pose_lines, gt_frames = [], [], [], []
+    with src:
+        for seq in range(frames):
+            rgb_line, depth_line, pose_line, gt_frame = _write_frame(tmp, src, seq)
+            rgb_lines.append(rgb_line)
+            depth_lines.append(depth_line)
+            pose_lines.append(pose_line)
+            gt_frames.append(gt_frame)
+        assert src.renderer is not None
+        intr = src.renderer.intrinsics
+        mount = src.renderer.mount
+        meta = src.renderer.scene.metadata
+    _write_tum_lists(tmp, name, rgb_lines, depth_lines, pose_lines)
+    _write_json(tmp, intr, mount, {**header, "scene_metadata": meta, "frames": gt_frames})
 
 
 def write_recording(
@@ -89,8 +180,6 @@ def write_recording(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        (tmp / "rgb").mkdir()
-        (tmp / "depth").mkdir()
         src = SyntheticSource(
             scene,
             path,
@@ -102,82 +191,9 @@ def write_recording(
             scene_params=scene_params,
             start_ns=RECORDING_START_NS,
         )
-        rgb_lines, depth_lines, pose_lines, gt_frames = [], [], [], []
-        name = f"synthetic_{scene}_{path}_seed{seed}"
-        with src:
-            for seq in range(frames):
-                res = src.render(seq)
-                stamp = _stamp_text(src.stamp_ns(seq))
-                rgb_rel, depth_rel = f"rgb/{stamp}.png", f"depth/{stamp}.png"
-                if not cv2.imwrite(str(tmp / rgb_rel), res.color):
-                    raise OSError(f"cannot write {tmp / rgb_rel}")
-                if not cv2.imwrite(str(tmp / depth_rel), res.depth):
-                    raise OSError(f"cannot write {tmp / depth_rel}")
-                rgb_lines.append(f"{stamp} {rgb_rel}\n")
-                depth_lines.append(f"{stamp} {depth_rel}\n")
-                T = res.world_from_camera
-                q = _quaternion(T[:3, :3])
-                pose_lines.append(
-                    f"{stamp} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} "
-                    f"{q[0]:.6f} {q[1]:.6f} {q[2]:.6f} {q[3]:.6f}\n"
-                )
-                x, y, yaw = res.chair_pose
-                gt_frames.append(
-                    {
-                        "seq": seq,
-                        "stamp": stamp,
-                        "stamp_ns": src.stamp_ns(seq),
-                        "rgb": rgb_rel,
-                        "depth": depth_rel,
-                        "chair_pose": {"x_m": x, "y_m": y, "yaw_rad": yaw},
-                        "world_from_camera": T.tolist(),
-                        "objects": [o.to_dict() for o in res.objects],
-                    }
-                )
-            assert src.renderer is not None
-            intr = src.renderer.intrinsics
-            mount = src.renderer.mount
-            meta = src.renderer.scene.metadata
-        (tmp / "rgb.txt").write_text(
-            _TUM_HEADER.format(kind="color", name=name) + "".join(rgb_lines)
-        )
-        (tmp / "depth.txt").write_text(
-            _TUM_HEADER.format(kind="depth", name=name) + "".join(depth_lines)
-        )
-        (tmp / "groundtruth.txt").write_text(
-            f"# ground truth trajectory\n# file: '{name}'\n# timestamp tx ty tz qx qy qz qw\n"
-            + "".join(pose_lines)
-        )
-        (tmp / "intrinsics.json").write_text(
-            json.dumps(
-                {
-                    k: getattr(intr, k)
-                    for k in ("fx", "fy", "cx", "cy", "width", "height", "depth_scale")
-                },
-                indent=1,
-            )
-        )
-        (tmp / "mount.json").write_text(json.dumps(mount.model_dump(), indent=1))
-        (tmp / "groundtruth.json").write_text(
-            json.dumps(
-                {
-                    "scene": scene,
-                    "path": path,
-                    "seed": seed,
-                    "noise": noise,
-                    "rate_hz": rate_hz,
-                    "scene_metadata": meta,
-                    "frames": gt_frames,
-                }
-            )
-        )
-        if out.exists():
-            trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, trash / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        header = {"scene": scene, "path": path, "seed": seed, "noise": noise, "rate_hz": rate_hz}
+        _write_sequence(tmp, src, frames, f"synthetic_{scene}_{path}_seed{seed}", header)
+        _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

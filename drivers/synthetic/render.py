@@ -5,272 +5,40 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Any
 
 import cv2
 import numpy as np
 import open3d as o3d
-from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
+from .mesh import Mesh, Scene, SceneObject
 from .noise import ColorEffects, KinectNoise
-from .scene import Mesh, Scene, SceneObject, o3d_tensor, pose_matrix
+from .rays import (
+    _AU,
+    _AV,
+    _D,
+    _DENSITY,
+    _FACE_COLUMNS,
+    _INSTANCE,
+    _MATERIAL,
+    _NX,
+    _NY,
+    _NZ,
+    _add_mesh,
+    _from_numpy,
+    _ray_grid,
+    _RayGrid,
+    _rays,
+)
+from .truth import ChairPose, GroundTruthObject, RenderResult, _axis_yaw_deg, chair_to_world
 
 log = logging.getLogger(__name__)
-
-ChairPose = tuple[float, float, float]
-"""Chair (base) pose on the floor: (x_m, y_m, yaw_rad) in the world frame."""
 
 KINECT_V1 = CameraIntrinsics.kinect_v1()
 DEFAULT_MOUNT = CameraMount()
 KINECT_NOISE = KinectNoise()
 
 _INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
-
-
-def wrap_axis_deg(angle_deg: float) -> float:
-    """Wrap the heading of an (undirected) axis to (-90, 90] degrees."""
-    return float(90.0 - ((90.0 - angle_deg) % 180.0))
-
-
-def chair_to_world(chair_pose: ChairPose) -> np.ndarray:
-    """4x4 transform taking base-frame points to the world for a chair pose (x, y, yaw)."""
-    x, y, yaw = chair_pose
-    return pose_matrix(float(x), float(y), float(yaw))
-
-
-def _axis_yaw_deg(reference_xy: np.ndarray, heading_rad: float) -> float:
-    """Heading of an axis relative to a horizontal reference direction, CCW about up, wrapped."""
-    ref = math.atan2(float(reference_xy[1]), float(reference_xy[0]))
-    return wrap_axis_deg(math.degrees(heading_rad - ref))
-
-
-@dataclass
-class GroundTruthObject:
-    """Ground truth of one object in one rendered frame.
-
-    Attributes:
-        label: class name.
-        instance_id: value of this object's pixels in `RenderResult.instance_ids`.
-        center_cam: (3,) box centre, camera optical frame, metres.
-        size_lwh: (length, width, height), metres, length >= width.
-        yaw_deg: heading of the box's length axis relative to the camera's horizontal right
-            axis, CCW seen from above, wrapped to (-90, 90]; 0 = parallel to the image rows.
-        corners_cam: (8, 3) box corners, camera frame, metres: bottom 4 CCW seen from above
-            (starting at the object's front-left), then the top 4 in the same order.
-        center_base: (3,) box centre in the chair's base frame, metres.
-        yaw_base_deg: the same yaw measured from the base -y axis (equals yaw_deg without
-            camera roll).
-        corners_px: (4, 2) TL, TR, BR, BL of the axis-aligned rectangle around
-            projected_corners_px, pixels (not clipped to the image).
-        projected_corners_px: (8, 2) corners_cam projected through K, pixels.
-        visible_fraction: pixels where the object is the first hit / pixels it covers when
-            rendered alone (both counted inside the image).
-        distance_m: camera optical centre to the nearest box corner, metres.
-        affordance: class ground truth (door: opening_width_m …; desk: knee_height_m,
-            knee_width_m …; bed: free_side, free_space_m …).
-        visible_px: pixels where the object is the first hit.
-        alone_px: pixels the object covers when rendered alone.
-        in_front: every box corner is in front of the camera (z > 0); when False the
-            projected corners are not meaningful.
-        truncated: some box corner projects outside the image (or lies behind the camera).
-    """
-
-    label: str
-    instance_id: int
-    center_cam: np.ndarray
-    size_lwh: tuple[float, float, float]
-    yaw_deg: float
-    corners_cam: np.ndarray
-    center_base: np.ndarray
-    yaw_base_deg: float
-    corners_px: np.ndarray
-    projected_corners_px: np.ndarray
-    visible_fraction: float
-    distance_m: float
-    affordance: dict[str, Any] = field(default_factory=dict)
-    visible_px: int = 0
-    alone_px: int = 0
-    in_front: bool = True
-    truncated: bool = False
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (arrays as nested lists)."""
-        out: dict[str, Any] = {}
-        for k, v in self.__dict__.items():
-            if isinstance(v, np.ndarray):
-                out[k] = v.tolist()
-            elif isinstance(v, tuple):
-                out[k] = [float(x) for x in v]
-            elif isinstance(v, dict):
-                out[k] = dict(v)
-            else:
-                out[k] = v
-        return out
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> GroundTruthObject:
-        """Inverse of to_dict."""
-        arrays = ("center_cam", "corners_cam", "center_base", "corners_px", "projected_corners_px")
-        kw = dict(d)
-        for k in arrays:
-            kw[k] = np.asarray(kw[k], dtype=np.float64)
-        kw["size_lwh"] = tuple(float(x) for x in kw["size_lwh"])
-        return cls(**kw)
-
-
-@dataclass
-class RenderResult:
-    """One rendered RGB-D frame with its ground truth.
-
-    Attributes:
-        color: (H, W, 3) uint8 BGR.
-        depth: (H, W) uint16 depth in 1/depth_scale m (millimetres), with sensor noise; 0 = no
-            reading.
-        depth_clean_m: (H, W) float32 exact depth along the optical axis, metres; NaN = no hit.
-        instance_ids: (H, W) int32 id of the first-hit object per pixel; 0 = room / nothing.
-        objects: ground truth of the objects (at least partly) in view.
-        chair_pose: (x_m, y_m, yaw_rad) the frame was rendered from.
-        intrinsics: camera intrinsics.
-        mount: camera mount (camera-to-base transform).
-        world_from_camera: 4x4 camera-to-world transform.
-    """
-
-    color: np.ndarray
-    depth: np.ndarray
-    depth_clean_m: np.ndarray
-    instance_ids: np.ndarray
-    objects: list[GroundTruthObject]
-    chair_pose: ChairPose
-    intrinsics: CameraIntrinsics
-    mount: CameraMount
-    world_from_camera: np.ndarray
-
-    def frame(self, seq: int, stamp_ns: int, robot: str = "jiaolong") -> RgbdFrame:
-        """This render as a wire RgbdFrame (mount included)."""
-        return RgbdFrame.from_arrays(
-            self.color,
-            self.depth,
-            self.intrinsics,
-            seq=seq,
-            stamp_ns=stamp_ns,
-            robot=robot,
-            mount=self.mount,
-        )
-
-    def object(self, label: str) -> GroundTruthObject | None:
-        """The first ground-truth object with that label, or None."""
-        return next((o for o in self.objects if o.label == label), None)
-
-
-def _add_mesh(rc: o3d.t.geometry.RaycastingScene, mesh: Mesh) -> int:
-    return int(
-        rc.add_triangles(
-            o3d_tensor(mesh.vertices.astype(np.float32)),
-            o3d_tensor(mesh.triangles.astype(np.uint32)),
-        )
-    )
-
-
-def _from_numpy(array: np.ndarray) -> Any:
-    """Zero-copy Open3D view of a contiguous array."""
-    return o3d.core.Tensor.from_numpy(array)
-
-
-@dataclass
-class _RayGrid:
-    """Per-intrinsics ray geometry: pixel directions and the coarse sampling lattice.
-
-    Directions are in the camera frame with z = 1 (so t_hit is the depth), as contiguous
-    columns. The coarse lattice samples every second row and column (plus the last ones); a
-    pixel's cell is the 2 x 2 lattice square around it.
-    """
-
-    height: int
-    width: int
-    x: np.ndarray  # (N,) float32
-    y: np.ndarray  # (N,) float32
-    norm: np.ndarray  # (N,) float32 |(x, y, 1)|
-    coarse: np.ndarray  # (Nc,) flat pixel index of each lattice sample, row-major
-    coarse_shape: tuple[int, int]
-    cell: np.ndarray  # (N,) flat index (into the lattice) of the cell's top-left sample
-    sample_of: np.ndarray  # (N,) lattice index when the pixel is a sample, else -1
-    map_x: np.ndarray  # (H, W) float32 lattice column coordinate of each pixel (cv2.remap)
-    map_y: np.ndarray  # (H, W) float32 lattice row coordinate of each pixel
-
-    @classmethod
-    def make(cls, intr: CameraIntrinsics) -> _RayGrid:
-        H, W = intr.height, intr.width
-        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-        x = ((u - intr.cx) / intr.fx).reshape(-1)
-        y = ((v - intr.cy) / intr.fy).reshape(-1)
-        norm = np.sqrt(x * x + y * y + 1.0)
-        rows = np.unique(np.minimum(np.arange(0, H + 1, 2), H - 1))
-        cols = np.unique(np.minimum(np.arange(0, W + 1, 2), W - 1))
-        hc, wc = rows.size, cols.size
-        coarse = (rows[:, None] * W + cols[None, :]).reshape(-1)
-        ci = np.clip(np.searchsorted(rows, np.arange(H), side="right") - 1, 0, max(hc - 2, 0))
-        cj = np.clip(np.searchsorted(cols, np.arange(W), side="right") - 1, 0, max(wc - 2, 0))
-        cell = (ci[:, None] * wc + cj[None, :]).reshape(-1)
-        sample_of = np.full(H * W, -1, np.intp)
-        sample_of[coarse] = np.arange(coarse.size)
-        lx = np.interp(np.arange(W), cols, np.arange(wc)).astype(np.float32)
-        ly = np.interp(np.arange(H), rows, np.arange(hc)).astype(np.float32)
-        map_x = np.ascontiguousarray(np.broadcast_to(lx[None, :], (H, W)))
-        map_y = np.ascontiguousarray(np.broadcast_to(ly[:, None], (H, W)))
-        return cls(
-            H,
-            W,
-            x.astype(np.float32),
-            y.astype(np.float32),
-            norm.astype(np.float32),
-            coarse.astype(np.intp),
-            (hc, wc),
-            cell.astype(np.intp),
-            sample_of,
-            map_x,
-            map_y,
-        )
-
-    def directions(
-        self, R: np.ndarray, index: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World-frame components (dx, dy, dz) of the rays (all, or those at flat `index`)."""
-        r = R.astype(np.float32)
-        x = self.x if index is None else self.x[index]
-        y = self.y if index is None else self.y[index]
-        dx, dy, dz = (r[i, 0] * x + r[i, 1] * y + r[i, 2] for i in range(3))
-        return dx, dy, dz
-
-
-def _rays(origin: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> np.ndarray:
-    """(N, 6) float32 Open3D rays from one origin."""
-    n = dx.shape[0]
-    out = np.empty((n, 6), np.float32)
-    out[:, 0] = origin[0]
-    out[:, 1] = origin[1]
-    out[:, 2] = origin[2]
-    out[:, 3] = dx
-    out[:, 4] = dy
-    out[:, 5] = dz
-    return out
-
-
-# Columns of the per-face table (one row per face plus a sentinel row of zeros for misses).
-_NX, _NY, _NZ, _D = 0, 1, 2, 3
-_AU, _AV = 4, 8  # u = A[AU:AU+3] . p + A[AU+3]; v likewise
-_DENSITY, _MATERIAL, _INSTANCE = 12, 13, 14
-_FACE_COLUMNS = 15
-
-
-@lru_cache(maxsize=16)
-def _ray_grid(intr: CameraIntrinsics) -> _RayGrid:
-    """The ray grid of an intrinsics, shared by every renderer (read-only arrays)."""
-    g = _RayGrid.make(intr)
-    for a in (g.x, g.y, g.norm, g.coarse, g.cell, g.sample_of, g.map_x, g.map_y):
-        a.setflags(write=False)
-    return g
 
 
 class Renderer:

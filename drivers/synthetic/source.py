@@ -13,8 +13,9 @@ from ..base import RgbdSource
 from ..errors import DriverError, EndOfStream
 from .noise import ColorEffects, KinectNoise
 from .paths import ChairPose, camera_path
-from .render import KINECT_V1, GroundTruthObject, Renderer, RenderResult
+from .render import KINECT_V1, Renderer
 from .scene import build_scene
+from .truth import GroundTruthObject, RenderResult
 
 log = logging.getLogger(__name__)
 

@@ -15,9 +15,12 @@ import cv2
 import numpy as np
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
+from .furniture import LABELS, make_object
+from .materials import MaterialLibrary
+from .mesh import Light, Mesh, Scene
 from .noise import ColorEffects
 from .render import Renderer
-from .scene import LABELS, Light, MaterialLibrary, Mesh, Scene, make_object
+from .truth import GroundTruthObject
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +80,53 @@ def _crop_intrinsics(corners_w: np.ndarray, T_wc: np.ndarray, size_px: int) -> C
     return CameraIntrinsics(
         fx=fx, fy=fy, cx=-float(xn.min()) * fx, cy=-float(yn.min()) * fy, width=w, height=h
     )
+
+
+def _view_record(
+    label: str,
+    name: str,
+    yaw: float,
+    pitch: float,
+    li: int,
+    intr: CameraIntrinsics,
+    gt: GroundTruthObject | None,
+    distance_m: float,
+) -> dict[str, Any]:
+    """The views.json record of one image."""
+    return {
+        "file": f"{label}/{name}",
+        "label": label,
+        "yaw_deg": float(yaw),
+        "gt_yaw_deg": float(gt.yaw_deg) if gt else None,
+        "pitch_deg": float(pitch),
+        "light": li,
+        "width": intr.width,
+        "height": intr.height,
+        "intrinsics": intr.model_dump(),
+        "corners_px": gt.corners_px.tolist() if gt else None,
+        "distance_m": float(distance_m),
+    }
+
+
+def _views_index(
+    labels: Sequence[str], lights: Sequence[Light], records: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The content of views.json."""
+    return {
+        "layout": "caltech",
+        "labels": list(labels),
+        "background_bgr": list(BACKGROUND_BGR),
+        "lights": [
+            {
+                "index": i,
+                "position_m": list(lt.position_m),
+                "ambient": lt.ambient,
+                "diffuse": lt.diffuse,
+            }
+            for i, lt in enumerate(lights)
+        ],
+        "views": records,
+    }
 
 
 def write_training_views(
@@ -145,37 +195,8 @@ def write_training_views(
                     gt = res.object(label)
                     name = f"{label}_yaw{round(yaw):+03d}_pitch{round(pitch):02d}_l{li}.png"
                     cv2.imwrite(str(out / label / name), res.color)
-                    records.append(
-                        {
-                            "file": f"{label}/{name}",
-                            "label": label,
-                            "yaw_deg": float(yaw),
-                            "gt_yaw_deg": float(gt.yaw_deg) if gt else None,
-                            "pitch_deg": float(pitch),
-                            "light": li,
-                            "width": intr.width,
-                            "height": intr.height,
-                            "intrinsics": intr.model_dump(),
-                            "corners_px": gt.corners_px.tolist() if gt else None,
-                            "distance_m": float(distance_m),
-                        }
-                    )
-    index = {
-        "layout": "caltech",
-        "labels": list(labels),
-        "background_bgr": list(BACKGROUND_BGR),
-        "lights": [
-            {
-                "index": i,
-                "position_m": list(lt.position_m),
-                "ambient": lt.ambient,
-                "diffuse": lt.diffuse,
-            }
-            for i, lt in enumerate(lights)
-        ],
-        "views": records,
-    }
-    (out / "views.json").write_text(json.dumps(index, indent=1))
+                    records.append(_view_record(label, name, yaw, pitch, li, intr, gt, distance_m))
+    (out / "views.json").write_text(json.dumps(_views_index(labels, lights, records), indent=1))
     log.info(
         "event=training_views_written dir=%s images=%d labels=%s seconds=%.1f",
         out,

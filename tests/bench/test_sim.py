@@ -32,7 +32,8 @@ CFG = ControllerConfig()
 
 
 def test_slicing_a_box_gives_its_outline() -> None:
-    from wheelchair_perception.drivers.synthetic.scene import MaterialLibrary, cuboid
+    from wheelchair_perception.drivers.synthetic.materials import MaterialLibrary
+    from wheelchair_perception.drivers.synthetic.mesh import cuboid
 
     box = cuboid(MaterialLibrary(), (1.0, 0.5, 0.8), (2.0, 0.0, 0.4))
     segs = slice_mesh(box.vertices, box.triangles, 0.05, 0.65)

@@ -17,9 +17,10 @@ from wheelchair_perception.drivers.synthetic.record import (
     make_montage,
     write_recording,
 )
-from wheelchair_perception.drivers.synthetic.render import GroundTruthObject, Renderer
+from wheelchair_perception.drivers.synthetic.render import Renderer
 from wheelchair_perception.drivers.synthetic.scene import build_scene
 from wheelchair_perception.drivers.synthetic.source import SyntheticSource
+from wheelchair_perception.drivers.synthetic.truth import GroundTruthObject
 from wheelchair_perception.drivers.synthetic.views import DEFAULT_LIGHTS, write_training_views
 
 # --------------------------------------------------------------------------------------------

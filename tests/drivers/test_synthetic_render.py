@@ -6,15 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from wheelchair_perception.drivers.synthetic.furniture import LABELS
+from wheelchair_perception.drivers.synthetic.mesh import Mesh, Scene
 from wheelchair_perception.drivers.synthetic.noise import ColorEffects
-from wheelchair_perception.drivers.synthetic.render import Renderer, RenderResult
-from wheelchair_perception.drivers.synthetic.scene import (
-    LABELS,
-    Mesh,
-    Scene,
-    build_scene,
-    single_object_scene,
-)
+from wheelchair_perception.drivers.synthetic.render import Renderer
+from wheelchair_perception.drivers.synthetic.scene import build_scene, single_object_scene
+from wheelchair_perception.drivers.synthetic.truth import RenderResult
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 POSE = (2.0, -0.1, 0.0)  # sees door and desk in scene "room"
