@@ -19,14 +19,18 @@ from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 log = logging.getLogger(__name__)
 
 
-def _extract_image(
+def _crop_depth(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
     roi: QuadRoi,
-    level: LevelFrame,
     cfg: ExtractionConfig,
     timer: _Timer,
-) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:
+    """The crop at the object's stride, pass-through and median filtered.
+
+    Returns (z, inside, valid, step, z_med): depth (NaN = none), the quad mask and the valid
+    mask at the stride, the stride in pixels and the object's depth in metres.
+    """
     crop = depth[roi.v0 : roi.v1, roi.u0 : roi.u1]
     probe = crop[::4, ::4][roi.mask[::4, ::4]]
     probe = probe[np.isfinite(probe) & (probe > 0)]
@@ -56,63 +60,76 @@ def _extract_image(
     if ksize:
         z = np.where(valid, _median_depth(z, valid, ksize), np.nan).astype(np.float32)
     timer.lap("downsample")
-    grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
-    # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region
-    # is grown).
-    keep = valid if grown else valid & inside
-    if not (keep & inside).any():
-        raise ExtractionError(
-            f"no depth within the pass-through [{cfg.passthrough_min_m}, "
-            f"{cfg.passthrough_max_m}] m inside the quadrilateral",
-            reason="no_depth",
-        )
-    pts = backproject(z, intrinsics, roi.u0, roi.v0, step)
-    p_level = pts @ level.rotation.T
+    return z, inside, valid, step, z_med
+
+
+def _remove_floor_and_support(
+    p_level: np.ndarray,
+    keep: np.ndarray,
+    inside: np.ndarray,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> float | None:
+    """Clears the floor's and a support plane's points from `keep` (in place).
+
+    Returns the support plane's level-frame height, or None.
+    """
     support_y: float | None = None
-    if level.floor_y_m is not None:
-        height = level.floor_y_m - p_level[..., DOWN_AXIS]
-        if cfg.remove_floor:
-            with np.errstate(invalid="ignore"):
-                keep &= height > cfg.distance_threshold
+    if level.floor_y_m is None:
         timer.lap("plane")
-        if cfg.remove_support_plane and keep.any():
-            normals = _unit_normals(p_level, k=2)
-            with np.errstate(invalid="ignore"):
-                horiz = keep & (
-                    np.abs(normals[..., DOWN_AXIS])
-                    >= math.cos(math.radians(cfg.plane_max_tilt_deg))
-                )
-            timer.lap("normals")
-            k_in = keep & inside
-            h_support = _support_height(height[k_in], horiz[k_in], cfg)
-            if h_support is not None:
-                with np.errstate(invalid="ignore"):
-                    keep &= height > h_support + cfg.distance_threshold
-                support_y = level.floor_y_m - h_support
-            timer.lap("plane")
-    else:
-        timer.lap("plane")
-    if cfg.selection == "plane":
-        wall = _wall_band(p_level, keep & inside, cfg)
-        if wall is not None and cfg.find_door_frame:
-            # The frame is searched in the grown region (a quad may cut a jamb off); without
-            # both jambs the quad bounds the door as before.
-            band = _wall_band(p_level, keep & inside, cfg, apply_to=keep)
-            framed = (
-                _door_frame(p_level, band, inside, level.floor_y_m, cfg)
-                if band is not None
-                else None
+        return support_y
+    height = level.floor_y_m - p_level[..., DOWN_AXIS]
+    if cfg.remove_floor:
+        with np.errstate(invalid="ignore"):
+            keep &= height > cfg.distance_threshold
+    timer.lap("plane")
+    if cfg.remove_support_plane and keep.any():
+        normals = _unit_normals(p_level, k=2)
+        with np.errstate(invalid="ignore"):
+            horiz = keep & (
+                np.abs(normals[..., DOWN_AXIS]) >= math.cos(math.radians(cfg.plane_max_tilt_deg))
             )
-            wall = framed if framed is not None else wall
-        if wall is not None:
-            rows, cols = np.nonzero(wall)
-            timer.lap("cluster")
-            out = pts[rows, cols]
-            uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
-            timer.lap("select")
-            return out, uv, support_y, 1, step
-    if cfg.selection != "iou":
-        keep &= inside
+        timer.lap("normals")
+        k_in = keep & inside
+        h_support = _support_height(height[k_in], horiz[k_in], cfg)
+        if h_support is not None:
+            with np.errstate(invalid="ignore"):
+                keep &= height > h_support + cfg.distance_threshold
+            support_y = level.floor_y_m - h_support
+        timer.lap("plane")
+    return support_y
+
+
+def _plane_selection(
+    p_level: np.ndarray,
+    keep: np.ndarray,
+    inside: np.ndarray,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+) -> np.ndarray | None:
+    """The 'plane' selection: the wall band (the door frame within it when asked), or None."""
+    wall = _wall_band(p_level, keep & inside, cfg)
+    if wall is not None and cfg.find_door_frame:
+        # The frame is searched in the grown region (a quad may cut a jamb off); without
+        # both jambs the quad bounds the door as before.
+        band = _wall_band(p_level, keep & inside, cfg, apply_to=keep)
+        framed = (
+            _door_frame(p_level, band, inside, level.floor_y_m, cfg) if band is not None else None
+        )
+        wall = framed if framed is not None else wall
+    return wall
+
+
+def _remove_clutter(
+    p_level: np.ndarray,
+    z: np.ndarray,
+    keep: np.ndarray,
+    inside: np.ndarray,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> None:
+    """Clears background planes, depth-jump edges and isolated points from `keep` (in place)."""
     if cfg.remove_background_planes and cfg.max_background_planes > 0 and keep.any():
         bg, planes = _background_planes(p_level, z, keep, inside, cfg)
         keep &= ~bg
@@ -132,6 +149,21 @@ def _extract_image(
         )
         keep &= (nbrs - k8) >= cfg.min_neighbors
     timer.lap("outliers")
+
+
+def _choose_clusters(
+    keep: np.ndarray,
+    z: np.ndarray,
+    inside: np.ndarray,
+    p_level: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    step: int,
+    z_med: float,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> tuple[np.ndarray, int]:
+    """The chosen clusters' pixels among the connected components of `keep`, and how many
+    clusters passed the size test."""
     n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
         keep.astype(np.uint8), connectivity=4, ltype=cv2.CV_32S
     )
@@ -168,8 +200,52 @@ def _extract_image(
         )
     lut = np.zeros(n_labels, dtype=bool)
     lut[np.asarray(chosen) + 1] = True
-    rows, cols = np.nonzero(lut[labels])
+    return lut[labels], n_ok
+
+
+def _gather(
+    pts: np.ndarray, chosen: np.ndarray, roi: QuadRoi, step: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The chosen pixels' points and their (u, v) in the full image."""
+    rows, cols = np.nonzero(chosen)
     out = pts[rows, cols]
     uv = np.stack([cols * step + roi.u0, rows * step + roi.v0], axis=1).astype(np.int32)
+    return out, uv
+
+
+def _extract_image(
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    timer: _Timer,
+) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    z, inside, valid, step, z_med = _crop_depth(depth, intrinsics, roi, cfg, timer)
+    grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
+    # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region
+    # is grown).
+    keep = valid if grown else valid & inside
+    if not (keep & inside).any():
+        raise ExtractionError(
+            f"no depth within the pass-through [{cfg.passthrough_min_m}, "
+            f"{cfg.passthrough_max_m}] m inside the quadrilateral",
+            reason="no_depth",
+        )
+    pts = backproject(z, intrinsics, roi.u0, roi.v0, step)
+    p_level = pts @ level.rotation.T
+    support_y = _remove_floor_and_support(p_level, keep, inside, level, cfg, timer)
+    if cfg.selection == "plane":
+        wall = _plane_selection(p_level, keep, inside, level, cfg)
+        if wall is not None:
+            timer.lap("cluster")
+            out, uv = _gather(pts, wall, roi, step)
+            timer.lap("select")
+            return out, uv, support_y, 1, step
+    if cfg.selection != "iou":
+        keep &= inside
+    _remove_clutter(p_level, z, keep, inside, cfg, timer)
+    chosen, n_ok = _choose_clusters(keep, z, inside, p_level, intrinsics, step, z_med, cfg, timer)
+    out, uv = _gather(pts, chosen, roi, step)
     timer.lap("select")
     return out, uv, support_y, n_ok, step

@@ -20,6 +20,48 @@ from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_
 log = logging.getLogger(__name__)
 
 
+def _choose_o3d(
+    pts: np.ndarray,
+    labels: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    step: int,
+    cfg: ExtractionConfig,
+) -> tuple[list[int], int, int]:
+    """The chosen DBSCAN clusters (labels), the number admissible, the number of clusters."""
+    n_lab = int(labels.max()) + 1 if labels.size else 0
+    good = labels >= 0
+    counts = np.bincount(labels[good], minlength=n_lab).astype(np.float64)
+    mean_z = np.bincount(labels[good], weights=pts[good, 2], minlength=n_lab) / np.maximum(
+        counts, 1
+    )
+    fill = np.zeros(n_lab)
+    if cfg.selection == "fill":
+        quad_area = float(roi.mask.size)
+        for lab in range(n_lab):
+            uvl = project(pts[labels == lab], intrinsics)
+            w = float(np.ptp(uvl[:, 0])) + 1.0
+            h = float(np.ptp(uvl[:, 1])) + 1.0
+            px_per_pt = (cfg.voxel_size * intrinsics.fx / max(mean_z[lab], 1e-3)) ** 2
+            fill[lab] = (w * h / quad_area) * math.sqrt(min(1.0, counts[lab] * px_per_pt / (w * h)))
+    sides = np.zeros((n_lab, 2), dtype=bool)
+    if cfg.selection in ("sides", "plane"):
+        w_roi = float(roi.u1 - roi.u0)
+        for lab in range(n_lab):
+            uu = project(pts[labels == lab], intrinsics)[:, 0] - roi.u0
+            sides[lab] = [uu.min() < cfg.side_fraction * w_roi,
+                          uu.max() > (1 - cfg.side_fraction) * w_roi]  # fmt: skip
+    if cfg.selection == "iou":
+        grid = _Raster.of(pts, intrinsics, roi, level, step)
+        lab_grid = np.zeros(grid.shape, dtype=np.int32)
+        lab_grid[grid.rows, grid.cols] = labels + 1  # -1 (noise) → 0
+        chosen, n_ok = _select_iou(lab_grid, n_lab + 1, grid.inside, grid.ground(), counts, cfg)
+    else:
+        chosen, n_ok = select_clusters(counts, mean_z, fill, cfg, sides)
+    return chosen, n_ok, n_lab
+
+
 def _extract_open3d(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
@@ -80,35 +122,7 @@ def _extract_open3d(
     labels = np.asarray(pcd.cluster_dbscan(eps=cfg.eps, min_points=cfg.min_points))
     timer.lap("cluster")
     pts = np.asarray(pcd.points)
-    n_lab = int(labels.max()) + 1 if labels.size else 0
-    good = labels >= 0
-    counts = np.bincount(labels[good], minlength=n_lab).astype(np.float64)
-    mean_z = np.bincount(labels[good], weights=pts[good, 2], minlength=n_lab) / np.maximum(
-        counts, 1
-    )
-    fill = np.zeros(n_lab)
-    if cfg.selection == "fill":
-        quad_area = float(roi.mask.size)
-        for lab in range(n_lab):
-            uvl = project(pts[labels == lab], intrinsics)
-            w = float(np.ptp(uvl[:, 0])) + 1.0
-            h = float(np.ptp(uvl[:, 1])) + 1.0
-            px_per_pt = (cfg.voxel_size * intrinsics.fx / max(mean_z[lab], 1e-3)) ** 2
-            fill[lab] = (w * h / quad_area) * math.sqrt(min(1.0, counts[lab] * px_per_pt / (w * h)))
-    sides = np.zeros((n_lab, 2), dtype=bool)
-    if cfg.selection in ("sides", "plane"):
-        w_roi = float(roi.u1 - roi.u0)
-        for lab in range(n_lab):
-            uu = project(pts[labels == lab], intrinsics)[:, 0] - roi.u0
-            sides[lab] = [uu.min() < cfg.side_fraction * w_roi,
-                          uu.max() > (1 - cfg.side_fraction) * w_roi]  # fmt: skip
-    if cfg.selection == "iou":
-        grid = _Raster.of(pts, intrinsics, roi, level, step)
-        lab_grid = np.zeros(grid.shape, dtype=np.int32)
-        lab_grid[grid.rows, grid.cols] = labels + 1  # -1 (noise) → 0
-        chosen, n_ok = _select_iou(lab_grid, n_lab + 1, grid.inside, grid.ground(), counts, cfg)
-    else:
-        chosen, n_ok = select_clusters(counts, mean_z, fill, cfg, sides)
+    chosen, n_ok, n_lab = _choose_o3d(pts, labels, intrinsics, roi, level, step, cfg)
     if not chosen:
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "

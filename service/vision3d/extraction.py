@@ -13,7 +13,7 @@ from .extract_image import _extract_image
 from .extract_open3d import _extract_open3d
 from .extraction_config import ExtractionConfig
 from .planes import fit_floor_plane
-from .region import _Timer, quad_roi
+from .region import QuadRoi, _Timer, quad_roi
 from .transforms import LevelFrame
 
 
@@ -93,6 +93,30 @@ class ExtractedObject:
         return self.support_y_m if self.support_y_m is not None else self.floor_y_m
 
 
+def _level_of(
+    depth_m: np.ndarray, intrinsics: CameraIntrinsics, mount: CameraMount | None
+) -> LevelFrame:
+    """The level frame from the mount, else from the frame's floor, else the camera's own."""
+    if mount is not None:
+        return LevelFrame.from_mount(mount)
+    plane = fit_floor_plane(np.asarray(depth_m, dtype=np.float32), intrinsics)
+    return LevelFrame.from_floor_plane(plane) if plane is not None else LevelFrame.identity()
+
+
+def _roi_of(corners_px: np.ndarray, intrinsics: CameraIntrinsics, cfg: ExtractionConfig) -> QuadRoi:
+    """The quadrilateral's region, grown for the selections that look beyond it."""
+    grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
+    grow = cfg.grow_fraction if grown else 0.0
+    return quad_roi(
+        corners_px,
+        intrinsics.width,
+        intrinsics.height,
+        min_area_px=cfg.min_quad_area_px,
+        grow_fraction=grow,
+        grow_min_px=cfg.grow_min_px,
+    )
+
+
 def extract_object(
     depth_m: np.ndarray,
     intrinsics: CameraIntrinsics,
@@ -120,13 +144,7 @@ def extract_object(
     cfg = config or ExtractionConfig()
     timings: dict[str, float] = {}
     if level is None:
-        if mount is not None:
-            level = LevelFrame.from_mount(mount)
-        else:
-            plane = fit_floor_plane(np.asarray(depth_m, dtype=np.float32), intrinsics)
-            level = (
-                LevelFrame.from_floor_plane(plane) if plane is not None else LevelFrame.identity()
-            )
+        level = _level_of(depth_m, intrinsics, mount)
     empty = np.zeros((0, 3))
     try:
         depth = np.asarray(depth_m)
@@ -137,24 +155,9 @@ def extract_object(
                 reason="bad_depth",
             )
         timer = _Timer(timings)
-        grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
-        grow = cfg.grow_fraction if grown else 0.0
-        roi = quad_roi(
-            corners_px,
-            intrinsics.width,
-            intrinsics.height,
-            min_area_px=cfg.min_quad_area_px,
-            grow_fraction=grow,
-            grow_min_px=cfg.grow_min_px,
-        )
-        if cfg.method == "open3d":
-            pts, uv, support_y, n_clusters, step = _extract_open3d(
-                depth, intrinsics, roi, level, cfg, timer
-            )
-        else:
-            pts, uv, support_y, n_clusters, step = _extract_image(
-                depth, intrinsics, roi, level, cfg, timer
-            )
+        roi = _roi_of(corners_px, intrinsics, cfg)
+        backend = _extract_open3d if cfg.method == "open3d" else _extract_image
+        pts, uv, support_y, n_clusters, step = backend(depth, intrinsics, roi, level, cfg, timer)
         t0 = time.perf_counter()
         pts_level = level.to_level(pts)
         timings["to_level"] = (time.perf_counter() - t0) * 1e3

@@ -441,6 +441,68 @@ def _face_side(
     return edge + inward * min(max(shift, 0.0), 2 * band_m)
 
 
+def _box_points(points_level: np.ndarray, cfg: GeometryConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The finite points (all of them, and at most `max_points` of them) of a box's cloud."""
+    p = np.asarray(points_level, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise GeometryError(f"points_level: expected (N, 3), got {p.shape}", reason="bad_points")
+    if p.shape[0] > 2 * cfg.max_points:  # cheap pre-subsample before the finiteness check
+        p = p[:: p.shape[0] // cfg.max_points]
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if p.shape[0] < cfg.min_points:
+        raise GeometryError(
+            f"{p.shape[0]} points, fewer than the {cfg.min_points} a box needs",
+            reason="too_few_points",
+        )
+    p_all = p
+    if p.shape[0] > cfg.max_points:
+        p = p[np.linspace(0, p.shape[0] - 1, cfg.max_points).astype(np.int64)]
+    return p, p_all
+
+
+def _footprints(
+    p: np.ndarray, p_all: np.ndarray, cfg: GeometryConfig
+) -> tuple[Footprint | None, Footprint | None]:
+    """The rectangle and the thesis footprints of a cloud, None where one fails."""
+    rect: Footprint | None = None
+    thesis: Footprint | None = None
+    try:
+        rect = rect_footprint(
+            p[:, GROUND_AXES],
+            trim_fraction=cfg.trim_fraction,
+            coarse_step_deg=cfg.coarse_step_deg,
+            closeness_m=cfg.closeness_m,
+            search_points=cfg.search_points,
+            face_band_m=max(
+                cfg.face_band_min_m,
+                cfg.face_band_sigmas
+                * float(kinect_sigma_z_m(float(np.median(np.linalg.norm(p, axis=1))))),
+            ),
+        )
+    except (cv2.error, ValueError) as exc:
+        log.debug("event=rect_footprint_failed error=%s", exc)
+    try:
+        thesis = thesis_footprint(p_all, slice_thickness_m=cfg.slice_thickness_m)
+    except GeometryError as exc:
+        log.debug("event=thesis_footprint_failed error=%s", exc)
+    return rect, thesis
+
+
+def _add_frames(est: BoxEstimate, level: LevelFrame) -> None:
+    """Fills `est`'s camera- and base-frame centre, corners and yaw from the level frame."""
+    centre, corners, fp = est.center_level, est.corners_level, est.footprint
+    gx, gz = GROUND_AXES
+    est.center_cam = level.to_camera(centre[None])[0]
+    est.corners_cam = level.to_camera(corners)
+    base = level.to_base(np.vstack([centre[None], corners]))
+    if base is not None:
+        est.center_base, est.corners_base = base[0], base[1:]
+        t = math.radians(fp.yaw_deg)
+        e_len = np.zeros(3)
+        e_len[gx], e_len[gz] = math.cos(t), math.sin(t)
+        est.base_yaw_deg = level.base_yaw_deg(e_len)
+
+
 def estimate_box(
     points_level: np.ndarray,
     *,
@@ -470,20 +532,7 @@ def estimate_box(
         GeometryError: too few points, non-finite points, or no horizontal extent.
     """
     cfg = config or GeometryConfig()
-    p = np.asarray(points_level, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise GeometryError(f"points_level: expected (N, 3), got {p.shape}", reason="bad_points")
-    if p.shape[0] > 2 * cfg.max_points:  # cheap pre-subsample before the finiteness check
-        p = p[:: p.shape[0] // cfg.max_points]
-    p = p[np.all(np.isfinite(p), axis=1)]
-    if p.shape[0] < cfg.min_points:
-        raise GeometryError(
-            f"{p.shape[0]} points, fewer than the {cfg.min_points} a box needs",
-            reason="too_few_points",
-        )
-    p_all = p
-    if p.shape[0] > cfg.max_points:
-        p = p[np.linspace(0, p.shape[0] - 1, cfg.max_points).astype(np.int64)]
+    p, p_all = _box_points(points_level, cfg)
     y = p[:, DOWN_AXIS]
     y_lo, y_hi = _trimmed_extents(y, max(1, int(cfg.trim_fraction * y.size)))
     y_top, y_bot = float(y_lo), float(y_hi)
@@ -492,27 +541,7 @@ def estimate_box(
     height = y_bot - y_top
     if height <= 0.0:
         raise GeometryError("the cloud has no vertical extent", reason="degenerate_box")
-    rect: Footprint | None = None
-    thesis: Footprint | None = None
-    try:
-        rect = rect_footprint(
-            p[:, GROUND_AXES],
-            trim_fraction=cfg.trim_fraction,
-            coarse_step_deg=cfg.coarse_step_deg,
-            closeness_m=cfg.closeness_m,
-            search_points=cfg.search_points,
-            face_band_m=max(
-                cfg.face_band_min_m,
-                cfg.face_band_sigmas
-                * float(kinect_sigma_z_m(float(np.median(np.linalg.norm(p, axis=1))))),
-            ),
-        )
-    except (cv2.error, ValueError) as exc:
-        log.debug("event=rect_footprint_failed error=%s", exc)
-    try:
-        thesis = thesis_footprint(p_all, slice_thickness_m=cfg.slice_thickness_m)
-    except GeometryError as exc:
-        log.debug("event=thesis_footprint_failed error=%s", exc)
+    rect, thesis = _footprints(p, p_all, cfg)
     fp = (rect or thesis) if cfg.estimator == "rect" else (thesis or rect)
     if fp is None:
         raise GeometryError("no footprint could be estimated", reason="degenerate_box")
@@ -552,13 +581,5 @@ def estimate_box(
         y_bottom_m=y_bot,
     )
     if level is not None:
-        est.center_cam = level.to_camera(centre[None])[0]
-        est.corners_cam = level.to_camera(corners)
-        base = level.to_base(np.vstack([centre[None], corners]))
-        if base is not None:
-            est.center_base, est.corners_base = base[0], base[1:]
-            t = math.radians(fp.yaw_deg)
-            e_len = np.zeros(3)
-            e_len[gx], e_len[gz] = math.cos(t), math.sin(t)
-            est.base_yaw_deg = level.base_yaw_deg(e_len)
+        _add_frames(est, level)
     return est

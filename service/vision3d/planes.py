@@ -221,6 +221,92 @@ def _background_planes(
         return _background_planes_impl(p_level, z, keep, inside, cfg)
 
 
+def _fit_wall_line(
+    gc: np.ndarray, bc: np.ndarray, ngc: np.ndarray, rng: np.random.Generator, n_hyp: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The best vertical plane through ground points `gc` (N, 2) with unit ground normals `ngc`
+    by sampled pairs, refitted to its inliers within `bc` (N,) metres: (centre, unit normal)
+    toward the camera, or None."""
+    # Pairs whose line agrees with both points' normals (within 30°): one surface.
+    i = rng.integers(0, gc.shape[0], 10 * n_hyp)
+    j = rng.integers(0, gc.shape[0], 10 * n_hyp)
+    d = gc[j] - gc[i]
+    length = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
+    u = d / length[:, None]
+    good = (length > 0.1) & (np.abs(u[:, 0] * ngc[i, 0] + u[:, 1] * ngc[i, 1]) < 0.5)
+    good &= np.abs(u[:, 0] * ngc[j, 0] + u[:, 1] * ngc[j, 1]) < 0.5
+    sel_h = np.flatnonzero(good)[:n_hyp]
+    if sel_h.size == 0:
+        return None
+    nrm = np.stack([-u[sel_h, 1], u[sel_h, 0]], axis=1)
+    off = np.sum(gc[i[sel_h]] * nrm, axis=1)
+    # float32 and hypotheses along rows: ~8x faster than float64 column reductions.
+    res = nrm.astype(np.float32) @ gc.T.astype(np.float32)
+    res -= off.astype(np.float32)[:, None]
+    np.abs(res, out=res)
+    score = (res < bc.astype(np.float32)[None, :]).view(np.uint8).sum(axis=1, dtype=np.int32)
+    best = int(np.argmax(score))
+    if score[best] < 30:
+        return None
+    n_w, c_off = nrm[best], float(off[best])
+    centre = np.zeros(2)
+    for _ in range(2):  # refit to the inliers (least squares), twice
+        pts = gc[np.abs(gc @ n_w - c_off) < bc]
+        if pts.shape[0] < 3:
+            break
+        centre = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
+        n_w = np.array([-vt[0, 1], vt[0, 0]])
+        c_off = float(n_w @ centre)
+    if float(n_w @ -centre) < 0:
+        n_w = -n_w  # toward the camera (the level origin)
+    return centre, n_w
+
+
+def _wall_cut(
+    p_level: np.ndarray,
+    keep: np.ndarray,
+    band_full: np.ndarray,
+    ps: np.ndarray,
+    zs: np.ndarray,
+    ks: np.ndarray,
+    normals: np.ndarray,
+    f: int,
+    k_n: int,
+    centre: np.ndarray,
+    n_w: np.ndarray,
+) -> np.ndarray:
+    """The full-resolution points of a background plane (centre, n_w): those within its band
+    connected to the ones within half of it, surfaces bending away from it spared."""
+    sd_full = np.abs(
+        (p_level[..., GROUND_AXES[0]] - centre[0]) * n_w[0]
+        + (p_level[..., GROUND_AXES[1]] - centre[1]) * n_w[1]
+    )
+    # Hysteresis: points within twice the band connected to the inliers go too (the wall
+    # under a desk's modesty panel, pulled toward it by the filters).
+    weak = keep & (sd_full < 2.0 * band_full)
+    strong = weak & (sd_full < band_full)
+    # Not on the plane though within its band: horizontal surfaces (a desk top ending at
+    # the wall) and faces perpendicular to it (a cabinet side touching the wall); only
+    # where the normal is not of an edge, and never in the inner half of the band.
+    rr, cc = np.nonzero(weak & (sd_full > 0.5 * band_full))
+    rs_, cs_ = rr // f, cc // f
+    nrm_p = normals[rs_, cs_]
+    prot = (np.abs(nrm_p[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (
+        np.abs(nrm_p[:, GROUND_AXES[0]] * n_w[0] + nrm_p[:, GROUND_AXES[1]] * n_w[1]) < 0.3
+    )
+    if prot.any():
+        bend_m = 0.01 + 1.8 * float(kinect_sigma_z_m(float(np.nanmedian(zs[ks]))))
+        prot[prot] = _bend_ok_at(ps, rs_[prot], cs_[prot], k_n, bend_m)
+    weak[rr[prot], cc[prot]] = False
+    strong &= weak
+    n_lab, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=4)
+    hit = np.zeros(n_lab, dtype=bool)
+    hit[lab[strong]] = True
+    hit[0] = False
+    return hit[lab]
+
+
 def _background_planes_impl(
     p_level: np.ndarray,
     z: np.ndarray,
@@ -266,40 +352,10 @@ def _background_planes_impl(
         # Hypotheses are scored and refitted in half the band: a wall 6 cm behind a desk's
         # modesty panel is 4 filtered sigmas away at 4 m, well inside the full band, and a
         # line between them would gather more inliers than either.
-        gc, bc, ngc = gf[cand], 0.5 * band_f[cand], ngf[cand]
-        # Pairs whose line agrees with both points' normals (within 30°): one surface.
-        i = rng.integers(0, cand.size, 10 * n_hyp)
-        j = rng.integers(0, cand.size, 10 * n_hyp)
-        d = gc[j] - gc[i]
-        length = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
-        u = d / length[:, None]
-        good = (length > 0.1) & (np.abs(u[:, 0] * ngc[i, 0] + u[:, 1] * ngc[i, 1]) < 0.5)
-        good &= np.abs(u[:, 0] * ngc[j, 0] + u[:, 1] * ngc[j, 1]) < 0.5
-        sel_h = np.flatnonzero(good)[:n_hyp]
-        if sel_h.size == 0:
+        fit = _fit_wall_line(gf[cand], 0.5 * band_f[cand], ngf[cand], rng, n_hyp)
+        if fit is None:
             break
-        nrm = np.stack([-u[sel_h, 1], u[sel_h, 0]], axis=1)
-        off = np.sum(gc[i[sel_h]] * nrm, axis=1)
-        # float32 and hypotheses along rows: ~8x faster than float64 column reductions.
-        res = nrm.astype(np.float32) @ gc.T.astype(np.float32)
-        res -= off.astype(np.float32)[:, None]
-        np.abs(res, out=res)
-        score = (res < bc.astype(np.float32)[None, :]).view(np.uint8).sum(axis=1, dtype=np.int32)
-        best = int(np.argmax(score))
-        if score[best] < 30:
-            break
-        n_w, c_off = nrm[best], float(off[best])
-        centre = np.zeros(2)
-        for _ in range(2):  # refit to the inliers (least squares), twice
-            pts = gc[np.abs(gc @ n_w - c_off) < bc]
-            if pts.shape[0] < 3:
-                break
-            centre = pts.mean(axis=0)
-            _, _, vt = np.linalg.svd(pts - centre, full_matrices=False)
-            n_w = np.array([-vt[0, 1], vt[0, 0]])
-            c_off = float(n_w @ centre)
-        if float(n_w @ -centre) < 0:
-            n_w = -n_w  # toward the camera (the level origin)
+        centre, n_w = fit
         sd = (gx - centre[0]) * n_w[0] + (gz - centre[1]) * n_w[1]
         inl = ks & (np.abs(sd) < band)
         off_in = kept_in & ~inl
@@ -323,33 +379,7 @@ def _background_planes_impl(
             continue
         if band_full is None:
             band_full = band_of(z)
-        sd_full = np.abs(
-            (p_level[..., GROUND_AXES[0]] - centre[0]) * n_w[0]
-            + (p_level[..., GROUND_AXES[1]] - centre[1]) * n_w[1]
-        )
-        # Hysteresis: points within twice the band connected to the inliers go too (the wall
-        # under a desk's modesty panel, pulled toward it by the filters).
-        weak = keep & (sd_full < 2.0 * band_full)
-        strong = weak & (sd_full < band_full)
-        # Not on the plane though within its band: horizontal surfaces (a desk top ending at
-        # the wall) and faces perpendicular to it (a cabinet side touching the wall); only
-        # where the normal is not of an edge, and never in the inner half of the band.
-        rr, cc = np.nonzero(weak & (sd_full > 0.5 * band_full))
-        rs_, cs_ = rr // f, cc // f
-        nrm_p = normals[rs_, cs_]
-        prot = (np.abs(nrm_p[:, DOWN_AXIS]) >= math.cos(math.radians(45.0))) | (
-            np.abs(nrm_p[:, GROUND_AXES[0]] * n_w[0] + nrm_p[:, GROUND_AXES[1]] * n_w[1]) < 0.3
-        )
-        if prot.any():
-            bend_m = 0.01 + 1.8 * float(kinect_sigma_z_m(float(np.nanmedian(zs[ks]))))
-            prot[prot] = _bend_ok_at(ps, rs_[prot], cs_[prot], k_n, bend_m)
-        weak[rr[prot], cc[prot]] = False
-        strong &= weak
-        n_lab, lab = cv2.connectedComponents(weak.astype(np.uint8), connectivity=4)
-        hit = np.zeros(n_lab, dtype=bool)
-        hit[lab[strong]] = True
-        hit[0] = False
-        removed |= hit[lab]
+        removed |= _wall_cut(p_level, keep, band_full, ps, zs, ks, normals, f, k_n, centre, n_w)
         if np.count_nonzero(avail) < 0.2 * avail.size:
             break  # the walls explain (almost) every vertical point
     return removed, planes

@@ -250,6 +250,61 @@ def _reach_kernel(cfg: ExtractionConfig, toward_xz: np.ndarray) -> np.ndarray:
     return k.astype(np.uint8)
 
 
+def _grow_group(
+    group: np.ndarray,
+    g_in: float,
+    g_all: float,
+    a_in: np.ndarray,
+    a_all: np.ndarray,
+    q_area: float,
+    occ: np.ndarray,
+    cells_u: np.ndarray,
+    shape: tuple[int, int],
+    kernel: np.ndarray,
+) -> tuple[float, float]:
+    """Adds to `group` (in place), one at a time, the cluster within the reach kernel of the
+    group's footprint that raises the IoU most, while one does; returns the group's pixels
+    inside the quad and in all."""
+    nx, nz = shape
+    while not group.all():
+        new_iou = (g_in + a_in) / (g_all + a_all + q_area - g_in - a_in)
+        gain = np.where(~group, new_iou - g_in / (g_all + q_area - g_in), -1.0)
+        if gain.max() <= 0:
+            break
+        foot = np.zeros(nx * nz, dtype=np.uint8)
+        foot[cells_u[occ[group].max(axis=0) > 0]] = 1
+        dil = cv2.dilate(foot.reshape(nx, nz), kernel).ravel()[cells_u].astype(np.float32)
+        gain[(occ @ dil) <= 0] = -1.0
+        c = int(np.argmax(gain))
+        if gain[c] <= 0:
+            break
+        group[c] = True
+        g_in, g_all = g_in + a_in[c], g_all + a_all[c]
+    return g_in, g_all
+
+
+def _footprint_cells(
+    kk_all: np.ndarray, g_level: np.ndarray, k: int, cfg: ExtractionConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], np.ndarray, np.ndarray]:
+    """The ground cells of `k` candidates' footprints.
+
+    Returns (kk, g, lo, (nx, nz), cells_u, occ): the sampled pixels' candidates and ground
+    points, the grid's origin and shape, the occupied cells' flat indices, and the (k, cells)
+    occupancy.
+    """
+    # Footprints: every 4th pixel is plenty for 4 cm cells at about 1 cm spacing.
+    pix = np.flatnonzero(kk_all >= 0)[::4]
+    kk = kk_all[pix]
+    g = g_level.reshape(-1, 2)[pix]
+    lo = g.min(axis=0)
+    ij = ((g - lo) / cfg.footprint_cell_m).astype(np.int64)
+    nx, nz = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+    cells_u, inv = np.unique(ij[:, 0] * nz + ij[:, 1], return_inverse=True)
+    occ = np.zeros((k, cells_u.size), dtype=np.float32)
+    occ[kk, inv.ravel()] = 1.0
+    return kk, g, lo, (nx, nz), cells_u, occ
+
+
 def _select_iou(
     labels: np.ndarray,
     n_labels: int,
@@ -298,16 +353,7 @@ def _select_iou(
     remap = np.full(n_labels, -1, dtype=np.int64)
     remap[idx + 1] = np.arange(idx.size)
     kk_all = remap[flat]
-    # Footprints: every 4th pixel is plenty for 4 cm cells at about 1 cm spacing.
-    pix = np.flatnonzero(kk_all >= 0)[::4]
-    kk = kk_all[pix]
-    g = g_level.reshape(-1, 2)[pix]
-    lo = g.min(axis=0)
-    ij = ((g - lo) / cfg.footprint_cell_m).astype(np.int64)
-    nx, nz = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
-    cells_u, inv = np.unique(ij[:, 0] * nz + ij[:, 1], return_inverse=True)
-    occ = np.zeros((idx.size, cells_u.size), dtype=np.float32)
-    occ[kk, inv.ravel()] = 1.0
+    kk, g, lo, (nx, nz), cells_u, occ = _footprint_cells(kk_all, g_level, idx.size, cfg)
     shared = occ @ occ.T  # (K, K) ground cells in common
     n_cells = np.maximum(np.diag(shared), 1.0)
     member = shared / n_cells[None, :] >= cfg.footprint_merge_fraction  # [a, b]: b under a
@@ -321,20 +367,9 @@ def _select_iou(
     kernel = _reach_kernel(
         cfg, g[np.isin(kk, np.flatnonzero(group))].mean(axis=0) if group.any() else lo
     )
-    while not group.all():
-        new_iou = (g_in + a_in) / (g_all + a_all + q_area - g_in - a_in)
-        gain = np.where(~group, new_iou - g_in / (g_all + q_area - g_in), -1.0)
-        if gain.max() <= 0:
-            break
-        foot = np.zeros(nx * nz, dtype=np.uint8)
-        foot[cells_u[occ[group].max(axis=0) > 0]] = 1
-        dil = cv2.dilate(foot.reshape(nx, nz), kernel).ravel()[cells_u].astype(np.float32)
-        gain[(occ @ dil) <= 0] = -1.0
-        c = int(np.argmax(gain))
-        if gain[c] <= 0:
-            break
-        group[c] = True
-        g_in, g_all = g_in + a_in[c], g_all + a_all[c]
+    g_in, g_all = _grow_group(
+        group, g_in, g_all, a_in, a_all, q_area, occ, cells_u, (nx, nz), kernel
+    )
     chosen = [int(idx[best])] + [int(idx[b]) for b in np.flatnonzero(group) if b != best]
     log.debug(
         "event=select_iou clusters=%d best=%d iou=%.3f merged=%d",
