@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import logging
@@ -11,6 +12,7 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -218,13 +220,8 @@ class RecordingWriter:
         return self.out_dir
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Record until Ctrl-C, ``--duration`` or ``--frames``.
-
-    Returns:
-        0; 2 when the recording cannot be created or a write fails (what was written before is
-        kept), or on bad arguments; 1 when no frame came.
-    """
+def _parser() -> argparse.ArgumentParser:
+    """The command line of ``perception record``."""
     ap = tool_parser("perception record", __doc__)
     ap.add_argument("out", type=Path, help="recording directory to create")
     ap.add_argument("--duration", type=float, help="stop after S seconds")
@@ -236,7 +233,84 @@ def main(argv: list[str] | None = None) -> int:
         help="refuse messages stamped more than this far ahead of this host's clock "
         f"(default {DEFAULT_FUTURE_TOLERANCE_S:g} s)",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _write_item(
+    kind: str,
+    payload: bytes,
+    writer: RecordingWriter,
+    args: argparse.Namespace,
+    bad: BadInputLog,
+    stop: threading.Event,
+) -> None:
+    """Decode one message and write it; sets ``stop`` once ``--frames`` frames are written.
+
+    Raises:
+        StampError: stamped too far ahead.
+        WireError: malformed.
+        RecordingError: the write failed.
+    """
+    if kind == "frame":
+        if args.frames and writer.frames >= args.frames:
+            return  # frames still queued when the limit was reached
+        frame = decode(payload, RgbdFrame)
+        check_stamp(frame.stamp_ns, future_tolerance_s=args.future_tolerance_s)
+        if not writer.add_frame(frame):
+            bad.report("duplicate_stamp", f"seq={frame.seq}", message=kind)
+        if args.frames and writer.frames >= args.frames:
+            stop.set()
+    else:
+        ds = decode(payload, DetectionSet)
+        check_stamp(ds.stamp_ns, future_tolerance_s=args.future_tolerance_s)
+        writer.add_detections(ds)
+
+
+def _rejected(counts: Mapping[str, int]) -> str:
+    """The summary's account of what was not recorded."""
+    rejected = (
+        f"{counts.get('malformed', 0)} malformed and "
+        f"{counts.get('future_stamp', 0)} future-stamped rejected"
+    )
+    if counts.get("duplicate_stamp"):
+        rejected += f", {counts['duplicate_stamp']} duplicate-stamp frames skipped"
+    return rejected
+
+
+def _finish(
+    writer: RecordingWriter, bad: BadInputLog, failed: list[RecordingError], t0: float
+) -> int:
+    """Close the recording and print its summary; ``main``'s exit status."""
+    try:
+        out: Path | None = writer.close()
+    except RuntimeError as exc:
+        if not failed:
+            print(f"perception record: error: {exc}", file=sys.stderr)
+            return 1
+        out = None
+    except RecordingError as exc:
+        failed.append(exc)
+        out = None
+    rejected = _rejected(bad.counts)
+    if failed:
+        kept = f"kept {writer.frames} frames in {out}" if out is not None else "nothing kept"
+        print(f"perception record: error: {failed[0]}; {kept}", file=sys.stderr)
+        return 2
+    print(
+        f"recorded {writer.frames} frames and {writer.detection_sets} detection sets "
+        f"in {time.monotonic() - t0:.1f} s to {out} ({rejected})"
+    )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Record until Ctrl-C, ``--duration`` or ``--frames``.
+
+    Returns:
+        0; 2 when the recording cannot be created or a write fails (what was written before is
+        kept), or on bad arguments; 1 when no frame came.
+    """
+    args = _parser().parse_args(argv)
     setup_logging(args.log_level)
     try:
         writer = RecordingWriter(args.out)
@@ -267,19 +341,7 @@ def main(argv: list[str] | None = None) -> int:
             if failed:
                 continue  # drain: nothing more is written after a failed write
             try:
-                if kind == "frame":
-                    if args.frames and writer.frames >= args.frames:
-                        continue  # frames still queued when the limit was reached
-                    frame = decode(payload, RgbdFrame)
-                    check_stamp(frame.stamp_ns, future_tolerance_s=args.future_tolerance_s)
-                    if not writer.add_frame(frame):
-                        bad.report("duplicate_stamp", f"seq={frame.seq}", message=kind)
-                    if args.frames and writer.frames >= args.frames:
-                        stop.set()
-                else:
-                    ds = decode(payload, DetectionSet)
-                    check_stamp(ds.stamp_ns, future_tolerance_s=args.future_tolerance_s)
-                    writer.add_detections(ds)
+                _write_item(kind, payload, writer, args, bad, stop)
             except StampError as exc:
                 # A stamp from the future would sort after every later frame of the recording.
                 bad.report("future_stamp", exc, message=kind)
@@ -310,28 +372,4 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
         thread.join()
         session.close()
-    try:
-        out: Path | None = writer.close()
-    except RuntimeError as exc:
-        if not failed:
-            print(f"perception record: error: {exc}", file=sys.stderr)
-            return 1
-        out = None
-    except RecordingError as exc:
-        failed.append(exc)
-        out = None
-    rejected = (
-        f"{bad.counts.get('malformed', 0)} malformed and "
-        f"{bad.counts.get('future_stamp', 0)} future-stamped rejected"
-    )
-    if bad.counts.get("duplicate_stamp"):
-        rejected += f", {bad.counts['duplicate_stamp']} duplicate-stamp frames skipped"
-    if failed:
-        kept = f"kept {writer.frames} frames in {out}" if out is not None else "nothing kept"
-        print(f"perception record: error: {failed[0]}; {kept}", file=sys.stderr)
-        return 2
-    print(
-        f"recorded {writer.frames} frames and {writer.detection_sets} detection sets "
-        f"in {time.monotonic() - t0:.1f} s to {out} ({rejected})"
-    )
-    return 0
+    return _finish(writer, bad, failed, t0)
