@@ -204,23 +204,53 @@ class BehaviourManager:
         """
         out = ManagerOutput(ControlMode.SHARED, v_user, omega_user)
         if self.active is not None:
-            return self._follow(now_s, dt_s, pose, v_user, omega_user, targets, out)
-        return self._choose(now_s, dt_s, pose, v_user, omega_user, targets, out)
+            target = targets.get(self.active.key)
+            return self._follow(out, target, now_s, dt_s, pose, v_user, omega_user)
+        # No behaviour active: start one on an intended, feasible target.
+        for k in [k for k, t in self.cooldown_until.items() if t < now_s]:
+            del self.cooldown_until[k]
+        candidates = [t for k, t in targets.items() if k not in self.cooldown_until]
+        key = self.intention.update(dt_s, pose, v_user, omega_user, candidates)
+        if key is None:
+            self._last_refusal = None
+            return out
+        target = targets[key]
+        if not self._can_line_up(pose, target):
+            return out  # already in the doorway: the user drives through
+        reason = refusal_reason(target, self.cfg.chair)
+        out.target = target
+        if reason is not None:
+            out.refused = reason
+            out.message = f"cannot go there: {reason}"
+            if reason != self._last_refusal:
+                log.info("event=behaviour_refused label=%s reason=%r", target.label, reason)
+                self._last_refusal = reason
+            return out
+        self.active = BEHAVIOURS[target.label](target, self.cfg)
+        log.info(
+            "event=behaviour_start label=%s key=%s x=%.2f y=%.2f",
+            target.label,
+            key[1],
+            target.anchor.x,
+            target.anchor.y,
+        )
+        res = self.update(now_s, 0.0, pose, v_user, omega_user, targets)
+        res.events.insert(0, "started")
+        return res
 
     def _follow(
         self,
+        out: ManagerOutput,
+        target: Target | None,
         now_s: float,
         dt_s: float,
         pose: Pose2,
         v_user: float,
         omega_user: float,
-        targets: dict[tuple[str, int], Target],
-        out: ManagerOutput,
     ) -> ManagerOutput:
         """`update` with a behaviour active: its plan, unless the user or the world ends it."""
         assert self.active is not None
         b = self.b
-        target = targets.get(self.active.key)
         if target is None:
             out.events.append("target lost")
             out.message = f"lost the {self.active.label}"
@@ -276,45 +306,3 @@ class BehaviourManager:
         out.v_ref, out.omega_ref = plan.v, plan.omega
         out.message = self.active.describe()
         return out
-
-    def _choose(
-        self,
-        now_s: float,
-        dt_s: float,
-        pose: Pose2,
-        v_user: float,
-        omega_user: float,
-        targets: dict[tuple[str, int], Target],
-        out: ManagerOutput,
-    ) -> ManagerOutput:
-        """`update` with no behaviour active: start one on an intended, feasible target."""
-        for k in [k for k, t in self.cooldown_until.items() if t < now_s]:
-            del self.cooldown_until[k]
-        candidates = [t for k, t in targets.items() if k not in self.cooldown_until]
-        key = self.intention.update(dt_s, pose, v_user, omega_user, candidates)
-        if key is None:
-            self._last_refusal = None
-            return out
-        target = targets[key]
-        if not self._can_line_up(pose, target):
-            return out  # already in the doorway: the user drives through
-        reason = refusal_reason(target, self.cfg.chair)
-        out.target = target
-        if reason is not None:
-            out.refused = reason
-            out.message = f"cannot go there: {reason}"
-            if reason != self._last_refusal:
-                log.info("event=behaviour_refused label=%s reason=%r", target.label, reason)
-                self._last_refusal = reason
-            return out
-        self.active = BEHAVIOURS[target.label](target, self.cfg)
-        log.info(
-            "event=behaviour_start label=%s key=%s x=%.2f y=%.2f",
-            target.label,
-            key[1],
-            target.anchor.x,
-            target.anchor.y,
-        )
-        res = self.update(now_s, 0.0, pose, v_user, omega_user, targets)
-        res.events.insert(0, "started")
-        return res

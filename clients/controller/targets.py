@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.schemas.detections import BedInfo, Detection
+from wheelchair_perception.schemas.detections import BedInfo, Detection, Pose2D
 
 from .config import BehaviourConfig, ChairConfig
 from .geometry import Pose2, wrap_angle
@@ -155,6 +155,14 @@ def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
 
+def _slid_to(o: np.ndarray, approach: Pose2D | None, c: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``o`` slid along the box's axis ``a`` (centre ``c``) level with the approach pose, if any."""
+    if approach is None:
+        return o
+    ap = np.array([approach.x_m, approach.y_m])
+    return o + float((ap - c) @ a) * a
+
+
 def _bed_anchor(
     bed: BedInfo, c: np.ndarray, a: np.ndarray, values: dict[str, float], flags: dict[str, Any]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -211,11 +219,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     if det.label == "door":
         if det.door is None:
             return None
-        o = c
-        if det.door.approach is not None:
-            ap = np.array([det.door.approach.x_m, det.door.approach.y_m])
-            o = c + float((ap - c) @ a) * a
-        anchor_xy, heading = o, n
+        anchor_xy, heading = _slid_to(c, det.door.approach, c, a), n
         values["opening_width_m"] = float(det.door.opening_width_m)
         flags["passable"] = bool(det.door.passable)
         flags["closed"] = bool(getattr(det.door, "closed", False))
@@ -223,11 +227,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         if det.desk is None:
             return None
         front = c - (width / 2.0) * n  # the long side facing the chair
-        o = front
-        if det.desk.approach is not None:
-            ap = np.array([det.desk.approach.x_m, det.desk.approach.y_m])
-            o = front + float((ap - c) @ a) * a
-        anchor_xy, heading = o, n
+        anchor_xy, heading = _slid_to(front, det.desk.approach, c, a), n
         values["knee_height_m"] = float(det.desk.knee_height_m)
         values["knee_width_m"] = float(det.desk.knee_width_m)
         flags["dockable"] = bool(det.desk.dockable)
