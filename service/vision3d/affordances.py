@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.chair import ChairConfig
 from wheelchair_perception.schemas.detections import BedInfo, DeskInfo, DoorInfo, Pose2D
 from wheelchair_perception.schemas.frames import CameraIntrinsics
 
@@ -20,29 +21,6 @@ if TYPE_CHECKING:
     from .locate import PreparedFrame
 
 log = logging.getLogger(__name__)
-
-
-class ChairConfig(BaseModel):
-    """The wheelchair's footprint and its user's needs."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    width_m: float = Field(default=0.90, gt=0, description="Chair width, metres.")
-    length_m: float = Field(default=1.10, gt=0, description="Chair length, metres.")
-    side_margin_m: float = Field(
-        default=0.05, ge=0, description="Clearance wanted on each side, metres."
-    )
-    front_margin_m: float = Field(
-        default=0.05, ge=0, description="Clearance wanted in front when docking, metres."
-    )
-    knee_height_m: float = Field(
-        default=0.65, gt=0, description="Clear height the user's knees need under a desk, m."
-    )
-
-    @property
-    def required_width_m(self) -> float:
-        """Chair width plus both side margins, metres."""
-        return self.width_m + 2.0 * self.side_margin_m
 
 
 class AffordanceConfig(BaseModel):

@@ -11,11 +11,12 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.chair import ChairConfig
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 from . import affordances
-from .affordances import AffordanceConfig, ChairConfig
+from .affordances import AffordanceConfig
 from .errors import BadInputError, Vision3dError
 from .extraction import ExtractedObject, extract_object
 from .extraction_config import ExtractionConfig
