@@ -166,6 +166,13 @@ def _node_process(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]
     )
 
 
+def _reap(proc: subprocess.Popen[bytes]) -> None:
+    """Kill the process if it still runs, and wait for it."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def test_main_runs_and_stops_on_sigterm() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -185,9 +192,7 @@ def test_main_runs_and_stops_on_sigterm() -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
         probe_session.close()
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert rc == 0, out
@@ -277,9 +282,7 @@ def test_main_notifies_systemd(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert rc == 0, out
     sock.settimeout(2.0)
