@@ -342,7 +342,7 @@ def report(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the scale-out benchmark; writes DIR/cluster.json and prints the table."""
-    from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging
+    from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 
     ap = argparse.ArgumentParser(prog="perception bench cluster", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="output directory")

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.clients.controller.config import ControllerConfig
-from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 
 log = logging.getLogger(__name__)

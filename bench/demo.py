@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging, zenoh_config
+from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics
 from wheelchair_perception.schemas.wire import WireError, decode

@@ -510,7 +510,7 @@ def accuracy(
 
 def main(argv: list[str] | None = None) -> int:
     """Run the pipeline benchmark; writes DIR/pipeline.json and the PNG plots."""
-    from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging
+    from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 
     from .models import bench_model
 

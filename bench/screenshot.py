@@ -14,6 +14,7 @@ import numpy as np
 from wheelchair_perception.clients.dashboard import feed as feedmod
 from wheelchair_perception.clients.dashboard.config import DashboardConfig
 from wheelchair_perception.clients.dashboard.server import Dashboard
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.detections import (
     DeskInfo,
     Detection,
@@ -235,9 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=1010)
     ap.add_argument("--log-level", default="WARNING")
     args = ap.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s %(message)s"
-    )
+    setup_logging(args.log_level)
     figures = take_screenshot(args.out, seconds=args.seconds, width=args.width, height=args.height)
     print(f"wrote {args.out}: " + " ".join(f"{k}={v}" for k, v in figures.items()))
     return 0

@@ -19,7 +19,7 @@ from wheelchair_perception.clients.controller.config import ControllerConfig
 from wheelchair_perception.clients.controller.core import Controller
 from wheelchair_perception.clients.controller.geometry import Pose2, integrate_unicycle, wrap_angle
 from wheelchair_perception.clients.controller.safety import RateLimiter
-from wheelchair_perception.plumbing.bus import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas.control import ControlMode, Odometry, UserCommand
 from wheelchair_perception.schemas.detections import DetectionSet
 

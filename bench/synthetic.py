@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="write the result as JSON here")
     p.add_argument("--log-level", default="WARNING")
     args = p.parse_args(argv)
-    logging.basicConfig(level=getattr(logging, args.log_level))
+    setup_logging(args.log_level, fmt=logging.BASIC_FORMAT)
     res = bench(
         args.scene,
         args.path,

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.service.vision3d.errors import GeometryError
 from wheelchair_perception.service.vision3d.extraction_config import ExtractionConfig
@@ -346,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--log-level", default="WARNING")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s %(message)s")
+    setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     if args.summarize is not None:
         return _resummarize(args.summarize, args.out, args.results_md)
     try:

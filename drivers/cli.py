@@ -7,6 +7,8 @@ import logging
 import sys
 from collections.abc import Callable
 
+from wheelchair_perception.plumbing.logs import setup_logging
+
 from .errors import DriverError
 
 log = logging.getLogger(__name__)
@@ -172,8 +174,8 @@ def _run_openni2(args: argparse.Namespace) -> int:
 
 
 def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from .synthetic.paths import PATH_NAMES
     from .synthetic.furniture import LABELS
+    from .synthetic.paths import PATH_NAMES
     from .synthetic.scene import SCENE_NAMES
 
     p = sub.add_parser(
@@ -283,10 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     if args_in and args_in[0] in DRIVERS:
         args_in.insert(0, "capture")
     args = build_parser().parse_args(args_in)
-    logging.basicConfig(
-        level=getattr(logging, getattr(args, "log_level", "INFO")),
-        format="%(asctime)s %(levelname)s %(name)s %(message)s",
-    )
+    setup_logging(getattr(args, "log_level", "INFO"))
     try:
         return int(args.run(args))
     except (FileExistsError, ValueError, DriverError) as exc:

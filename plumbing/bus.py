@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
-import collections
 import ipaddress
 import json
 import logging
 import re
 import socket
-import threading
-import time
 from collections.abc import Callable
 from importlib.resources import files
 from pathlib import Path
@@ -58,77 +54,6 @@ def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
-
-
-def add_log_arg(ap: argparse.ArgumentParser) -> None:
-    """``--log-level`` for every command."""
-    ap.add_argument(
-        "--log-level",
-        default="INFO",
-        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-        help="logging level",
-    )
-
-
-def setup_logging(level: str) -> None:
-    """One line per event, key=value fields: journald-friendly."""
-    logging.basicConfig(
-        level=getattr(logging, level), format="%(asctime)s %(levelname)s %(name)s %(message)s"
-    )
-
-
-class BadInputLog:
-    """Rate-limited logging of bad input: one line per kind per interval, with counts.
-
-    A flood of malformed messages must not drown real errors (journald rate-limits a unit that
-    logs too much): the first occurrence of a kind is logged at once, later ones within
-    ``interval_s`` are only counted, and the next line of that kind says how many were
-    suppressed. ``counts`` holds every occurrence since start. Thread-safe (Zenoh callbacks).
-
-    Args:
-        logger: where the lines go.
-        interval_s: at most one line per kind per this many seconds.
-        level: the logging level of the lines.
-    """
-
-    def __init__(
-        self, logger: logging.Logger, interval_s: float = 10.0, level: int = logging.WARNING
-    ) -> None:
-        self._logger = logger
-        self.interval_s = interval_s
-        self._level = level
-        self._lock = threading.Lock()
-        self.counts: dict[str, int] = {}
-        self._suppressed: dict[str, int] = {}
-        self._last_s: dict[str, float] = {}
-
-    def report(self, kind: str, detail: object, **fields: object) -> bool:
-        """Count one bad input of ``kind``; log it unless one was logged within the interval.
-
-        Returns:
-            True when a line was written.
-        """
-        now = time.monotonic()
-        with self._lock:
-            self.counts[kind] = self.counts.get(kind, 0) + 1
-            last = self._last_s.get(kind)
-            if last is not None and now - last < self.interval_s:
-                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-                return False
-            suppressed = self._suppressed.pop(kind, 0)
-            self._last_s[kind] = now
-            total = self.counts[kind]
-        extra = "".join(f" {k}={v}" for k, v in fields.items())
-        self._logger.log(
-            self._level,
-            "event=bad_input kind=%s error=%s count=%d suppressed=%d%s",
-            kind,
-            detail,
-            total,
-            suppressed,
-            extra,
-        )
-        return True
 
 
 class BusError(RuntimeError):
@@ -308,50 +233,6 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
 def payload_bytes(sample: Any) -> bytes:
     """The payload of a sample or reply as bytes."""
     return bytes(sample.payload.to_bytes())
-
-
-class LatestSlot:
-    """An asyncio slot holding only the newest items: a put over a full slot drops the oldest.
-
-    Fed from Zenoh threads with ``put_threadsafe``; the event loop awaits ``get``. This is the
-    latest-frame-wins buffer: it never queues without bound. ``capacity`` 1 keeps one frame;
-    2 also keeps a frame that arrives in the same loop iteration as the previous one (samples
-    delivered back to back), which would otherwise replace it before the dispatcher runs.
-    """
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, capacity: int = 1) -> None:
-        if capacity < 1:
-            raise ValueError(f"capacity={capacity}: expected >= 1")
-        self._loop = loop
-        self._items: collections.deque[Any] = collections.deque()
-        self._capacity = capacity
-        self._event = asyncio.Event()
-        self.dropped = 0
-        self.received = 0
-
-    def put_threadsafe(self, item: Any) -> None:
-        """Called from any thread (a Zenoh callback): never blocks."""
-        self._loop.call_soon_threadsafe(self._put, item)
-
-    def _put(self, item: Any) -> None:
-        self.received += 1
-        if len(self._items) >= self._capacity:
-            self._items.popleft()
-            self.dropped += 1
-        self._items.append(item)
-        self._event.set()
-
-    @property
-    def depth(self) -> int:
-        """Items waiting."""
-        return len(self._items)
-
-    async def get(self) -> Any:
-        """The oldest waiting item (the newest when capacity is 1), waiting for one."""
-        while not self._items:
-            self._event.clear()
-            await self._event.wait()
-        return self._items.popleft()
 
 
 def subscribe_threadsafe(

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 
+from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+
 log = logging.getLogger(__name__)
 
 ZENOH_DIR = Path(str(files("wheelchair_perception.deploy") / "zenoh"))
@@ -410,17 +412,6 @@ def _split(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
 
-def _add_log_arg(ap: argparse.ArgumentParser) -> None:
-    # The same option as plumbing.bus.add_log_arg, without importing zenoh: this module needs the
-    # standard library and openssl only, so the installer can run it with the system Python.
-    ap.add_argument(
-        "--log-level",
-        default="INFO",
-        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-        help="logging level",
-    )
-
-
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception certs``."""
     ap = argparse.ArgumentParser(prog="perception certs", description=__doc__)
@@ -473,20 +464,17 @@ def build_parser() -> argparse.ArgumentParser:
         default=ZENOH_DIR,
         help=f"directory of the Zenoh config templates (default {ZENOH_DIR})",
     )
-    _add_log_arg(p)
+    add_log_arg(p)
     s = sub.add_parser("show", help="list the certificates of a directory and their expiry")
     s.add_argument("dir", type=Path)
-    _add_log_arg(s)
+    add_log_arg(s)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """``perception certs init DIR [--nodes …] [--days N]`` | ``perception certs show DIR``."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=getattr(logging, args.log_level),
-        format="%(asctime)s %(levelname)s %(name)s %(message)s",
-    )
+    setup_logging(args.log_level)
     try:
         if args.command == "init":
             files = init(

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
@@ -306,9 +307,7 @@ def locate_main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cloud", type=Path, help="write the object clouds and boxes as PLY")
     ap.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING, ERROR")
     args = ap.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), stream=sys.stderr, format="%(levelname)s %(name)s %(message)s"
-    )
+    setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     try:
         intr = load_intrinsics(args.intrinsics)
         mount = load_mount(args.mount) if args.mount else None

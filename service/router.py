@@ -17,7 +17,8 @@ log = logging.getLogger(__name__)
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception router``."""
-    from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_zenoh_args
+    from wheelchair_perception.plumbing.logs import add_log_arg
 
     ap = argparse.ArgumentParser(prog="perception router", description=__doc__)
     ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (liveliness token)")
@@ -57,7 +58,8 @@ def run(session: Any, stop: threading.Event, *, robot: str, status_period_s: flo
 
 def main(argv: list[str] | None = None) -> int:
     """``perception router --zenoh-config CERTS/zenoh-router.json5``."""
-    from wheelchair_perception.plumbing.bus import open_session, setup_logging
+    from wheelchair_perception.plumbing.bus import open_session
+    from wheelchair_perception.plumbing.logs import setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)

@@ -86,7 +86,7 @@ def test_one_import_root_and_package_data(installed: Path, tmp_path: Path) -> No
         r = _run([py, "-c", f"import {name}"], cwd=tmp_path)
         assert r.returncode != 0 and "No module named" in r.stderr, (name, r.stderr)
     probe = (
-        "import wheelchair_perception.service.worker as w, pathlib\n"
+        "import wheelchair_perception.service.daemon.serve as w, pathlib\n"
         "from wheelchair_perception.plumbing.bus import DEFAULT_CONFIG\n"
         "from wheelchair_perception.schemas.export import JSON_DIR\n"
         "from importlib.resources import files\n"

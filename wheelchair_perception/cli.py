@@ -66,7 +66,7 @@ def resolve(name: str) -> Callable[[list[str]], int]:
 
         return run_capture
     if name == "serve":
-        from .service.worker import main as run_serve
+        from .service.daemon.serve import main as run_serve
 
         return run_serve
     if name == "train":

@@ -14,14 +14,8 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.plumbing import sdnotify
-from wheelchair_perception.plumbing.bus import (
-    BadInputLog,
-    add_log_arg,
-    add_zenoh_args,
-    open_session,
-    setup_logging,
-    subscribe_threadsafe,
-)
+from wheelchair_perception.plumbing.bus import add_zenoh_args, open_session, subscribe_threadsafe
+from wheelchair_perception.plumbing.logs import BadInputLog, add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import Odometry, UserCommand
 from wheelchair_perception.schemas.detections import DetectionSet

@@ -1,10 +1,10 @@
-"""Domain errors of the dashboard."""
+"""Errors of the dashboard."""
 
 from __future__ import annotations
 
 
 class DashboardError(Exception):
-    """Base of the dashboard's errors."""
+    """Base class of the dashboard's errors."""
 
 
 class ConfigError(DashboardError, ValueError):

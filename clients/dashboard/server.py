@@ -149,7 +149,8 @@ class Dashboard:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``perception dashboard``."""
-    from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
+    from wheelchair_perception.plumbing.bus import add_zenoh_args
+    from wheelchair_perception.plumbing.logs import add_log_arg
 
     ap = argparse.ArgumentParser(prog="perception dashboard", description=__doc__)
     ap.add_argument("--config", type=Path, default=None, help="DashboardConfig JSON file")
@@ -207,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Serve the dashboard until SIGINT/SIGTERM."""
-    from wheelchair_perception.plumbing.bus import open_session, setup_logging
+    from wheelchair_perception.plumbing.bus import open_session
+    from wheelchair_perception.plumbing.logs import setup_logging
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)

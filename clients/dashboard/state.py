@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from wheelchair_perception.plumbing.bus import BadInputLog
+from wheelchair_perception.plumbing.logs import BadInputLog
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.control import ControllerStatus, VelocityCommand
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics

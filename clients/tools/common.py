@@ -7,7 +7,8 @@ import contextlib
 import threading
 from typing import Any
 
-from wheelchair_perception.plumbing.bus import add_log_arg, add_zenoh_args
+from wheelchair_perception.plumbing.bus import add_zenoh_args
+from wheelchair_perception.plumbing.logs import add_log_arg
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.control import ControllerStatus, UserCommand, VelocityCommand

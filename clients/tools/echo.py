@@ -9,7 +9,8 @@ import threading
 import time
 from typing import Any
 
-from wheelchair_perception.plumbing.bus import open_session, setup_logging
+from wheelchair_perception.plumbing.bus import open_session
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.wire import WireError, decode_any
 

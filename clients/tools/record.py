@@ -18,7 +18,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from wheelchair_perception.plumbing.bus import BadInputLog, open_session, setup_logging
+from wheelchair_perception.plumbing.bus import open_session
+from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.frames import RgbdFrame

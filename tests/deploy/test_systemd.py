@@ -104,7 +104,7 @@ def test_unit_policy(unit: Path) -> None:
 # options belong to its subparser.
 PARSERS = {
     "router": ("wheelchair_perception.service.router", "build_parser"),
-    "perception": ("wheelchair_perception.service.worker", "build_parser"),
+    "perception": ("wheelchair_perception.service.daemon.serve", "build_parser"),
     "controller": ("wheelchair_perception.clients.controller.node", "build_parser"),
     "dashboard": ("wheelchair_perception.clients.dashboard.server", "build_parser"),
     "capture": ("wheelchair_perception.drivers.cli", "build_parser"),
@@ -406,7 +406,7 @@ def test_install_into_a_root_is_idempotent(tmp_path: Path) -> None:
     robot = _env()["WHEELCHAIR_ROBOT"]
     router_conf = (certs / "zenoh-router.json5").read_text()
     assert f'"wheelchair/{robot}/cmd/vel"' in router_conf and '"wheelchair/*/' not in router_conf
-    assert (root / "opt/wheelchair/src/service/worker.py").exists()
+    assert (root / "opt/wheelchair/src/service/daemon/serve.py").exists()
     assert not (root / "opt/wheelchair/src/.venv").exists()
     env = etc / "wheelchair/perception.env"
     env.write_text(env.read_text() + "WHEELCHAIR_LOG_LEVEL=DEBUG\n")  # the admin's edit

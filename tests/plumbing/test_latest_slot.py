@@ -6,7 +6,7 @@ import asyncio
 import threading
 
 import pytest
-from wheelchair_perception.plumbing.bus import LatestSlot
+from wheelchair_perception.plumbing.slots import LatestSlot
 
 
 def test_capacity_one_keeps_the_newest_and_counts_the_rest() -> None:

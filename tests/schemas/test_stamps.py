@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 
 import pytest
-from wheelchair_perception.plumbing.bus import BadInputLog
+from wheelchair_perception.plumbing.logs import BadInputLog
 from wheelchair_perception.schemas.wire import StampError, WireError, check_stamp
 
 NOW = 1_800_000_000 * 10**9

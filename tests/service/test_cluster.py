@@ -18,7 +18,7 @@ from typing import Any
 
 import psutil
 import pytest
-from wheelchair_perception.service.worker import ServeConfig
+from wheelchair_perception.service.daemon.config import ServeConfig
 
 from tests.helpers import REPO, children_of, free_port, stop, wait_for
 

@@ -13,17 +13,15 @@ import numpy as np
 from wheelchair_perception.schemas.detections import Detection, DetectionSet
 from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
 from wheelchair_perception.schemas.wire import decode, encode
-from wheelchair_perception.service.cluster import (
+from wheelchair_perception.service.daemon.cluster import (
     Cluster,
     ClusterConfig,
-    Sequencer,
-    TakeoverSlot,
     mirror_tracks,
-    owner,
     peek_frame,
 )
+from wheelchair_perception.service.daemon.sequencer import Sequencer, TakeoverSlot, owner
 from wheelchair_perception.service.tracking import Tracker
-from wheelchair_perception.service.worker import ServeConfig
+from wheelchair_perception.service.daemon.config import ServeConfig
 
 MS = 1_000_000
 A, B = "a-host-1", "b-host-2"

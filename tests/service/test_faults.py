@@ -18,7 +18,7 @@ import psutil
 import zenoh
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.wire import encode
-from wheelchair_perception.service.worker import ServeConfig
+from wheelchair_perception.service.daemon.config import ServeConfig
 
 from tests.helpers import (
     WORKER_START_S,

@@ -19,7 +19,7 @@ from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Metrics
 from wheelchair_perception.schemas.frames import RgbdFrame
 from wheelchair_perception.schemas.wire import encode
-from wheelchair_perception.service.worker import ServeConfig
+from wheelchair_perception.service.daemon.config import ServeConfig
 
 from tests.helpers import Listener, good_frames, start_serve, stop, wait_for, wait_ready
 
