@@ -188,39 +188,6 @@ class _Plane:
     behind_fraction: float
 
 
-def _background_planes(
-    p_level: np.ndarray,
-    z: np.ndarray,
-    keep: np.ndarray,
-    inside: np.ndarray,
-    cfg: ExtractionConfig,
-) -> tuple[np.ndarray, list[_Plane]]:
-    """Points of background vertical planes (walls behind the object) in an organized crop.
-
-    On a sub-grid of at most `background_max_points` points: RANSAC of lines on the ground
-    projection of the vertical-surface points (normal within `plane_max_tilt_deg` of
-    horizontal), `max_background_planes` rounds, each on the points no earlier plane
-    explained. A plane is background when almost nothing of the region lies behind it
-    (`background_max_behind`) and either its inliers are seen beyond at least
-    `background_min_sides` sides of the quad, or it fills a quarter of the quad with at least
-    15% of the quad's points standing in front of it. Its inliers are then removed on the full
-    grid, except those whose normal says they are not on the plane (a desk top or a cabinet
-    side reaching the wall).
-
-    Args:
-        p_level: (H, W, 3) level-frame points, metres (NaN = none).
-        z: (H, W) depth, metres, for the noise band.
-        keep: (H, W) bool, candidate points (floor already removed).
-        inside: (H, W) bool, the quad's pixels.
-        cfg: thresholds.
-
-    Returns:
-        ((H, W) bool mask of the points to remove, the planes examined).
-    """
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return _background_planes_impl(p_level, z, keep, inside, cfg)
-
-
 def _fit_wall_line(
     gc: np.ndarray, bc: np.ndarray, ngc: np.ndarray, rng: np.random.Generator, n_hyp: int
 ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -307,13 +274,73 @@ def _wall_cut(
     return hit[lab]
 
 
-def _background_planes_impl(
+def _judge_plane(
+    centre: np.ndarray,
+    n_w: np.ndarray,
+    sd: np.ndarray,
+    band: np.ndarray,
+    inl: np.ndarray,
+    ks: np.ndarray,
+    ins: np.ndarray,
+    strips: list[tuple[slice, slice]],
+    cfg: ExtractionConfig,
+) -> _Plane:
+    """A candidate plane with its verdict: background or not (see `_background_planes`)."""
+    kept_in = ks & ins
+    n_kept_in = int(np.count_nonzero(kept_in))
+    off_in = kept_in & ~inl
+    behind = int(np.count_nonzero(off_in & (sd < -band)))
+    front = int(np.count_nonzero(off_in & (sd > band)))
+    n_off = behind + front
+    behind_frac = behind / n_off if n_off else 0.0
+    sides = 0
+    for rs, cs in strips:
+        k_s = int(np.count_nonzero(ks[rs, cs]))
+        if k_s >= 8 and np.count_nonzero(inl[rs, cs]) >= cfg.background_side_fraction * k_s:
+            sides += 1
+    n_on_in = int(np.count_nonzero(inl & ins))
+    fills = n_on_in >= 0.25 * n_kept_in and front >= 0.15 * n_kept_in
+    is_bg = behind_frac <= cfg.background_max_behind and (
+        sides >= cfg.background_min_sides or (fills and (sides >= 1 or not strips))
+    )
+    return _Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac)
+
+
+def _band_of(zz: np.ndarray, cfg: ExtractionConfig) -> np.ndarray:
+    """A background plane's inlier band at depths `zz`, metres."""
+    return np.maximum(cfg.background_band_m, cfg.background_band_sigmas * kinect_sigma_z_m(zz))
+
+
+@np.errstate(invalid="ignore", divide="ignore")
+def _background_planes(
     p_level: np.ndarray,
     z: np.ndarray,
     keep: np.ndarray,
     inside: np.ndarray,
     cfg: ExtractionConfig,
 ) -> tuple[np.ndarray, list[_Plane]]:
+    """Points of background vertical planes (walls behind the object) in an organized crop.
+
+    On a sub-grid of at most `background_max_points` points: RANSAC of lines on the ground
+    projection of the vertical-surface points (normal within `plane_max_tilt_deg` of
+    horizontal), `max_background_planes` rounds, each on the points no earlier plane
+    explained. A plane is background when almost nothing of the region lies behind it
+    (`background_max_behind`) and either its inliers are seen beyond at least
+    `background_min_sides` sides of the quad, or it fills a quarter of the quad with at least
+    15% of the quad's points standing in front of it. Its inliers are then removed on the full
+    grid, except those whose normal says they are not on the plane (a desk top or a cabinet
+    side reaching the wall).
+
+    Args:
+        p_level: (H, W, 3) level-frame points, metres (NaN = none).
+        z: (H, W) depth, metres, for the noise band.
+        keep: (H, W) bool, candidate points (floor already removed).
+        inside: (H, W) bool, the quad's pixels.
+        cfg: thresholds.
+
+    Returns:
+        ((H, W) bool mask of the points to remove, the planes examined).
+    """
     removed = np.zeros(keep.shape, dtype=bool)
     planes: list[_Plane] = []
     n_keep = int(np.count_nonzero(keep))
@@ -331,19 +358,13 @@ def _background_planes_impl(
     gf = np.stack([gx.ravel(), gz.ravel()], axis=1)
     ng = np.stack([normals[..., GROUND_AXES[0]].ravel(), normals[..., GROUND_AXES[1]].ravel()], 1)
     ngf = ng / np.linalg.norm(ng, axis=1, keepdims=True)
-
-    def band_of(zz: np.ndarray) -> np.ndarray:
-        return np.maximum(cfg.background_band_m, cfg.background_band_sigmas * kinect_sigma_z_m(zz))
-
-    band = band_of(zs)
+    band = _band_of(zs, cfg)
     band_f = band.ravel()
     band_full: np.ndarray | None = None
     rng = np.random.default_rng(0)  # deterministic: the same frame gives the same cloud
     sample = flat_idx if flat_idx.size <= 400 else rng.choice(flat_idx, 400, replace=False)
     avail = np.ones(sample.size, dtype=bool)
     strips = _ring_strips(ins)
-    kept_in = ks & ins
-    n_kept_in = int(np.count_nonzero(kept_in))
     n_hyp = min(cfg.num_iterations, 100)
     for _ in range(cfg.max_background_planes):
         cand = sample[avail]
@@ -358,27 +379,13 @@ def _background_planes_impl(
         centre, n_w = fit
         sd = (gx - centre[0]) * n_w[0] + (gz - centre[1]) * n_w[1]
         inl = ks & (np.abs(sd) < band)
-        off_in = kept_in & ~inl
-        behind = int(np.count_nonzero(off_in & (sd < -band)))
-        front = int(np.count_nonzero(off_in & (sd > band)))
         avail &= ~inl.ravel()[sample]
-        n_off = behind + front
-        behind_frac = behind / n_off if n_off else 0.0
-        sides = 0
-        for rs, cs in strips:
-            k_s = int(np.count_nonzero(ks[rs, cs]))
-            if k_s >= 8 and np.count_nonzero(inl[rs, cs]) >= cfg.background_side_fraction * k_s:
-                sides += 1
-        n_on_in = int(np.count_nonzero(inl & ins))
-        fills = n_on_in >= 0.25 * n_kept_in and front >= 0.15 * n_kept_in
-        is_bg = behind_frac <= cfg.background_max_behind and (
-            sides >= cfg.background_min_sides or (fills and (sides >= 1 or not strips))
-        )
-        planes.append(_Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac))
-        if not is_bg:
+        plane = _judge_plane(centre, n_w, sd, band, inl, ks, ins, strips, cfg)
+        planes.append(plane)
+        if not plane.background:
             continue
         if band_full is None:
-            band_full = band_of(z)
+            band_full = _band_of(z, cfg)
         removed |= _wall_cut(p_level, keep, band_full, ps, zs, ks, normals, f, k_n, centre, n_w)
         if np.count_nonzero(avail) < 0.2 * avail.size:
             break  # the walls explain (almost) every vertical point
