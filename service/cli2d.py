@@ -54,8 +54,7 @@ def _run(prog: str, body: Callable[[], int]) -> int:
 
 
 # ---------------------------------------------------------------------------- train
-def train_main(argv: list[str] | None = None) -> int:
-    """``perception train DATASET --out MODEL [--force] [--vocab-size K] [--descriptor D] …``."""
+def _train_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="perception train",
         description="Train the 2D model (BoF recognizer + multi-view detector) from "
@@ -85,7 +84,28 @@ def train_main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of k-means / calibration")
     _add_log_level(p)
-    args = p.parse_args(argv)
+    return p
+
+
+def _print_training(args: argparse.Namespace, summary: Any) -> None:
+    """What ``perception train`` prints about the trained model (before the time)."""
+    width = max(len(c) for c in summary.classes)
+    print(f"model      {args.out}")
+    print(f"descriptor {args.descriptor} (≤ {args.max_features} keypoints per image)")
+    print(f"classes    {len(summary.classes)}")
+    for c in summary.classes:
+        print(
+            f"  {c:<{width}}  images {summary.images_per_class[c]:>4}  "
+            f"views {summary.views_per_class[c]:>4}"
+        )
+    print(f"features   {summary.features_total}")
+    print(f"vocabulary {summary.vocabulary_words} words (requested {args.vocab_size})")
+    print(f"train acc  {summary.training_accuracy:.3f} (BoF, on the training images)")
+
+
+def train_main(argv: list[str] | None = None) -> int:
+    """``perception train DATASET --out MODEL [--force] [--vocab-size K] [--descriptor D] …``."""
+    args = _train_parser().parse_args(argv)
     setup_logging(args.log_level)
 
     def body() -> int:
@@ -136,18 +156,7 @@ def train_main(argv: list[str] | None = None) -> int:
                 metadata=meta,
             )
         save_model(model, args.out, force=args.force)
-        width = max(len(c) for c in summary.classes)
-        print(f"model      {args.out}")
-        print(f"descriptor {args.descriptor} (≤ {args.max_features} keypoints per image)")
-        print(f"classes    {len(summary.classes)}")
-        for c in summary.classes:
-            print(
-                f"  {c:<{width}}  images {summary.images_per_class[c]:>4}  "
-                f"views {summary.views_per_class[c]:>4}"
-            )
-        print(f"features   {summary.features_total}")
-        print(f"vocabulary {summary.vocabulary_words} words (requested {args.vocab_size})")
-        print(f"train acc  {summary.training_accuracy:.3f} (BoF, on the training images)")
+        _print_training(args, summary)
         print(f"time       {time.perf_counter() - t0:.1f} s")
         return 0
 
@@ -264,6 +273,42 @@ def plot_confusion(
     plt.close(fig)
 
 
+def _predict_sample(
+    model: Any, s: Any, corner_tolerance: float
+) -> tuple[str, str, bool, float | None, float]:
+    """One sample: (detector prediction, BoF prediction, whether the detection is correct,
+    its corner error when the sample has corners and the label is right, detect ms)."""
+    from .vision2d.geometry import corner_error_fraction
+
+    img = s.load()
+    timings: dict[str, float] = {}
+    feats = model.extract(img)
+    t0 = time.perf_counter()
+    dets = model.detect_features(feats, timings=timings)
+    ms = (time.perf_counter() - t0) * 1e3
+    bof_pred = model.bof.predict(feats)
+    pred = dets[0].label if dets else NEGATIVE_CLASS
+    correct = pred == s.label
+    err: float | None = None
+    if correct and dets and s.corners_px is not None:
+        err = corner_error_fraction(dets[0].corners_px, s.corners_px)
+        correct = err <= corner_tolerance
+    return pred, bof_pred, correct, err, ms
+
+
+def _confusion_rows(classes: list[str], samples: Sequence[Any]) -> list[str]:
+    """Rows of the confusion matrix: the model's classes, unknown true labels, then negatives."""
+    true_labels = sorted({s.label for s in samples} - set(classes) - {NEGATIVE_CLASS})
+    if true_labels:
+        logger.warning("event=unknown_classes labels=%s", ",".join(true_labels))
+    rows = (
+        classes
+        + true_labels
+        + ([NEGATIVE_CLASS] if any(s.label == NEGATIVE_CLASS for s in samples) else [])
+    )
+    return rows
+
+
 def evaluate_samples(
     model: Any,
     samples: Sequence[Any],
@@ -282,17 +327,8 @@ def evaluate_samples(
         JSON-ready results: ``classes``, ``columns``, ``confusion_counts``, ``confusion_percent``,
         ``error_rate`` (R), per-class ``precision`` / ``recall``, and the same for ``bof``.
     """
-    from .vision2d.geometry import corner_error_fraction
-
     classes = list(model.classes)
-    true_labels = sorted({s.label for s in samples} - set(classes) - {NEGATIVE_CLASS})
-    if true_labels:
-        logger.warning("event=unknown_classes labels=%s", ",".join(true_labels))
-    rows = (
-        classes
-        + true_labels
-        + ([NEGATIVE_CLASS] if any(s.label == NEGATIVE_CLASS for s in samples) else [])
-    )
+    rows = _confusion_rows(classes, samples)
     cols = [*classes, NEGATIVE_CLASS]
     det_counts = np.zeros((len(rows), len(cols)), np.int64)
     bof_counts = np.zeros((len(rows), len(classes)), np.int64)
@@ -302,20 +338,12 @@ def evaluate_samples(
     corner_errors: list[float] = []
     times: list[float] = []
     for s in samples:
-        img = s.load()
-        timings: dict[str, float] = {}
-        feats = model.extract(img)
-        t0 = time.perf_counter()
-        dets = model.detect_features(feats, timings=timings)
-        times.append((time.perf_counter() - t0) * 1e3)
+        pred, bof_pred, correct, err, ms = _predict_sample(model, s, corner_tolerance)
+        times.append(ms)
         r = rows.index(s.label)
-        bof_counts[r, classes.index(model.bof.predict(feats))] += 1
-        pred = dets[0].label if dets else NEGATIVE_CLASS
-        correct = pred == s.label
-        if correct and dets and s.corners_px is not None:
-            err = corner_error_fraction(dets[0].corners_px, s.corners_px)
+        bof_counts[r, classes.index(bof_pred)] += 1
+        if err is not None:
             corner_errors.append(err)
-            correct = err <= corner_tolerance
         if pred != NEGATIVE_CLASS:
             n_pred[pred] += 1
         if s.label in n_true:

@@ -1,10 +1,10 @@
-"""Errors of the dashboard."""
+"""Domain errors of the dashboard."""
 
 from __future__ import annotations
 
 
 class DashboardError(Exception):
-    """Base class of the dashboard's errors."""
+    """Base of the dashboard's errors."""
 
 
 class ConfigError(DashboardError, ValueError):

@@ -260,6 +260,34 @@ class BagOfFeatures:
             raise DatasetError(
                 "the training images gave no descriptors: nothing to build words from"
             )
+        k = self._fit_vocabulary(descs, n_total)
+        t_vocab = time.perf_counter() - t0
+
+        self.classes_ = np.array(sorted(set(labels)), dtype=str)
+        y = np.searchsorted(self.classes_, np.array(labels, dtype=str))
+        counts = np.stack([np.bincount(self.words(d), minlength=k) for d in descs]).astype(
+            np.float64
+        )
+        X = self._encode(counts)
+        self._fit_svms(X, y)
+        self.n_features_in_ = int(X.shape[1])
+        self.training_accuracy_ = float(np.mean(self._predict_index(X) == y))
+        logger.info(
+            "event=bof_fit images=%d classes=%d descriptors=%d words=%d kernel=%s "
+            "train_acc=%.3f vocab_s=%.2f total_s=%.2f",
+            len(descs),
+            len(self.classes_),
+            n_total,
+            k,
+            self.kernel,
+            self.training_accuracy_,
+            t_vocab,
+            time.perf_counter() - t0,
+        )
+        return self
+
+    def _fit_vocabulary(self, descs: list[np.ndarray], n_total: int) -> int:
+        """k-means words from (a sample of) all descriptors; returns the number of words."""
         rng = np.random.default_rng(self.random_state)
         stacked = np.concatenate([d for d in descs if d.shape[0]], axis=0)
         if n_total > self.max_kmeans_samples:
@@ -286,30 +314,7 @@ class BagOfFeatures:
             km.fit(sample)
         self.vocabulary_ = km.cluster_centers_.astype(np.float32)
         self._vocab_sqnorm = np.einsum("kd,kd->k", self.vocabulary_, self.vocabulary_)
-        t_vocab = time.perf_counter() - t0
-
-        self.classes_ = np.array(sorted(set(labels)), dtype=str)
-        y = np.searchsorted(self.classes_, np.array(labels, dtype=str))
-        counts = np.stack([np.bincount(self.words(d), minlength=k) for d in descs]).astype(
-            np.float64
-        )
-        X = self._encode(counts)
-        self._fit_svms(X, y)
-        self.n_features_in_ = int(X.shape[1])
-        self.training_accuracy_ = float(np.mean(self._predict_index(X) == y))
-        logger.info(
-            "event=bof_fit images=%d classes=%d descriptors=%d words=%d kernel=%s "
-            "train_acc=%.3f vocab_s=%.2f total_s=%.2f",
-            len(descs),
-            len(self.classes_),
-            n_total,
-            k,
-            self.kernel,
-            self.training_accuracy_,
-            t_vocab,
-            time.perf_counter() - t0,
-        )
-        return self
+        return k
 
     def _ovr(self, X: np.ndarray, y: np.ndarray, n_classes: int) -> tuple[np.ndarray, np.ndarray]:
         coef = np.zeros((n_classes, X.shape[1]))

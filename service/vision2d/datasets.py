@@ -325,6 +325,45 @@ class Scene:
     occlusion: float = 0.0
 
 
+def _occlude(frame: np.ndarray, corners: np.ndarray, occ: float, rng: np.random.Generator) -> None:
+    """Cover ``occ`` of the object's bounding box with a patch of another photo, in place."""
+    h, w = frame.shape[:2]
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    bw, bh = hi - lo
+    aspect = rng.uniform(0.5, 2.0)
+    area = occ * bw * bh
+    pw = int(np.clip(np.sqrt(area * aspect), 8, w))
+    ph = int(np.clip(area / max(pw, 1), 8, h))
+    # Enter from a random side of the object so the occluder overlaps it.
+    px = int(np.clip(rng.uniform(lo[0] - pw / 2, hi[0] - pw / 2), 0, w - pw))
+    py = int(np.clip(rng.uniform(lo[1] - ph / 2, hi[1] - ph / 2), 0, h - ph))
+    frame[py : py + ph, px : px + pw] = _random_patch(rng, (pw, ph))
+
+
+def _placement(
+    ow: int,
+    oh: int,
+    rng: np.random.Generator,
+    side_px: tuple[float, float],
+    max_roll_deg: float,
+    size: tuple[int, int],
+) -> tuple[np.ndarray, float, float]:
+    """Random scale, roll and centre of an ``ow`` × ``oh`` object: (similarity, cx, cy)."""
+    w, h = size
+    s = rng.uniform(*side_px) / max(oh, ow)
+    roll = rng.uniform(-max_roll_deg, max_roll_deg)
+    half = 0.5 * s * np.array([ow, oh])
+    margin = 0.35 * half  # up to ~1/3 of the half-extent may leave the frame
+    cx = rng.uniform(min(half[0] - margin[0], w / 2), max(w - half[0] + margin[0], w / 2))
+    cy = rng.uniform(min(half[1] - margin[1], h / 2), max(h - half[1] + margin[1], h / 2))
+    c, sn = np.cos(np.radians(roll)) * s, np.sin(np.radians(roll)) * s
+    ocx, ocy = (ow - 1) / 2, (oh - 1) / 2
+    S = np.array(
+        [[c, -sn, cx - c * ocx + sn * ocy], [sn, c, cy - sn * ocx - c * ocy], [0.0, 0.0, 1.0]]
+    )
+    return S, cx, cy
+
+
 def render_scene(
     obj: np.ndarray,
     label: str,
@@ -377,17 +416,7 @@ def render_scene(
     pitch = float(rng.uniform(-max_angle_deg, max_angle_deg)) if pitch_deg is None else pitch_deg
     yaw = float(rng.uniform(-max_angle_deg, max_angle_deg)) if yaw_deg is None else yaw_deg
     oh, ow = obj.shape[:2]
-    s = rng.uniform(*side_px) / max(oh, ow)
-    roll = rng.uniform(-max_roll_deg, max_roll_deg)
-    half = 0.5 * s * np.array([ow, oh])
-    margin = 0.35 * half  # up to ~1/3 of the half-extent may leave the frame
-    cx = rng.uniform(min(half[0] - margin[0], w / 2), max(w - half[0] + margin[0], w / 2))
-    cy = rng.uniform(min(half[1] - margin[1], h / 2), max(h - half[1] + margin[1], h / 2))
-    c, sn = np.cos(np.radians(roll)) * s, np.sin(np.radians(roll)) * s
-    ocx, ocy = (ow - 1) / 2, (oh - 1) / 2
-    S = np.array(
-        [[c, -sn, cx - c * ocx + sn * ocy], [sn, c, cy - sn * ocx - c * ocy], [0.0, 0.0, 1.0]]
-    )
+    S, cx, cy = _placement(ow, oh, rng, side_px, max_roll_deg, size)
     H = plane_rotation_homography(pitch, yaw, (cx, cy), SCENE_FOCAL_PX) @ S
     warped = cv2.warpPerspective(obj, H, (w, h), flags=cv2.INTER_LINEAR)
     alpha = cv2.warpPerspective(np.ones((oh, ow), np.float32), H, (w, h), flags=cv2.INTER_LINEAR)
@@ -398,16 +427,7 @@ def render_scene(
     occ = 0.0
     if rng.random() < occlusion_prob and occlusion[1] > 0:
         occ = float(rng.uniform(*occlusion))
-        lo, hi = corners.min(axis=0), corners.max(axis=0)
-        bw, bh = hi - lo
-        aspect = rng.uniform(0.5, 2.0)
-        area = occ * bw * bh
-        pw = int(np.clip(np.sqrt(area * aspect), 8, w))
-        ph = int(np.clip(area / max(pw, 1), 8, h))
-        # Enter from a random side of the object so the occluder overlaps it.
-        px = int(np.clip(rng.uniform(lo[0] - pw / 2, hi[0] - pw / 2), 0, w - pw))
-        py = int(np.clip(rng.uniform(lo[1] - ph / 2, hi[1] - ph / 2), 0, h - ph))
-        frame[py : py + ph, px : px + pw] = _random_patch(rng, (pw, ph))
+        _occlude(frame, corners, occ, rng)
     if beta:
         frame = apply_illumination(frame, beta)
     if sigma_px > 0:

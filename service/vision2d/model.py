@@ -192,6 +192,73 @@ class Recognizer:
         return {"gate": self.gate, "max_classes": self.max_classes}
 
 
+_Variant = tuple[np.ndarray, np.ndarray | None, str, np.ndarray | None]
+
+
+def _variants(item: TrainingImage, augment: bool, opts: dict[str, Any]) -> list[_Variant]:
+    """(image, corners, name, to_source) of a training image, then of its synthetic views."""
+    corners = item.corners_px
+    variants: list[_Variant] = [(item.image, corners, item.name, None)]
+    if augment:
+        synth = synthesize_views(item.image, corners, **opts)
+        variants += [
+            (v.image, v.corners_px, f"{item.name}:{v.name}", v.to_source) for v in synth[1:]
+        ]
+    return variants
+
+
+def _check_training_set(
+    labels: list[str],
+    per_class: dict[str, int],
+    views: dict[str, list[View]],
+    bof_labels: list[str],
+) -> None:
+    """Every class has a detector view with features and a BoF image, else DatasetError."""
+    missing = [lb for lb in labels if lb not in views]
+    if missing:
+        raise DatasetError(f"classes without any detector view: {missing}")
+    for lb in labels:
+        if sum(len(v.features) for v in views[lb]) == 0:
+            raise DatasetError(
+                f"class {lb!r}: no features in any of its {per_class[lb]} images; use sharper, "
+                f"more textured photos"
+            )
+    if len(set(bof_labels)) < len(labels):
+        raise DatasetError("every class needs at least one recognition (BoF) training image")
+
+
+def _extract_all(
+    images: Sequence[TrainingImage],
+    cfg: FeatureConfig,
+    augment: bool,
+    opts: dict[str, Any],
+    progress: Callable[[int], object] | None,
+) -> tuple[list[Features], list[str], dict[str, list[View]], dict[str, int], int]:
+    """Features of every image (and synthetic view): BoF features with their labels, detector
+    views per class, images per class and the number of features."""
+    bof_feats: list[Features] = []
+    bof_labels: list[str] = []
+    views: dict[str, list[View]] = {}
+    per_class: dict[str, int] = {}
+    n_features = 0
+    for source, item in enumerate(images):
+        per_class[item.label] = per_class.get(item.label, 0) + 1
+        for img, c, name, to_source in _variants(item, augment and item.view, opts):
+            feats = extract_features(img, cfg)
+            n_features += len(feats)
+            if progress is not None:
+                progress(1)
+            if item.bof:
+                bof_feats.append(feats)
+                bof_labels.append(item.label)
+            if item.view:
+                cc = rect_corners(*feats.image_size) if c is None else np.asarray(c, np.float32)
+                views.setdefault(item.label, []).append(
+                    View(feats, cc, name, source=source, to_source=to_source)
+                )
+    return bof_feats, bof_labels, views, per_class, n_features
+
+
 def train_recognizer(
     images: Sequence[TrainingImage],
     *,
@@ -238,48 +305,11 @@ def train_recognizer(
     bof_model.descriptor = cfg.descriptor
     det = detector if detector is not None else MultiViewDetector()
     det.feature_config = cfg
-    bof_feats: list[Features] = []
-    bof_labels: list[str] = []
-    views: dict[str, list[View]] = {}
-    per_class: dict[str, int] = {}
-    n_features = 0
-    opts = dict(augment_options or {})
-    for source, item in enumerate(images):
-        per_class[item.label] = per_class.get(item.label, 0) + 1
-        corners = item.corners_px
-        variants: list[tuple[np.ndarray, np.ndarray | None, str, np.ndarray | None]] = [
-            (item.image, corners, item.name, None)
-        ]
-        if augment and item.view:
-            synth = synthesize_views(item.image, corners, **opts)
-            variants += [
-                (v.image, v.corners_px, f"{item.name}:{v.name}", v.to_source) for v in synth[1:]
-            ]
-        for img, c, name, to_source in variants:
-            feats = extract_features(img, cfg)
-            n_features += len(feats)
-            if progress is not None:
-                progress(1)
-            if item.bof:
-                bof_feats.append(feats)
-                bof_labels.append(item.label)
-            if item.view:
-                cc = rect_corners(*feats.image_size) if c is None else np.asarray(c, np.float32)
-                views.setdefault(item.label, []).append(
-                    View(feats, cc, name, source=source, to_source=to_source)
-                )
+    bof_feats, bof_labels, views, per_class, n_features = _extract_all(
+        images, cfg, augment, dict(augment_options or {}), progress
+    )
     labels = sorted(per_class)
-    missing = [lb for lb in labels if lb not in views]
-    if missing:
-        raise DatasetError(f"classes without any detector view: {missing}")
-    for lb in labels:
-        if sum(len(v.features) for v in views[lb]) == 0:
-            raise DatasetError(
-                f"class {lb!r}: no features in any of its {per_class[lb]} images; use sharper, "
-                f"more textured photos"
-            )
-    if len(set(bof_labels)) < len(labels):
-        raise DatasetError("every class needs at least one recognition (BoF) training image")
+    _check_training_set(labels, per_class, views, bof_labels)
     bof_model.fit(bof_feats, bof_labels)
     det.fit(views)
     model = Recognizer(cfg, bof_model, det, gate=gate, max_classes=max_classes, metadata=metadata)

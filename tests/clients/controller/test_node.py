@@ -146,10 +146,9 @@ def test_node_over_zenoh(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
     assert 0.0 < s["compute_ms_p50"] <= s["compute_ms_max"]  # measured, not asserted
 
 
-def test_main_runs_and_stops_on_sigterm() -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(
+def _node_process(endpoint: str, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    """``python -m …controller.node`` listening on ``endpoint``, without depth, output piped."""
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -165,6 +164,19 @@ def test_main_runs_and_stops_on_sigterm() -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
     )
+
+
+def _reap(proc: subprocess.Popen[bytes]) -> None:
+    """Kill the process if it still runs, and wait for it."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def test_main_runs_and_stops_on_sigterm() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = _node_process(endpoint, env)
     probe_session = zenoh.open(zenoh_config(connect=[endpoint]))
     try:
         _wait(
@@ -180,9 +192,7 @@ def test_main_runs_and_stops_on_sigterm() -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
         probe_session.close()
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert rc == 0, out
@@ -259,22 +269,7 @@ def test_main_notifies_systemd(tmp_path: Path) -> None:
         "WATCHDOG_USEC": "400000",  # a ping at most every 0.1 s
     }
     env.pop("WATCHDOG_PID", None)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "wheelchair_perception.clients.controller.node",
-            "--listen",
-            f"tcp/127.0.0.1:{free_port()}",
-            "--no-depth",
-            "--log-level",
-            "INFO",
-        ],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-    )
+    proc = _node_process(f"tcp/127.0.0.1:{free_port()}", env)
     got: list[str] = []
     try:
         while got.count("WATCHDOG=1") < 3:
@@ -287,9 +282,7 @@ def test_main_notifies_systemd(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        _reap(proc)
     out = proc.stdout.read().decode() if proc.stdout else ""
     assert rc == 0, out
     sock.settimeout(2.0)

@@ -7,7 +7,6 @@ the page also shows that the page carries the token to its API calls and its eve
 from __future__ import annotations
 
 import json
-import re
 import signal
 import subprocess
 import time
@@ -25,7 +24,9 @@ from wheelchair_perception.clients.dashboard.feed import Feed
 from wheelchair_perception.plumbing.bus import zenoh_config
 from wheelchair_perception.schemas import keys
 
-from tests.helpers import free_port, perception, stop, wait_for
+from tests.helpers import free_port, perception, stop
+
+from .helpers import wait_for_url
 
 pytestmark = pytest.mark.skipif(
     not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} missing (Debian package chromium)"
@@ -85,18 +86,8 @@ def dashboard(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Running]:
             "INFO",
             log=log,
         )
-    url: list[str] = []
-
-    def started() -> bool:
-        assert proc.poll() is None, log.read_text()[-3000:]
-        m = re.search(r"dashboard: (http://\S+/)", log.read_text())
-        if m:
-            url.append(m.group(1))
-        return bool(url)
-
     try:
-        wait_for(started, 30, "the dashboard to print its address")
-        yield Running(proc, url[0], endpoint, log)
+        yield Running(proc, wait_for_url(proc, log, 30), endpoint, log)
     finally:
         code = stop(proc, signal.SIGTERM)
         assert code == 0, log.read_text()[-3000:]

@@ -33,6 +33,8 @@ from wheelchair_perception.clients.dashboard.state import DashboardState
 
 from tests.helpers import free_port, perception, stop, wait_for
 
+from .helpers import wait_for_url
+
 MARGIN_S = 5.0
 """Slack on top of a configured timeout: scheduling delays on a loaded 2-core machine."""
 
@@ -390,21 +392,12 @@ def start_process(tmp_path: Path, *args: str) -> tuple[subprocess.Popen[bytes], 
     proc = perception(
         "dashboard", "--port", "0", "--listen", endpoint, "--log-level", "INFO", *args, log=log
     )
-    url: list[str] = []
-
-    def started() -> bool:
-        assert proc.poll() is None, log.read_text()[-3000:]
-        m = re.search(r"dashboard: (http://\S+/)", log.read_text())
-        if m:
-            url.append(m.group(1))
-        return bool(url)
-
     try:
-        wait_for(started, 60, "the dashboard to print its address")
+        url = wait_for_url(proc, log, 60)
     except BaseException:
         stop(proc, signal.SIGTERM)
         raise
-    return proc, log, url[0]
+    return proc, log, url
 
 
 def test_a_dashboard_beyond_loopback_without_a_token_warns(tmp_path: Path) -> None:
