@@ -55,7 +55,7 @@ def _driver() -> tuple[Callable[..., Any], type, Callable[..., Any]]:
     """
     from ..drivers.synthetic.noise import KinectNoise
     from ..drivers.synthetic.render import Renderer
-    from ..drivers.synthetic.scene import single_object_scene
+    from ..drivers.synthetic.single import single_object_scene
 
     return single_object_scene, Renderer, KinectNoise
 

@@ -162,6 +162,17 @@ def _string(buf: bytes, pos: int, where: str) -> tuple[str, int]:
     return buf[pos + 4 : end].rstrip(b"\x00").decode("latin-1"), end
 
 
+def _read_16z_table(data: bytes, where: str) -> tuple[np.ndarray, int]:
+    """The u16 table in front of a 16zT stream, and where the stream starts."""
+    if len(data) < 2:
+        raise OniError(f"{where}: 16zT frame shorter than its table header")
+    (n_table,) = struct.unpack_from("<H", data, 0)
+    pos = 2 + 2 * n_table
+    if pos + 2 > len(data):
+        raise OniError(f"{where}: 16zT table of {n_table} entries runs past the frame")
+    return np.frombuffer(data, "<u2", n_table, 2), pos
+
+
 def decode_16z(data: bytes, n_pixels: int, *, with_table: bool, where: str = "") -> np.ndarray:
     """Decode one 16z / 16zT compressed depth frame.
 
@@ -181,16 +192,7 @@ def decode_16z(data: bytes, n_pixels: int, *, with_table: bool, where: str = "")
     Returns:
         (n_pixels,) uint16.
     """
-    table: np.ndarray | None = None
-    pos = 0
-    if with_table:
-        if len(data) < 2:
-            raise OniError(f"{where}: 16zT frame shorter than its table header")
-        (n_table,) = struct.unpack_from("<H", data, 0)
-        pos = 2 + 2 * n_table
-        if pos + 2 > len(data):
-            raise OniError(f"{where}: 16zT table of {n_table} entries runs past the frame")
-        table = np.frombuffer(data, "<u2", n_table, 2)
+    table, pos = _read_16z_table(data, where) if with_table else (None, 0)
     if pos + 2 > len(data):
         raise OniError(f"{where}: 16z frame has no first value")
     out = [0] * n_pixels

@@ -102,6 +102,33 @@ def _put_latest(q: Any, item: Any) -> None:
             q.put_nowait(item)
 
 
+def _configure(
+    openni2: Any, dev: Any, depth: Any, color: Any, width: int, height: int, fps: int, out: Any
+) -> None:
+    """Ask for the video modes, depth-to-color registration and hardware sync (warn if refused)."""
+    for stream, fmt in (
+        (depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
+        (color, openni2.PIXEL_FORMAT_RGB888),
+    ):
+        try:
+            stream.set_video_mode(
+                openni2.VideoMode(pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps)
+            )
+        except Exception as exc:  # keep the device's own mode
+            out.put(("warning", f"video mode {width}x{height}@{fps} refused: {exc}"))
+    try:
+        if dev.is_image_registration_mode_supported(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR):
+            dev.set_image_registration_mode(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR)
+        else:
+            out.put(("warning", "depth-to-color registration not supported"))
+    except Exception as exc:
+        out.put(("warning", f"registration: {exc}"))
+    try:
+        dev.set_depth_color_sync_enabled(True)
+    except Exception as exc:
+        out.put(("warning", f"hardware sync unavailable ({exc}); pairing by stamp"))
+
+
 def _device_loop(
     uri: str | None,
     width: int,
@@ -129,29 +156,7 @@ def _device_loop(
             return
         depth = dev.create_depth_stream()
         color = dev.create_color_stream()
-        for stream, fmt in (
-            (depth, openni2.PIXEL_FORMAT_DEPTH_1_MM),
-            (color, openni2.PIXEL_FORMAT_RGB888),
-        ):
-            try:
-                stream.set_video_mode(
-                    openni2.VideoMode(
-                        pixelFormat=fmt, resolutionX=width, resolutionY=height, fps=fps
-                    )
-                )
-            except Exception as exc:  # keep the device's own mode
-                out.put(("warning", f"video mode {width}x{height}@{fps} refused: {exc}"))
-        try:
-            if dev.is_image_registration_mode_supported(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR):
-                dev.set_image_registration_mode(openni2.IMAGE_REGISTRATION_DEPTH_TO_COLOR)
-            else:
-                out.put(("warning", "depth-to-color registration not supported"))
-        except Exception as exc:
-            out.put(("warning", f"registration: {exc}"))
-        try:
-            dev.set_depth_color_sync_enabled(True)
-        except Exception as exc:
-            out.put(("warning", f"hardware sync unavailable ({exc}); pairing by stamp"))
+        _configure(openni2, dev, depth, color, width, height, fps, out)
         depth.start()
         color.start()
         dm, cm = depth.get_video_mode(), color.get_video_mode()

@@ -13,7 +13,7 @@ _EXPORTS = {
     "Light": "mesh",
     "TEXTURES": "materials",
     "build_scene": "scene",
-    "single_object_scene": "scene",
+    "single_object_scene": "single",
     "Renderer": "render",
     "RenderResult": "truth",
     "GroundTruthObject": "truth",

@@ -39,6 +39,10 @@ def load(name: str) -> ModuleType:
         from . import scene
 
         return scene
+    if name == "single":
+        from . import single
+
+        return single
     if name == "source":
         from . import source
 

@@ -230,43 +230,45 @@ def _bed(
     return Mesh.concat(parts), (length_m, width_m, headboard_height_m), aff
 
 
+def _printed_block(
+    lib: MaterialLibrary, size_lwh: tuple[float, float, float], faces: dict[str, FaceSpec]
+) -> tuple[Mesh, tuple[float, float, float], dict[str, Any]]:
+    """A block standing on the floor (no bottom face), its faces printed as `faces`, else wood."""
+    mesh = cuboid(
+        lib,
+        size_lwh,
+        (0, 0, size_lwh[2] / 2),
+        faces=faces,
+        default=FaceSpec("wood", 0.5),
+        skip=("bottom",),
+    )
+    return mesh, size_lwh, {}
+
+
 def _cabinet(
     lib: MaterialLibrary, length_m: float = 0.8, width_m: float = 0.4, height_m: float = 1.2
 ) -> tuple[Mesh, tuple[float, float, float], dict[str, Any]]:
     """Cabinet: a carcass with printed double doors (front) and printed sides."""
-    mesh = cuboid(
-        lib,
-        (length_m, width_m, height_m),
-        (0, 0, height_m / 2),
-        faces={
-            "front": FaceSpec("cabinet_doors"),
-            "left": FaceSpec("cabinet_sides"),
-            "right": FaceSpec("cabinet_sides"),
-        },
-        default=FaceSpec("wood", 0.5),
-        skip=("bottom",),
-    )
-    return mesh, (length_m, width_m, height_m), {}
+    faces = {
+        "front": FaceSpec("cabinet_doors"),
+        "left": FaceSpec("cabinet_sides"),
+        "right": FaceSpec("cabinet_sides"),
+    }
+    return _printed_block(lib, (length_m, width_m, height_m), faces)
 
 
 def _box(
     lib: MaterialLibrary, length_m: float = 0.4, width_m: float = 0.3, height_m: float = 0.3
 ) -> tuple[Mesh, tuple[float, float, float], dict[str, Any]]:
     """Cardboard box printed on every side."""
-    mesh = cuboid(
-        lib,
-        (length_m, width_m, height_m),
-        (0, 0, height_m / 2),
-        faces={
-            "front": FaceSpec("box_front"),
-            "back": FaceSpec("box_front"),
-            "left": FaceSpec("box_sides"),
-            "right": FaceSpec("box_sides"),
-            "top": FaceSpec("box_top"),
-        },
-        skip=("bottom",),
-    )
-    return mesh, (length_m, width_m, height_m), {}
+    faces = {
+        "front": FaceSpec("box_front"),
+        "back": FaceSpec("box_front"),
+        "left": FaceSpec("box_sides"),
+        "right": FaceSpec("box_sides"),
+        "top": FaceSpec("box_top"),
+    }
+    return _printed_block(lib, (length_m, width_m, height_m), faces)
 
 
 _BUILDERS: dict[str, Callable[..., tuple[Mesh, tuple[float, float, float], dict[str, Any]]]] = {

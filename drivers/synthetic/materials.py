@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -185,6 +185,28 @@ class MaterialLibrary:
         self.materials.append(Material(name, list(levels), photo, list(packed)))
         self._index[name] = len(self.materials) - 1
         return self._index[name]
+
+
+def texture_atlas(mats: Sequence[Material], n_levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every material's mip levels packed as BGRA uint32 into one flat array.
+
+    Level k of material m starts at level_offset[k] + m * (S >> k)^2. Returns the atlas and
+    the int32 level offsets.
+    """
+    chunks, level_offset, pos = [], [], 0
+    for k in range(n_levels):
+        level_offset.append(pos)
+        for mt in mats:
+            if mt.packed is not None:
+                chunks.append(mt.packed[k])
+            else:
+                lv = mt.levels[k]
+                bgra = np.zeros((lv.shape[0] * lv.shape[1], 4), np.uint8)
+                bgra[:, :3] = lv.reshape(-1, 3)
+                chunks.append(bgra.view(np.uint32).reshape(-1))
+            pos += chunks[-1].size
+    atlas = np.concatenate(chunks) if chunks else np.zeros(1, np.uint32)
+    return atlas, np.asarray(level_offset, np.int32)
 
 
 @lru_cache(maxsize=32)

@@ -146,6 +146,37 @@ _FACE_CORNERS: dict[str, tuple[tuple[int, int, int], ...]] = {
 }
 
 
+def _face_texture(
+    lib: MaterialLibrary,
+    spec: FaceSpec,
+    sg: np.ndarray,
+    rg: np.ndarray,
+    w: float,
+    h: float,
+    uv_offset: tuple[float, float],
+) -> tuple[np.ndarray, int, float]:
+    """Texture coordinates of a w x h face's grid points (sg, rg in 0..1), material, density."""
+    size = lib.size_px
+    if spec.tile_m is None:
+        e = 0.5 / size  # keep samples on texel centres, never exactly 1.0
+        uv = np.stack([e + sg * (1 - 2 * e), e + rg * (1 - 2 * e)], 1)
+        mat = lib.get(spec.key, aspect=w / max(h, 1e-9))
+        density = size * max(1.0 / max(w, 1e-9), 1.0 / max(h, 1e-9))
+    else:
+        uv = np.stack([sg * w, rg * h], 1) / spec.tile_m + np.asarray(uv_offset)
+        mat = lib.get(spec.key)
+        density = size / spec.tile_m
+    return uv, mat, density
+
+
+def _grid_triangles(nu: int, nv: int) -> np.ndarray:
+    """(2 nu nv, 3) triangles of a (nv + 1) x (nu + 1) row-major grid of points."""
+    ii, jj = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
+    p00 = (ii * (nu + 1) + jj).reshape(-1)
+    p10 = p00 + (nu + 1)  # one row down
+    return np.concatenate([np.stack([p00, p10, p10 + 1], 1), np.stack([p00, p10 + 1, p00 + 1], 1)])
+
+
 def cuboid(
     lib: MaterialLibrary,
     size_xyz: Sequence[float],
@@ -182,7 +213,6 @@ def cuboid(
     half = np.asarray(size_xyz, np.float64) / 2.0
     rot = pose_matrix(0.0, 0.0, yaw_rad)[:3, :3]
     center = np.asarray(center_xyz, np.float64)
-    size = lib.size_px
     verts: list[np.ndarray] = []
     tris: list[np.ndarray] = []
     uvs: list[np.ndarray] = []
@@ -203,22 +233,9 @@ def cuboid(
         sg2, rg2 = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1))
         sg, rg = sg2.reshape(-1), rg2.reshape(-1)
         pts = tl + sg[:, None] * (tr - tl) + rg[:, None] * (bl - tl)
-        if spec.tile_m is None:
-            e = 0.5 / size  # keep samples on texel centres, never exactly 1.0
-            uv = np.stack([e + sg * (1 - 2 * e), e + rg * (1 - 2 * e)], 1)
-            mat = lib.get(spec.key, aspect=w / max(h, 1e-9))
-            density = size * max(1.0 / max(w, 1e-9), 1.0 / max(h, 1e-9))
-        else:
-            uv = np.stack([sg * w, rg * h], 1) / spec.tile_m + np.asarray(uv_offset)
-            mat = lib.get(spec.key)
-            density = size / spec.tile_m
+        uv, mat, density = _face_texture(lib, spec, sg, rg, w, h, uv_offset)
         verts.append(pts @ rot.T + center)
-        ii, jj = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
-        p00 = (ii * (nu + 1) + jj).reshape(-1)
-        p10 = p00 + (nu + 1)  # one row down
-        cell = np.concatenate(
-            [np.stack([p00, p10, p10 + 1], 1), np.stack([p00, p10 + 1, p00 + 1], 1)]
-        )
+        cell = _grid_triangles(nu, nv)
         tris.append(cell + n_v)
         uvs.append(uv[cell])
         mats.append(np.full(cell.shape[0], mat))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 import time
 
 import cv2
@@ -11,6 +10,7 @@ import numpy as np
 import open3d as o3d
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
+from .materials import texture_atlas
 from .mesh import Mesh, Scene, SceneObject
 from .noise import ColorEffects, KinectNoise
 from .rays import (
@@ -30,7 +30,14 @@ from .rays import (
     _RayGrid,
     _rays,
 )
-from .truth import ChairPose, GroundTruthObject, RenderResult, _axis_yaw_deg, chair_to_world
+from .truth import (
+    ChairPose,
+    GroundTruthObject,
+    RenderResult,
+    _axis_yaw_deg,
+    chair_pose_of,
+    chair_to_world,
+)
 
 log = logging.getLogger(__name__)
 
@@ -126,20 +133,7 @@ class Renderer:
         mats = scene.materials.materials
         self._size = scene.materials.size_px
         self._n_levels = len(mats[0].levels) if mats else 1
-        chunks, level_offset, pos = [], [], 0
-        for k in range(self._n_levels):
-            level_offset.append(pos)
-            for mt in mats:
-                if mt.packed is not None:
-                    chunks.append(mt.packed[k])
-                else:
-                    lv = mt.levels[k]
-                    bgra = np.zeros((lv.shape[0] * lv.shape[1], 4), np.uint8)
-                    bgra[:, :3] = lv.reshape(-1, 3)
-                    chunks.append(bgra.view(np.uint32).reshape(-1))
-                pos += chunks[-1].size
-        self._atlas = np.concatenate(chunks) if chunks else np.zeros(1, np.uint32)
-        self._level_offset = np.asarray(level_offset, np.int32)
+        self._atlas, self._level_offset = texture_atlas(mats, self._n_levels)
         self._background = np.asarray(scene.background_bgr, np.uint8)
         # Each object alone, to count the pixels it would cover without occluders.
         self._alone: dict[int, o3d.t.geometry.RaycastingScene] = {}
@@ -262,12 +256,7 @@ class Renderer:
         if world_from_base is None:
             world_from_base = T_wc @ np.linalg.inv(self._cam_to_base)
         if chair_pose is None:
-            fwd = world_from_base[:3, 0]
-            chair_pose = (
-                float(world_from_base[0, 3]),
-                float(world_from_base[1, 3]),
-                math.atan2(float(fwd[1]), float(fwd[0])),
-            )
+            chair_pose = chair_pose_of(world_from_base)
         grid = self._grid(intr)
         R = T_wc[:3, :3]
         o = T_wc[:3, 3].astype(np.float32)
@@ -291,17 +280,7 @@ class Renderer:
             image[~hit.reshape(H, W)] = self._background
 
         t3 = time.perf_counter()
-        ss = np.random.SeedSequence([self.seed, int(frame_index)])
-        depth_rng, color_rng = (np.random.default_rng(s) for s in ss.spawn(2))
-        if self.noise is not None:
-            depth = self.noise.apply(
-                depth_clean, depth_rng, cos_incidence=cos_inc.reshape(H, W), fx_px=intr.fx
-            )
-        else:
-            mm = np.rint(np.nan_to_num(depth_clean, nan=0.0) * np.float32(intr.depth_scale))
-            depth = np.clip(mm, 0, 65535).astype(np.uint16)
-        if self.color is not None:
-            image = self.color.apply(image, color_rng)
+        depth, image = self._add_noise(depth_clean, image, cos_inc.reshape(H, W), intr, frame_index)
 
         t4 = time.perf_counter()
         objects = self._ground_truth(T_wc, world_from_base, instance, depth_clean, grid, intr)
@@ -326,6 +305,26 @@ class Renderer:
             mount=self.mount,
             world_from_camera=T_wc,
         )
+
+    def _add_noise(
+        self,
+        depth_clean: np.ndarray,
+        image: np.ndarray,
+        cos_inc: np.ndarray,
+        intr: CameraIntrinsics,
+        frame_index: int,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The uint16 depth image (noisy, or the clean depth in mm) and the colour with effects."""
+        ss = np.random.SeedSequence([self.seed, int(frame_index)])
+        depth_rng, color_rng = (np.random.default_rng(s) for s in ss.spawn(2))
+        if self.noise is not None:
+            depth = self.noise.apply(depth_clean, depth_rng, cos_incidence=cos_inc, fx_px=intr.fx)
+        else:
+            mm = np.rint(np.nan_to_num(depth_clean, nan=0.0) * np.float32(intr.depth_scale))
+            depth = np.clip(mm, 0, 65535).astype(np.uint16)
+        if self.color is not None:
+            image = self.color.apply(image, color_rng)
+        return depth, image
 
     # ----------------------------------------------------------------------------------------
 

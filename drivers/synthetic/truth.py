@@ -26,6 +26,16 @@ def chair_to_world(chair_pose: ChairPose) -> np.ndarray:
     return pose_matrix(float(x), float(y), float(yaw))
 
 
+def chair_pose_of(world_from_base: np.ndarray) -> ChairPose:
+    """The chair pose (x, y, yaw) of a base-to-world transform (yaw of the base's +x axis)."""
+    fwd = world_from_base[:3, 0]
+    return (
+        float(world_from_base[0, 3]),
+        float(world_from_base[1, 3]),
+        math.atan2(float(fwd[1]), float(fwd[0])),
+    )
+
+
 def _axis_yaw_deg(reference_xy: np.ndarray, heading_rad: float) -> float:
     """Heading of an axis relative to a horizontal reference direction, CCW about up, wrapped."""
     ref = math.atan2(float(reference_xy[1]), float(reference_xy[0]))

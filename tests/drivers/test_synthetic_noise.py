@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from wheelchair_perception.drivers.synthetic.noise import ColorEffects, KinectNoise
 from wheelchair_perception.drivers.synthetic.render import Renderer
-from wheelchair_perception.drivers.synthetic.scene import build_scene, single_object_scene
+from wheelchair_perception.drivers.synthetic.scene import build_scene
+from wheelchair_perception.drivers.synthetic.single import single_object_scene
 from wheelchair_perception.schemas.frames import CameraMount
 
 LEVEL = CameraMount(tilt_deg=0.0)  # optical axis perpendicular to the flat wall

@@ -10,7 +10,8 @@ from wheelchair_perception.drivers.synthetic.furniture import LABELS
 from wheelchair_perception.drivers.synthetic.mesh import Mesh, Scene
 from wheelchair_perception.drivers.synthetic.noise import ColorEffects
 from wheelchair_perception.drivers.synthetic.render import Renderer
-from wheelchair_perception.drivers.synthetic.scene import build_scene, single_object_scene
+from wheelchair_perception.drivers.synthetic.scene import build_scene
+from wheelchair_perception.drivers.synthetic.single import single_object_scene
 from wheelchair_perception.drivers.synthetic.truth import RenderResult
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
