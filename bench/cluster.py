@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.wire import decode
@@ -150,12 +151,8 @@ def run_members(
             tally.shards[str(sample.key_expr).rsplit("/", 1)[-1]] += 1
 
     def on_member(sample: Any) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
         with tally.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                tally.members.add(name)
-            else:
-                tally.members.discard(name)
+            apply_liveliness(tally.members, sample)
 
     procs: list[subprocess.Popen[bytes]] = []
     exe = [sys.executable, "-m", "wheelchair_perception.cli"]

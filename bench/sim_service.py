@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.clients.controller.geometry import Pose2
+from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.wire import WireError, decode, encode
@@ -187,14 +188,8 @@ class ServiceLink:
         log.info("event=service_ready endpoint=%s workers=%d", self.endpoint, workers)
 
     def _on_alive(self, sample: Any) -> None:
-        import zenoh
-
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(name)
-            else:
-                self._alive.discard(name)
+            apply_liveliness(self._alive, sample)
 
     def _on_set(self, sample: Any) -> None:
         try:

@@ -14,6 +14,7 @@ from typing import Any
 
 import zenoh
 from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
 from wheelchair_perception.schemas.frames import RgbdFrame
@@ -132,12 +133,8 @@ class Listener:
             self.metrics.append(decode(bytes(sample.payload.to_bytes()), Metrics))
 
     def _on_alive(self, sample: Any) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
+            apply_liveliness(self.alive, sample)
 
     def close(self) -> None:
         for s in self.subs:

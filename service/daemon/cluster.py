@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import msgpack
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Detection, DetectionSet
 from wheelchair_perception.schemas.wire import StampError, WireError, check_stamp, decode, encode
@@ -308,14 +309,8 @@ class Cluster:
         return mine == self.me
 
     def _on_member(self, sample: Any) -> None:
-        import zenoh
-
-        member = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._live.add(member)
-            else:
-                self._live.discard(member)
+            apply_liveliness(self._live, sample)
             old, new = self.members, tuple(sorted(self._live))
             self.members = new
         if old != new:

@@ -10,6 +10,7 @@ from typing import Any
 import psutil
 import zenoh
 from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
 from wheelchair_perception.schemas.wire import WireError, decode
@@ -71,12 +72,8 @@ class Hub:
             self.metrics[m.component] = m
 
     def _on_alive(self, sample: Any) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(name)
-            else:
-                self.alive.discard(name)
+            apply_liveliness(self.alive, sample)
 
     def metric(self, component: str = "perception") -> Metrics | None:
         """The latest Metrics of ``component`` (None before the first)."""
