@@ -13,6 +13,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing.logs import setup_logging as plumbing_setup_logging
 
 from .vision2d.errors import Vision2DError
 
@@ -25,12 +26,7 @@ EXIT_BAD_INPUT = 2
 
 def setup_logging(level: str) -> None:
     """One line per event on stderr: ``time level logger key=value…``."""
-    logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
-        stream=sys.stderr,
-        format="%(asctime)s %(levelname)s %(name)s %(message)s",
-        force=True,
-    )
+    plumbing_setup_logging(getattr(logging, level.upper(), logging.INFO), force=True)
 
 
 def _add_log_level(p: argparse.ArgumentParser) -> None:
