@@ -12,7 +12,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics
 from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes, _support_height, _unit_normals
-from .region import QuadRoi, _jump_broken, _median_depth, _Timer
+from .region import Job, QuadRoi, _jump_broken, _median_depth, _Timer
 from .selection import _door_frame, _select_iou, _wall_band, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
@@ -213,14 +213,8 @@ def _gather(
     return out, uv
 
 
-def _extract_image(
-    depth: np.ndarray,
-    intrinsics: CameraIntrinsics,
-    roi: QuadRoi,
-    level: LevelFrame,
-    cfg: ExtractionConfig,
-    timer: _Timer,
-) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    depth, intrinsics, roi, level, cfg, timer = job
     z, inside, valid, step, z_med = _crop_depth(depth, intrinsics, roi, cfg, timer)
     grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
     # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region

@@ -13,7 +13,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics
 from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes
-from .region import QuadRoi, _Timer
+from .region import Job, QuadRoi
 from .selection import _select_iou, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
 
@@ -62,14 +62,8 @@ def _choose_o3d(
     return chosen, n_ok, n_lab
 
 
-def _extract_open3d(
-    depth: np.ndarray,
-    intrinsics: CameraIntrinsics,
-    roi: QuadRoi,
-    level: LevelFrame,
-    cfg: ExtractionConfig,
-    timer: _Timer,
-) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
+    depth, intrinsics, roi, level, cfg, timer = job
     import open3d as o3d  # lazy: 0.5-1.2 s and ~210 MB
 
     crop = np.asarray(depth[roi.v0 : roi.v1, roi.u0 : roi.u1], dtype=np.float64)

@@ -13,7 +13,7 @@ from .extract_image import _extract_image
 from .extract_open3d import _extract_open3d
 from .extraction_config import ExtractionConfig
 from .planes import fit_floor_plane
-from .region import QuadRoi, _Timer, quad_roi
+from .region import Job, QuadRoi, _Timer, quad_roi
 from .transforms import LevelFrame
 
 
@@ -157,7 +157,8 @@ def extract_object(
         timer = _Timer(timings)
         roi = _roi_of(corners_px, intrinsics, cfg)
         backend = _extract_open3d if cfg.method == "open3d" else _extract_image
-        pts, uv, support_y, n_clusters, step = backend(depth, intrinsics, roi, level, cfg, timer)
+        job = Job(depth, intrinsics, roi, level, cfg, timer)
+        pts, uv, support_y, n_clusters, step = backend(job)
         t0 = time.perf_counter()
         pts_level = level.to_level(pts)
         timings["to_level"] = (time.perf_counter() - t0) * 1e3

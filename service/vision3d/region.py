@@ -5,12 +5,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics
 
 from .errors import BadInputError
 from .extraction_config import ExtractionConfig
+from .transforms import LevelFrame
 
 
 class _Timer:
@@ -24,6 +27,17 @@ class _Timer:
         now = time.perf_counter()
         self.out[stage] = self.out.get(stage, 0.0) + (now - self.t) * 1e3
         self.t = now
+
+
+class Job(NamedTuple):
+    """One extraction's inputs, as a backend takes them."""
+
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    roi: QuadRoi
+    level: LevelFrame
+    cfg: ExtractionConfig
+    timer: _Timer
 
 
 @dataclass
