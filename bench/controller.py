@@ -39,8 +39,9 @@ def _inputs() -> tuple[Any, Any, Any]:
     from wheelchair_perception.clients.controller.geometry import Pose2
     from wheelchair_perception.drivers.synthetic.render import Renderer
 
-    from .sim import make_world
-    from .sim_world import GroundTruthDetections, SimCamera
+    from .sim_detections import GroundTruthDetections
+    from .sim_trial import make_world
+    from .sim_world import SimCamera
 
     cfg = ControllerConfig()
     cam = SimCamera()
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"wrote {out}")
     if args.docs is not None:
-        from .sim import write_results_block
+        from .sim_report import write_results_block
 
         write_results_block(args.docs / "RESULTS.md", RESULTS_BLOCK, markdown(r, command))
     return 0

@@ -36,14 +36,25 @@ def cache_dir() -> Path:
     return base / "wheelchair-perception"
 
 
+def recipe_digest(recipe: dict[str, Any]) -> str:
+    """The short hash of a model recipe that names its cached model and views."""
+    return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def train_views(views: Path, out: Path, descriptor: str) -> int:
+    """``perception train VIEWS --out OUT --descriptor D``; its exit status."""
+    from wheelchair_perception.service.cli2d import train_main
+
+    return train_main([str(views), "--out", str(out), "--descriptor", descriptor])
+
+
 def demo_model(progress: bool = True) -> Path:
     """The demo's 2D model, trained from the synthetic training views on first use."""
-    digest = hashlib.sha256(json.dumps(MODEL_RECIPE, sort_keys=True).encode()).hexdigest()[:12]
+    digest = recipe_digest(MODEL_RECIPE)
     model_dir = cache_dir() / "models" / f"synthetic-{digest}"
     if (model_dir / "manifest.json").exists():
         return model_dir
     from wheelchair_perception.drivers.synthetic import write_training_views
-    from wheelchair_perception.service.cli2d import train_main
 
     views = cache_dir() / "views" / f"synthetic-{digest}"
     if not views.exists():
@@ -51,9 +62,7 @@ def demo_model(progress: bool = True) -> Path:
         write_training_views(views, labels=DEMO_LABELS)
     print(f"training the 2D model (first use only) into {model_dir} …", flush=True)
     model_dir.parent.mkdir(parents=True, exist_ok=True)
-    rc = train_main(
-        [str(views), "--out", str(model_dir), "--descriptor", str(MODEL_RECIPE["descriptor"])]
-    )
+    rc = train_views(views, model_dir, str(MODEL_RECIPE["descriptor"]))
     if rc != 0:
         raise SystemExit(f"training the demo model failed (exit {rc})")
     return model_dir

@@ -10,15 +10,13 @@ them is false.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import os
 import sys
 import tempfile
 from pathlib import Path
 
-from .demo import DEMO_LABELS, MODEL_RECIPE, cache_dir, demo_model
+from .demo import DEMO_LABELS, MODEL_RECIPE, cache_dir, demo_model, recipe_digest
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +42,7 @@ def bench_model(n_classes: int, progress: bool = True) -> Path:
     if labels == tuple(DEMO_LABELS):
         return demo_model(progress)
     recipe = {**MODEL_RECIPE, "labels": list(labels), "photos": "synthesize_views-15deg"}
-    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    digest = recipe_digest(recipe)
     out = cache_dir() / "models" / f"bench-{n_classes}-{digest}"
     if (out / "manifest.json").exists():
         return out

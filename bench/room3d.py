@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import time
@@ -18,6 +16,8 @@ from wheelchair_perception.service.vision3d.locate import (
     locate_object_full,
     prepare_frame,
 )
+
+from .stats import describe
 
 log = logging.getLogger(__name__)
 
@@ -128,21 +128,19 @@ def model_dir(out_dir: Path, model: Path | None, *, train: bool) -> Path | None:
     """
     if model is not None:
         return model
-    digest = hashlib.sha256(json.dumps(MODEL_RECIPE, sort_keys=True).encode()).hexdigest()[:12]
+    from .demo import recipe_digest, train_views
+
+    digest = recipe_digest(MODEL_RECIPE)
     cached = out_dir / f"model-synthetic-{digest}"
     if (cached / "manifest.json").exists():
         return cached
     if not train:
         return None
     try:
-        from wheelchair_perception.service.cli2d import train_main
-
         views = out_dir / f"views-synthetic-{digest}"
         if not (views / "views.json").exists():
             _synthetic().write_training_views(views, labels=LABELS)
-        rc = train_main(
-            [str(views), "--out", str(cached), "--descriptor", str(MODEL_RECIPE["descriptor"])]
-        )
+        rc = train_views(views, cached, str(MODEL_RECIPE["descriptor"]))
     except Exception as exc:  # the bench goes on without the model's quads
         log.warning("event=bench_model_failed error=%s detail=%r", type(exc).__name__, str(exc))
         return None
@@ -299,16 +297,7 @@ def _room_row(
 
 
 def _stats(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"n": 0}
-    a = np.asarray(values, dtype=np.float64)
-    return {
-        "n": int(a.size),
-        "median": float(np.median(a)),
-        "mean": float(a.mean()),
-        "p90": float(np.percentile(a, 90)),
-        "max": float(a.max()),
-    }
+    return describe(values, ("median", "mean", "p90", "max"))
 
 
 VIEWS = ("full", "occluded", "beyond_range")

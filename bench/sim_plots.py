@@ -115,7 +115,7 @@ def plot_task(
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
-    from .sim import make_world
+    from .sim_trial import make_world
 
     modes = [m for m in ("recognition", "shared") if results.get(m)]
     ex = _example_index(results)

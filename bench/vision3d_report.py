@@ -11,6 +11,7 @@ from wheelchair_perception.service.vision3d.transforms import (
 )
 
 from . import room3d as bench_room
+from .stats import describe
 
 LABELS = ("desk", "door", "bed", "cabinet", "box")
 BEGIN, END = "<!-- BEGIN 3D -->", "<!-- END 3D -->"
@@ -19,20 +20,21 @@ RESULTS_MD = Path("docs/RESULTS.md")
 OPEN3D_DISTANCES = (1.5, 2.5, 3.5)
 OPEN3D_YAWS = (-30.0, 30.0)
 METRICS = ("size_l", "size_w", "size_h", "center", "yaw", "distance")
+#: The extraction's stages, in order, as its timings name them (``extract.<stage>``).
+EXTRACT_STAGES = (
+    "crop",
+    "passthrough",
+    "downsample",
+    "normals",
+    "plane",
+    "outliers",
+    "cluster",
+    "select",
+)
 
 
 def _stats(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"n": 0}
-    a = np.asarray(values, dtype=np.float64)
-    return {
-        "n": int(a.size),
-        "median": float(np.median(a)),
-        "mean": float(a.mean()),
-        "std": float(a.std()),
-        "p90": float(np.percentile(a, 90)),
-        "max": float(a.max()),
-    }
+    return describe(values, ("median", "mean", "std", "p90", "max"))
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -136,44 +138,44 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 key = str(r["reason"]).split(":")[0]
                 reasons[key] = reasons.get(key, 0) + 1
         out["failures"][method] = reasons
-    aff: dict[str, Any] = {}
-    doors = [
+    out["affordances"] = _affordances(rows)
+    return out
+
+
+def _image_rows(
+    rows: list[dict[str, Any]],
+    sweep: str,
+    field: str,
+    label: str | None = None,
+    max_gt_m: float | None = None,
+) -> list[dict[str, Any]]:
+    """The noisy, unperturbed image-path rows of `sweep` (of `label`, ≤ `max_gt_m`) with `field`."""
+    return [
         r
         for r in rows
-        if r["sweep"] == "door_open"
+        if (label is None or r["label"] == label)
+        and r["sweep"] == sweep
         and r["method"] == "image"
         and r["noise"]
         and not r["perturbed"]
-        and "opening_m" in r
+        and field in r
+        and (max_gt_m is None or r["gt_distance_m"] <= max_gt_m)
     ]
+
+
+def _affordances(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Door opening and passability, desk knee space, bed free side against the ground truth."""
+    aff: dict[str, Any] = {}
+    doors = _image_rows(rows, "door_open", "opening_m")
     if doors:
         aff["door_open_opening_error_m"] = _stats(
             [abs(r["opening_m"] - r["opening_gt_m"]) for r in doors]
         )
         aff["door_open_passable_rate"] = float(np.mean([r["passable"] for r in doors]))
-    closed = [
-        r
-        for r in rows
-        if r["label"] == "door"
-        and r["sweep"] == "distance_yaw"
-        and r["method"] == "image"
-        and r["noise"]
-        and not r["perturbed"]
-        and "opening_m" in r
-    ]
+    closed = _image_rows(rows, "distance_yaw", "opening_m", label="door")
     if closed:
         aff["door_closed_reported_passable_rate"] = float(np.mean([r["passable"] for r in closed]))
-    desks = [
-        r
-        for r in rows
-        if r["label"] == "desk"
-        and r["method"] == "image"
-        and r["noise"]
-        and not r["perturbed"]
-        and r["sweep"] == "distance_yaw"
-        and "knee_height_m" in r
-        and r["gt_distance_m"] <= 3.0
-    ]
+    desks = _image_rows(rows, "distance_yaw", "knee_height_m", label="desk", max_gt_m=3.0)
     if desks:
         aff["desk_knee_height_error_m"] = _stats(
             [abs(r["knee_height_m"] - r["knee_height_gt_m"]) for r in desks]
@@ -181,17 +183,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
         aff["desk_knee_width_error_m"] = _stats(
             [abs(r["knee_width_m"] - r["knee_width_gt_m"]) for r in desks]
         )
-    beds = [
-        r
-        for r in rows
-        if r["label"] == "bed"
-        and r["method"] == "image"
-        and r["noise"]
-        and not r["perturbed"]
-        and r["sweep"] == "distance_yaw"
-        and "free_side" in r
-        and r["gt_distance_m"] <= 3.0
-    ]
+    beds = _image_rows(rows, "distance_yaw", "free_side", label="bed", max_gt_m=3.0)
     if beds:
         aff["bed_free_side_accuracy"] = float(
             np.mean([r["free_side"] == r["free_side_gt"] for r in beds])
@@ -199,8 +191,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
         aff["bed_free_space_error_m"] = _stats(
             [abs(r["free_space_m"] - r["free_space_gt_m"]) for r in beds]
         )
-    out["affordances"] = aff
-    return out
+    return aff
 
 
 def _plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
@@ -261,17 +252,7 @@ def _plots(rows: list[dict[str, Any]], out_dir: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(9, 4))
     methods = sorted({r["method"] for r in rows})
-    stages = [
-        "crop",
-        "passthrough",
-        "downsample",
-        "normals",
-        "plane",
-        "outliers",
-        "cluster",
-        "select",
-        "to_level",
-    ]
+    stages = [*EXTRACT_STAGES, "to_level"]
     width = 0.8 / max(1, len(methods))
     for i, m in enumerate(methods):
         sel = [r for r in rows if r["method"] == m and r["noise"] and not r["reason"]]
@@ -366,20 +347,7 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         "mean wall ms.",
         "",
         "| method | per object CPU | per object wall | "
-        + " | ".join(
-            [
-                "crop",
-                "passthrough",
-                "downsample",
-                "normals",
-                "plane",
-                "outliers",
-                "cluster",
-                "select",
-                "geometry",
-                "affordance",
-            ]
-        )
+        + " | ".join([*EXTRACT_STAGES, "geometry", "affordance"])
         + " |",
         "|---|---|---|" + "---|" * 10,
     ]
@@ -398,19 +366,7 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             f"{pc.get('std', nan):.1f} / {pc.get('max', nan):.1f} "
             f"| {po.get('median', nan):.1f} / {po.get('mean', nan):.1f} / "
             f"{po.get('std', nan):.1f} / {po.get('max', nan):.1f} | "
-            + " | ".join(
-                g(f"extract.{k}")
-                for k in [
-                    "crop",
-                    "passthrough",
-                    "downsample",
-                    "normals",
-                    "plane",
-                    "outliers",
-                    "cluster",
-                    "select",
-                ]
-            )
+            + " | ".join(g(f"extract.{k}") for k in EXTRACT_STAGES)
             + f" | {g('geometry')} | {g('affordance')} |"
         )
     lines += [

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from wheelchair_perception.bench.cli import main as bench_main
-from wheelchair_perception.bench.sim import RESULTS_BEGIN, RESULTS_END
+from wheelchair_perception.bench.sim_report import RESULTS_BEGIN, RESULTS_END
 
 
 def test_bench_controller_smoke(tmp_path: Path) -> None:
@@ -37,7 +37,7 @@ def test_bench_controller_smoke(tmp_path: Path) -> None:
 
 
 def test_results_blocks_survive_a_sim_rewrite(tmp_path: Path) -> None:
-    from wheelchair_perception.bench.sim import write_results_block, write_results_section
+    from wheelchair_perception.bench.sim_report import write_results_block, write_results_section
 
     path = tmp_path / "RESULTS.md"
     path.write_text(f"# R\n\nbefore\n\n{RESULTS_BEGIN}\nold\n{RESULTS_END}\n\nafter\n")

@@ -7,18 +7,16 @@ import math
 
 import numpy as np
 import pytest
-from wheelchair_perception.bench.sim import (
+from wheelchair_perception.bench.sim import main
+from wheelchair_perception.bench.sim_detections import GroundTruthDetections
+from wheelchair_perception.bench.sim_report import (
     RESULTS_BEGIN,
     RESULTS_END,
-    SimConfig,
-    main,
-    run_trial,
     summarize,
-    trial_specs,
     write_results_section,
 )
+from wheelchair_perception.bench.sim_trial import SimConfig, run_trial, trial_specs
 from wheelchair_perception.bench.sim_world import (
-    GroundTruthDetections,
     SimCamera,
     depth_scan,
     footprint_clearances,

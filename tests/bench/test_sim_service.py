@@ -9,8 +9,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from wheelchair_perception.bench.sim import SimConfig, run_trial, summarize, trial_specs
+from wheelchair_perception.bench.sim_report import summarize
 from wheelchair_perception.bench.sim_service import ServiceDetections, ServiceLink, render_scene
+from wheelchair_perception.bench.sim_trial import SimConfig, run_trial, trial_specs
 from wheelchair_perception.bench.sim_world import SimCamera, world_for
 from wheelchair_perception.clients.controller.config import ControllerConfig
 from wheelchair_perception.clients.controller.geometry import Pose2
