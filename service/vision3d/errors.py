@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-class Vision3dError(Exception):
+class Vision3DError(Exception):
     """Base class of every 3D-stage failure; its message becomes a Detection's `reason`."""
 
     reason: str = "error"
@@ -14,19 +14,19 @@ class Vision3dError(Exception):
             self.reason = reason
 
 
-class BadInputError(Vision3dError):
+class BadInputError(Vision3DError):
     """The frame or the quadrilateral cannot be used (shape, NaN corners, degenerate quad)."""
 
     reason = "bad_input"
 
 
-class ExtractionError(Vision3dError):
+class ExtractionError(Vision3DError):
     """No object cloud could be extracted (no depth in the region, too few points, no cluster)."""
 
     reason = "extraction_failed"
 
 
-class GeometryError(Vision3dError):
+class GeometryError(Vision3DError):
     """The object cloud does not define a box (flat, too few points, degenerate footprint)."""
 
     reason = "geometry_failed"

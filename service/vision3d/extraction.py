@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
-from .errors import BadInputError, Vision3dError
+from .errors import BadInputError, Vision3DError
 from .extract_image import _extract_image
 from .extract_open3d import _extract_open3d
 from .extraction_config import ExtractionConfig
@@ -176,7 +176,7 @@ def extract_object(
             image_size=(intrinsics.width, intrinsics.height),
             step_px=step,
         )
-    except Vision3dError as exc:
+    except Vision3DError as exc:
         timings["total"] = sum(timings.values())
         return ExtractedObject(
             empty,

@@ -17,7 +17,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, 
 
 from . import affordances
 from .affordances import AffordanceConfig
-from .errors import BadInputError, Vision3dError
+from .errors import BadInputError, Vision3DError
 from .extraction import ExtractedObject, extract_object
 from .extraction_config import ExtractionConfig
 from .geometry import BoxEstimate, GeometryConfig, estimate_box
@@ -279,7 +279,7 @@ def locate_object_full(
         )
         timings["affordance"] = (time.perf_counter() - t1) * 1e3
         return LocatedObject(Detection(**fields), ex, box, timings)
-    except Vision3dError as exc:
+    except Vision3DError as exc:
         log.info(
             "event=locate_failed label=%s reason=%s detail=%r", part["label"], exc.reason, str(exc)
         )
@@ -354,7 +354,7 @@ def locate(
     try:
         prepared = prepare_frame(frame_or_arrays, config=config)
     except Exception as exc:  # bad frame: every detection keeps its 2D part
-        reason = exc.reason if isinstance(exc, Vision3dError) else "internal_error"
+        reason = exc.reason if isinstance(exc, Vision3DError) else "internal_error"
         log.warning("event=prepare_failed reason=%s detail=%r", reason, str(exc))
         out = []
         for d in dets:

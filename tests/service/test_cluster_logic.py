@@ -19,9 +19,9 @@ from wheelchair_perception.service.daemon.cluster import (
     mirror_tracks,
     peek_frame,
 )
+from wheelchair_perception.service.daemon.config import ServeConfig
 from wheelchair_perception.service.daemon.sequencer import Sequencer, TakeoverSlot, owner
 from wheelchair_perception.service.tracking import Tracker
-from wheelchair_perception.service.daemon.config import ServeConfig
 
 MS = 1_000_000
 A, B = "a-host-1", "b-host-2"
