@@ -95,6 +95,26 @@ class Tally:
     members: set[str] = field(default_factory=set)
 
 
+def member_args(name: str, model: Path, max_age_ms: int, hub: str, listen: str) -> list[str]:
+    """``perception serve`` arguments of one cluster member with one worker."""
+    return [
+        "serve",
+        "--cluster",
+        "--member-id",
+        name,
+        "--model",
+        str(model),
+        "--workers",
+        "1",
+        "--max-age-ms",
+        str(max_age_ms),
+        "--connect",
+        hub,
+        "--listen",
+        listen,
+    ]
+
+
 def _cpu_seconds(pid: int) -> float:
     import psutil
 
@@ -196,20 +216,7 @@ def run_members(
                 start(
                     host,
                     [
-                        "serve",
-                        "--cluster",
-                        "--member-id",
-                        name,
-                        "--model",
-                        str(model),
-                        "--workers",
-                        "1",
-                        "--max-age-ms",
-                        str(max_age_ms),
-                        "--connect",
-                        hub,
-                        "--listen",
-                        f"tcp/{host.address}:0",
+                        *member_args(name, model, max_age_ms, hub, f"tcp/{host.address}:0"),
                         "--log-level",
                         "WARNING",
                     ],

@@ -47,6 +47,21 @@ def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     )
 
 
+def one_line_error(*args: str, timeout_s: float = 120.0) -> str:
+    """Run ``perception ARGS`` to completion; it must exit 2 with one stderr line: that line."""
+    r = subprocess.run(
+        [sys.executable, "-m", "wheelchair_perception.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
 def start_capture(
     recording: Path, hub: Listener, log: Path, *extra: str, rate_hz: float = 10
 ) -> subprocess.Popen[bytes]:

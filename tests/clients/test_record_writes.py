@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import os
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -26,7 +25,7 @@ from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
-from tests.helpers import REPO
+from tests.helpers import one_line_error
 
 BASE_NS = time.time_ns() - 10_000_000_000  # stamps in the recent past
 K = CameraIntrinsics(fx=52.5, fy=52.5, cx=31.5, cy=23.5, width=64, height=48, depth_scale=1000.0)
@@ -249,21 +248,6 @@ def test_record_exits_2_on_a_failed_write_and_keeps_what_was_written(
 
 def test_record_to_an_unwritable_path_is_one_line_exit_2(tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "wheelchair_perception.cli",
-            "record",
-            str(tmp_path / "afile" / "rec"),
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1, r.stderr
-    assert lines[0].startswith("perception record: error: cannot create the recording")
-    assert "Not a directory" in lines[0]
+    line = one_line_error("record", str(tmp_path / "afile" / "rec"))
+    assert line.startswith("perception record: error: cannot create the recording")
+    assert "Not a directory" in line

@@ -26,6 +26,9 @@ pytestmark = pytest.mark.skipif(
     __import__("shutil").which("openssl") is None, reason="the openssl command is not installed"
 )
 
+# Every node of the secure topology but the router, and one the CA never issued for.
+CLIENT_NODES = (*(n for n in certs.DEFAULT_NODES if n != certs.ROUTER), "stranger")
+
 SETTLE_S = 0.4  # declarations reach the router and come back
 
 
@@ -342,15 +345,7 @@ def test_node_certificate_cannot_pose_as_the_router(pki: dict[str, Any]) -> None
 def nodes(router: Router, pki: dict[str, Any]) -> Iterator[dict[str, zenoh.Session]]:
     opened: dict[str, zenoh.Session] = {}
     try:
-        for n in (
-            "capture",
-            "perception",
-            "controller",
-            "joystick",
-            "base",
-            "dashboard",
-            "stranger",
-        ):
+        for n in CLIENT_NODES:
             opened[n] = zenoh.open(node_config(pki["good"], n))
         yield opened
     finally:
@@ -476,15 +471,7 @@ def open_router(pki: dict[str, Any]) -> Iterator[dict[str, zenoh.Session]]:
     router_session = zenoh.open(conf)
     opened: dict[str, zenoh.Session] = {}
     try:
-        for n in (
-            "capture",
-            "perception",
-            "controller",
-            "joystick",
-            "base",
-            "dashboard",
-            "stranger",
-        ):
+        for n in CLIENT_NODES:
             c = node_config(good, n)
             c.insert_json5("connect/endpoints", json.dumps([endpoint]))
             opened[n] = zenoh.open(c)

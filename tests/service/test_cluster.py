@@ -18,6 +18,7 @@ from typing import Any
 
 import psutil
 import pytest
+from wheelchair_perception.bench.cluster import member_args
 from wheelchair_perception.service.daemon.config import ServeConfig
 
 from tests.helpers import REPO, children_of, free_port, stop, wait_for
@@ -85,26 +86,7 @@ def subscriber(prefix: list[str], endpoint: str, out: Path, log: Path) -> subpro
 def member(
     prefix: list[str], model: Path, name: str, hub: str, listen: str, log: Path
 ) -> subprocess.Popen[bytes]:
-    return launch(
-        prefix,
-        [
-            "serve",
-            "--cluster",
-            "--member-id",
-            name,
-            "--model",
-            str(model),
-            "--workers",
-            "1",
-            "--max-age-ms",
-            "3000",
-            "--connect",
-            hub,
-            "--listen",
-            listen,
-        ],
-        log,
-    )
+    return launch(prefix, member_args(name, model, 3000, hub, listen), log)
 
 
 def workers_of(proc: subprocess.Popen[bytes]) -> list[int]:

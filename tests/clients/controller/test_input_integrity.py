@@ -20,7 +20,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
 from .conftest import T0_NS, Feeder
-from .test_node import Probe, _wait, sessions  # noqa: F401  (fixture)
+from .test_node import Probe, _wait, sessions, stop_node  # noqa: F401  (fixture)
 
 HOUR_NS = 3600 * 10**9
 # Three points 0.15 m ahead of the chair's front (base frame: x forward, height 0.3 m).
@@ -212,11 +212,7 @@ def test_node_frames_without_mount_stop_the_chair(
         assert st.mode == ControlMode.STOP and "obstacles" in st.stale_inputs
         assert "mount" in st.message
     finally:
-        stop.set()
-        loop.join(5.0)
-        node.close()
-        probe.close()
-        cam.undeclare()
+        stop_node(stop, loop, node, probe, cam)
 
 
 def test_node_depth_on_but_no_frames_stops_the_chair(
@@ -235,10 +231,7 @@ def test_node_depth_on_but_no_frames_stops_the_chair(
         assert "obstacles" in probe.status[-1].stale_inputs
         assert "no depth frame received" in probe.status[-1].message
     finally:
-        stop.set()
-        loop.join(5.0)
-        node.close()
-        probe.close()
+        stop_node(stop, loop, node, probe)
 
 
 def test_node_refuses_future_stamps_and_keeps_driving(
@@ -274,8 +267,4 @@ def test_node_refuses_future_stamps_and_keeps_driving(
         assert len(moving) > len(later) // 2, (len(moving), len(later), probe.status[-1])
         assert node.controller.rejected == {}
     finally:
-        stop.set()
-        loop.join(5.0)
-        node.close()
-        probe.close()
-        odom.undeclare()
+        stop_node(stop, loop, node, probe, odom)

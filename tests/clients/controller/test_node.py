@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -87,6 +88,18 @@ class Probe:
         self.det.undeclare()
 
 
+def stop_node(
+    stop: threading.Event, loop: threading.Thread, node: ControllerNode, probe: Probe, *pubs: Any
+) -> None:
+    """End a node's control loop, close it, the probe and any extra publishers."""
+    stop.set()
+    loop.join(5.0)
+    node.close()
+    probe.close()
+    for p in pubs:
+        p.undeclare()
+
+
 def test_node_over_zenoh(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
     node_side, test_side = sessions
     node = ControllerNode(node_side, ControllerConfig(), use_depth=False)
@@ -136,10 +149,7 @@ def test_node_over_zenoh(sessions: tuple[zenoh.Session, zenoh.Session]) -> None:
         assert probe.vel[-1].v_mps == 0.0
         assert probe.vel[-1].mode == ControlMode.STOP
     finally:
-        stop.set()
-        loop.join(5.0)
-        node.close()
-        probe.close()
+        stop_node(stop, loop, node, probe)
     assert not loop.is_alive()
     s = node.stats()
     assert s["ticks"] > 20
@@ -247,11 +257,7 @@ def test_node_turns_depth_frames_into_obstacles(
         assert abs(probe.vel[-1].omega_radps) > 0.05, probe.vel[-1]
         assert node.bad_messages == {}
     finally:
-        stop.set()
-        loop.join(5.0)
-        node.close()
-        probe.close()
-        cam.undeclare()
+        stop_node(stop, loop, node, probe, cam)
 
 
 def test_main_notifies_systemd(tmp_path: Path) -> None:

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -20,7 +18,7 @@ from wheelchair_perception.service.vision2d.manifest import MANIFEST, MODEL_FILE
 from wheelchair_perception.service.vision2d.model import Recognizer
 from wheelchair_perception.service.vision2d.store import load_model, save_model
 
-from tests.helpers import REPO
+from tests.helpers import one_line_error
 
 
 @pytest.fixture(scope="module")
@@ -109,16 +107,8 @@ def test_train_accepts_a_new_path_an_empty_folder_and_a_model(
 def test_the_cli_process_refuses_in_one_line(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "documents"
     files = _user_folder(out)
-    r = subprocess.run(
-        [sys.executable, "-m", "wheelchair_perception.cli", "train", *_train(dataset, out)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("perception train: error: "), r.stderr
+    line = one_line_error("train", *_train(dataset, out))
+    assert line.startswith("perception train: error: "), line
     _assert_intact(out, files)
 
 
