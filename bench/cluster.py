@@ -95,7 +95,7 @@ class Tally:
     members: set[str] = field(default_factory=set)
 
 
-def member_args(name: str, model: Path, max_age_ms: int, hub: str, listen: str) -> list[str]:
+def member_args(name: str, model: Path, max_age_ms: float, hub: str, listen: str) -> list[str]:
     """``perception serve`` arguments of one cluster member with one worker."""
     return [
         "serve",
