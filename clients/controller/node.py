@@ -222,7 +222,7 @@ class ControllerNode:
             self.inbox.count_bad("RgbdFrame", exc)
             c.on_unusable_obstacles("a malformed depth frame was refused")
             return
-        if getattr(frame, "robot", self.robot) != self.robot:
+        if frame.robot != self.robot:
             return
         if frame.mount is None:
             # Without the camera's pose on the chair, depth cannot become obstacles: with depth
