@@ -69,12 +69,70 @@ def intrinsics_from_fov(
 
 
 def pairing_window_us(fps: int | None) -> float:
-    """Largest color/depth stamp difference of a pair: one frame period, plus 1 ms of jitter.
+    """Largest color/depth stamp difference of a pair in a recording: one period plus 1 ms.
 
-    Without hardware sync a color frame pairs with the depth frame within one period; the same
-    window pairs the frames of an ``.oni`` recording.
+    An ``.oni`` recording pairs each depth frame with its nearest color frame within this.
     """
     return 1e6 / max(fps or 30, 1) + 1000
+
+
+def live_pairing_window_us(fps: int | None) -> float:
+    """Largest difference of a live pair: half a period plus 1 ms (the nearest partner only)."""
+    return 0.5e6 / max(fps or 30, 1) + 1000
+
+
+class StreamClock:
+    """One stream's device stamps mapped onto the host's monotonic clock.
+
+    The streams of one device need not share a clock origin: OpenNI2's Dummy device counts each
+    stream's stamps from that stream's own start, so a depth and a color stream started 40 ms
+    apart differ by 40 ms forever, and raw stamps would never pair on a loaded machine. The offset
+    (host arrival minus device stamp) is the smallest seen, the frame that met the least delay,
+    allowed to creep up by ``drift_ppm`` so that a device clock slower than the host's is
+    followed over hours. Frames of hardware-synchronized streams map to the same host time.
+    """
+
+    def __init__(self, drift_ppm: float = 200.0) -> None:
+        self.drift = drift_ppm * 1e-6
+        self._offset_us: float | None = None
+        self._last_host_us = 0.0
+
+    def host_us(self, device_us: float, arrival_us: float) -> float:
+        seen = arrival_us - device_us
+        if self._offset_us is None:
+            self._offset_us = seen
+        else:
+            crept = self._offset_us + self.drift * max(arrival_us - self._last_host_us, 0.0)
+            self._offset_us = min(seen, crept)
+        self._last_host_us = arrival_us
+        return device_us + self._offset_us
+
+
+class LivePairer:
+    """Pairs the depth and color frames of a live device, both stamped on the host clock.
+
+    Each stream's newest frame is held; a pair is made as soon as the second of two frames
+    whose host times lie within ``window_us`` of each other arrives (whichever stream that is),
+    and both are used once. With ``window_us`` half a frame period plus jitter, a frame pairs
+    only with its nearest partner: never with the previous frame of the other stream.
+    """
+
+    def __init__(self, window_us: float) -> None:
+        self.window_us = window_us
+        self.clocks = {"depth": StreamClock(), "color": StreamClock()}
+        self._held: dict[str, tuple[float, Any]] = {}
+
+    def offer(
+        self, stream: str, device_us: float, arrival_us: float, data: Any
+    ) -> tuple[Any, Any] | None:
+        """``(color, depth)`` when this frame completes a pair, else None (the frame is held)."""
+        t = self.clocks[stream].host_us(device_us, arrival_us)
+        other = self._held.get("color" if stream == "depth" else "depth")
+        if other is not None and abs(t - other[0]) <= self.window_us:
+            self._held.clear()
+            return (data, other[1]) if stream == "color" else (other[1], data)
+        self._held[stream] = (t, data)
+        return None
 
 
 def intrinsics_for(
@@ -171,24 +229,22 @@ def _device_loop(
             fov = None
         intr = intrinsics_for(w, h, calibration, fov)
         out.put(("intrinsics", intr.model_dump()))
-        last_color: tuple[int, np.ndarray] | None = None
-        max_skew_us = pairing_window_us(dm.fps)
+        pairer = LivePairer(live_pairing_window_us(dm.fps))
         while not stop.is_set():
             ready = openni2.wait_for_any_stream([depth, color], READ_TIMEOUT_MS / 1000.0)
             if ready is None:
                 out.put(("timeout", f"no frame in {READ_TIMEOUT_MS} ms"))
                 continue
+            f = ready.read_frame()
+            arrival_us = time.monotonic_ns() / 1000.0
             if ready is color:
-                f = color.read_frame()
                 rgb = np.frombuffer(f.get_buffer_as_uint8(), np.uint8).reshape(h, w, 3)
-                last_color = (f.timestamp, rgb[:, :, ::-1].copy())
-                continue
-            f = depth.read_frame()
-            if last_color is None or abs(f.timestamp - last_color[0]) > max_skew_us:
-                continue
-            d = np.frombuffer(f.get_buffer_as_uint16(), np.uint16).reshape(h, w).copy()
-            _put_latest(out, ("frame", time.time_ns(), last_color[1].tobytes(), d.tobytes()))
-            last_color = None
+                pair = pairer.offer("color", f.timestamp, arrival_us, rgb[:, :, ::-1].tobytes())
+            else:
+                d = np.frombuffer(f.get_buffer_as_uint16(), np.uint16).reshape(h, w)
+                pair = pairer.offer("depth", f.timestamp, arrival_us, d.tobytes())
+            if pair is not None:
+                _put_latest(out, ("frame", time.time_ns(), pair[0], pair[1]))
     except Exception as exc:
         out.put(("error", f"OpenNI2 stream failed: {exc}"))
     finally:
