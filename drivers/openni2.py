@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.children import stop_child
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 from .base import RgbdSource
@@ -542,9 +543,6 @@ class OpenNI2Source(RgbdSource):
             self._oni = None
         if self._stop is not None:
             self._stop.set()
-        if self._proc is not None:
-            self._proc.join(timeout=2.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(timeout=2.0)
+        if self._proc is not None:  # asked by the stop event; killed if it hangs in OpenNI2
+            stop_child(self._proc, signals=(), timeout_s=2.0, kill_timeout_s=2.0)
         self._proc = None
