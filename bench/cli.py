@@ -1,4 +1,4 @@
-"""``perception bench 2d|3d|pipeline|cluster|controller``: routes to each module's benchmark."""
+"""``perception bench 2d|3d|pipeline|cluster|controller|kinect``: routes to each benchmark."""
 
 from __future__ import annotations
 
@@ -36,6 +36,12 @@ def _bcontroller() -> Callable[[list[str]], int]:
     return main
 
 
+def _bkinect() -> Callable[[list[str]], int]:
+    from .kinect_stats import main
+
+    return main
+
+
 # Each benchmark is imported only when asked for.
 BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "2d": _b2d,
@@ -43,6 +49,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "pipeline": _bpipeline,
     "cluster": _bcluster,
     "controller": _bcontroller,
+    "kinect": _bkinect,
 }
 
 
