@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.children import stop_child
 from wheelchair_perception.plumbing.logs import BadInputLog
 from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from wheelchair_perception.schemas import keys
@@ -561,10 +562,8 @@ class PerceptionService:
         deadline = time.monotonic() + 3.0
         for w in self.workers:
             while w.proc.is_alive() and time.monotonic() < deadline:
-                await asyncio.sleep(0.05)
-            if w.proc.is_alive():
-                w.proc.kill()
-            w.proc.join(timeout=1.0)
+                await asyncio.sleep(0.05)  # (the loop keeps running while they finish)
+            stop_child(w.proc, signals=(), timeout_s=0.0, kill_timeout_s=1.0)
             if w.token is not None:
                 w.token.undeclare()
             w.conn.close()

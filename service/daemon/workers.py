@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
+from wheelchair_perception.plumbing.children import stop_child
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import RgbdFrame
 from wheelchair_perception.schemas.wire import (
@@ -204,10 +205,8 @@ class LocateHelper:
                 self._conn.send_bytes(b"")
             self._conn.close()
             self._conn = None
-        if self._proc is not None and self._proc.pid is not None:
-            self._proc.join(timeout=1.0)
-            if self._proc.is_alive():
-                self._proc.kill()
+        if self._proc is not None:  # asked by the empty message; killed if it does not go
+            stop_child(self._proc, signals=(), timeout_s=1.0, kill_timeout_s=0.0)
         self._proc = None
         self._ready = False
 
