@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
@@ -130,16 +131,6 @@ def _cpu_seconds(pid: int) -> float:
     return total
 
 
-def _stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
 def run_members(
     model: Path,
     recording: Path,
@@ -175,12 +166,13 @@ def run_members(
             apply_liveliness(tally.members, sample)
 
     procs: list[subprocess.Popen[bytes]] = []
-    exe = [sys.executable, "-m", "wheelchair_perception.cli"]
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = unbuffered_env()
 
     def start(host: Host, args: list[str], name: str) -> subprocess.Popen[bytes]:
         out = open(workdir / f"{name}.log", "wb")  # noqa: SIM115 - owned by the child
-        p = subprocess.Popen([*host.prefix(), *exe, *args], env=env, stdout=out, stderr=out)
+        p = subprocess.Popen(
+            [*host.prefix(), *perception_argv(*args)], env=env, stdout=out, stderr=out
+        )
         procs.append(p)
         return p
 
@@ -271,7 +263,8 @@ def run_members(
             shards = tally.shards - shards0
     finally:
         for p in reversed(procs):
-            _stop(p, signal.SIGINT if p is not sub_proc else signal.SIGTERM)
+            sig = signal.SIGINT if p is not sub_proc else signal.SIGTERM
+            stop_child(p, signals=(sig,), timeout_s=20, kill_timeout_s=None)
         if session is not None:
             for s in subs:
                 s.undeclare()

@@ -9,6 +9,7 @@ import multiprocessing as mp
 import os
 import platform
 import resource
+import signal
 import sys
 import threading
 import time
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.clients.controller.config import ControllerConfig
+from wheelchair_perception.plumbing.children import stop_child
 from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 
@@ -210,10 +212,8 @@ def run(
         wall = time.perf_counter() - t0
         ru1 = resource.getrusage(resource.RUSAGE_SELF)
         proc.join(30)
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(5)
+    finally:  # (SIGTERM, as Process.terminate sends; a daemon child, never killed here)
+        stop_child(proc, signals=(signal.SIGTERM,), timeout_s=5, kill=False)
         node.close()
         session.close()
     load_after = os.getloadavg()

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.children import perception_argv, stop_children
 from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics
@@ -228,12 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     # Frames go capture → serve directly (serve listens on its own endpoint): this process
     # receives only what a subscriber receives, and routes no frames.
     serve_ep = f"tcp/127.0.0.1:{free_port()}"
-    exe = [sys.executable, "-m", "wheelchair_perception.cli"]
     common = ["--log-level", "WARNING"]
     procs = [
         subprocess.Popen(
-            [
-                *exe,
+            perception_argv(
                 "serve",
                 "--model",
                 str(model),
@@ -244,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
                 "--listen",
                 serve_ep,
                 *common,
-            ]
+            )
         ),
     ]
     zenoh.init_log_from_env_or("error")
@@ -270,7 +269,9 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(0.3)
     # --preload: the recording is decoded once (about 4 s), so the capture then costs what a
     # camera driver costs instead of 12 ms of PNG decoding a frame.
-    capture = [*exe, "capture", "replay", str(recording), "--rate", str(args.rate), "--loop"]
+    capture = perception_argv(
+        "capture", "replay", str(recording), "--rate", str(args.rate), "--loop"
+    )
     procs.append(subprocess.Popen([*capture, "--preload", "--connect", serve_ep, *common]))
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and view.sets == 0 and procs[-1].poll() is None:
@@ -291,14 +292,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         pass
     elapsed = time.monotonic() - t0
-    for p in reversed(procs):
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
+    # The capture first: serve then sees no new frames while it shuts down.
+    stop_children(reversed(procs), signals=(signal.SIGINT,), timeout_s=10, kill_timeout_s=0)
     for s in subs:
         s.undeclare()
     session.close()

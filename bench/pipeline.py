@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.children import perception_argv, stop_child
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
 from wheelchair_perception.schemas.wire import decode
@@ -128,7 +129,6 @@ def end_to_end(
     every second.
     """
     import subprocess
-    import sys
 
     import zenoh
     from wheelchair_perception.plumbing.bus import zenoh_config
@@ -160,11 +160,9 @@ def end_to_end(
         session.declare_subscriber(keys.detections(), on_sets),
         session.declare_subscriber(keys.metrics(), on_metrics),
     ]
-    exe = [sys.executable, "-m", "wheelchair_perception.cli"]
     common = ["--log-level", "WARNING"]
     serve = subprocess.Popen(
-        [
-            *exe,
+        perception_argv(
             "serve",
             "--model",
             str(model),
@@ -180,7 +178,7 @@ def end_to_end(
             "--listen",
             serve_ep,
             *common,
-        ]
+        )
     )
     try:
         deadline = time.monotonic() + 120
@@ -194,8 +192,7 @@ def end_to_end(
                 break
         rate = ["--rate", str(rate_hz)] if rate_hz else ["--fast"]
         capture = subprocess.Popen(
-            [
-                *exe,
+            perception_argv(
                 "capture",
                 "replay",
                 str(recording),
@@ -205,7 +202,7 @@ def end_to_end(
                 "--connect",
                 serve_ep,
                 *common,
-            ]
+            )
         )
         first = time.monotonic() + 180
         while time.monotonic() < first and not sets and capture.poll() is None:
@@ -237,14 +234,10 @@ def end_to_end(
             m1 = metrics[-1] if metrics else None
             latency = list(lat)
             window = list(sets)
-        capture.send_signal(signal.SIGINT)
-        capture.wait(timeout=15)
+        if stop_child(capture, signals=(signal.SIGINT,), timeout_s=15, kill=False) is None:
+            raise RuntimeError("the capture did not exit within 15 s of SIGINT")
     finally:
-        serve.send_signal(signal.SIGINT)
-        try:
-            serve.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            serve.kill()
+        stop_child(serve, signals=(signal.SIGINT,), timeout_s=20, kill_timeout_s=0)
         for sub in subs:
             sub.undeclare()
         session.close()

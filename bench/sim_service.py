@@ -5,11 +5,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.clients.controller.geometry import Pose2
+from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
@@ -137,10 +136,7 @@ class ServiceLink:
         self._pub = self.session.declare_publisher(keys.camera_rgbd(robot))
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(log_path, "wb")  # noqa: SIM115 - closed in close()
-        cmd = [
-            sys.executable,
-            "-m",
-            "wheelchair_perception.cli",
+        cmd = perception_argv(
             "serve",
             "--model",
             str(model),
@@ -161,10 +157,10 @@ class ServiceLink:
             "--log-level",
             "WARNING",
             *(serve_args or []),
-        ]
+        )
         self.proc = subprocess.Popen(
             cmd,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env=unbuffered_env(),
             stdout=self._log,
             stderr=subprocess.STDOUT,
         )
@@ -223,13 +219,7 @@ class ServiceLink:
 
     def close(self) -> None:
         """Stop the service (SIGINT, then kill) and close the session."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_child(self.proc, signals=(signal.SIGINT,), timeout_s=15, kill_timeout_s=None)
         for s in (self._sub, self._alive_sub, self._pub):
             try:
                 s.undeclare()
