@@ -33,6 +33,12 @@ TEXTURES: dict[str, tuple[str, str]] = {
     "box_front": ("camera", "box front and back"),
     "box_sides": ("gravel", "box left and right sides"),
     "box_top": ("text", "box top"),
+    # Clutter (drivers/synthetic/clutter.py): never on a benchmark class.
+    "clutter_books": ("page", "clutter: printed box on a shelf"),
+    "clutter_poster": ("moon", "clutter: a poster on the wall behind"),
+    "clutter_print": ("cat", "clutter: printed box / bench cushion"),
+    "clutter_board": ("brick", "clutter: textured shelf back / furniture panel"),
+    "clutter_clock": ("clock", "clutter: printed box"),
 }
 
 # Procedural low-texture materials: BGR base colour, noise amplitude (8-bit DN), noise blob
@@ -47,7 +53,21 @@ PROCEDURAL: dict[str, tuple[tuple[int, int, int], float, float]] = {
     "metal": ((150, 150, 146), 3.0, 12.0),
     "fabric": ((222, 224, 226), 3.0, 6.0),
     "neutral": ((128, 128, 128), 3.0, 20.0),
+    # Clutter materials (only scenes with clutter use them).
+    "shelf": ((160, 170, 178), 3.0, 14.0),
+    "cardboard": ((92, 140, 176), 6.0, 8.0),
+    "leaf": ((46, 112, 54), 14.0, 3.0),
+    "pot": ((52, 78, 150), 4.0, 10.0),
+    "skin": ((125, 155, 205), 4.0, 12.0),
+    "shirt": ((150, 110, 80), 6.0, 6.0),
+    "denim": ((110, 72, 45), 8.0, 3.0),
+    "dark_fabric": ((26, 24, 28), 3.0, 5.0),
+    "dark_plastic": ((30, 30, 34), 2.0, 16.0),
+    "glossy_black": ((18, 18, 20), 2.0, 30.0),
 }
+
+SPECULAR: frozenset[str] = frozenset({"glossy_black", "metal"})
+"""Materials that reflect the projector's pattern away (KinectNoise.specular_dropout_prob)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,12 +163,14 @@ class Material:
         photo: the skimage.data image it comes from, or None for a procedural material.
         packed: the same levels as flat BGRA uint32 arrays (what the renderer samples), when
             known.
+        specular: the surface is shiny (in SPECULAR): the depth sensor may lose it.
     """
 
     name: str
     levels: list[np.ndarray]
     photo: str | None = None
     packed: list[np.ndarray] | None = None
+    specular: bool = False
 
 
 class MaterialLibrary:
@@ -182,7 +204,9 @@ class MaterialLibrary:
         seed = 0 if key in TEXTURES else self._seed  # photos do not depend on the seed
         levels, packed = _material_levels(key, round(aspect, 2), self.size_px, seed)
         photo = TEXTURES[key][0] if key in TEXTURES else None
-        self.materials.append(Material(name, list(levels), photo, list(packed)))
+        self.materials.append(
+            Material(name, list(levels), photo, list(packed), specular=key in SPECULAR)
+        )
         self._index[name] = len(self.materials) - 1
         return self._index[name]
 

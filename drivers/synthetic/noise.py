@@ -48,6 +48,20 @@ class KinectNoise:
         shadow_tolerance_px: disparity margin before a nearer surface counts as a shadow
             caster, pixels.
         max_incidence_deg: no reading where the ray meets the surface more obliquely.
+        registration_offset_m: the colour camera's offset from the IR camera toward the
+            projector, metres. Depth registered to the colour camera (what the frames carry)
+            keeps a shadow of width f (b - offset) (1/z_near - 1/z_far) beside near surfaces
+            and loses the points the IR camera cannot see from offset to its side on the other
+            side of them. 0 (default): depth rendered in the IR camera's own view.
+        dark_albedo: surfaces whose grey albedo (0..1) is below this lose readings (they
+            return too little of the projector's pattern); 0 = off.
+        dark_dropout_prob: probability that a dark-surface pixel has no reading.
+        specular_dropout_prob: probability that a pixel of a specular material has no
+            reading (the pattern is reflected away).
+        dropout_blob_px: size of the patches in which dark, specular and edge dropouts come
+            (they are spatially coherent on real frames), pixels; 0 = per pixel.
+        flying_pixel_prob: probability that a discontinuity pixel reads a depth between the
+            two surfaces (a flying pixel) instead of either.
     """
 
     sigma_a_m: float = 0.0012
@@ -68,6 +82,42 @@ class KinectNoise:
     projector_shadow: bool = True
     shadow_tolerance_px: float = 0.5
     max_incidence_deg: float = 82.0
+    registration_offset_m: float = 0.0
+    dark_albedo: float = 0.0
+    dark_dropout_prob: float = 0.0
+    specular_dropout_prob: float = 0.0
+    dropout_blob_px: float = 0.0
+    flying_pixel_prob: float = 0.0
+
+    @classmethod
+    def fitted_to_real(cls) -> KinectNoise:
+        """The model with the artefacts fitted to the real Kinect frames (bench kinect).
+
+        The defaults leave every existing render unchanged; this preset adds what
+        `perception bench kinect` measured on the real frames of ../shared/data/real: the
+        shadow of registered depth (about half the IR-camera theory on each side), dropouts
+        on dark and specular surfaces, and edge dropouts in patches rather than salt and
+        pepper (see docs/RESULTS.md, "Kinect artefacts: real and synthetic").
+        """
+        return cls(
+            registration_offset_m=0.035,
+            dark_albedo=0.16,
+            dark_dropout_prob=0.9,
+            specular_dropout_prob=0.5,
+            dropout_blob_px=4.0,
+            edge_dropout_prob=0.3,
+            random_dropout_prob=0.0005,
+            # The real frames show no flying pixels (bench kinect: 0 of ~10^4 edge-band
+            # pixels): their driver drops mixed readings; the mechanism stays for other sensors.
+            flying_pixel_prob=0.0,
+        )
+
+    @property
+    def uses_surface(self) -> bool:
+        """Whether apply needs the per-pixel albedo and specular maps."""
+        return (self.dark_albedo > 0 and self.dark_dropout_prob > 0) or (
+            self.specular_dropout_prob > 0
+        )
 
     def sigma_z(self, z_m: np.ndarray | float) -> np.ndarray:
         """Total axial noise std at depth z.
@@ -102,6 +152,8 @@ class KinectNoise:
         *,
         cos_incidence: np.ndarray | None = None,
         fx_px: float | None = None,
+        albedo: np.ndarray | None = None,
+        specular: np.ndarray | None = None,
     ) -> np.ndarray:
         """Turn a clean depth image into what the sensor would report.
 
@@ -116,6 +168,8 @@ class KinectNoise:
             cos_incidence: (H, W) |cos| of the angle between ray and surface normal, or None.
             fx_px: focal length of the output image, pixels, for the shadow width (defaults to
                 focal_px).
+            albedo: (H, W) grey albedo of the surface hit, 0..1 (dark-surface dropouts).
+            specular: (H, W) bool, the surface hit is specular.
 
         Returns:
             (H, W) uint16 depth in depth_unit_m (millimetres by default); 0 = no reading.
@@ -132,13 +186,17 @@ class KinectNoise:
 
         # Per-pixel state before lateral resampling: bit 0 = no reading, bit 1 = discontinuity.
         drop = ~hit
+        extra = _Extra(self, rng, h, w) if self._has_extras() else None
         if self.projector_shadow:
-            drop |= self._shadow(disp * f32((fx_px or self.focal_px) / self.focal_px))
+            d_out = disp * f32((fx_px or self.focal_px) / self.focal_px)
+            drop |= self._registered_shadow(d_out)
+        if extra is not None:
+            drop |= extra.surface_drop(albedo, specular)
         if cos_incidence is not None and self.max_incidence_deg < 90.0:
             cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
             drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
         code = drop.view(np.uint8)
-        if self.edge_window_px > 1 and self.edge_dropout_prob > 0:
+        if self.edge_window_px > 1 and (self.edge_dropout_prob > 0 or self.flying_pixel_prob > 0):
             k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
             spread = np.subtract(cv2.dilate(disp, k), cv2.erode(disp, k))
             jump = (spread > fb * f32(self.edge_jump_m)).view(np.uint8)
@@ -165,7 +223,12 @@ class KinectNoise:
         np.maximum(d_sub, f32(1.0), out=d_sub)
         zq = fbs / d_sub
         u = words[2]
-        drop |= edge & (u < round(self.edge_dropout_prob * 65536))
+        if extra is not None and self.dropout_blob_px > 0:
+            drop |= edge & extra.patches(self.edge_dropout_prob)
+        else:
+            drop |= edge & (u < round(self.edge_dropout_prob * 65536))
+        if extra is not None and self.flying_pixel_prob > 0:
+            zq = extra.flying(zq, edge, disp, self.flying_pixel_prob)
         drop |= u >= 65536 - round(self.random_dropout_prob * 65536)
         drop |= zq < f32(self.min_range_m)
         drop |= zq > f32(self.max_range_m)
@@ -174,6 +237,27 @@ class KinectNoise:
         np.minimum(zq, f32(65535.0), out=zq)
         zq[drop] = 0.0
         return zq.astype(np.uint16)
+
+    def _has_extras(self) -> bool:
+        """Whether any of the artefacts beyond the original model is on (they draw more
+        random numbers, after the original ones, so the original ones never change)."""
+        return self.uses_surface or self.dropout_blob_px > 0 or self.flying_pixel_prob > 0
+
+    def _registered_shadow(self, disp: np.ndarray) -> np.ndarray:
+        """The projector's shadow, and with a registration offset the colour view's occlusion.
+
+        Args:
+            disp: (H, W) float32 disparity over the full baseline, output pixels.
+        """
+        off = self.registration_offset_m
+        if off <= 0:
+            return self._shadow(disp)
+        f32 = np.float32
+        shadow = self._shadow(disp * f32(1.0 - off / self.baseline_m))
+        # The IR camera sits `off` to the colour camera's far side from the projector: what it
+        # cannot see is a shadow on the other side of near surfaces (mirror the image).
+        hidden = self._shadow(np.ascontiguousarray(disp[:, ::-1]) * f32(off / self.baseline_m))
+        return shadow | hidden[:, ::-1]
 
     def _pre_sigma32(self, z: np.ndarray) -> np.ndarray:
         """float32 version of pre_quantization_sigma for a depth image."""
@@ -226,6 +310,58 @@ class KinectNoise:
         owner = np.take(zbuf, idx)
         owner -= disp
         return owner > np.float32(self.shadow_tolerance_px)
+
+
+class _Extra:
+    """The random draws of the artefacts beyond the original model (dark, specular, patches,
+    flying pixels), taken from the generator after the original ones."""
+
+    def __init__(self, model: KinectNoise, rng: np.random.Generator, h: int, w: int) -> None:
+        self.model = model
+        self.h, self.w = h, w
+        self._field = self._smooth(rng.random((h, w), dtype=np.float32), model.dropout_blob_px)
+        self._u = rng.random((h, w), dtype=np.float32)
+
+    @staticmethod
+    def _smooth(white: np.ndarray, blob_px: float) -> np.ndarray:
+        """A uniform(0, 1) field whose values come in patches of about blob_px pixels."""
+        if blob_px <= 0:
+            return white
+        h, w = white.shape
+        s = max(1, round(blob_px))
+        coarse = cv2.resize(white, (max(2, w // s + 1), max(2, h // s + 1)),
+                            interpolation=cv2.INTER_NEAREST)  # fmt: skip
+        up = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
+        # Back to uniform marginals (rank transform), so probabilities keep their meaning.
+        ranks = np.empty(up.size, np.float32)
+        ranks[np.argsort(up, axis=None, kind="stable")] = (
+            np.arange(up.size, dtype=np.float32) + np.float32(0.5)
+        ) / np.float32(up.size)
+        return ranks.reshape(h, w)
+
+    def patches(self, prob: float) -> np.ndarray:
+        """(H, W) bool: a patchy selection of about `prob` of the pixels."""
+        return self._field < np.float32(prob)
+
+    def surface_drop(self, albedo: np.ndarray | None, specular: np.ndarray | None) -> np.ndarray:
+        """Dropouts on dark surfaces and on specular materials."""
+        m = self.model
+        drop = np.zeros((self.h, self.w), bool)
+        if albedo is not None and m.dark_albedo > 0 and m.dark_dropout_prob > 0:
+            drop |= (np.asarray(albedo) < m.dark_albedo) & self.patches(m.dark_dropout_prob)
+        if specular is not None and m.specular_dropout_prob > 0:
+            drop |= np.asarray(specular, bool) & self.patches(m.specular_dropout_prob)
+        return drop
+
+    def flying(self, zq: np.ndarray, edge: np.ndarray, disp: np.ndarray, prob: float) -> np.ndarray:
+        """Depth with flying pixels: edge pixels that read between the near and far surface."""
+        k = np.ones((3, 3), np.uint8)
+        lo, hi = cv2.erode(disp, k), cv2.dilate(disp, k)
+        mid = np.float32(self.model.focal_px * self.model.baseline_m) / np.maximum(
+            np.float32(0.5) * (lo + hi), np.float32(1e-3)
+        )
+        fly = edge & (self._u < np.float32(prob)) & (lo > 0)
+        return np.where(fly, mid, zq)
 
 
 @lru_cache(maxsize=4)

@@ -120,3 +120,42 @@ def _ray_grid(intr: CameraIntrinsics) -> _RayGrid:
     for a in (g.x, g.y, g.norm, g.coarse, g.cell, g.sample_of, g.map_x, g.map_y):
         a.setflags(write=False)
     return g
+
+
+def face_table(mesh: Mesh, tri_instance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-face plane, affine texture map, texel density, material and instance (renderer).
+
+    Returns:
+        (F + 1, 15) float64 table (last row: zeros, for misses) and the (T + 1,) face index
+        of every triangle (last entry: the sentinel face).
+    """
+    n = mesh.n_triangles
+    face = mesh.face_ids()
+    n_faces = int(face.max()) + 1 if n else 0
+    tab = np.zeros((n_faces + 1, _FACE_COLUMNS), np.float64)
+    tri_face = np.append(face, n_faces).astype(np.intp)
+    if n == 0:
+        return tab, tri_face
+    first = np.full(n_faces, -1, np.intp)
+    first[face[::-1]] = np.arange(n)[::-1]  # first triangle of each face
+    p = mesh.vertices[mesh.triangles[first]]  # (F, 3, 3)
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    nrm = np.cross(e1, e2)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-300
+    tab[:-1, _NX : _NZ + 1] = nrm
+    tab[:-1, _D] = np.einsum("fk,fk->f", nrm, p[:, 0])
+    # Dual basis of (e1, e2) in the plane: p = p0 + a e1 + b e2, (a, b) = G (p - p0).
+    E = np.stack([e1, e2], axis=2)  # (F, 3, 2)
+    G = np.linalg.pinv(E)  # (F, 2, 3)
+    uv = mesh.uvs[first].astype(np.float64)  # (F, 3, 2)
+    duv = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)  # (F, 2, 2)
+    A = duv @ G  # (F, 2, 3): uv = uv0 + A (p - p0)
+    c = uv[:, 0] - np.einsum("fij,fj->fi", A, p[:, 0])
+    tab[:-1, _AU : _AU + 3] = A[:, 0]
+    tab[:-1, _AU + 3] = c[:, 0]
+    tab[:-1, _AV : _AV + 3] = A[:, 1]
+    tab[:-1, _AV + 3] = c[:, 1]
+    tab[:-1, _DENSITY] = mesh.texel_density[first]
+    tab[:-1, _MATERIAL] = mesh.material[first]
+    tab[:-1, _INSTANCE] = tri_instance[first]
+    return tab, tri_face

@@ -16,9 +16,7 @@ from .noise import ColorEffects, KinectNoise
 from .rays import (
     _AU,
     _AV,
-    _D,
     _DENSITY,
-    _FACE_COLUMNS,
     _INSTANCE,
     _MATERIAL,
     _NX,
@@ -29,6 +27,7 @@ from .rays import (
     _ray_grid,
     _RayGrid,
     _rays,
+    face_table,
 )
 from .truth import (
     ChairPose,
@@ -124,7 +123,7 @@ class Renderer:
             if meshes
             else np.zeros(0, np.int32)
         )
-        faces, self._tri_face = self._face_table(all_mesh, tri_instance)
+        faces, self._tri_face = face_table(all_mesh, tri_instance)
         self._n_faces = faces.shape[0] - 1
         self._face_instance = faces[:, _INSTANCE].astype(np.int32)
         self._faces = np.ascontiguousarray(faces.T, dtype=np.float32)  # (15, F + 1)
@@ -134,6 +133,7 @@ class Renderer:
         self._size = scene.materials.size_px
         self._n_levels = len(mats[0].levels) if mats else 1
         self._atlas, self._level_offset = texture_atlas(mats, self._n_levels)
+        self._specular = np.asarray([m.specular for m in mats] or [False], bool)
         self._background = np.asarray(scene.background_bgr, np.uint8)
         # Each object alone, to count the pixels it would cover without occluders.
         self._alone: dict[int, o3d.t.geometry.RaycastingScene] = {}
@@ -150,45 +150,6 @@ class Renderer:
             intrinsics.width,
             intrinsics.height,
         )
-
-    @staticmethod
-    def _face_table(mesh: Mesh, tri_instance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-face plane, affine texture map, texel density, material and instance.
-
-        Returns:
-            (F + 1, 15) float64 table (last row: zeros, for misses) and the (T + 1,) face index
-            of every triangle (last entry: the sentinel face).
-        """
-        n = mesh.n_triangles
-        face = mesh.face_ids()
-        n_faces = int(face.max()) + 1 if n else 0
-        tab = np.zeros((n_faces + 1, _FACE_COLUMNS), np.float64)
-        tri_face = np.append(face, n_faces).astype(np.intp)
-        if n == 0:
-            return tab, tri_face
-        first = np.full(n_faces, -1, np.intp)
-        first[face[::-1]] = np.arange(n)[::-1]  # first triangle of each face
-        p = mesh.vertices[mesh.triangles[first]]  # (F, 3, 3)
-        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-        nrm = np.cross(e1, e2)
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-300
-        tab[:-1, _NX : _NZ + 1] = nrm
-        tab[:-1, _D] = np.einsum("fk,fk->f", nrm, p[:, 0])
-        # Dual basis of (e1, e2) in the plane: p = p0 + a e1 + b e2, (a, b) = G (p - p0).
-        E = np.stack([e1, e2], axis=2)  # (F, 3, 2)
-        G = np.linalg.pinv(E)  # (F, 2, 3)
-        uv = mesh.uvs[first].astype(np.float64)  # (F, 3, 2)
-        duv = np.stack([uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]], axis=2)  # (F, 2, 2)
-        A = duv @ G  # (F, 2, 3): uv = uv0 + A (p - p0)
-        c = uv[:, 0] - np.einsum("fij,fj->fi", A, p[:, 0])
-        tab[:-1, _AU : _AU + 3] = A[:, 0]
-        tab[:-1, _AU + 3] = c[:, 0]
-        tab[:-1, _AV : _AV + 3] = A[:, 1]
-        tab[:-1, _AV + 3] = c[:, 1]
-        tab[:-1, _DENSITY] = mesh.texel_density[first]
-        tab[:-1, _MATERIAL] = mesh.material[first]
-        tab[:-1, _INSTANCE] = tri_instance[first]
-        return tab, tri_face
 
     # ----------------------------------------------------------------------------------------
 
@@ -275,12 +236,16 @@ class Renderer:
         instance = np.take(self._face_instance, face).reshape(H, W)
         cos_inc = np.abs(ndd)
         cos_inc /= grid.norm
-        image = self._shade(face, t, u, v, shade, grid.norm, cos_inc, intr).reshape(H, W, 3)
+        image, albedo, mat = self._shade(face, t, u, v, shade, grid.norm, cos_inc, intr)
+        image = image.reshape(H, W, 3)
         if not hit.all():
             image[~hit.reshape(H, W)] = self._background
 
         t3 = time.perf_counter()
-        depth, image = self._add_noise(depth_clean, image, cos_inc.reshape(H, W), intr, frame_index)
+        surface = (albedo, mat.reshape(H, W))
+        depth, image = self._add_noise(
+            depth_clean, image, cos_inc.reshape(H, W), intr, frame_index, surface
+        )
 
         t4 = time.perf_counter()
         objects = self._ground_truth(T_wc, world_from_base, instance, depth_clean, grid, intr)
@@ -313,12 +278,24 @@ class Renderer:
         cos_inc: np.ndarray,
         intr: CameraIntrinsics,
         frame_index: int,
+        surface: tuple[np.ndarray, np.ndarray],
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The uint16 depth image (noisy, or the clean depth in mm) and the colour with effects."""
+        """The uint16 depth image (noisy, or the clean depth in mm) and the colour with effects.
+
+        surface: the (H, W, 3) uint8 albedo and (H, W) material index of each pixel's hit, for
+        the noise model's dark and specular dropouts.
+        """
         ss = np.random.SeedSequence([self.seed, int(frame_index)])
         depth_rng, color_rng = (np.random.default_rng(s) for s in ss.spawn(2))
         if self.noise is not None:
-            depth = self.noise.apply(depth_clean, depth_rng, cos_incidence=cos_inc, fx_px=intr.fx)
+            kw: dict[str, np.ndarray] = {}
+            if self.noise.uses_surface:
+                grey = cv2.cvtColor(surface[0], cv2.COLOR_BGR2GRAY)
+                kw["albedo"] = grey.astype(np.float32) * np.float32(1.0 / 255.0)
+                kw["specular"] = np.take(self._specular, surface[1])
+            depth = self.noise.apply(
+                depth_clean, depth_rng, cos_incidence=cos_inc, fx_px=intr.fx, **kw
+            )
         else:
             mm = np.rint(np.nan_to_num(depth_clean, nan=0.0) * np.float32(intr.depth_scale))
             depth = np.clip(mm, 0, 65535).astype(np.uint16)
@@ -433,8 +410,8 @@ class Renderer:
         ray_norm: np.ndarray,
         cos_inc: np.ndarray,
         intr: CameraIntrinsics,
-    ) -> np.ndarray:
-        """Textured, shaded colour per ray, (N, 3) uint8 BGR.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Textured, shaded colour per ray, (N, 3) uint8 BGR; the albedo and material read.
 
         Args:
             face: (N,) face index per ray (the sentinel for misses).
@@ -468,7 +445,8 @@ class Renderer:
         bgra = np.take(self._atlas, idx).view(np.uint8).reshape(rows, -1, 4)
         albedo = cv2.cvtColor(bgra, cv2.COLOR_BGRA2BGR)
         s8 = np.clip(shade * f32(128.0), 0, 255).astype(np.uint8).reshape(rows, -1)
-        return cv2.multiply(albedo, cv2.merge([s8, s8, s8]), scale=1.0 / 128.0).reshape(-1, 3)
+        lit = cv2.multiply(albedo, cv2.merge([s8, s8, s8]), scale=1.0 / 128.0).reshape(-1, 3)
+        return lit, albedo, mat
 
     def _ground_truth(
         self,
