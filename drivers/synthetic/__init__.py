@@ -14,6 +14,8 @@ _EXPORTS = {
     "TEXTURES": "materials",
     "build_scene": "scene",
     "single_object_scene": "single",
+    "clutter_scene": "clutter",
+    "people_scene": "clutter",
     "Renderer": "render",
     "RenderResult": "truth",
     "GroundTruthObject": "truth",

@@ -7,6 +7,10 @@ from types import ModuleType
 
 def load(name: str) -> ModuleType:
     """The submodule ``name``, imported on first use."""
+    if name == "clutter":
+        from . import clutter
+
+        return clutter
     if name == "furniture":
         from . import furniture
 

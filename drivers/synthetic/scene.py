@@ -328,12 +328,27 @@ def _scene_flat_wall(lib: MaterialLibrary, seed: int, distance_m: float = 2.0) -
     return scene
 
 
+def _scene_clutter(
+    lib: MaterialLibrary,
+    seed: int,
+    label: str = "cabinet",
+    distance_m: float = 2.0,
+    yaw_deg: float = 20.0,
+    **params: Any,
+) -> Scene:
+    """One object in front of clutter (clutter.clutter_scene; it builds its own materials)."""
+    from .clutter import clutter_scene
+
+    return clutter_scene(label, distance_m, yaw_deg, seed, **params)
+
+
 _SCENES: dict[str, Callable[..., Scene]] = {
     "room": _scene_room,
     "door": _scene_door,
     "desk": _scene_desk,
     "bed": _scene_bed,
     "flat_wall": _scene_flat_wall,
+    "clutter": _scene_clutter,
 }
 SCENE_NAMES: tuple[str, ...] = tuple(_SCENES)
 
@@ -343,12 +358,14 @@ def build_scene(name: str = "room", seed: int = 0, **params: Any) -> Scene:
 
     Args:
         name: "room" (6 x 5 m room: door in the far wall, desk, bed, cabinet, box), "door",
-            "desk", "bed" (one target object in an empty room) or "flat_wall".
+            "desk", "bed" (one target object in an empty room), "flat_wall" or "clutter"
+            (one object before shelves, furniture, plants, people and a wall 0.3-1 m behind).
         seed: varies the procedural (floor / wall) noise; photos and layout are fixed.
         **params: scene parameters. room: door_width_m, door_open_deg, pedestal. door:
             opening_width_m (0.7..1.4), open_angle_deg (0..90), height_m, distance_m. desk:
             distance_m, pedestal, top_height_m. bed: against ('left'/'right'/'none'),
-            distance_m. flat_wall: distance_m.
+            distance_m. flat_wall: distance_m. clutter: label, distance_m, yaw_deg, wall_gap_m,
+            people, mount, intrinsics (clutter.clutter_scene).
 
     Returns:
         The scene; its `metadata` records the parameters.
