@@ -144,7 +144,7 @@ def run_members(
 ) -> dict[str, Any]:
     """Capture + one member per host; this process subscribes on host A's side."""
     import zenoh
-    from wheelchair_perception.plumbing.bus import zenoh_config
+    from wheelchair_perception.plumbing.bus import close_session, zenoh_config
 
     from .demo import free_port
 
@@ -266,9 +266,7 @@ def run_members(
             sig = signal.SIGINT if p is not sub_proc else signal.SIGTERM
             stop_child(p, signals=(sig,), timeout_s=20, kill_timeout_s=None)
         if session is not None:
-            for s in subs:
-                s.undeclare()
-            session.close()
+            close_session(session, subs)
     seqs = [s for s, _ in window]
     lat = np.asarray([x for _, x in window] or [np.nan])
     return {

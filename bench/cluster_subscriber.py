@@ -7,14 +7,14 @@ Runs as its own process so that a test can place it in a network namespace.
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
 import zenoh
-from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import close_session, zenoh_config
+from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.wire import decode
@@ -63,13 +63,10 @@ def main() -> int:
         session.liveliness().declare_subscriber(keys.member(robot), on_member, history=True),
     ]
     done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-    signal.signal(signal.SIGINT, lambda *_: done.set())
+    install_stop_handlers(done)
     write({"k": "ready"})
     done.wait()
-    for s in subs:
-        s.undeclare()
-    session.close()
+    close_session(session, subs)
     out.close()
     return 0
 

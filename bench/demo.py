@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import close_session, zenoh_config
 from wheelchair_perception.plumbing.children import perception_argv, stop_children
 from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
@@ -294,9 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.monotonic() - t0
     # The capture first: serve then sees no new frames while it shuts down.
     stop_children(reversed(procs), signals=(signal.SIGINT,), timeout_s=10, kill_timeout_s=0)
-    for s in subs:
-        s.undeclare()
-    session.close()
+    close_session(session, subs)
     print(summary(view, elapsed))
     if args.json:
         args.json.write_text(

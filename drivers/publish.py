@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
 from typing import Any
 
+from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Metrics
@@ -110,17 +110,6 @@ def run_publisher(
         pub.undeclare()
         metrics_pub.undeclare()
     return sent
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """SIGINT and SIGTERM set ``stop`` (a clean shutdown: tokens undeclared, session closed)."""
-
-    def _handler(signum: int, _frame: Any) -> None:
-        log.info("event=signal signum=%d", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
 
 
 def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool = True) -> int:

@@ -8,7 +8,7 @@ import json
 import logging
 import re
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -228,6 +228,13 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
         raise SessionError(f"cannot open the Zenoh session: {_zenoh_message(exc)}") from exc
     log.info("event=zenoh_open zid=%s", session.info.zid())
     return session
+
+
+def close_session(session: zenoh.Session, declared: Iterable[Any]) -> None:
+    """Undeclare each subscriber, publisher or token of ``declared``, then close ``session``."""
+    for entity in declared:
+        entity.undeclare()
+    session.close()
 
 
 def payload_bytes(sample: Any) -> bytes:

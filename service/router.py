@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from typing import Any
 
 from wheelchair_perception.plumbing import sdnotify
+from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.schemas import keys
 
 log = logging.getLogger(__name__)
@@ -69,13 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print("perception router: error: --mode must be router", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def _handler(signum: int, _frame: Any) -> None:
-        log.info("event=signal signum=%d", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, _handler)
-    signal.signal(signal.SIGTERM, _handler)
+    install_stop_handlers(stop)  # SIGINT and SIGTERM: a clean shutdown
     # A missing or invalid config (ZenohConfigError, exit 2) and a session Zenoh refuses to
     # open (SessionError: a busy port, a bad certificate; exit 1) reach the dispatcher, which
     # prints them as one line.

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
@@ -12,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from wheelchair_perception.plumbing.bus import close_session
+from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import (
     ControllerStatus,
@@ -36,8 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    install_stop_handlers(stop)
     zenoh.init_log_from_env_or("error")
     lock = threading.Lock()
     out = open(args.out, "a", buffering=1)  # noqa: SIM115 - closed in finally
@@ -100,9 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                     keys.odom(), encode(Odometry(stamp_ns=now, x_m=0.0, y_m=0.0, yaw_rad=0.0))
                 )
     finally:
-        for s in subs:
-            s.undeclare()
-        session.close()
+        close_session(session, subs)
         out.close()
     return 0
 
