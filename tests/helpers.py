@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -14,6 +12,7 @@ from typing import Any
 
 import zenoh
 from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
@@ -37,11 +36,10 @@ def free_port() -> int:
 def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
     """Start ``perception ARGS…`` as a child process (output to ``log`` when given)."""
     out = open(log, "wb") if log else subprocess.DEVNULL  # noqa: SIM115 - owned by the child
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [sys.executable, "-m", "wheelchair_perception.cli", *args],
+        perception_argv(*args),
         cwd=REPO,
-        env=env,
+        env=unbuffered_env(),
         stdout=out,
         stderr=subprocess.STDOUT,
     )
@@ -50,7 +48,7 @@ def perception(*args: str, log: Path | None = None) -> subprocess.Popen[bytes]:
 def one_line_error(*args: str, timeout_s: float = 120.0) -> str:
     """Run ``perception ARGS`` to completion; it must exit 2 with one stderr line: that line."""
     r = subprocess.run(
-        [sys.executable, "-m", "wheelchair_perception.cli", *args],
+        perception_argv(*args),
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -100,14 +98,11 @@ def wait_for(cond: Callable[[], bool], timeout_s: float, what: str, step_s: floa
 
 def stop(proc: subprocess.Popen[bytes], sig: int, timeout_s: float = 15.0) -> int:
     """Send ``sig`` and wait; kill and fail if the process does not exit in time."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-    try:
-        return proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        raise AssertionError(f"pid {proc.pid} did not exit within {timeout_s} s of {sig}") from None
+    code = stop_child(proc, signals=(sig,), timeout_s=timeout_s, kill=False)
+    if code is None:
+        stop_child(proc, signals=(), timeout_s=0, kill_timeout_s=None)  # killed and reaped
+        raise AssertionError(f"pid {proc.pid} did not exit within {timeout_s} s of {sig}")
+    return code
 
 
 def children_of(pid: int) -> list[int]:

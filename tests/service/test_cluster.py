@@ -19,6 +19,7 @@ from typing import Any
 import psutil
 import pytest
 from wheelchair_perception.bench.cluster import member_args
+from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.service.daemon.config import ServeConfig
 
 from tests.helpers import REPO, children_of, free_port, stop, wait_for
@@ -59,11 +60,10 @@ class Stream:
 
 def launch(prefix: list[str], args: list[str], log: Path) -> subprocess.Popen[bytes]:
     """``PREFIX perception ARGS`` (PREFIX: ``ip netns exec NS`` or nothing)."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
-        [*prefix, sys.executable, "-m", "wheelchair_perception.cli", *args],
+        [*prefix, *perception_argv(*args)],
         cwd=REPO,
-        env=env,
+        env=unbuffered_env(),
         stdout=open(log, "wb"),
         stderr=subprocess.STDOUT,
     )
@@ -237,13 +237,7 @@ def run_scenario(
         assert "event=cluster_takeover member=m-b" in text and taken, log_of(b_log)
     finally:
         for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
+            stop_child(p, signals=(signal.SIGTERM,), timeout_s=15, kill_timeout_s=None)
 
 
 def test_two_members_on_loopback_one_ordered_stream_takeover_and_failover(
