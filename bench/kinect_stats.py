@@ -280,35 +280,42 @@ def read_real(folder: Path) -> tuple[np.ndarray, dict[str, Any]]:
     return depth, intr
 
 
-def synthetic_frames(quick: bool) -> list[tuple[str, str, np.ndarray, float]]:
-    """(name, kind, depth, fx) of synthetic frames like the real ones, with the Kinect noise.
+def synthetic_frames(quick: bool, fitted: bool) -> list[tuple[str, str, np.ndarray, float]]:
+    """(name, kind, depth, fx) of synthetic frames like the real ones.
 
     Kinds: 'floor' (objects on a floor seen from above, like objects_on_floor and
-    laptop_and_box), 'clutter' (the clutter scenes, objects 1-3 m in front of shelves, people,
-    a wall) and 'people' (people standing 2-5 m away, like people_corridor).
+    laptop_and_box), 'clutter' (the clutter scenes, objects 1.2-2.8 m in front of shelves,
+    people, a wall) and 'people' (people standing 1.8-5 m away, like people_corridor).
+
+    Args:
+        quick: one frame of each kind.
+        fitted: KinectNoise.fitted_to_real() (else the original model, KinectNoise()).
     """
     from wheelchair_perception.drivers.synthetic.clutter import clutter_scene, people_scene
+    from wheelchair_perception.drivers.synthetic.noise import KinectNoise
     from wheelchair_perception.drivers.synthetic.render import Renderer
     from wheelchair_perception.drivers.synthetic.single import single_object_scene
     from wheelchair_perception.schemas.frames import CameraMount
 
+    noise = KinectNoise.fitted_to_real() if fitted else KinectNoise()
     out: list[tuple[str, str, np.ndarray, float]] = []
     down = CameraMount(height_m=1.1, tilt_deg=40.0)
     n = 1 if quick else 3
     for i in range(n):
         label = ("box", "cabinet", "box")[i]
-        sc = single_object_scene(label, 0.9 + 0.3 * i, 20.0 * i - 20.0, seed=100 + i, mount=down,
-                                 back_wall_gap_m=None)  # fmt: skip
-        res = Renderer(sc, mount=down, seed=100 + i).render((0.0, 0.0, 0.0))
+        sc = single_object_scene(
+            label, 0.9 + 0.3 * i, 20.0 * i - 20.0, seed=100 + i, mount=down, back_wall_gap_m=None
+        )
+        res = Renderer(sc, mount=down, noise=noise, seed=100 + i).render((0.0, 0.0, 0.0))
         out.append((f"floor_{label}_{i}", "floor", res.depth, res.intrinsics.fx))
     for i in range(n):
         label = ("box", "cabinet", "desk")[i]
         sc = clutter_scene(label, 1.2 + 0.8 * i, 30.0 - 25.0 * i, seed=200 + i)
-        res = Renderer(sc, seed=200 + i).render((0.0, 0.0, 0.0))
+        res = Renderer(sc, noise=noise, seed=200 + i).render((0.0, 0.0, 0.0))
         out.append((f"clutter_{label}_{i}", "clutter", res.depth, res.intrinsics.fx))
     for i in range(1 if quick else 2):
         sc = people_scene(seed=300 + i)
-        res = Renderer(sc, seed=300 + i).render((0.0, 0.0, 0.0))
+        res = Renderer(sc, noise=noise, seed=300 + i).render((0.0, 0.0, 0.0))
         out.append((f"people_{i}", "people", res.depth, res.intrinsics.fx))
     return out
 
@@ -330,14 +337,18 @@ def _cell(v: Any, scale: float = 1.0, digits: int = 2) -> str:
 def markdown(data: dict[str, Any]) -> str:
     """The docs/RESULTS.md section: real and synthetic statistics side by side."""
     frames = data["frames"]
-    names = list(frames)
+    names = [n for n, f in frames.items() if f["source"] in ("real", "synthetic_fitted")]
     lines = [
         "## Kinect artefacts: real and synthetic",
         "",
         f"`{data['command']}`. Real: the PCL frames of `../shared/data/real` (BSD-3); "
-        "synthetic: drivers.synthetic with its Kinect model (`KinectNoise` defaults), scenes of "
-        "the same kinds (objects on a floor seen from 1.1 m at 40° down; the clutter scenes; "
-        "people standing 2–5 m away). An edge is a depth jump > 5 cm·z² between readings that "
+        "synthetic: drivers.synthetic, scenes of the same kinds (objects on a floor seen from "
+        "1.1 m at 40° down; the clutter scenes; people standing 1.8–5 m away), with the original "
+        "Kinect model (`KinectNoise()`, what every existing scene and benchmark still uses) and "
+        "with the artefacts fitted to the real frames (`KinectNoise.fitted_to_real()`, the "
+        "clutter set's); the per-frame table shows the fitted one. Statistics are taken inside "
+        "the field of view (the registration margins cut off). "
+        "An edge is a depth jump > 5 cm·z² between readings that "
         "are neighbours or face each other across ≤ 80 holes; the edge band is 3 px around it. "
         "Shadow: hole runs bridging a jump on the side of the nearer surface where they occur "
         "most; width against f·b·(1/z_near − 1/z_far), b = 7.5 cm. The stereo frame is not a "
@@ -375,11 +386,11 @@ def markdown(data: dict[str, Any]) -> str:
     if comp:
         lines += [
             "",
-            "Means over the Kinect frames (real) and over the synthetic frames, and how close "
-            "(synthetic / real):",
+            "Means over the three real Kinect frames and over the synthetic frames (original "
+            "and fitted model), and how close (synthetic / real):",
             "",
-            "| statistic | real Kinect | synthetic | synthetic / real |",
-            "|---|---|---|---|",
+            "| statistic | real Kinect | synthetic, original | ratio | synthetic, fitted | ratio |",
+            "|---|---|---|---|---|---|",
         ]
         rows = (*SCALARS, ("shadow_ratio", "shadow width / theory", 1.0, ""))
         for key, title, scale, unit in rows:
@@ -388,27 +399,33 @@ def markdown(data: dict[str, Any]) -> str:
                 continue
             lines.append(
                 f"| {title}{', ' + unit if unit else ''} | {_cell(c['real'], scale)} "
-                f"| {_cell(c['synthetic'], scale)} | {_cell(c['ratio'])} |"
+                f"| {_cell(c.get('synthetic'), scale)} | {_cell(c.get('synthetic_ratio'))} "
+                f"| {_cell(c.get('synthetic_fitted'), scale)} "
+                f"| {_cell(c.get('synthetic_fitted_ratio'))} |"
             )
     return "\n".join(lines)
 
 
 def compare(frames: dict[str, Any]) -> dict[str, Any]:
-    """Means of each statistic over the real Kinect frames and over the synthetic ones."""
+    """Means of each statistic over the real Kinect frames and over each synthetic set."""
     real = [f for f in frames.values() if f["source"] == "real" and f["sensor"] == "kinect"]
-    syn = [f for f in frames.values() if f["source"] == "synthetic"]
     out: dict[str, Any] = {}
-    keys = [k for k, *_ in SCALARS] + ["shadow_ratio"]
-    for key in keys:
+    for key in [k for k, *_ in SCALARS] + ["shadow_ratio"]:
 
         def val(f: dict[str, Any], key: str = key) -> float | None:
             return f["shadow"]["ratio_median"] if key == "shadow_ratio" else f[key]
 
         r = [v for v in (val(f) for f in real) if v is not None]
-        s = [v for v in (val(f) for f in syn) if v is not None]
-        if r and s:
-            mr, ms = float(np.mean(r)), float(np.mean(s))
-            out[key] = {"real": mr, "synthetic": ms, "ratio": ms / mr if mr else None}
+        if not r:
+            continue
+        mr = float(np.mean(r))
+        out[key] = {"real": mr}
+        for src in ("synthetic", "synthetic_fitted"):
+            s = [v for f in frames.values() if f["source"] == src and (v := val(f)) is not None]
+            if s:
+                ms = float(np.mean(s))
+                out[key][src] = ms
+                out[key][src + "_ratio"] = ms / mr if mr else None
     return out
 
 
@@ -433,10 +450,13 @@ def run(real_dir: Path | None, quick: bool) -> dict[str, Any]:
             frames[folder.name] = {"source": "real", "sensor": sensor, "kind": "real " + sensor,
                                    **st}  # fmt: skip
             log.info("event=kinect_stats frame=%s holes=%.3f", folder.name, st["hole_fraction"])
-    for name, kind, depth, fx in synthetic_frames(quick):
-        st = measure(depth, fx)
-        frames[name] = {"source": "synthetic", "sensor": "kinect", "kind": "syn " + kind, **st}
-        log.info("event=kinect_stats frame=%s holes=%.3f", name, st["hole_fraction"])
+    for fitted in (False, True):
+        src = "synthetic_fitted" if fitted else "synthetic"
+        for name, kind, depth, fx in synthetic_frames(quick, fitted):
+            st = measure(depth, fx)
+            key = f"{name}{'_fit' if fitted else ''}"
+            frames[key] = {"source": src, "sensor": "kinect", "kind": "syn " + kind, **st}
+            log.info("event=kinect_stats frame=%s holes=%.3f", key, st["hole_fraction"])
     return {"frames": frames, "comparison": compare(frames)}
 
 

@@ -101,13 +101,14 @@ class KinectNoise:
         """
         return cls(
             registration_offset_m=0.035,
-            dark_albedo=0.16,
+            dark_albedo=0.25,
             dark_dropout_prob=0.9,
             specular_dropout_prob=0.5,
             dropout_blob_px=4.0,
-            edge_dropout_prob=0.3,
+            edge_dropout_prob=0.1,
             random_dropout_prob=0.0005,
-            # The real frames show no flying pixels (bench kinect: 0 of ~10^4 edge-band
+            max_range_m=8.0,  # the real corridor frame reads to 6.1 m (95th percentile)
+            # The real frames show no flying pixels (bench kinect: none in ~10^4 edge-band
             # pixels): their driver drops mixed readings; the mechanism stays for other sensors.
             flying_pixel_prob=0.0,
         )

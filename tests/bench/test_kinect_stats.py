@@ -125,14 +125,14 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
     frames = {
         "real_a": {"source": "real", "sensor": "kinect", "kind": "real kinect",
                    **measure(_block_with_shadow(), 100.0)},
-        "syn_a": {"source": "synthetic", "sensor": "kinect", "kind": "syn floor",
+        "syn_a": {"source": "synthetic_fitted", "sensor": "kinect", "kind": "syn floor",
                   **measure(_block_with_shadow(), 100.0)},
     }  # fmt: skip
     from wheelchair_perception.bench.kinect_stats import compare
 
     data = {"command": "x", "frames": frames, "comparison": compare(frames)}
     json.dumps(data)  # JSON-ready
-    assert data["comparison"]["hole_fraction"]["ratio"] == pytest.approx(1.0)
+    assert data["comparison"]["hole_fraction"]["synthetic_fitted_ratio"] == pytest.approx(1.0)
     md = tmp_path / "RESULTS.md"
     md.write_text("# R\n\nkeep\n")
     write_results_md(markdown(data), md)

@@ -78,9 +78,18 @@ def test_fitted_artefact_rates_on_a_clutter_frame() -> None:
     assert 0.02 <= s["hole_fraction"] <= 0.25
     assert 0.1 <= s["edge_hole_fraction"] <= 0.6
     assert s["isolated_valid_fraction"] < 0.01 and s["isolated_hole_fraction"] < 0.01
-    assert 0.3 <= s["shadow"]["ratio_median"] <= 0.8
     plain = Renderer(sc, noise=KinectNoise(), seed=21).render((0.0, 0.0, 0.0))
-    assert s["hole_fraction"] > measure(plain.depth, plain.intrinsics.fx)["hole_fraction"]
+    p = measure(plain.depth, plain.intrinsics.fx)
+    assert s["hole_fraction"] > 1.5 * p["hole_fraction"]  # dark and specular surfaces
+    # Registered depth: holes on both sides of near surfaces about as often (as on the real
+    # frames), each narrower than the IR camera's own shadow.
+    fit, orig = s["shadow"], p["shadow"]
+    hf = {k: v["holed_fraction"] for k, v in fit["sides"].items()}
+    ho = {k: v["holed_fraction"] for k, v in orig["sides"].items()}
+    assert abs(hf["left_of_near"] - hf["right_of_near"]) < 0.15
+    assert orig["shadow_side"] == "left_of_near"
+    assert ho["left_of_near"] > ho["right_of_near"] + 0.1
+    assert 0.3 <= fit["ratio_median"] <= 0.85 * orig["ratio_median"]
 
 
 @pytest.mark.parametrize("field", ["dark_albedo", "specular_dropout_prob", "flying_pixel_prob"])
