@@ -32,6 +32,7 @@ from wheelchair_perception.service.vision3d.transforms import (
 )
 
 from . import room3d as bench_room
+from . import vision3d_clutter as bench_clutter
 from .vision3d_report import (
     LABELS,
     OPEN3D_DISTANCES,
@@ -320,9 +321,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D (thesis) path")
     ap.add_argument(
         "--sweeps",
-        default="single,room",
-        help="comma-separated: 'single' (one object per scene) and/or 'room' (clutter: the "
-        "synthetic room along its paths and random poses); default both",
+        default="single,room,clutter",
+        help="comma-separated: 'single' (one object per scene), 'room' (the synthetic room "
+        "along its paths and random poses) and/or 'clutter' (objects 0.8-3 m before shelves, "
+        "furniture, plants and people, fitted Kinect artefacts, GT and grown quads); default all",
     )
     ap.add_argument(
         "--model",
@@ -375,8 +377,8 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     sweeps = {w.strip() for w in str(args.sweeps).split(",") if w.strip()}
-    if not sweeps <= {"single", "room"}:
-        print(f"perception bench 3d: --sweeps {args.sweeps}: expected single and/or room",
+    if not sweeps <= {"single", "room", "clutter"}:
+        print(f"perception bench 3d: --sweeps {args.sweeps}: expected single, room, clutter",
               file=sys.stderr)  # fmt: skip
         return 2
     if "single" not in sweeps:
@@ -399,11 +401,21 @@ def main(argv: list[str] | None = None) -> int:
     room_meta: dict[str, Any] = {}
     if "room" in sweeps:
         room_rows, room_meta = _room_sweep(args, config, methods)
+    clutter_rows: list[dict[str, Any]] = []
+    if "clutter" in sweeps:
+        clutter_rows = bench_clutter.clutter_rows(
+            bench_clutter.clutter_cases(args.quick),
+            config=config,
+            errors=_errors,
+            in_view=_in_view,
+            progress=lambda it: tqdm(it, desc="bench 3d clutter", unit="scene", file=sys.stderr),
+        )
     elapsed = time.perf_counter() - t0
     summary = summarize(rows)
     summary["room"] = bench_room.summarize_room(room_rows)
+    summary["clutter"] = bench_clutter.summarize_clutter(clutter_rows)
     cmd = "perception bench 3d --out " + str(args.out) + (" --quick" if args.quick else "")
-    if args.sweeps != "single,room":
+    if args.sweeps != "single,room,clutter":
         cmd += f" --sweeps {args.sweeps}"
     meta = {
         **room_meta,
@@ -420,19 +432,27 @@ def main(argv: list[str] | None = None) -> int:
     }
     (args.out / "bench_3d.json").write_text(
         json.dumps(
-            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows},
+            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows,
+             "clutter_rows": clutter_rows},
             indent=1,
             default=float,
         ),
         encoding="utf-8",
-    )
+    )  # fmt: skip
     pngs = _plots(rows, args.out) if rows else []
-    room_png = bench_room.room_plot(room_rows, args.out)
-    if room_png is not None:
-        pngs.append(room_png)
+    for png in (bench_room.room_plot(room_rows, args.out),
+                bench_clutter.time_area_plot(clutter_rows, args.out)):  # fmt: skip
+        if png is not None:
+            pngs.append(png)
     md_path = args.results_md if args.results_md else (None if args.quick else RESULTS_MD)
     if md_path is not None:
-        write_results_md(_section(summary, meta), md_path)
+        # Each sweep rewrites only its own part: a clutter-only run leaves the other tables.
+        if rows or room_rows:
+            write_results_md(_section(summary, meta), md_path)
+        if clutter_rows:
+            bench_clutter.write_clutter_md(
+                bench_clutter.clutter_markdown(summary["clutter"], meta), md_path
+            )
         docs = md_path.parent
         for p in pngs:
             if p.parent.resolve() != docs.resolve():

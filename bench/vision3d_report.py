@@ -453,4 +453,13 @@ def _print_summary(summary: dict[str, Any], elapsed: float) -> None:
         if pc.get("n"):
             print(f"room time {m}: per object CPU median {pc['median']:.1f} ms mean "
                   f"{pc['mean']:.1f} ms")  # fmt: skip
+    for key, s in (summary.get("clutter") or {}).get("groups", {}).items():
+        big = s["big_error_share"]
+        txt = " ".join(
+            f"{m}={s[m]['median'] * (1 if m == 'yaw' else 100):.2f}"
+            for m in ("size_l", "size_w", "size_h", "center", "yaw")
+            if s[m].get("n")
+        )
+        print(f"clutter {key:30s} n={s['n_cases']:4d} boxes={s['n_boxes']:4d} median {txt} "
+              f">10cm={'-' if big is None else f'{big:.0%}'}")  # fmt: skip
     print(f"elapsed {elapsed:.0f} s")

@@ -1,0 +1,356 @@
+"""The clutter set of ``perception bench 3d``: objects in clutter, Kinect artefacts, grown quads.
+
+Each case renders one object (drivers.synthetic.clutter.clutter_scene: shelves, furniture,
+plants, people, a wall 0.3-1 m behind) and the same object without the clutter (the same
+single-object scene with the same wall gap), both with ``KinectNoise.fitted_to_real()``, and
+runs the 3D stage on two quads: the ground-truth one and the ground truth grown 30 % on each
+side (what a real training photo's margin does). Each 2D input carries ``seeds_px``: the
+keypoints the 2D module's feature extractor (service.vision2d.features, RootSIFT by default)
+finds on the rendered colour image that fall on the object's visible pixels (the instance
+image) — what the homography inliers are in production.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.service.vision2d.features import FeatureConfig, extract_features
+from wheelchair_perception.service.vision3d.locate import (
+    FrameArrays,
+    LocateConfig,
+    locate_object_full,
+    prepare_frame,
+)
+
+from .stats import describe
+
+log = logging.getLogger(__name__)
+
+BEGIN, END = "<!-- BEGIN 3D CLUTTER -->", "<!-- END 3D CLUTTER -->"
+CLUTTER_LABELS = ("desk", "cabinet", "box", "bed", "door")
+#: Size error above which a box counts as including background, metres.
+BIG_ERROR_M = 0.10
+GROW = 0.30
+
+
+@dataclass(frozen=True)
+class ClutterCase:
+    """One clutter scene: object, distance (nearest corner), yaw, seed."""
+
+    label: str
+    distance_m: float
+    yaw_deg: float
+    seed: int
+
+
+def clutter_cases(quick: bool) -> list[ClutterCase]:
+    """Objects 0.8-3 m (frame-filling ones at 0.8-1.5 m), two yaws each."""
+    if quick:
+        return [ClutterCase("cabinet", 1.2, 20.0, 901), ClutterCase("desk", 2.5, -30.0, 902)]
+    out, seed = [], 900
+    for label in CLUTTER_LABELS:
+        for d in (0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0):
+            for y in (-30.0, 20.0):
+                seed += 1
+                out.append(ClutterCase(label, d, y, seed))
+    return out
+
+
+def grow_quad(quad: np.ndarray, fraction: float = GROW) -> np.ndarray:
+    """A quad grown by `fraction` of its width and height on each side (about its centre).
+
+    Args:
+        quad: (4, 2) corners TL, TR, BR, BL, pixels.
+        fraction: growth per side (0.3: a margin of 30 % of the width left and right and of
+            the height above and below).
+    """
+    q = np.asarray(quad, np.float64)
+    c = q.mean(axis=0)
+    span = q.max(axis=0) - q.min(axis=0)
+    scale = (span + 2.0 * fraction * span) / np.maximum(span, 1e-9)
+    return c + (q - c) * scale
+
+
+def seeds_from_truth(
+    color: np.ndarray, instance_ids: np.ndarray, instance_id: int, config: FeatureConfig | None
+) -> np.ndarray:
+    """(N, 2) float [u, v] keypoints of the 2D feature extractor on the object's visible pixels."""
+    feats = extract_features(color, config)
+    if len(feats) == 0:
+        return np.zeros((0, 2))
+    h, w = instance_ids.shape
+    uv = np.rint(feats.xy).astype(int)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    uv, xy = uv[ok], feats.xy[ok]
+    on = instance_ids[uv[:, 1], uv[:, 0]] == instance_id
+    return np.asarray(xy[on], np.float64)
+
+
+def _scenes(case: ClutterCase, mount: CameraMount, intr: CameraIntrinsics) -> list[Any]:
+    from ..drivers.synthetic.clutter import clutter_scene
+    from ..drivers.synthetic.single import single_object_scene
+
+    cl = clutter_scene(
+        case.label, case.distance_m, case.yaw_deg, seed=case.seed, mount=mount, intrinsics=intr
+    )
+    gap = cl.metadata["wall_gap_m"]
+    plain = single_object_scene(
+        case.label,
+        case.distance_m,
+        case.yaw_deg,
+        seed=case.seed,
+        mount=mount,
+        intrinsics=intr,
+        back_wall_gap_m=gap,
+    )
+    return [(True, cl, gap), (False, plain, gap)]
+
+
+def run_clutter_case(
+    case: ClutterCase,
+    *,
+    config: LocateConfig,
+    errors: Callable[..., dict[str, float]],
+    in_view: Callable[[Any, CameraIntrinsics], bool],
+    features: FeatureConfig | None = None,
+) -> list[dict[str, Any]]:
+    """Rows of one case: (clutter, no clutter) × (ground-truth quad, grown 30 %), image path."""
+    from ..drivers.synthetic.noise import KinectNoise
+    from ..drivers.synthetic.render import Renderer
+
+    intr, mount = CameraIntrinsics.kinect_v1(), CameraMount()
+    rows: list[dict[str, Any]] = []
+    for cluttered, scene, gap in _scenes(case, mount, intr):
+        res = Renderer(
+            scene, intrinsics=intr, mount=mount, noise=KinectNoise.fitted_to_real(), seed=case.seed
+        ).render((0.0, 0.0, 0.0))
+        gt = res.object(case.label)
+        if gt is None:
+            continue
+        seeds = seeds_from_truth(res.color, res.instance_ids, gt.instance_id, features)
+        prepared = prepare_frame(FrameArrays(res.depth, intr, mount), config=config)
+        for quad_name, quad in (
+            ("gt", np.asarray(gt.corners_px)),
+            ("grown30", grow_quad(gt.corners_px)),
+        ):
+            det2d = {
+                "label": case.label,
+                "score": 1.0,
+                "corners_px": quad,
+                "seeds_px": seeds.tolist(),
+            }
+            t0, c0 = time.perf_counter(), time.process_time()
+            located = locate_object_full(prepared, det2d, config=config)
+            wall_ms = (time.perf_counter() - t0) * 1e3
+            cpu_ms = (time.process_time() - c0) * 1e3
+            det = located.detection
+            row: dict[str, Any] = {
+                "sweep": "clutter",
+                "label": case.label,
+                "clutter": cluttered,
+                "quad": quad_name,
+                "distance_m": case.distance_m,
+                "gt_distance_m": float(gt.distance_m),
+                "yaw_deg": case.yaw_deg,
+                "seed": case.seed,
+                "method": "image",
+                "wall_gap_m": float(gap),
+                "visible_fraction": float(gt.visible_fraction),
+                "visible_px": int(gt.visible_px),
+                "in_view": in_view(gt, intr),
+                "n_seeds": int(seeds.shape[0]),
+                "ms": wall_ms,
+                "cpu_ms": cpu_ms,
+                "timings_ms": located.timings_ms,
+                "n_points": det.n_points,
+                "reason": det.reason,
+            }
+            if det.size_m is not None and det.center_m is not None and det.yaw_deg is not None:
+                assert det.distance_m is not None
+                row["errors"] = errors(
+                    np.asarray(det.size_m),
+                    np.asarray(det.center_m),
+                    det.yaw_deg,
+                    det.distance_m,
+                    gt,
+                )
+                row["size_m"], row["gt_size_m"] = list(det.size_m), list(gt.size_lwh)
+            rows.append(row)
+    return rows
+
+
+def clutter_rows(
+    cases: Iterable[ClutterCase],
+    *,
+    config: LocateConfig,
+    errors: Callable[..., dict[str, float]],
+    in_view: Callable[[Any, CameraIntrinsics], bool],
+    progress: Callable[[Iterable[ClutterCase]], Iterable[ClutterCase]] = lambda x: x,
+) -> list[dict[str, Any]]:
+    """Every case's rows (a case the scene builder refuses, e.g. too close, is skipped)."""
+    rows: list[dict[str, Any]] = []
+    for case in progress(list(cases)):
+        try:
+            rows += run_clutter_case(case, config=config, errors=errors, in_view=in_view)
+        except ValueError as exc:
+            log.warning("event=clutter_case_skipped case=%s error=%s", case, exc)
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Summary, table, plot
+# --------------------------------------------------------------------------------------------
+
+
+def _band(r: dict[str, Any]) -> str:
+    return "0.8-1.5m" if r["gt_distance_m"] <= 1.5 + 1e-6 else "1.5-3m"
+
+
+def summarize_clutter(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per (clutter, quad, range band): size / centre / yaw medians, big errors, failures."""
+    groups: dict[str, Any] = {}
+    for cl in (True, False):
+        for quad in ("gt", "grown30"):
+            for band in ("0.8-1.5m", "1.5-3m", "all"):
+                sel = [
+                    r
+                    for r in rows
+                    if r["clutter"] == cl
+                    and r["quad"] == quad
+                    and (band == "all" or _band(r) == band)
+                ]
+                if not sel:
+                    continue
+                ok = [r for r in sel if r.get("errors")]
+                big = [
+                    r
+                    for r in ok
+                    if max(r["errors"][k] for k in ("size_l", "size_w", "size_h")) > BIG_ERROR_M
+                ]
+                groups[f"{'clutter' if cl else 'plain'}|{quad}|{band}"] = {
+                    "n_cases": len(sel),
+                    "n_boxes": len(ok),
+                    **{
+                        m: describe([r["errors"][m] for r in ok], ("median", "mean", "p90", "max"))
+                        for m in ("size_l", "size_w", "size_h", "center", "yaw")
+                    },
+                    "big_error_share": len(big) / len(ok) if ok else None,
+                    "seeds_median": float(np.median([r["n_seeds"] for r in sel])),
+                    "cpu_ms": describe([r["cpu_ms"] for r in sel], ("median", "p90", "max")),
+                }
+    reasons: dict[str, int] = {}
+    for r in rows:
+        if r["reason"]:
+            key = str(r["reason"]).split(":")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    return {"groups": groups, "failures": reasons, "n_rows": len(rows)}
+
+
+def _m(s: dict[str, Any], key: str, scale: float) -> str:
+    st = s.get(key) or {}
+    return "–" if not st.get("n") else f"{st['median'] * scale:.1f}"
+
+
+def clutter_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
+    """The clutter section of docs/RESULTS.md: clutter and no clutter side by side."""
+    lines = [
+        "### In clutter: objects before shelves, furniture, plants and people (issue 14)",
+        "",
+        f"`{meta.get('command', 'perception bench 3d')}` — {summary['n_rows']} runs: each "
+        "object (desk, cabinet, box, bed, door; nearest corner 0.8–3 m, frame-filling at "
+        "0.8–1.5 m; yaw −30°/20°) rendered in a clutter scene (`clutter_scene`: shelves with "
+        "boxes, sideboard, bench, plants, people, a wall 0.3–1 m behind) and without the clutter "
+        "(the same object and wall), both with the Kinect artefacts fitted to the real frames "
+        "(`KinectNoise.fitted_to_real()`). 2D input: the ground-truth quad, or grown 30 % on "
+        "each side; every input carries `seeds_px` (RootSIFT keypoints on the object's visible "
+        "pixels). Image path, one core. Medians: size l / w / h and centre in cm, yaw in °; "
+        f"'> 10 cm' = share of boxes with a size error above {BIG_ERROR_M * 100:.0f} cm (the box "
+        "took in background); CPU ms per object median / p90.",
+        "",
+        "| scene | 2D quad | range | n (boxes) | l | w | h | centre | yaw | > 10 cm | seeds "
+        "| CPU ms |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key, s in summary["groups"].items():
+        scene, quad, band = key.split("|")
+        big = s["big_error_share"]
+        cpu = s["cpu_ms"]
+        lines.append(
+            f"| {scene} | {'grown 30 %' if quad == 'grown30' else 'ground truth'} | {band} "
+            f"| {s['n_cases']} ({s['n_boxes']}) | {_m(s, 'size_l', 100)} | {_m(s, 'size_w', 100)} "
+            f"| {_m(s, 'size_h', 100)} | {_m(s, 'center', 100)} | {_m(s, 'yaw', 1)} "
+            f"| {'–' if big is None else f'{big:.0%}'} | {s['seeds_median']:.0f} "
+            f"| {cpu.get('median', float('nan')):.1f} / {cpu.get('p90', float('nan')):.1f} |"
+        )
+    fails = summary["failures"]
+    lines += [
+        "",
+        "Failures (no box) by reason: "
+        + ("; ".join(f"{k}: {v}" for k, v in fails.items()) or "none")
+        + ".",
+        "",
+        "![time per object against its area](results_3d_time_vs_area.png)",
+    ]
+    return "\n".join(lines)
+
+
+def time_area_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:
+    """CPU ms per object against the object's visible area in pixels (clutter and plain)."""
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for cl, quad, style in (
+        (True, "grown30", "o"),
+        (False, "grown30", "s"),
+        (True, "gt", "x"),
+        (False, "gt", "+"),
+    ):
+        sel = [r for r in rows if r["clutter"] == cl and r["quad"] == quad]
+        if sel:
+            ax.scatter(
+                [r["visible_px"] for r in sel],
+                [r["cpu_ms"] for r in sel],
+                marker=style,
+                s=18,
+                label=f"{'clutter' if cl else 'no clutter'}, "
+                f"{'grown 30 %' if quad == 'grown30' else 'GT quad'}",
+            )
+    ax.axvline(0.6 * 640 * 480, ls=":", color="grey", label="60 % of 640×480")
+    ax.set_xlabel("object's visible area, pixels")
+    ax.set_ylabel("3D stage CPU ms per object (one core)")
+    ax.set_title("3D stage time against object area")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    p = out_dir / "results_3d_time_vs_area.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def write_clutter_md(section: str, path: Path) -> None:
+    """Replace only the text between the 3D CLUTTER markers (append them after the 3D ones)."""
+    text = path.read_text(encoding="utf-8") if path.exists() else ""
+    if BEGIN not in text or END not in text:
+        anchor = "<!-- END 3D -->"
+        block = f"{BEGIN}\n{END}\n"
+        if anchor in text:
+            head, tail = text.split(anchor, 1)
+            text = f"{head}{anchor}\n\n{block}{tail.lstrip(chr(10))}"
+        else:
+            text = text.rstrip("\n") + f"\n\n{block}"
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    path.write_text(f"{head}{BEGIN}\n{section}\n{END}{tail}", encoding="utf-8")
