@@ -32,6 +32,7 @@ from wheelchair_perception.schemas.wire import (
 from ..tracking import Tracker
 from .cluster import Cluster, peek_frame
 from .config import ServeConfig
+from .handles import Role, WorkerHandle
 from .workers import (
     JOB_FULL,
     JOB_RECOGNIZE,
@@ -39,8 +40,6 @@ from .workers import (
     TAG_READY,
     TAG_RECOGNIZED,
     TAG_RESULT,
-    Role,
-    WorkerHandle,
     worker_main,
 )
 

@@ -11,8 +11,8 @@ import signal
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from wheelchair_perception.plumbing.children import stop_child
@@ -24,6 +24,7 @@ from wheelchair_perception.schemas.wire import (
 )
 
 from .config import ServeConfig
+from .handles import Role
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +35,6 @@ TAG_READY, TAG_RESULT, TAG_ERROR = b"O", b"R", b"E"
 TAG_RECOGNIZED = b"K"
 #: Jobs: the parent sends one of these, then the frame payload as the next message.
 JOB_FULL, JOB_TRACK, JOB_RECOGNIZE = b"F", b"T", b"R"
-Role = Literal["full", "track", "recognize"]
 
 
 # ----------------------------------------------------------------------------- worker process
@@ -292,7 +292,12 @@ def _track_loop(
 
 
 class _TrackLoop:
-    """The state of :func:`_track_loop`: frames in flight and each helper's share of them."""
+    """The state of :func:`_track_loop`: frames in flight and each helper's share of them.
+
+    Each share remembers the pipe it was sent on: a helper found dead (its pipe closed, or
+    a new process started in its place by ``ready()``) never answers a share sent to the
+    process before, so those objects are located here (:meth:`reclaim`).
+    """
 
     def __init__(
         self, conn: Any, config: ServeConfig, index: int, tracked: Any, helpers: list[LocateHelper]
@@ -301,31 +306,39 @@ class _TrackLoop:
         self.tracked, self.helpers = tracked, helpers
         self.pipeline = tracked.pipeline
         self.jobs: deque[_TrackJob] = deque()
-        self.parts: dict[int, deque[tuple[_TrackJob, list[int]]]] = {
+        self.parts: dict[int, deque[tuple[_TrackJob, list[int], Any]]] = {
             id(h): deque() for h in helpers
         }
 
     def local(self, job: _TrackJob, idxs: list[int]) -> None:
-        """Locate objects ``idxs`` of ``job`` in this process."""
-        if job.prepared is None:
-            t = time.perf_counter()
-            job.prepared = self.pipeline.prepare_3d(job.frame)
-            job.timings["3d.prepare"] = (time.perf_counter() - t) * 1e3
-        for i in idxs:
-            job.results[i] = self.pipeline.locate_one(job.prepared, job.dets2d[i])
+        """Locate objects ``idxs`` of ``job`` in this process (an error marks the job)."""
+        try:
+            if job.prepared is None:
+                t = time.perf_counter()
+                job.prepared = self.pipeline.prepare_3d(job.frame)
+                job.timings["3d.prepare"] = (time.perf_counter() - t) * 1e3
+            for i in idxs:
+                job.results[i] = self.pipeline.locate_one(job.prepared, job.dets2d[i])
+        except Exception as exc:  # a bug on one frame must not kill the worker
+            log.exception("event=frame_failed worker=%d", self.index)
+            job.error = _error_body(exc)
 
     def start(self, frame: RgbdFrame) -> None:
-        """Track ``frame`` and hand its objects to the least busy ready helpers."""
+        """Track ``frame`` and hand its objects to the least busy ready helpers.
+
+        The frame's job joins ``jobs`` last, once its shares are out (nothing is sent for
+        it before): if tracking fails, :meth:`on_parent` answers the frame with an error.
+        """
         parts = self.parts
+        live = [h for h in self.helpers if h.ready()]
+        self.reclaim()  # ready() restarts a dead helper: its old shares come back here
         t0 = time.perf_counter()
         dets2d = self.tracked.track(frame)
         t3 = time.perf_counter()
         timings = {"2d.track": (t3 - t0) * 1e3, "3d.prepare": 0.0}
         job = _TrackJob(frame, dets2d, timings, t0, [None] * len(dets2d), t3)
-        self.jobs.append(job)
         mine: list[int] = []
         assign: dict[int, list[int]] = {}
-        live = [h for h in self.helpers if h.ready()]
         for i in range(len(dets2d)):
             if not live:
                 mine.append(i)
@@ -337,11 +350,12 @@ class _TrackLoop:
             if not idxs:
                 continue
             if h.send(frame, [dets2d[i] for i in idxs]):
-                parts[id(h)].append((job, idxs))
+                parts[id(h)].append((job, idxs, h.conn))
                 job.waiting += 1
             else:
                 mine += idxs
         self.local(job, mine)
+        self.jobs.append(job)
 
     def on_parent(self) -> bool:
         """A message from the parent; False when the worker is to stop."""
@@ -367,23 +381,41 @@ class _TrackLoop:
 
     def on_helper(self, h: LocateHelper) -> None:
         """Helper ``h``'s rows of its oldest share (located here if it failed or died)."""
-        job, idxs = self.parts[id(h)].popleft()
+        job, idxs, _ = self.parts[id(h)].popleft()
         rows = h.receive()
         job.waiting -= 1
-        try:
-            if rows is None or len(rows) != len(idxs):
-                self.local(job, idxs)
-                if h.conn is None:  # it died: take back everything it still had
-                    for other, more in self.parts[id(h)]:
-                        self.local(other, more)
-                        other.waiting -= 1
-                    self.parts[id(h)].clear()
-            else:
-                for i, r in zip(idxs, rows, strict=True):
-                    job.results[i] = r
-        except Exception as exc:
-            log.exception("event=frame_failed worker=%d", self.index)
-            job.error = _error_body(exc)
+        if rows is None or len(rows) != len(idxs):
+            self.local(job, idxs)
+        else:
+            for i, r in zip(idxs, rows, strict=True):
+                job.results[i] = r
+        self.reclaim()  # it died: everything else it had
+
+    def reclaim(self) -> None:
+        """Locate here the shares sent to helper processes that are gone, oldest frame first.
+
+        The result of each frame is sent as soon as its objects are all back: the frame the
+        parent is timing goes out first, not after every share taken back.
+        """
+        gone = []
+        for h in self.helpers:
+            q = self.parts[id(h)]
+            while q and q[0][2] is not h.conn:  # shares are in send order: the old pipe's first
+                gone.append(q.popleft())
+        if not gone:
+            return
+        order = {id(j): n for n, j in enumerate(self.jobs)}
+        gone.sort(key=lambda part: order.get(id(part[0]), -1))
+        log.warning(
+            "event=helper_shares_reclaimed worker=%d shares=%d objects=%d",
+            self.index,
+            len(gone),
+            sum(len(idxs) for _, idxs, _ in gone),
+        )
+        for job, idxs, _ in gone:
+            job.waiting -= 1
+            self.local(job, idxs)
+            self.flush()
 
     def flush(self) -> None:
         """Send the results of the oldest frames whose objects are all back, in order."""
@@ -409,13 +441,17 @@ class _TrackLoop:
 
         conn = self.conn
         while True:
-            busy = [h for h in self.helpers if self.parts[id(h)] and h.conn is not None]
-            for c in wait([conn, *(h.conn for h in busy)]):
+            busy = [(h.conn, h) for h in self.helpers if self.parts[id(h)] and h.conn is not None]
+            for c in wait([conn, *(hc for hc, _ in busy)]):
                 if id(c) == id(conn):  # (not `is`: mypy would narrow conn to wait()'s type)
                     if not self.on_parent():
                         return
                     continue
-                self.on_helper(next(x for x in busy if x.conn is c))
+                # Handling an earlier pipe may have closed or restarted this helper (its
+                # shares are then reclaimed): an old pipe is not read.
+                h = next(h for hc, h in busy if hc is c)
+                if h.conn is c:
+                    self.on_helper(h)
             self.flush()
 
 
@@ -485,82 +521,3 @@ def _apply_recognition(tracked: Any, msg: bytes, index: int) -> None:
         tracked.recognized(int(rec["seq"]), rec["detections"])
     except Exception:
         log.exception("event=bad_recognition worker=%d", index)
-
-
-def run_delay_s(pid: int | None) -> float:
-    """Time process ``pid`` and its children spent runnable but waiting for a CPU, s.
-
-    Summed over every thread (Linux ``schedstat``; a thread or child that ended takes its
-    share with it). 0 where it cannot be read, so timeouts fall back to wall time. The
-    children are the tracking worker's 3D helpers, which do its work while it waits.
-    """
-    if pid is None:
-        return 0.0
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return 0.0
-    total = 0
-    children: list[str] = []
-    for tid in tids:
-        try:
-            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
-                total += int(f.read().split()[1])
-            with open(f"/proc/{pid}/task/{tid}/children") as f:
-                children += f.read().split()
-        except (OSError, ValueError, IndexError):  # a thread that just ended
-            continue
-    for child in children:
-        with contextlib.suppress(OSError, ValueError, IndexError):
-            for tid in os.listdir(f"/proc/{child}/task"):
-                with open(f"/proc/{child}/task/{tid}/schedstat") as f:
-                    total += int(f.read().split()[1])
-    return total / 1e9
-
-
-@dataclass
-class WorkerHandle:
-    """The parent's view of one worker process."""
-
-    index: int
-    proc: Any
-    conn: Any
-    role: Role = "full"
-    ready: bool = False
-    ticket: int | None = None  # the oldest frame it holds (None: idle)
-    sent_at: float = 0.0
-    delay_at_send: float = 0.0  # its threads' CPU wait at sent_at (run_delay_s), s
-    killed: bool = False
-    token: Any = None
-    more: deque[int] = field(default_factory=deque)  # later frames it holds (tracking worker)
-
-    def take(self) -> int | None:
-        """The oldest frame's ticket, answered now; the next one becomes the oldest."""
-        ticket = self.ticket
-        self.ticket = self.more.popleft() if self.more else None
-        if self.ticket is not None:
-            self.mark_sent()
-        return ticket
-
-    def give(self, ticket: int) -> None:
-        """One more frame sent to it."""
-        if self.ticket is None:
-            self.ticket = ticket
-            self.mark_sent()
-        else:
-            self.more.append(ticket)
-
-    def mark_sent(self) -> None:
-        """Its oldest frame's clock starts now."""
-        self.sent_at = time.monotonic()
-        self.delay_at_send = run_delay_s(self.proc.pid)
-
-    def silent_s(self, now: float) -> float:
-        """How long it has been on its oldest frame, less the time it waited for a CPU, s."""
-        waited = max(0.0, run_delay_s(self.proc.pid) - self.delay_at_send)
-        return now - self.sent_at - waited
-
-    @property
-    def held(self) -> int:
-        """Frames it holds."""
-        return (self.ticket is not None) + len(self.more)
