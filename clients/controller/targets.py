@@ -5,7 +5,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -123,8 +123,10 @@ class ObstacleMemory:
 
 
 @dataclass
-class Sighting:
-    """One detection reduced to what a behaviour needs, in the odometry frame.
+class Box:
+    """A door's, desk's or bed's box and anchor in the odometry frame.
+
+    What a :class:`Sighting` measures and a :class:`Target` fuses.
 
     Attributes:
         anchor: door: centre of the opening on the door's mid-plane, heading through it (away
@@ -137,7 +139,6 @@ class Sighting:
         axis_yaw: heading of the box's length axis, radians (an axis: mod pi).
         values: affordance numbers (opening_width_m, knee_height_m, knee_width_m, free_space_m).
         flags: affordance flags (passable, dockable, accostable) and the bed's free side.
-        distance_m: distance from the chair when seen, metres.
     """
 
     anchor: Pose2
@@ -148,6 +149,22 @@ class Sighting:
     axis_yaw: float
     values: dict[str, float] = field(default_factory=dict)
     flags: dict[str, Any] = field(default_factory=dict)
+
+    def box_fields(self) -> dict[str, Any]:
+        """The :class:`Box` fields as keyword arguments (values and flags copied)."""
+        out = {f.name: getattr(self, f.name) for f in fields(Box)}
+        out["values"], out["flags"] = dict(self.values), dict(self.flags)
+        return out
+
+
+@dataclass
+class Sighting(Box):
+    """One detection reduced to what a behaviour needs, in the odometry frame (see :class:`Box`).
+
+    Attributes:
+        distance_m: distance from the chair when seen, metres.
+    """
+
     distance_m: float = 0.0
 
 
@@ -253,22 +270,15 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     )
 
 
-@dataclass
-class Target:
-    """A recognized object fused over its sightings (odom frame).
+@dataclass(kw_only=True)
+class Target(Box):
+    """A recognized object fused over its sightings (odom frame): the :class:`Box` fields are
+    fused (values: fused affordance numbers; flags: the latest affordance flags).
 
     Attributes:
         key: (label, track id or a local number).
         label: class name.
         track_id: the perception service's track id (0 = untracked).
-        anchor: fused anchor pose (see Sighting).
-        centre_xy: fused box centre.
-        length_m: fused box length.
-        width_m: fused box width.
-        height_m: fused box height.
-        axis_yaw: fused length-axis heading, radians.
-        values: fused affordance numbers.
-        flags: latest affordance flags.
         first_seen_s: time of the first sighting.
         last_seen_s: time of the latest sighting.
         n_seen: number of sightings.
@@ -277,14 +287,6 @@ class Target:
     key: tuple[str, int]
     label: str
     track_id: int
-    anchor: Pose2
-    centre_xy: tuple[float, float]
-    length_m: float
-    width_m: float
-    height_m: float
-    axis_yaw: float
-    values: dict[str, float]
-    flags: dict[str, Any]
     first_seen_s: float
     last_seen_s: float
     n_seen: int = 1
@@ -373,16 +375,9 @@ class TargetTracker:
             key=key,
             label=det.label,
             track_id=det.id,
-            anchor=s.anchor,
-            centre_xy=s.centre_xy,
-            length_m=s.length_m,
-            width_m=s.width_m,
-            height_m=s.height_m,
-            axis_yaw=s.axis_yaw,
-            values=dict(s.values),
-            flags=dict(s.flags),
             first_seen_s=t_s,
             last_seen_s=t_s,
+            **s.box_fields(),
         )
         t._w = 0.0
         t._sums = {}
