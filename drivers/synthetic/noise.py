@@ -62,6 +62,8 @@ class KinectNoise:
             (they are spatially coherent on real frames), pixels; 0 = per pixel.
         flying_pixel_prob: probability that a discontinuity pixel reads a depth between the
             two surfaces (a flying pixel) instead of either.
+        smooth_holes: remove lone readings and lone holes from the shadow, dark, specular and
+            grazing holes after the lateral resampling: real frames have almost none.
     """
 
     sigma_a_m: float = 0.0012
@@ -88,6 +90,7 @@ class KinectNoise:
     specular_dropout_prob: float = 0.0
     dropout_blob_px: float = 0.0
     flying_pixel_prob: float = 0.0
+    smooth_holes: bool = False
 
     @classmethod
     def fitted_to_real(cls) -> KinectNoise:
@@ -111,6 +114,7 @@ class KinectNoise:
             # The real frames show no flying pixels (bench kinect: none in ~10^4 edge-band
             # pixels): their driver drops mixed readings; the mechanism stays for other sensors.
             flying_pixel_prob=0.0,
+            smooth_holes=True,
         )
 
     @property
@@ -197,6 +201,8 @@ class KinectNoise:
             cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
             drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
         code = drop.view(np.uint8)
+        if self.smooth_holes:
+            code = code | np.left_shift((~hit).view(np.uint8), np.uint8(2))
         if self.edge_window_px > 1 and (self.edge_dropout_prob > 0 or self.flying_pixel_prob > 0):
             k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
             spread = np.subtract(cv2.dilate(disp, k), cv2.erode(disp, k))
@@ -214,6 +220,8 @@ class KinectNoise:
             code = np.take(cp.reshape(-1), flat)
         drop = (code & 1) != 0
         edge = (code & 2) != 0
+        if self.smooth_holes:
+            drop = _despeckle(drop, (code & 4) != 0)
 
         sigma = self._pre_sigma32(z_safe)
         sigma *= np.take(_gaussian_table(), words[1])
@@ -363,6 +371,19 @@ class _Extra:
         )
         fly = edge & (self._u < np.float32(prob)) & (lo > 0)
         return np.where(fly, mid, zq)
+
+
+def _despeckle(drop: np.ndarray, miss: np.ndarray) -> np.ndarray:
+    """The resampled hole mask without lone pixels: a reading none of whose 8 neighbours reads
+    becomes a hole, a hole all of whose 8 neighbours read becomes a reading (unless nothing was
+    hit there). The sensor's correlation window makes no such lone pixels; thin shadows (lines
+    of holes) are kept."""
+    k = np.ones((3, 3), np.float32)
+    k[1, 1] = 0.0
+    n_drop = cv2.filter2D(drop.view(np.uint8), cv2.CV_8U, k, borderType=cv2.BORDER_REPLICATE)
+    out = drop | (n_drop == 8)
+    out &= ~(drop & (n_drop == 0))
+    return out | miss
 
 
 @lru_cache(maxsize=4)

@@ -95,3 +95,21 @@ def test_fitted_artefact_rates_on_a_clutter_frame() -> None:
 @pytest.mark.parametrize("field", ["dark_albedo", "specular_dropout_prob", "flying_pixel_prob"])
 def test_new_fields_default_off(field: str) -> None:
     assert getattr(KinectNoise(), field) == 0.0
+
+
+def test_despeckle_removes_lone_pixels_and_keeps_thin_shadows() -> None:
+    from wheelchair_perception.drivers.synthetic.noise import _despeckle
+
+    drop = np.zeros((9, 12), bool)
+    drop[4, 2] = True  # a lone hole
+    drop[:, 8] = True  # a one-pixel-wide shadow line
+    drop[0:3, 0:3] = True
+    drop[1, 1] = False  # a lone reading inside a hole
+    miss = np.zeros_like(drop)
+    miss[4, 2] = True  # ... but nothing was hit there: it stays a hole
+    out = _despeckle(drop, miss)
+    assert out[4, 2] and out[:, 8].all() and out[0:3, 0:3].all()
+    drop2 = drop.copy()
+    out2 = _despeckle(drop2, np.zeros_like(drop))
+    assert not out2[4, 2] and out2[1, 1] and out2[:, 8].all()
+    assert out2.sum() == 9 + 9
