@@ -11,17 +11,9 @@ from typing import Any
 
 import cv2
 import numpy as np
-from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas import DeskInfo, DoorInfo, Pose2D, keys
 from wheelchair_perception.schemas.control import ControllerStatus, ControlMode, VelocityCommand
-from wheelchair_perception.schemas.detections import (
-    DeskInfo,
-    Detection,
-    DetectionSet,
-    DoorInfo,
-    Metrics,
-    Pose2D,
-    StageStats,
-)
+from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics, StageStats
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
