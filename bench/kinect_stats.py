@@ -354,34 +354,37 @@ def markdown(data: dict[str, Any]) -> str:
         "most; width against f·b·(1/z_near − 1/z_far), b = 7.5 cm. The stereo frame is not a "
         "Kinect: it is shown for contrast only and left out of the Kinect means.",
         "",
-        "| statistic | " + " | ".join(f"{n} ({frames[n]['kind']})" for n in names) + " |",
-        "|---|" + "---|" * len(names),
+        "| frame | holes % | holes near edges % | holes off edges % | lone readings % "
+        "| lone holes % | flying % | shadow side | far right holed % | far left holed % "
+        "| shadow / theory |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for key, title, scale, unit in SCALARS:
-        cells = [_cell(frames[n][key], scale) for n in names]
-        lines.append(f"| {title}, {unit} | " + " | ".join(cells) + " |")
-    sh = [frames[n]["shadow"] for n in names]
-    lines.append("| shadow side | " + " | ".join(s["shadow_side"] for s in sh) + " |")
-    for side in ("right_of_near", "left_of_near"):
-        lines.append(
-            f"| near→far jumps with holes, far {side.split('_')[0]}, % | "
-            + " | ".join(_cell(s["sides"][side]["holed_fraction"], 100.0, 0) for s in sh)
-            + " |"
-        )
-    lines.append("| shadow width / theory (median) | "
-                 + " | ".join(_cell(s["ratio_median"]) for s in sh) + " |")  # fmt: skip
-    for i, (lo, hi) in enumerate(Z_BANDS):
-        lines.append(
-            f"| shadow px, z_near {lo}–{hi} m: measured / theory (n) | "
-            + " | ".join(
-                "–"
-                if not s["by_z_near"][i]["n"]
-                else f"{s['by_z_near'][i]['width_px_median']:.0f} / "
-                f"{s['by_z_near'][i]['theory_px_median']:.1f} ({s['by_z_near'][i]['n']})"
-                for s in sh
-            )
-            + " |"
-        )
+    for n in names:
+        f, sh = frames[n], frames[n]["shadow"]
+        cells = [_cell(f[key], scale) for key, _t, scale, _u in SCALARS]
+        cells += [
+            sh["shadow_side"].replace("_of_near", ""),
+            _cell(sh["sides"]["right_of_near"]["holed_fraction"], 100.0, 0),
+            _cell(sh["sides"]["left_of_near"]["holed_fraction"], 100.0, 0),
+            _cell(sh["ratio_median"]),
+        ]
+        lines.append(f"| {n} ({f['kind']}) | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Shadow width against z_near (median px measured / theory, number of hole runs):",
+        "",
+        "| frame | " + " | ".join(f"z_near {lo}–{hi} m" for lo, hi in Z_BANDS) + " |",
+        "|---|" + "---|" * len(Z_BANDS),
+    ]
+    for n in names:
+        bands = frames[n]["shadow"]["by_z_near"]
+        cells = [
+            "–"
+            if not b["n"]
+            else f"{b['width_px_median']:.0f} / {b['theory_px_median']:.1f} ({b['n']})"
+            for b in bands
+        ]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
     comp = data.get("comparison", {})
     if comp:
         lines += [

@@ -139,4 +139,6 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
     write_results_md(markdown(data), md)
     text = md.read_text()
     assert text.count("## Kinect artefacts: real and synthetic") == 1 and "keep" in text
-    assert "| shadow side | right_of_near | right_of_near |" in text
+    row = next(r for r in text.splitlines() if r.startswith("| real_a (real kinect) |"))
+    assert "| right | 100 | 0 | 0.67 |" in row
+    assert "| syn_a | 5 / 7.5 (10) | – | – | – |" in text
