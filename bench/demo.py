@@ -18,12 +18,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.bus import close_session, zenoh_config
+from wheelchair_perception.plumbing.bus import close_session, decode_sample, zenoh_config
 from wheelchair_perception.plumbing.children import perception_argv, stop_children
 from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics
-from wheelchair_perception.schemas.wire import WireError, decode
 
 log = logging.getLogger(__name__)
 
@@ -114,9 +113,8 @@ class ConsoleView:
         self.bad = 0
 
     def on_detections(self, sample: Any) -> None:
-        try:
-            ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
-        except WireError:
+        ds = decode_sample(sample, DetectionSet)
+        if ds is None:
             self.bad += 1
             return
         with self.lock:
@@ -131,10 +129,11 @@ class ConsoleView:
                 self._print(ds)
 
     def on_metrics(self, sample: Any) -> None:
-        try:
-            self.metrics = decode(bytes(sample.payload.to_bytes()), Metrics)
-        except WireError:
+        m = decode_sample(sample, Metrics)
+        if m is None:
             self.bad += 1
+        else:
+            self.metrics = m
 
     def _print(self, ds: DetectionSet) -> None:
         from wheelchair_perception.clients.tools.common import summarize

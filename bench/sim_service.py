@@ -19,7 +19,7 @@ from wheelchair_perception.plumbing.children import perception_argv, stop_child,
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
-from wheelchair_perception.schemas.wire import WireError, decode, encode
+from wheelchair_perception.schemas.wire import encode
 
 from .sim_world import SimCamera, SimWorld
 
@@ -188,14 +188,13 @@ class ServiceLink:
             apply_liveliness(self._alive, sample)
 
     def _on_set(self, sample: Any) -> None:
-        try:
-            ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
-        except WireError:
-            with self._cond:
-                self.bad += 1
-            return
+        from wheelchair_perception.plumbing.bus import decode_sample  # (Zenoh: imported late)
+
+        ds = decode_sample(sample, DetectionSet)
         with self._cond:
-            if ds.seq == self._waiting:
+            if ds is None:
+                self.bad += 1
+            elif ds.seq == self._waiting:
                 self._results[ds.seq] = ds
                 self._cond.notify_all()
             else:

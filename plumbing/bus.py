@@ -11,9 +11,11 @@ import socket
 from collections.abc import Callable, Iterable
 from importlib.resources import files
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
+from wheelchair_perception.schemas.base import WireModel
+from wheelchair_perception.schemas.wire import WireError, decode
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +25,8 @@ LOCAL_PORT = 7447
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 
 _log_started = False
+
+M = TypeVar("M", bound=WireModel)
 
 
 def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
@@ -240,6 +244,18 @@ def close_session(session: zenoh.Session, declared: Iterable[Any]) -> None:
 def payload_bytes(sample: Any) -> bytes:
     """The payload of a sample or reply as bytes."""
     return bytes(sample.payload.to_bytes())
+
+
+def decode_sample(sample: Any, cls: type[M]) -> M | None:
+    """A sample's payload as a ``cls`` message; None when it is malformed (the caller counts it).
+
+    For subscribers that only count bad input (tests, benchmarks); the daemons log the
+    WireError's reason instead.
+    """
+    try:
+        return decode(payload_bytes(sample), cls)
+    except WireError:
+        return None
 
 
 def subscribe_threadsafe(

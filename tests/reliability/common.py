@@ -9,11 +9,10 @@ from typing import Any
 
 import psutil
 import zenoh
-from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import decode_sample, zenoh_config
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
-from wheelchair_perception.schemas.wire import WireError, decode
 
 
 class Hub:
@@ -48,13 +47,11 @@ class Hub:
 
     def _on_set(self, sample: Any) -> None:
         now = time.time_ns()
-        try:
-            ds = decode(bytes(sample.payload.to_bytes()), DetectionSet)
-        except WireError:
-            with self.lock:
-                self.bad += 1
-            return
+        ds = decode_sample(sample, DetectionSet)
         with self.lock:
+            if ds is None:
+                self.bad += 1
+                return
             self.n_sets += 1
             if self.keep_sets:
                 self.sets.append((now, ds))
@@ -62,14 +59,12 @@ class Hub:
             self.on_set(now, ds)
 
     def _on_metrics(self, sample: Any) -> None:
-        try:
-            m = decode(bytes(sample.payload.to_bytes()), Metrics)
-        except WireError:
-            with self.lock:
-                self.bad += 1
-            return
+        m = decode_sample(sample, Metrics)
         with self.lock:
-            self.metrics[m.component] = m
+            if m is None:
+                self.bad += 1
+            else:
+                self.metrics[m.component] = m
 
     def _on_alive(self, sample: Any) -> None:
         with self.lock:

@@ -19,7 +19,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.plumbing.bus import decode_sample, zenoh_config
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.control import Odometry, UserCommand, VelocityCommand
@@ -413,14 +413,12 @@ class _VelocityLog:
         self.sub = session.declare_subscriber(keys.cmd_vel(), self._on)
 
     def _on(self, sample: Any) -> None:
-        try:
-            cmd = decode(bytes(sample.payload.to_bytes()), VelocityCommand)
-        except WireError:
-            with self.lock:
-                self.bad += 1
-            return
+        cmd = decode_sample(sample, VelocityCommand)
         with self.lock:
-            self.cmds.append((time.monotonic(), cmd))
+            if cmd is None:
+                self.bad += 1
+            else:
+                self.cmds.append((time.monotonic(), cmd))
 
     def since(self, t: float) -> list[VelocityCommand]:
         with self.lock:
