@@ -8,9 +8,16 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.soak import run_soak
+from tests.reliability.soak import SERVE_READY_S, WarmUp, run_soak
 
 REPO = Path(__file__).resolve().parent.parent
+
+#: The short soak: 30 s after a warm-up of at least 30 s (as the fixed 30 s it replaces).
+SHORT_S = 30.0
+SHORT_WARMUP = WarmUp(min_s=30.0, sets=300, recognitions=3, max_s=120.0)
+#: Its pytest bound: the service's start, the longest warm-up, the soak, the service's stop
+#: (20 s) and a minute for the fixtures and teardown.
+SHORT_TIMEOUT_S = SERVE_READY_S + SHORT_WARMUP.max_s + SHORT_S + 20 + 60
 
 
 def _report(name: str, summary: dict[str, object], minutes: list[dict[str, float]]) -> None:
@@ -19,21 +26,22 @@ def _report(name: str, summary: dict[str, object], minutes: list[dict[str, float
         print(f"  minute {m['minute']}: " + json.dumps(m))
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(SHORT_TIMEOUT_S)
 def test_soak_short_no_leak(room_model: Path, room_recording: Path, tmp_path: Path) -> None:
-    """60 s at 30 Hz: no fd or thread leak, RSS growth ≤ 5 % between 30 s and the end."""
+    """30 s at 30 Hz after the warm-up: no fd or thread leak, RSS floor growth ≤ 5 %."""
     res = run_soak(
         room_model,
         room_recording,
         tmp_path,
-        duration_s=60.0,
+        duration_s=SHORT_S,
         sample_s=2.0,
-        warmup_s=30.0,
+        warmup=SHORT_WARMUP,
+        window_s=SHORT_S / 2,
         out_json=tmp_path / "soak.json",
     )
     s = res.summary()
-    _report("soak-60s", s, res.minutes)
-    assert res.frames_sent > 0.8 * 30 * 60, s
+    _report("soak-short", s, res.minutes)
+    assert res.frames_sent > 0.8 * 30 * s["capture_s"], s
     assert res.frames_out > 0 and res.sets_received > 0, s
     assert s["procs_end"] == s["procs_start"], s
     assert s["fds_end"] <= s["fds_start"] + 2, f"file descriptors leak: {s}"
@@ -54,7 +62,6 @@ def test_soak_long(room_model: Path, room_recording: Path, tmp_path: Path) -> No
         tmp_path,
         duration_s=60.0 * minutes,
         sample_s=5.0,
-        warmup_s=30.0,
         out_json=out,
     )
     _report(f"soak-{minutes:g}min", res.summary(), res.minutes)

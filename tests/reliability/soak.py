@@ -40,6 +40,8 @@ class SoakResult:
     sets_received: int = 0
     late: int = 0
     warmup_s: float = 30.0
+    warmup_end_s: float = 0.0  # when the warm-up ended (its conditions met), s after the start
+    window_s: float = 15.0  # the RSS floors' windows, s
 
     def at(self, t_s: float) -> dict[str, float]:
         """The first sample taken at or after ``t_s`` seconds (the last one if none)."""
@@ -48,12 +50,25 @@ class SoakResult:
                 return s
         return self.samples[-1]
 
+    def floor(self, t0_s: float, t1_s: float) -> dict[str, float]:
+        """The sample of least RSS taken from ``t0_s`` to ``t1_s`` seconds (the nearest if none).
+
+        RSS is compared floor to floor: the recognizer's RSS swings by about 65 MB (5 % of the
+        tree) with the recognition in progress when the sample is taken, so two single samples
+        differ by that much with no leak (5.8 % measured under load); a leak raises the floor.
+        """
+        inside = [s for s in self.samples if t0_s <= s["t_s"] <= t1_s]
+        return min(inside or [self.at(t0_s)], key=lambda s: s["rss_mb"])
+
     def summary(self) -> dict[str, Any]:
         """Start (after warm-up) and end figures, growth, leaks."""
-        start, end = self.at(self.warmup_s), self.samples[-1]
+        t_end = self.samples[-1]["t_s"]
+        start = self.floor(self.warmup_end_s, self.warmup_end_s + self.window_s)
+        end = self.floor(t_end - self.window_s, t_end)
         growth = (end["rss_mb"] - start["rss_mb"]) / start["rss_mb"] * 100.0
         return {
             "duration_s": round(self.duration_s, 1),
+            "capture_s": self.samples[-1]["t_s"],
             "rate_hz": self.rate_hz,
             "workers": self.workers,
             "frames_sent": self.frames_sent,
@@ -65,8 +80,12 @@ class SoakResult:
             "errors": self.errors,
             "sets_received": self.sets_received,
             "warmup_s": self.warmup_s,
+            "warmup_end_s": self.warmup_end_s,
+            "window_s": self.window_s,
             "rss_start_mb": round(start["rss_mb"], 1),
+            "rss_start_t_s": start["t_s"],
             "rss_end_mb": round(end["rss_mb"], 1),
+            "rss_end_t_s": end["t_s"],
             "rss_max_mb": round(max(s["rss_mb"] for s in self.samples), 1),
             "rss_growth_pct": round(growth, 2),
             "fds_start": start["fds"],
@@ -132,6 +151,82 @@ def frames_published(capture_log: Path) -> int:
     return int(found[-1]) if found else -1
 
 
+@dataclass
+class WarmUp:
+    """When a soak's warm-up ends: every condition met (on a loaded machine that is later).
+
+    The first frames through each stage allocate what the service then reuses (the tree grew
+    by 190 MB in the first 20-40 s of a loaded run, then stayed within its swing for 5 min).
+    Ended at a fixed time, the warm-up of a machine slower than expected counts as growth.
+
+    Attributes:
+        min_s: seconds after the capture's start, at least.
+        sets: DetectionSets published (``Metrics.frames_out``), at least.
+        recognitions: recognitions done (the niced recognizer's, ``Metrics.stages``), at least.
+        max_s: the conditions not met by then: the service is not working (the soak fails).
+    """
+
+    min_s: float = 30.0
+    sets: int = 300
+    recognitions: int = 3
+    max_s: float = 120.0
+
+    def done(self, sample: dict[str, float]) -> bool:
+        """Whether the warm-up is over at this sample."""
+        return (
+            sample["t_s"] >= self.min_s
+            and sample["frames_out"] >= self.sets
+            and sample["recognitions"] >= self.recognitions
+        )
+
+
+def _sample(pid: int, t_s: float, hub: Hub) -> dict[str, float]:
+    """RSS, fds, threads of the service's tree, and what it has done so far."""
+    s = sample_tree(pid)
+    s["t_s"] = round(t_s, 2)
+    m = hub.metric()
+    s["frames_out"] = m.frames_out if m else 0
+    s["frames_in"] = m.frames_in if m else 0
+    rec = m.stages.get("recognize.total") if m else None
+    s["recognitions"] = rec.count if rec else 0  # (the stage keeps the last 600)
+    return s
+
+
+def _rss_by_minute(result: SoakResult) -> None:
+    """Each minute's least and largest RSS of the tree into its row of ``result.minutes``."""
+    for row in result.minutes:
+        m = row["minute"]
+        rss = [s["rss_mb"] for s in result.samples if 60 * m <= s["t_s"] < 60 * (m + 1)]
+        if rss:
+            row["rss_min_mb"], row["rss_max_mb"] = round(min(rss), 1), round(max(rss), 1)
+
+
+#: The service and its workers are ready within this (tests.helpers.WORKER_START_S's 90 s,
+#: with margin), s.
+SERVE_READY_S = 120.0
+
+
+def _serve(model: Path, workers: int, hub: Hub, workdir: Path) -> subprocess.Popen[bytes]:
+    """``perception serve`` on the hub, once it and its workers are alive."""
+    serve = perception(
+        "serve",
+        "--model",
+        str(model),
+        "--workers",
+        str(workers),
+        "--connect",
+        hub.endpoint,
+        log=workdir / "serve.log",
+    )
+    names = {"serve", *(f"serve-worker-{i}" for i in range(workers))}
+    wait_for(
+        lambda: serve.poll() is None and names <= hub.alive,
+        SERVE_READY_S,
+        "the service and its workers",
+    )
+    return serve
+
+
 def run_soak(
     model: Path,
     recording: Path,
@@ -141,21 +236,24 @@ def run_soak(
     rate_hz: float = 30.0,
     sample_s: float = 5.0,
     workers: int = 2,
-    warmup_s: float = 30.0,
+    warmup: WarmUp | None = None,
+    window_s: float = 60.0,
     out_json: Path | None = None,
     use_capture_process: bool = False,
 ) -> SoakResult:
-    """Run ``perception serve`` fed by a looped replay for ``duration_s`` and sample it.
+    """Run ``perception serve`` fed by a looped replay and sample it, warm-up then soak.
 
     Args:
         model: 2D model directory.
         recording: TUM-layout recording (replayed with ``--loop``).
         workdir: where the logs go.
-        duration_s: how long the capture runs, seconds (after the service is ready).
+        duration_s: how long the capture runs after the warm-up ended, seconds.
         rate_hz: capture rate, Hz.
         sample_s: period of the RSS / fd / thread samples, seconds.
         workers: worker processes of the service.
-        warmup_s: the sample compared with the end (RSS growth), seconds after the start.
+        warmup: when the warm-up ends (default :class:`WarmUp`).
+        window_s: RSS growth compares the least RSS of the first ``window_s`` after the
+            warm-up with that of the last ``window_s`` (at most half of ``duration_s``), s.
         out_json: write the figures here when given.
         use_capture_process: feed with ``perception capture replay --loop`` (PNG decoding in
             the loop) instead of the in-memory loop publisher.
@@ -163,31 +261,22 @@ def run_soak(
     Returns:
         The measurements.
     """
+    warmup = warmup or WarmUp()
     hub = Hub(free_port())
     serve: subprocess.Popen[bytes] | None = None
     capture: subprocess.Popen[bytes] | None = None
     loop_pub: LoopPublisher | None = None
-    result = SoakResult(duration_s=duration_s, rate_hz=rate_hz, workers=workers, warmup_s=warmup_s)
+    result = SoakResult(
+        duration_s=duration_s,
+        rate_hz=rate_hz,
+        workers=workers,
+        warmup_s=warmup.min_s,
+        window_s=min(window_s, duration_s / 2),
+    )
     try:
-        serve = perception(
-            "serve",
-            "--model",
-            str(model),
-            "--workers",
-            str(workers),
-            "--connect",
-            hub.endpoint,
-            log=workdir / "serve.log",
-        )
-        names = {"serve", *(f"serve-worker-{i}" for i in range(workers))}
-        wait_for(
-            lambda: serve is not None and serve.poll() is None and names <= hub.alive,
-            120,
-            "the service and its workers",
-        )
+        serve = _serve(model, workers, hub, workdir)
         hub.keep_sets = False
-        t0_ns = time.time_ns()
-        latency = _Latency(t0_ns)
+        latency = _Latency(time.time_ns())
         hub.on_set = latency.add
         if use_capture_process:
             capture = perception(
@@ -203,26 +292,7 @@ def run_soak(
             )
         else:
             loop_pub = LoopPublisher(hub.session, recording, rate_hz).start()
-        t0 = time.monotonic()
-        next_sample = t0
-        while (now := time.monotonic()) < t0 + duration_s:
-            assert serve.poll() is None, (workdir / "serve.log").read_text()[-3000:]
-            assert capture is None or capture.poll() is None, (workdir / "capture.log").read_text()[
-                -3000:
-            ]
-            if now >= next_sample:
-                s = sample_tree(serve.pid)
-                s["t_s"] = round(now - t0, 2)
-                m = hub.metric()
-                s["frames_in"] = m.frames_in if m else 0
-                s["frames_out"] = m.frames_out if m else 0
-                result.samples.append(s)
-                log.info("event=soak_sample %s", " ".join(f"{k}={v}" for k, v in s.items()))
-                next_sample += sample_s
-            time.sleep(min(0.2, max(0.0, next_sample - time.monotonic())))
-        s = sample_tree(serve.pid)
-        s["t_s"] = round(time.monotonic() - t0, 2)
-        result.samples.append(s)
+        _run(serve, capture, hub, result, warmup, sample_s, workdir)
         if capture is not None:
             stop(capture, signal.SIGINT)
             result.frames_sent = frames_published(workdir / "capture.log")
@@ -236,7 +306,8 @@ def run_soak(
         result.frames_in, result.frames_out = m.frames_in, m.frames_out
         result.dropped, result.stale, result.errors = m.dropped, m.stale, dict(m.errors)
         result.sets_received = hub.n_sets
-        result.minutes = latency.table(duration_s)
+        result.minutes = latency.table(result.samples[-1]["t_s"])
+        _rss_by_minute(result)
     finally:
         if loop_pub is not None:
             loop_pub.stop()
@@ -249,3 +320,36 @@ def run_soak(
         out_json.parent.mkdir(parents=True, exist_ok=True)
         out_json.write_text(json.dumps(result.to_json(), indent=1))
     return result
+
+
+def _run(
+    serve: subprocess.Popen[bytes],
+    capture: subprocess.Popen[bytes] | None,
+    hub: Hub,
+    result: SoakResult,
+    warmup: WarmUp,
+    sample_s: float,
+    workdir: Path,
+) -> None:
+    """Sample the service every ``sample_s`` until the warm-up and then the soak are over."""
+    t0 = time.monotonic()
+    next_sample = t0
+    end: float | None = None  # when the soak ends (known once the warm-up has)
+    while end is None or time.monotonic() < end:
+        now = time.monotonic()
+        assert serve.poll() is None, (workdir / "serve.log").read_text()[-3000:]
+        if capture is not None:
+            assert capture.poll() is None, (workdir / "capture.log").read_text()[-3000:]
+        if now >= next_sample:
+            s = _sample(serve.pid, now - t0, hub)
+            result.samples.append(s)
+            log.info("event=soak_sample %s", " ".join(f"{k}={v}" for k, v in s.items()))
+            next_sample += sample_s
+            if end is None and warmup.done(s):
+                result.warmup_end_s = s["t_s"]
+                end = t0 + s["t_s"] + result.duration_s
+            assert end is not None or now - t0 < warmup.max_s, (
+                f"warm-up not over after {warmup.max_s:.0f} s ({warmup}): last sample {s}"
+            )
+        time.sleep(min(0.2, max(0.0, next_sample - time.monotonic())))
+    result.samples.append(_sample(serve.pid, time.monotonic() - t0, hub))
