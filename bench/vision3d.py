@@ -409,6 +409,7 @@ def main(argv: list[str] | None = None) -> int:
             errors=_errors,
             in_view=_in_view,
             progress=lambda it: tqdm(it, desc="bench 3d clutter", unit="scene", file=sys.stderr),
+            noises=("fitted",) if args.quick else ("fitted", "original"),
         )
     elapsed = time.perf_counter() - t0
     summary = summarize(rows)
@@ -504,23 +505,32 @@ def _resummarize(src: Path, out_dir: Path, md_path: Path | None) -> int:
         print(f"perception bench 3d: --summarize {src}: {exc}", file=sys.stderr)
         return 2
     room_rows = data.get("room_rows", [])
+    clutter_rows = data.get("clutter_rows", [])
     summary = summarize(rows)
     summary["room"] = bench_room.summarize_room(room_rows)
+    summary["clutter"] = bench_clutter.summarize_clutter(clutter_rows)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench_3d.json").write_text(
         json.dumps(
-            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows},
+            {"meta": meta, "summary": summary, "rows": rows, "room_rows": room_rows,
+             "clutter_rows": clutter_rows},
             indent=1,
             default=float,
         ),
         encoding="utf-8",
-    )
+    )  # fmt: skip
     pngs = _plots(rows, out_dir) if rows else []
-    room_png = bench_room.room_plot(room_rows, out_dir)
-    if room_png is not None:
-        pngs.append(room_png)
+    for png in (bench_room.room_plot(room_rows, out_dir),
+                bench_clutter.time_area_plot(clutter_rows, out_dir)):  # fmt: skip
+        if png is not None:
+            pngs.append(png)
     if md_path is not None:
-        write_results_md(_section(summary, meta), md_path)
+        if rows or room_rows:
+            write_results_md(_section(summary, meta), md_path)
+        if clutter_rows:
+            bench_clutter.write_clutter_md(
+                bench_clutter.clutter_markdown(summary["clutter"], meta), md_path
+            )
         for p in pngs:
             if p.parent.resolve() != md_path.parent.resolve():
                 (md_path.parent / p.name).write_bytes(p.read_bytes())

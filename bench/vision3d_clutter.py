@@ -42,24 +42,33 @@ GROW = 0.30
 
 @dataclass(frozen=True)
 class ClutterCase:
-    """One clutter scene: object, distance (nearest corner), yaw, seed."""
+    """One clutter scene: object, distance (nearest corner), yaw, seed, camera tilt (degrees)."""
 
     label: str
     distance_m: float
     yaw_deg: float
     seed: int
+    tilt_deg: float = 10.0
+
+
+#: Camera tilt for the frame-filling cases: at the default 10° a camera 1 m high sees the floor
+#: only from 1.6 m on, so every object nearer than that is cut by the image's lower border.
+NEAR_TILT_DEG = 30.0
 
 
 def clutter_cases(quick: bool) -> list[ClutterCase]:
-    """Objects 0.8-3 m (frame-filling ones at 0.8-1.5 m), two yaws each."""
+    """Objects 0.8-3 m, two yaws each; the frame-filling ones (0.8-1.5 m) seen 30° down."""
     if quick:
-        return [ClutterCase("cabinet", 1.2, 20.0, 901), ClutterCase("desk", 2.5, -30.0, 902)]
+        return [
+            ClutterCase("cabinet", 1.2, 20.0, 901, NEAR_TILT_DEG),
+            ClutterCase("desk", 2.5, -30.0, 902),
+        ]
     out, seed = [], 900
     for label in CLUTTER_LABELS:
         for d in (0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0):
             for y in (-30.0, 20.0):
                 seed += 1
-                out.append(ClutterCase(label, d, y, seed))
+                out.append(ClutterCase(label, d, y, seed, NEAR_TILT_DEG if d <= 1.5 else 10.0))
     return out
 
 
@@ -120,16 +129,23 @@ def run_clutter_case(
     errors: Callable[..., dict[str, float]],
     in_view: Callable[[Any, CameraIntrinsics], bool],
     features: FeatureConfig | None = None,
+    noises: tuple[str, ...] = ("fitted",),
 ) -> list[dict[str, Any]]:
-    """Rows of one case: (clutter, no clutter) × (ground-truth quad, grown 30 %), image path."""
+    """Rows of one case: (clutter, no clutter) × noise × (ground-truth quad, grown 30 %).
+
+    noises: 'fitted' (KinectNoise.fitted_to_real()) and/or 'original' (KinectNoise()).
+    """
     from ..drivers.synthetic.noise import KinectNoise
     from ..drivers.synthetic.render import Renderer
 
-    intr, mount = CameraIntrinsics.kinect_v1(), CameraMount()
+    intr, mount = CameraIntrinsics.kinect_v1(), CameraMount(tilt_deg=case.tilt_deg)
+    models = {"fitted": KinectNoise.fitted_to_real(), "original": KinectNoise()}
     rows: list[dict[str, Any]] = []
-    for cluttered, scene, gap in _scenes(case, mount, intr):
+    for (cluttered, scene, gap), noise in (
+        (sc, n) for sc in _scenes(case, mount, intr) for n in noises
+    ):
         res = Renderer(
-            scene, intrinsics=intr, mount=mount, noise=KinectNoise.fitted_to_real(), seed=case.seed
+            scene, intrinsics=intr, mount=mount, noise=models[noise], seed=case.seed
         ).render((0.0, 0.0, 0.0))
         gt = res.object(case.label)
         if gt is None:
@@ -155,10 +171,12 @@ def run_clutter_case(
                 "sweep": "clutter",
                 "label": case.label,
                 "clutter": cluttered,
+                "noise": noise,
                 "quad": quad_name,
                 "distance_m": case.distance_m,
                 "gt_distance_m": float(gt.distance_m),
                 "yaw_deg": case.yaw_deg,
+                "tilt_deg": case.tilt_deg,
                 "seed": case.seed,
                 "method": "image",
                 "wall_gap_m": float(gap),
@@ -193,12 +211,15 @@ def clutter_rows(
     errors: Callable[..., dict[str, float]],
     in_view: Callable[[Any, CameraIntrinsics], bool],
     progress: Callable[[Iterable[ClutterCase]], Iterable[ClutterCase]] = lambda x: x,
+    noises: tuple[str, ...] = ("fitted",),
 ) -> list[dict[str, Any]]:
     """Every case's rows (a case the scene builder refuses, e.g. too close, is skipped)."""
     rows: list[dict[str, Any]] = []
     for case in progress(list(cases)):
         try:
-            rows += run_clutter_case(case, config=config, errors=errors, in_view=in_view)
+            rows += run_clutter_case(
+                case, config=config, errors=errors, in_view=in_view, noises=noises
+            )
         except ValueError as exc:
             log.warning("event=clutter_case_skipped case=%s error=%s", case, exc)
     return rows
@@ -213,49 +234,96 @@ def _band(r: dict[str, Any]) -> str:
     return "0.8-1.5m" if r["gt_distance_m"] <= 1.5 + 1e-6 else "1.5-3m"
 
 
+def _group(sel: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in sel if r.get("errors")]
+    sizes = ("size_l", "size_w", "size_h")
+    big = [r for r in ok if max(r["errors"][k] for k in sizes) > BIG_ERROR_M]
+    return {
+        "n_cases": len(sel),
+        "n_boxes": len(ok),
+        **{
+            m: describe([r["errors"][m] for r in ok], ("median", "mean", "p90", "max"))
+            for m in (*sizes, "center", "yaw")
+        },
+        "big_error_share": len(big) / len(ok) if ok else None,
+        "seeds_median": float(np.median([r["n_seeds"] for r in sel])),
+        "cpu_ms": describe([r["cpu_ms"] for r in sel], ("median", "p90", "max")),
+    }
+
+
 def summarize_clutter(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per (clutter, quad, range band): size / centre / yaw medians, big errors, failures."""
+    """Per (clutter, quad, range band, view): size / centre / yaw medians, big errors, failures.
+
+    View: 'in_view' = every box corner projects inside the image (the whole object is seen),
+    'all' = also objects cut by the image border, whose visible part is all the 3D stage can
+    measure (a frame-filling object at 0.8-1.5 m often is).
+    """
+    original = [r for r in rows if r.get("noise") == "original"]
+    rows = [r for r in rows if r.get("noise", "fitted") == "fitted"]
     groups: dict[str, Any] = {}
-    for cl in (True, False):
-        for quad in ("gt", "grown30"):
-            for band in ("0.8-1.5m", "1.5-3m", "all"):
-                sel = [
-                    r
-                    for r in rows
-                    if r["clutter"] == cl
-                    and r["quad"] == quad
-                    and (band == "all" or _band(r) == band)
-                ]
-                if not sel:
-                    continue
-                ok = [r for r in sel if r.get("errors")]
-                big = [
-                    r
-                    for r in ok
-                    if max(r["errors"][k] for k in ("size_l", "size_w", "size_h")) > BIG_ERROR_M
-                ]
-                groups[f"{'clutter' if cl else 'plain'}|{quad}|{band}"] = {
-                    "n_cases": len(sel),
-                    "n_boxes": len(ok),
-                    **{
-                        m: describe([r["errors"][m] for r in ok], ("median", "mean", "p90", "max"))
-                        for m in ("size_l", "size_w", "size_h", "center", "yaw")
-                    },
-                    "big_error_share": len(big) / len(ok) if ok else None,
-                    "seeds_median": float(np.median([r["n_seeds"] for r in sel])),
-                    "cpu_ms": describe([r["cpu_ms"] for r in sel], ("median", "p90", "max")),
-                }
+    for view in ("in_view", "all"):
+        for cl in (True, False):
+            for quad in ("gt", "grown30"):
+                for band in ("0.8-1.5m", "1.5-3m"):
+                    sel = [
+                        r
+                        for r in rows
+                        if r["clutter"] == cl
+                        and r["quad"] == quad
+                        and _band(r) == band
+                        and (view == "all" or r["in_view"])
+                    ]
+                    if sel:
+                        key = f"{'clutter' if cl else 'plain'}|{quad}|{band}|{view}"
+                        groups[key] = _group(sel)
     reasons: dict[str, int] = {}
     for r in rows:
         if r["reason"]:
             key = str(r["reason"]).split(":")[0]
             reasons[key] = reasons.get(key, 0) + 1
-    return {"groups": groups, "failures": reasons, "n_rows": len(rows)}
+    big = [
+        {k: r[k] for k in ("label", "distance_m", "yaw_deg", "clutter", "quad", "size_m",
+                           "gt_size_m")}
+        for r in rows
+        if r["in_view"] and r.get("errors")
+        and max(r["errors"][k] for k in ("size_l", "size_w", "size_h")) > BIG_ERROR_M
+    ]  # fmt: skip
+    # The same cases with the original Kinect model: what the fitted artefacts cost.
+    groups_original = {}
+    for cl in (True, False):
+        for quad in ("gt", "grown30"):
+            sel = [r for r in original if r["clutter"] == cl and r["quad"] == quad and r["in_view"]]
+            if sel:
+                groups_original[f"{'clutter' if cl else 'plain'}|{quad}|0.8-3m|in_view"] = _group(
+                    sel
+                )
+    return {
+        "groups": groups,
+        "groups_original": groups_original,
+        "failures": reasons,
+        "n_rows": len(rows) + len(original),
+        "big_in_view": big,
+    }
 
 
 def _m(s: dict[str, Any], key: str, scale: float) -> str:
     st = s.get(key) or {}
     return "–" if not st.get("n") else f"{st['median'] * scale:.1f}"
+
+
+def _table_row(key: str, s: dict[str, Any]) -> str:
+    """One row of the clutter table for the group `key` (scene|quad|band|view)."""
+    scene, quad, band, view = key.split("|")
+    band += " in view" if view == "in_view" else " all"
+    big = s["big_error_share"]
+    cpu = s["cpu_ms"]
+    return (
+        f"| {scene} | {'grown 30 %' if quad == 'grown30' else 'ground truth'} | {band} "
+        f"| {s['n_cases']} ({s['n_boxes']}) | {_m(s, 'size_l', 100)} | {_m(s, 'size_w', 100)} "
+        f"| {_m(s, 'size_h', 100)} | {_m(s, 'center', 100)} | {_m(s, 'yaw', 1)} "
+        f"| {'–' if big is None else f'{big:.0%}'} | {s['seeds_median']:.0f} "
+        f"| {cpu.get('median', float('nan')):.1f} / {cpu.get('p90', float('nan')):.1f} |"
+    )
 
 
 def clutter_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
@@ -265,30 +333,48 @@ def clutter_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         "",
         f"`{meta.get('command', 'perception bench 3d')}` — {summary['n_rows']} runs: each "
         "object (desk, cabinet, box, bed, door; nearest corner 0.8–3 m, frame-filling at "
-        "0.8–1.5 m; yaw −30°/20°) rendered in a clutter scene (`clutter_scene`: shelves with "
+        "0.8–1.5 m, seen from 1 m high at 30° down so that they are whole in the image, the "
+        "others at 10°; yaw −30°/20°) rendered in a clutter scene (`clutter_scene`: shelves with "
         "boxes, sideboard, bench, plants, people, a wall 0.3–1 m behind) and without the clutter "
         "(the same object and wall), both with the Kinect artefacts fitted to the real frames "
         "(`KinectNoise.fitted_to_real()`). 2D input: the ground-truth quad, or grown 30 % on "
         "each side; every input carries `seeds_px` (RootSIFT keypoints on the object's visible "
         "pixels). Image path, one core. Medians: size l / w / h and centre in cm, yaw in °; "
         f"'> 10 cm' = share of boxes with a size error above {BIG_ERROR_M * 100:.0f} cm (the box "
-        "took in background); CPU ms per object median / p90.",
+        "took in background); CPU ms per object median / p90. 'in view': the whole object is "
+        "in the image; 'all' adds objects cut by the image border (sizes then compare the "
+        "visible part with the whole object).",
         "",
         "| scene | 2D quad | range | n (boxes) | l | w | h | centre | yaw | > 10 cm | seeds "
         "| CPU ms |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    header = len(lines) - 2
     for key, s in summary["groups"].items():
-        scene, quad, band = key.split("|")
-        big = s["big_error_share"]
-        cpu = s["cpu_ms"]
-        lines.append(
-            f"| {scene} | {'grown 30 %' if quad == 'grown30' else 'ground truth'} | {band} "
-            f"| {s['n_cases']} ({s['n_boxes']}) | {_m(s, 'size_l', 100)} | {_m(s, 'size_w', 100)} "
-            f"| {_m(s, 'size_h', 100)} | {_m(s, 'center', 100)} | {_m(s, 'yaw', 1)} "
-            f"| {'–' if big is None else f'{big:.0%}'} | {s['seeds_median']:.0f} "
-            f"| {cpu.get('median', float('nan')):.1f} / {cpu.get('p90', float('nan')):.1f} |"
-        )
+        lines.append(_table_row(key, s))
+    if summary.get("groups_original"):
+        lines += [
+            "",
+            "The same cases in view with the original Kinect model (`KinectNoise()`, no dark, "
+            "specular or registration artefacts), to tell the artefacts' cost from the "
+            "clutter's:",
+            "",
+            lines[header],
+            lines[header + 1],
+        ]
+        for key, s in summary["groups_original"].items():
+            lines.append(_table_row(key, s))
+    big = summary.get("big_in_view") or []
+    if big:
+        lines += ["", "Boxes in view with a size error above 10 cm (estimate vs truth, m):", ""]
+        for b in big:
+            est = " × ".join(f"{v:.2f}" for v in b["size_m"])
+            gt = " × ".join(f"{v:.2f}" for v in b["gt_size_m"])
+            lines.append(
+                f"- {b['label']} at {b['distance_m']} m, yaw {b['yaw_deg']:g}°, "
+                f"{'clutter' if b['clutter'] else 'no clutter'}, "
+                f"{'grown 30 %' if b['quad'] == 'grown30' else 'GT'} quad: {est} vs {gt}"
+            )
     fails = summary["failures"]
     lines += [
         "",
@@ -310,6 +396,7 @@ def time_area_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    rows = [r for r in rows if r.get("noise", "fitted") == "fitted"]
     fig, ax = plt.subplots(figsize=(7, 4))
     for cl, quad, style in (
         (True, "grown30", "o"),

@@ -49,7 +49,7 @@ def test_clutter_sweep_smoke(tmp_path: Path) -> None:
     }
     assert all(r["n_seeds"] > 0 for r in rows) and any(r.get("errors") for r in rows)
     groups = data["summary"]["clutter"]["groups"]
-    assert "clutter|grown30|all" in groups and "plain|gt|all" in groups
+    assert "clutter|grown30|0.8-1.5m|all" in groups and "plain|gt|1.5-3m|in_view" in groups
     assert (out / "results_3d_time_vs_area.png").exists()
     text = md.read_text()
     # A clutter-only run leaves the other 3D tables alone and writes its own block after them.
