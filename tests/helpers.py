@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import socket
 import subprocess
 import threading
@@ -152,7 +153,14 @@ class Listener:
         self.session.close()
 
 
-def start_serve(model: Path, hub: Listener, tmp_path: Path, *extra: str) -> subprocess.Popen[bytes]:
+def start_serve(
+    model: Path, hub: Listener, tmp_path: Path, *extra: str, config: dict[str, Any] | None = None
+) -> subprocess.Popen[bytes]:
+    """``perception serve`` on the test's hub, logging to ``serve.log``; with ``config``, that
+    ServeConfig (JSON, written to ``serve.json``) is passed as ``--config``."""
+    if config is not None:
+        (tmp_path / "serve.json").write_text(json.dumps(config))
+        extra = (*extra, "--config", str(tmp_path / "serve.json"))
     return perception(
         "serve",
         "--model",

@@ -34,11 +34,8 @@ def _run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
 def test_echo_query_and_record_against_a_live_service(
     room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
 ) -> None:
-    config = tmp_path / "serve.json"
-    config.write_text(json.dumps({"tracker": {"ttl_s": 5.0}}))
-    serve = start_serve(
-        room_model, hub, tmp_path, "--workers", "1", "--max-age-ms", "3000", "--config", str(config)
-    )
+    config = {"workers": 1, "max_age_ms": 3000, "tracker": {"ttl_s": 5.0}}
+    serve = start_serve(room_model, hub, tmp_path, config=config)
     capture = None
     try:
         wait_ready(hub, 1, serve, tmp_path / "serve.log")

@@ -8,7 +8,6 @@ CPU-bound processes beside them (tests/README.md, ``make test-loaded``).
 from __future__ import annotations
 
 import contextlib
-import json
 import signal
 import time
 from pathlib import Path
@@ -119,11 +118,8 @@ def test_a_result_older_than_max_age_is_not_published(
 ) -> None:
     """A frame young enough to dispatch whose result is too old when done: dropped, counted."""
     max_age_s, work_s = 10.0, 1.0
-    config = tmp_path / "serve.json"
-    config.write_text(
-        json.dumps({"workers": 1, "max_age_ms": max_age_s * 1e3, "simulate_work_ms": work_s * 1e3})
-    )
-    serve = start_serve(room_model, hub, tmp_path, "--config", str(config))
+    config = {"workers": 1, "max_age_ms": max_age_s * 1e3, "simulate_work_ms": work_s * 1e3}
+    serve = start_serve(room_model, hub, tmp_path, config=config)
     frame = good_frames(room_recording, 1)[0]
     pub = hub.session.declare_publisher(
         keys.camera_rgbd(), congestion_control=zenoh.CongestionControl.BLOCK

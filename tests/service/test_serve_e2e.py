@@ -33,11 +33,8 @@ from tests.helpers import (
 def test_capture_serve_subscribe_query_and_clean_shutdown(
     room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
 ) -> None:
-    config = tmp_path / "serve.json"
-    config.write_text(json.dumps({"tracker": {"ttl_s": 3.0}}))
-    serve = start_serve(
-        room_model, hub, tmp_path, "--workers", "2", "--max-age-ms", "2000", "--config", str(config)
-    )
+    config = {"workers": 2, "max_age_ms": 2000, "tracker": {"ttl_s": 3.0}}
+    serve = start_serve(room_model, hub, tmp_path, config=config)
     capture = None
     try:
         wait_ready(hub, 2, serve, tmp_path / "serve.log")
@@ -143,9 +140,8 @@ def test_capture_serve_subscribe_query_and_clean_shutdown(
 def test_slow_worker_drops_frames_instead_of_queueing(
     room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
 ) -> None:
-    config = tmp_path / "slow.json"
-    config.write_text(json.dumps({"simulate_work_ms": 400, "workers": 1, "max_age_ms": 5000}))
-    serve = start_serve(room_model, hub, tmp_path, "--config", str(config))
+    slow = {"simulate_work_ms": 400, "workers": 1, "max_age_ms": 5000}
+    serve = start_serve(room_model, hub, tmp_path, config=slow)
     try:
         wait_ready(hub, 1, serve, tmp_path / "serve.log")
         capture = start_capture(room_recording, hub, tmp_path / "capture.log", rate_hz=30)
