@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import pytest
@@ -180,24 +181,28 @@ def test_a_message_old_on_arrival_is_stale() -> None:
 K = CameraIntrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48, depth_scale=1000.0)
 
 
-def _run_node(node: ControllerNode) -> tuple[threading.Event, threading.Thread]:
+def _start_node(
+    pair: tuple[zenoh.Session, zenoh.Session], **node_args: Any
+) -> tuple[ControllerNode, Probe, threading.Event, threading.Thread]:
+    """A ControllerNode on the first session, run in a thread until ``stop``; a Probe on the
+    second."""
+    node_side, test_side = pair
+    node = ControllerNode(node_side, ControllerConfig(), **node_args)
+    probe = Probe(test_side)
     stop = threading.Event()
     loop = threading.Thread(target=node.run, args=(stop,), daemon=True)
     loop.start()
-    return stop, loop
+    return node, probe, stop, loop
 
 
 def test_node_frames_without_mount_stop_the_chair(
     sessions: tuple[zenoh.Session, zenoh.Session],  # noqa: F811
 ) -> None:
     """The audit's case: a wall 0.15 m ahead, 0.8 m/s asked, frames carry no mount."""
-    node_side, test_side = sessions
-    node = ControllerNode(node_side, ControllerConfig(), use_depth=True, depth_stride=4)
-    probe = Probe(test_side)
-    cam = test_side.declare_publisher(keys.camera_rgbd())
+    cam = sessions[1].declare_publisher(keys.camera_rgbd())
     depth = np.full((48, 64), 150, dtype=np.uint16)
     color = np.zeros((48, 64, 3), dtype=np.uint8)
-    stop, loop = _run_node(node)
+    node, probe, stop, loop = _start_node(sessions, use_depth=True, depth_stride=4)
     try:
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline:
@@ -218,10 +223,7 @@ def test_node_frames_without_mount_stop_the_chair(
 def test_node_depth_on_but_no_frames_stops_the_chair(
     sessions: tuple[zenoh.Session, zenoh.Session],  # noqa: F811
 ) -> None:
-    node_side, test_side = sessions
-    node = ControllerNode(node_side, ControllerConfig(), use_depth=True)
-    probe = Probe(test_side)
-    stop, loop = _run_node(node)
+    node, probe, stop, loop = _start_node(sessions, use_depth=True)
     try:
         end = time.monotonic() + 2.0
         while time.monotonic() < end:
@@ -238,11 +240,8 @@ def test_node_refuses_future_stamps_and_keeps_driving(
     sessions: tuple[zenoh.Session, zenoh.Session],  # noqa: F811
 ) -> None:
     """After one +1 h DetectionSet and one +1 h odometry, valid 20 Hz inputs still drive."""
-    node_side, test_side = sessions
-    node = ControllerNode(node_side, ControllerConfig(), use_depth=False)
-    probe = Probe(test_side)
-    odom = test_side.declare_publisher(keys.odom())
-    stop, loop = _run_node(node)
+    odom = sessions[1].declare_publisher(keys.odom())
+    node, probe, stop, loop = _start_node(sessions, use_depth=False)
     try:
         _wait(lambda: len(probe.status) > 0, 5.0, "a first status")
         future = time.time_ns() + HOUR_NS
