@@ -137,6 +137,18 @@ def processes_share_of(stream: Stream, member: str, parity: int, after: int) -> 
     return any(s % 2 == parity and s > after for s in stream.shard(member))
 
 
+def check_taken_over(stream: Stream, last: int, member: str, left: str, parity: int) -> None:
+    """After ``left`` left at seq ``last``: the stream goes on, ``member`` processes the share
+    ``left`` had (``seq % 2 == parity``), and the stream stays one ordered stream."""
+    wait_for(lambda: continues_after(stream, last, 6), 60, f"the stream to go on without {left}")
+    wait_for(
+        lambda: processes_share_of(stream, member, parity, last),
+        5 * RESULT_TIMEOUT_S,
+        f"{member} to process {left}'s share (seq % 2 == {parity})",
+    )
+    check_stream(stream.dets())
+
+
 def run_scenario(
     model: Path,
     recording: Path,
@@ -197,14 +209,8 @@ def run_scenario(
             assert stop(b, signal.SIGTERM) == 0, log_of(tmp / "b.log")
             wait_for(lambda: gone(workers), 10, "m-b's workers to exit")
             wait_for(lambda: stream.members() == {"m-a"}, 10, "m-b's token to go")
-            wait_for(lambda: continues_after(stream, last, 6), 60, "the stream to go on")
             # m-b had the odd frames (members sorted: m-a, m-b; seq % 2).
-            wait_for(
-                lambda: processes_share_of(stream, "m-a", 1, last),
-                5 * RESULT_TIMEOUT_S,
-                "m-a to process m-b's share (an odd seq)",
-            )
-            check_stream(stream.dets())
+            check_taken_over(stream, last, "m-a", "m-b", parity=1)
             b = member(ns_b, model, "m-b", hub, listen_b, tmp / "b2.log")
             procs.append(b)
             wait_for(lambda: "m-b" in stream.members(), 120, "m-b to join again")
@@ -218,13 +224,7 @@ def run_scenario(
         a.wait(timeout=10)
         wait_for(lambda: gone(workers), RESULT_TIMEOUT_S + 5, "m-a's workers to exit (no orphans)")
         wait_for(lambda: "m-a" not in stream.members(), ZENOH_LEASE_S + 5, "m-a's token to go")
-        wait_for(lambda: continues_after(stream, last, 6), 60, "the stream after failover")
-        wait_for(
-            lambda: processes_share_of(stream, "m-b", 0, last),
-            5 * RESULT_TIMEOUT_S,
-            "m-b to process m-a's share (an even seq)",
-        )
-        check_stream(stream.dets())
+        check_taken_over(stream, last, "m-b", "m-a", parity=0)
         b_log = tmp / ("b2.log" if restart_b else "b.log")
         assert "event=cluster_sequencer member=m-b" in b_log.read_text(), log_of(b_log)
 
