@@ -406,6 +406,20 @@ def markdown(data: dict[str, Any]) -> str:
                 f"| {_cell(c.get('synthetic_fitted'), scale)} "
                 f"| {_cell(c.get('synthetic_fitted_ratio'))} |"
             )
+        lines += [
+            "",
+            "Reading it: the real frames lose readings on both sides of near surfaces about as "
+            "often (registration to the colour camera moves part of the projector's shadow to "
+            "the other side), 0.25-0.55 times as wide as the IR camera's theory; the original "
+            "model "
+            "puts the whole shadow on one side at full width, the fitted one splits it "
+            "(`registration_offset_m`). The real `laptop_and_box` frame has almost no shadow "
+            "holes (10 % / 1 % of its jumps), which pulls the real mean of holes near edges "
+            "down. The original model's holes away from edges are mostly its 4.5 m range limit "
+            "(walls beyond it in the people and desk scenes); the fitted one reads to 8 m as "
+            "the real corridor frame does, and its off-edge holes are dark and specular "
+            "surfaces. No real frame shows flying pixels, so the fitted model has none.",
+        ]
     return "\n".join(lines)
 
 
