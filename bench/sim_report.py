@@ -154,6 +154,26 @@ def _outcomes(d: dict[str, Any]) -> str:
     return ", ".join(f"{k} {v}" for k, v in d["outcomes"].items())
 
 
+Row = tuple[str, Any]
+"""A table row: its label, and the function giving its cell from one summary."""
+
+_TICK_ROWS: list[Row] = [
+    ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
+    ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
+]
+
+
+def _head_rows(success_label: str, success_key: str) -> list[Row]:
+    """The first rows of every task's table: trials, the task's success rate, collisions,
+    outcomes."""
+    return [
+        ("trials", lambda d: str(d["trials"])),
+        (success_label, lambda d: _pct(d[success_key])),
+        ("collisions", lambda d: _pct(d["collision_rate"])),
+        ("outcomes", _outcomes),
+    ]
+
+
 def results_markdown(
     summaries: dict[str, dict[str, dict[str, Any]]], command: str, pngs: list[str]
 ) -> str:
@@ -174,11 +194,8 @@ def results_markdown(
     door = summaries.get("door")
     if door:
         rec, sh = door.get("recognition", {}), door.get("shared", {})
-        rows: list[tuple[str, Any]] = [
-            ("trials", lambda d: str(d["trials"])),
-            ("passed without collision", lambda d: _pct(d["success_rate"])),
-            ("collisions", lambda d: _pct(d["collision_rate"])),
-            ("outcomes", _outcomes),
+        rows: list[Row] = [
+            *_head_rows("passed without collision", "success_rate"),
             (
                 "clearance to the frame, min / p5 / median (cm)",
                 lambda d: _trio(d["frame_clearance_m"], ("min", "p5", "median"), 100),
@@ -210,8 +227,7 @@ def results_markdown(
             )
         rows += [
             ("mean user weight k while moving", lambda d: f"{d['mean_user_weight']:.2f}"),
-            ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
-            ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
+            *_TICK_ROWS,
         ]
         lines += ["### Door passing (opening 1.0–1.4 m, start 2–5 m, heading ±30°)", ""]
         lines += [*_table(rows, rec, sh), ""]
@@ -221,10 +237,7 @@ def results_markdown(
             continue
         rec, sh = dd.get("recognition", {}), dd.get("shared", {})
         rows = [
-            ("trials", lambda d: str(d["trials"])),
-            ("final error ≤ 5 cm and ≤ 5°", lambda d: _pct(d["within_5cm_5deg_rate"])),
-            ("collisions", lambda d: _pct(d["collision_rate"])),
-            ("outcomes", _outcomes),
+            *_head_rows("final error ≤ 5 cm and ≤ 5°", "within_5cm_5deg_rate"),
             (
                 "final position error, median / p90 / max (cm)",
                 lambda d: _trio(d["final_position_error_m"], ("median", "p90", "max"), 100),
@@ -233,8 +246,7 @@ def results_markdown(
                 "final heading error, median / p90 / max (°)",
                 lambda d: _trio(d["final_heading_error_deg"], ("median", "p90", "max")),
             ),
-            ("controller CPU time per tick, p50 / p95 / max (ms)", _cpu),
-            ("controller wall time per tick, p50 / p95 / max (ms)", _compute),
+            *_TICK_ROWS,
         ]
         dist = "2–4 m" if task == "desk" else "2.5–4 m from the parking spot"
         lines += [f"### {title} (start {dist}, heading ±30°)", ""]
