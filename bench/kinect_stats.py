@@ -27,6 +27,7 @@ section "Kinect artefacts: real and synthetic" into docs/RESULTS.md.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
@@ -43,6 +44,10 @@ log = logging.getLogger(__name__)
 BEGIN, END = "<!-- BEGIN KINECT -->", "<!-- END KINECT -->"
 #: z_near bands of the shadow table, metres.
 Z_BANDS: tuple[tuple[float, float], ...] = ((0.4, 1.0), (1.0, 1.5), (1.5, 2.5), (2.5, 8.0))
+#: Jump-size bands of the shadow table: the theory's width f·b·(1/z_near − 1/z_far), pixels.
+JUMP_BANDS: tuple[tuple[float, float], ...] = ((0.0, 3.0), (3.0, 6.0), (6.0, 12.0), (12.0, 200.0))
+#: Hole runs kept per frame in the JSON (for the plot).
+MAX_RUNS = 2000
 
 
 @dataclass(frozen=True)
@@ -170,26 +175,37 @@ def _shadows(p: _Pairs, jump: np.ndarray, fx_px: float, cfg: StatsConfig) -> dic
     z_far = np.maximum(p.z_left, p.z_right)[sel]
     width = p.gap[sel].astype(np.float64)
     theory = fx_px * cfg.baseline_m * (1.0 / z_near - 1.0 / z_far)
-    bands = []
-    for lo, hi in Z_BANDS:
-        b = (z_near >= lo) & (z_near < hi)
-        n = int(b.sum())
-        bands.append(
-            {
-                "z_near_m": [lo, hi],
-                "n": n,
-                "width_px_median": float(np.median(width[b])) if n else None,
-                "theory_px_median": float(np.median(theory[b])) if n else None,
-                "ratio_median": float(np.median(width[b] / theory[b])) if n else None,
-            }
-        )
+
+    def banded(key: str, value: np.ndarray, edges: tuple[tuple[float, float], ...]) -> list:
+        out = []
+        for lo, hi in edges:
+            b = (value >= lo) & (value < hi)
+            n = int(b.sum())
+            out.append(
+                {
+                    key: [lo, hi],
+                    "n": n,
+                    "width_px_median": float(np.median(width[b])) if n else None,
+                    "theory_px_median": float(np.median(theory[b])) if n else None,
+                    "ratio_median": float(np.median(width[b] / theory[b])) if n else None,
+                }
+            )
+        return out
+
+    keep = slice(0, MAX_RUNS)
     return {
         "shadow_side": side,
         "sides": sides,
         "n_runs": int(sel.sum()),
         "width_px_median": float(np.median(width)) if width.size else None,
         "ratio_median": float(np.median(width / theory)) if width.size else None,
-        "by_z_near": bands,
+        "by_z_near": banded("z_near_m", z_near, Z_BANDS),
+        "by_jump": banded("theory_px", theory, JUMP_BANDS),
+        "runs": {
+            "width_px": [int(v) for v in width[keep]],
+            "theory_px": [round(float(v), 2) for v in theory[keep]],
+            "z_near_m": [round(float(v), 3) for v in z_near[keep]],
+        },
     }
 
 
@@ -385,6 +401,24 @@ def markdown(data: dict[str, Any]) -> str:
             for b in bands
         ]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Shadow width against the jump (bands of the theory's width f·b·(1/z_near − 1/z_far); "
+        "median px measured / theory, number of hole runs):",
+        "",
+        "| frame | " + " | ".join(f"theory {lo:g}–{hi:g} px" for lo, hi in JUMP_BANDS) + " |",
+        "|---|" + "---|" * len(JUMP_BANDS),
+    ]
+    for n in names:
+        bands = frames[n]["shadow"]["by_jump"]
+        cells = [
+            "–"
+            if not b["n"]
+            else f"{b['width_px_median']:.0f} / {b['theory_px_median']:.1f} ({b['n']})"
+            for b in bands
+        ]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += ["", "![shadow width against theory](kinect_shadow.png)"]
     comp = data.get("comparison", {})
     if comp:
         lines += [
@@ -446,6 +480,52 @@ def compare(frames: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def shadow_plot(frames: dict[str, Any], out_dir: Path) -> Path:
+    """Median shadow width against the theory's, binned, per source (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    edges = np.array([0, 1, 2, 3, 4, 6, 8, 10, 13, 16, 20, 25, 32, 40, 60])
+    styles = {"real": "-o", "synthetic": "--s", "synthetic_fitted": "-^"}
+    names = {
+        "real": "real Kinect",
+        "synthetic": "synthetic, original model",
+        "synthetic_fitted": "synthetic, fitted model",
+    }
+    for src, style in styles.items():
+        fs = [f for f in frames.values() if f["source"] == src and f["sensor"] == "kinect"]
+        w = np.concatenate(
+            [np.asarray(f["shadow"]["runs"]["width_px"], float) for f in fs] or [np.zeros(0)]
+        )
+        t = np.concatenate(
+            [np.asarray(f["shadow"]["runs"]["theory_px"], float) for f in fs] or [np.zeros(0)]
+        )
+        xs, ys = [], []
+        for lo, hi in itertools.pairwise(edges):
+            b = (t >= lo) & (t < hi)
+            if b.sum() >= 5:
+                xs.append(float(np.median(t[b])))
+                ys.append(float(np.median(w[b])))
+        if xs:
+            ax.plot(xs, ys, style, ms=4, label=names[src])
+    z = np.linspace(0, 40, 2)
+    ax.plot(z, z, ":", color="grey", label="theory (IR camera)")
+    ax.plot(z, 0.5 * z, ":", color="black", label="half the theory")
+    ax.set_xlabel("theory f·b·(1/z_near − 1/z_far), px")
+    ax.set_ylabel("measured hole run beside the near surface, px (median)")
+    ax.set_title("IR shadow width against the jump")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    p = out_dir / "kinect_shadow.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
 def write_results_md(section: str, path: Path) -> None:
     """Replace only the text between the KINECT markers (append them if missing)."""
     text = path.read_text(encoding="utf-8") if path.exists() else ""
@@ -464,8 +544,12 @@ def run(real_dir: Path | None, quick: bool) -> dict[str, Any]:
             depth, intr = read_real(folder)
             sensor = "stereo" if "stereo" in folder.name else "kinect"
             st = measure(depth, float(intr["fx"]), float(intr.get("depth_scale", 1000.0)))
-            frames[folder.name] = {"source": "real", "sensor": sensor, "kind": "real " + sensor,
-                                   **st}  # fmt: skip
+            frames[folder.name] = {
+                "source": "real",
+                "sensor": sensor,
+                "kind": "real " + sensor,
+                **st,
+            }
             log.info("event=kinect_stats frame=%s holes=%.3f", folder.name, st["hole_fraction"])
     for fitted in (False, True):
         src = "synthetic_fitted" if fitted else "synthetic"
@@ -504,9 +588,12 @@ def main(argv: list[str] | None = None) -> int:
     data["command"] = cmd
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "kinect_stats.json").write_text(json.dumps(data, indent=1), encoding="utf-8")
+    png = shadow_plot(data["frames"], args.out)
     section = markdown(data)
     if args.results_md is not None:
         write_results_md(section, args.results_md)
+        if png.parent.resolve() != args.results_md.parent.resolve():
+            (args.results_md.parent / png.name).write_bytes(png.read_bytes())
     print(section)
     return 0
 

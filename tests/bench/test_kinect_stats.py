@@ -68,6 +68,9 @@ def test_block_with_shadow_exact_values() -> None:
     assert sh["ratio_median"] == pytest.approx(5 / 7.5)
     band_04 = sh["by_z_near"][0]
     assert band_04["n"] == 10 and band_04["theory_px_median"] == pytest.approx(7.5)
+    jump_6_12 = sh["by_jump"][2]  # theory 7.5 px: the 6-12 px band
+    assert jump_6_12["n"] == 10 and jump_6_12["width_px_median"] == 5.0
+    assert sh["runs"]["width_px"] == [5] * 10 and sh["runs"]["theory_px"] == [7.5] * 10
 
 
 def test_shadow_on_the_left_side_is_found() -> None:
@@ -142,3 +145,7 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
     row = next(r for r in text.splitlines() if r.startswith("| real_a (real kinect) |"))
     assert "| right | 100 | 0 | 0.67 |" in row
     assert "| syn_a | 5 / 7.5 (10) | – | – | – |" in text
+    assert "| syn_a | – | – | 5 / 7.5 (10) | – |" in text  # by jump size
+    from wheelchair_perception.bench.kinect_stats import shadow_plot
+
+    assert shadow_plot(frames, tmp_path).exists()
