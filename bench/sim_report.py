@@ -174,6 +174,13 @@ def _head_rows(success_label: str, success_key: str) -> list[Row]:
     ]
 
 
+def _markdown(lines: list[str], pngs: list[str]) -> str:
+    """``lines`` then each figure of ``pngs`` (paths relative to docs/), as one Markdown text."""
+    for p in pngs:
+        lines += [f"![{Path(p).stem}]({p})", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def results_markdown(
     summaries: dict[str, dict[str, dict[str, Any]]], command: str, pngs: list[str]
 ) -> str:
@@ -284,9 +291,7 @@ def results_markdown(
         "include waiting for a core.",
         "",
     ]
-    for p in pngs:
-        lines += [f"![{Path(p).stem}]({p})", ""]
-    return "\n".join(lines).rstrip() + "\n"
+    return _markdown(lines, pngs)
 
 
 _NESTED = re.compile(r"<!-- BEGIN (SIM-[A-Z0-9-]+) -->.*?<!-- END \1 -->", re.DOTALL)
@@ -411,9 +416,7 @@ def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
         "the controller.",
         "",
     ]
-    for p in pngs:
-        lines += [f"![{Path(p).stem}]({p})", ""]
-    return "\n".join(lines).rstrip() + "\n"
+    return _markdown(lines, pngs)
 
 
 def _update_service_docs(docs: Path, out: Path) -> None:
