@@ -23,7 +23,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
 from .materials import MaterialLibrary
 from .mesh import FaceSpec, GroundTruthBox, Mesh, Scene, cuboid, pose_matrix
-from .scene import WALL_HEIGHT_M, _finish, log
+from .scene import _finish, log
 from .single import single_object_scene
 
 #: Clear floor kept around the object's footprint, metres.
@@ -574,5 +574,5 @@ def people_scene(seed: int = 0, n_people: int = 5, depth_m: float = 7.0) -> Scen
                 room.append(_placed(mesh, x, y, yaw))
                 break
     scene = Scene("people", Mesh.concat(room), [], lib, start_pose=(0.0, 0.0, 0.0))
-    scene.metadata.update(name="people", seed=seed, n_people=len(placed), height_m=WALL_HEIGHT_M)
+    scene.metadata.update(name="people", seed=seed, n_people=len(placed))
     return _finish(scene)

@@ -7,14 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from wheelchair_perception.bench.kinect_stats import (
-    StatsConfig,
-    edge_map,
-    field_of_view,
+from wheelchair_perception.bench.kinect_report import (
+    compare,
     markdown,
-    measure,
+    shadow_plot,
     write_results_md,
 )
+from wheelchair_perception.bench.kinect_stats import StatsConfig, edge_map, field_of_view, measure
 
 
 def _block_with_shadow() -> np.ndarray:
@@ -131,8 +130,6 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
         "syn_a": {"source": "synthetic_fitted", "sensor": "kinect", "kind": "syn floor",
                   **measure(_block_with_shadow(), 100.0)},
     }  # fmt: skip
-    from wheelchair_perception.bench.kinect_stats import compare
-
     data = {"command": "x", "frames": frames, "comparison": compare(frames)}
     json.dumps(data)  # JSON-ready
     assert data["comparison"]["hole_fraction"]["synthetic_fitted_ratio"] == pytest.approx(1.0)
@@ -146,6 +143,4 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
     assert "| right | 100 | 0 | 0.67 |" in row
     assert "| syn_a | 5 / 7.5 (10) | – | – | – |" in text
     assert "| syn_a | – | – | 5 / 7.5 (10) | – |" in text  # by jump size
-    from wheelchair_perception.bench.kinect_stats import shadow_plot
-
     assert shadow_plot(frames, tmp_path).exists()
