@@ -144,3 +144,19 @@ def test_markdown_section_replaces_only_its_markers(tmp_path: Path) -> None:
     assert "| syn_a | 5 / 7.5 (10) | – | – | – |" in text
     assert "| syn_a | – | – | 5 / 7.5 (10) | – |" in text  # by jump size
     assert shadow_plot(frames, tmp_path).exists()
+
+
+def test_cli_bad_real_frame_is_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import cv2
+    from wheelchair_perception.bench.kinect_stats import main
+
+    frame = tmp_path / "real" / "x"
+    frame.mkdir(parents=True)
+    cv2.imwrite(str(frame / "depth.png"), np.zeros((4, 4), np.uint8))
+    (frame / "intrinsics.json").write_text('{"fx": 525}')
+    assert main(["--real", str(tmp_path / "real"), "--out", str(tmp_path / "o"), "--quick"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("perception bench kinect: error:"), err
+    assert "depth.png" in err[0] and "16-bit" in err[0]
