@@ -177,7 +177,7 @@ def install_stop_handlers(
     """
 
     def _handler(signum: int, _frame: Any) -> None:
-        log.info("event=signal signum=%d", signum)
+        log.info("event=signal signal=%s signum=%d", signal.Signals(signum).name, signum)
         stop.set()
 
     for sig in signals:

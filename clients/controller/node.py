@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -15,6 +14,7 @@ from typing import Any
 import numpy as np
 from wheelchair_perception.plumbing import sdnotify
 from wheelchair_perception.plumbing.bus import add_zenoh_args, open_session, subscribe_threadsafe
+from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.plumbing.logs import BadInputLog, add_log_arg, setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import Odometry, UserCommand
@@ -397,13 +397,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"perception controller: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        log.info("event=signal signal=%s", signal.Signals(signum).name)
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    install_stop_handlers(stop)  # SIGINT and SIGTERM end node.run: a clean shutdown
     session = open_session(args)
     node = None
     try:

@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from wheelchair_perception.schemas import keys
@@ -209,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Serve the dashboard until SIGINT/SIGTERM."""
     from wheelchair_perception.plumbing.bus import open_session
+    from wheelchair_perception.plumbing.children import install_stop_handlers
     from wheelchair_perception.plumbing.logs import setup_logging
 
     args = build_parser().parse_args(argv)
@@ -242,13 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"perception dashboard: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("event=signal signum=%d", signum)
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    install_stop_handlers(stop)  # SIGINT and SIGTERM: a clean shutdown
     session = open_session(args)
     try:
         dashboard = Dashboard(config, session)
