@@ -410,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
             in_view=_in_view,
             progress=lambda it: tqdm(it, desc="bench 3d clutter", unit="scene", file=sys.stderr),
             noises=("fitted",) if args.quick else ("fitted", "original"),
+            open3d="open3d" in methods and not args.quick,
         )
     elapsed = time.perf_counter() - t0
     summary = summarize(rows)

@@ -130,10 +130,13 @@ def run_clutter_case(
     in_view: Callable[[Any, CameraIntrinsics], bool],
     features: FeatureConfig | None = None,
     noises: tuple[str, ...] = ("fitted",),
+    open3d: bool = False,
 ) -> list[dict[str, Any]]:
     """Rows of one case: (clutter, no clutter) × noise × (ground-truth quad, grown 30 %).
 
     noises: 'fitted' (KinectNoise.fitted_to_real()) and/or 'original' (KinectNoise()).
+    open3d: also run the Open3D (thesis) path on the fitted, grown-quad input of objects wholly
+        in view (it costs 0.1-3 s an object).
     """
     from ..drivers.synthetic.noise import KinectNoise
     from ..drivers.synthetic.render import Renderer
@@ -152,9 +155,11 @@ def run_clutter_case(
             continue
         seeds = seeds_from_truth(res.color, res.instance_ids, gt.instance_id, features)
         prepared = prepare_frame(FrameArrays(res.depth, intr, mount), config=config)
-        for quad_name, quad in (
-            ("gt", np.asarray(gt.corners_px)),
-            ("grown30", grow_quad(gt.corners_px)),
+        o3d_ok = open3d and noise == "fitted" and in_view(gt, intr)
+        for quad_name, quad, method in (
+            ("gt", np.asarray(gt.corners_px), "image"),
+            ("grown30", grow_quad(gt.corners_px), "image"),
+            *((("grown30", grow_quad(gt.corners_px), "open3d"),) if o3d_ok else ()),
         ):
             det2d = {
                 "label": case.label,
@@ -162,8 +167,11 @@ def run_clutter_case(
                 "corners_px": quad,
                 "seeds_px": seeds.tolist(),
             }
+            cfg = config.model_copy(
+                update={"extraction": config.extraction.model_copy(update={"method": method})}
+            )
             t0, c0 = time.perf_counter(), time.process_time()
-            located = locate_object_full(prepared, det2d, config=config)
+            located = locate_object_full(prepared, det2d, config=cfg)
             wall_ms = (time.perf_counter() - t0) * 1e3
             cpu_ms = (time.process_time() - c0) * 1e3
             det = located.detection
@@ -178,7 +186,7 @@ def run_clutter_case(
                 "yaw_deg": case.yaw_deg,
                 "tilt_deg": case.tilt_deg,
                 "seed": case.seed,
-                "method": "image",
+                "method": method,
                 "wall_gap_m": float(gap),
                 "visible_fraction": float(gt.visible_fraction),
                 "visible_px": int(gt.visible_px),
@@ -212,13 +220,14 @@ def clutter_rows(
     in_view: Callable[[Any, CameraIntrinsics], bool],
     progress: Callable[[Iterable[ClutterCase]], Iterable[ClutterCase]] = lambda x: x,
     noises: tuple[str, ...] = ("fitted",),
+    open3d: bool = False,
 ) -> list[dict[str, Any]]:
     """Every case's rows (a case the scene builder refuses, e.g. too close, is skipped)."""
     rows: list[dict[str, Any]] = []
     for case in progress(list(cases)):
         try:
             rows += run_clutter_case(
-                case, config=config, errors=errors, in_view=in_view, noises=noises
+                case, config=config, errors=errors, in_view=in_view, noises=noises, open3d=open3d
             )
         except ValueError as exc:
             log.warning("event=clutter_case_skipped case=%s error=%s", case, exc)
@@ -258,6 +267,8 @@ def summarize_clutter(rows: list[dict[str, Any]]) -> dict[str, Any]:
     'all' = also objects cut by the image border, whose visible part is all the 3D stage can
     measure (a frame-filling object at 0.8-1.5 m often is).
     """
+    o3d = [r for r in rows if r.get("method", "image") == "open3d"]
+    rows = [r for r in rows if r.get("method", "image") == "image"]
     original = [r for r in rows if r.get("noise") == "original"]
     rows = [r for r in rows if r.get("noise", "fitted") == "fitted"]
     groups: dict[str, Any] = {}
@@ -297,11 +308,17 @@ def summarize_clutter(rows: list[dict[str, Any]]) -> dict[str, Any]:
                 groups_original[f"{'clutter' if cl else 'plain'}|{quad}|0.8-3m|in_view"] = _group(
                     sel
                 )
+    groups_open3d = {}
+    for cl in (True, False):
+        sel = [r for r in o3d if r["clutter"] == cl]
+        if sel:
+            groups_open3d[f"{'clutter' if cl else 'plain'}|grown30|0.8-3m|in_view"] = _group(sel)
     return {
         "groups": groups,
         "groups_original": groups_original,
+        "groups_open3d": groups_open3d,
         "failures": reasons,
-        "n_rows": len(rows) + len(original),
+        "n_rows": len(rows) + len(original) + len(o3d),
         "big_in_view": big,
     }
 
@@ -364,6 +381,16 @@ def clutter_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         ]
         for key, s in summary["groups_original"].items():
             lines.append(_table_row(key, s))
+    if summary.get("groups_open3d"):
+        lines += [
+            "",
+            "The Open3D (thesis) path on the same fitted, grown-quad inputs of objects in view:",
+            "",
+            lines[header],
+            lines[header + 1],
+        ]
+        for key, s in summary["groups_open3d"].items():
+            lines.append(_table_row(key, s))
     big = summary.get("big_in_view") or []
     if big:
         lines += ["", "Boxes in view with a size error above 10 cm (estimate vs truth, m):", ""]
@@ -396,7 +423,11 @@ def time_area_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in rows if r.get("noise", "fitted") == "fitted"]
+    rows = [
+        r
+        for r in rows
+        if r.get("noise", "fitted") == "fitted" and r.get("method", "image") == "image"
+    ]
     fig, ax = plt.subplots(figsize=(7, 4))
     for cl, quad, style in (
         (True, "grown30", "o"),
