@@ -86,8 +86,12 @@ def _escalate(
     timeout_s: float,
     kill: bool,
     kill_timeout_s: float | None,
+    asked: Sequence[int],
 ) -> int | None:
-    """Each step (a signal, or None: send nothing) then a wait of ``timeout_s``, then SIGKILL."""
+    """Each step (a signal, or None: send nothing) then a wait of ``timeout_s``, then SIGKILL.
+
+    ``asked``: the signals the child got in all (for the log line when it is killed).
+    """
     code = _exit_code(proc)
     for sig in steps:
         if code is not None:
@@ -97,9 +101,9 @@ def _escalate(
         code = _wait(proc, timeout_s)
     if code is None and kill:
         log.warning(
-            "event=child_kill pid=%s after=%s timeout_s=%.1f",
+            "event=child_kill pid=%s signals=%s timeout_s=%.1f",
             proc.pid,
-            ",".join("wait" if s is None else signal.Signals(s).name for s in steps),
+            ",".join(signal.Signals(s).name for s in asked) or "none",
             timeout_s,
         )
         _send(proc, signal.SIGKILL)
@@ -136,7 +140,7 @@ def stop_child(
     """
     if not _started(proc):
         return None
-    return _escalate(proc, tuple(signals) or (None,), timeout_s, kill, kill_timeout_s)
+    return _escalate(proc, tuple(signals) or (None,), timeout_s, kill, kill_timeout_s, signals)
 
 
 def stop_children(
@@ -163,7 +167,7 @@ def stop_children(
                 _send(p, signals[0])
     steps = (None, *signals[1:])
     return [
-        _escalate(p, steps, timeout_s, kill, kill_timeout_s) if _started(p) else None
+        _escalate(p, steps, timeout_s, kill, kill_timeout_s, signals) if _started(p) else None
         for p in children
     ]
 

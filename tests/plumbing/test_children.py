@@ -7,6 +7,7 @@ ignores the signal is given ``timeout_s`` before it is killed).
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import select
@@ -87,13 +88,17 @@ def test_a_child_that_exits_on_sigint_stops_with_its_own_code(reap: Any) -> None
     assert stop_child(proc, signals=(signal.SIGINT,), timeout_s=60.0) == 0
 
 
-def test_a_child_ignoring_sigterm_is_killed_after_the_timeout(reap: Any) -> None:
+def test_a_child_ignoring_sigterm_is_killed_after_the_timeout(
+    reap: Any, caplog: pytest.LogCaptureFixture
+) -> None:
     proc = _python(IGNORES_SIGTERM)
     reap(proc)
     t0 = time.monotonic()
-    code = stop_child(proc, signals=(signal.SIGTERM,), timeout_s=0.5, kill_timeout_s=60.0)
+    with caplog.at_level(logging.WARNING, logger="wheelchair_perception.plumbing.children"):
+        code = stop_child(proc, signals=(signal.SIGTERM,), timeout_s=0.5, kill_timeout_s=60.0)
     assert code == -signal.SIGKILL
     assert time.monotonic() - t0 >= 0.5  # it was given its timeout first
+    assert f"event=child_kill pid={proc.pid} signals=SIGTERM" in caplog.text
 
 
 def test_each_signal_gets_its_wait_before_the_next(reap: Any) -> None:
