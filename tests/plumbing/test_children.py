@@ -47,6 +47,16 @@ print("ready", flush=True)
 while True:
     time.sleep(0.05)
 """
+TELLS_SIGINT = """
+import signal, sys, time
+def _got(*_):
+    print(time.monotonic(), flush=True)
+    sys.exit(0)
+signal.signal(signal.SIGINT, _got)
+print("ready", flush=True)
+while True:
+    time.sleep(0.05)
+"""
 STOPS_ON_HANDLERS = """
 import sys, threading
 from wheelchair_perception.plumbing.children import install_stop_handlers
@@ -139,15 +149,20 @@ def test_the_child_side_handlers_turn_sigterm_and_sigint_into_a_clean_stop(reap:
 
 def test_stop_children_signals_all_before_waiting(reap: Any) -> None:
     stubborn = _python(IGNORES_SIGTERM)
-    polite = _python(EXITS_ON_SIGINT)
+    polite = _python(TELLS_SIGINT)
     reap(stubborn)
     reap(polite)
-    # The stubborn one is waited for first; the polite one got its SIGINT before that wait,
-    # so it has exited by the time its turn comes (its wait is then only a reap).
+    wait_s = 3.0
+    t0 = time.monotonic()
     codes = stop_children(
-        [stubborn, polite], signals=(signal.SIGINT,), timeout_s=0.5, kill_timeout_s=60.0
+        [stubborn, polite], signals=(signal.SIGINT,), timeout_s=wait_s, kill_timeout_s=60.0
     )
     assert codes == [-signal.SIGKILL, 0]
+    assert polite.stdout is not None
+    got = float(polite.stdout.readline())  # its CLOCK_MONOTONIC (shared by all processes)
+    # Its SIGINT went out before the stubborn child's wait of wait_s, not after it (the margin
+    # is that wait: how late a loaded machine may deliver and handle a signal).
+    assert got - t0 < wait_s
 
 
 # -- multiprocessing children (spawned: these functions are imported by the child) ------------
