@@ -187,7 +187,7 @@ class TrackedPipeline:
         from .vision2d.quadtrack import as_dicts
 
         tracks = self.tracker.step(frame.seq, frame.color_array())
-        return as_dicts(tracks)[: self.pipeline.config.max_objects]
+        return as_dicts(tracks, self.tracker.config.scale)[: self.pipeline.config.max_objects]
 
     def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
         """Carry the live objects into this frame and locate them in 3D."""

@@ -484,6 +484,8 @@ def _serve_jobs(
                             "score": float(d.score),
                             "corners_px": np.asarray(d.corners_px, float).tolist(),
                             "inliers": int(d.inliers),
+                            # The inliers: the 3D stage's seeds (at most MAX_SEEDS sent).
+                            "seeds_px": np.round(_seeds_of(d), 1).tolist(),
                         }
                         for d in dets
                     ],
@@ -499,6 +501,18 @@ def _serve_jobs(
         except Exception as exc:  # a bug on one frame must not kill the worker
             log.exception("event=frame_failed worker=%d", index)
             conn.send_bytes(TAG_ERROR + _error_body(exc))
+
+
+#: Seeds sent per detection from the recognizer: enough for the 3D selection, bounded message.
+MAX_SEEDS = 200
+
+
+def _seeds_of(det: Any) -> np.ndarray:
+    """A detection's seeds, at most MAX_SEEDS of them evenly taken."""
+    seeds = np.asarray(getattr(det, "seeds_px", np.zeros((0, 2))), np.float64).reshape(-1, 2)
+    if seeds.shape[0] > MAX_SEEDS:
+        seeds = seeds[np.linspace(0, seeds.shape[0] - 1, MAX_SEEDS).astype(np.int64)]
+    return seeds
 
 
 def _error_body(exc: BaseException) -> bytes:

@@ -346,8 +346,9 @@ def _get(d: Any, name: str, default: Any = None) -> Any:
     return d.get(name, default) if isinstance(d, dict) else getattr(d, name, default)
 
 
-def as_dicts(tracks: Sequence[Track2D]) -> list[dict[str, Any]]:
-    """Tracks as the 2D results the 3D stage takes (label, score, corners_px, inliers)."""
+def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, Any]]:
+    """Tracks as the 2D results the 3D stage takes (label, score, corners_px, inliers, and
+    seeds_px: the tracked points; `scale` is the tracker's working scale)."""
     return [
         {
             "label": t.label,
@@ -355,6 +356,8 @@ def as_dicts(tracks: Sequence[Track2D]) -> list[dict[str, Any]]:
             "corners_px": t.corners_px,
             "inliers": t.inliers,
             "recognized_seq": t.recognized_seq,
+            # The tracked points (full-size pixels): the 3D stage's seeds in tracked mode.
+            "seeds_px": np.round(t.pts / scale, 1).tolist(),
         }
         for t in tracks
     ]

@@ -13,6 +13,7 @@ from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes, _support_height, _unit_normals
 from .region import Job, QuadRoi, _jump_broken, _median_depth, _Timer
+from .seeds import seeds_on_grid, select_seeded
 from .selection import _door_frame, _select_iou, _wall_band, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
@@ -70,8 +71,13 @@ def _remove_floor_and_support(
     level: LevelFrame,
     cfg: ExtractionConfig,
     timer: _Timer,
+    seeds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> float | None:
     """Clears the floor's and a support plane's points from `keep` (in place).
+
+    With `seeds` (grid rows, cols on the object), a horizontal surface is the object's support
+    only if the seeds stand on it: one with seeds below it is a neighbour's top (a box beside
+    a laptop), not a table under it.
 
     Returns the support plane's level-frame height, or None.
     """
@@ -93,6 +99,13 @@ def _remove_floor_and_support(
         timer.lap("normals")
         k_in = keep & inside
         h_support = _support_height(height[k_in], horiz[k_in], cfg)
+        if h_support is not None and seeds is not None and seeds[0].size:
+            h_seeds = height[seeds]
+            h_seeds = h_seeds[np.isfinite(h_seeds)]
+            above = float(np.mean(h_seeds > h_support)) if h_seeds.size else 1.0
+            if above < 1.0 - cfg.seed_cluster_fraction:
+                log.debug("event=support_rejected height_m=%.3f seeds_above=%.2f", h_support, above)
+                h_support = None
         if h_support is not None:
             with np.errstate(invalid="ignore"):
                 keep &= height > h_support + cfg.distance_threshold
@@ -161,12 +174,18 @@ def _choose_clusters(
     z_med: float,
     cfg: ExtractionConfig,
     timer: _Timer,
+    seeds: tuple[np.ndarray, np.ndarray, int] | None = None,
 ) -> tuple[np.ndarray, int]:
     """The chosen clusters' pixels among the connected components of `keep`, and how many
-    clusters passed the size test."""
+    clusters passed the size test (were chosen, with `seeds`: their grid rows, cols, and the
+    number the 2D stage gave)."""
     n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
         keep.astype(np.uint8), connectivity=4, ltype=cv2.CV_32S
     )
+    if seeds is not None:
+        chosen_px, n_sel = select_seeded(keep, labels, n_labels, z, p_level, *seeds, cfg)
+        timer.lap("cluster")
+        return chosen_px, n_sel
     pixel_m = step * z_med / intrinsics.fx
     n_eq_per_px = (pixel_m / cfg.voxel_size) ** 2
     flat = labels.ravel()
@@ -214,7 +233,7 @@ def _gather(
 
 
 def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
-    depth, intrinsics, roi, level, cfg, timer = job
+    depth, intrinsics, roi, level, cfg, timer, seeds_px = job
     z, inside, valid, step, z_med = _crop_depth(depth, intrinsics, roi, cfg, timer)
     grown = cfg.selection == "iou" or (cfg.selection == "plane" and cfg.find_door_frame)
     # Only the 'iou' selection and the door frame look beyond the quadrilateral (their region
@@ -228,7 +247,10 @@ def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int,
         )
     pts = backproject(z, intrinsics, roi.u0, roi.v0, step)
     p_level = pts @ level.rotation.T
-    support_y = _remove_floor_and_support(p_level, keep, inside, level, cfg, timer)
+    grid_seeds = None
+    if seeds_px is not None:
+        grid_seeds = seeds_on_grid(seeds_px, roi.u0, roi.v0, step, keep.shape)
+    support_y = _remove_floor_and_support(p_level, keep, inside, level, cfg, timer, grid_seeds)
     if cfg.selection == "plane":
         wall = _plane_selection(p_level, keep, inside, level, cfg)
         if wall is not None:
@@ -239,7 +261,12 @@ def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int,
     if cfg.selection != "iou":
         keep &= inside
     _remove_clutter(p_level, z, keep, inside, cfg, timer)
-    chosen, n_ok = _choose_clusters(keep, z, inside, p_level, intrinsics, step, z_med, cfg, timer)
+    seeds = None
+    if seeds_px is not None and grid_seeds is not None:
+        seeds = (*grid_seeds, int(seeds_px.shape[0]))
+    chosen, n_ok = _choose_clusters(
+        keep, z, inside, p_level, intrinsics, step, z_med, cfg, timer, seeds
+    )
     out, uv = _gather(pts, chosen, roi, step)
     timer.lap("select")
     return out, uv, support_y, n_ok, step

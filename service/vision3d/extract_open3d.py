@@ -14,6 +14,7 @@ from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes
 from .region import Job, QuadRoi
+from .seeds import seeds_on_grid, select_seeded
 from .selection import _select_iou, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
 
@@ -62,8 +63,45 @@ def _choose_o3d(
     return chosen, n_ok, n_lab
 
 
+def _choose_seeded_o3d(
+    pts: np.ndarray,
+    labels: np.ndarray,
+    seeds_px: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    roi: QuadRoi,
+    level: LevelFrame,
+    step: int,
+    cfg: ExtractionConfig,
+) -> tuple[np.ndarray, int]:
+    """The seeded selection of the image path (`seeds.select_seeded`) on the DBSCAN clusters
+    laid back on the pixel grid: the same seeds give the same object on both paths.
+
+    Returns ((N,) bool, the points chosen; clusters chosen).
+    """
+    grid = _Raster.of(pts, intrinsics, roi, level, step)
+    lab = np.zeros(grid.shape, dtype=np.int32)
+    lab[grid.rows, grid.cols] = labels + 1  # DBSCAN noise (-1) is no cluster
+    rows, cols = seeds_on_grid(seeds_px, roi.u0, roi.v0, step, grid.shape)
+    chosen, n_ok = select_seeded(
+        lab > 0,
+        lab,
+        int(labels.max()) + 2,
+        grid.z,
+        grid.p_level,
+        rows,
+        cols,
+        int(seeds_px.shape[0]),
+        cfg,
+    )
+    # A cell holds the last of its points: a point of another cluster sharing a chosen cell
+    # (a shelf point behind a box's edge) is not taken with it.
+    in_cell = chosen[grid.rows, grid.cols]
+    won = in_cell & (lab[grid.rows, grid.cols] == labels + 1)
+    return in_cell & np.isin(labels, np.unique(labels[won])) & (labels >= 0), n_ok
+
+
 def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int, int]:
-    depth, intrinsics, roi, level, cfg, timer = job
+    depth, intrinsics, roi, level, cfg, timer, seeds_px = job
     import open3d as o3d  # lazy: 0.5-1.2 s and ~210 MB
 
     crop = np.asarray(depth[roi.v0 : roi.v1, roi.u0 : roi.u1], dtype=np.float64)
@@ -97,7 +135,10 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     timer.lap("normals")
     support_y: float | None = None
     if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
-        pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg)
+        seed_y = None
+        if seeds_px is not None:
+            seed_y = _seed_heights(depth, intrinsics, seeds_px, level)
+        pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg, seed_y)
     timer.lap("plane")
     z_probe = crop[roi.mask & valid]
     step = max(1, int(cfg.voxel_size * intrinsics.fx / float(np.percentile(z_probe, 10.0))))
@@ -116,6 +157,12 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     labels = np.asarray(pcd.cluster_dbscan(eps=cfg.eps, min_points=cfg.min_points))
     timer.lap("cluster")
     pts = np.asarray(pcd.points)
+    if seeds_px is not None:
+        mask, n_ok = _choose_seeded_o3d(pts, labels, seeds_px, intrinsics, roi, level, step, cfg)
+        out = pts[mask]
+        uv = np.round(project(out, intrinsics)).astype(np.int32)
+        timer.lap("select")
+        return out, uv, support_y, n_ok, step
     chosen, n_ok, n_lab = _choose_o3d(pts, labels, intrinsics, roi, level, step, cfg)
     if not chosen:
         raise ExtractionError(
@@ -211,15 +258,41 @@ def _remove_background_o3d(
     return pcd.select_by_index(np.flatnonzero(~drop).tolist())
 
 
+def _seeds_below(seed_y: np.ndarray | None, plane_y: float, cfg: ExtractionConfig) -> bool:
+    """More than `seed_cluster_fraction` of the seeds lie below the plane (down axis +)."""
+    if seed_y is None or seed_y.size == 0:
+        return False
+    return float(np.mean(seed_y > plane_y - cfg.distance_threshold)) > cfg.seed_cluster_fraction
+
+
+def _seed_heights(
+    depth: np.ndarray, intrinsics: CameraIntrinsics, seeds_px: np.ndarray, level: LevelFrame
+) -> np.ndarray:
+    """(M,) level-frame heights (the down axis) of the seeds with a depth reading."""
+    u = np.clip(np.rint(seeds_px[:, 0]).astype(np.int64), 0, intrinsics.width - 1)
+    v = np.clip(np.rint(seeds_px[:, 1]).astype(np.int64), 0, intrinsics.height - 1)
+    z = np.asarray(depth, dtype=np.float64)[v, u]
+    ok = np.isfinite(z) & (z > 0)
+    x = (u[ok] - intrinsics.cx) / intrinsics.fx * z[ok]
+    y = (v[ok] - intrinsics.cy) / intrinsics.fy * z[ok]
+    return level.to_level(np.stack([x, y, z[ok]], axis=1))[:, DOWN_AXIS]
+
+
 def _remove_horizontal_planes(
-    o3d: Any, pcd: Any, level: LevelFrame, cfg: ExtractionConfig
+    o3d: Any,
+    pcd: Any,
+    level: LevelFrame,
+    cfg: ExtractionConfig,
+    seed_y: np.ndarray | None = None,
 ) -> tuple[Any, float | None]:
     """RANSAC planes perpendicular to the vertical axis: remove the floor and a support plane.
 
     Each round fits a plane to the points with near-vertical normals that are still candidates;
     the floor (at the known floor height, or the lowest such plane) and a support plane (one with
     enough points above it) are removed with everything below them; the object's own top is
-    only taken out of the candidates.
+    only taken out of the candidates. With `seed_y` (the seeds' heights), a plane with more
+    than `seed_cluster_fraction` of the seeds below it is not a support (the object's own top,
+    a neighbour's).
     """
     cos_max = math.cos(math.radians(cfg.plane_max_tilt_deg))
     support_y: float | None = None
@@ -259,6 +332,7 @@ def _remove_horizontal_planes(
             not is_floor
             and cfg.remove_support_plane
             and above >= cfg.support_min_above_fraction * n_alive
+            and not _seeds_below(seed_y, plane_y, cfg)
         ):
             alive &= y < plane_y - cfg.distance_threshold
             support_y = plane_y

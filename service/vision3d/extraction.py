@@ -14,6 +14,7 @@ from .extract_open3d import _extract_open3d
 from .extraction_config import ExtractionConfig
 from .planes import fit_floor_plane
 from .region import Job, QuadRoi, _Timer, quad_roi
+from .seeds import validate_seeds
 from .transforms import LevelFrame
 
 
@@ -125,6 +126,7 @@ def extract_object(
     mount: CameraMount | None = None,
     config: ExtractionConfig | None = None,
     level: LevelFrame | None = None,
+    seeds_px: np.ndarray | None = None,
 ) -> ExtractedObject:
     """Cut the object inside a quadrilateral out of an organized depth image.
 
@@ -137,6 +139,9 @@ def extract_object(
         mount: camera-to-base transform; gives the level frame and the floor.
         config: extraction parameters (use `config.for_label(label)` for class overrides).
         level: a precomputed level frame (from `prepare_frame`); overrides `mount`.
+        seeds_px: (N, 2) (u, v) pixels the 2D stage verified on the object (homography
+            inliers, tracked points): the selection keeps what they support (`seeds.py`).
+            None: no evidence, `config.selection` decides alone.
 
     Returns:
         The object cloud (camera and level frames), the floor used, stage timings.
@@ -157,7 +162,8 @@ def extract_object(
         timer = _Timer(timings)
         roi = _roi_of(corners_px, intrinsics, cfg)
         backend = _extract_open3d if cfg.method == "open3d" else _extract_image
-        job = Job(depth, intrinsics, roi, level, cfg, timer)
+        seeds = validate_seeds(seeds_px, intrinsics.width, intrinsics.height)
+        job = Job(depth, intrinsics, roi, level, cfg, timer, seeds if cfg.use_seeds else None)
         pts, uv, support_y, n_clusters, step = backend(job)
         t0 = time.perf_counter()
         pts_level = level.to_level(pts)

@@ -19,8 +19,9 @@ DEFAULT_CLASS_OVERRIDES: dict[str, dict[str, Any]] = {
         "remove_support_plane": False,
         "max_cluster_size": 200000,
         "footprint_reach_behind_m": 0.7,
+        "seed_depth_band_m": 1.2,
     },
-    "bed": {"remove_support_plane": False, "max_cluster_size": 200000},
+    "bed": {"remove_support_plane": False, "max_cluster_size": 200000, "seed_depth_band_m": 2.3},
     "cabinet": {"remove_support_plane": False, "max_cluster_size": 200000},
     # A door is part of its wall: no background-plane removal, the wall band is the door.
     "door": {
@@ -235,6 +236,72 @@ class ExtractionConfig(BaseModel):
     )
     merge_min_points: int = Field(
         default=30, ge=1, description="Smallest cluster merged, voxel-equivalent points."
+    )
+    # Selection seeded by the 2D evidence (seeds.py).
+    use_seeds: bool = Field(
+        default=True,
+        description="Select by the 2D stage's seeds (homography inliers, tracked points) when "
+        "a detection carries them; without seeds `selection` decides.",
+    )
+    min_seeds: int = Field(
+        default=4, ge=1, description="Fewest seeds on kept depth; fewer is too_few_seeds."
+    )
+    seed_cluster_fraction: float = Field(
+        default=0.15,
+        gt=0,
+        le=1,
+        description="A horizontal surface with more than this share of the seeds below it is "
+        "not the object's support (a neighbour's top).",
+    )
+    seed_min_per_cluster: int = Field(
+        default=3,
+        ge=1,
+        description="Seeds a cluster needs to count as seeded (one stray seed is no evidence).",
+    )
+    seed_agreement: float = Field(
+        default=0.6,
+        gt=0,
+        le=1,
+        description="The chosen clusters must hold this share of the seeds, else seeds_disagree.",
+    )
+    crease_deg: float = Field(
+        default=20.0,
+        gt=0,
+        lt=90,
+        description="Neighbour normals further apart than this split a cluster into faces; "
+        "unseeded faces stay only when they stand under a seeded one's footprint.",
+    )
+    seed_join_m: float = Field(
+        default=0.05,
+        ge=0,
+        description="Seeded clusters farther apart than this on the ground are different "
+        "objects (their seeds disagree), metres.",
+    )
+    seed_face_min_fraction: float = Field(
+        default=0.05,
+        gt=0,
+        le=1,
+        description="An unseeded face is dropped only when it has at least this share of "
+        "the chosen clusters' points (slivers go with the nearer face).",
+    )
+    seed_plane_tol_m: float = Field(
+        default=0.005,
+        ge=0,
+        description="A pixel between faces joins a kept face when it lies within this (plus "
+        "3 sensor sigmas) of that face's tangent plane, metres.",
+    )
+    seed_gap_m: float = Field(
+        default=0.15,
+        gt=0,
+        description="An empty depth gap this wide past the seeds cuts off what lies beyond "
+        "it, when that is at most seed_gap_max_fraction of the points, metres.",
+    )
+    seed_gap_max_fraction: float = Field(default=0.02, ge=0, le=1, description="See seed_gap_m.")
+    seed_depth_band_m: float = Field(
+        default=0.8,
+        gt=0,
+        description="Points this much nearer than the nearest seed or farther than the "
+        "farthest are not the object's, metres.",
     )
     # Image-space path.
     max_region_points: int = Field(

@@ -247,7 +247,12 @@ def locate_object_full(
     try:
         ecfg = cfg.extraction.for_label(part["label"])
         ex = extract_object(
-            prepared.depth_m, prepared.intrinsics, corners, config=ecfg, level=prepared.level
+            prepared.depth_m,
+            prepared.intrinsics,
+            corners,
+            config=ecfg,
+            level=prepared.level,
+            seeds_px=_field(det2d, "seeds_px"),
         )
         timings.update({f"extract.{k}": v for k, v in ex.timings_ms.items()})
         if not ex.ok:

@@ -38,6 +38,7 @@ class Job(NamedTuple):
     level: LevelFrame
     cfg: ExtractionConfig
     timer: _Timer
+    seeds_px: np.ndarray | None = None  # (N, 2) pixels on the object, or None
 
 
 @dataclass
