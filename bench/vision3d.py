@@ -208,10 +208,13 @@ def run_case(
         if gt is None:
             continue
         prepared = prepare_frame(FrameArrays(res.depth, intr, mount), config=config)
+        # The 2D evidence production gives the 3D stage: keypoints on the object's pixels.
+        seeds = bench_clutter.seeds_from_truth(res.color, res.instance_ids, gt.instance_id, None)
         rng = np.random.default_rng([case.seed, 7])
         for pert in perturb:
             quad = perturb_quad(gt.corners_px, 0.02, rng) if pert else np.asarray(gt.corners_px)
-            det2d = {"label": case.label, "score": 1.0, "corners_px": quad}
+            det2d = {"label": case.label, "score": 1.0, "corners_px": quad,
+                     "seeds_px": seeds.tolist()}  # fmt: skip
             for method in methods:
                 if method == "open3d" and open3d_filter and not open3d_filter(case, noisy, pert):
                     continue
