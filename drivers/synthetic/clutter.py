@@ -348,7 +348,7 @@ def sideboard(
 BUILDERS: dict[str, tuple[Callable[..., tuple[Mesh, tuple[float, float, float]]], bool]] = {
     "shelf": (shelf_with_boxes, True),
     "sideboard": (sideboard, True),
-    "bench": (bench, True),
+    "bench": (bench, False),
     "plant": (plant, False),
     "person": (person, False),
 }
@@ -409,7 +409,7 @@ def _place(
     site: _Site,
     others: list[np.ndarray],
     textured: bool,
-    tries: int = 40,
+    tries: int = 80,
 ) -> Piece | None:
     """Build one piece and find it a place (None when no try was allowed)."""
     build, on_wall = BUILDERS[kind]
@@ -420,7 +420,7 @@ def _place(
             x = site.wall_x - d / 2 - 0.01
         else:
             yaw = -math.pi / 2 + float(rng.uniform(-0.6, 0.6))
-            x = float(rng.uniform(site.far_x - 1.0, site.wall_x - d / 2 - 0.05))
+            x = float(rng.uniform(site.far_x - 1.5, site.wall_x - d / 2 - 0.05))
         y = float(rng.uniform(-2.5, 2.5))
         fp = _rect((x, y), w, d, yaw)
         if site.allows(fp, others):
@@ -513,7 +513,9 @@ def clutter_scene(
     )
     lib = scene.materials
     pieces: list[Piece] = []
-    for kind in (*kinds, *("person",) * people):
+    # People before the smaller pieces: they need the most room beside the object.
+    order = [k for k in kinds if k == "shelf"] + ["person"] * people
+    for kind in (*order, *(k for k in kinds if k != "shelf")):
         piece = _place(
             kind,
             lib,

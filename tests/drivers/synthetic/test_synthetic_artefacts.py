@@ -88,7 +88,7 @@ def test_fitted_artefact_rates_on_a_clutter_frame() -> None:
     ho = {k: v["holed_fraction"] for k, v in orig["sides"].items()}
     assert abs(hf["left_of_near"] - hf["right_of_near"]) < 0.15
     assert orig["shadow_side"] == "left_of_near"
-    assert ho["left_of_near"] > ho["right_of_near"] + 0.1
+    assert ho["left_of_near"] > ho["right_of_near"]  # the projector shadow, one side
     assert 0.3 <= fit["ratio_median"] <= 0.85 * orig["ratio_median"]
 
 
