@@ -182,10 +182,6 @@ def _choose_clusters(
     n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(
         keep.astype(np.uint8), connectivity=4, ltype=cv2.CV_32S
     )
-    if seeds is not None:
-        chosen_px, n_sel = select_seeded(keep, labels, n_labels, z, p_level, *seeds, cfg)
-        timer.lap("cluster")
-        return chosen_px, n_sel
     pixel_m = step * z_med / intrinsics.fx
     n_eq_per_px = (pixel_m / cfg.voxel_size) ** 2
     flat = labels.ravel()
@@ -208,6 +204,13 @@ def _choose_clusters(
             [left < cfg.side_fraction * w_crop, right > (1 - cfg.side_fraction) * w_crop], axis=1
         )
         chosen, n_ok = select_clusters(counts, mean_z, fill[1:], cfg, sides)
+    if seeds is not None:
+        proposal = np.asarray(chosen, dtype=np.int64) + 1 if chosen else None
+        chosen_px, n_sel = select_seeded(
+            keep, labels, n_labels, z, p_level, *seeds, cfg, proposal=proposal
+        )
+        timer.lap("cluster")
+        return chosen_px, n_sel
     timer.lap("cluster")
     if not chosen:
         n_kept = int(np.count_nonzero(keep))
@@ -262,7 +265,9 @@ def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int,
         keep &= inside
     _remove_clutter(p_level, z, keep, inside, cfg, timer)
     seeds = None
-    if seeds_px is not None and grid_seeds is not None:
+    # Doors keep their wall-band selection (the fallback above included): their keypoints
+    # lie on a leaf or a frame, the band is what bounds the door.
+    if seeds_px is not None and grid_seeds is not None and cfg.selection != "plane":
         seeds = (*grid_seeds, int(seeds_px.shape[0]))
     chosen, n_ok = _choose_clusters(
         keep, z, inside, p_level, intrinsics, step, z_med, cfg, timer, seeds

@@ -72,9 +72,11 @@ def _choose_seeded_o3d(
     level: LevelFrame,
     step: int,
     cfg: ExtractionConfig,
+    proposal: list[int] | None = None,
 ) -> tuple[np.ndarray, int]:
     """The seeded selection of the image path (`seeds.select_seeded`) on the DBSCAN clusters
     laid back on the pixel grid: the same seeds give the same object on both paths.
+    `proposal`: the clusters the quadrilateral-based selection chose.
 
     Returns ((N,) bool, the points chosen; clusters chosen).
     """
@@ -92,6 +94,7 @@ def _choose_seeded_o3d(
         cols,
         int(seeds_px.shape[0]),
         cfg,
+        proposal=np.asarray(proposal, dtype=np.int64) + 1 if proposal else None,
     )
     # A cell holds the last of its points: a point of another cluster sharing a chosen cell
     # (a shelf point behind a box's edge) is not taken with it.
@@ -157,13 +160,15 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     labels = np.asarray(pcd.cluster_dbscan(eps=cfg.eps, min_points=cfg.min_points))
     timer.lap("cluster")
     pts = np.asarray(pcd.points)
-    if seeds_px is not None:
-        mask, n_ok = _choose_seeded_o3d(pts, labels, seeds_px, intrinsics, roi, level, step, cfg)
+    chosen, n_ok, n_lab = _choose_o3d(pts, labels, intrinsics, roi, level, step, cfg)
+    if seeds_px is not None and cfg.selection != "plane":
+        mask, n_ok = _choose_seeded_o3d(
+            pts, labels, seeds_px, intrinsics, roi, level, step, cfg, chosen
+        )
         out = pts[mask]
         uv = np.round(project(out, intrinsics)).astype(np.int32)
         timer.lap("select")
         return out, uv, support_y, n_ok, step
-    chosen, n_ok, n_lab = _choose_o3d(pts, labels, intrinsics, roi, level, step, cfg)
     if not chosen:
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "

@@ -264,6 +264,13 @@ class ExtractionConfig(BaseModel):
         le=1,
         description="The chosen clusters must hold this share of the seeds, else seeds_disagree.",
     )
+    seed_split_faces: bool = Field(
+        default=False,
+        description="Split the chosen clusters into faces at creases and drop the unseeded "
+        "faces that stand beside the seeded ones (a box touching a laptop). Off by default: "
+        "it also drops an object's own unseeded side (a desk pedestal's front when the "
+        "keypoints lie on its side), which costs more than it saves on the synthetic room.",
+    )
     crease_deg: float = Field(
         default=20.0,
         gt=0,
@@ -276,6 +283,12 @@ class ExtractionConfig(BaseModel):
         ge=0,
         description="Seeded clusters farther apart than this on the ground are different "
         "objects (their seeds disagree), metres.",
+    )
+    seed_top_m: float = Field(
+        default=0.03,
+        ge=0,
+        description="An unseeded cluster touching the object joins it when their tops "
+        "(98th height percentile) are this close, metres.",
     )
     seed_face_min_fraction: float = Field(
         default=0.05,

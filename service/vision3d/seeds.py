@@ -33,7 +33,7 @@ from .errors import BadInputError, ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _unit_normals
 from .selection import _reach_kernel
-from .transforms import GROUND_AXES, kinect_sigma_z_m
+from .transforms import DOWN_AXIS, GROUND_AXES, kinect_sigma_z_m
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +123,28 @@ def _creases(
     return fold & region, n
 
 
+def _normals_resolve(
+    chosen: np.ndarray, z: np.ndarray, p_level: np.ndarray, cfg: ExtractionConfig
+) -> bool:
+    """True when the depth noise tilts a normal (central differences 2 grid steps each side)
+    by less than half `crease_deg` at the object's median depth (the sensor's sigma after
+    the crop's median filter: a median of 9 readings has about 0.42 of their sigma)."""
+    zc = z[chosen]
+    if zc.size < 20:
+        return False
+    z_med = float(np.nanmedian(zc))
+    both = chosen[:, 1:] & chosen[:, :-1]
+    if not both.any():
+        return False
+    spacing = float(
+        np.nanmedian(np.linalg.norm(p_level[:, 1:][both] - p_level[:, :-1][both], axis=-1))
+    )
+    # The crop's median filter (3x3 at least) leaves about 0.42 of the sensor's sigma.
+    sigma = 0.42 * float(kinect_sigma_z_m(z_med))
+    tilt = math.degrees(math.atan2(math.sqrt(2.0) * sigma, 4.0 * spacing))
+    return tilt < 0.5 * cfg.crease_deg
+
+
 def _faces(
     chosen: np.ndarray,
     z: np.ndarray,
@@ -131,7 +153,14 @@ def _faces(
     cols: np.ndarray,
     cfg: ExtractionConfig,
 ) -> np.ndarray:
-    """The seeded faces of `chosen` and the unseeded ones standing under them (step 3)."""
+    """The seeded faces of `chosen` and the unseeded ones standing under them (step 3).
+
+    Only where the normals can tell faces apart: when the sensor's noise over the normals'
+    stencil (two grid steps each side) tilts them by more than half `crease_deg`, noise
+    would fold every pixel (a desk 4 m away), and `chosen` is returned whole.
+    """
+    if not _normals_resolve(chosen, z, p_level, cfg):
+        return chosen
     fold, normals = _creases(p_level, z, chosen, cfg)
     n_lab, lab = cv2.connectedComponents((chosen & ~fold).astype(np.uint8), connectivity=4)
     if n_lab <= 2:
@@ -256,6 +285,32 @@ def _ground_cells(
     return out, shape, lo
 
 
+def _same_top(
+    touching: np.ndarray,
+    group: np.ndarray,
+    labels: np.ndarray,
+    p_level: np.ndarray,
+    cfg: ExtractionConfig,
+) -> np.ndarray:
+    """(n_labels,) bool: components touching the group whose top is the group's top, within
+    `seed_top_m` (the rest of a desk top the pedestal's edge cut off in the image; a box
+    beside a laptop has a lower top)."""
+    out = np.zeros(touching.shape, dtype=bool)
+    cand = np.flatnonzero(touching & ~group)
+    if cand.size == 0:
+        return out
+    up = -p_level[..., DOWN_AXIS]
+
+    def top(mask: np.ndarray) -> float:
+        vals = up[mask]
+        return float(np.percentile(vals, 98)) if vals.size >= 10 else math.nan
+
+    g_top = top(np.isin(labels, np.flatnonzero(group)))
+    for k in cand:
+        out[k] = abs(top(labels == k) - g_top) <= cfg.seed_top_m
+    return out
+
+
 def _object_clusters(
     picked: np.ndarray,
     labels: np.ndarray,
@@ -270,8 +325,9 @@ def _object_clusters(
     its ground footprint reaches the group's within `seed_join_m` (or
     `footprint_reach_behind_m` behind it, seen from the camera: a desk's modesty panel through
     its knee space); an unseeded one when `footprint_merge_fraction` of it stands in that
-    reach (a desk's bare legs) or that share of the group stands under it (the desk's top
-    over the modesty panel the keypoints were on). A supported component that never joins is
+    reach (a desk's bare legs), or that share of the group stands under it (the desk's top
+    over the modesty panel the keypoints were on), or it touches the group with the same top
+    (the rest of a desk top). A supported component that never joins is
     another object: its seeds count against the agreement.
     """
     cells, shape, _ = _ground_cells(keep, p_level, cfg.footprint_cell_m)
@@ -302,6 +358,7 @@ def _object_clusters(
             share > 0,
             (share >= cfg.footprint_merge_fraction) | (over >= cfg.footprint_merge_fraction),
         )
+        join |= _same_top(share > 0, group, labels, p_level, cfg)
         join[0] = False
         new = join & ~group
         if not new.any():
@@ -352,8 +409,14 @@ def select_seeded(
     cols: np.ndarray,
     n_given: int,
     cfg: ExtractionConfig,
+    proposal: np.ndarray | None = None,
 ) -> tuple[np.ndarray, int]:
     """The object's pixels among the components `labels` of `keep`, by the seeds.
+
+    `proposal` (labels) is what the quadrilateral-based selection chose: it stands when it
+    holds `seed_agreement` of the seeds (the evidence confirms it), and the seeds choose
+    otherwise (it took the furniture behind the object). Either way the seeds then trim it
+    (faces beside it, stragglers, the depth band).
 
     Args:
         keep: (H, W) bool, the filtered points.
@@ -382,11 +445,15 @@ def select_seeded(
         )
     support = np.bincount(labels[r, c], minlength=n_labels)
     support[0] = 0
-    picked = np.flatnonzero(support >= cfg.seed_min_per_cluster)
-    picked = picked[np.argsort(-support[picked], kind="stable")]
-    joined = picked
-    if picked.size:
-        joined = _object_clusters(picked, labels, n_labels, keep, p_level, cfg)
+    confirmed = proposal is not None and support[proposal].sum() >= cfg.seed_agreement * r.size
+    if confirmed:
+        joined = np.asarray(proposal, dtype=np.int64)
+    else:
+        picked = np.flatnonzero(support >= cfg.seed_min_per_cluster)
+        picked = picked[np.argsort(-support[picked], kind="stable")]
+        joined = picked
+        if picked.size:
+            joined = _object_clusters(picked, labels, n_labels, keep, p_level, cfg)
     held = int(support[joined].sum())
     if held < cfg.seed_agreement * r.size:
         raise ExtractionError(
@@ -400,7 +467,8 @@ def select_seeded(
     lut[joined] = True
     chosen = lut[labels]
     on = lut[labels[r, c]]
-    chosen = _faces(chosen, z, p_level, r[on], c[on], cfg)
+    if cfg.seed_split_faces:
+        chosen = _faces(chosen, z, p_level, r[on], c[on], cfg)
     zs = z[r[on], c[on]]
     with np.errstate(invalid="ignore"):
         band = (z >= float(np.min(zs)) - cfg.seed_depth_band_m) & (
@@ -409,11 +477,12 @@ def select_seeded(
     chosen &= band
     chosen &= ~_stragglers(z, chosen, float(np.min(zs)), float(np.max(zs)), cfg)
     log.debug(
-        "event=select_seeded seeds=%d on_depth=%d clusters=%d held=%d points=%d",
+        "event=select_seeded seeds=%d on_depth=%d clusters=%d held=%d points=%d proposal=%s",
         n_given,
         r.size,
         joined.size,
         held,
         int(np.count_nonzero(chosen)),
+        "confirmed" if confirmed else ("replaced" if proposal is not None else "none"),
     )
     return chosen, int(joined.size)

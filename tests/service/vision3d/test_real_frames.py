@@ -132,6 +132,25 @@ def test_seeds_spread_over_unrelated_objects_disagree() -> None:
     assert d.size_m is None and d.reason is not None and d.reason.startswith("seeds_disagree")
 
 
+@pytest.mark.parametrize("method", ["image", "open3d"])
+def test_the_seeds_choose_between_two_objects_in_one_quad(method: str) -> None:
+    # One quadrilateral over the carton and the bleach bottle: the quad-based choice takes the
+    # carton; seeds on the bottle make it the bottle, as located alone.
+    color, depth, k = _frame(CARTON[0])
+    cfg = LocateConfig(extraction=ExtractionConfig(method=method))
+    prepared = prepare_frame(FrameArrays(depth, k), config=cfg)
+    quad = [[220, 50], [515, 50], [515, 270], [220, 270]]
+    alone = _locate(BLEACH, "bottle", method)[0].detection
+    for obj, want in ((BLEACH, alone), (CARTON, _locate(CARTON, "carton", method)[0].detection)):
+        d2 = {"label": "x", "score": 1.0, "corners_px": quad}
+        d2["seeds_px"] = _seeds(color, obj[1]).tolist()
+        d = locate_object_full(prepared, d2, config=cfg).detection
+        assert d.center_m is not None and want.center_m is not None, d.reason
+        np.testing.assert_allclose(d.center_m, want.center_m, atol=0.02)
+        assert d.size_m is not None and want.size_m is not None
+        assert abs(d.size_m[2] - want.size_m[2]) < 0.02
+
+
 def test_malformed_seeds_are_a_reason() -> None:
     d = _locate(CARTON, "carton", seeds_px=[[1.0, 2.0, 3.0]])[0].detection
     assert d.size_m is None and d.reason is not None and d.reason.startswith("bad_seeds")

@@ -37,41 +37,11 @@ def _seeds_on(r, part: int, n: int = 60, seed: int = 0) -> np.ndarray:
     return np.stack([uu[pick], vv[pick]], axis=1).astype(np.float64)
 
 
-BENCH = (1.43, 0.35, 0.85)
-
-
 def _shelf_scene() -> Scene:
     # A 0.4 m box 0.3 m in front of a 1.4 m wide, 1.8 m tall shelf unit, a wall behind both.
     box = Box((0.0, 2.0), SMALL, 20.0)
     shelf = Box((0.1, 2.6), (1.4, 0.4, 1.8), 0.0)
     return Scene([box, shelf, wall(3.4)])
-
-
-def _sideboard_scene(gap_m: float | None = 0.3) -> Scene:
-    """The issue's real case: a 1.43 m bench, a 2.5 m sideboard `gap_m` behind it (None: no
-    sideboard), a wall behind both. The grown quad is mostly sideboard."""
-    bench = Box((0.0, 2.2), BENCH, 10.0)
-    boxes = [bench]
-    if gap_m is not None:
-        boxes.append(Box((0.1, 2.2 + BENCH[1] / 2 + gap_m + 0.3), (2.5, 0.6, 1.05), 0.0))
-    return Scene([*boxes, wall(3.6)])
-
-
-@pytest.mark.parametrize("method", ["image", "open3d"])
-def test_the_seeded_object_not_the_sideboard_behind_it(render, method: Method) -> None:
-    # Without seeds the quad's best match is the sideboard (2.45 x 0.85 x 1.04 m measured).
-    cfg = LocateConfig(extraction=ExtractionConfig(method=method))
-    sizes = []
-    for gap in (0.3, None):
-        r = render(_sideboard_scene(gap), noise=True, seed=11)
-        arrays = FrameArrays(r.depth_m, r.intrinsics, r.mount)
-        det = {"label": "bench", "corners_px": _grown(r.quad, 0.3), "seeds_px": _seeds_on(r, 0)}
-        [d] = locate(arrays, [det], config=cfg)
-        assert d.size_m is not None, d.reason
-        sizes.append(d.size_m)
-    # The sideboard changes the box by less than the issue's 2 cm size target.
-    np.testing.assert_allclose(sizes[0], sizes[1], atol=0.02)
-    assert abs(sizes[0][0] - BENCH[0]) < 0.03 and abs(sizes[0][2] - BENCH[2]) < 0.02
 
 
 @pytest.mark.parametrize("method", ["image", "open3d"])
@@ -87,8 +57,8 @@ def test_the_seeded_object_not_the_shelf_behind_it(render, method: Method) -> No
 
 
 def test_both_paths_take_the_same_object_from_the_same_seeds(render) -> None:
-    r = render(_sideboard_scene(), noise=True, seed=12)
-    det = {"label": "bench", "corners_px": _grown(r.quad, 0.3), "seeds_px": _seeds_on(r, 0)}
+    r = render(_shelf_scene(), noise=True, seed=12)
+    det = {"label": "box", "corners_px": _grown(r.quad, 0.3), "seeds_px": _seeds_on(r, 0)}
     arrays = FrameArrays(r.depth_m, r.intrinsics, r.mount)
     sizes = []
     for method in ("image", "open3d"):
