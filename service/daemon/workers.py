@@ -509,7 +509,10 @@ MAX_SEEDS = 200
 
 def _seeds_of(det: Any) -> np.ndarray:
     """A detection's seeds, at most MAX_SEEDS of them evenly taken."""
-    seeds = np.asarray(getattr(det, "seeds_px", np.zeros((0, 2))), np.float64).reshape(-1, 2)
+    from ..vision3d.locate import seeds_of
+
+    found = seeds_of(det)
+    seeds = np.asarray(np.zeros((0, 2)) if found is None else found, np.float64).reshape(-1, 2)
     if seeds.shape[0] > MAX_SEEDS:
         seeds = seeds[np.linspace(0, seeds.shape[0] - 1, MAX_SEEDS).astype(np.int64)]
     return seeds

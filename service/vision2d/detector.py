@@ -96,11 +96,6 @@ class Detection2D:
     inlier_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
     inlier_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
 
-    @property
-    def seeds_px(self) -> np.ndarray:
-        """(n, 2) pixels on the object (the inliers): the 3D stage's selection seeds."""
-        return self.inlier_xy
-
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: label, score, corners_px ([[u, v] × 4]), inliers, view."""
         return {

@@ -200,6 +200,13 @@ def _two_d_part(det: Any) -> tuple[dict[str, Any], np.ndarray | None, str | None
     return part, corners, reason
 
 
+def seeds_of(det: Any) -> Any:
+    """A 2D result's seeds: its `seeds_px`, else a detector result's inliers (`inlier_xy`),
+    else None (no evidence: the quad-based selection decides alone)."""
+    seeds = _field(det, "seeds_px")
+    return _field(det, "inlier_xy") if seeds is None else seeds
+
+
 def _tup(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -252,7 +259,7 @@ def locate_object_full(
             corners,
             config=ecfg,
             level=prepared.level,
-            seeds_px=_field(det2d, "seeds_px"),
+            seeds_px=seeds_of(det2d),
         )
         timings.update({f"extract.{k}": v for k, v in ex.timings_ms.items()})
         if not ex.ok:

@@ -145,6 +145,44 @@ def _normals_resolve(
     return tilt < 0.5 * cfg.crease_deg
 
 
+def _with_rims(
+    kept: np.ndarray,
+    dropped: np.ndarray,
+    chosen: np.ndarray,
+    p_level: np.ndarray,
+    normals: np.ndarray,
+    cfg: ExtractionConfig,
+) -> np.ndarray:
+    """The kept faces and the pixels between faces that belong with them: nearer a kept
+    face than a dropped one and on its tangent plane (or, without normals, near in 3D)."""
+    d_kept, near = cv2.distanceTransformWithLabels(
+        (~kept).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    d_drop = cv2.distanceTransform((~dropped).astype(np.uint8), cv2.DIST_L2, 5)
+    between = chosen & ~kept & ~dropped & (d_kept < d_drop)
+    # A pixel between faces joins a kept face only on its plane: the nearest kept pixel's
+    # tangent plane passes within the noise of it (the lid's rim does; the narrow end of a
+    # box touching it, all fold at this stride, does not).
+    kr, kc = np.nonzero(kept)
+    at = np.zeros(int(near.max()) + 1, dtype=np.int64)
+    at[near[kr, kc]] = np.arange(kr.size)
+    br, bc = np.nonzero(between)
+    j = at[near[br, bc]]
+    p0, n0 = p_level[kr[j], kc[j]], normals[kr[j], kc[j]]
+    off = np.abs(np.sum((p_level[br, bc] - p0) * n0, axis=-1))
+    tol = cfg.seed_plane_tol_m + 3.0 * kinect_sigma_z_m(np.abs(p0[:, 2]))
+    # Where either has no normal, nearness in 3D decides: within the depth-jump threshold
+    # per pixel of distance (the shelf's pixels above a box's top edge are not).
+    gap = np.linalg.norm(p_level[br, bc] - p0, axis=-1)
+    jump = cfg.depth_jump_m + cfg.depth_jump_per_m2 * p0[:, 2] ** 2
+    near_3d = gap <= jump * np.maximum(d_kept[br, bc], 1.0)
+    with np.errstate(invalid="ignore"):
+        on_plane = np.where(np.isfinite(off), off <= tol, near_3d)
+    out = kept.copy()
+    out[br[on_plane], bc[on_plane]] = True
+    return out
+
+
 def _faces(
     chosen: np.ndarray,
     z: np.ndarray,
@@ -196,31 +234,7 @@ def _faces(
     if not drop_lab.any():
         return chosen
     kept, dropped = keep_lab[lab], drop_lab[lab]
-    d_kept, near = cv2.distanceTransformWithLabels(
-        (~kept).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
-    )
-    d_drop = cv2.distanceTransform((~dropped).astype(np.uint8), cv2.DIST_L2, 5)
-    between = chosen & ~kept & ~dropped & (d_kept < d_drop)
-    # A pixel between faces joins a kept face only on its plane: the nearest kept pixel's
-    # tangent plane passes within the noise of it (the lid's rim does; the narrow end of a
-    # box touching it, all fold at this stride, does not).
-    kr, kc = np.nonzero(kept)
-    at = np.zeros(int(near.max()) + 1, dtype=np.int64)
-    at[near[kr, kc]] = np.arange(kr.size)
-    br, bc = np.nonzero(between)
-    j = at[near[br, bc]]
-    p0, n0 = p_level[kr[j], kc[j]], normals[kr[j], kc[j]]
-    off = np.abs(np.sum((p_level[br, bc] - p0) * n0, axis=-1))
-    tol = cfg.seed_plane_tol_m + 3.0 * kinect_sigma_z_m(np.abs(p0[:, 2]))
-    # Where either has no normal, nearness in 3D decides: within the depth-jump threshold
-    # per pixel of distance (the shelf's pixels above a box's top edge are not).
-    gap = np.linalg.norm(p_level[br, bc] - p0, axis=-1)
-    jump = cfg.depth_jump_m + cfg.depth_jump_per_m2 * p0[:, 2] ** 2
-    near_3d = gap <= jump * np.maximum(d_kept[br, bc], 1.0)
-    with np.errstate(invalid="ignore"):
-        on_plane = np.where(np.isfinite(off), off <= tol, near_3d)
-    out = kept.copy()
-    out[br[on_plane], bc[on_plane]] = True
+    out = _with_rims(kept, dropped, chosen, p_level, normals, cfg)
     # What the cut left hanging on the dropped side is not connected to a kept face.
     n_out, lab_out = cv2.connectedComponents(out.astype(np.uint8), connectivity=4)
     attached = np.zeros(n_out, dtype=bool)
@@ -399,6 +413,46 @@ def _stragglers(
     return out
 
 
+def _the_object(
+    r: np.ndarray,
+    c: np.ndarray,
+    labels: np.ndarray,
+    n_labels: int,
+    keep: np.ndarray,
+    p_level: np.ndarray,
+    cfg: ExtractionConfig,
+    proposal: np.ndarray | None,
+) -> tuple[np.ndarray, int, bool]:
+    """The object's components: the proposal when the seeds confirm it, else the group of
+    the best-supported one. Returns (labels, seeds held, confirmed).
+
+    Raises:
+        ExtractionError: ``seeds_disagree``.
+    """
+    support = np.bincount(labels[r, c], minlength=n_labels)
+    support[0] = 0
+    confirmed = proposal is not None and support[proposal].sum() >= cfg.seed_agreement * r.size
+    if confirmed:
+        assert proposal is not None
+        joined = np.asarray(proposal, dtype=np.int64)
+    else:
+        picked = np.flatnonzero(support >= cfg.seed_min_per_cluster)
+        picked = picked[np.argsort(-support[picked], kind="stable")]
+        joined = picked
+        if picked.size:
+            joined = _object_clusters(picked, labels, n_labels, keep, p_level, cfg)
+    held = int(support[joined].sum())
+    if held < cfg.seed_agreement * r.size:
+        raise ExtractionError(
+            f"the seeds disagree: the best-supported object holds {held} of {r.size} seeds "
+            f"(at least {cfg.seed_agreement:.0%} needed), the rest lie on "
+            f"{int(np.count_nonzero(support[1:])) - int(np.count_nonzero(support[joined]))} "
+            "other surfaces",
+            reason="seeds_disagree",
+        )
+    return joined, held, bool(confirmed)
+
+
 def select_seeded(
     keep: np.ndarray,
     labels: np.ndarray,
@@ -443,26 +497,7 @@ def select_seeded(
             "on a background plane",
             reason="too_few_seeds",
         )
-    support = np.bincount(labels[r, c], minlength=n_labels)
-    support[0] = 0
-    confirmed = proposal is not None and support[proposal].sum() >= cfg.seed_agreement * r.size
-    if confirmed:
-        joined = np.asarray(proposal, dtype=np.int64)
-    else:
-        picked = np.flatnonzero(support >= cfg.seed_min_per_cluster)
-        picked = picked[np.argsort(-support[picked], kind="stable")]
-        joined = picked
-        if picked.size:
-            joined = _object_clusters(picked, labels, n_labels, keep, p_level, cfg)
-    held = int(support[joined].sum())
-    if held < cfg.seed_agreement * r.size:
-        raise ExtractionError(
-            f"the seeds disagree: the best-supported object holds {held} of {r.size} seeds "
-            f"(at least {cfg.seed_agreement:.0%} needed), the rest lie on "
-            f"{int(np.count_nonzero(support[1:])) - int(np.count_nonzero(support[joined]))} "
-            "other surfaces",
-            reason="seeds_disagree",
-        )
+    joined, held, confirmed = _the_object(r, c, labels, n_labels, keep, p_level, cfg, proposal)
     lut = np.zeros(n_labels, dtype=bool)
     lut[joined] = True
     chosen = lut[labels]

@@ -74,7 +74,7 @@ def test_tracking_gives_the_tracked_points_in_full_size_pixels(room_model: Path,
 
 def test_the_recognizer_sends_at_most_max_seeds() -> None:
     class Det:
-        seeds_px = np.arange(1000, dtype=float).reshape(500, 2)
+        inlier_xy = np.arange(1000, dtype=float).reshape(500, 2)
 
     s = _seeds_of(Det())
     assert s.shape == (MAX_SEEDS, 2)
