@@ -446,6 +446,67 @@ def _poster(lib: MaterialLibrary, rng: np.random.Generator, wall_x: float) -> Me
 CLUTTER_KINDS: tuple[str, ...] = ("shelf", "shelf", "sideboard", "bench", "plant", "plant")
 
 
+def _furnish(
+    scene: Scene,
+    label: str,
+    gap: float,
+    mount: CameraMount,
+    rng: np.random.Generator,
+    people: int,
+    kinds: tuple[str, ...],
+) -> list[Piece]:
+    """Places the clutter around the scene's object (in place): the pieces, a poster on the
+    wall, the metadata. Returns the pieces placed."""
+    target = scene.objects[0]
+    corners = target.box.corners()
+    far_x = float(corners[:, 0].max())
+    wall_x = far_x + gap + (1.5 if label == "door" else 0.0)
+    cam_xy = mount.camera_to_base()[:2, 3]
+    tb = target.box
+    tfp = _rect(
+        tb.center_m[:2], tb.size_lwh[0] + 2 * MARGIN_M, tb.size_lwh[1] + 2 * MARGIN_M, tb.yaw_rad
+    )
+    site = _Site(
+        tfp,
+        far_x,
+        _bearings(_rect(tb.center_m[:2], *tb.size_lwh[:2], tb.yaw_rad), cam_xy),
+        wall_x,
+        cam_xy,
+    )
+    lib = scene.materials
+    pieces: list[Piece] = []
+    # People before the smaller pieces: they need the most room beside the object.
+    order = [k for k in kinds if k == "shelf"] + ["person"] * people
+    for kind in (*order, *(k for k in kinds if k != "shelf")):
+        piece = _place(
+            kind,
+            lib,
+            rng,
+            site,
+            [p.footprint(0.05) for p in pieces],
+            textured=bool(rng.integers(2)),
+        )
+        if piece is not None:
+            pieces.append(piece)
+    extra = [p.mesh for p in pieces] + [_poster(lib, rng, wall_x)]
+    scene.room = Mesh.concat([scene.room, *extra])
+    scene.name = f"clutter_{label}"
+    scene.metadata.update(
+        name=scene.name,
+        wall_gap_m=gap,
+        clutter=[
+            {
+                "kind": p.kind,
+                "center_m": list(p.box.center_m),
+                "size_lwh": list(p.box.size_lwh),
+                "yaw_rad": p.box.yaw_rad,
+            }
+            for p in pieces
+        ],
+    )
+    return pieces
+
+
 def clutter_scene(
     label: str,
     distance_m: float,
@@ -495,53 +556,7 @@ def clutter_scene(
         back_wall_gap_m=gap,
         **params,
     )
-    target = scene.objects[0]
-    corners = target.box.corners()
-    far_x = float(corners[:, 0].max())
-    wall_x = far_x + gap + (1.5 if label == "door" else 0.0)
-    cam_xy = mount.camera_to_base()[:2, 3]
-    tb = target.box
-    tfp = _rect(
-        tb.center_m[:2], tb.size_lwh[0] + 2 * MARGIN_M, tb.size_lwh[1] + 2 * MARGIN_M, tb.yaw_rad
-    )
-    site = _Site(
-        tfp,
-        far_x,
-        _bearings(_rect(tb.center_m[:2], *tb.size_lwh[:2], tb.yaw_rad), cam_xy),
-        wall_x,
-        cam_xy,
-    )
-    lib = scene.materials
-    pieces: list[Piece] = []
-    # People before the smaller pieces: they need the most room beside the object.
-    order = [k for k in kinds if k == "shelf"] + ["person"] * people
-    for kind in (*order, *(k for k in kinds if k != "shelf")):
-        piece = _place(
-            kind,
-            lib,
-            rng,
-            site,
-            [p.footprint(0.05) for p in pieces],
-            textured=bool(rng.integers(2)),
-        )
-        if piece is not None:
-            pieces.append(piece)
-    extra = [p.mesh for p in pieces] + [_poster(lib, rng, wall_x)]
-    scene.room = Mesh.concat([scene.room, *extra])
-    scene.name = f"clutter_{label}"
-    scene.metadata.update(
-        name=scene.name,
-        wall_gap_m=gap,
-        clutter=[
-            {
-                "kind": p.kind,
-                "center_m": list(p.box.center_m),
-                "size_lwh": list(p.box.size_lwh),
-                "yaw_rad": p.box.yaw_rad,
-            }
-            for p in pieces
-        ],
-    )
+    pieces = _furnish(scene, label, gap, mount, rng, people, kinds)
     log.info(
         "event=clutter_built label=%s pieces=%s wall_gap_m=%.2f",
         label,

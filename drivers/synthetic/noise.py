@@ -189,25 +189,8 @@ class KinectNoise:
         disp[~hit] = 0.0
         words = np.frombuffer(rng.bytes(6 * h * w), np.uint16).reshape(3, h, w)
 
-        # Per-pixel state before lateral resampling: bit 0 = no reading, bit 1 = discontinuity.
-        drop = ~hit
         extra = _Extra(self, rng, h, w) if self._has_extras() else None
-        if self.projector_shadow:
-            d_out = disp * f32((fx_px or self.focal_px) / self.focal_px)
-            drop |= self._registered_shadow(d_out)
-        if extra is not None:
-            drop |= extra.surface_drop(albedo, specular)
-        if cos_incidence is not None and self.max_incidence_deg < 90.0:
-            cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
-            drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
-        code = drop.view(np.uint8)
-        if self.smooth_holes:
-            code = code | np.left_shift((~hit).view(np.uint8), np.uint8(2))
-        if self.edge_window_px > 1 and (self.edge_dropout_prob > 0 or self.flying_pixel_prob > 0):
-            k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
-            spread = np.subtract(cv2.dilate(disp, k), cv2.erode(disp, k))
-            jump = (spread > fb * f32(self.edge_jump_m)).view(np.uint8)
-            code = np.bitwise_or(code, np.left_shift(jump, np.uint8(1)))
+        code = self._state_code(hit, disp, fb, extra, cos_incidence, fx_px, albedo, specular)
 
         # Lateral noise: every pixel reads a neighbour's depth and state.
         if self.lateral_sigma_px > 0 and self.lateral_max_px > 0:
@@ -246,6 +229,39 @@ class KinectNoise:
         np.minimum(zq, f32(65535.0), out=zq)
         zq[drop] = 0.0
         return zq.astype(np.uint16)
+
+    def _state_code(
+        self,
+        hit: np.ndarray,
+        disp: np.ndarray,
+        fb: np.float32,
+        extra: _Extra | None,
+        cos_incidence: np.ndarray | None,
+        fx_px: float | None,
+        albedo: np.ndarray | None,
+        specular: np.ndarray | None,
+    ) -> np.ndarray:
+        """Per-pixel state before lateral resampling: bit 0 = no reading, bit 1 =
+        discontinuity, bit 2 (smooth_holes) = no surface hit."""
+        f32 = np.float32
+        drop = ~hit
+        if self.projector_shadow:
+            d_out = disp * f32((fx_px or self.focal_px) / self.focal_px)
+            drop |= self._registered_shadow(d_out)
+        if extra is not None:
+            drop |= extra.surface_drop(albedo, specular)
+        if cos_incidence is not None and self.max_incidence_deg < 90.0:
+            cos_min = f32(math.cos(math.radians(self.max_incidence_deg)))
+            drop |= ~(cos_incidence >= cos_min)  # NaN counts as grazing
+        code = drop.view(np.uint8)
+        if self.smooth_holes:
+            code = code | np.left_shift((~hit).view(np.uint8), np.uint8(2))
+        if self.edge_window_px > 1 and (self.edge_dropout_prob > 0 or self.flying_pixel_prob > 0):
+            k = np.ones((self.edge_window_px, self.edge_window_px), np.uint8)
+            spread = np.subtract(cv2.dilate(disp, k), cv2.erode(disp, k))
+            jump = (spread > fb * f32(self.edge_jump_m)).view(np.uint8)
+            code = np.bitwise_or(code, np.left_shift(jump, np.uint8(1)))
+        return code
 
     def _has_extras(self) -> bool:
         """Whether any of the artefacts beyond the original model is on (they draw more

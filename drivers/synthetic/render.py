@@ -240,13 +240,11 @@ class Renderer:
         image = image.reshape(H, W, 3)
         if not hit.all():
             image[~hit.reshape(H, W)] = self._background
-
         t3 = time.perf_counter()
         surface = (albedo, mat.reshape(H, W))
         depth, image = self._add_noise(
             depth_clean, image, cos_inc.reshape(H, W), intr, frame_index, surface
         )
-
         t4 = time.perf_counter()
         objects = self._ground_truth(T_wc, world_from_base, instance, depth_clean, grid, intr)
         t5 = time.perf_counter()
