@@ -29,6 +29,22 @@ def _cell(v: Any, scale: float = 1.0, digits: int = 2) -> str:
     return "–" if v is None else f"{float(v) * scale:.{digits}f}"
 
 
+def _band_table(
+    frames: dict[str, Any], names: list[str], key: str, title: str, heads: list[str]
+) -> list[str]:
+    """A markdown table of the shadow width per band (`key` of each frame's shadow stats)."""
+    lines = ["", title, "", "| frame | " + " | ".join(heads) + " |", "|---|" + "---|" * len(heads)]
+    for n in names:
+        cells = [
+            "–"
+            if not b["n"]
+            else f"{b['width_px_median']:.0f} / {b['theory_px_median']:.1f} ({b['n']})"
+            for b in frames[n]["shadow"][key]
+        ]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown(data: dict[str, Any]) -> str:
     """The docs/RESULTS.md section: real and synthetic statistics side by side."""
     frames = data["frames"]
@@ -64,39 +80,21 @@ def markdown(data: dict[str, Any]) -> str:
             _cell(sh["ratio_median"]),
         ]
         lines.append(f"| {n} ({f['kind']}) | " + " | ".join(cells) + " |")
-    lines += [
-        "",
+    lines += _band_table(
+        frames,
+        names,
+        "by_z_near",
         "Shadow width against z_near (median px measured / theory, number of hole runs):",
-        "",
-        "| frame | " + " | ".join(f"z_near {lo}–{hi} m" for lo, hi in Z_BANDS) + " |",
-        "|---|" + "---|" * len(Z_BANDS),
-    ]
-    for n in names:
-        bands = frames[n]["shadow"]["by_z_near"]
-        cells = [
-            "–"
-            if not b["n"]
-            else f"{b['width_px_median']:.0f} / {b['theory_px_median']:.1f} ({b['n']})"
-            for b in bands
-        ]
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
+        [f"z_near {lo}–{hi} m" for lo, hi in Z_BANDS],
+    )
+    lines += _band_table(
+        frames,
+        names,
+        "by_jump",
         "Shadow width against the jump (bands of the theory's width f·b·(1/z_near − 1/z_far); "
         "median px measured / theory, number of hole runs):",
-        "",
-        "| frame | " + " | ".join(f"theory {lo:g}–{hi:g} px" for lo, hi in JUMP_BANDS) + " |",
-        "|---|" + "---|" * len(JUMP_BANDS),
-    ]
-    for n in names:
-        bands = frames[n]["shadow"]["by_jump"]
-        cells = [
-            "–"
-            if not b["n"]
-            else f"{b['width_px_median']:.0f} / {b['theory_px_median']:.1f} ({b['n']})"
-            for b in bands
-        ]
-        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+        [f"theory {lo:g}–{hi:g} px" for lo, hi in JUMP_BANDS],
+    )
     lines += ["", "![shadow width against theory](kinect_shadow.png)"]
     comp = data.get("comparison", {})
     if comp:

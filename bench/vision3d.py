@@ -23,7 +23,6 @@ from wheelchair_perception.service.vision3d.geometry import BoxEstimate, Footpri
 from wheelchair_perception.service.vision3d.locate import (
     FrameArrays,
     LocateConfig,
-    locate_object_full,
     prepare_frame,
 )
 from wheelchair_perception.service.vision3d.transforms import (
@@ -218,13 +217,9 @@ def run_case(
             for method in methods:
                 if method == "open3d" and open3d_filter and not open3d_filter(case, noisy, pert):
                     continue
-                cfg = config.model_copy(
-                    update={"extraction": config.extraction.model_copy(update={"method": method})}
+                located, wall_ms, cpu_ms = bench_clutter.timed_locate(
+                    prepared, det2d, config, method
                 )
-                t0, c0 = time.perf_counter(), time.process_time()
-                located = locate_object_full(prepared, det2d, config=cfg)
-                wall_ms = (time.perf_counter() - t0) * 1e3
-                cpu_ms = (time.process_time() - c0) * 1e3
                 det = located.detection
                 row: dict[str, Any] = {
                     "label": case.label,
@@ -262,7 +257,7 @@ def run_case(
                         row["thesis_errors"] = None
                     row["size_m"] = list(det.size_m)
                     row["gt_size_m"] = list(gt.size_lwh)
-                    row.update(_affordance_row(det, gt, cfg.affordances.probe_m))
+                    row.update(_affordance_row(det, gt, config.affordances.probe_m))
                 rows.append(row)
     return rows
 

@@ -40,6 +40,18 @@ BIG_ERROR_M = 0.10
 GROW = 0.30
 
 
+def timed_locate(
+    prepared: Any, det2d: dict[str, Any], config: LocateConfig, method: str
+) -> tuple[Any, float, float]:
+    """`locate_object_full` on one extraction path: (result, wall ms, CPU ms of this thread)."""
+    cfg = config.model_copy(
+        update={"extraction": config.extraction.model_copy(update={"method": method})}
+    )
+    t0, c0 = time.perf_counter(), time.process_time()
+    located = locate_object_full(prepared, det2d, config=cfg)
+    return located, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+
 @dataclass(frozen=True)
 class ClutterCase:
     """One clutter scene: object, distance (nearest corner), yaw, seed, camera tilt (degrees)."""
@@ -167,13 +179,7 @@ def run_clutter_case(
                 "corners_px": quad,
                 "seeds_px": seeds.tolist(),
             }
-            cfg = config.model_copy(
-                update={"extraction": config.extraction.model_copy(update={"method": method})}
-            )
-            t0, c0 = time.perf_counter(), time.process_time()
-            located = locate_object_full(prepared, det2d, config=cfg)
-            wall_ms = (time.perf_counter() - t0) * 1e3
-            cpu_ms = (time.process_time() - c0) * 1e3
+            located, wall_ms, cpu_ms = timed_locate(prepared, det2d, config, method)
             det = located.detection
             row: dict[str, Any] = {
                 "sweep": "clutter",
