@@ -52,7 +52,7 @@ def markdown(data: dict[str, Any]) -> str:
     lines = [
         "## Kinect artefacts: real and synthetic",
         "",
-        f"`{data['command']}`. Real: the PCL frames of `../shared/data/real` (BSD-3); "
+        f"`{data['command']}`. Real: the PCL frames of `tests/data/real` (BSD-3); "
         "synthetic: drivers.synthetic, scenes of the same kinds (objects on a floor seen from "
         "1.1 m at 40° down; the clutter scenes; people standing 1.8–5 m away), with the original "
         "Kinect model (`KinectNoise()`, what every existing scene and benchmark still uses) and "

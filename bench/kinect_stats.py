@@ -363,8 +363,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--real",
         type=Path,
-        default=Path("../shared/data/real"),
-        help="folder of real frames (each with depth.png, intrinsics.json)",
+        default=Path("tests/data/real"),
+        help="folder of real frames (each with depth.png, intrinsics.json; default: the "
+        "repository's copy of the PCL frames)",
     )
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--results-md", type=Path, default=None)
