@@ -154,14 +154,24 @@ class QuadTracker:
         self._grays: OrderedDict[int, np.ndarray] = OrderedDict()
         self._keys = itertools.count(1)
         self.seq: int | None = None
-        self.stats = {"lost_points": 0, "lost_shape": 0, "lost_missed": 0, "late_dropped": 0}
+        self.stats = {
+            "lost_points": 0,
+            "lost_shape": 0,
+            "lost_missed": 0,
+            "late_dropped": 0,
+            "lost_resized": 0,
+        }
 
     # -- images ------------------------------------------------------------------------------
 
     def _gray(self, image: np.ndarray) -> np.ndarray:
         g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         s = self.config.scale
-        if s != 1.0:
+        h, w = g.shape[:2]
+        if s != 1.0 and min(h, w) * s < 1.0:
+            # A degenerate frame (1 px high): OpenCV refuses a 0-pixel output size.
+            g = cv2.resize(g, (max(1, round(w * s)), max(1, round(h * s))))
+        elif s != 1.0:
             g = cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         return g
 
@@ -252,6 +262,13 @@ class QuadTracker:
         """Move every live track into frame ``seq`` (the next frame, BGR or gray, full size)."""
         gray = self._gray(image)
         prev = self._grays.get(self.seq) if self.seq is not None else None
+        if prev is not None and prev.shape != gray.shape:
+            # The image size changed (a new camera mode, a malformed frame): nothing carries
+            # over, neither the tracks nor the kept images a late recognition would use.
+            self.stats["lost_resized"] += len(self.tracks)
+            self.tracks = []
+            self._grays.clear()
+            prev = None
         self._grays[seq] = gray
         while len(self._grays) > self.config.history:
             self._grays.popitem(last=False)

@@ -151,3 +151,22 @@ def test_box_iou() -> None:
     assert box_iou(a, a) == pytest.approx(1.0)
     assert box_iou(a, a + 5) == pytest.approx(25 / 175)
     assert box_iou(a, a + 20) == 0.0
+
+
+def test_a_degenerate_or_resized_frame_drops_the_tracks_and_tracking_resumes(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    # A 1 px high frame made cv2.resize raise, and any size change broke the optical flow
+    # for every later frame (its previous image had the other size).
+    frames, corners = sequence
+    tracker = QuadTracker()
+    tracker.step(0, frames[0])
+    tracker.recognized(0, [_det("coffee", corners[0])])
+    assert len(tracker.step(1, frames[1])) == 1
+    for i, shape in enumerate([(1, W, 3), (1, 1, 3), (H // 2, W // 2, 3)], start=2):
+        assert tracker.step(i, np.zeros(shape, np.uint8)) == []
+    assert tracker.stats["lost_resized"] == 1
+    tracker.step(5, frames[5])
+    tracker.recognized(5, [_det("coffee", corners[5])])
+    [t] = tracker.step(6, frames[6])
+    assert corner_error_fraction(t.corners_px, corners[6]) < 0.05
