@@ -13,7 +13,7 @@ from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes, _support_height, _unit_normals
 from .region import Job, QuadRoi, _jump_broken, _median_depth, _Timer
-from .seeds import seeds_on_grid, select_seeded
+from .seeds import seeds_below, seeds_on_grid, select_seeded
 from .selection import _door_frame, _select_iou, _wall_band, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
@@ -99,13 +99,13 @@ def _remove_floor_and_support(
         timer.lap("normals")
         k_in = keep & inside
         h_support = _support_height(height[k_in], horiz[k_in], cfg)
-        if h_support is not None and seeds is not None and seeds[0].size:
-            h_seeds = height[seeds]
-            h_seeds = h_seeds[np.isfinite(h_seeds)]
-            above = float(np.mean(h_seeds > h_support)) if h_seeds.size else 1.0
-            if above < 1.0 - cfg.seed_cluster_fraction:
-                log.debug("event=support_rejected height_m=%.3f seeds_above=%.2f", h_support, above)
-                h_support = None
+        if (
+            h_support is not None
+            and seeds is not None
+            and seeds_below(height[seeds], h_support, 0.0, cfg)
+        ):
+            log.debug("event=support_rejected height_m=%.3f", h_support)
+            h_support = None
         if h_support is not None:
             with np.errstate(invalid="ignore"):
                 keep &= height > h_support + cfg.distance_threshold

@@ -14,7 +14,7 @@ from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
 from .planes import _background_planes
 from .region import Job, QuadRoi
-from .seeds import seeds_on_grid, select_seeded
+from .seeds import seeds_below, seeds_on_grid, select_seeded
 from .selection import _select_iou, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
 
@@ -263,13 +263,6 @@ def _remove_background_o3d(
     return pcd.select_by_index(np.flatnonzero(~drop).tolist())
 
 
-def _seeds_below(seed_y: np.ndarray | None, plane_y: float, cfg: ExtractionConfig) -> bool:
-    """More than `seed_cluster_fraction` of the seeds lie below the plane (down axis +)."""
-    if seed_y is None or seed_y.size == 0:
-        return False
-    return float(np.mean(seed_y > plane_y - cfg.distance_threshold)) > cfg.seed_cluster_fraction
-
-
 def _seed_heights(
     depth: np.ndarray, intrinsics: CameraIntrinsics, seeds_px: np.ndarray, level: LevelFrame
 ) -> np.ndarray:
@@ -337,7 +330,9 @@ def _remove_horizontal_planes(
             not is_floor
             and cfg.remove_support_plane
             and above >= cfg.support_min_above_fraction * n_alive
-            and not _seeds_below(seed_y, plane_y, cfg)
+            and not (
+                seed_y is not None and seeds_below(-seed_y, -plane_y, cfg.distance_threshold, cfg)
+            )
         ):
             alive &= y < plane_y - cfg.distance_threshold
             support_y = plane_y

@@ -264,20 +264,6 @@ class ExtractionConfig(BaseModel):
         le=1,
         description="The chosen clusters must hold this share of the seeds, else seeds_disagree.",
     )
-    seed_split_faces: bool = Field(
-        default=False,
-        description="Split the chosen clusters into faces at creases and drop the unseeded "
-        "faces that stand beside the seeded ones (a box touching a laptop). Off by default: "
-        "it also drops an object's own unseeded side (a desk pedestal's front when the "
-        "keypoints lie on its side), which costs more than it saves on the synthetic room.",
-    )
-    crease_deg: float = Field(
-        default=20.0,
-        gt=0,
-        lt=90,
-        description="Neighbour normals further apart than this split a cluster into faces; "
-        "unseeded faces stay only when they stand under a seeded one's footprint.",
-    )
     seed_join_m: float = Field(
         default=0.05,
         ge=0,
@@ -289,19 +275,6 @@ class ExtractionConfig(BaseModel):
         ge=0,
         description="An unseeded cluster touching the object joins it when their tops "
         "(98th height percentile) are this close, metres.",
-    )
-    seed_face_min_fraction: float = Field(
-        default=0.05,
-        gt=0,
-        le=1,
-        description="An unseeded face is dropped only when it has at least this share of "
-        "the chosen clusters' points (slivers go with the nearer face).",
-    )
-    seed_plane_tol_m: float = Field(
-        default=0.005,
-        ge=0,
-        description="A pixel between faces joins a kept face when it lies within this (plus "
-        "3 sensor sigmas) of that face's tangent plane, metres.",
     )
     seed_gap_m: float = Field(
         default=0.15,

@@ -7,18 +7,16 @@ furniture behind it fills the margin). The selection:
 
 1. each seed is looked up on the filtered crop (the pixel or a neighbour within one stride
    cell still kept after floor, support and background removal); too few seeds on kept depth
-   is a `reason` (``too_few_seeds``), never a guess;
-2. the cluster holding most seeds is the object, with the clusters that stand with it on the
-   ground (seeded ones within `seed_join_m` of its footprint, or `footprint_reach_behind_m`
-   behind it; unseeded ones mostly within that reach); when they hold less than
-   `seed_agreement` of the seeds, the seeds disagree (``seeds_disagree``: they are spread
-   over unrelated objects);
-3. within the chosen clusters, creases (neighbour normals more than `crease_deg` apart) split
-   the surface into faces: the faces holding a seed are kept, and the unseeded faces whose
-   ground footprint lies under a kept face's (a desk's legs under its top, a box's sides under
-   its lid); an unseeded face beside the object (a box touching a laptop) goes;
-4. points farther than `seed_depth_band_m` beyond the farthest seed (or nearer than it before
-   the nearest) are dropped: the object's depth band.
+   is a `reason` (``too_few_seeds``), never a guess; a horizontal surface with seeds below it
+   is not the object's support (`seeds_below`);
+2. the quad-based selection's clusters stand when they hold `seed_agreement` of the seeds;
+   otherwise the cluster holding most seeds is the object, with the clusters that stand with
+   it on the ground (seeded ones within `seed_join_m` of its footprint, or
+   `footprint_reach_behind_m` behind it; unseeded ones mostly within that reach, over it, or
+   touching it with the same top); when the object holds less than `seed_agreement` of the
+   seeds, they disagree (``seeds_disagree``: they are spread over unrelated objects);
+3. the few points past an empty depth gap beyond the seeds (the shelf a grazing top edge
+   joined), and those farther than `seed_depth_band_m` from the seeds' depths, are dropped.
 """
 
 from __future__ import annotations
@@ -31,9 +29,8 @@ import numpy as np
 
 from .errors import BadInputError, ExtractionError
 from .extraction_config import ExtractionConfig
-from .planes import _unit_normals
 from .selection import _reach_kernel
-from .transforms import DOWN_AXIS, GROUND_AXES, kinect_sigma_z_m
+from .transforms import DOWN_AXIS, GROUND_AXES
 
 log = logging.getLogger(__name__)
 
@@ -88,207 +85,24 @@ def _snap(keep: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndar
     return np.asarray(out_r, dtype=np.int64), np.asarray(out_c, dtype=np.int64)
 
 
-def _creases(
-    p_level: np.ndarray, z: np.ndarray, region: np.ndarray, cfg: ExtractionConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels of `region` where the surface folds (a 4-neighbour's normal more than
-    `crease_deg` away, sign-free, or no normal at all), and the (H, W, 3) normals."""
-    crease_deg = cfg.crease_deg
-    n = _unit_normals(p_level, k=2)
-    cos_max = math.cos(math.radians(crease_deg))
-    fold = np.zeros(region.shape, dtype=bool)
-    with np.errstate(invalid="ignore"):
-        dot_u = np.abs(np.sum(n[:, 1:] * n[:, :-1], axis=-1))
-        dot_v = np.abs(np.sum(n[1:] * n[:-1], axis=-1))
-        bu = ~(dot_u >= cos_max)  # NaN (no normal) counts as a fold
-        bv = ~(dot_v >= cos_max)
-    fold[:, 1:] |= bu
-    fold[:, :-1] |= bu
-    fold[1:] |= bv
-    fold[:-1] |= bv
-    # Off the plane: a neighbour farther from a pixel's tangent plane than the noise (two
-    # tops at different heights joined at a grazing edge have the same normal).
-    tol = np.asarray(cfg.seed_plane_tol_m + 3.0 * kinect_sigma_z_m(np.nan_to_num(z, nan=1.0)))
-    with np.errstate(invalid="ignore"):
-        du = p_level[:, 1:] - p_level[:, :-1]
-        dv = p_level[1:] - p_level[:-1]
-        ou = np.maximum(np.abs(np.sum(n[:, :-1] * du, -1)), np.abs(np.sum(n[:, 1:] * du, -1)))
-        ov = np.maximum(np.abs(np.sum(n[:-1] * dv, -1)), np.abs(np.sum(n[1:] * dv, -1)))
-        bu = ou > np.minimum(tol[:, 1:], tol[:, :-1])
-        bv = ov > np.minimum(tol[1:], tol[:-1])
-    fold[:, 1:] |= bu
-    fold[:, :-1] |= bu
-    fold[1:] |= bv
-    fold[:-1] |= bv
-    return fold & region, n
-
-
-def _normals_resolve(
-    chosen: np.ndarray, z: np.ndarray, p_level: np.ndarray, cfg: ExtractionConfig
+def seeds_below(
+    seed_up_m: np.ndarray, surface_up_m: float, margin_m: float, cfg: ExtractionConfig
 ) -> bool:
-    """True when the depth noise tilts a normal (central differences 2 grid steps each side)
-    by less than half `crease_deg` at the object's median depth (the sensor's sigma after
-    the crop's median filter: a median of 9 readings has about 0.42 of their sigma)."""
-    zc = z[chosen]
-    if zc.size < 20:
+    """True when more than `seed_cluster_fraction` of the seeds lie below a horizontal
+    surface (heights upward, metres; within `margin_m` above it counts as below): it is not
+    the seeds' support but a neighbour's top, or the object's own."""
+    up = np.asarray(seed_up_m, dtype=np.float64)
+    up = up[np.isfinite(up)]
+    if up.size == 0:
         return False
-    z_med = float(np.nanmedian(zc))
-    both = chosen[:, 1:] & chosen[:, :-1]
-    if not both.any():
-        return False
-    spacing = float(
-        np.nanmedian(np.linalg.norm(p_level[:, 1:][both] - p_level[:, :-1][both], axis=-1))
-    )
-    # The crop's median filter (3x3 at least) leaves about 0.42 of the sensor's sigma.
-    sigma = 0.42 * float(kinect_sigma_z_m(z_med))
-    tilt = math.degrees(math.atan2(math.sqrt(2.0) * sigma, 4.0 * spacing))
-    return tilt < 0.5 * cfg.crease_deg
-
-
-def _with_rims(
-    kept: np.ndarray,
-    dropped: np.ndarray,
-    chosen: np.ndarray,
-    p_level: np.ndarray,
-    normals: np.ndarray,
-    cfg: ExtractionConfig,
-) -> np.ndarray:
-    """The kept faces and the pixels between faces that belong with them: nearer a kept
-    face than a dropped one and on its tangent plane (or, without normals, near in 3D)."""
-    d_kept, near = cv2.distanceTransformWithLabels(
-        (~kept).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
-    )
-    d_drop = cv2.distanceTransform((~dropped).astype(np.uint8), cv2.DIST_L2, 5)
-    between = chosen & ~kept & ~dropped & (d_kept < d_drop)
-    # A pixel between faces joins a kept face only on its plane: the nearest kept pixel's
-    # tangent plane passes within the noise of it (the lid's rim does; the narrow end of a
-    # box touching it, all fold at this stride, does not).
-    kr, kc = np.nonzero(kept)
-    at = np.zeros(int(near.max()) + 1, dtype=np.int64)
-    at[near[kr, kc]] = np.arange(kr.size)
-    br, bc = np.nonzero(between)
-    j = at[near[br, bc]]
-    p0, n0 = p_level[kr[j], kc[j]], normals[kr[j], kc[j]]
-    off = np.abs(np.sum((p_level[br, bc] - p0) * n0, axis=-1))
-    tol = cfg.seed_plane_tol_m + 3.0 * kinect_sigma_z_m(np.abs(p0[:, 2]))
-    # Where either has no normal, nearness in 3D decides: within the depth-jump threshold
-    # per pixel of distance (the shelf's pixels above a box's top edge are not).
-    gap = np.linalg.norm(p_level[br, bc] - p0, axis=-1)
-    jump = cfg.depth_jump_m + cfg.depth_jump_per_m2 * p0[:, 2] ** 2
-    near_3d = gap <= jump * np.maximum(d_kept[br, bc], 1.0)
-    with np.errstate(invalid="ignore"):
-        on_plane = np.where(np.isfinite(off), off <= tol, near_3d)
-    out = kept.copy()
-    out[br[on_plane], bc[on_plane]] = True
-    return out
-
-
-def _faces(
-    chosen: np.ndarray,
-    z: np.ndarray,
-    p_level: np.ndarray,
-    rows: np.ndarray,
-    cols: np.ndarray,
-    cfg: ExtractionConfig,
-) -> np.ndarray:
-    """The seeded faces of `chosen` and the unseeded ones standing under them (step 3).
-
-    Only where the normals can tell faces apart: when the sensor's noise over the normals'
-    stencil (two grid steps each side) tilts them by more than half `crease_deg`, noise
-    would fold every pixel (a desk 4 m away), and `chosen` is returned whole.
-    """
-    if not _normals_resolve(chosen, z, p_level, cfg):
-        return chosen
-    fold, normals = _creases(p_level, z, chosen, cfg)
-    n_lab, lab = cv2.connectedComponents((chosen & ~fold).astype(np.uint8), connectivity=4)
-    if n_lab <= 2:
-        return chosen
-    seeded = np.zeros(n_lab, dtype=bool)
-    seeded[lab[rows, cols]] = True
-    seeded[0] = False
-    if not seeded.any():  # every seed on a fold: nothing to split by
-        return chosen
-    g = p_level[..., list(GROUND_AXES)].reshape(-1, 2)
-    flat = lab.ravel()
-    on = flat > 0
-    flat, g = flat[on], g[on]
-    cell = cfg.footprint_cell_m
-    lo = g.min(axis=0)
-    ij = ((g - lo) / cell).astype(np.int64)
-    shape = (int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1)
-    seeded_foot = np.zeros(shape, dtype=np.uint8)
-    mine = seeded[flat]
-    seeded_foot[ij[mine, 0], ij[mine, 1]] = 1
-    # One cell of slack: a face's edge and the top above it fall in neighbouring cells.
-    foot = np.asarray(cv2.dilate(seeded_foot, np.ones((3, 3), np.uint8)))
-    under = np.bincount(flat, weights=foot[ij[:, 0], ij[:, 1]], minlength=n_lab)
-    size = np.maximum(np.bincount(flat, minlength=n_lab), 1)
-    keep_lab = seeded | (under / size >= cfg.footprint_merge_fraction)
-    keep_lab[0] = False
-    keep_lab |= _over_kept(flat, ij, shape, keep_lab, size, cfg)
-    # Only a substantial face is dropped (a box beside the object); slivers between faces
-    # and the rims, where normals straddle the object's outline, go with the nearer side.
-    big = size >= max(10.0, cfg.seed_face_min_fraction * float(np.count_nonzero(chosen)))
-    drop_lab = ~keep_lab & big
-    drop_lab[0] = False
-    if not drop_lab.any():
-        return chosen
-    kept, dropped = keep_lab[lab], drop_lab[lab]
-    out = _with_rims(kept, dropped, chosen, p_level, normals, cfg)
-    # What the cut left hanging on the dropped side is not connected to a kept face.
-    n_out, lab_out = cv2.connectedComponents(out.astype(np.uint8), connectivity=4)
-    attached = np.zeros(n_out, dtype=bool)
-    attached[lab_out[kept & out]] = True
-    attached[0] = False
-    out = attached[lab_out]
-    log.debug(
-        "event=seed_faces faces=%d seeded=%d kept=%d dropped=%d",
-        n_lab - 1,
-        int(seeded.sum()),
-        int(keep_lab.sum()),
-        int(drop_lab.sum()),
-    )
-    return out
-
-
-def _over_kept(
-    flat: np.ndarray,
-    ij: np.ndarray,
-    shape: tuple[int, int],
-    keep_lab: np.ndarray,
-    size: np.ndarray,
-    cfg: ExtractionConfig,
-) -> np.ndarray:
-    """(n_faces,) bool: unseeded faces under whose footprint the kept faces stand (an
-    object's unseeded top over its textured front).
-
-    Args:
-        flat: (N,) face label of each point; ij: (N, 2) its ground cell; shape: the grid's.
-        keep_lab: (n_faces,) the faces kept so far; size: (n_faces,) points per face.
-    """
-    out = np.zeros(keep_lab.shape, dtype=bool)
-    kept_pts = keep_lab[flat]
-    n_kept = int(np.count_nonzero(kept_pts))
-    if n_kept == 0:
-        return out
-    kept_cells = ij[kept_pts, 0] * shape[1] + ij[kept_pts, 1]
-    slack = np.ones((3, 3), np.uint8)
-    for k in np.flatnonzero(~keep_lab & (size >= 10)):
-        if k == 0:
-            continue
-        foot = np.zeros(shape, dtype=np.uint8)
-        mine = flat == k
-        foot[ij[mine, 0], ij[mine, 1]] = 1
-        covered = cv2.dilate(foot, slack).ravel()[kept_cells]
-        out[k] = float(covered.mean()) >= cfg.footprint_merge_fraction
-    return out
+    return float(np.mean(up <= surface_up_m + margin_m)) > cfg.seed_cluster_fraction
 
 
 def _ground_cells(
     keep: np.ndarray, p_level: np.ndarray, cell: float
-) -> tuple[np.ndarray, tuple[int, int], np.ndarray]:
-    """Each kept pixel's ground cell (flat index into an (nx, nz) grid; -1 elsewhere), the
-    grid's shape and origin (level x, z)."""
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Each kept pixel's ground cell (flat index into an (nx, nz) grid; -1 elsewhere) and
+    the grid's shape."""
     g = p_level[..., list(GROUND_AXES)]
     pts = g[keep]
     lo = pts.min(axis=0)
@@ -296,7 +110,7 @@ def _ground_cells(
     shape = (int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1)
     out = np.full(keep.shape, -1, dtype=np.int64)
     out[keep] = ij[:, 0] * shape[1] + ij[:, 1]
-    return out, shape, lo
+    return out, shape
 
 
 def _same_top(
@@ -344,7 +158,7 @@ def _object_clusters(
     (the rest of a desk top). A supported component that never joins is
     another object: its seeds count against the agreement.
     """
-    cells, shape, _ = _ground_cells(keep, p_level, cfg.footprint_cell_m)
+    cells, shape = _ground_cells(keep, p_level, cfg.footprint_cell_m)
     on = cells >= 0
     lab_on, cell_on = labels[on], cells[on]
     best = labels == picked[0]
@@ -470,7 +284,7 @@ def select_seeded(
     `proposal` (labels) is what the quadrilateral-based selection chose: it stands when it
     holds `seed_agreement` of the seeds (the evidence confirms it), and the seeds choose
     otherwise (it took the furniture behind the object). Either way the seeds then trim it
-    (faces beside it, stragglers, the depth band).
+    (stragglers past a depth gap, the depth band).
 
     Args:
         keep: (H, W) bool, the filtered points.
@@ -480,8 +294,8 @@ def select_seeded(
         p_level: (H, W, 3) level-frame points.
         rows, cols: the seeds on the grid (`seeds_on_grid`).
         n_given: seeds the 2D stage gave (for the messages).
-        cfg: `min_seeds`, `seed_cluster_fraction`, `seed_agreement`, `crease_deg`,
-            `seed_depth_band_m`, `footprint_*`.
+        cfg: `min_seeds`, `seed_min_per_cluster`, `seed_agreement`, `seed_join_m`,
+            `seed_top_m`, `seed_gap_*`, `seed_depth_band_m`, `footprint_*`.
 
     Returns:
         ((H, W) bool chosen pixels, number of clusters chosen).
@@ -502,8 +316,6 @@ def select_seeded(
     lut[joined] = True
     chosen = lut[labels]
     on = lut[labels[r, c]]
-    if cfg.seed_split_faces:
-        chosen = _faces(chosen, z, p_level, r[on], c[on], cfg)
     zs = z[r[on], c[on]]
     with np.errstate(invalid="ignore"):
         band = (z >= float(np.min(zs)) - cfg.seed_depth_band_m) & (
