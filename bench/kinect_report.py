@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from .results_md import write_block
+
 BEGIN, END = "<!-- BEGIN KINECT -->", "<!-- END KINECT -->"
 #: z_near bands of the shadow table, metres.
 Z_BANDS: tuple[tuple[float, float], ...] = ((0.4, 1.0), (1.0, 1.5), (1.5, 2.5), (2.5, 8.0))
@@ -205,9 +207,4 @@ def shadow_plot(frames: dict[str, Any], out_dir: Path) -> Path:
 
 def write_results_md(section: str, path: Path) -> None:
     """Replace only the text between the KINECT markers (append them if missing)."""
-    text = path.read_text(encoding="utf-8") if path.exists() else ""
-    if BEGIN not in text or END not in text:
-        text = text.rstrip("\n") + f"\n\n{BEGIN}\n{END}\n"
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{section}\n{END}{tail}", encoding="utf-8")
+    write_block(path, BEGIN, END, section)

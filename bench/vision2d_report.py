@@ -10,6 +10,8 @@ from wheelchair_perception.service.cli2d import (
     plot_confusion,
 )
 
+from .results_md import write_block
+
 RESULTS_BEGIN = "<!-- BEGIN 2D -->"
 RESULTS_END = "<!-- END 2D -->"
 
@@ -252,11 +254,4 @@ def results_markdown(res: dict[str, Any], command: str) -> str:
 
 def update_results_md(path: Path, section: str) -> None:
     """Replace only the text between the 2D markers (creating the file/markers if needed)."""
-    text = path.read_text(encoding="utf-8") if path.exists() else ""
-    if RESULTS_BEGIN not in text or RESULTS_END not in text:
-        text = text.rstrip("\n") + ("\n\n" if text.strip() else "")
-        text += f"{RESULTS_BEGIN}\n{RESULTS_END}\n"
-    head, rest = text.split(RESULTS_BEGIN, 1)
-    _, tail = rest.split(RESULTS_END, 1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"{head}{RESULTS_BEGIN}\n{section}\n{RESULTS_END}{tail}", encoding="utf-8")
+    write_block(path, RESULTS_BEGIN, RESULTS_END, section)

@@ -29,6 +29,7 @@ from wheelchair_perception.service.vision3d.locate import (
     prepare_frame,
 )
 
+from .results_md import write_block
 from .stats import describe
 
 log = logging.getLogger(__name__)
@@ -466,15 +467,4 @@ def time_area_plot(rows: list[dict[str, Any]], out_dir: Path) -> Path | None:
 
 def write_clutter_md(section: str, path: Path) -> None:
     """Replace only the text between the 3D CLUTTER markers (append them after the 3D ones)."""
-    text = path.read_text(encoding="utf-8") if path.exists() else ""
-    if BEGIN not in text or END not in text:
-        anchor = "<!-- END 3D -->"
-        block = f"{BEGIN}\n{END}\n"
-        if anchor in text:
-            head, tail = text.split(anchor, 1)
-            text = f"{head}{anchor}\n\n{block}{tail.lstrip(chr(10))}"
-        else:
-            text = text.rstrip("\n") + f"\n\n{block}"
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{section}\n{END}{tail}", encoding="utf-8")
+    write_block(path, BEGIN, END, section, after="<!-- END 3D -->")

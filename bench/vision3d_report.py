@@ -11,6 +11,7 @@ from wheelchair_perception.service.vision3d.transforms import (
 )
 
 from . import room3d as bench_room
+from .results_md import write_block
 from .stats import describe
 
 LABELS = ("desk", "door", "bed", "cabinet", "box")
@@ -404,13 +405,7 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
 
 def write_results_md(section: str, path: Path = RESULTS_MD) -> None:
     """Replace only the text between the 3D markers (create the file with them if missing)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = path.read_text(encoding="utf-8") if path.exists() else f"{BEGIN}\n{END}\n"
-    if BEGIN not in text or END not in text:
-        text = text.rstrip("\n") + f"\n\n{BEGIN}\n{END}\n"
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{section}\n{END}{tail}", encoding="utf-8")
+    write_block(path, BEGIN, END, section)
 
 
 def _section(summary: dict[str, Any], meta: dict[str, Any]) -> str:
