@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from .base import WireModel
@@ -33,6 +35,21 @@ class DoorInfo(WireModel):
     approach: Pose2D | None = Field(
         default=None, description="Pose on the door's centre line, before it, facing through."
     )
+    state: Literal["unknown", "open", "ajar", "closed"] = Field(
+        default="unknown",
+        description="'open': nothing in the opening; 'ajar': a leaf at an angle (the clear "
+        "width is what it leaves); 'closed': a leaf in or just behind the wall plane; "
+        "'unknown': not measured (a writer older than wire version 2).",
+    )
+    opening_height_m: float | None = Field(
+        default=None,
+        description="Floor to the underside of the head, metres; None when the top is not in view.",
+    )
+    reason: str | None = Field(
+        default=None,
+        description="Why it is not passable ('closed', 'too_narrow', 'blocked': something "
+        "stands in the opening, 'too_low'); None when passable.",
+    )
 
 
 class DeskInfo(WireModel):
@@ -44,17 +61,32 @@ class DeskInfo(WireModel):
     required_width_m: float = Field(description="Chair width plus margins, metres.")
     dockable: bool = Field(description="True when both clearances are sufficient.")
     approach: Pose2D | None = Field(default=None, description="Docking pose, facing the desk.")
+    top_height_m: float | None = Field(
+        default=None, description="Floor to the top surface, metres, when measured."
+    )
+    knee_depth_m: float | None = Field(
+        default=None,
+        description="Free depth under the top, from its front edge back to the first "
+        "structure, metres, when seen.",
+    )
 
 
 class BedInfo(WireModel):
     """What the chair needs to know about a bed."""
 
     free_side: str = Field(
-        description="Which long side is free to accost: 'left', 'right', 'none'."
+        description="Which long side is free to accost: 'left', 'right', 'none', or "
+        "'unknown' (the floor beside it is not seen: look from closer)."
     )
-    free_space_m: float = Field(description="Free floor width beside that side, metres.")
+    free_space_m: float = Field(
+        description="Free floor width beside that side, metres: floor seen free up to the "
+        "first obstacle (floor not seen is not free)."
+    )
     accostable: bool = Field(description="True when the chair fits alongside.")
     approach: Pose2D | None = Field(default=None, description="Parking pose alongside the bed.")
+    top_height_m: float | None = Field(
+        default=None, description="Floor to the top of the mattress, metres, when measured."
+    )
 
 
 class Detection(WireModel):
@@ -67,6 +99,13 @@ class Detection(WireModel):
         min_length=4, max_length=4, description="Quadrilateral (u, v) pixels: TL, TR, BR, BL."
     )
     inliers: int = Field(default=0, ge=0, description="Homography inliers.")
+    source: Literal["appearance", "geometry", "both"] = Field(
+        default="appearance",
+        description="What found it: 'appearance' (the 2D module recognized it; corners_px is "
+        "its verified quadrilateral), 'geometry' (the structure detectors found it in the "
+        "depth alone; corners_px bounds its box's projection), 'both' (one object found by "
+        "both: the 2D label names it, the geometry measures it).",
+    )
     center_m: Vec3 | None = Field(default=None, description="Box centre, camera frame, metres.")
     size_m: Vec3 | None = Field(
         default=None, description="Box length, width, height, metres (length ≥ width)."

@@ -14,7 +14,12 @@ from .control import ControllerStatus, Odometry, UserCommand, VelocityCommand
 from .detections import Detection, DetectionSet, Metrics
 from .frames import RgbdFrame
 
-WIRE_VERSION = 1
+#: The version this code writes. 2 added Detection.source and the doorway state, opening
+#: height, desk top height and knee depth, bed top height and "unknown" free side.
+WIRE_VERSION = 2
+#: The oldest version this code reads: every field added since has a default, so a payload of
+#: an older writer (a recording, a node not yet upgraded) decodes with those defaults.
+MIN_WIRE_VERSION = 1
 SCHEMA_KEY = "schema"
 VERSION_KEY = "version"
 
@@ -182,8 +187,16 @@ def _check_header(data: Any, expected: str | None) -> str:
         raise WireError(SCHEMA_KEY, f"unknown schema {name!r}", expected)
     if expected is not None and name != expected:
         raise WireError(SCHEMA_KEY, f"expected {expected}, got {name}", expected)
-    if not isinstance(version, int) or isinstance(version, bool) or version != WIRE_VERSION:
-        raise WireError(VERSION_KEY, f"unsupported version {version!r}, need {WIRE_VERSION}", name)
+    if (
+        not isinstance(version, int)
+        or isinstance(version, bool)
+        or not MIN_WIRE_VERSION <= version <= WIRE_VERSION
+    ):
+        raise WireError(
+            VERSION_KEY,
+            f"unsupported version {version!r}, need {MIN_WIRE_VERSION}..{WIRE_VERSION}",
+            name,
+        )
     return name
 
 

@@ -102,7 +102,7 @@ def test_round_trip(msg) -> None:  # type: ignore[no-untyped-def]
     assert decode(payload, type(msg)) == msg
     assert decode_any(payload) == msg
     raw = msgpack.unpackb(payload)
-    assert raw["schema"] == type(msg).__name__ and raw["version"] == 1
+    assert raw["schema"] == type(msg).__name__ and raw["version"] == 2
 
 
 def test_frame_arrays_are_views_of_the_payload_bytes() -> None:
@@ -134,7 +134,7 @@ def _pack(d: dict) -> bytes:
         (lambda d: d["intrinsics"].update(fx=float("nan")), "intrinsics.fx"),
         (lambda d: d.update(extra_field=1), "extra_field"),
         (lambda d: d.update(schema="DetectionSet"), "schema"),
-        (lambda d: d.update(version=2), "version"),
+        (lambda d: d.update(version=3), "version"),
         (lambda d: d.pop("stamp_ns"), "stamp_ns"),
         (lambda d: d.update(color_encoding="rgb16"), "color_encoding"),
     ],
@@ -214,3 +214,25 @@ def test_fuzz_truncated_and_type_confused_real_messages(data: st.DataObject) -> 
     )
     with contextlib.suppress(WireError):
         decode(_pack(d), type(msg))
+
+
+def test_a_version_1_detection_decodes_with_the_defaults_of_the_fields_added_since() -> None:
+    """A writer of wire version 1 (a recording, a node not yet upgraded) is still read."""
+    det = Detection(
+        label="door",
+        score=0.9,
+        corners_px=[(0, 0), (10, 0), (10, 10), (0, 10)],
+        door=DoorInfo(opening_width_m=0.9, required_width_m=0.8, passable=True),
+    )
+    raw = _raw(DetectionSet(seq=1, stamp_ns=1, detections=[det]))
+    raw["version"] = 1
+    for d in raw["detections"]:
+        d.pop("source")
+        for k in ("state", "opening_height_m", "reason"):
+            d["door"].pop(k)
+    got = decode(_pack(raw), DetectionSet).detections[0]
+    assert got.source == "appearance"
+    assert got.door is not None and got.door.state == "unknown" and got.door.passable
+    raw["version"] = 0
+    with pytest.raises(WireError, match="version"):
+        decode(_pack(raw), DetectionSet)
