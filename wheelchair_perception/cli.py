@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "dashboard": "live web dashboard fed from Zenoh",
     "certs": "make a CA and per-node TLS certificates",
     "router": "Zenoh router of the secure LAN (TLS, access control)",
+    "ros-bridge": "detections (and frames) as ROS 2 messages for zenoh-bridge-ros2dds",
     "schemas": "export (or --check) the JSON Schemas",
 }
 
@@ -121,6 +122,10 @@ def resolve(name: str) -> Callable[[list[str]], int]:
         from .service.router import main as run_router
 
         return run_router
+    if name == "ros-bridge":
+        from .clients.ros2.bridge import main as run_ros_bridge
+
+        return run_ros_bridge
     if name == "schemas":
         from .schemas.export import main as run_schemas
 

@@ -1,0 +1,1 @@
+"""``perception ros-bridge``: the detections (and optionally the frames) as ROS 2 messages."""
