@@ -176,25 +176,36 @@ def _bed(
     width_m: float = 0.9,
     mattress_top_m: float = 0.5,
     headboard_height_m: float = 0.9,
+    cover: str = "printed",
 ) -> tuple[Mesh, tuple[float, float, float], dict[str, Any]]:
     """Bed: wooden base, covered mattress, pillow, headboard at the +x end (foot at -x).
 
+    cover: 'printed' (the photo bedspread the 2D module can recognize) or 'plain' (a
+    textureless sheet, the low-noise procedural fabric: what only the geometry finds).
     Free-side ground truth is filled in by the scene (it depends on the surroundings).
     """
+    if cover not in ("printed", "plain"):
+        raise ValueError(f"cover={cover!r}: expected 'printed' or 'plain'")
     hb_t = 0.05
     base_h = 0.30
+    if not base_h < mattress_top_m <= headboard_height_m:
+        raise ValueError(
+            f"mattress_top_m={mattress_top_m}: expected above the {base_h} m base and at most "
+            f"the headboard's {headboard_height_m} m"
+        )
     body_l = length_m - hb_t
     xc = -length_m / 2 + body_l / 2
     wood = FaceSpec("wood", 0.5)
-    cover = FaceSpec("bed_cover", 0.9)  # a bedspread: tiled so thin sides keep full detail
-    sides = {f: cover for f in ("top", "front", "back", "left")}
+    # A bedspread tiled so thin sides keep full detail, or a plain sheet.
+    cover_spec = FaceSpec("bed_cover", 0.9) if cover == "printed" else FaceSpec("fabric", 0.5)
+    sides = {f: cover_spec for f in ("top", "front", "back", "left")}
     parts = [
         # Base with the bedspread's valance hanging over its sides and foot.
         cuboid(
             lib,
             (body_l, width_m, base_h - 0.05),
             (xc, 0, 0.05 + (base_h - 0.05) / 2),
-            faces={f: cover for f in ("front", "back", "left")},
+            faces={f: cover_spec for f in ("front", "back", "left")},
             default=wood,
         ),
         cuboid(
@@ -226,7 +237,7 @@ def _bed(
             parts.append(
                 cuboid(lib, (0.05, 0.05, 0.05), (x, y, 0.025), default=wood, skip=("bottom",))
             )
-    aff = {"mattress_top_m": float(mattress_top_m)}
+    aff = {"mattress_top_m": float(mattress_top_m), "cover": cover}
     return Mesh.concat(parts), (length_m, width_m, headboard_height_m), aff
 
 

@@ -302,19 +302,25 @@ def _scene_desk(
 
 
 def _scene_bed(
-    lib: MaterialLibrary, seed: int, against: str = "left", distance_m: float = 3.0
+    lib: MaterialLibrary,
+    seed: int,
+    against: str = "left",
+    distance_m: float = 3.0,
+    **bed: Any,
 ) -> Scene:
     """Bed, headboard against the far wall, foot `distance_m` ahead of the start.
 
     against: which side wall the bed's long side touches, as seen from its foot: 'left',
     'right' or 'none' (centred, both sides free).
+    **bed: passed to the bed builder (furniture._bed): cover ('printed' / 'plain'),
+    mattress_top_m, ...
     """
     if against not in ("left", "right", "none"):
         raise ValueError(f"against={against!r}: expected 'left', 'right' or 'none'")
     L, W = 1.0 + distance_m + 2.0, 5.0
     room = _room_shell(lib, L, W)
     y = {"left": W / 2 - 0.45 - 0.02, "right": -(W / 2 - 0.45 - 0.02), "none": 0.0}[against]
-    bed = make_object(lib, "bed", 1, L - 1.0, y, 0.0)
+    bed = make_object(lib, "bed", 1, L - 1.0, y, 0.0, **bed)
     return Scene("bed", room, [bed], lib, Light((L / 2, 0.0, 2.5)), start_pose=(1.0, 0.0, 0.0))
 
 
@@ -364,8 +370,9 @@ def build_scene(name: str = "room", seed: int = 0, **params: Any) -> Scene:
         **params: scene parameters. room: door_width_m, door_open_deg, pedestal. door:
             opening_width_m (0.7..1.4), open_angle_deg (0..90), height_m, distance_m. desk:
             distance_m, pedestal, top_height_m. bed: against ('left'/'right'/'none'),
-            distance_m. flat_wall: distance_m. clutter: label, distance_m, yaw_deg, wall_gap_m,
-            people, mount, intrinsics (clutter.clutter_scene).
+            distance_m, cover ('printed'/'plain'), mattress_top_m. flat_wall: distance_m.
+            clutter: label, distance_m, yaw_deg, wall_gap_m, people, mount, intrinsics
+            (clutter.clutter_scene).
 
     Returns:
         The scene; its `metadata` records the parameters.

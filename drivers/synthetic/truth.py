@@ -158,3 +158,183 @@ class RenderResult:
     def object(self, label: str) -> GroundTruthObject | None:
         """The first ground-truth object with that label, or None."""
         return next((o for o in self.objects if o.label == label), None)
+
+
+# --------------------------------------------------------------------------------------------
+# Bed free width, by the "floor seen free" convention (issue 15)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BedSideTruth:
+    """The seen free floor beside each long side of a bed in one frame.
+
+    Attributes:
+        free_side: 'left' or 'right' (the side with more seen free floor, at least
+            min_free_m), 'none' (neither side has it and both end at an obstacle) or
+            'unknown' (neither has it and a side ends at floor not seen: look from closer).
+            Sides are named as seen from the foot looking toward the headboard.
+        free_space_m: seen free width beside `free_side`, metres (0 for 'none' / 'unknown').
+        left_m, right_m: seen free width beside each side, metres (the narrowest of the lines).
+        left_stop, right_stop: what ended the walk on that side: 'obstacle', 'unseen' (a cell
+            with no floor seen) or 'range' (max_m reached).
+        cell_m: ground grid cell, metres.
+    """
+
+    free_side: str
+    free_space_m: float
+    left_m: float
+    right_m: float
+    left_stop: str
+    right_stop: str
+    cell_m: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return dict(self.__dict__)
+
+
+def _world_points(result: RenderResult) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) of the noise-free hits and their flat pixel indices."""
+    intr = result.intrinsics
+    z = result.depth_clean_m.astype(np.float64)
+    w = z.shape[1]
+    flat = np.flatnonzero(np.isfinite(z))
+    v, u = np.divmod(flat, w)
+    zz = z.reshape(-1)[flat]
+    cam = np.stack([(u - intr.cx) / intr.fx * zz, (v - intr.cy) / intr.fy * zz, zz], axis=1)
+    T = np.asarray(result.world_from_camera, np.float64)
+    return cam @ T[:3, :3].T + T[:3, 3], flat
+
+
+def _floor_visible(result: RenderResult, floor_px: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N,) bool: the floor at world points (N, 2) is what the pixel they project to sees.
+
+    A floor cell narrower than the footprint of a pixel row far away may hold no pixel centre
+    although nothing hides it; its centre's own pixel tells whether it is seen (the pixel sees
+    the floor, at the cell centre's depth within 2 cm or 2 %).
+    """
+    intr = result.intrinsics
+    h, w = floor_px.shape
+    T = np.linalg.inv(np.asarray(result.world_from_camera, np.float64))
+    p = np.concatenate([xy, np.zeros((xy.shape[0], 1))], axis=1) @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    ok = z > 0.05
+    zs = np.where(ok, z, 1.0)
+    u = np.rint(intr.fx * p[:, 0] / zs + intr.cx).astype(np.int64)
+    v = np.rint(intr.fy * p[:, 1] / zs + intr.cy).astype(np.int64)
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v = np.where(ok, u, 0), np.where(ok, v, 0)
+    d = result.depth_clean_m[v, u]
+    with np.errstate(invalid="ignore"):
+        near = np.abs(d - z) <= np.maximum(0.02, 0.02 * z)
+    return ok & floor_px[v, u] & near
+
+
+def _walk_out(
+    off: np.ndarray,
+    j: np.ndarray,
+    is_floor: np.ndarray,
+    is_obst: np.ndarray,
+    centre_seen: np.ndarray,
+    cell_m: float,
+) -> tuple[float, str]:
+    """(free width m, stop) of one side: rows of cells outward, the first not free stops.
+
+    off: each point's distance outward from the side, metres (< 0: not on this side); j: its
+    column along the side; centre_seen: (rows outward, columns along) the floor at each
+    cell's centre is seen.
+    """
+    shape = centre_seen.shape
+    n_rows, n_cols = shape
+    k = np.floor(off / cell_m).astype(np.int64)
+    ok = (k >= 0) & (k < n_rows) & (j >= 0) & (j < n_cols) & (off >= 0)
+    cells = k * n_cols + j
+    seen = np.bincount(cells[ok & is_floor], minlength=n_rows * n_cols).reshape(shape) > 0
+    seen |= centre_seen
+    occ = np.bincount(cells[ok & is_obst], minlength=n_rows * n_cols).reshape(shape) > 0
+    bad = occ.any(axis=1) | ~seen.all(axis=1)
+    if not bad.any():
+        return round(n_rows * cell_m, 9), "range"
+    first = int(np.argmax(bad))
+    return round(first * cell_m, 9), "obstacle" if occ[first].any() else "unseen"
+
+
+def bed_free_width(
+    result: RenderResult,
+    bed: GroundTruthObject,
+    *,
+    cell_m: float = 0.05,
+    span: float = 0.8,
+    max_m: float = 2.0,
+    floor_band_m: float = 0.01,
+    obstacle_heights_m: tuple[float, float] = (0.05, 1.8),
+    min_free_m: float = 0.10,
+) -> BedSideTruth:
+    """Free width beside a bed's long sides: floor SEEN free, from the side out (issue 15).
+
+    The convention the structure detectors' estimator follows: the noise-free render's floor
+    pixels (the room's surface at height 0) and obstacle pixels (anything but the floor and
+    the bed itself between the obstacle heights) are laid on a ground grid aligned with the
+    bed, cells of `cell_m` outward from each long side and along the middle `span` of its
+    length; a cell's floor is also seen when the pixel its centre projects to sees it there
+    (far away a pixel row's footprint outgrows a cell). Walking outward, a row of cells is
+    free when floor was seen in every one of its cells and no obstacle occupies any; the walk
+    stops at the first row that is not (the narrowest line decides: the chair parks along the
+    whole side). Floor not seen is not free: a side whose floor beside the bed is hidden, or
+    out of the image, has no free width.
+
+    Args:
+        result: a render (its `depth_clean_m`, `instance_ids`, intrinsics and pose are used;
+            the noisy depth is not).
+        bed: the bed's ground truth in that render.
+        cell_m: grid cell side, metres.
+        span: share of the bed's length the lines span, centred.
+        max_m: farthest free width measured, metres (a walk that reaches it stops there).
+        floor_band_m: |height| of a floor point, metres.
+        obstacle_heights_m: heights between which a point is an obstacle, metres.
+        min_free_m: least free width for a side to be free, metres.
+
+    Returns:
+        The free side and widths.
+
+    Raises:
+        ValueError: a non-positive cell, a span outside (0, 1] or a bad bed box.
+    """
+    if cell_m <= 0 or not 0 < span <= 1 or max_m <= 0:
+        raise ValueError(f"cell_m={cell_m}, span={span}, max_m={max_m}: expected > 0, (0, 1], > 0")
+    T = np.asarray(result.world_from_camera, np.float64)
+    # Corners 0, 1, 3: the foot's right end, the head's right end, the foot's left end.
+    cw = np.asarray(bed.corners_cam, np.float64)[:4] @ T[:3, :3].T + T[:3, 3]
+    e_len, e_left = cw[1, :2] - cw[0, :2], cw[3, :2] - cw[0, :2]
+    length, width = float(np.linalg.norm(e_len)), float(np.linalg.norm(e_left))
+    if length <= 0 or width <= 0:
+        raise ValueError(f"bed box {length} x {width} m: expected a positive footprint")
+    e_len, e_left = e_len / length, e_left / width
+    centre = cw[:, :2].mean(axis=0)
+    pts, flat = _world_points(result)
+    inst, height = result.instance_ids.reshape(-1)[flat], pts[:, 2]
+    is_floor = (inst == 0) & (np.abs(height) < floor_band_m)
+    floor_px = np.zeros(result.depth_clean_m.size, bool)
+    floor_px[flat[is_floor]] = True
+    floor_px = floor_px.reshape(result.depth_clean_m.shape)
+    lo, hi = obstacle_heights_m
+    is_obst = (inst != bed.instance_id) & (height > lo) & (height < hi)
+    u, v = (pts[:, :2] - centre) @ e_len, (pts[:, :2] - centre) @ e_left
+    n_rows = math.ceil(max_m / cell_m - 1e-9)
+    n_cols = max(1, math.ceil(span * length / cell_m - 1e-9))
+    j = np.floor((u + span * length / 2) / cell_m).astype(np.int64)
+    cu = (np.arange(n_cols) + 0.5) * cell_m - span * length / 2
+    co = (np.arange(n_rows) + 0.5) * cell_m + width / 2
+    walk = {}
+    for name, sign in (("left", 1.0), ("right", -1.0)):
+        xy = centre + cu[None, :, None] * e_len + sign * co[:, None, None] * e_left
+        seen = _floor_visible(result, floor_px, xy.reshape(-1, 2)).reshape(n_rows, n_cols)
+        walk[name] = _walk_out(sign * v - width / 2, j, is_floor, is_obst, seen, cell_m)
+    (left_m, left_stop), (right_m, right_stop) = walk["left"], walk["right"]
+    side = "left" if left_m >= right_m else "right"
+    space = max(left_m, right_m)
+    if space < min_free_m:
+        side = "unknown" if "unseen" in (left_stop, right_stop) else "none"
+        space = 0.0
+    return BedSideTruth(side, float(space), left_m, right_m, left_stop, right_stop, cell_m)
