@@ -272,26 +272,30 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     setup_logging(args.log_level)
+    topics = [args.detections_topic, args.base_topic, args.color_topic, args.depth_topic]
+    try:
+        # Names are checked before Zenoh opens: a typo is a usage error, not a half-started node.
+        for topic in filter(None, topics):
+            topic_key(topic, args.namespace)
+    except ValueError as exc:
+        print(f"perception ros-bridge: error: {exc}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     install_stop_handlers(stop)
     session = open_session(args)
     try:
-        try:
-            bridge = Ros2Bridge(
-                session,
-                robot=args.robot,
-                namespace=args.namespace,
-                detections_topic=args.detections_topic,
-                base_topic=args.base_topic,
-                frames=args.frames,
-                color_topic=args.color_topic,
-                depth_topic=args.depth_topic,
-                frame_id=args.frame_id,
-                future_tolerance_s=args.future_tolerance_s,
-            )
-        except ValueError as exc:
-            print(f"perception ros-bridge: error: {exc}", file=sys.stderr)
-            return 2
+        bridge = Ros2Bridge(
+            session,
+            robot=args.robot,
+            namespace=args.namespace,
+            detections_topic=args.detections_topic,
+            base_topic=args.base_topic,
+            frames=args.frames,
+            color_topic=args.color_topic,
+            depth_topic=args.depth_topic,
+            frame_id=args.frame_id,
+            future_tolerance_s=args.future_tolerance_s,
+        )
         t0 = time.monotonic()
         bridge.start()
         with contextlib.suppress(KeyboardInterrupt):
