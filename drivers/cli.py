@@ -13,7 +13,7 @@ from .errors import DriverError
 
 log = logging.getLogger(__name__)
 
-DRIVERS: tuple[str, ...] = ("synthetic", "replay", "openni2")
+DRIVERS: tuple[str, ...] = ("synthetic", "replay", "openni2", "ros2")
 
 
 def _common() -> argparse.ArgumentParser:
@@ -252,10 +252,75 @@ def _run_synthetic(args: argparse.Namespace) -> int:
     return int(publish_source(source, args))
 
 
+def _add_ros2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "ros2",
+        parents=[_common(), _publish_opts()],
+        help="a ROS 2 camera driver's topics through zenoh-bridge-ros2dds",
+        description="Publish RgbdFrames made from a ROS 2 RGB-D driver's colour Image (rgb8/bgr8), "
+        "registered depth Image (16UC1 mm or 32FC1 m) and CameraInfo, received as CDR on the "
+        "Zenoh keys zenoh-bridge-ros2dds maps the topics to; colour and depth paired by stamp.",
+    )
+    p.add_argument("--color", required=True, metavar="TOPIC", help="colour sensor_msgs/Image")
+    p.add_argument(
+        "--depth", required=True, metavar="TOPIC", help="depth Image registered to the colour"
+    )
+    p.add_argument("--info", required=True, metavar="TOPIC", help="the colour CameraInfo")
+    p.add_argument(
+        "--namespace", default="/", help="the namespace set on zenoh-bridge-ros2dds (default /)"
+    )
+    p.add_argument(
+        "--max-dt-ms",
+        type=float,
+        default=None,
+        help="pairing window, ms (default: half the measured colour frame period)",
+    )
+    p.add_argument(
+        "--read-timeout",
+        type=float,
+        default=5.0,
+        help="log what is missing after this many seconds without a frame (default 5)",
+    )
+    p.add_argument("--mount", default=None, help="camera mount JSON (required, or --no-mount)")
+    p.add_argument(
+        "--no-mount", action="store_true", help="publish frames without a mount (no obstacles)"
+    )
+    p.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    p.set_defaults(run=_run_ros2)
+
+
+def _run_ros2(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from wheelchair_perception.schemas.frames import CameraMount
+
+    from .ros2 import capture
+
+    mount = None
+    if args.mount:
+        try:
+            mount = CameraMount(**json.loads(Path(args.mount).read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            why = " ".join(str(exc).split())
+            print(f"perception capture ros2: error: --mount {args.mount}: {why}", file=sys.stderr)
+            return 2
+    elif not args.no_mount:
+        # A live camera, like openni2: without its mount the controller has no depth obstacles.
+        print(
+            "perception capture ros2: error: --mount FILE is required (the camera's height and "
+            "tilt on the chair), or --no-mount to publish frames without it",
+            file=sys.stderr,
+        )
+        return 2
+    return capture(args, mount)
+
+
 _ADDERS: dict[str, Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = {
     "synthetic": _add_synthetic,
     "replay": _add_replay,
     "openni2": _add_openni2,
+    "ros2": _add_ros2,
 }
 
 
