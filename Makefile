@@ -9,8 +9,12 @@ STAMP := $(VENV)/.installed
 DEB_PACKAGES := libusb-1.0-0 libgl1 libgomp1 libopenni2-0 libopenni2-dev chromium iproute2 systemd \
   openssl
 SYSDEPS := $(VENV)/.sysdeps
+# Hash-pinned locks (make lock): the chair's runtime (deploy/install.sh) and everything
+# `make test` / `make demo` need (runtime + bench extra + dev tools).
+LOCK := requirements.lock
+DEV_LOCK := requirements-dev.lock
 
-.PHONY: typing-tree demo test test-all test-loaded lint bench format schemas clean
+.PHONY: typing-tree lock demo test test-all test-loaded lint bench format schemas clean
 
 $(SYSDEPS):
 	@missing=""; for p in $(DEB_PACKAGES); do \
@@ -22,11 +26,31 @@ $(SYSDEPS):
 	fi
 	@mkdir -p $(VENV) && touch $@
 
-$(STAMP): pyproject.toml | $(SYSDEPS)
+# The venv installs the hash-checked lock (the runtime, the bench extra and the dev tools), then
+# the project itself editable without resolving anything; `pip check` fails on a lock that no
+# longer satisfies pyproject.toml (run `make lock`).
+$(STAMP): pyproject.toml $(DEV_LOCK) | $(SYSDEPS)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q --require-hashes -r $(DEV_LOCK)
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	$(BIN)/python -m pip check
 	@touch $@
+
+# Refresh the locks from pyproject.toml with uv (`uv pip compile`): universal (every OS and
+# architecture, Python >= $(LOCK_PYTHON)), a hash for every artefact. Pins already in a lock are
+# kept unless pyproject.toml rules them out; `make lock UPGRADE=1` moves everything to the newest
+# allowed, `make lock UPGRADE=numpy` one package. The runtime lock is constrained by the dev lock
+# (the chair runs the versions the tests ran) and also pins the build backend ([build-system]
+# requires), which deploy/install.sh builds the package with.
+LOCK_PYTHON := 3.11
+UPGRADE ?=
+LOCK_FLAGS := --universal --python-version $(LOCK_PYTHON) --generate-hashes \
+  --custom-compile-command 'make lock' --quiet \
+  $(if $(filter 1,$(UPGRADE)),--upgrade,$(if $(UPGRADE),--upgrade-package $(UPGRADE)))
+lock: $(STAMP)
+	$(BIN)/uv pip compile $(LOCK_FLAGS) pyproject.toml --extra dev -o $(DEV_LOCK)
+	$(BIN)/python -c 'import tomllib; print("\n".join(tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"]))' \
+	  | $(BIN)/uv pip compile $(LOCK_FLAGS) pyproject.toml - -c $(DEV_LOCK) -o $(LOCK)
 
 demo: $(STAMP)
 	$(BIN)/perception demo

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Install the wheelchair stack on the wheelchair laptop, idempotently: system users, the source
-# in /opt/wheelchair/src, a venv in /opt/wheelchair/venv, /etc/wheelchair (environment file,
-# configs, TLS certificates and per-node Zenoh configs), the systemd units, enabled.
+# in /opt/wheelchair/src, a venv in /opt/wheelchair/venv (requirements.lock, hash-checked: no
+# bench extra), /etc/wheelchair (environment file, configs, TLS certificates and per-node Zenoh
+# configs), the systemd units, enabled.
 #
 #   sudo deploy/install.sh [--dry-run] [--router-san HOSTS] [--no-enable] [--start]
 #
@@ -98,8 +99,9 @@ fi
 for cmd in "$PYTHON" openssl install tar; do
   command -v "$cmd" >/dev/null || { echo "install.sh: $cmd is required" >&2; exit 1; }
 done
-"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 10))' \
-  || { echo "install.sh: $PYTHON must be Python 3.10 or newer" >&2; exit 1; }
+# requirements.lock is resolved for Python 3.11 and newer (make lock's LOCK_PYTHON).
+"$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' \
+  || { echo "install.sh: $PYTHON must be Python 3.11 or newer (requirements.lock)" >&2; exit 1; }
 say "source $SRC_DIR → $PREFIX${ROOT:+ (root $ROOT)}"
 [ "$DRY_RUN" = 1 ] && say "dry run: nothing is changed"
 
@@ -138,8 +140,11 @@ else
   else
     say "venv $VENV exists, updating it"
   fi
-  # A regular (not editable) install: the services run the installed copy.
-  run "$VENV/bin/python" -m pip install --quiet "$SRC"
+  # The hash-checked lock (the runtime without the bench extra, and the build backend), then the
+  # package itself, resolving nothing: the chair runs the versions the tests ran. A regular (not
+  # editable) install: the services run the installed copy.
+  run "$VENV/bin/python" -m pip install --quiet --require-hashes -r "$SRC/requirements.lock"
+  run "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation "$SRC"
 fi
 
 # --- configuration -----------------------------------------------------------------------------

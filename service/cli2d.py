@@ -241,6 +241,16 @@ def confusion_percent(counts: np.ndarray) -> np.ndarray:
     return np.asarray(100.0 * counts / np.maximum(rows, 1))
 
 
+def _have_matplotlib() -> bool:
+    """Whether the plots can be drawn: matplotlib is the bench extra, not in the chair's install."""
+    try:
+        import matplotlib  # noqa: F401
+    except ModuleNotFoundError:
+        logger.warning("event=plots_skipped reason=matplotlib_not_installed extra=bench")
+        return False
+    return True
+
+
 def plot_confusion(
     percent: np.ndarray, rows: Sequence[str], cols: Sequence[str], title: str, path: Path
 ) -> None:
@@ -424,6 +434,12 @@ def evaluate_main(argv: list[str] | None = None) -> int:
         if args.out is not None:
             args.out.mkdir(parents=True, exist_ok=True)
             (args.out / "evaluation.json").write_text(json.dumps(res, indent=2) + "\n")
+            if not _have_matplotlib():
+                print(
+                    f"wrote {args.out / 'evaluation.json'} (no confusion PNGs: matplotlib is not "
+                    "installed; pip install 'wheelchair-perception[bench]')"
+                )
+                return 0
             plot_confusion(
                 np.asarray(res["confusion_percent"]),
                 res["rows"],

@@ -12,6 +12,7 @@ COMMANDS: dict[str, str] = {
     "capture": "publish RgbdFrames: openni2 | replay PATH | synthetic",
     "serve": "the perception daemon",
     "train": "train a 2D model from DATASET/<label>/*",
+    "enroll": "teach the 2D model a new object from a camera pass around it",
     "detect": "2D detection on one image",
     "evaluate": "confusion matrix, error rate",
     "locate": "2D + 3D on one color/depth pair",
@@ -50,10 +51,22 @@ def _known_status(exc: BaseException) -> int | None:
 
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
-    lines = ["usage: perception <command> [options]", "", "commands:"]
+    lines = ["usage: perception <command> [options]", "       perception --version"]
+    lines += ["", "commands:"]
     lines += [f"  {n:<{width}}  {h}" for n, h in COMMANDS.items()]
     lines += ["", "`perception <command> --help` for a command's options."]
     return "\n".join(lines)
+
+
+def version() -> str:
+    """The installed distribution's version (package metadata), the one pip and the lock see."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("wheelchair-perception")
+    except PackageNotFoundError:  # a source tree on sys.path that was never installed
+        return "unknown (not installed)"
 
 
 def resolve(name: str) -> Callable[[list[str]], int]:
@@ -74,6 +87,12 @@ def resolve(name: str) -> Callable[[list[str]], int]:
         from .service.cli2d import train_main as run_train
 
         return run_train
+    if name == "enroll":
+        from .drivers.replay import ReplaySource
+        from .service.enroll.cli import main as run_enroll
+
+        # The service may not import the drivers: the recording reader is handed in here.
+        return lambda argv: run_enroll(argv, open_recording=ReplaySource)
     if name == "detect":
         from .service.cli2d import detect_main as run_detect
 
@@ -139,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if args else 2
+    if args[0] in ("-V", "--version"):
+        print(f"perception {version()}")
+        return 0
     name, rest = args[0], args[1:]
     if name not in COMMANDS:
         print(f"perception: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)

@@ -11,6 +11,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from ..errors import DriverError
+
 TEXTURE_SIZE_PX = 512
 """Side of every material's level-0 texture (square; photos are cropped to the face aspect)."""
 
@@ -84,8 +86,17 @@ def load_photo(image_name: str) -> np.ndarray:
 
     Returns:
         (H, W, 3) uint8 BGR array.
+
+    Raises:
+        DriverError: scikit-image (the bench extra) is not installed.
     """
-    import skimage.data
+    try:
+        import skimage.data
+    except ModuleNotFoundError as exc:  # not in the chair's install: the bench extra
+        raise DriverError(
+            "the synthetic driver's photo textures need scikit-image, which this install lacks: "
+            "pip install 'wheelchair-perception[bench]'"
+        ) from exc
 
     raw = getattr(skimage.data, image_name)()
     img = np.asarray(raw[0] if isinstance(raw, tuple) else raw)  # stereo pairs: left image

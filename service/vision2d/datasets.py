@@ -229,8 +229,13 @@ def skimage_photo(name: str) -> np.ndarray:
     Raises:
         DatasetError: the photo is not bundled with this scikit-image (it would need a download).
     """
-    from skimage import data
-
+    try:
+        from skimage import data
+    except ModuleNotFoundError as exc:  # not in the chair's install: the bench extra
+        raise DatasetError(
+            "skimage photos need scikit-image, which this install lacks: "
+            "pip install 'wheelchair-perception[bench]'"
+        ) from exc
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
