@@ -22,7 +22,8 @@ The format, as far as this module uses it (all integers little-endian):
   stream's first recorded frame, so depth and color pair by equal recorded time (as OpenNI2's
   own player would deliver them); the offset between the streams' first frames is not kept.
 - Codecs: ``NONE`` (raw pixels), ``16zP``/``16z`` and ``16zT`` (delta coding of 16-bit depth, the
-  latter over a table of the distinct values that precedes the stream), ``JPEG`` (color).
+  latter over a table of the distinct values that precedes the stream; decoded with numpy in
+  ``oni16z.py``, a few ms a 640×480 frame), ``JPEG`` (color).
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ import cv2
 import numpy as np
 from wheelchair_perception.schemas.images import ImageHeaderError, check_image_pixels
 
-from .errors import DriverError
+from .oni16z import OniError, decode_16z
+
+__all__ = ["CODECS", "OniError", "OniFile", "OniFrameRef", "OniStream", "decode_16z", "pair_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -85,10 +88,6 @@ PIXEL_RGB888, PIXEL_YUV422, PIXEL_GRAY8, PIXEL_GRAY16, PIXEL_JPEG, PIXEL_YUYV = 
 # OpenNI 1 pixel formats (``xnPixelFormat``), for recordings that lack ``oniPixelFormat``.
 XN_TO_ONI_PIXEL = {1: PIXEL_RGB888, 2: PIXEL_YUV422, 3: PIXEL_GRAY8, 4: PIXEL_GRAY16, 5: PIXEL_JPEG}
 CODECS = ("NONE", "16zP", "16z", "16zT", "JPEG")
-
-
-class OniError(DriverError):
-    """An ``.oni`` file that cannot be played: truncated, corrupt or of an unsupported kind."""
 
 
 @dataclass(frozen=True)
@@ -160,94 +159,6 @@ def _string(buf: bytes, pos: int, where: str) -> tuple[str, int]:
     if n == 0 or end > len(buf):
         raise OniError(f"{where}: bad string length {n}")
     return buf[pos + 4 : end].rstrip(b"\x00").decode("latin-1"), end
-
-
-def _read_16z_table(data: bytes, where: str) -> tuple[np.ndarray, int]:
-    """The u16 table in front of a 16zT stream, and where the stream starts."""
-    if len(data) < 2:
-        raise OniError(f"{where}: 16zT frame shorter than its table header")
-    (n_table,) = struct.unpack_from("<H", data, 0)
-    pos = 2 + 2 * n_table
-    if pos + 2 > len(data):
-        raise OniError(f"{where}: 16zT table of {n_table} entries runs past the frame")
-    return np.frombuffer(data, "<u2", n_table, 2), pos
-
-
-def decode_16z(data: bytes, n_pixels: int, *, with_table: bool, where: str = "") -> np.ndarray:
-    """Decode one 16z / 16zT compressed depth frame.
-
-    The stream starts with a full 16-bit value; each following byte holds either two 4-bit
-    differences (nibble ``d`` means ``value += 6 - d``; a low nibble 0xD is padding, 0xF means
-    "a long code follows"), a run (0xE0 + n: the last value 2n more times), or 0xFF followed
-    by a long code: one byte ``c`` with its top bit set (``value += 192 - c``) or two bytes
-    holding a new 15-bit value, big-endian. With a table (16zT) the values are indices into a
-    table of u16 that precedes the stream (its length first).
-
-    Args:
-        data: the payload of one NewData record.
-        n_pixels: width * height.
-        with_table: 16zT (True) or plain 16z (False).
-        where: context for error messages.
-
-    Returns:
-        (n_pixels,) uint16.
-    """
-    table, pos = _read_16z_table(data, where) if with_table else (None, 0)
-    if pos + 2 > len(data):
-        raise OniError(f"{where}: 16z frame has no first value")
-    out = [0] * n_pixels
-    (v,) = struct.unpack_from("<H", data, pos)
-    out[0] = v
-    k = 1
-    pos += 2
-    end = len(data)
-    try:
-        while pos < end:
-            b = data[pos]
-            pos += 1
-            if b < 0xE0:
-                v = (v + 6 - (b >> 4)) & 0xFFFF
-                out[k] = v
-                k += 1
-                lo = b & 0x0F
-                if lo == 0x0D:
-                    continue
-                if lo != 0x0F:
-                    v = (v + 6 - lo) & 0xFFFF
-                    out[k] = v
-                    k += 1
-                    continue
-            elif b != 0xFF:
-                n = 2 * (b - 0xE0)
-                out[k : k + n] = [v] * n
-                k += n
-                if k > n_pixels:
-                    raise IndexError
-                continue
-            # A long code (after 0xFF, or after a high nibble whose low nibble was 0xF).
-            c = data[pos]
-            pos += 1
-            if c & 0x80:
-                v = (v + 192 - c) & 0xFFFF
-            else:
-                v = (c << 8) | data[pos]
-                pos += 1
-            out[k] = v
-            k += 1
-    except IndexError:
-        raise OniError(
-            f"{where}: 16z stream decodes to more than {n_pixels} pixels or ends inside a code"
-        ) from None
-    if k != n_pixels:
-        raise OniError(f"{where}: 16z stream decodes to {k} pixels, expected {n_pixels}")
-    values = np.asarray(out, dtype=np.uint16)
-    if table is None:
-        return values
-    if int(values.max()) >= len(table):
-        raise OniError(
-            f"{where}: 16zT index {int(values.max())} outside its {len(table)}-entry table"
-        )
-    return table[values].astype(np.uint16)
 
 
 class OniFile:

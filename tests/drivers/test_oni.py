@@ -344,3 +344,25 @@ def test_a_jpeg_frame_claiming_a_huge_size_is_refused_before_decoding(
         monkeypatch.setattr(oni.cv2, "imdecode", no_decode)
         with pytest.raises(oni.OniError, match="20000x20000"):
             f.read_color(stream, ref)
+
+
+def test_recorded_depth_decodes_as_the_former_decoder_and_reencodes_identically(
+    lossless: tuple[Path, dict[str, Any]], lossy: tuple[Path, dict[str, Any]]
+) -> None:
+    """Every recorded 16zT frame: the vectorized decoder equals the former loop bit for bit,
+    and the test encoder (oni16z_reference.encode_16z) reproduces the recorder's own bytes, so
+    the frames it encodes for test_oni16z.py are what OpenNI2 would write."""
+    from wheelchair_perception.drivers.oni16z import decode_16z
+
+    from tests.drivers.oni16z_reference import decode_16z_loop, encode_16z
+
+    for path in (lossless[0], lossy[0]):
+        with OniFile(path) as f:
+            stream = f.stream("depth")
+            assert stream is not None and stream.codec == "16zT"
+            n = stream.width * stream.height
+            for ref in stream.frames:
+                data = f._payload(ref)
+                old = decode_16z_loop(data, n, with_table=True)
+                np.testing.assert_array_equal(decode_16z(data, n, with_table=True), old)
+                assert encode_16z(old, with_table=True) == data
