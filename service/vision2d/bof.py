@@ -286,6 +286,61 @@ class BagOfFeatures:
         )
         return self
 
+    def word_counts(self, features: Features | np.ndarray) -> np.ndarray:
+        """Word-count histogram of one image on the fitted vocabulary (not encoded).
+
+        Returns:
+            (K,) float64 counts.
+        """
+        return np.bincount(self.words(features), minlength=self.vocabulary_.shape[0]).astype(
+            np.float64
+        )
+
+    def refit(self, counts: np.ndarray, labels: Sequence[str]) -> BagOfFeatures:
+        """Refit the SVMs and their calibration on word counts, keeping the vocabulary.
+
+        What adding a class to a trained model needs: the images of every class quantized on
+        the existing words (no k-means), then every one-vs-all SVM and its Platt sigmoid
+        fitted again, since each class's negatives now include the new class.
+
+        Args:
+            counts: (M, K) word counts, one row per image.
+            labels: (M,) class of each row.
+
+        Returns:
+            self.
+
+        Raises:
+            DatasetError: no rows, or rows and labels that disagree with each other or with
+                the vocabulary.
+        """
+        self._check_fitted()
+        t0 = time.perf_counter()
+        counts = np.asarray(counts, np.float64)
+        labels = [str(x) for x in labels]
+        k = self.vocabulary_.shape[0]
+        if counts.ndim != 2 or counts.shape[0] == 0 or counts.shape[1] != k:
+            raise DatasetError(
+                f"word counts of shape {counts.shape}: expected (images, {k}) for this vocabulary"
+            )
+        if counts.shape[0] != len(labels):
+            raise DatasetError(f"{counts.shape[0]} histograms but {len(labels)} labels")
+        self.classes_ = np.array(sorted(set(labels)), dtype=str)
+        y = np.searchsorted(self.classes_, np.array(labels, dtype=str))
+        X = self._encode(counts)
+        self._fit_svms(X, y)
+        self.n_features_in_ = int(X.shape[1])
+        self.training_accuracy_ = float(np.mean(self._predict_index(X) == y))
+        logger.info(
+            "event=bof_refit images=%d classes=%d words=%d train_acc=%.3f s=%.2f",
+            counts.shape[0],
+            len(self.classes_),
+            k,
+            self.training_accuracy_,
+            time.perf_counter() - t0,
+        )
+        return self
+
     def _fit_vocabulary(self, descs: list[np.ndarray], n_total: int) -> int:
         """k-means words from (a sample of) all descriptors; returns the number of words."""
         rng = np.random.default_rng(self.random_state)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -12,6 +13,7 @@ import numpy as np
 
 from .augment import synthesize_views
 from .bof import BagOfFeatures
+from .classindex import index_views
 from .detector import Detection2D, MultiViewDetector, View
 from .errors import DatasetError
 from .features import FeatureConfig, Features, extract_features
@@ -52,6 +54,9 @@ class TrainingImage:
         bof: use it to train the recognizer (BoF).
         view: use it as a detector view (only keypoints inside the corners are indexed).
         name: for logs.
+        mask: (H, W) bool, True on the object (None: every pixel); keypoints outside it are
+            dropped from the image itself (not from its synthetic views, whose background is
+            the image's own).
     """
 
     image: np.ndarray
@@ -60,6 +65,7 @@ class TrainingImage:
     bof: bool = True
     view: bool = True
     name: str = ""
+    mask: np.ndarray | None = None
 
 
 @dataclass
@@ -227,6 +233,18 @@ def _check_training_set(
         raise DatasetError("every class needs at least one recognition (BoF) training image")
 
 
+def _masked(feats: Features, mask: np.ndarray | None) -> Features:
+    """The features whose keypoint lies on the mask (all of them without a mask)."""
+    if mask is None or len(feats) == 0:
+        return feats
+    m = np.asarray(mask, bool)
+    if m.shape != (feats.image_size[1], feats.image_size[0]):
+        raise DatasetError(f"mask of shape {m.shape} does not match its image {feats.image_size}")
+    u = np.clip(np.round(feats.xy[:, 0]).astype(np.int64), 0, m.shape[1] - 1)
+    v = np.clip(np.round(feats.xy[:, 1]).astype(np.int64), 0, m.shape[0] - 1)
+    return feats.select(np.flatnonzero(m[v, u]))
+
+
 def _extract_all(
     images: Sequence[TrainingImage],
     cfg: FeatureConfig,
@@ -245,6 +263,8 @@ def _extract_all(
         per_class[item.label] = per_class.get(item.label, 0) + 1
         for img, c, name, to_source in _variants(item, augment and item.view, opts):
             feats = extract_features(img, cfg)
+            if to_source is None:
+                feats = _masked(feats, item.mask)
             n_features += len(feats)
             if progress is not None:
                 progress(1)
@@ -328,6 +348,105 @@ def train_recognizer(
         len(images),
         n_features,
         summary.vocabulary_words,
+        summary.training_accuracy,
+        summary.seconds,
+    )
+    return model, summary
+
+
+def _stored_view_counts(base: Recognizer, skip: str) -> tuple[list[np.ndarray], list[str]]:
+    """Word counts of every stored detector view of the base's classes (but ``skip``).
+
+    A model keeps no training histograms, but its detector keeps every view's descriptors
+    (those inside the object's corners; for whole-image views, all of them): quantized on the
+    vocabulary they give back the BoF's training set, so the SVMs can be refitted without the
+    original images.
+    """
+    counts: list[np.ndarray] = []
+    labels: list[str] = []
+    for label in base.classes:
+        if label == skip:
+            continue
+        for desc in base.detector._indexes[label].descriptors:
+            counts.append(base.bof.word_counts(desc))
+            labels.append(label)
+    return counts, labels
+
+
+def add_class(
+    base: Recognizer,
+    images: Sequence[TrainingImage],
+    *,
+    augment: bool = False,
+    augment_options: Mapping[str, Any] | None = None,
+    progress: Callable[[int], object] | None = None,
+    metadata: dict[str, Any] | None = None,
+) -> tuple[Recognizer, TrainingSummary]:
+    """A new model: ``base`` plus one class, without re-clustering the vocabulary.
+
+    The new class's images are quantized on the base's words; every one-vs-all SVM and its
+    calibration are refitted on them and on the base's stored views (see
+    :func:`_stored_view_counts`); the new class's FLANN index is built alone and the other
+    classes' indexes are shared with ``base``, which is left unchanged. A label the base
+    already has is replaced (re-enrolment).
+
+    Args:
+        base: the trained model.
+        images: the new class's images, all with one label.
+        augment: synthesise the 15° multi-view set of every view image (as in training).
+        augment_options: keyword arguments for ``synthesize_views``.
+        progress: called with 1 after each feature extraction.
+        metadata: merged into the base's metadata.
+
+    Returns:
+        (the new Recognizer, a TrainingSummary of the new class and the whole model).
+
+    Raises:
+        DatasetError: no images, several labels, or too few features for a view index.
+    """
+    t0 = time.perf_counter()
+    labels = sorted({im.label for im in images})
+    if len(labels) != 1:
+        raise DatasetError(f"add_class takes the images of one class, got labels {labels}")
+    label = labels[0]
+    cfg = base.feature_config
+    bof_feats, bof_labels, views, per_class, n_features = _extract_all(
+        images, cfg, augment, dict(augment_options or {}), progress
+    )
+    _check_training_set([label], per_class, views, bof_labels)
+    det = base.detector
+    index = index_views(
+        label, views[label], pool_views=det.pool_views, min_inliers=det.min_inliers,
+        trees=det.trees,
+    )  # fmt: skip
+    counts, count_labels = _stored_view_counts(base, label)
+    counts += [base.bof.word_counts(f) for f in bof_feats]
+    count_labels += bof_labels
+    bof = BagOfFeatures.from_state(base.bof.get_params(), base.bof.state_arrays())
+    bof.refit(np.stack(counts), count_labels)
+    new_det = copy.copy(det)
+    new_det._indexes = {**det._indexes, label: index}
+    new_det.views_ = {**getattr(det, "views_", {}), label: views[label]}
+    new_det.classes_ = np.array(sorted(new_det._indexes), dtype=str)
+    meta = {**base.metadata, **(metadata or {})}
+    model = Recognizer(
+        cfg, bof, new_det, gate=base.gate, max_classes=base.max_classes, metadata=meta
+    )
+    summary = TrainingSummary(
+        classes=model.classes,
+        images_per_class=per_class,
+        views_per_class={label: len(views[label])},
+        features_total=n_features,
+        vocabulary_words=int(bof.vocabulary_.shape[0]),
+        training_accuracy=float(bof.training_accuracy_),
+        seconds=time.perf_counter() - t0,
+    )
+    logger.info(
+        "event=class_added label=%s classes=%d images=%d features=%d train_acc=%.3f s=%.1f",
+        label,
+        len(model.classes),
+        len(images),
+        n_features,
         summary.training_accuracy,
         summary.seconds,
     )

@@ -1,0 +1,247 @@
+"""Enrolment: frames in, a model with one more class out (the orchestration of both modules)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.frames import RgbdFrame
+
+from ..vision2d.bof import BagOfFeatures
+from ..vision2d.errors import DatasetError
+from ..vision2d.features import FeatureConfig
+from ..vision2d.model import Recognizer, TrainingImage, add_class, train_recognizer
+from ..vision3d.extraction_config import ExtractionConfig
+from ..vision3d.locate import prepare_frame
+from .errors import EnrollError
+from .follow import FollowConfig, FollowResult, follow
+from .target import check_depth, find_target
+
+logger = logging.getLogger(__name__)
+
+#: Labels the geometric detectors (service/structures) find without an appearance model.
+GEOMETRIC_LABELS = ("door", "desk", "bed")
+#: Below this yaw spread the object is recognized only near the views seen, degrees.
+MIN_SPREAD_DEG = 30.0
+#: Below this many keypoints per view on average the object has too little texture.
+MIN_FEATURES_PER_VIEW = 150
+
+Progress = Callable[[str, str], object]
+
+
+class EnrollConfig(BaseModel):
+    """Everything enrolment is tuned by."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    follow: FollowConfig = Field(default_factory=FollowConfig)
+    extraction: ExtractionConfig = Field(default_factory=ExtractionConfig)
+    augment: bool = Field(default=False, description="Add the 15° synthetic views of each crop.")
+    vocab_size: int = Field(default=1000, ge=2, description="Words of a model made from scratch.")
+    features: FeatureConfig = Field(
+        default_factory=FeatureConfig, description="Features of a model made from scratch."
+    )
+
+
+@dataclass
+class EnrollSummary:
+    """What enrolment did, for the command's summary and the model's metadata."""
+
+    label: str
+    found_by: str
+    frames: int
+    tracked_frames: int
+    views: int
+    yaw_deg: tuple[float, float]
+    pitch_deg: tuple[float, float]
+    features_per_view: float
+    classes: list[str]
+    seconds: float
+    lost_at: int | None = None
+    skipped: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    geometric: bool = False
+
+    @property
+    def yaw_spread_deg(self) -> float:
+        """Largest minus smallest yaw of the kept views, degrees."""
+        return self.yaw_deg[1] - self.yaw_deg[0]
+
+    @property
+    def pitch_spread_deg(self) -> float:
+        """Largest minus smallest pitch of the kept views, degrees."""
+        return self.pitch_deg[1] - self.pitch_deg[0]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {
+            "label": self.label,
+            "found_by": self.found_by,
+            "frames": self.frames,
+            "tracked_frames": self.tracked_frames,
+            "views": self.views,
+            "yaw_deg": [round(v, 1) for v in self.yaw_deg],
+            "pitch_deg": [round(v, 1) for v in self.pitch_deg],
+            "features_per_view": round(self.features_per_view, 1),
+            "classes": self.classes,
+            "seconds": round(self.seconds, 2),
+            "lost_at": self.lost_at,
+            "skipped": dict(self.skipped),
+            "warnings": list(self.warnings),
+            "geometric": self.geometric,
+        }
+
+
+def _warnings(label: str, res: FollowResult, per_view: float) -> list[str]:
+    out = []
+    yaws = [v.yaw_deg for v in res.views]
+    spread = max(yaws) - min(yaws)
+    if spread < MIN_SPREAD_DEG:
+        out.append(
+            f"the views span {spread:.0f}° of yaw ({len(res.views)} kept): '{label}' will be "
+            f"recognized only from near where it was seen; move around it (±45°) and enrol again"
+        )
+    if per_view < MIN_FEATURES_PER_VIEW:
+        out.append(
+            f"little texture: {per_view:.0f} keypoints per view on average (fewer than "
+            f"{MIN_FEATURES_PER_VIEW}); recognition from other angles will be weak"
+        )
+    if label in GEOMETRIC_LABELS:
+        out.append(
+            f"'{label}' is also found by the geometric detectors (service/structures), "
+            f"which need no appearance model"
+        )
+    elif out:
+        out.append(f"'{label}' is not a class the geometric detectors cover (door/desk/bed)")
+    return out
+
+
+def _train(
+    label: str, res: FollowResult, base: Recognizer | None, cfg: EnrollConfig, source: str
+) -> tuple[Recognizer, int]:
+    """The model with the new class (added to ``base``, or from scratch), and its features."""
+    items = [
+        TrainingImage(v.image, label, v.corners_px, mask=v.mask, name=f"frame{v.frame:05d}")
+        for v in res.views
+    ]
+    yaws = [v.yaw_deg for v in res.views]
+    pitches = [v.pitch_deg for v in res.views]
+    record = {
+        "views": len(res.views),
+        "yaw_deg": [round(min(yaws), 1), round(max(yaws), 1)],
+        "pitch_deg": [round(min(pitches), 1), round(max(pitches), 1)],
+        "source": source,
+    }
+    enrolled: dict[str, Any] = {}
+    if base is not None and isinstance(base.metadata.get("enrolled"), dict):
+        enrolled.update(base.metadata["enrolled"])
+    enrolled[label] = record
+    try:
+        if base is None:
+            model, summary = train_recognizer(
+                items,
+                feature_config=cfg.features,
+                bof=BagOfFeatures(cfg.vocab_size),
+                augment=cfg.augment,
+                metadata={"enrolled": enrolled},
+            )
+        else:
+            model, summary = add_class(
+                base, items, augment=cfg.augment, metadata={"enrolled": enrolled}
+            )
+    except DatasetError as exc:
+        raise EnrollError(f"'{label}' cannot be learnt from its {len(items)} views: {exc}") from exc
+    return model, summary.features_total
+
+
+def enroll(
+    frames: Iterable[RgbdFrame],
+    label: str,
+    *,
+    box: tuple[float, float, float, float] | None = None,
+    base: Recognizer | None = None,
+    config: EnrollConfig | None = None,
+    progress: Progress | None = None,
+    source: str = "",
+) -> tuple[Recognizer, EnrollSummary]:
+    """Teach a model one object from a pass of RGB-D frames around it.
+
+    Stages (each reported to ``progress`` as (stage, detail)): ``find`` — the object in the
+    first frame (``box``, else the depth cluster on the floor nearest the image centre);
+    ``follow`` — tracked through the frames, crops kept at distinct viewpoints, masked by
+    depth; ``train`` — the class added to ``base`` (vocabulary kept) or a model from scratch.
+
+    Args:
+        frames: the pass, in order (RgbdFrames with registered depth).
+        label: the new class's name.
+        box: (u1, v1, u2, v2) of the object in the first frame, pixels.
+        base: the model to add the class to (left unchanged), or None.
+        config: tuning.
+        progress: stage reports.
+        source: where the frames came from (kept in the model's metadata).
+
+    Returns:
+        (the new model, the summary).
+
+    Raises:
+        EnrollError: nothing could be enrolled (the message says why).
+    """
+    t0 = time.perf_counter()
+    cfg = config or EnrollConfig()
+    say: Progress = progress or (lambda stage, detail: None)
+    label = label.strip()
+    if not label or "/" in label or len(label) > 255:
+        raise EnrollError(f"label {label!r}: use a non-empty name without '/'")
+    it: Iterator[RgbdFrame] = iter(frames)
+    first = next(it, None)
+    if first is None:
+        raise EnrollError("the recording holds no frames")
+    depth0 = first.depth_m()
+    check_depth(depth0, "the first frame")
+    say("find", "box" if box is not None else "depth cluster nearest the image centre")
+    target = find_target(depth0, first.intrinsics, first.mount, box, cfg.extraction)
+    level = prepare_frame((depth0, first.intrinsics, first.mount)).level
+    u1, v1 = target.corners_px[0]
+    u2, v2 = target.corners_px[2]
+    say("follow", f"object at {u1:.0f},{v1:.0f},{u2:.0f},{v2:.0f} (found by {target.how})")
+    res = follow(first, target, it, level=level, config=cfg.follow, extraction=cfg.extraction)
+    if not res.views:
+        raise EnrollError(
+            "nothing trackable: the object in the first frame has too little texture for the "
+            "tracker; choose a textured object or a tighter --box"
+        )
+    say("train", f"{len(res.views)} views, base {'none' if base is None else len(base.classes)}")
+    model, n_features = _train(label, res, base, cfg, source)
+    per_view = n_features / max(len(res.views), 1)
+    yaws = [v.yaw_deg for v in res.views]
+    pitches = [v.pitch_deg for v in res.views]
+    summary = EnrollSummary(
+        label=label,
+        found_by=target.how,
+        frames=res.frames,
+        tracked_frames=res.tracked_frames,
+        views=len(res.views),
+        yaw_deg=(float(np.min(yaws)), float(np.max(yaws))),
+        pitch_deg=(float(np.min(pitches)), float(np.max(pitches))),
+        features_per_view=per_view,
+        classes=model.classes,
+        seconds=time.perf_counter() - t0,
+        lost_at=res.lost_at,
+        skipped=res.skipped,
+        warnings=_warnings(label, res, per_view),
+        geometric=label in GEOMETRIC_LABELS,
+    )
+    logger.info(
+        "event=enrolled label=%s views=%d yaw=%.0f..%.0f pitch=%.0f..%.0f s=%.1f",
+        label,
+        summary.views,
+        *summary.yaw_deg,
+        *summary.pitch_deg,
+        summary.seconds,
+    )
+    return model, summary

@@ -1,0 +1,197 @@
+"""The object followed through the frames; crops kept at distinct viewpoints, masked by depth."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from wheelchair_perception.schemas.frames import RgbdFrame
+
+from ..vision2d.quadtrack import QuadTracker, QuadTrackerConfig
+from ..vision3d.extraction import extract_object
+from ..vision3d.extraction_config import ExtractionConfig
+from ..vision3d.transforms import LevelFrame
+from .errors import EnrollError
+from .target import Target, check_depth, object_mask
+from .viewpoint import Reference, reference_of, viewpoint_deg
+
+logger = logging.getLogger(__name__)
+
+#: Grey the background is painted with in a kept crop (no keypoints there).
+BACKGROUND_GREY = 128
+
+
+class FollowConfig(BaseModel):
+    """How views are chosen while following the object."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    spacing_deg: float = Field(
+        default=15.0, gt=0, le=90, description="Smallest angle between kept views (thesis 15°)."
+    )
+    max_views: int = Field(default=40, ge=1, le=1000, description="Views kept at most.")
+    min_inside: float = Field(
+        default=0.9, gt=0, le=1, description="Fraction of the quadrilateral inside the image."
+    )
+    margin_px: int = Field(default=8, ge=0, le=100, description="Crop margin around the object.")
+    tracker: QuadTrackerConfig = Field(
+        default_factory=lambda: QuadTrackerConfig(max_points=200, min_points=12, max_tracks=1)
+    )
+
+
+@dataclass
+class KeptView:
+    """One crop of the object.
+
+    Attributes:
+        frame: index of its frame in the input.
+        image: BGR crop, background painted grey.
+        mask: (h, w) bool, the object's pixels in the crop.
+        corners_px: (4, 2) the tracked quadrilateral in the crop, pixels.
+        yaw_deg, pitch_deg: viewpoint relative to the first frame.
+        offset_px: (u, v) of the crop's top-left corner in the frame.
+    """
+
+    frame: int
+    image: np.ndarray
+    mask: np.ndarray
+    corners_px: np.ndarray
+    yaw_deg: float
+    pitch_deg: float
+    offset_px: tuple[int, int]
+
+
+@dataclass
+class FollowResult:
+    """What following gave: the kept views and what happened on the way."""
+
+    views: list[KeptView]
+    frames: int = 0
+    tracked_frames: int = 0
+    lost_at: int | None = None
+    skipped: dict[str, int] = field(default_factory=dict)
+
+
+def _inside_fraction(quad: np.ndarray, width: int, height: int) -> float:
+    area = abs(float(cv2.contourArea(quad.astype(np.float32))))
+    if area <= 0:
+        return 0.0
+    rect = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float32)
+    inter, _ = cv2.intersectConvexConvex(quad.astype(np.float32), rect)
+    return float(inter) / area
+
+
+def crop_view(
+    color: np.ndarray, mask: np.ndarray, quad: np.ndarray, margin_px: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
+    """The object's crop (background grey), its mask, corners in the crop and the offset."""
+    h, w = mask.shape
+    vs, us = np.nonzero(mask)
+    u0 = int(max(0, min(us.min(), quad[:, 0].min()) - margin_px))
+    v0 = int(max(0, min(vs.min(), quad[:, 1].min()) - margin_px))
+    u1 = int(min(w, max(us.max(), quad[:, 0].max()) + margin_px + 1))
+    v1 = int(min(h, max(vs.max(), quad[:, 1].max()) + margin_px + 1))
+    crop = color[v0:v1, u0:u1].copy()
+    m = mask[v0:v1, u0:u1]
+    crop[~m] = BACKGROUND_GREY
+    return crop, m.copy(), (quad - [u0, v0]).astype(np.float32), (u0, v0)
+
+
+def _far_enough(yaw: float, pitch: float, kept: list[KeptView], spacing: float) -> bool:
+    return all(math.hypot(yaw - v.yaw_deg, pitch - v.pitch_deg) >= spacing for v in kept)
+
+
+def _frame_mask(
+    frame: RgbdFrame, quad: np.ndarray, seeds: np.ndarray, cfg: ExtractionConfig
+) -> np.ndarray | None:
+    """The object's pixels in a frame by depth (the tracked quad and points as seeds)."""
+    ex = extract_object(
+        frame.depth_m(), frame.intrinsics, quad, mount=frame.mount, config=cfg, seeds_px=seeds
+    )
+    if not ex.ok or ex.n_points == 0:
+        return None
+    return object_mask(ex, (frame.intrinsics.height, frame.intrinsics.width))
+
+
+def follow(
+    first: RgbdFrame,
+    target: Target,
+    frames: Iterable[RgbdFrame],
+    *,
+    level: LevelFrame,
+    config: FollowConfig | None = None,
+    extraction: ExtractionConfig | None = None,
+    progress: Callable[[int, int], object] | None = None,
+) -> FollowResult:
+    """Follow the object from the first frame through ``frames``, keeping distinct views.
+
+    The first frame's view is always kept; a later frame is kept when its viewpoint is at
+    least ``spacing_deg`` from every kept one, its quadrilateral is at least ``min_inside``
+    in the image, and its depth gives the object's pixels (the mask). Following stops when the
+    tracker loses the object.
+
+    Args:
+        first: the first frame.
+        target: the object in it.
+        frames: the frames after it, in order.
+        level: the first frame's level frame.
+        config: view selection.
+        extraction: the 3D module's extraction parameters (for the masks).
+        progress: called with (frames seen, views kept) after each frame.
+    """
+    cfg = config or FollowConfig()
+    ecfg = extraction or ExtractionConfig()
+    tracker = QuadTracker(cfg.tracker)
+    quad0 = np.asarray(target.corners_px, np.float64)
+    ref: Reference | None = reference_of(target.extracted.points_cam, level.rotation)
+    K = first.intrinsics.matrix()
+    tracker.step(0, first.color_array())
+    tracker.recognized(0, [{"label": "target", "score": 1.0, "corners_px": quad0}])
+    out = FollowResult(views=[], frames=1)
+    if not tracker.tracks:
+        return out
+    image, m, corners, offset = crop_view(first.color_array(), target.mask, quad0, cfg.margin_px)
+    out.views.append(KeptView(0, image, m, corners, 0.0, 0.0, offset))
+    out.tracked_frames = 1
+    for i, frame in enumerate(frames, start=1):
+        out.frames += 1
+        tracks = tracker.step(i, frame.color_array())
+        if not tracks:
+            out.lost_at = i
+            logger.info("event=target_lost frame=%d stats=%s", i, tracker.stats)
+            break
+        out.tracked_frames += 1
+        quad = tracks[0].corners_px
+        if progress is not None:
+            progress(out.frames, len(out.views))
+        if len(out.views) >= cfg.max_views or ref is None:
+            continue
+        vp = viewpoint_deg(quad0, quad, K, ref)
+        if vp is None:
+            out.skipped["viewpoint"] = out.skipped.get("viewpoint", 0) + 1
+            continue
+        if not _far_enough(vp[0], vp[1], out.views, cfg.spacing_deg):
+            continue
+        w, h = frame.intrinsics.width, frame.intrinsics.height
+        if _inside_fraction(quad, w, h) < cfg.min_inside:
+            out.skipped["outside"] = out.skipped.get("outside", 0) + 1
+            continue
+        try:
+            check_depth(frame.depth_m(), f"frame {i}")
+        except EnrollError:
+            out.skipped["no_depth"] = out.skipped.get("no_depth", 0) + 1
+            continue
+        seeds = tracks[0].pts / cfg.tracker.scale
+        mask = _frame_mask(frame, quad, seeds, ecfg)
+        if mask is None or not mask.any():
+            out.skipped["no_cloud"] = out.skipped.get("no_cloud", 0) + 1
+            continue
+        image, m, corners, offset = crop_view(frame.color_array(), mask, quad, cfg.margin_px)
+        out.views.append(KeptView(i, image, m, corners, vp[0], vp[1], offset))
+        logger.info("event=view_kept frame=%d yaw_deg=%.1f pitch_deg=%.1f", i, vp[0], vp[1])
+    return out

@@ -1,0 +1,114 @@
+"""Enrolment end to end on a synthetic pass: target, viewpoints, views, the model it makes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from wheelchair_perception.bench.enroll_pass import Pose
+from wheelchair_perception.service.enroll import EnrollError, enroll
+from wheelchair_perception.service.enroll.target import find_target
+from wheelchair_perception.service.enroll.viewpoint import reference_of, viewpoint_deg
+from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig
+from wheelchair_perception.service.vision3d.locate import prepare_frame
+
+from .conftest import Pass
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    ax0, ay0 = a.min(axis=0)
+    ax1, ay1 = a.max(axis=0)
+    bx0, by0 = b.min(axis=0)
+    bx1, by1 = b.max(axis=0)
+    iw = max(0.0, min(ax1, bx1) - max(ax0, bx0))
+    ih = max(0.0, min(ay1, by1) - max(ay0, by0))
+    union = (ax1 - ax0) * (ay1 - ay0) + (bx1 - bx0) * (by1 - by0) - iw * ih
+    return float(iw * ih / union)
+
+
+def test_target_without_box_is_the_object_at_the_centre(cabinet_pass: Pass) -> None:
+    f0 = cabinet_pass.frames[0]
+    _, truth = cabinet_pass.renderer.render(cabinet_pass.poses[0], 0)
+    gt = truth.object("cabinet")
+    assert gt is not None
+    target = find_target(f0.depth_m(), f0.intrinsics, f0.mount, None)
+    assert target.how == "centre"
+    assert _iou(target.corners_px, gt.corners_px) > 0.8
+    # The mask is the object: almost every masked pixel is the cabinet's (not floor or wall).
+    on_object = truth.instance_ids[target.mask] == gt.instance_id
+    assert on_object.mean() > 0.95
+
+
+def test_viewpoint_follows_the_true_yaw(cabinet_pass: Pass) -> None:
+    """Estimated yaw has the true sign and stays within 20° (measured worst: ~16° after a
+    re-anchor at the far end of the swing; the estimate is about the visible surface's centre,
+    which lies in front of the box centre the camera orbits, so it reads a little wide)."""
+    f0 = cabinet_pass.frames[0]
+    target = find_target(f0.depth_m(), f0.intrinsics, f0.mount, None)
+    ref = reference_of(target.extracted.points_cam, prepare_frame(f0).level.rotation)
+    assert ref is not None
+    tracker = QuadTracker(QuadTrackerConfig(max_points=200, min_points=12, max_tracks=1))
+    tracker.step(0, f0.color_array())
+    tracker.recognized(0, [{"label": "t", "score": 1.0, "corners_px": target.corners_px}])
+    errors = []
+    for i, frame in enumerate(cabinet_pass.frames[1:], start=1):
+        tracks = tracker.step(i, frame.color_array())
+        assert tracks, f"lost at frame {i}"
+        vp = viewpoint_deg(target.corners_px, tracks[0].corners_px, f0.intrinsics.matrix(), ref)
+        assert vp is not None
+        true_yaw = cabinet_pass.poses[i].yaw_deg
+        if abs(true_yaw) > 10:
+            assert np.sign(vp[0]) == np.sign(true_yaw)
+        errors.append(abs(vp[0] - true_yaw))
+        assert abs(vp[1]) < 8.0  # constant pitch
+    assert max(errors) < 20.0
+    assert float(np.median(errors)) < 6.0
+
+
+def test_enroll_from_scratch_recognizes_a_held_out_view(cabinet_pass: Pass) -> None:
+    stages: list[str] = []
+    model, summary = enroll(
+        cabinet_pass.frames, "cabinet", progress=lambda stage, _d: stages.append(stage)
+    )
+    assert stages == ["find", "follow", "train"]
+    assert model.classes == ["cabinet"]
+    assert summary.found_by == "centre"
+    assert summary.frames == summary.tracked_frames == len(cabinet_pass.frames)
+    assert summary.views >= 5
+    assert summary.yaw_spread_deg > 60
+    assert summary.warnings == []
+    assert model.metadata["enrolled"]["cabinet"]["views"] == summary.views
+    # A viewpoint between those seen, at another distance and pitch, with new noise.
+    frame, truth = cabinet_pass.renderer.render(Pose(22.0, 10.0, 2.8), 999)
+    gt = truth.object("cabinet")
+    assert gt is not None
+    dets = model.detect(frame.color_array())
+    assert dets and dets[0].label == "cabinet"
+    assert _iou(np.asarray(dets[0].corners_px), gt.corners_px) > 0.5
+
+
+def test_a_narrow_pass_warns(cabinet_pass: Pass) -> None:
+    _, summary = enroll(cabinet_pass.frames[:2], "cabinet")
+    assert summary.views >= 1
+    assert any("span" in w for w in summary.warnings)
+    assert any("not a class the geometric detectors cover" in w for w in summary.warnings)
+
+
+def test_box_outside_the_image_is_refused(cabinet_pass: Pass) -> None:
+    with pytest.raises(EnrollError, match="outside the 640x480 image"):
+        enroll(cabinet_pass.frames[:3], "cabinet", box=(600, 10, 700, 200))
+
+
+def test_no_frames_and_no_depth_are_refused(cabinet_pass: Pass) -> None:
+    with pytest.raises(EnrollError, match="no frames"):
+        enroll([], "cabinet")
+    f0 = cabinet_pass.frames[0]
+    blind = f0.model_copy(update={"depth": bytes(len(f0.depth))})
+    with pytest.raises(EnrollError, match="needs a depth camera"):
+        enroll([blind], "cabinet")
+
+
+def test_a_textureless_object_is_not_trackable(cabinet_pass: Pass) -> None:
+    f0 = cabinet_pass.frames[0]
+    grey = f0.model_copy(update={"color": bytes([128]) * len(f0.color)})
+    with pytest.raises(EnrollError, match="nothing trackable"):
+        enroll([grey, grey], "cabinet")
