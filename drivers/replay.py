@@ -1,4 +1,5 @@
-"""Replay recorded RGB-D sequences: TUM RGB-D folders, this project's recordings, ROS bags."""
+"""Replay recorded RGB-D sequences: TUM RGB-D folders, this project's recordings, ROS bags
+(ROS 1 ``.bag``, rosbag2 folders, ``.mcap`` and ``.db3`` files)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing import ros2msgs
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 from wheelchair_perception.schemas.images import ImageHeaderError, check_image_pixels
 
@@ -153,6 +155,8 @@ class ReplaySource(RgbdSource):
         self.max_consecutive_unreadable = max_consecutive_unreadable
         #: Unreadable pairs skipped so far (every pass counts).
         self.skipped = 0
+        #: Bag messages that could not be decoded, by message type (skipped when opening).
+        self.bad_messages: dict[str, int] = {}
         #: Why the replay stopped early, when it did (None otherwise).
         self.failure: str | None = None
         self._consecutive_bad = 0
@@ -186,11 +190,14 @@ class ReplaySource(RgbdSource):
             raise DeviceNotFound(f"recording {self.path} does not exist")
         if self.path.is_dir() and (self.path / "rgb.txt").exists():
             self._open_tum()
-        elif self.path.suffix == ".bag" or (self.path / "metadata.yaml").exists():
+        elif self.path.suffix in BAG_SUFFIXES or (self.path / "metadata.yaml").exists():
             self._bag = _BagFrames(self.path)
+            self.mount = self._bag.mount
+            self.bad_messages = dict(self._bag.bad)
         else:
             raise DeviceNotFound(
-                f"{self.path}: not a TUM folder (rgb.txt + depth.txt) nor a ROS bag"
+                f"{self.path}: not a TUM folder (rgb.txt + depth.txt) nor a ROS bag "
+                "(.bag, .mcap, .db3 or a rosbag2 folder with metadata.yaml)"
             )
         if self.preload:
             self._preload()
@@ -370,45 +377,111 @@ class ReplaySource(RgbdSource):
         return color, depth
 
 
+#: rosbag2 storage files read directly (no metadata.yaml beside them).
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+
+
 class _BagFrames:
-    """Color/depth pairs of a ROS 1 or ROS 2 bag (``sensor_msgs/Image`` + ``CameraInfo``)."""
+    """Color/depth pairs of a ROS 1 or ROS 2 bag (``sensor_msgs/Image`` + ``CameraInfo``).
+
+    A rosbag2 folder, its ``.mcap`` or ``.db3`` file alone, or a ROS 1 ``.bag``. Colour images
+    (``rgb8``/``bgr8``) and depth images (``16UC1`` mm, ``32FC1`` m) are told apart by their
+    encoding and paired by header stamp; the first valid CameraInfo gives the intrinsics, a
+    ``/tf_static`` ``base_link`` → camera-frame transform the mount (as ``perception record
+    --format mcap`` writes it). Every pair is decoded into memory (at most
+    ``PRELOAD_MAX_BYTES``); messages that cannot be decoded are skipped and counted in ``bad``.
+    """
 
     def __init__(self, path: Path) -> None:
-        from rosbags.highlevel import AnyReader  # lazy: only bag users pay for it
+        from rosbags.highlevel import AnyReader, AnyReaderError  # lazy: only bag users pay
 
         self._frames: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.intrinsics: CameraIntrinsics | None = None
+        self.mount: CameraMount | None = None
+        #: Messages skipped, by kind.
+        self.bad: dict[str, int] = {}
         colors: list[tuple[float, np.ndarray]] = []
-        depths: list[tuple[float, np.ndarray, float]] = []
-        with AnyReader([path]) as reader:
-            for conn, _t, raw in reader.messages():
-                if conn.msgtype.endswith("CameraInfo") and self.intrinsics is None:
-                    msg: Any = reader.deserialize(raw, conn.msgtype)
-                    k = list(msg.k) if hasattr(msg, "k") else list(msg.K)
-                    self.intrinsics = CameraIntrinsics(
-                        fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=msg.width, height=msg.height
-                    )
-                if not conn.msgtype.endswith("sensor_msgs/msg/Image"):
-                    continue
-                msg = reader.deserialize(raw, conn.msgtype)  # ROS 1 and 2 Image alike
-                stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-                img = _image_array(msg)
-                if img.ndim == 3:
-                    colors.append((stamp, img))
-                else:
-                    depths.append((stamp, *_depth_mm(img, msg.encoding)))
+        depths: list[tuple[float, np.ndarray]] = []
+        tfs: list[Any] = []
+        frame_ids: set[str] = set()
+        size = 0
+        try:
+            with AnyReader([path], default_typestore=ros2msgs.typestore()) as reader:
+                for conn, _t, raw in reader.messages():
+                    kind = conn.msgtype.rsplit("/", 1)[-1]
+                    if kind not in ("Image", "CameraInfo", "TFMessage"):
+                        continue
+                    try:
+                        msg: Any = reader.deserialize(raw, conn.msgtype)
+                        if kind == "TFMessage":
+                            tfs.append(msg)
+                        elif kind == "CameraInfo":
+                            if self.intrinsics is None:
+                                self.intrinsics = ros2msgs.intrinsics_of(msg)
+                        elif msg.encoding in ros2msgs.COLOR_ENCODINGS:
+                            colors.append(
+                                (ros2msgs.stamp_of(msg.header) / 1e9, ros2msgs.color_bgr(msg))
+                            )
+                            frame_ids.add(str(msg.header.frame_id))
+                            size += colors[-1][1].nbytes
+                        else:
+                            depths.append(
+                                (ros2msgs.stamp_of(msg.header) / 1e9, ros2msgs.depth_units(msg))
+                            )
+                            size += depths[-1][1].nbytes
+                    except (AnyReaderError, ros2msgs.Ros2MessageError) as exc:
+                        self.bad[kind] = self.bad.get(kind, 0) + 1
+                        log.warning(
+                            "event=bag_message_skipped topic=%s error=%r", conn.topic, str(exc)
+                        )
+                    if size > PRELOAD_MAX_BYTES:
+                        raise DriverError(
+                            f"{path}: its images need more than "
+                            f"{PRELOAD_MAX_BYTES / 2**30:.0f} GiB (a bag replays from memory)"
+                        )
+        except AnyReaderError as exc:
+            raise DriverError(f"{path}: cannot read the bag ({exc})") from None
+        self._pair(path, colors, depths)
+        self._mount(tfs, frame_ids)
+
+    def _pair(
+        self,
+        path: Path,
+        colors: list[tuple[float, np.ndarray]],
+        depths: list[tuple[float, np.ndarray]],
+    ) -> None:
         pairs = associate(
             [(t, str(i)) for i, (t, _) in enumerate(colors)],
-            [(t, str(i)) for i, (t, _, _) in enumerate(depths)],
+            [(t, str(i)) for i, (t, _) in enumerate(depths)],
         )
         if not pairs:
             raise DriverError(f"{path}: no associated color/depth image pairs")
         for t, ci, di in pairs:
-            self._frames.append((t, colors[int(ci)][1], depths[int(di)][1]))
-        if self.intrinsics is None:
-            h, w = self._frames[0][2].shape
+            color, depth = colors[int(ci)][1], depths[int(di)][1]
+            if color.shape[:2] != depth.shape:
+                self.bad["size_mismatch"] = self.bad.get("size_mismatch", 0) + 1
+                continue
+            self._frames.append((t, color, depth))
+        if not self._frames:
+            raise DriverError(f"{path}: no color/depth pair of the same size")
+        h, w = self._frames[0][2].shape
+        if self.intrinsics is None or (self.intrinsics.height, self.intrinsics.width) != (h, w):
             self.intrinsics = CameraIntrinsics.kinect_v1(w, h)
             log.warning("event=bag_no_camera_info path=%s using=kinect_v1", path)
+        self._frames = [f for f in self._frames if f[2].shape == (h, w)]
+
+    def _mount(self, tfs: list[Any], frame_ids: set[str]) -> None:
+        """The mount from the first base_link → colour-frame transform, when there is one."""
+        for msg in tfs:
+            for child in sorted(frame_ids):
+                try:
+                    mount = ros2msgs.mount_of(msg, "base_link", child)
+                except ros2msgs.Ros2MessageError as exc:
+                    log.warning("event=bag_tf_not_a_mount error=%r", str(exc))
+                    continue
+                if mount is not None:
+                    self.mount = mount
+                    return
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -417,24 +490,3 @@ class _BagFrames:
         t, color, depth = self._frames[i]
         assert self.intrinsics is not None
         return t, color, depth, self.intrinsics
-
-
-def _image_array(msg: object) -> np.ndarray:
-    enc = msg.encoding  # type: ignore[attr-defined]
-    h, w = msg.height, msg.width  # type: ignore[attr-defined]
-    data = np.asarray(msg.data, dtype=np.uint8)  # type: ignore[attr-defined]
-    if enc in ("bgr8", "rgb8"):
-        img = data.reshape(h, w, 3)
-        return img[:, :, ::-1].copy() if enc == "rgb8" else img
-    if enc in ("16UC1", "mono16"):
-        return data.view("<u2").reshape(h, w)
-    if enc == "32FC1":
-        return data.view("<f4").reshape(h, w)
-    raise DriverError(f"unsupported image encoding {enc!r}")
-
-
-def _depth_mm(img: np.ndarray, encoding: str) -> tuple[np.ndarray, float]:
-    if encoding == "32FC1":
-        mm = np.where(np.isfinite(img), img * 1000.0, 0.0)
-        return np.clip(mm, 0, 65535).astype(np.uint16), 1000.0
-    return img.astype(np.uint16), 1000.0

@@ -20,16 +20,18 @@ in metres (NaN or 0 = no reading).
 from __future__ import annotations
 
 import functools
+import math
 import re
 from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
-from wheelchair_perception.schemas.frames import MAX_SIDE_PX, CameraIntrinsics
+from wheelchair_perception.schemas.frames import MAX_SIDE_PX, CameraIntrinsics, CameraMount
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 
 #: vision_msgs 4.1 (ROS 2 Humble..Kilted) definitions of the types Detection3DArray needs.
 VISION_MSGS: dict[str, str] = {
@@ -247,7 +249,7 @@ def intrinsics_of(msg: Any, depth_scale: float = 1000.0) -> CameraIntrinsics:
     Raises:
         Ros2MessageError: a size or focal length out of range, or a ``k`` of the wrong length.
     """
-    k = np.asarray(msg.k, dtype=np.float64).reshape(-1)
+    k = np.asarray(msg.k if hasattr(msg, "k") else msg.K, dtype=np.float64).reshape(-1)  # ROS 1: K
     if k.size != 9:
         raise Ros2MessageError(f"CameraInfo.k: expected 9 values, got {k.size}")
     try:
@@ -263,3 +265,71 @@ def intrinsics_of(msg: Any, depth_scale: float = 1000.0) -> CameraIntrinsics:
     except ValidationError as exc:
         why = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         raise Ros2MessageError(f"CameraInfo: {why}") from None
+
+
+def quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a 3x3 rotation matrix (Shepperd's method: stable for every angle)."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
+    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
+    elif m[1, 1] >= m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
+    x, y, z, w = (float(v) for v in q)
+    return (x, y, z, w) if w >= 0 else (-x, -y, -z, -w)
+
+
+def tf_static_msg(mount: CameraMount, stamp_ns: int, parent: str, child: str) -> Any:
+    """A ``tf2_msgs/TFMessage`` of the camera mount: ``child`` (the optical frame) in ``parent``
+    (the base frame), as ``/tf_static`` carries it."""
+    m = mount.camera_to_base()
+    x, y, z, w = quaternion(m[:3, :3])
+    tf = msg_type("geometry_msgs/msg/TransformStamped")(
+        header=header(stamp_ns, parent),
+        child_frame_id=child,
+        transform=msg_type("geometry_msgs/msg/Transform")(
+            translation=msg_type("geometry_msgs/msg/Vector3")(
+                x=float(m[0, 3]), y=float(m[1, 3]), z=float(m[2, 3])
+            ),
+            rotation=msg_type("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w),
+        ),
+    )
+    return msg_type(TF_MESSAGE)(transforms=[tf])
+
+
+def mount_of(msg: Any, parent: str, child: str) -> CameraMount | None:
+    """The CameraMount in a TFMessage's ``parent`` → ``child`` transform, None when it has none.
+
+    Raises:
+        Ros2MessageError: the transform is not a mount (the camera rolled or turned sideways:
+            ``CameraMount`` holds a height, a downward tilt and offsets only), or out of range.
+    """
+    for tf in msg.transforms:
+        if tf.header.frame_id != parent or tf.child_frame_id != child:
+            continue
+        q, t = tf.transform.rotation, tf.transform.translation
+        x, y, z, w = q.x, q.y, q.z, q.w
+        # The camera's forward axis (third column of the rotation) is (cos t, 0, -sin t) in
+        # the base frame for a downward tilt t.
+        fwd_x, fwd_z = 2 * (x * z + y * w), 1 - 2 * (x * x + y * y)
+        tilt = math.degrees(math.atan2(-fwd_z, fwd_x))
+        try:
+            mount = CameraMount(height_m=t.z, tilt_deg=tilt, x_m=t.x, y_m=t.y)
+        except ValidationError as exc:
+            raise Ros2MessageError(f"{parent} -> {child}: not a camera mount ({exc})") from None
+        want = np.array(quaternion(mount.camera_to_base()[:3, :3]))
+        got = np.array([q.x, q.y, q.z, q.w])
+        if min(np.abs(want - got).max(), np.abs(want + got).max()) > 1e-3:
+            raise Ros2MessageError(
+                f"{parent} -> {child}: the rotation is not a pure downward tilt of the camera"
+            )
+        return mount
+    return None

@@ -28,7 +28,7 @@ import math
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.ros2msgs import header, msg_type
+from wheelchair_perception.plumbing.ros2msgs import header, msg_type, quaternion
 from wheelchair_perception.schemas.detections import Detection, DetectionSet
 
 #: Default topics (a ROS 2 user remaps them, or sets the bridge's namespace).
@@ -39,26 +39,6 @@ COLOR_INFO_TOPIC = "/wheelchair/camera/color/camera_info"
 DEPTH_TOPIC = "/wheelchair/camera/depth_registered/image_raw"
 DEPTH_INFO_TOPIC = "/wheelchair/camera/depth_registered/camera_info"
 BASE_FRAME = "base_link"
-
-
-def quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a 3x3 rotation matrix (Shepperd's method: stable for every angle)."""
-    m = np.asarray(r, dtype=np.float64)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = ((m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4)
-    elif m[0, 0] >= m[1, 1] and m[0, 0] >= m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = (s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s)
-    elif m[1, 1] >= m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = ((m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = ((m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s)
-    x, y, z, w = (float(v) for v in q)
-    return (x, y, z, w) if w >= 0 else (-x, -y, -z, -w)
 
 
 def box_axes_camera(det: Detection) -> np.ndarray | None:

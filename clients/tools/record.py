@@ -1,4 +1,12 @@
-"""``perception record DIR``: record frames and detections into a recording ``replay`` reads."""
+"""``perception record DIR``: record frames and detections into a recording ``replay`` reads.
+
+``--format tum`` (the default, the thesis benchmarks' layout): TUM RGB-D ``rgb.txt``/``depth.txt``
+lists of ``timestamp filename`` lines, colour PNGs and 16-bit depth PNGs at the TUM convention of
+5000 units per metre (said in ``depth.txt``'s header and in ``intrinsics.json``; a depth beyond
+13.1 m is recorded as no reading), ``intrinsics.json``, ``mount.json`` and
+``detections.jsonl``. ``--format mcap``: a rosbag2 MCAP recording of ROS 2 messages
+(``record_mcap.py``).
+"""
 
 from __future__ import annotations
 
@@ -14,7 +22,7 @@ import threading
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Union
 
 import cv2
 import numpy as np
@@ -33,9 +41,17 @@ from wheelchair_perception.schemas.wire import (
 
 from .common import payload_of, tool_parser, wait_until_stopped
 
+if TYPE_CHECKING:
+    from .record_mcap import McapRecordingWriter
+
 log = logging.getLogger(__name__)
 
 TUM_HEADER = "# {what}\n# file: '{name}'\n# timestamp filename\n"
+#: Depth PNG units per metre of the TUM RGB-D benchmark (its readers divide by 5000).
+TUM_DEPTH_SCALE = 5000.0
+TUM_DEPTH_HEADER = (
+    "# depth images: 16-bit PNG, {scale:g} units per metre (TUM RGB-D), 0 = no reading\n"
+)
 
 
 class RecordingError(Exception):
@@ -101,6 +117,16 @@ def _write_png(path: Path, image: np.ndarray, shown: Path) -> None:
     _write_file(path, buf.tobytes(), shown)
 
 
+def tum_depth(frame: RgbdFrame) -> np.ndarray:
+    """The frame's depth at ``TUM_DEPTH_SCALE`` units per metre (uint16; 0 = no reading,
+    also where the depth is beyond the uint16 range at that scale, 13.1 m)."""
+    depth, scale = frame.depth_array(), frame.intrinsics.depth_scale
+    if scale == TUM_DEPTH_SCALE:
+        return depth
+    units = np.rint(depth.astype(np.float64) * (TUM_DEPTH_SCALE / scale))
+    return np.where(units <= 65535, units, 0).astype(np.uint16)
+
+
 class RecordingWriter:
     """Writes the TUM RGB-D layout (+ intrinsics.json, detections.jsonl) into a temp dir.
 
@@ -129,7 +155,10 @@ class RecordingWriter:
             self._depth = self._open("depth.txt")
             self._dets = self._open("detections.jsonl")
             self._rgb.write(TUM_HEADER.format(what="color images", name=out_dir.name))
-            self._depth.write(TUM_HEADER.format(what="depth images", name=out_dir.name))
+            self._depth.write(
+                TUM_HEADER.format(what="depth images", name=out_dir.name)
+                + TUM_DEPTH_HEADER.format(scale=TUM_DEPTH_SCALE)
+            )
         except OSError as exc:
             self.abort()
             raise RecordingError(f"cannot create the recording {out_dir}: {_reason(exc)}") from exc
@@ -172,15 +201,15 @@ class RecordingWriter:
         if color.exists():
             return False
         if not self._intrinsics_written:
-            self._write(
-                "intrinsics.json", json.dumps(frame.intrinsics.model_dump(), indent=2).encode()
-            )
+            # The recorded scale, not the frame's: the depth PNGs are at the TUM convention.
+            intr = frame.intrinsics.model_copy(update={"depth_scale": TUM_DEPTH_SCALE})
+            self._write("intrinsics.json", json.dumps(intr.model_dump(), indent=2).encode())
             if frame.mount is not None:
                 self._write("mount.json", json.dumps(frame.mount.model_dump()).encode())
             self._intrinsics_written = True
         _write_png(color, frame.color_array(), self.out_dir / rgb)
         try:
-            _write_png(self.tmp / depth, frame.depth_array(), self.out_dir / depth)
+            _write_png(self.tmp / depth, tum_depth(frame), self.out_dir / depth)
         except RecordingError:
             with contextlib.suppress(OSError):
                 color.unlink()  # a colour image without its depth is no pair
@@ -221,10 +250,21 @@ class RecordingWriter:
         return self.out_dir
 
 
+#: Either recording writer (the same add_frame / add_detections / close / abort).
+AnyWriter = Union["RecordingWriter", "McapRecordingWriter"]
+
+
 def _parser() -> argparse.ArgumentParser:
     """The command line of ``perception record``."""
     ap = tool_parser("perception record", __doc__)
     ap.add_argument("out", type=Path, help="recording directory to create")
+    ap.add_argument(
+        "--format",
+        choices=("tum", "mcap"),
+        default="tum",
+        help="tum: TUM RGB-D folder (+ detections.jsonl); mcap: rosbag2 MCAP of ROS 2 messages "
+        "(Image, CameraInfo, /tf_static, vision_msgs/Detection3DArray) (default tum)",
+    )
     ap.add_argument("--duration", type=float, help="stop after S seconds")
     ap.add_argument("--frames", type=int, help="stop after N frames")
     ap.add_argument(
@@ -240,7 +280,7 @@ def _parser() -> argparse.ArgumentParser:
 def _write_item(
     kind: str,
     payload: bytes,
-    writer: RecordingWriter,
+    writer: AnyWriter,
     args: argparse.Namespace,
     bad: BadInputLog,
     stop: threading.Event,
@@ -278,9 +318,7 @@ def _rejected(counts: Mapping[str, int]) -> str:
     return rejected
 
 
-def _finish(
-    writer: RecordingWriter, bad: BadInputLog, failed: list[RecordingError], t0: float
-) -> int:
+def _finish(writer: AnyWriter, bad: BadInputLog, failed: list[RecordingError], t0: float) -> int:
     """Close the recording and print its summary; ``main``'s exit status."""
     try:
         out: Path | None = writer.close()
@@ -314,7 +352,13 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args.log_level)
     try:
-        writer = RecordingWriter(args.out)
+        writer: AnyWriter
+        if args.format == "mcap":
+            from .record_mcap import McapRecordingWriter
+
+            writer = McapRecordingWriter(args.out)
+        else:
+            writer = RecordingWriter(args.out)
     except (FileExistsError, RecordingError) as exc:
         print(f"perception record: error: {exc}", file=sys.stderr)
         return 2

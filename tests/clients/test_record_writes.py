@@ -43,7 +43,8 @@ def _replayed(out: Path) -> list[int]:
     with ReplaySource(out, realtime=False) as src:
         frames = list(src)
         assert src.skipped == 0, "every listed pair is complete"
-    return [int(f.depth_array()[0, 0]) - 1000 for f in frames]
+    # Depth is recorded at 5000 units per metre (TUM), the frame index in its millimetres.
+    return [round(float(f.depth_m()[0, 0]) * 1000) - 1000 for f in frames]
 
 
 @pytest.fixture
