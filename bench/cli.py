@@ -1,4 +1,4 @@
-"""``perception bench 2d|3d|pipeline|cluster|controller|kinect``: routes to each benchmark."""
+"""``perception bench 2d|3d|pipeline|cluster|controller|kinect|structures``: routes to each."""
 
 from __future__ import annotations
 
@@ -42,6 +42,12 @@ def _bkinect() -> Callable[[list[str]], int]:
     return main
 
 
+def _bstructures() -> Callable[[list[str]], int]:
+    from .structures import main
+
+    return main
+
+
 # Each benchmark is imported only when asked for.
 BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "2d": _b2d,
@@ -50,6 +56,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "cluster": _bcluster,
     "controller": _bcontroller,
     "kinect": _bkinect,
+    "structures": _bstructures,
 }
 
 

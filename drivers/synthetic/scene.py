@@ -306,13 +306,13 @@ def _scene_bed(
     seed: int,
     against: str = "left",
     distance_m: float = 3.0,
-    **bed: Any,
+    **bed_params: Any,
 ) -> Scene:
     """Bed, headboard against the far wall, foot `distance_m` ahead of the start.
 
     against: which side wall the bed's long side touches, as seen from its foot: 'left',
     'right' or 'none' (centred, both sides free).
-    **bed: passed to the bed builder (furniture._bed): cover ('printed' / 'plain'),
+    **bed_params: passed to the bed builder (furniture._bed): cover ('printed' / 'plain'),
     mattress_top_m, ...
     """
     if against not in ("left", "right", "none"):
@@ -320,7 +320,7 @@ def _scene_bed(
     L, W = 1.0 + distance_m + 2.0, 5.0
     room = _room_shell(lib, L, W)
     y = {"left": W / 2 - 0.45 - 0.02, "right": -(W / 2 - 0.45 - 0.02), "none": 0.0}[against]
-    bed = make_object(lib, "bed", 1, L - 1.0, y, 0.0, **bed)
+    bed = make_object(lib, "bed", 1, L - 1.0, y, 0.0, **bed_params)
     return Scene("bed", room, [bed], lib, Light((L / 2, 0.0, 2.5)), start_pose=(1.0, 0.0, 0.0))
 
 

@@ -315,9 +315,9 @@ def bed_free_width(
     pts, flat = _world_points(result)
     inst, height = result.instance_ids.reshape(-1)[flat], pts[:, 2]
     is_floor = (inst == 0) & (np.abs(height) < floor_band_m)
-    floor_px = np.zeros(result.depth_clean_m.size, bool)
-    floor_px[flat[is_floor]] = True
-    floor_px = floor_px.reshape(result.depth_clean_m.shape)
+    floor_flat = np.zeros(result.depth_clean_m.size, bool)
+    floor_flat[flat[is_floor]] = True
+    floor_px = floor_flat.reshape(result.depth_clean_m.shape)
     lo, hi = obstacle_heights_m
     is_obst = (inst != bed.instance_id) & (height > lo) & (height < hi)
     u, v = (pts[:, :2] - centre) @ e_len, (pts[:, :2] - centre) @ e_left
