@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.schemas.chair import ChairConfig
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 
 from .mesh import pose_matrix
@@ -170,10 +171,11 @@ class BedSideTruth:
     """The seen free floor beside each long side of a bed in one frame.
 
     Attributes:
-        free_side: 'left' or 'right' (the side with more seen free floor, at least
-            min_free_m), 'none' (neither side has it and both end at an obstacle) or
-            'unknown' (neither has it and a side ends at floor not seen: look from closer).
-            Sides are named as seen from the foot looking toward the headboard.
+        free_side: 'left' or 'right' (the side with more seen free floor), 'none' (less than
+            min_free_m beside either) or 'unknown' (look from closer: the best side is too
+            narrow for the chair and the floor right beside the other is not seen, or neither
+            has min_free_m and one's floor right beside it is not seen). Sides are named as
+            seen from the foot looking toward the headboard.
         free_space_m: seen free width beside `free_side`, metres (0 for 'none' / 'unknown').
         left_m, right_m: seen free width beside each side, metres (the narrowest of the lines).
         left_stop, right_stop: what ended the walk on that side: 'obstacle', 'unseen' (a cell
@@ -238,6 +240,7 @@ def _walk_out(
     is_obst: np.ndarray,
     centre_seen: np.ndarray,
     cell_m: float,
+    seen_share: float,
 ) -> tuple[float, str]:
     """(free width m, stop) of one side: rows of cells outward, the first not free stops.
 
@@ -253,11 +256,39 @@ def _walk_out(
     seen = np.bincount(cells[ok & is_floor], minlength=n_rows * n_cols).reshape(shape) > 0
     seen |= centre_seen
     occ = np.bincount(cells[ok & is_obst], minlength=n_rows * n_cols).reshape(shape) > 0
-    bad = occ.any(axis=1) | ~seen.all(axis=1)
+    bad = occ.any(axis=1) | (seen.mean(axis=1) < seen_share - 1e-9)
     if not bad.any():
         return round(n_rows * cell_m, 9), "range"
     first = int(np.argmax(bad))
     return round(first * cell_m, 9), "obstacle" if occ[first].any() else "unseen"
+
+
+def _bed_axes(
+    result: RenderResult, bed: GroundTruthObject
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """World (centre xy, unit length axis toward the head, unit left axis, length, width)."""
+    T = np.asarray(result.world_from_camera, np.float64)
+    # Corners 0, 1, 3: the foot's right end, the head's right end, the foot's left end.
+    cw = np.asarray(bed.corners_cam, np.float64)[:4] @ T[:3, :3].T + T[:3, 3]
+    e_len, e_left = cw[1, :2] - cw[0, :2], cw[3, :2] - cw[0, :2]
+    length, width = float(np.linalg.norm(e_len)), float(np.linalg.norm(e_left))
+    if length <= 0 or width <= 0:
+        raise ValueError(f"bed box {length} x {width} m: expected a positive footprint")
+    return cw[:, :2].mean(axis=0), e_len / length, e_left / width, length, width
+
+
+def _free_side(
+    walk: dict[str, tuple[float, str]], required_m: float, min_free_m: float
+) -> tuple[str, float]:
+    """The estimator's decision from each side's (width, stop): (free side, its width)."""
+    unknown = {n for n, (w, stop) in walk.items() if w == 0.0 and stop == "unseen"}
+    side = "left" if walk["left"][0] >= walk["right"][0] else "right"
+    space = walk[side][0]
+    if space < required_m and unknown - {side}:
+        return "unknown", 0.0
+    if space < min_free_m:
+        return ("unknown" if unknown else "none"), 0.0
+    return side, space
 
 
 def bed_free_width(
@@ -270,6 +301,8 @@ def bed_free_width(
     floor_band_m: float = 0.01,
     obstacle_heights_m: tuple[float, float] = (0.05, 1.8),
     min_free_m: float = 0.10,
+    seen_share: float = 0.5,
+    required_m: float | None = None,
 ) -> BedSideTruth:
     """Free width beside a bed's long sides: floor SEEN free, from the side out (issue 15).
 
@@ -278,11 +311,11 @@ def bed_free_width(
     the bed itself between the obstacle heights) are laid on a ground grid aligned with the
     bed, cells of `cell_m` outward from each long side and along the middle `span` of its
     length; a cell's floor is also seen when the pixel its centre projects to sees it there
-    (far away a pixel row's footprint outgrows a cell). Walking outward, a row of cells is
-    free when floor was seen in every one of its cells and no obstacle occupies any; the walk
-    stops at the first row that is not (the narrowest line decides: the chair parks along the
-    whole side). Floor not seen is not free: a side whose floor beside the bed is hidden, or
-    out of the image, has no free width.
+    (far away a pixel row's footprint outgrows a cell). Walking outward, a row of cells (one
+    cell on each line) is free when no obstacle occupies any of its cells and floor was seen
+    in at least `seen_share` of them (the estimator's rule: half its lines); the walk stops at
+    the first row that is not. Floor not seen is not free: a side whose floor right beside
+    the bed is hidden, or out of the image, is unknown and has no free width.
 
     Args:
         result: a render (its `depth_clean_m`, `instance_ids`, intrinsics and pose are used;
@@ -294,6 +327,9 @@ def bed_free_width(
         floor_band_m: |height| of a floor point, metres.
         obstacle_heights_m: heights between which a point is an obstacle, metres.
         min_free_m: least free width for a side to be free, metres.
+        seen_share: share of a row's cells that must have floor seen, in (0, 1].
+        required_m: the chair's width with margins, metres (default ChairConfig's): a best
+            side narrower than that with the other side unknown is 'unknown'.
 
     Returns:
         The free side and widths.
@@ -301,17 +337,13 @@ def bed_free_width(
     Raises:
         ValueError: a non-positive cell, a span outside (0, 1] or a bad bed box.
     """
-    if cell_m <= 0 or not 0 < span <= 1 or max_m <= 0:
-        raise ValueError(f"cell_m={cell_m}, span={span}, max_m={max_m}: expected > 0, (0, 1], > 0")
-    T = np.asarray(result.world_from_camera, np.float64)
-    # Corners 0, 1, 3: the foot's right end, the head's right end, the foot's left end.
-    cw = np.asarray(bed.corners_cam, np.float64)[:4] @ T[:3, :3].T + T[:3, 3]
-    e_len, e_left = cw[1, :2] - cw[0, :2], cw[3, :2] - cw[0, :2]
-    length, width = float(np.linalg.norm(e_len)), float(np.linalg.norm(e_left))
-    if length <= 0 or width <= 0:
-        raise ValueError(f"bed box {length} x {width} m: expected a positive footprint")
-    e_len, e_left = e_len / length, e_left / width
-    centre = cw[:, :2].mean(axis=0)
+    if cell_m <= 0 or not 0 < span <= 1 or max_m <= 0 or not 0 < seen_share <= 1:
+        raise ValueError(
+            f"cell_m={cell_m}, span={span}, max_m={max_m}, seen_share={seen_share}: expected "
+            "> 0, (0, 1], > 0, (0, 1]"
+        )
+    required = ChairConfig().required_width_m if required_m is None else float(required_m)
+    centre, e_len, e_left, length, width = _bed_axes(result, bed)
     pts, flat = _world_points(result)
     inst, height = result.instance_ids.reshape(-1)[flat], pts[:, 2]
     is_floor = (inst == 0) & (np.abs(height) < floor_band_m)
@@ -330,11 +362,8 @@ def bed_free_width(
     for name, sign in (("left", 1.0), ("right", -1.0)):
         xy = centre + cu[None, :, None] * e_len + sign * co[:, None, None] * e_left
         seen = _floor_visible(result, floor_px, xy.reshape(-1, 2)).reshape(n_rows, n_cols)
-        walk[name] = _walk_out(sign * v - width / 2, j, is_floor, is_obst, seen, cell_m)
+        off = sign * v - width / 2
+        walk[name] = _walk_out(off, j, is_floor, is_obst, seen, cell_m, seen_share)
     (left_m, left_stop), (right_m, right_stop) = walk["left"], walk["right"]
-    side = "left" if left_m >= right_m else "right"
-    space = max(left_m, right_m)
-    if space < min_free_m:
-        side = "unknown" if "unseen" in (left_stop, right_stop) else "none"
-        space = 0.0
+    side, space = _free_side(walk, required, min_free_m)
     return BedSideTruth(side, float(space), left_m, right_m, left_stop, right_stop, cell_m)

@@ -78,6 +78,8 @@ def test_bad_parameters_are_refused() -> None:
         bed_free_width(res, gt, cell_m=0.0)
     with pytest.raises(ValueError, match="span"):
         bed_free_width(res, gt, span=1.5)
+    with pytest.raises(ValueError, match="seen_share"):
+        bed_free_width(res, gt, seen_share=0.0)
 
 
 def test_bed_cover_option() -> None:
@@ -88,3 +90,20 @@ def test_bed_cover_option() -> None:
     bed = build_scene("bed", cover="plain", mattress_top_m=0.7).objects[0]
     assert bed.affordance["cover"] == "plain" and bed.affordance["mattress_top_m"] == 0.7
     assert build_scene("bed").objects[0].affordance["cover"] == "printed"  # default unchanged
+
+
+def test_free_side_decision_matches_the_estimators() -> None:
+    from wheelchair_perception.drivers.synthetic.truth import _free_side
+
+    def walk(left: tuple[float, str], right: tuple[float, str]) -> dict[str, tuple[float, str]]:
+        return {"left": left, "right": right}
+
+    # The wider side wins when it fits the chair, whatever the other side is.
+    assert _free_side(walk((1.2, "unseen"), (0.0, "unseen")), 1.0, 0.1) == ("left", 1.2)
+    # Too narrow for the chair, and the floor right beside the other side is not seen.
+    assert _free_side(walk((0.0, "unseen"), (0.6, "obstacle")), 1.0, 0.1) == ("unknown", 0.0)
+    # Too narrow, but the other side is known (a wall): that side's width stands.
+    assert _free_side(walk((0.0, "obstacle"), (0.6, "unseen")), 1.0, 0.1) == ("right", 0.6)
+    # Neither has 10 cm: 'none' when both are known, 'unknown' when one is not seen.
+    assert _free_side(walk((0.05, "obstacle"), (0.0, "obstacle")), 1.0, 0.1) == ("none", 0.0)
+    assert _free_side(walk((0.05, "obstacle"), (0.0, "unseen")), 1.0, 0.1) == ("unknown", 0.0)
