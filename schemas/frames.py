@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, PrivateAttr, model_validator
 
+from . import framecodec
 from .base import WireModel
 
 MAX_SIDE_PX = 4096
@@ -84,6 +85,17 @@ class CameraMount(WireModel):
         return m
 
 
+def _check_header(field: str, check: Any, data: bytes, shape: tuple[int, int]) -> None:
+    try:
+        check(data, shape)
+    except framecodec.CodecError as exc:
+        raise ValueError(f"{field}: {exc}") from None
+
+
+ColorEncoding = Literal["bgr8", "jpeg"]
+DepthEncoding = Literal["raw", "rvl", "png"]
+
+
 class RgbdFrame(WireModel):
     """One synchronized color + depth pair, depth registered to color (1:1 pixels)."""
 
@@ -92,16 +104,34 @@ class RgbdFrame(WireModel):
     seq: int = Field(ge=0, description="Frame sequence number from the capture process.")
     stamp_ns: int = Field(ge=0, description="Capture time, UNIX epoch, nanoseconds.")
     intrinsics: CameraIntrinsics = Field(description="Intrinsics of the registered pair.")
-    color_encoding: Literal["bgr8"] = Field(default="bgr8", description="Pixel layout of color.")
+    color_encoding: ColorEncoding = Field(
+        default="bgr8",
+        description="How `color` is coded: bgr8 (raw pixels) or jpeg (a JPEG of the BGR image).",
+    )
     color_shape: tuple[int, int, int] = Field(description="Color array shape (height, width, 3).")
-    color: bytes = Field(description="Color pixels, row-major, height*width*3 bytes.")
+    color: bytes = Field(
+        description="Color: bgr8, row-major, height*width*3 bytes; or the JPEG file's bytes."
+    )
+    depth_encoding: DepthEncoding = Field(
+        default="raw",
+        description=(
+            "How `depth` is coded: raw (uint16 pixels), rvl (run-length + variable-length "
+            "differences, lossless; layout in schemas/framecodec.py) or png (16-bit grey PNG). "
+            "Absent in version-1 payloads: raw."
+        ),
+    )
     depth_shape: tuple[int, int] = Field(description="Depth array shape (height, width).")
     depth: bytes = Field(
-        description="Depth, little-endian uint16, row-major, in 1/depth_scale m; 0 = no reading."
+        description=(
+            "Depth in 1/depth_scale m, 0 = no reading: raw, little-endian uint16, row-major; "
+            "or the rvl / png payload."
+        )
     )
     mount: CameraMount | None = Field(
         default=None, description="Camera-to-base transform, when known."
     )
+    # Decoded images, keyed by the bytes object they came from (a model_copy shares this dict).
+    _decoded: dict[str, tuple[bytes, np.ndarray]] = PrivateAttr(default_factory=dict)
 
     @model_validator(mode="after")
     def _sizes(self) -> RgbdFrame:
@@ -113,11 +143,20 @@ class RgbdFrame(WireModel):
                 f"color_shape: {h}x{w} does not match intrinsics "
                 f"{self.intrinsics.height}x{self.intrinsics.width}"
             )
-        if len(self.color) != h * w * 3:
-            raise ValueError(f"color: expected {h * w * 3} bytes, got {len(self.color)}")
         if tuple(self.depth_shape) != (h, w):
             raise ValueError(f"depth_shape: {self.depth_shape} does not match color {h}x{w}")
-        if len(self.depth) != h * w * 2:
+        # Compressed images: their headers must give this size (the pixel cap, before any
+        # decoding); the pixels are checked when decoded (color_array / depth_array).
+        if self.color_encoding == "jpeg":
+            _check_header("color", framecodec.check_jpeg, self.color, (h, w))
+        elif len(self.color) != h * w * 3:
+            raise ValueError(f"color: expected {h * w * 3} bytes, got {len(self.color)}")
+        if self.depth_encoding == "png":
+            _check_header("depth", framecodec.check_png, self.depth, (h, w))
+        elif self.depth_encoding == "rvl":
+            if len(self.depth) < framecodec.RVL_HEAD.size:
+                raise ValueError(f"depth: {len(self.depth)} bytes, shorter than the rvl header")
+        elif len(self.depth) != h * w * 2:
             raise ValueError(f"depth: expected {h * w * 2} bytes, got {len(self.depth)}")
         return self
 
@@ -152,13 +191,95 @@ class RgbdFrame(WireModel):
             mount=mount,
         )
 
+    def _cached(self, name: str, data: bytes, decode: Any, shape: tuple[int, ...]) -> np.ndarray:
+        hit = self._decoded.get(name)
+        if hit is not None and hit[0] is data:
+            return hit[1]
+        try:
+            arr = decode(data, shape)
+        except framecodec.CodecError as exc:
+            from .wire import WireError  # wire imports this module
+
+            raise WireError(name, str(exc), "RgbdFrame") from None
+        arr.flags.writeable = False
+        self._decoded[name] = (data, arr)
+        return arr
+
     def color_array(self) -> np.ndarray:
-        """The color image as a read-only (H, W, 3) uint8 BGR view (no copy)."""
-        return np.frombuffer(self.color, dtype=np.uint8).reshape(self.color_shape)
+        """The color image as a read-only (H, W, 3) uint8 BGR array.
+
+        bgr8: a view of ``color`` (no copy). jpeg: decoded once, then cached.
+
+        Raises:
+            WireError: (field ``color``) a JPEG that does not decode to ``color_shape``.
+        """
+        if self.color_encoding == "bgr8":
+            return np.frombuffer(self.color, dtype=np.uint8).reshape(self.color_shape)
+        return self._cached("color", self.color, framecodec.jpeg_decode, self.color_shape)
 
     def depth_array(self) -> np.ndarray:
-        """The raw depth as a read-only (H, W) uint16 view (no copy); 0 = no reading."""
-        return np.frombuffer(self.depth, dtype="<u2").reshape(self.depth_shape)
+        """The depth as a read-only (H, W) uint16 array; 0 = no reading.
+
+        raw: a view of ``depth`` (no copy). rvl, png: decoded once, then cached.
+
+        Raises:
+            WireError: (field ``depth``) a payload that does not decode to ``depth_shape``.
+        """
+        if self.depth_encoding == "raw":
+            return np.frombuffer(self.depth, dtype="<u2").reshape(self.depth_shape)
+        decode = framecodec.rvl_decode if self.depth_encoding == "rvl" else framecodec.png_decode
+        return self._cached("depth", self.depth, decode, self.depth_shape)
+
+    @property
+    def compressed(self) -> bool:
+        """True when either image is coded (not raw pixels)."""
+        return self.color_encoding != "bgr8" or self.depth_encoding != "raw"
+
+    def encoded(
+        self,
+        depth_encoding: DepthEncoding = "raw",
+        color_encoding: ColorEncoding = "bgr8",
+        *,
+        jpeg_quality: int = framecodec.DEFAULT_JPEG_QUALITY,
+        png_level: int = framecodec.DEFAULT_PNG_LEVEL,
+    ) -> RgbdFrame:
+        """This frame with its images coded as asked (``self`` when nothing changes).
+
+        Args:
+            depth_encoding: raw, rvl or png (all lossless).
+            color_encoding: bgr8 or jpeg (lossy).
+            jpeg_quality: 1..100, for jpeg.
+            png_level: zlib level 0..9, for png.
+        """
+        update: dict[str, Any] = {}
+        if depth_encoding != self.depth_encoding:
+            depth = self.depth_array()
+            if depth_encoding == "raw":
+                data = np.ascontiguousarray(depth, dtype="<u2").tobytes()
+            elif depth_encoding == "rvl":
+                data = framecodec.rvl_encode(depth)
+            else:
+                data = framecodec.png_encode(depth, png_level)
+            update.update(depth=data, depth_encoding=depth_encoding)
+        if color_encoding != self.color_encoding:
+            color = self.color_array()
+            if color_encoding == "bgr8":
+                data = np.ascontiguousarray(color).tobytes()
+            else:
+                data = framecodec.jpeg_encode(color, jpeg_quality)
+            update.update(color=data, color_encoding=color_encoding)
+        if not update:
+            return self
+        # Validated again (headers against shapes); the decoded cache starts empty.
+        return type(self).model_validate({**self.__dict__, **update})
+
+    def decoded(self) -> RgbdFrame:
+        """This frame with raw images (``self`` when already raw): for code that reads the bytes.
+
+        Raises:
+            WireError: a compressed image that does not decode (its field named).
+        """
+        return self.encoded("raw", "bgr8")
 
     def depth_m(self) -> np.ndarray:
         """Depth in metres as (H, W) float32; NaN where there is no reading."""

@@ -140,6 +140,9 @@ def encode(msg: WireModel) -> bytes:
         body["color_shape"] = list(msg.color_shape)
         body["depth_shape"] = list(msg.depth_shape)
         body["mount"] = None if msg.mount is None else msg.mount.model_dump()
+        if msg.depth_encoding != "raw":
+            # Only when coded: a raw frame's payload stays what every version-2 reader knows.
+            body["depth_encoding"] = msg.depth_encoding
         body["color"] = memoryview(msg.color)
         body["depth"] = memoryview(msg.depth)
     else:
