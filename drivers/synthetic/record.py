@@ -76,12 +76,20 @@ def _write_frame(tmp: Path, src: SyntheticSource, seq: int) -> tuple[str, str, s
 
 
 def _write_tum_lists(
-    tmp: Path, name: str, rgb_lines: list[str], depth_lines: list[str], pose_lines: list[str]
+    tmp: Path,
+    name: str,
+    rgb_lines: list[str],
+    depth_lines: list[str],
+    pose_lines: list[str],
+    depth_scale: float,
 ) -> None:
     """rgb.txt, depth.txt and groundtruth.txt in the TUM layout."""
     (tmp / "rgb.txt").write_text(_TUM_HEADER.format(kind="color", name=name) + "".join(rgb_lines))
+    # The depth PNGs are at the intrinsics' scale, not TUM's 5000 per metre: say it, so a TUM
+    # reader that assumes 5000 can be told.
+    scale = f"# depth images: 16-bit PNG, {depth_scale:g} units per metre, 0 = no reading\n"
     (tmp / "depth.txt").write_text(
-        _TUM_HEADER.format(kind="depth", name=name) + "".join(depth_lines)
+        _TUM_HEADER.format(kind="depth", name=name) + scale + "".join(depth_lines)
     )
     (tmp / "groundtruth.txt").write_text(
         f"# ground truth trajectory\n# file: '{name}'\n# timestamp tx ty tz qx qy qz qw\n"
@@ -132,7 +140,7 @@ def _write_sequence(
         intr = src.renderer.intrinsics
         mount = src.renderer.mount
         meta = src.renderer.scene.metadata
-    _write_tum_lists(tmp, name, rgb_lines, depth_lines, pose_lines)
+    _write_tum_lists(tmp, name, rgb_lines, depth_lines, pose_lines, intr.depth_scale)
     _write_json(tmp, intr, mount, {**header, "scene_metadata": meta, "frames": gt_frames})
 
 
