@@ -246,6 +246,18 @@ def test_the_cli_answers_without_the_bench_extra(lean_env: dict[str, str], tmp_p
     assert "wheelchair-perception[bench]" in errors[0] and "Traceback" not in r.stderr
 
 
+def test_what_needs_the_bench_extra_says_so_in_one_line(
+    lean_env: dict[str, str], tmp_path: Path
+) -> None:
+    """The benchmarks and the simulator on the chair's install: exit 2, one line, the extra."""
+    for args in (("bench", "2d", "--quick"), ("sim", "door")):
+        r = _lean(lean_env, *perception_argv(*args, "--out", str(tmp_path / args[0])))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1, (args, r.stderr[-3000:])
+        assert lines[0].startswith(f"perception {args[0]}: error: needs the bench extra (")
+        assert "wheelchair-perception[bench]" in lines[0]
+
+
 def test_serve_turns_frames_into_detections_without_the_bench_extra(
     lean_env: dict[str, str],
     room_model: Path,

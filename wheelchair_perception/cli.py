@@ -41,6 +41,24 @@ KNOWN_ERRORS: tuple[tuple[str, str, int], ...] = (
 )
 
 
+#: Top-level modules of the bench extra (matplotlib, scikit-image): a command that needs them,
+#: run on the chair's install (requirements.lock, no extra), says so in one line, exit 2.
+BENCH_EXTRA_MODULES = frozenset({"matplotlib", "mpl_toolkits", "pylab", "skimage"})
+
+
+def _missing_extra(exc: BaseException) -> str | None:
+    """The bench-extra module whose absence caused ``exc`` (itself or a cause), else None."""
+    seen: BaseException | None = exc
+    for _ in range(8):  # a cause chain is short; bounded against cycles
+        if seen is None:
+            break
+        root = (seen.name or "").partition(".")[0] if isinstance(seen, ImportError) else ""
+        if isinstance(seen, ModuleNotFoundError) and root in BENCH_EXTRA_MODULES:
+            return seen.name
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def _known_status(exc: BaseException) -> int | None:
     """The exit status of a known typed error, None for anything else (it propagates)."""
     for module, cls_name, status in KNOWN_ERRORS:
@@ -188,6 +206,14 @@ def run(name: str, argv: list[str]) -> int:
         return 130
     except Exception as exc:
         status = _known_status(exc)
+        missing = _missing_extra(exc) if status is None else None
+        if missing is not None:
+            print(
+                f"perception {name}: error: needs the bench extra ({missing} is not installed): "
+                "pip install 'wheelchair-perception[bench]'",
+                file=sys.stderr,
+            )
+            return 2
         if status is None:
             raise  # a bug: its traceback is the report
         print(f"perception {name}: error: {exc}", file=sys.stderr)
