@@ -24,6 +24,7 @@ import math
 import re
 from typing import Any
 
+import cv2
 import numpy as np
 from pydantic import ValidationError
 from wheelchair_perception.schemas.frames import MAX_SIDE_PX, CameraIntrinsics, CameraMount
@@ -198,7 +199,8 @@ def color_bgr(msg: Any) -> np.ndarray:
     pixels, enc = _pixels(msg)
     if enc not in COLOR_ENCODINGS:
         raise Ros2MessageError(f"colour image encoding {enc!r}: expected rgb8 or bgr8")
-    return np.ascontiguousarray(pixels[:, :, ::-1]) if enc == "rgb8" else pixels
+    # cv2 swaps the channels several times faster than a reversed-stride copy.
+    return cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR) if enc == "rgb8" else pixels
 
 
 def depth_units(msg: Any, depth_scale: float = 1000.0) -> np.ndarray:
@@ -216,11 +218,13 @@ def depth_units(msg: Any, depth_scale: float = 1000.0) -> np.ndarray:
         raise Ros2MessageError(f"depth image encoding {enc!r}: expected 16UC1 or 32FC1")
     if enc != "32FC1" and depth_scale == 1000.0:
         return pixels.astype(np.uint16, copy=False)
-    metres = pixels.astype(np.float64) / (1000.0 if enc != "32FC1" else 1.0)
-    with np.errstate(invalid="ignore"):
-        units = np.rint(metres * depth_scale)
-        ok = np.isfinite(units) & (units > 0) & (units <= 65535)
-    return np.where(ok, units, 0).astype(np.uint16)
+    # float32 arithmetic (a 640x480 frame every 33 ms); NaN compares false, so it is excluded.
+    per_unit = np.float32(depth_scale / (1.0 if enc == "32FC1" else 1000.0))
+    with np.errstate(invalid="ignore", over="ignore"):
+        units = pixels.astype(np.float32, copy=False) * per_unit
+        units += np.float32(0.5)  # rounds the readings (all positive) on the cast below
+        units[~((units >= 1.0) & (units < 65535.5))] = 0.0
+    return units.astype(np.uint16)
 
 
 def camera_info_msg(intrinsics: CameraIntrinsics, stamp_ns: int, frame_id: str) -> Any:
@@ -263,8 +267,12 @@ def intrinsics_of(msg: Any, depth_scale: float = 1000.0) -> CameraIntrinsics:
             depth_scale=depth_scale,
         )
     except ValidationError as exc:
-        why = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
-        raise Ros2MessageError(f"CameraInfo: {why}") from None
+        raise Ros2MessageError(f"CameraInfo: {_one_line(exc)}") from None
+
+
+def _one_line(exc: ValidationError) -> str:
+    """pydantic's errors as ``field: message; …`` on one line."""
+    return "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
 
 
 def quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
@@ -324,7 +332,9 @@ def mount_of(msg: Any, parent: str, child: str) -> CameraMount | None:
         try:
             mount = CameraMount(height_m=t.z, tilt_deg=tilt, x_m=t.x, y_m=t.y)
         except ValidationError as exc:
-            raise Ros2MessageError(f"{parent} -> {child}: not a camera mount ({exc})") from None
+            raise Ros2MessageError(
+                f"{parent} -> {child}: not a camera mount ({_one_line(exc)})"
+            ) from None
         want = np.array(quaternion(mount.camera_to_base()[:3, :3]))
         got = np.array([q.x, q.y, q.z, q.w])
         if min(np.abs(want - got).max(), np.abs(want + got).max()) > 1e-3:
