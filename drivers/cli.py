@@ -32,8 +32,11 @@ def _publish_opts() -> argparse.ArgumentParser:
     """Options of publishing drivers: robot id, rate and the Zenoh session."""
     from wheelchair_perception.plumbing.bus import add_zenoh_args
 
+    from .publish import add_encoding_args
+
     p = argparse.ArgumentParser(add_help=False)
     p.add_argument("--robot", default="jiaolong", help="robot id in the key space")
+    add_encoding_args(p)
     add_zenoh_args(p)
     return p
 

@@ -7,18 +7,85 @@ import logging
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Metrics
+from wheelchair_perception.schemas.framecodec import DEFAULT_JPEG_QUALITY
+from wheelchair_perception.schemas.frames import ColorEncoding, DepthEncoding, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
 from .base import RgbdSource
 from .errors import DriverError, EndOfStream
 
 log = logging.getLogger(__name__)
+
+
+#: ``--encoding`` choices: raw pixels (loopback: the default), or compressed for LAN links.
+ENCODINGS = ("raw", "lan")
+#: Depth codec of ``--encoding lan`` (``perception bench frames`` chose it; ``--lan-depth png``).
+DEFAULT_LAN_DEPTH: DepthEncoding = "rvl"
+
+
+@dataclass(frozen=True)
+class FrameEncoding:
+    """How the capture codes its frames on the wire."""
+
+    depth: DepthEncoding = "raw"
+    color: ColorEncoding = "bgr8"
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> FrameEncoding:
+        """From ``--encoding``, ``--lan-depth`` and ``--jpeg-quality`` (raw when absent)."""
+        if getattr(args, "encoding", "raw") != "lan":
+            return cls()
+        return cls(
+            depth=getattr(args, "lan_depth", DEFAULT_LAN_DEPTH),
+            color="jpeg",
+            jpeg_quality=getattr(args, "jpeg_quality", DEFAULT_JPEG_QUALITY),
+        )
+
+    def apply(self, frame: RgbdFrame) -> RgbdFrame:
+        """The frame coded this way (the same object when raw)."""
+        return frame.encoded(self.depth, self.color, jpeg_quality=self.jpeg_quality)
+
+
+def add_encoding_args(p: argparse.ArgumentParser) -> None:
+    """``--encoding``, ``--lan-depth`` and ``--jpeg-quality`` of ``perception capture``."""
+    p.add_argument(
+        "--encoding",
+        choices=ENCODINGS,
+        default="raw",
+        help="raw pixels (default; loopback consumers) or lan: lossless depth and JPEG colour, "
+        "about 1/6 of the bytes for links between hosts",
+    )
+    p.add_argument(
+        "--lan-depth",
+        choices=("rvl", "png"),
+        default=DEFAULT_LAN_DEPTH,
+        help=f"with --encoding lan: the depth codec (default {DEFAULT_LAN_DEPTH})",
+    )
+    p.add_argument(
+        "--jpeg-quality",
+        type=_quality,
+        default=DEFAULT_JPEG_QUALITY,
+        metavar="Q",
+        help=f"with --encoding lan: JPEG quality 1-100 (default {DEFAULT_JPEG_QUALITY})",
+    )
+
+
+def _quality(text: str) -> int:
+    try:
+        q = int(text)
+    except ValueError:
+        q = 0
+    if not 1 <= q <= 100:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer from 1 to 100")
+    return q
 
 
 class Pacer:
@@ -51,12 +118,23 @@ def run_publisher(
     rate_hz: float | None,
     stop: threading.Event,
     max_frames: int | None = None,
+    encoding: FrameEncoding | None = None,
 ) -> int:
     """Read frames from an open source and publish them until ``stop`` or the end.
+
+    Args:
+        encoding: how frames are coded on the wire (default raw).
 
     Returns:
         The number of frames published.
     """
+    coding = encoding or FrameEncoding()
+    log.info(
+        "event=capture_encoding depth=%s color=%s jpeg_quality=%d",
+        coding.depth,
+        coding.color,
+        coding.jpeg_quality,
+    )
     pub = session.declare_publisher(keys.camera_rgbd(robot))
     metrics_pub = session.declare_publisher(keys.metrics(robot, "capture"))
     token = session.liveliness().declare_token(keys.alive(robot, "capture"))
@@ -78,7 +156,7 @@ def run_publisher(
                 continue
             if frame.robot != robot:
                 frame = frame.model_copy(update={"robot": robot})
-            pub.put(encode(frame))
+            pub.put(encode(coding.apply(frame)))
             watchdog_ping()  # a camera that stops delivering stops the pings
             sent += 1
             window_n += 1
@@ -117,7 +195,8 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
 
     Args:
         source: an unopened source.
-        args: parsed options (``--rate``, ``--robot``, ``--frames`` and the Zenoh options).
+        args: parsed options (``--rate``, ``--robot``, ``--frames``, ``--encoding`` and the
+            Zenoh options).
         pace: publish at ``args.rate`` (False: as the source delivers frames).
     """
     from wheelchair_perception.plumbing.bus import open_session
@@ -138,6 +217,7 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
                 rate_hz=rate,
                 stop=stop,
                 max_frames=getattr(args, "frames", None),
+                encoding=FrameEncoding.from_args(args),
             )
         log.info("event=capture_done frames=%d", n)
         return 0

@@ -98,6 +98,8 @@ class Ros2Source(RgbdSource):
         self.bad = BadInputLog(log)
         #: Colour or depth images dropped without a partner.
         self.unpaired = 0
+        #: Messages dropped undecoded because ``read`` fell behind (latest wins).
+        self.dropped = 0
         self.intrinsics: CameraIntrinsics | None = None
         self._raw: dict[str, collections.deque[bytes]] = {
             s: collections.deque(maxlen=MAX_PENDING) for s in STREAMS
@@ -142,6 +144,8 @@ class Ros2Source(RgbdSource):
         """Queue one message of ``stream`` (the Zenoh callback; never blocks, never decodes)."""
         with self._cond:
             self._received[stream] += 1
+            if len(self._raw[stream]) == MAX_PENDING:
+                self.dropped += 1  # the reader is behind: the oldest message goes
             self._raw[stream].append(payload)
             self._cond.notify_all()
 
@@ -275,7 +279,7 @@ def capture(args: argparse.Namespace, mount: CameraMount | None) -> int:
     from wheelchair_perception.plumbing.bus import open_session
     from wheelchair_perception.plumbing.children import install_stop_handlers
 
-    from .publish import run_publisher
+    from .publish import FrameEncoding, run_publisher
 
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -306,10 +310,15 @@ def capture(args: argparse.Namespace, mount: CameraMount | None) -> int:
                 rate_hz=None,  # the camera paces
                 stop=stop,
                 max_frames=args.frames,
+                encoding=FrameEncoding.from_args(args),
             )
     finally:
         source.session.close()
     log.info(
-        "event=capture_done frames=%d unpaired=%d bad=%s", n, source.unpaired, source.bad.counts
+        "event=capture_done frames=%d unpaired=%d dropped=%d bad=%s",
+        n,
+        source.unpaired,
+        source.dropped,
+        source.bad.counts,
     )
     return 0
