@@ -34,6 +34,16 @@ class PipelineConfig(BaseModel):
     locate: dict[str, Any] = Field(
         default_factory=dict, description="service.vision3d LocateConfig fields (overrides)."
     )
+    structures: dict[str, Any] | None = Field(
+        default_factory=dict,
+        description="service.structures StructuresConfig fields (overrides): the doorway, "
+        "desk and bed detectors run on every frame; None turns them off.",
+    )
+    structure_kinds: dict[str, str] = Field(
+        default_factory=lambda: {"door": "door", "desk": "desk", "bed": "bed"},
+        description="The structure kind of each 2D label that is one: a 2D detection and a "
+        "geometric one of that kind and place are published as one Detection.",
+    )
 
 
 class Pipeline:
@@ -46,11 +56,14 @@ class Pipeline:
     """
 
     def __init__(self, recognizer: Detector2D | None, config: PipelineConfig | None = None) -> None:
+        from .structures import StructuresConfig
         from .vision3d.locate import LocateConfig
 
         self.recognizer = recognizer
         self.config = config or PipelineConfig()
         self.locate_config = LocateConfig(**self.config.locate)
+        st = self.config.structures
+        self.structures_config = None if st is None else StructuresConfig(**st)
 
     @classmethod
     def from_model(cls, model_dir: Path | str, config: PipelineConfig | None = None) -> Pipeline:
@@ -83,6 +96,32 @@ class Pipeline:
         timings: dict[str, float] = {}
         return locate_object(prepared, det2d, config=self.locate_config, timings=timings), timings
 
+    @property
+    def geometry(self) -> bool:
+        """True when the structure detectors run on every frame."""
+        return self.structures_config is not None
+
+    def detect_structures(self, prepared: Any) -> tuple[list[Detection], dict[str, float]]:
+        """The geometric detectors on a prepared frame; never raises (nothing instead)."""
+        from .structures import detect_structures
+
+        timings: dict[str, float] = {}
+        if self.structures_config is None:
+            return [], timings
+        t = time.perf_counter()
+        try:
+            found = detect_structures(
+                prepared,
+                config=self.structures_config,
+                chair=self.locate_config.chair,
+                timings=timings,
+            )
+        except Exception as exc:  # the 2D detections of the frame still go out
+            log.warning("event=structures_failed error=%r", exc)
+            found = []
+        timings["structures"] = (time.perf_counter() - t) * 1e3
+        return found, timings
+
     def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
         """Process one frame.
 
@@ -102,7 +141,8 @@ class Pipeline:
             prepared, t_prep = prep_future.result()
         else:
             dets2d = self.detect_2d(frame, timings)
-            prepared, t_prep = self._timed_prepare(frame) if dets2d else (None, 0.0)
+            need = dets2d or self.geometry
+            prepared, t_prep = self._timed_prepare(frame) if need else (None, 0.0)
         timings["3d.prepare"] = t_prep
         return self.finish(frame, dets2d, timings, t0, executor, prepared)
 
@@ -115,17 +155,23 @@ class Pipeline:
         executor: Executor | None = None,
         prepared: Any = None,
     ) -> DetectionSet:
-        """The 3D stage of a frame's 2D results, and the frame's DetectionSet."""
-        if dets2d and prepared is None:
+        """The 3D stage of a frame's 2D results and its structures, and its DetectionSet."""
+        if (dets2d or self.geometry) and prepared is None:
             prepared, timings["3d.prepare"] = self._timed_prepare(frame)
         timings.setdefault("3d.prepare", 0.0)
         t3 = time.perf_counter()
         results: list[tuple[Detection, dict[str, float]]]
-        if executor is not None and len(dets2d) > 1:
+        structures: tuple[list[Detection], dict[str, float]] = ([], {})
+        if executor is not None and (len(dets2d) > 1 or (dets2d and self.geometry)):
+            future = executor.submit(self.detect_structures, prepared) if self.geometry else None
             results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
+            if future is not None:
+                structures = future.result()
         else:
             results = [self.locate_one(prepared, d) for d in dets2d]
-        return self.assemble(frame, results, timings, t0, t3)
+            if self.geometry:
+                structures = self.detect_structures(prepared)
+        return self.assemble(frame, results, timings, t0, t3, structures)
 
     def assemble(
         self,
@@ -134,15 +180,22 @@ class Pipeline:
         timings: dict[str, float],
         t0: float,
         t3: float,
+        structures: tuple[list[Detection], dict[str, float]] | None = None,
     ) -> DetectionSet:
-        """The DetectionSet of located objects: ``3d.objects`` is the time since ``t3`` (the
-        3D stage's start, wherever the objects were located), ``total`` since ``t0``."""
+        """The DetectionSet of located objects and the frame's structures (fused with them
+        where they are the same object): ``3d.objects`` is the time since ``t3`` (the 3D
+        stage's start, wherever the objects were located), ``total`` since ``t0``."""
+        from .structures.fusion import fuse
+
         now = time.perf_counter()
-        detections: list[Detection] = []
+        located: list[Detection] = []
         for det, obj_t in results:
-            detections.append(det)
+            located.append(det)
             for k, v in obj_t.items():
                 timings[f"3d.{k}"] = timings.get(f"3d.{k}", 0.0) + v
+        found, st_t = structures or ([], {})
+        timings.update(st_t)
+        detections = fuse(located, found, kinds=self.config.structure_kinds)
         timings["3d.objects"] = (now - t3) * 1e3
         timings["total"] = (now - t0) * 1e3
         return DetectionSet(

@@ -276,6 +276,7 @@ class _TrackJob:
     waiting: int = 0
     prepared: Any = None
     error: bytes | None = None
+    structures: Any = None
 
 
 def _track_loop(
@@ -355,7 +356,21 @@ class _TrackLoop:
             else:
                 mine += idxs
         self.local(job, mine)
+        self.structures(job)
         self.jobs.append(job)
+
+    def structures(self, job: _TrackJob) -> None:
+        """The frame's doorways, desks and beds, here, while the helpers locate its objects."""
+        if not self.pipeline.geometry or job.error is not None:
+            return
+        try:
+            if job.prepared is None:
+                t = time.perf_counter()
+                job.prepared = self.pipeline.prepare_3d(job.frame)
+                job.timings["3d.prepare"] = (time.perf_counter() - t) * 1e3
+            job.structures = self.pipeline.detect_structures(job.prepared)
+        except Exception:  # the frame's tracked objects still go out
+            log.exception("event=structures_failed worker=%d", self.index)
 
     def on_parent(self) -> bool:
         """A message from the parent; False when the worker is to stop."""
@@ -425,7 +440,9 @@ class _TrackLoop:
             if job.error is not None:
                 conn.send_bytes(TAG_ERROR + job.error)
                 continue
-            result = self.pipeline.assemble(job.frame, job.results, job.timings, job.t0, job.t3)
+            result = self.pipeline.assemble(
+                job.frame, job.results, job.timings, job.t0, job.t3, job.structures
+            )
             if result.timings_ms["total"] > 150:
                 log.warning(
                     "event=slow_frame seq=%d held=%d timings=%s",
@@ -524,8 +541,13 @@ def _error_body(exc: BaseException) -> bytes:
 
 
 def _job_frame(payload: bytes, config: ServeConfig) -> RgbdFrame:
-    """A job's frame, decoded (and the load tests' simulated work done)."""
-    frame = decode(payload, RgbdFrame)
+    """A job's frame, decoded (and the load tests' simulated work done).
+
+    Compressed images (a LAN capture's rvl / jpeg) are decoded here, once: everything after
+    reads raw pixels (the 3D helpers get the depth bytes), and a corrupt one is this job's
+    WireError, counted by the parent.
+    """
+    frame = decode(payload, RgbdFrame).decoded()
     if config.simulate_work_ms:
         time.sleep(config.simulate_work_ms / 1e3)
     return frame

@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from wheelchair_perception.schemas.chair import ChairConfig
@@ -84,6 +85,7 @@ class GroundGrid:
     x0_m: float
     z0_m: float
     cell_m: float
+    _seen: np.ndarray | None = None
 
     @classmethod
     def from_depth(
@@ -126,6 +128,19 @@ class GroundGrid:
         o[ok] = self.obstacle[ix[ok], iz[ok]]
         return f, o
 
+    def floor_seen_near(self, xz: np.ndarray) -> np.ndarray:
+        """(N, 2) ground points → True where floor was seen in their cell or a neighbouring
+        one (far away, a strided sample leaves some 5 cm cells of seen floor empty)."""
+        if self._seen is None:
+            self._seen = cv2.dilate((self.floor > 0).astype(np.uint8), np.ones((3, 3), np.uint8))
+        ix = np.floor((xz[:, 0] - self.x0_m) / self.cell_m).astype(np.int64)
+        iz = np.floor((xz[:, 1] - self.z0_m) / self.cell_m).astype(np.int64)
+        nx, nz = self.floor.shape
+        ok = (ix >= 0) & (ix < nx) & (iz >= 0) & (iz < nz)
+        out = np.zeros(xz.shape[0], bool)
+        out[ok] = self._seen[ix[ok], iz[ok]] > 0
+        return out
+
 
 @dataclass
 class BoxAxes:
@@ -163,7 +178,7 @@ class BoxAxes:
         return self.e_wid if float(-self.centre @ self.e_wid) >= 0 else -self.e_wid
 
 
-def _pose(
+def pose_on_floor(
     level: LevelFrame, floor_y: float, xz: np.ndarray, heading_xz: np.ndarray
 ) -> Pose2D | None:
     """A level-frame floor point and heading → a base-frame Pose2D (None without a mount)."""
@@ -233,14 +248,17 @@ def door_info(
     else:
         width = b - a
         centre = ax.centre + 0.5 * (a + b) * ax.e_len
-    approach = _pose(ex.level, ax.floor_y, centre + config.door_approach_m * n, -n)
+    approach = pose_on_floor(ex.level, ax.floor_y, centre + config.door_approach_m * n, -n)
     log.debug("event=door closed=%s width_m=%.3f required_m=%.3f", closed, width, required)
+    passable = not closed and width >= required
     return DoorInfo(
         opening_width_m=float(width),
         required_width_m=float(required),
         closed=bool(closed),
-        passable=bool(not closed and width >= required),
+        passable=bool(passable),
         approach=approach,
+        state="closed" if closed else "open",
+        reason=None if passable else ("closed" if closed else "too_narrow"),
     )
 
 
@@ -268,7 +286,7 @@ def desk_info(
     required_w = chair.required_width_m
     dockable = knee_h >= chair.knee_height_m and knee_w >= required_w
     centre = ax.centre + 0.5 * (a + b) * ax.e_len + front_v * ax.e_wid
-    approach = _pose(
+    approach = pose_on_floor(
         ex.level, ax.floor_y, centre + (chair.length_m / 2 + chair.front_margin_m) * n, -n
     )
     return DeskInfo(
@@ -278,6 +296,7 @@ def desk_info(
         required_width_m=float(required_w),
         dockable=bool(dockable),
         approach=approach,
+        top_height_m=float(ax.height),
     )
 
 
@@ -298,34 +317,75 @@ def bed_info(
     u, _, h = ax.local(ex.points_level)
     tall = h > 0.75 * ax.height
     head_sign = 1.0 if (np.mean(u[tall]) if np.any(tall) else 1.0) >= 0 else -1.0
+    return bed_sides(ax, head_sign, grid, ex.level, chair=chair, config=config)  # top unseen
+
+
+def bed_sides(
+    ax: BoxAxes,
+    head_sign: float,
+    grid: GroundGrid,
+    level: LevelFrame,
+    *,
+    chair: ChairConfig,
+    config: AffordanceConfig,
+    top_height_m: float | None = None,
+) -> BedInfo:
+    """Free floor beside each long side of a bed, walked outward on the ground grid.
+
+    Convention (the simulator's ground truth uses the same): the free width of a side is the
+    floor seen free beside it, from the bed outward, up to the first obstacle; floor not seen
+    is not free. A side whose first strip of floor is not seen is unknown; when the best known
+    side is too narrow for the chair and another is unknown, the answer is 'unknown' (look from
+    closer), never a guess.
+
+    Args:
+        ax: the bed's box axes on the ground.
+        head_sign: +1 when the head end is along +ax.e_len, -1 along -ax.e_len.
+        grid: the frame's floor / obstacle grid.
+        level: the level frame (for the parking pose in the base frame).
+        chair: the chair to park.
+        config: affordance options.
+        top_height_m: the mattress top's height, when measured.
+    """
     e_head = head_sign * ax.e_len
     e_left = np.array([-e_head[1], e_head[0]])  # +90° counter-clockwise seen from above
     cell = grid.cell_m
     along = np.linspace(-0.4, 0.4, 9) * ax.length
     free: dict[str, float] = {}
+    unknown: set[str] = set()
     for name, n in (("left", e_left), ("right", -e_left)):
         d, dist = cell, 0.0
         while d <= config.probe_m:
             pts = ax.centre + along[:, None] * ax.e_len + (ax.width / 2 + d) * n
-            f, o = grid.lookup(pts)
-            if np.any(o > 0) or np.count_nonzero(f) < 0.5 * along.size:
+            _, o = grid.lookup(pts)
+            if np.any(o > 0):
+                break
+            if np.count_nonzero(grid.floor_seen_near(pts)) < 0.5 * along.size:
+                if d == cell:
+                    unknown.add(name)
                 break
             dist = d + cell / 2
             d += cell
         free[name] = min(dist, config.probe_m)
     side = max(free, key=lambda k: free[k])
     space = free[side]
-    if space < 0.10:
-        side = "none"
-    accostable = side != "none" and space >= chair.required_width_m
+    if space < chair.required_width_m and unknown - {side}:
+        side, space = "unknown", 0.0
+    elif space < 0.10:
+        side = "unknown" if unknown else "none"
+    accostable = side in ("left", "right") and space >= chair.required_width_m
     approach = None
-    if side != "none":
+    if side in ("left", "right"):
         n = e_left if side == "left" else -e_left
         heading = ax.e_len if ax.e_len[1] >= 0 else -ax.e_len  # whichever needs less turning
         off = ax.width / 2 + chair.side_margin_m + chair.width_m / 2
-        approach = _pose(ex.level, ax.floor_y, ax.centre + off * n, heading)
+        approach = pose_on_floor(level, ax.floor_y, ax.centre + off * n, heading)
     return BedInfo(
-        free_side=side, free_space_m=float(space), accostable=bool(accostable), approach=approach
+        free_side=side,
+        free_space_m=float(space),
+        accostable=bool(accostable),
+        approach=approach,
+        top_height_m=top_height_m,
     )
 
 

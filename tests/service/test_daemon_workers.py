@@ -70,6 +70,8 @@ class FakeHelper:
 class FakePipeline:
     """Located objects are strings naming where: ``local.<label>`` or ``helper.<label>``."""
 
+    geometry = False  # no structure detectors: only the objects' 3D stage is under test
+
     def prepare_3d(self, frame: RgbdFrame) -> str:
         return "prepared"
 
@@ -77,7 +79,13 @@ class FakePipeline:
         return f"local.{det['label']}"
 
     def assemble(
-        self, frame: RgbdFrame, results: list[str], timings: dict[str, float], t0: float, t3: float
+        self,
+        frame: RgbdFrame,
+        results: list[str],
+        timings: dict[str, float],
+        t0: float,
+        t3: float,
+        structures: Any = None,
     ) -> DetectionSet:
         # Where each object was located goes out in timings_ms (a DetectionSet has no room
         # for strings elsewhere); None: an object nobody located.

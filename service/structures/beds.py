@@ -1,0 +1,107 @@
+"""Beds: a large horizontal surface 0.35–0.75 m above the floor, long side at least 1.8 m."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .cloud import LevelCloud
+from .surfaces import Surface, find_surfaces, grazing_completion
+
+
+class BedConfig(BaseModel):
+    """How beds are found."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    top_heights_m: tuple[float, float] = Field(
+        default=(0.35, 0.75), description="Heights of a mattress top, metres."
+    )
+    min_area_m2: float = Field(default=1.5, gt=0, description="Smallest top, square metres.")
+    min_length_m: float = Field(default=1.8, gt=0, description="Shortest long side, metres.")
+    max_length_m: float = Field(default=2.6, gt=0, description="Longest long side, metres.")
+    max_width_m: float = Field(default=2.2, gt=0, description="Widest short side, metres.")
+
+
+@dataclass
+class Bed:
+    """One bed top.
+
+    Attributes:
+        surface: the seen part of the top.
+        centre_xz: (2,) centre of the completed top's rectangle, metres.
+        yaw_deg: heading of its long side (level x toward z), degrees.
+        length_m: long side, metres.
+        width_m: short side, metres.
+        area_m2: completed top's area, square metres.
+        head_sign: +1 when the head end (headboard, wall) is along +length axis, -1 when
+            along -length, 0 when not seen.
+    """
+
+    surface: Surface
+    centre_xz: np.ndarray
+    yaw_deg: float
+    length_m: float
+    width_m: float
+    area_m2: float
+    head_sign: float
+
+    @property
+    def top_height_m(self) -> float:
+        """Floor to the top, metres."""
+        return self.surface.height_m
+
+
+def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
+    """Bed tops in the frame, largest first.
+
+    Args:
+        cloud: the levelled sample of the frame.
+        config: detector options.
+    """
+    cfg = config or BedConfig()
+    lo, hi = cfg.top_heights_m
+    out: list[Bed] = []
+    for s in find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3):
+        g = np.vstack([cloud.ground[s.mask], grazing_completion(cloud, s)]).astype(np.float32)
+        hull = cv2.convexHull(g)
+        area = float(cv2.contourArea(hull))
+        (cx, cz), (a, b), angle = cv2.minAreaRect(g)
+        length, width, yaw = (a, b, angle) if a >= b else (b, a, angle + 90.0)
+        if area < cfg.min_area_m2 or not cfg.min_length_m <= length <= cfg.max_length_m:
+            continue
+        if width > cfg.max_width_m:
+            continue
+        centre = np.array([cx, cz], dtype=np.float64)
+        yaw = (yaw + 90.0) % 180.0 - 90.0
+        head = _head_sign(cloud, s, centre, yaw, length, width)
+        out.append(Bed(s, centre, float(yaw), float(length), float(width), area, head))
+    out.sort(key=lambda b: -b.area_m2)
+    return out
+
+
+def _head_sign(
+    cloud: LevelCloud, s: Surface, centre: np.ndarray, yaw: float, length: float, width: float
+) -> float:
+    """Which end of the long side has tall things (a headboard, the wall) right at it."""
+    t = math.radians(yaw)
+    e_len = np.array([math.cos(t), math.sin(t)])
+    e_wid = np.array([-math.sin(t), math.cos(t)])
+    ok = cloud.valid
+    rel = cloud.ground[ok] - centre
+    u, v = rel @ e_len, rel @ e_wid
+    tall = cloud.height[ok] > s.height_m + 0.15
+    near = (
+        tall
+        & (np.abs(v) < width / 2)
+        & (np.abs(u) > length / 2 - 0.3)
+        & (np.abs(u) < length / 2 + 0.3)
+    )
+    plus, minus = np.count_nonzero(near & (u > 0)), np.count_nonzero(near & (u < 0))
+    if max(plus, minus) < 10:
+        return 0.0
+    return 1.0 if plus > minus else -1.0

@@ -1,0 +1,229 @@
+"""Desks and tables: a top 0.6–0.95 m above the floor with free room for knees under it.
+
+A Kinect sees a desk top only while it is not too oblique (at 1 m mounting height, a 0.74 m top
+is lost beyond about 1.9 m), but it always sees the top's front edge overhanging the knee space:
+the lowest samples of a surface at desk height, right below which the view goes on to something
+much farther away. Those edge samples line up along the desk's front; the front face, the legs,
+the knee space and what closes it at the back are measured around that line.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .cloud import LevelCloud
+from .walls import Wall, band_threshold_m, find_walls
+
+
+class DeskConfig(BaseModel):
+    """How desks are found and measured."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    top_heights_m: tuple[float, float] = Field(
+        default=(0.60, 0.95), description="Heights of a desk's top, metres."
+    )
+    min_jump_m: float = Field(
+        default=0.25,
+        gt=0,
+        description="Under the edge the view goes at least this much farther, m.",
+    )
+    min_length_m: float = Field(default=0.5, gt=0, description="Shortest desk front, metres.")
+    max_length_m: float = Field(default=3.0, gt=0, description="Longest desk front, metres.")
+    min_edge_samples: int = Field(default=8, ge=3, description="Edge samples on the front line.")
+    default_depth_m: float = Field(
+        default=0.6,
+        gt=0,
+        description="A top's depth when neither it nor what is behind is seen, m.",
+    )
+    leg_heights_m: tuple[float, float] = Field(
+        default=(0.05, 0.45), description="Heights where legs and pedestals stand, metres."
+    )
+    knee_probe_depth_m: float = Field(
+        default=0.25, gt=0, description="Legs are looked for this far behind the front, metres."
+    )
+    max_knee_depth_m: float = Field(
+        default=1.2, gt=0, description="The knee space is looked into this far, metres."
+    )
+
+
+@dataclass
+class Desk:
+    """One desk, measured around its front edge.
+
+    Attributes:
+        front: the front edge as a line (its normal toward the camera).
+        u_range: (lo, hi) extent of the front along `front.along`, metres.
+        top_height_m: floor to the top surface, metres.
+        knee_height_m: floor to the underside of the front, metres.
+        knee_u: (lo, hi) the widest free interval between legs / pedestals, metres.
+        knee_depth_m: free depth behind the front edge, metres (None: not seen).
+        depth_m: the top's depth front to back, metres.
+        depth_seen: True when the top or what closes it behind was seen.
+        n_edge: edge samples on the front line.
+    """
+
+    front: Wall
+    u_range: tuple[float, float]
+    top_height_m: float
+    knee_height_m: float
+    knee_u: tuple[float, float]
+    knee_depth_m: float | None
+    depth_m: float
+    depth_seen: bool
+    n_edge: int
+
+    @property
+    def length_m(self) -> float:
+        """Along the front, metres."""
+        return self.u_range[1] - self.u_range[0]
+
+    @property
+    def knee_width_m(self) -> float:
+        """Free width between legs / pedestals, metres."""
+        return max(0.0, self.knee_u[1] - self.knee_u[0])
+
+
+def edge_samples(cloud: LevelCloud, config: DeskConfig) -> np.ndarray:
+    """(R, C) the lowest samples of a surface at desk height with a view much farther below."""
+    h, ok = cloud.height, cloud.valid
+    rng = np.linalg.norm(cloud.ground, axis=2)
+    lo, hi = config.top_heights_m
+    below_rng = np.full_like(rng, np.nan)
+    below_h = np.full_like(rng, np.nan)
+    # The next reading below (one or two sampled rows down: an edge pixel may be missing).
+    for k in (2, 1):
+        below_rng[:-k] = np.where(ok[k:], rng[k:], below_rng[:-k])
+        below_h[:-k] = np.where(ok[k:], h[k:], below_h[:-k])
+    with np.errstate(invalid="ignore"):
+        edge = ok & (h >= lo - 0.05) & (h <= hi)
+        edge &= below_rng > rng + config.min_jump_m
+        edge &= below_h < h
+    return edge
+
+
+def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk]:
+    """Desks in the frame, longest front first.
+
+    Args:
+        cloud: the levelled sample of the frame.
+        config: detector options.
+
+    Returns:
+        The desks found.
+    """
+    cfg = config or DeskConfig()
+    edge = edge_samples(cloud, cfg)
+    if np.count_nonzero(edge) < cfg.min_edge_samples:
+        return []
+    xz_e, h_e = cloud.ground[edge], cloud.height[edge]
+    ok = cloud.valid
+    xz, h = cloud.ground[ok], cloud.height[ok]
+    out: list[Desk] = []
+    for line in find_walls(
+        xz_e,
+        max_walls=3,
+        min_inliers=cfg.min_edge_samples,
+        min_extent_m=cfg.min_length_m * 0.5,
+        iterations=100,
+    ):
+        desk = _measure(line, xz_e, h_e, xz, h, cfg)
+        if desk is not None:
+            out.append(desk)
+    out.sort(key=lambda d: -d.length_m)
+    return out
+
+
+def _measure(
+    line: Wall, xz_e: np.ndarray, h_e: np.ndarray, xz: np.ndarray, h: np.ndarray, cfg: DeskConfig
+) -> Desk | None:
+    u_e, d_e = line.coords(xz_e)
+    on = np.abs(d_e) <= band_threshold_m(np.linalg.norm(xz_e, axis=1))
+    if np.count_nonzero(on) < cfg.min_edge_samples:
+        return None
+    knee_h = float(np.median(h_e[on]))
+    if np.std(h_e[on]) > 0.04:
+        return None
+    u, d = line.coords(xz)
+    thr = band_threshold_m(np.linalg.norm(xz, axis=1))
+    # The front face: near the line, from the edge up to the top.
+    face = (np.abs(d) <= thr) & (h >= knee_h - 0.02) & (h <= knee_h + 0.12)
+    e_lo, e_hi = np.percentile(u_e[on], [2, 98])
+    along = face & (u > e_lo - 0.8) & (u < e_hi + 0.8)
+    u_lo, u_hi = _contiguous(u[along], e_lo, e_hi, 0.1)
+    length = u_hi - u_lo
+    if not cfg.min_length_m <= length <= cfg.max_length_m:
+        return None
+    top = float(np.percentile(h[along & (u >= u_lo) & (u <= u_hi)], 98))
+    lo, hi = cfg.top_heights_m
+    if not lo <= top <= hi + 0.03:
+        return None
+    depth, seen = _top_depth(u, d, h, u_lo, u_hi, top, cfg)
+    knee_u, knee_depth = _knee(u, d, h, u_lo, u_hi, knee_h, cfg)
+    return Desk(
+        line, (u_lo, u_hi), top, knee_h, knee_u, knee_depth, depth, seen, int(np.count_nonzero(on))
+    )
+
+
+def _contiguous(u: np.ndarray, lo: float, hi: float, max_gap_m: float) -> tuple[float, float]:
+    """Grow [lo, hi] over the sorted values as long as no gap exceeds max_gap_m."""
+    v = np.sort(u)
+    if v.size == 0:
+        return lo, hi
+    i = int(np.searchsorted(v, lo))
+    j = int(np.searchsorted(v, hi)) - 1
+    i, j = max(0, min(i, v.size - 1)), max(0, min(j, v.size - 1))
+    while i > 0 and v[i] - v[i - 1] <= max_gap_m:
+        i -= 1
+    while j < v.size - 1 and v[j + 1] - v[j] <= max_gap_m:
+        j += 1
+    return float(min(v[i], lo)), float(max(v[j], hi))
+
+
+def _top_depth(
+    u: np.ndarray,
+    d: np.ndarray,
+    h: np.ndarray,
+    u_lo: float,
+    u_hi: float,
+    top: float,
+    cfg: DeskConfig,
+) -> tuple[float, bool]:
+    """The top's depth: as far back as its surface is seen, else up to what stands behind it
+    (a wall) when that is nearer than the default, else the default."""
+    over = (u > u_lo) & (u < u_hi) & (d > 0.05) & (d < 1.5)
+    surface = over & (np.abs(h - top) <= 0.025)
+    if np.count_nonzero(surface) >= 10:
+        return float(np.percentile(d[surface], 98)), True
+    above = over & (h > top + 0.05)
+    if np.count_nonzero(above) >= 10:
+        behind = float(np.percentile(d[above], 5))
+        if behind < cfg.default_depth_m * 1.5:
+            return behind, True
+    return cfg.default_depth_m, False
+
+
+def _knee(
+    u: np.ndarray,
+    d: np.ndarray,
+    h: np.ndarray,
+    u_lo: float,
+    u_hi: float,
+    knee_h: float,
+    cfg: DeskConfig,
+) -> tuple[tuple[float, float], float | None]:
+    """The widest free interval between legs or pedestals, and how deep it is free."""
+    h0, h1 = cfg.leg_heights_m
+    legs = (u > u_lo) & (u < u_hi) & (d > -0.05) & (d < cfg.knee_probe_depth_m)
+    legs &= (h >= h0) & (h <= min(h1, knee_h - 0.05))
+    v = np.sort(u[legs])
+    v = np.concatenate([[u_lo], v, [u_hi]])
+    i = int(np.argmax(np.diff(v)))
+    k0, k1 = float(v[i]), float(v[i + 1])
+    inner = (u > k0 + 0.03) & (u < k1 - 0.03) & (d > 0.03) & (d < cfg.max_knee_depth_m)
+    inner &= (h >= 0.2) & (h <= knee_h - 0.05)
+    depth = float(np.percentile(d[inner], 2)) if np.count_nonzero(inner) >= 5 else None
+    return (k0, k1), depth

@@ -1,0 +1,320 @@
+"""Doorways: an opening between two jambs in a wall plane, the floor continuing through it."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .cloud import LevelCloud
+from .walls import Wall, band_threshold_m, find_walls
+
+
+class DoorwayConfig(BaseModel):
+    """How doorways are found and measured."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    band_m: tuple[float, float] = Field(
+        default=(0.25, 1.75), description="Heights searched for the jambs and the gap, metres."
+    )
+    min_width_m: float = Field(default=0.6, gt=0, description="Narrowest opening, metres.")
+    max_width_m: float = Field(default=1.6, gt=0, description="Widest opening, metres.")
+    min_height_m: float = Field(
+        default=1.8, gt=0, description="Lowest head (where the top is in view), metres."
+    )
+    bin_m: float = Field(default=0.02, gt=0, description="Bins along the wall, metres.")
+    min_see_through_m: float = Field(
+        default=0.2,
+        ge=0,
+        description="An opening shows this much width of what lies behind the wall, metres.",
+    )
+    min_floor_through: int = Field(
+        default=5, ge=0, description="Floor samples seen behind the wall through the opening."
+    )
+    closed_angle_deg: float = Field(
+        default=5.0, ge=0, description="A leaf within this angle of the wall closes it, deg."
+    )
+    open_angle_deg: float = Field(
+        default=80.0, ge=0, description="A leaf at this angle or more leaves it open, deg."
+    )
+    min_leaf_m: float = Field(default=0.25, gt=0, description="Shortest leaf seen, metres.")
+    hinge_reach_m: float = Field(
+        default=0.15, gt=0, description="A leaf's inner end lies this close to a jamb, metres."
+    )
+    min_jamb_rows: int = Field(
+        default=8, ge=1, description="Sampled rows in which each jamb's edge is seen."
+    )
+    max_jamb_spread_m: float = Field(
+        default=0.06,
+        gt=0,
+        description="A jamb's edge is within this of the same place in 80 % of the rows, m.",
+    )
+    obstacle_heights_m: tuple[float, float] = Field(
+        default=(0.05, 1.8), description="What stands in the opening between these heights, m."
+    )
+
+
+@dataclass
+class Doorway:
+    """One opening in a wall.
+
+    Attributes:
+        wall: the wall it is in.
+        jambs_t: (left, right) inner edges of the jambs along the wall, metres.
+        clear_t: (start, end) of the clear passage along the wall, metres.
+        state: 'open', 'ajar' (a leaf at an angle in the opening) or 'closed'.
+        leaf_angle_deg: the leaf's angle to the wall, degrees, when a leaf is seen.
+        blocked: something other than a leaf stands in the opening.
+        head_m: floor to the underside of the head, metres, when it is in view.
+        top_seen_m: the highest height seen on the wall beside the opening, metres.
+        see_through_m: width along the wall through which the space behind is seen, metres.
+        floor_through: floor samples seen behind the wall through the opening.
+    """
+
+    wall: Wall
+    jambs_t: tuple[float, float]
+    clear_t: tuple[float, float]
+    state: str
+    leaf_angle_deg: float | None
+    blocked: bool
+    head_m: float | None
+    top_seen_m: float
+    see_through_m: float
+    floor_through: int
+
+    @property
+    def width_m(self) -> float:
+        """Between the jambs, metres."""
+        return self.jambs_t[1] - self.jambs_t[0]
+
+    @property
+    def clear_width_m(self) -> float:
+        """The clear passage, metres."""
+        return max(0.0, self.clear_t[1] - self.clear_t[0])
+
+
+@dataclass
+class _Samples:
+    """The cloud's valid samples, flattened, with their wall coordinates filled per wall."""
+
+    xz: np.ndarray
+    h: np.ndarray
+    rng: np.ndarray
+    row: np.ndarray
+
+    @classmethod
+    def of(cls, cloud: LevelCloud) -> _Samples:
+        ok = cloud.valid
+        xz = cloud.ground[ok]
+        rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)[ok]
+        return cls(xz, cloud.height[ok], np.linalg.norm(xz, axis=1), rows)
+
+
+def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:
+    """Openings between jambs in the frame's wall planes.
+
+    Args:
+        cloud: the levelled sample of the frame.
+        config: detector options.
+
+    Returns:
+        The doorways found, widest clear passage first.
+    """
+    cfg = config or DoorwayConfig()
+    s = _Samples.of(cloud)
+    lo, hi = cfg.band_m
+    band = (s.h >= lo) & (s.h <= hi)
+    if np.count_nonzero(band) < 60:
+        return []
+    out: list[Doorway] = []
+    # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
+    for wall in find_walls(s.xz[band & (s.row % 4 == 0)]):
+        out += _openings_in(wall, s, cfg)
+    out.sort(key=lambda d: -d.clear_width_m)
+    return out
+
+
+def _gaps(t_wall: np.ndarray, t0: float, t1: float, bin_m: float) -> list[tuple[float, float]]:
+    """Runs of empty bins between occupied ones along the wall: (start, end), metres."""
+    edges = np.arange(t0, t1 + bin_m, bin_m)
+    if edges.size < 3:
+        return []
+    occ = np.histogram(t_wall, bins=edges)[0] > 0
+    idx = np.flatnonzero(occ)
+    out = []
+    for i, j in itertools.pairwise(idx):
+        if j - i > 1:
+            out.append((float(edges[i + 1]), float(edges[j])))
+    return out
+
+
+def _jamb_edges(
+    t: np.ndarray,
+    on_wall: np.ndarray,
+    rows: np.ndarray,
+    gap: tuple[float, float],
+    reach: float,
+    cfg: DoorwayConfig,
+) -> tuple[float, float] | None:
+    """The jambs' inner edges: per image row, the wall's last sample before the gap and first
+    after it; the median over rows (a coarse bin edge is refined to the samples).
+
+    None when either edge is not a jamb: a jamb is straight and vertical, so its edge is at
+    the same place in every row (the gap between two people standing side by side is not).
+    """
+    a, b = gap
+    left = on_wall & (t < a + 1e-6) & (t > a - reach)
+    right = on_wall & (t > b - 1e-6) & (t < b + reach)
+    edges = []
+    for side, fn in ((left, np.max), (right, np.min)):
+        per_row = _per_row(t[side], rows[side], fn)
+        if per_row.size < cfg.min_jamb_rows:
+            return None
+        p10, p50, p90 = np.percentile(per_row, [10, 50, 90])
+        if p90 - p10 > cfg.max_jamb_spread_m:
+            return None
+        edges.append(float(p50))
+    return edges[0], edges[1]
+
+
+def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
+    if t.size == 0:
+        return t
+    order = np.argsort(rows, kind="stable")
+    r, tt = rows[order], t[order]
+    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    reduce = np.maximum if fn is np.max else np.minimum
+    return reduce.reduceat(tt, starts)
+
+
+def _openings_in(wall: Wall, s: _Samples, cfg: DoorwayConfig) -> list[Doorway]:
+    t, d = wall.coords(s.xz)
+    thr = band_threshold_m(s.rng)
+    lo, hi = cfg.band_m
+    band = (s.h >= lo) & (s.h <= hi)
+    on_wall = (np.abs(d) <= thr) & band
+    # A leaf swung toward the camera can hide one side of the wall: the opening may end at
+    # the few samples where the leaf meets the wall line, beyond the wall's own extent.
+    t0, t1 = wall.t_range
+    out = []
+    for gap in _gaps(t[on_wall], t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
+        if not cfg.min_width_m - 2 * cfg.bin_m <= gap[1] - gap[0] <= cfg.max_width_m:
+            continue
+        jambs = _jamb_edges(t, on_wall, s.row, gap, 0.1, cfg)
+        if jambs is None:
+            continue
+        width = jambs[1] - jambs[0]
+        if not cfg.min_width_m <= width <= cfg.max_width_m:
+            continue
+        door = _measure(wall, s, t, d, thr, jambs, cfg)
+        if door is not None:
+            out.append(door)
+    return out
+
+
+def _measure(
+    wall: Wall,
+    s: _Samples,
+    t: np.ndarray,
+    d: np.ndarray,
+    thr: np.ndarray,
+    jambs: tuple[float, float],
+    cfg: DoorwayConfig,
+) -> Doorway | None:
+    a, b = jambs
+    width = b - a
+    behind = d > thr
+    cross = wall.crossing_t(s.xz)
+    through = behind & (cross > a) & (cross < b)
+    see = _covered_m(cross[through], a, b, cfg.bin_m)
+    floor_through = int(np.count_nonzero(through & (np.abs(s.h) < 0.04)))
+    h0, h1 = cfg.obstacle_heights_m
+    inside = (t > a) & (t < b) & (s.h >= h0) & (s.h <= h1) & (np.abs(d) <= width)
+    inside &= ~((np.abs(d) <= thr) & ((t < a + 0.02) | (t > b - 0.02)))
+    leaf = _leaf(s.xz[inside], d[inside], wall, a, b, cfg)
+    # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
+    if leaf is None and (see < cfg.min_see_through_m or floor_through < cfg.min_floor_through):
+        return None
+    head, top_seen = _head(s, t, d, thr, a, b)
+    if head is not None and head < cfg.min_height_m:
+        return None
+    c0, c1 = _largest_gap(t[inside], a, b)
+    angle: float | None = None
+    if leaf is not None:
+        angle, hinge_t = leaf
+        # The leaf can hide the wall beyond its hinge: then the frame ends at the hinge.
+        if a < hinge_t < a + 0.5 * width:
+            a = min(hinge_t, c0)
+        elif b - 0.5 * width < hinge_t < b:
+            b = max(hinge_t, c1)
+    state = "open" if angle is None or angle >= cfg.open_angle_deg else "ajar"
+    blocked = angle is None and c1 - c0 < (b - a) - 0.05
+    return Doorway(
+        wall, (a, b), (c0, c1), state, angle, blocked, head, top_seen, see, floor_through
+    )
+
+
+def _covered_m(values: np.ndarray, a: float, b: float, bin_m: float) -> float:
+    if values.size == 0:
+        return 0.0
+    edges = np.arange(a, b + bin_m, bin_m)
+    return float(np.count_nonzero(np.histogram(values, bins=edges)[0]) * bin_m)
+
+
+def _head(
+    s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, a: float, b: float
+) -> tuple[float | None, float]:
+    """The head's underside over the opening (None when not in view), and how high the wall
+    beside the opening is seen."""
+    on = np.abs(d) <= thr
+    over = on & (t > a + 0.05) & (t < b - 0.05) & (s.h > 1.0)
+    beside = on & (((t > a - 0.3) & (t < a)) | ((t > b) & (t < b + 0.3)))
+    top_seen = float(np.percentile(s.h[beside], 98)) if np.any(beside) else 0.0
+    if not np.any(over):
+        return None, top_seen
+    return float(np.percentile(s.h[over], 2)), top_seen
+
+
+def _leaf(
+    xz: np.ndarray, d: np.ndarray, wall: Wall, a: float, b: float, cfg: DoorwayConfig
+) -> tuple[float, float] | None:
+    """A leaf in the opening: a straight vertical panel in front of or behind the wall whose
+    line meets the wall near a jamb or inside the opening (its hinge end may be unseen: a
+    leaf seen edge-on gives no depth).
+
+    Returns:
+        (angle to the wall in degrees, t where its line meets the wall) or None.
+    """
+    best: tuple[float, float] | None = None
+    best_n = 0
+    for side in (d < 0, d > 0):
+        pts = xz[side]
+        if pts.shape[0] < 15:
+            continue
+        lines = find_walls(pts, max_walls=1, min_inliers=15, min_extent_m=cfg.min_leaf_m)
+        if not lines or lines[0].n_inliers <= best_n:
+            continue
+        line = lines[0]
+        # Where the leaf's line meets the wall's line.
+        denom = float(line.along @ wall.normal)
+        if abs(denom) < 1e-6:
+            continue
+        s = float((wall.origin_xz - line.origin_xz) @ wall.normal) / denom
+        hinge_t = float((line.origin_xz + s * line.along - wall.origin_xz) @ wall.along)
+        if not a - cfg.hinge_reach_m <= hinge_t <= b + cfg.hinge_reach_m:
+            continue
+        cosang = abs(float(line.along @ wall.along))
+        best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t)
+        best_n = line.n_inliers
+    return best
+
+
+def _largest_gap(values: np.ndarray, lo: float, hi: float) -> tuple[float, float]:
+    v = np.sort(values[(values > lo) & (values < hi)])
+    v = np.concatenate([[lo], v, [hi]])
+    i = int(np.argmax(np.diff(v)))
+    return float(v[i]), float(v[i + 1])

@@ -1,0 +1,103 @@
+"""One Detection per object: a 2D detection and a geometric one of the same structure fused."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+from wheelchair_perception.schemas.detections import Detection
+
+#: The structure kind each appearance label is, by default: the generic labels themselves.
+DEFAULT_KINDS: dict[str, str] = {"door": "door", "desk": "desk", "bed": "bed"}
+
+# What the geometry measures, copied onto the appearance detection it is fused with.
+_MEASURED = (
+    "center_m",
+    "size_m",
+    "yaw_deg",
+    "distance_m",
+    "corners_m",
+    "base_position_m",
+    "base_yaw_deg",
+    "n_points",
+    "uncertainty_m",
+    "door",
+    "desk",
+    "bed",
+)
+
+
+def _ground_distance_m(a: Detection, b: Detection) -> float | None:
+    if a.center_m is None or b.center_m is None:
+        return None
+    # Camera x (right) and z (forward): the vertical axis does not separate two structures.
+    return math.hypot(a.center_m[0] - b.center_m[0], a.center_m[2] - b.center_m[2])
+
+
+def _image_iou(a: Detection, b: Detection) -> float:
+    def box(d: Detection) -> tuple[float, float, float, float]:
+        us = [p[0] for p in d.corners_px]
+        vs = [p[1] for p in d.corners_px]
+        return min(us), min(vs), max(us), max(vs)
+
+    a0, a1, a2, a3 = box(a)
+    b0, b1, b2, b3 = box(b)
+    iw, ih = max(0.0, min(a2, b2) - max(a0, b0)), max(0.0, min(a3, b3) - max(a1, b1))
+    inter = iw * ih
+    union = (a2 - a0) * (a3 - a1) + (b2 - b0) * (b3 - b1) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def same_structure(
+    appearance: Detection, geometric: Detection, *, reach_m: float = 0.5, min_iou: float = 0.3
+) -> bool:
+    """True when the two detections are one structure: their boxes' centres are within
+    max(reach_m, 15 % of the distance) on the ground, or, when the 2D one has no box, their
+    image rectangles overlap by `min_iou`."""
+    d = _ground_distance_m(appearance, geometric)
+    if d is not None:
+        far = geometric.distance_m or 0.0
+        return d <= max(reach_m, 0.15 * far)
+    return _image_iou(appearance, geometric) >= min_iou
+
+
+def fuse(
+    appearance: Sequence[Detection],
+    geometric: Sequence[Detection],
+    *,
+    kinds: Mapping[str, str] | None = None,
+) -> list[Detection]:
+    """The frame's detections, each structure once.
+
+    A geometric detection that is the same structure as an appearance detection of its kind
+    is merged into it (source 'both': the 2D label, score, quadrilateral and track id name the
+    instance; the geometry's box and affordance measure it). The others are kept as they are
+    (geometric ones with their generic label, source 'geometry').
+
+    Args:
+        appearance: the located 2D detections, in order.
+        geometric: the structure detectors' detections.
+        kinds: the structure kind ('door', 'desk', 'bed') of each appearance label that is
+            one (default: the generic labels themselves).
+
+    Returns:
+        Appearance detections (fused where matched) in their order, then unmatched geometric
+        ones.
+    """
+    kind_of = DEFAULT_KINDS if kinds is None else kinds
+    left = list(geometric)
+    out: list[Detection] = []
+    for det in appearance:
+        kind = kind_of.get(det.label)
+        match = None
+        if kind is not None:
+            cands = [g for g in left if g.label == kind and same_structure(det, g)]
+            if cands:
+                match = min(cands, key=lambda g: _ground_distance_m(det, g) or 0.0)
+        if match is None:
+            out.append(det)
+            continue
+        left.remove(match)
+        fields = {k: getattr(match, k) for k in _MEASURED}
+        out.append(det.model_copy(update={**fields, "source": "both", "reason": None}))
+    return out + left

@@ -1,0 +1,198 @@
+"""Horizontal surfaces above the floor (desk tops, mattresses) in the organized cloud."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .cloud import LevelCloud
+
+
+@dataclass
+class Surface:
+    """One horizontal surface: a connected patch of the image at one height.
+
+    Attributes:
+        height_m: median height above the floor, metres.
+        mask: (R, C) the cloud samples on it.
+        centre_xz: (2,) centre of its minimum-area rectangle on the ground, metres.
+        yaw_deg: heading of the rectangle's length axis (level x toward z), degrees.
+        length_m: rectangle's long side, metres.
+        width_m: rectangle's short side, metres.
+        area_m2: area of the convex hull of its ground points, square metres.
+    """
+
+    height_m: float
+    mask: np.ndarray
+    centre_xz: np.ndarray
+    yaw_deg: float
+    length_m: float
+    width_m: float
+    area_m2: float
+
+
+def horizontal_mask(
+    cloud: LevelCloud, *, max_slope_deg: float = 15.0, max_step_m: float = 0.03, rows: int = 2
+) -> np.ndarray:
+    """Samples on a horizontal surface: their height barely changes toward the next rows.
+
+    On a vertical face, moving down the image moves down the face; on a horizontal one it moves
+    along the ground at the same height. A sample is horizontal when it and the sample `rows`
+    rows below (or above) are at heights within `max_step_m` and the slope between them is at
+    most `max_slope_deg`.
+
+    Returns:
+        (R, C) bool.
+    """
+    h, g, ok = cloud.height, cloud.ground, cloud.valid
+    dh = np.abs(h[rows:] - h[:-rows])
+    dg = np.linalg.norm(g[rows:] - g[:-rows], axis=2)
+    with np.errstate(invalid="ignore"):
+        flat = ok[rows:] & ok[:-rows] & (dh <= max_step_m)
+        flat &= dh <= math.tan(math.radians(max_slope_deg)) * dg
+    out = np.zeros_like(ok)
+    out[:-rows] |= flat
+    out[rows:] |= flat
+    return out
+
+
+def _peaks(values: np.ndarray, lo: float, hi: float, bin_m: float, min_count: int) -> list[float]:
+    """Heights where the histogram of `values` peaks (local maxima of a smoothed count)."""
+    edges = np.arange(lo, hi + bin_m, bin_m)
+    counts, _ = np.histogram(values, bins=edges)
+    smooth = np.convolve(counts, [1, 2, 1], mode="same")
+    out: list[float] = []
+    for i in np.argsort(-smooth):
+        if smooth[i] < 4 * min_count:
+            break
+        left = smooth[i - 1] if i > 0 else -1
+        right = smooth[i + 1] if i + 1 < smooth.size else -1
+        if smooth[i] >= left and smooth[i] >= right:
+            c = edges[i] + bin_m / 2
+            if all(abs(c - p) > 2 * bin_m for p in out):
+                out.append(float(c))
+    return out
+
+
+def find_surfaces(
+    cloud: LevelCloud,
+    *,
+    min_height_m: float = 0.30,
+    max_height_m: float = 1.00,
+    tolerance_m: float = 0.03,
+    min_samples: int = 25,
+    min_area_m2: float = 0.15,
+) -> list[Surface]:
+    """Horizontal surfaces between two heights, largest first.
+
+    Args:
+        cloud: the frame's levelled sample.
+        min_height_m: lowest surface height kept, metres.
+        max_height_m: highest, metres.
+        tolerance_m: a surface's samples are within this of its height, metres.
+        min_samples: fewest cloud samples on a surface.
+        min_area_m2: smallest ground area (convex hull), square metres.
+
+    Returns:
+        The surfaces, by decreasing area.
+    """
+    horiz = horizontal_mask(cloud)
+    with np.errstate(invalid="ignore"):
+        band = horiz & (cloud.height >= min_height_m - tolerance_m)
+        band &= cloud.height <= max_height_m + tolerance_m
+    if np.count_nonzero(band) < min_samples:
+        return []
+    surfaces: list[Surface] = []
+    taken = np.zeros_like(band)
+    for height in _peaks(cloud.height[band], min_height_m, max_height_m, 0.02, min_samples):
+        with np.errstate(invalid="ignore"):
+            at = band & ~taken & (np.abs(cloud.height - height) <= tolerance_m)
+        # Rows are sampled twice as densely as columns: close a one-sample gap in a row.
+        joined = cv2.morphologyEx(at.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+        for k in range(1, n):
+            if stats[k, cv2.CC_STAT_AREA] < min_samples:
+                continue
+            mask = (labels == k) & at
+            if np.count_nonzero(mask) < min_samples:
+                continue
+            s = _surface_of(cloud, mask)
+            if s is not None and s.area_m2 >= min_area_m2:
+                surfaces.append(s)
+                taken |= mask
+    surfaces.sort(key=lambda s: -s.area_m2)
+    return surfaces
+
+
+def _surface_of(cloud: LevelCloud, mask: np.ndarray) -> Surface | None:
+    g = cloud.ground[mask].astype(np.float32)
+    if g.shape[0] < 5:
+        return None
+    hull = cv2.convexHull(g)
+    area = float(cv2.contourArea(hull))
+    (cx, cz), (a, b), angle = cv2.minAreaRect(g)
+    if a >= b:
+        length, width, yaw = a, b, angle
+    else:
+        length, width, yaw = b, a, angle + 90.0
+    yaw = (yaw + 90.0) % 180.0 - 90.0
+    return Surface(
+        height_m=float(np.median(cloud.height[mask])),
+        mask=mask,
+        centre_xz=np.array([cx, cz], dtype=np.float64),
+        yaw_deg=float(yaw),
+        length_m=float(length),
+        width_m=float(width),
+        area_m2=area,
+    )
+
+
+def grazing_completion(
+    cloud: LevelCloud, surface: Surface, *, max_elevation_deg: float = 12.0
+) -> np.ndarray:
+    """Ground points where a surface continues unseen because it is seen too obliquely.
+
+    A Kinect returns nothing from a surface met at grazing incidence, so a bed or a table top
+    seen from afar ends in a band of missing readings that goes on until whatever stands behind
+    it. In each column, the missing samples right above the surface's topmost sample are taken
+    as the surface (their rays cut its plane) while the ray meets the plane at grazing
+    elevation and before the next reading above it.
+
+    Args:
+        cloud: the levelled sample.
+        surface: a surface found in it.
+        max_elevation_deg: the surface is taken as unseen only below this elevation, degrees.
+
+    Returns:
+        (N, 2) ground points of the completed part.
+    """
+    floor_y = cloud.level.floor_y_m
+    assert floor_y is not None
+    rows = np.arange(cloud.valid.shape[0])[:, None]
+    on = surface.mask
+    has = on.any(axis=0)
+    if not has.any():
+        return np.zeros((0, 2))
+    top_row = np.where(has, np.argmax(on, axis=0), -1)
+    # The last reading above each column's topmost surface sample.
+    valid_rows = np.where(cloud.valid, rows, -1)
+    above = valid_rows < top_row[None, :]
+    last_valid = np.where(above, valid_rows, -1).max(axis=0)
+    bound = np.full(top_row.shape, np.inf)
+    cols = np.flatnonzero(last_valid >= 0)
+    g = cloud.ground
+    bound[cols] = np.linalg.norm(g[last_valid[cols], cols], axis=1)
+    rays = cloud.rays
+    dy = rays[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (floor_y - surface.height_m) / dy
+        hit = s[..., None] * rays[..., [0, 2]]
+        rng = np.linalg.norm(hit, axis=2)
+        # The camera's elevation above the plane, seen from the hit point.
+        elev = np.degrees(np.arctan2(floor_y - surface.height_m, rng))
+    take = (~cloud.valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
+    take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (elev <= max_elevation_deg)
+    return hit[take]

@@ -1,0 +1,139 @@
+"""Wall planes: vertical planes found as lines in the top view of the jamb-height band."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..vision3d.transforms import kinect_sigma_z_m
+
+
+@dataclass
+class Wall:
+    """A vertical plane seen as a line on the ground.
+
+    Attributes:
+        origin_xz: (2,) a point of the line, metres (level x, z).
+        along: (2,) unit direction of the line.
+        normal: (2,) unit normal, pointing from the wall toward the camera.
+        n_inliers: samples of the band on it.
+        t_range: (lo, hi) extent of its inliers along `along`, metres.
+    """
+
+    origin_xz: np.ndarray
+    along: np.ndarray
+    normal: np.ndarray
+    n_inliers: int
+    t_range: tuple[float, float]
+
+    def coords(self, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) ground points → t along the wall and d behind it (negative: in front), m."""
+        rel = xz - self.origin_xz
+        return rel @ self.along, -(rel @ self.normal)
+
+    def crossing_t(self, xz: np.ndarray) -> np.ndarray:
+        """t where the rays from the camera (ground origin) to `xz` cross the wall line (NaN
+        for a ray parallel to it)."""
+        denom = xz @ self.normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (self.origin_xz @ self.normal) / denom
+        hit = s[:, None] * xz
+        t = (hit - self.origin_xz) @ self.along
+        return np.where(np.abs(denom) > 1e-9, t, np.nan)
+
+    @property
+    def yaw_deg(self) -> float:
+        """Heading of the wall line (level x toward z), wrapped to (-90, 90]."""
+        a = math.degrees(math.atan2(self.along[1], self.along[0]))
+        return (a + 90.0) % 180.0 - 90.0 if a != 90.0 else 90.0
+
+
+def band_threshold_m(range_m: np.ndarray | float, floor_m: float = 0.03) -> np.ndarray:
+    """How far off a wall line a sample may lie and still be on it: 2.5 σ of depth, ≥ floor_m."""
+    return np.maximum(floor_m, 2.5 * np.asarray(kinect_sigma_z_m(np.asarray(range_m))))
+
+
+def find_walls(
+    ground_xz: np.ndarray,
+    *,
+    max_walls: int = 4,
+    min_inliers: int = 60,
+    min_extent_m: float = 0.4,
+    iterations: int = 150,
+    seed: int = 0,
+) -> list[Wall]:
+    """Vertical planes among the band's samples, most supported first (sequential RANSAC).
+
+    Args:
+        ground_xz: (N, 2) ground coordinates of the samples between jamb heights, metres.
+        max_walls: at most this many walls.
+        min_inliers: a wall has at least this many samples on it.
+        min_extent_m: and spans at least this length, metres.
+        iterations: RANSAC hypotheses per wall.
+        seed: random seed (the detectors are deterministic per frame).
+
+    Returns:
+        The walls, by decreasing support.
+    """
+    rng = np.random.default_rng(seed)
+    pts = np.asarray(ground_xz, dtype=np.float64)
+    thr = band_threshold_m(np.linalg.norm(pts, axis=1))
+    alive = np.ones(pts.shape[0], bool)
+    walls: list[Wall] = []
+    for _ in range(max_walls):
+        idx = np.flatnonzero(alive)
+        if idx.size < min_inliers:
+            break
+        wall = _best_line(pts, thr, idx, rng, iterations, min_inliers, min_extent_m)
+        if wall is None:
+            break
+        _, d = wall.coords(pts)
+        alive &= ~(np.abs(d) <= thr)
+        walls.append(wall)
+    return walls
+
+
+def _best_line(
+    pts: np.ndarray,
+    thr: np.ndarray,
+    idx: np.ndarray,
+    rng: np.random.Generator,
+    iterations: int,
+    min_inliers: int,
+    min_extent_m: float,
+) -> Wall | None:
+    sub = idx[:: max(1, idx.size // 1000)]
+    a = pts[rng.choice(idx, iterations)]
+    b = pts[rng.choice(idx, iterations)]
+    v = b - a
+    norm = np.linalg.norm(v, axis=1)
+    ok = norm > min(0.3, 0.5 * min_extent_m)  # hypotheses from well separated pairs
+    if not ok.any():
+        return None
+    a, v = a[ok], v[ok] / norm[ok, None]
+    n = np.stack([-v[:, 1], v[:, 0]], axis=1)
+    dist = np.abs(pts[sub] @ n.T - np.sum(a * n, axis=1)[None, :])
+    counts = (dist <= thr[sub][:, None]).sum(axis=0)
+    best = int(np.argmax(counts))
+    rel_all = pts[idx] - a[best]
+    inl = idx[np.abs(rel_all @ n[best]) <= thr[idx]]
+    if inl.size < min_inliers:
+        return None
+    c = pts[inl].mean(axis=0)
+    _, _, vt = np.linalg.svd(pts[inl] - c, full_matrices=False)
+    along = vt[0]
+    normal = np.array([-along[1], along[0]])
+    if float(-c @ normal) < 0:  # toward the camera at the ground origin
+        normal = -normal
+    # Re-collect the inliers of the refined line.
+    t_all = (pts[idx] - c) @ along
+    d_all = (pts[idx] - c) @ normal
+    on = np.abs(d_all) <= thr[idx]
+    if np.count_nonzero(on) < min_inliers:
+        return None
+    lo, hi = np.percentile(t_all[on], [1, 99])
+    if hi - lo < min_extent_m:
+        return None
+    return Wall(c, along, normal, int(np.count_nonzero(on)), (float(lo), float(hi)))
