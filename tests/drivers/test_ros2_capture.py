@@ -187,3 +187,14 @@ def test_capture_process_publishes_frames_from_a_ros2_publisher(tmp_path: Path) 
         assert f.depth_array()[5, 5] == 1500 and f.depth_array()[0, 0] == 0
         assert f.color_array()[5, 5, 2] > 0 and f.mount is None
     assert [f.seq for f in got] == [0, 1, 2]
+
+
+def test_a_reader_that_falls_behind_keeps_the_newest_messages() -> None:
+    src = _source()
+    src.push("info", _info())
+    for i in range(12):  # more than MAX_PENDING (8) before any read
+        t = T0 + i * PERIOD
+        src.push("color", _color(t))
+        src.push("depth", _depth_mm(t, 1000 + i))
+    assert src.dropped == 8  # 4 colour + 4 depth
+    assert src.read().depth_array()[5, 5] == 1004
