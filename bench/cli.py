@@ -36,6 +36,12 @@ def _bcontroller() -> Callable[[list[str]], int]:
     return main
 
 
+def _benroll() -> Callable[[list[str]], int]:
+    from .enroll import main
+
+    return main
+
+
 def _bkinect() -> Callable[[list[str]], int]:
     from .kinect_stats import main
 
@@ -56,6 +62,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "cluster": _bcluster,
     "controller": _bcontroller,
     "kinect": _bkinect,
+    "enroll": _benroll,
     "structures": _bstructures,
 }
 

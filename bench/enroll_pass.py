@@ -9,7 +9,16 @@ from dataclasses import dataclass
 import numpy as np
 from wheelchair_perception.drivers.synthetic.furniture import make_object
 from wheelchair_perception.drivers.synthetic.materials import MaterialLibrary
-from wheelchair_perception.drivers.synthetic.mesh import FaceSpec, Light, Mesh, Scene, cuboid
+from wheelchair_perception.drivers.synthetic.mesh import (
+    FaceSpec,
+    GroundTruthBox,
+    Light,
+    Mesh,
+    Scene,
+    SceneObject,
+    cuboid,
+    pose_matrix,
+)
 from wheelchair_perception.drivers.synthetic.render import Renderer
 from wheelchair_perception.drivers.synthetic.scene import WALL_HEIGHT_M, _slab
 from wheelchair_perception.drivers.synthetic.truth import RenderResult
@@ -18,6 +27,25 @@ from wheelchair_perception.schemas.frames import CameraMount, RgbdFrame
 
 #: The object's centre on the floor, world metres (the camera orbits it).
 OBJECT_XY = (3.0, 0.0)
+#: The printed carton no benchmark model knows (its photos are clutter textures only), metres.
+CARTON_SIZE_LWH = (0.6, 0.4, 0.8)
+#: Labels :func:`object_scene` builds: the synthetic furniture and the carton.
+CARTON = "carton"
+
+
+def _carton(lib: MaterialLibrary, x: float, y: float, yaw: float) -> SceneObject:
+    """A carton printed with photos that no benchmark class uses (clock front, cat sides)."""
+    faces = {
+        "front": FaceSpec("clutter_clock"),
+        "back": FaceSpec("clutter_clock"),
+        "left": FaceSpec("clutter_print"),
+        "right": FaceSpec("clutter_print"),
+        "top": FaceSpec("clutter_poster"),
+    }
+    size = CARTON_SIZE_LWH
+    mesh = cuboid(lib, size, (0.0, 0.0, size[2] / 2), faces=faces, skip=("bottom",))
+    box = GroundTruthBox((x, y, size[2] / 2), size, yaw)
+    return SceneObject(CARTON, 1, mesh.transformed(pose_matrix(x, y, yaw)), box, {})
 
 
 @dataclass(frozen=True)
@@ -30,9 +58,13 @@ class Pose:
 
 
 def object_scene(label: str, seed: int = 0) -> Scene:
-    """One object on a floor in front of a back wall, its front toward world -x."""
+    """One object (a synthetic furniture label or ``carton``) on a floor in front of a back
+    wall, its front toward world -x."""
     lib = MaterialLibrary(seed=seed)
-    obj = make_object(lib, label, 1, OBJECT_XY[0], OBJECT_XY[1], -math.pi / 2)
+    if label == CARTON:
+        obj = _carton(lib, OBJECT_XY[0], OBJECT_XY[1], -math.pi / 2)
+    else:
+        obj = make_object(lib, label, 1, OBJECT_XY[0], OBJECT_XY[1], -math.pi / 2)
     far = OBJECT_XY[0] + 2.5
     room = Mesh.concat(
         [

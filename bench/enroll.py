@@ -1,0 +1,254 @@
+"""``perception bench enroll``: teach a model an object from a 10 s synthetic pass, then score it.
+
+A camera swings ±45° round a printed cabinet (``bench/enroll_pass.py``) at 15 Hz for 10 s; the
+cabinet is enrolled without ``--box`` (the depth cluster at the image centre) into a 10-class
+model that does not know it (door, desk, bed, box and six photos; trained once and cached),
+on one core. Then:
+
+- recognition of the new class from 52 viewpoints the pass did not keep — yaw within the
+  pass's ±45°, other pitches and distances, new sensor noise — precision and recall (a
+  detection is right when its box overlaps the truth by IoU ≥ 0.5; false positives also
+  counted on the other classes' test images);
+- the thesis's 5 % corner criterion on the enrolled quadrilateral (its corners cast on the
+  plane fitted to the first frame's depth, projected into each test view);
+- the 3D size of each recognized view (the 3D stage on the detection) against the truth;
+- the other classes' TP/FP/FN on their own test images, before and after enrolment.
+
+``--quick`` (tests): a 3 s pass at 8 Hz into a 2-class photo model, 6 test views.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from threadpoolctl import threadpool_limits
+from wheelchair_perception.plumbing.logs import setup_logging
+
+from .enroll_eval import (
+    TestImage,
+    changed_classes,
+    enrolled_plane,
+    new_class_tests,
+    score_classes,
+    score_new_class,
+)
+from .enroll_pass import PassRenderer, Pose, object_scene, orbit
+from .results_md import write_block
+
+log = logging.getLogger(__name__)
+
+LABEL = "cabinet"
+BASE_FURNITURE = ("door", "desk", "bed", "box")
+BASE_PHOTOS = ("page", "logo", "brick", "retina", "horse", "moon")
+QUICK_PHOTOS = ("logo", "retina")
+#: Distance of the pass and of the furniture test views, metres (bigger objects further).
+DISTANCE_M = {"cabinet": 2.5, "box": 1.6, "desk": 3.0, "door": 4.0, "bed": 4.0}
+BEGIN = "<!-- bench-enroll:begin -->"
+END = "<!-- bench-enroll:end -->"
+
+
+def _photo(name: str) -> np.ndarray:
+    from wheelchair_perception.service.vision2d.datasets import skimage_photo
+
+    photo = skimage_photo(name)
+    s = 400 / max(photo.shape[:2])
+    return cv2.resize(photo, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+
+
+def _train_base(furniture: tuple[str, ...], photos: tuple[str, ...], words: int) -> Any:
+    """A base model of furniture training views (the demo's renders) and photos (15° sets)."""
+    from wheelchair_perception.service.vision2d.augment import synthesize_views
+    from wheelchair_perception.service.vision2d.bof import BagOfFeatures
+    from wheelchair_perception.service.vision2d.datasets import load_caltech
+    from wheelchair_perception.service.vision2d.features import FeatureConfig
+    from wheelchair_perception.service.vision2d.model import TrainingImage, train_recognizer
+
+    from .demo import cache_dir, demo_model
+
+    items: list[TrainingImage] = []
+    if furniture:
+        demo_model(progress=True)  # renders the furniture's training views into the cache
+        views_root = next((cache_dir() / "views").glob("synthetic-*"))
+        with tempfile.TemporaryDirectory() as tmp:
+            for lab in furniture:
+                (Path(tmp) / lab).symlink_to(views_root / lab)
+            items += [
+                TrainingImage(s.load(), s.label, s.corners_px, name=s.path.name)
+                for s in load_caltech(tmp)
+            ]
+    for lab in photos:
+        for i, v in enumerate(synthesize_views(_photo(lab))):
+            items.append(TrainingImage(v.image, lab, np.asarray(v.corners_px), name=f"{lab}_{i}"))
+    model, _ = train_recognizer(
+        items,
+        feature_config=FeatureConfig(descriptor="sift", max_features=1000),
+        bof=BagOfFeatures(words, random_state=0),
+        metadata={"bench": "enroll-base"},
+    )
+    return model
+
+
+def base_model(quick: bool) -> Any:
+    """The model the cabinet is enrolled into (the full one cached after its first training)."""
+    from wheelchair_perception.service.vision2d.store import load_model, save_model
+
+    from .demo import cache_dir, recipe_digest
+
+    if quick:
+        return _train_base((), QUICK_PHOTOS, 200)
+    recipe = {"furniture": BASE_FURNITURE, "photos": BASE_PHOTOS, "words": 2000, "v": 1}
+    out = cache_dir() / "models" / f"enroll-base-{recipe_digest(recipe)}"
+    if not (out / "manifest.json").exists():
+        print(f"training the 10-class base model (first use only) into {out} …", file=sys.stderr)
+        save_model(_train_base(BASE_FURNITURE, BASE_PHOTOS, 2000), out)
+    return load_model(out)
+
+
+def _base_tests(furniture: tuple[str, ...], photos: tuple[str, ...], n: int) -> list[TestImage]:
+    """Test images of the base classes: furniture renders and photo scenes they never saw."""
+    from wheelchair_perception.service.vision2d.datasets import benchmark_scenes
+
+    out: list[TestImage] = []
+    yaws = np.linspace(-35.0, 35.0, n)
+    for lab in furniture:
+        pr = PassRenderer(object_scene(lab), seed=7)
+        for i, yaw in enumerate(yaws):
+            pose = Pose(float(yaw), 12.0, DISTANCE_M.get(lab, 3.0))
+            _, res = pr.render(pose, 20_000 + i)
+            gt = res.object(lab)
+            if gt is not None:
+                out.append(TestImage(res.color, lab, gt.corners_px))
+    objs = {lab: _photo(lab) for lab in photos}
+    for s in benchmark_scenes(5, n, objects=objs, labels=list(photos)):
+        out.append(TestImage(s.image, s.label, s.corners_px))
+    return out
+
+
+def _test_poses(quick: bool) -> list[Pose]:
+    if quick:
+        return [Pose(y, 10.0, 2.7) for y in (-25.0, -8.0, 12.0, 30.0)]
+    yaws = np.arange(-45.0, 45.1, 7.5)
+    return [Pose(float(y), p, d) for y in yaws for p in (8.0, 20.0) for d in (2.2, 3.0)]
+
+
+def run(quick: bool) -> dict[str, Any]:
+    """The whole benchmark; returns the JSON document."""
+    from wheelchair_perception.service.enroll import enroll
+
+    seconds, rate = (3.0, 8.0) if quick else (10.0, 15.0)
+    renderer = PassRenderer(object_scene(LABEL), seed=1)
+    poses = orbit(seconds, rate, 45.0, 15.0, DISTANCE_M[LABEL])
+    frames = [renderer.render(p, i)[0] for i, p in enumerate(poses)]
+    base = base_model(quick)
+    furniture = () if quick else BASE_FURNITURE
+    photos = QUICK_PHOTOS if quick else BASE_PHOTOS
+    base_tests = _base_tests(furniture, photos, 2 if quick else 6)
+    cv2.setNumThreads(1)
+    with threadpool_limits(limits=1):
+        t0 = time.perf_counter()
+        model, summary = enroll(frames, LABEL, base=base, source="bench:synthetic-pass")
+        enroll_s = time.perf_counter() - t0
+        before = score_classes(base, base_tests)
+        after = score_classes(model, base_tests)
+        T_wc0 = renderer.render(poses[0], 0)[1].world_from_camera
+        plane = enrolled_plane(frames[0], T_wc0)
+        test_poses = _test_poses(quick)
+        tests = new_class_tests(renderer, LABEL, test_poses, plane)
+        new = score_new_class(model, LABEL, tests, base_tests)
+    return {
+        "benchmark": "enroll",
+        "quick": quick,
+        "pass": {
+            "label": LABEL,
+            "seconds": seconds,
+            "rate_hz": rate,
+            "frames": len(frames),
+            "yaw_range_deg": 45.0,
+            "pitch_deg": 15.0,
+            "distance_m": DISTANCE_M[LABEL],
+        },
+        "enroll": {**summary.to_dict(), "seconds_one_core": round(enroll_s, 2)},
+        "test": {
+            "pitches_deg": sorted({q.pitch_deg for q in test_poses}),
+            "distances_m": sorted({q.distance_m for q in test_poses}),
+        },
+        "base_classes": base.classes,
+        "new_class": {"test_views": len(tests), **new.as_dict()},
+        "base_before": {c: t.as_dict() for c, t in before.items()},
+        "base_after": {c: t.as_dict() for c, t in after.items() if c != LABEL},
+        "base_changed": changed_classes(before, after, LABEL),
+        "base_test_images": len(base_tests),
+    }
+
+
+def _fmt(v: Any, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{100 * v:.1f} %" if pct else f"{v}"
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The docs/RESULTS.md section."""
+    e, n, p, t = doc["enroll"], doc["new_class"], doc["pass"], doc["test"]
+    size = n["size_error_median_m"]
+    size_txt = " × ".join(f"{100 * v:.1f}" for v in size) + " cm" if size else "–"
+    changed = doc["base_changed"]
+    lines = [
+        "### Enrolment from a synthetic pass (`perception bench enroll`)",
+        "",
+        f"A {p['seconds']:g} s pass at {p['rate_hz']:g} Hz ({p['frames']} frames) swinging "
+        f"±{p['yaw_range_deg']:g}° round the printed `{p['label']}` at {p['distance_m']} m, "
+        f"camera {p['pitch_deg']:g}° down, Kinect noise; enrolled without `--box` into a "
+        f"{len(doc['base_classes'])}-class model that did not know it, on one core. Test: "
+        f"{n['test_views']} viewpoints the pass did not keep (yaw within ±45°, pitch "
+        f"{t['pitches_deg']}°, {t['distances_m']} m, new noise); the other classes on "
+        f"{doc['base_test_images']} images of "
+        "their own. Measured on the shared 2-core machine, other work running (times noisy).",
+        "",
+        "| figure | value | target |",
+        "|---|---|---|",
+        f"| views kept | {e['views']} (yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
+        f"pitch {e['pitch_deg'][0]:+.0f}..{e['pitch_deg'][1]:+.0f}°, estimated) | |",
+        f"| enrol time, one core | {e['seconds_one_core']:.1f} s | ≤ 30 s |",
+        f"| precision | {_fmt(n['precision'], True)} ({n['tp']} TP, {n['fp']} FP) | ≥ 99 % |",
+        f"| recall | {_fmt(n['recall'], True)} ({n['fn']} missed) | ≥ 90 % |",
+        f"| corners within 5 % (of recognized) | {_fmt(n['corner_within_5pct'], True)} "
+        f"(median {_fmt(n['corner_error_median'], True)}) | thesis 5 % |",
+        f"| 3D size error, median (l × w × h) | {size_txt} | ≤ 2 cm |",
+        f"| 3D size within 2 cm (every side) | {_fmt(n['size_within_2cm'], True)} "
+        f"({n['located']} located) | |",
+        f"| other classes changed | {len(changed)} of {len(doc['base_before'])} "
+        f"({', '.join(changed) or 'none'}) | unchanged |",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``perception bench enroll [--out DIR] [--results-md PATH] [--quick]``."""
+    ap = argparse.ArgumentParser(prog="perception bench enroll", description=__doc__)
+    ap.add_argument("--out", type=Path, default=Path("out/bench"))
+    ap.add_argument("--results-md", type=Path, default=None, help="update this RESULTS.md")
+    ap.add_argument("--quick", action="store_true", help="a short pass, a small model")
+    ap.add_argument("--log-level", default="WARNING")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    doc = run(args.quick)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "enroll.json"
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    section = markdown(doc)
+    print(section)
+    print(f"\nwrote {path}")
+    if args.results_md is not None:
+        write_block(args.results_md, BEGIN, END, section)
+        print(f"updated {args.results_md}")
+    return 0

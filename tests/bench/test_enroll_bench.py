@@ -1,0 +1,32 @@
+"""``perception bench enroll --quick``: the figures are computed, written and consistent."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from wheelchair_perception.bench.cli import main as bench_main
+from wheelchair_perception.bench.enroll import BEGIN, END
+
+
+def test_quick_bench_writes_json_and_results_block(tmp_path: Path) -> None:
+    md = tmp_path / "RESULTS.md"
+    md.write_text("# Results\n\nkept text\n")
+    out = tmp_path / "o"
+    assert bench_main(["enroll", "--quick", "--out", str(out), "--results-md", str(md)]) == 0
+    doc = json.loads((out / "enroll.json").read_text())
+    new = doc["new_class"]
+    # Every test view is either recognized or missed, and the counts add up.
+    assert new["tp"] + new["fn"] == new["test_views"] > 0
+    assert 0.0 <= new["recall"] <= 1.0
+    assert doc["enroll"]["views"] >= 2
+    assert doc["enroll"]["classes"] == sorted([*doc["base_classes"], "cabinet"])
+    assert doc["enroll"]["seconds_one_core"] > 0
+    # The other classes were scored before and after, on the same images.
+    assert set(doc["base_before"]) == set(doc["base_classes"])
+    for c, t in doc["base_before"].items():
+        a = doc["base_after"][c]
+        assert t["tp"] + t["fn"] == a["tp"] + a["fn"]
+    text = md.read_text()
+    assert "kept text" in text and BEGIN in text and END in text
+    assert "Enrolment from a synthetic pass" in text
