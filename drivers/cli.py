@@ -83,6 +83,8 @@ def _run_replay(args: argparse.Namespace) -> int:
         return 2
     if source.skipped:
         log.warning("event=replay_skipped_pairs count=%d", source.skipped)
+    if source.bad_messages:
+        log.warning("event=replay_bad_bag_messages counts=%s", source.bad_messages)
     return rc
 
 
