@@ -20,7 +20,7 @@ from wheelchair_perception.schemas.detections import Detection, DetectionSet
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
-from tests.helpers import REPO, Listener, free_port, one_line_error
+from tests.helpers import REPO, WORKER_START_S, Listener, free_port, one_line_error
 
 H, W = 30, 40
 MOUNT = CameraMount(height_m=0.95, tilt_deg=12.5, x_m=0.1, y_m=-0.02)
@@ -207,6 +207,7 @@ def test_a_bag_message_that_cannot_be_decoded_is_skipped(tmp_path: Path) -> None
 def test_record_cli_writes_mcap_from_live_messages(tmp_path: Path) -> None:
     hub = Listener(free_port())
     out = tmp_path / "live"
+    # --duration bounds the recording once its session is open; the start is bounded apart.
     argv = ["record", str(out), "--format", "mcap", "--frames", "3", "--duration", "60"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "wheelchair_perception.cli", *argv, "--connect", hub.endpoint],
@@ -233,7 +234,7 @@ def test_record_cli_writes_mcap_from_live_messages(tmp_path: Path) -> None:
     feeder = threading.Thread(target=feed)
     feeder.start()
     try:
-        stdout, stderr = proc.communicate(timeout=90)
+        stdout, stderr = proc.communicate(timeout=60 + WORKER_START_S)
     finally:
         stop_feed.set()
         feeder.join()

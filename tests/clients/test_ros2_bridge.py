@@ -27,7 +27,15 @@ from wheelchair_perception.schemas.detections import Detection, DetectionSet
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, RgbdFrame
 from wheelchair_perception.schemas.wire import encode
 
-from tests.helpers import REPO, Listener, free_port, one_line_error, perception, stop
+from tests.helpers import (
+    REPO,
+    WORKER_START_S,
+    Listener,
+    free_port,
+    one_line_error,
+    perception,
+    stop,
+)
 
 QUAD = [(10.0, 10.0), (50.0, 10.0), (50.0, 40.0), (10.0, 40.0)]
 
@@ -229,7 +237,7 @@ def test_bridge_process_republishes_what_a_ros2_decoder_reads(tmp_path: Path) ->
         pub_sets = hub.session.declare_publisher(keys.detections())
         pub_frames = hub.session.declare_publisher(keys.camera_rgbd())
         # The bridge's subscribers exist only once it has started: publish until all arrive.
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + WORKER_START_S  # the harness's bound for a start
         while time.monotonic() < deadline and len(got) < len(streams):
             assert proc.poll() is None, log.read_text()
             now = time.time_ns()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import subprocess
+import signal
 import threading
 import time
 from pathlib import Path
@@ -16,7 +16,7 @@ from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
 from wheelchair_perception.schemas.wire import decode
 
-from tests.helpers import Listener, free_port, one_line_error, perception, stop
+from tests.helpers import WORKER_START_S, Listener, free_port, one_line_error, perception, stop
 
 H, W = 24, 32
 INTR = CameraIntrinsics(fx=40.0, fy=41.0, cx=15.5, cy=11.5, width=W, height=H)
@@ -161,7 +161,7 @@ def test_capture_process_publishes_frames_from_a_ros2_publisher(tmp_path: Path) 
         args += [f"--{stream}", topic]
     proc = perception(*args, "--connect", hub.endpoint, log=log)
     try:
-        deadline = time.monotonic() + 60.0
+        deadline = time.monotonic() + WORKER_START_S  # the harness's bound for a start
         i = 0
         while proc.poll() is None and time.monotonic() < deadline:
             t = time.time_ns()
@@ -170,11 +170,11 @@ def test_capture_process_publishes_frames_from_a_ros2_publisher(tmp_path: Path) 
             pubs["depth"].put(_depth_m(t + 1_000_000, 1.5))
             i += 1
             time.sleep(0.05)
-        assert proc.wait(timeout=30) == 0, log.read_text()
-    except subprocess.TimeoutExpired:
-        stop(proc, 9)
-        raise
+        rc = proc.wait(timeout=15) if proc.poll() is None else proc.returncode
+        assert rc == 0, log.read_text()  # it ends by itself once it has published 3 frames
     finally:
+        if proc.poll() is None:
+            stop(proc, signal.SIGINT)
         sub.undeclare()
         for p in pubs.values():
             p.undeclare()
