@@ -378,6 +378,47 @@ def tilt_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _rate_at(tl: dict[str, Any], lab: str, t: float) -> float | None:
+    m = tl[lab].get(f"{t:g}", {}).get("measured") or {}
+    return m.get("rate")
+
+
+def tilt_paragraph(summary: dict[str, Any]) -> str:
+    """The mount-tilt trade-off in words, from the sweep's figures and the view's geometry."""
+    tl = summary["tilt"]
+    tilts = [t for t in TILTS_DEG if f"{t:g}" in tl["door"] or f"{t:g}" in tl["desk"]]
+    if not tilts:
+        return "No tilt sweep in this run."
+
+    def pct(x: float | None) -> str:
+        return "–" if x is None else f"{x:.0%}"
+
+    geo = tl["geometry"]
+    top = ", ".join(
+        f"{t:g}°: "
+        + ("never" if (d := geo[f"{t:g}"]["door_top_from_m"]) is None or d > 20 else f"{d:.1f} m")
+        for t in tilts
+    )
+    floor = ", ".join(f"{t:g}°: {geo[f'{t:g}']['floor_from_m']:.2f} m" for t in tilts)
+    doors = " / ".join(pct(_rate_at(tl, "door", t)) for t in tilts)
+    desks = " / ".join(pct(_rate_at(tl, "desk", t)) for t in tilts)
+    both = {t: (_rate_at(tl, "door", t) or 0.0) + (_rate_at(tl, "desk", t) or 0.0) for t in tilts}
+    best = max(tilts, key=lambda t: (round(both[t], 6), -abs(t - 10.0)))
+    names = "/".join(f"{t:g}" for t in tilts)
+    return (
+        f"A Kinect v1 1 m above the floor sees {2 * HALF_FOV_DEG:.0f}° vertically, so its "
+        "tilt trades the top of the view against the floor before the chair. A 2 m doorway's "
+        f"head is in the image only from this distance on ({top}) and the floor only from "
+        f"this one ({floor}). Level, the floor under a desk or beside a bed nearer than "
+        "about 2 m is out of the image; tilted down, the near floor comes into view and the "
+        "head leaves it over more of the approach, where the opening height can only be "
+        "unknown. "
+        f"Measured on centred approaches (doors 0.9 m open, ajar, closed; desks with and "
+        f"without a pedestal), frames detected at 1–3.5 m at {names}° down: doors {doors}, "
+        f"desks {desks}. Highest door + desk rate at 1–3.5 m: {best:g}° down."
+    )
+
+
 def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
     """The structures block of docs/RESULTS.md."""
     return "\n".join(
@@ -402,6 +443,8 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             "### Camera tilt (issue 15, point 4)",
             "",
             tilt_table(summary),
+            "",
+            tilt_paragraph(summary),
             "",
             "![rate against distance](results_structures_rate.png) "
             "![errors against distance](results_structures_errors.png)",
