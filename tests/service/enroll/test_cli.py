@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 import pytest
 from wheelchair_perception.clients.tools.record import RecordingWriter
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.wire import encode
 from wheelchair_perception.service.vision2d.store import load_model
 
+from tests.helpers import Listener
 from wheelchair_perception.cli import main
 
 from .conftest import Pass
@@ -93,3 +98,40 @@ def test_an_out_that_is_not_a_model_is_refused(
     assert main(argv) == 2
     assert "refusing to replace it" in _error_line(capsys.readouterr().err)
     assert (tmp_path / "photos" / "holiday.png").read_bytes() == b"x"
+
+
+def test_live_enrolment_from_the_camera_key(
+    cabinet_pass: Pass, tmp_path: Path, hub: Listener, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Frames published on the camera key (fresh stamps, 10 Hz, looped) are enrolled."""
+    stop = threading.Event()
+
+    def publish() -> None:
+        i = 0
+        while not stop.is_set():
+            frame = cabinet_pass.frames[i % len(cabinet_pass.frames)]
+            frame = frame.model_copy(update={"seq": i, "stamp_ns": time.time_ns()})
+            hub.session.put(keys.camera_rgbd(), encode(frame))
+            i += 1
+            time.sleep(0.1)
+
+    thread = threading.Thread(target=publish, daemon=True)
+    thread.start()
+    try:
+        out = tmp_path / "m"
+        argv = ["enroll", "cabinet", "--live", "--seconds", "60", "--max-frames", "12"]
+        assert main([*argv, "--connect", hub.endpoint, "--out", str(out)]) == 0
+    finally:
+        stop.set()
+        thread.join()
+    err = capsys.readouterr().err
+    assert "[record] 12 frames" in err
+    assert load_model(out).classes == ["cabinet"]
+
+
+def test_live_without_a_camera_fails_cleanly(
+    tmp_path: Path, hub: Listener, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["enroll", "x", "--live", "--seconds", "1", "--connect", hub.endpoint]
+    assert main([*argv, "--out", str(tmp_path / "m")]) == 2
+    assert "is the capture running" in _error_line(capsys.readouterr().err)
