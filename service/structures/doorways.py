@@ -45,6 +45,9 @@ class DoorwayConfig(BaseModel):
     hinge_reach_m: float = Field(
         default=0.15, gt=0, description="A leaf's inner end lies this close to a jamb, metres."
     )
+    min_wall_samples: int = Field(
+        default=120, ge=10, description="Samples (every fourth sampled row) on a wall."
+    )
     min_jamb_rows: int = Field(
         default=8, ge=1, description="Sampled rows in which each jamb's edge is seen."
     )
@@ -132,7 +135,7 @@ def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> lis
         return []
     out: list[Doorway] = []
     # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
-    for wall in find_walls(s.xz[band & (s.row % 4 == 0)]):
+    for wall in find_walls(s.xz[band & (s.row % 4 == 0)], min_inliers=cfg.min_wall_samples):
         out += _openings_in(wall, s, cfg)
     out.sort(key=lambda d: -d.clear_width_m)
     return out
@@ -237,15 +240,23 @@ def _measure(
     inside &= ~((np.abs(d) <= thr) & ((t < a + 0.02) | (t > b - 0.02)))
     leaf = _leaf(s.xz[inside], d[inside], wall, a, b, cfg)
     # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
-    if leaf is None and (see < cfg.min_see_through_m or floor_through < cfg.min_floor_through):
-        return None
+    seen = see >= cfg.min_see_through_m and floor_through >= cfg.min_floor_through
+    if not seen:
+        # Not seen through: only an ajar leaf hinged right at a jamb, hiding the opening,
+        # makes it a doorway.
+        if leaf is None or leaf[0] >= cfg.open_angle_deg:
+            return None
+        if min(abs(leaf[1] - a), abs(leaf[1] - b)) > cfg.hinge_reach_m:
+            return None
+        if leaf[2] > 2 * cfg.hinge_reach_m:  # the leaf must be seen reaching its hinge
+            return None
     head, top_seen = _head(s, t, d, thr, a, b)
     if head is not None and head < cfg.min_height_m:
         return None
     c0, c1 = _largest_gap(t[inside], a, b)
     angle: float | None = None
     if leaf is not None:
-        angle, hinge_t = leaf
+        angle, hinge_t, _ = leaf
         # The leaf can hide the wall beyond its hinge: then the frame ends at the hinge.
         if a < hinge_t < a + 0.5 * width:
             a = min(hinge_t, c0)
@@ -281,15 +292,16 @@ def _head(
 
 def _leaf(
     xz: np.ndarray, d: np.ndarray, wall: Wall, a: float, b: float, cfg: DoorwayConfig
-) -> tuple[float, float] | None:
+) -> tuple[float, float, float] | None:
     """A leaf in the opening: a straight vertical panel in front of or behind the wall whose
     line meets the wall near a jamb or inside the opening (its hinge end may be unseen: a
     leaf seen edge-on gives no depth).
 
     Returns:
-        (angle to the wall in degrees, t where its line meets the wall) or None.
+        (angle to the wall in degrees, t where its line meets the wall, how near its seen
+        samples come to that hinge point in metres) or None.
     """
-    best: tuple[float, float] | None = None
+    best: tuple[float, float, float] | None = None
     best_n = 0
     for side in (d < 0, d > 0):
         pts = xz[side]
@@ -308,7 +320,12 @@ def _leaf(
         if not a - cfg.hinge_reach_m <= hinge_t <= b + cfg.hinge_reach_m:
             continue
         cosang = abs(float(line.along @ wall.along))
-        best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t)
+        # How close the leaf's seen samples come to its hinge.
+        hinge = wall.origin_xz + hinge_t * wall.along
+        _, ld = line.coords(pts)
+        on = np.abs(ld) <= band_threshold_m(np.linalg.norm(pts, axis=1))
+        touch = float(np.min(np.linalg.norm(pts[on] - hinge, axis=1))) if on.any() else math.inf
+        best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)
         best_n = line.n_inliers
     return best
 

@@ -1,0 +1,53 @@
+"""Desks by their overhanging front edge, beds by their top: heights and clearances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from wheelchair_perception.service.structures import detect_structures
+
+from .conftest import base_xy_of, render
+
+
+@pytest.mark.parametrize("pedestal", [True, False])
+@pytest.mark.parametrize("distance", [1.0, 2.0, 3.0])
+def test_a_desk_is_found_with_its_knee_space(pedestal: bool, distance: float) -> None:
+    prepared, res = render("desk", distance_m=distance, pedestal=pedestal)
+    truth = res.object("desk")
+    assert truth is not None
+    desks = [d for d in detect_structures(prepared) if d.label == "desk"]
+    assert len(desks) == 1, desks
+    d = desks[0]
+    assert d.desk is not None and d.source == "geometry"
+    aff = truth.affordance
+    assert d.desk.top_height_m == pytest.approx(aff["top_height_m"], abs=0.02)
+    assert d.desk.knee_height_m == pytest.approx(aff["knee_height_m"], abs=0.02)
+    assert d.desk.knee_width_m == pytest.approx(aff["knee_width_m"], abs=0.05)
+    assert d.desk.knee_depth_m is not None
+    assert d.desk.knee_depth_m == pytest.approx(aff["knee_depth_m"], abs=0.05)
+    # 0.75 m between leg and pedestal is too narrow for a 0.9 m chair; 1.1 m is not.
+    assert d.desk.dockable == (not pedestal)
+    assert d.base_position_m is not None
+    assert np.linalg.norm(np.asarray(d.base_position_m[:2]) - base_xy_of(res, "desk")) < 0.15
+    assert d.size_m is not None and d.size_m[0] == pytest.approx(1.2, abs=0.05)
+
+
+@pytest.mark.parametrize("cover", ["plain", "printed"])
+@pytest.mark.parametrize("distance", [1.5, 3.0])
+def test_a_bed_is_found_by_its_top_even_where_grazing_incidence_hides_it(
+    cover: str, distance: float
+) -> None:
+    prepared, res = render("bed", distance_m=distance, against="none", cover=cover)
+    truth = res.object("bed")
+    assert truth is not None
+    beds = [d for d in detect_structures(prepared) if d.label == "bed"]
+    assert len(beds) == 1, beds
+    b = beds[0]
+    assert b.bed is not None and b.bed.top_height_m is not None
+    assert b.bed.top_height_m == pytest.approx(truth.affordance["mattress_top_m"], abs=0.02)
+    assert b.size_m is not None and 1.8 <= b.size_m[0] <= 2.2
+    assert b.base_position_m is not None
+    assert np.linalg.norm(np.asarray(b.base_position_m[:2]) - base_xy_of(res, "bed")) < 0.2
+    # Seen from its foot, the floor along its sides is hidden by the bed itself: the free
+    # side is not known (floor not seen is not free), never guessed.
+    assert b.bed.free_side == "unknown" and not b.bed.accostable

@@ -1,0 +1,69 @@
+"""Doorways found in the depth alone: open, ajar, blocked, at the distances the chair meets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from wheelchair_perception.service.structures import detect_structures
+
+from .conftest import base_xy_of, render
+
+WIDE = 1.1  # a door the default chair (0.9 m + 2 x 5 cm) can pass when it is open
+
+
+def _doors(prepared):  # type: ignore[no-untyped-def]
+    return [d for d in detect_structures(prepared) if d.label == "door"]
+
+
+@pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
+def test_an_open_textureless_doorway_is_found_and_passable(distance: float) -> None:
+    prepared, res = render("door", opening_width_m=WIDE, open_angle_deg=90.0, distance_m=distance)
+    truth = res.object("door")
+    assert truth is not None
+    doors = _doors(prepared)
+    assert len(doors) == 1, doors
+    d = doors[0]
+    assert d.source == "geometry" and d.door is not None
+    assert d.door.state == "open"
+    assert d.door.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
+    assert d.door.passable and d.door.reason is None
+    assert d.base_position_m is not None
+    assert np.linalg.norm(np.asarray(d.base_position_m[:2]) - base_xy_of(res, "door")) < 0.15
+    assert d.door.approach is not None and abs(d.door.approach.y_m) < 0.1
+
+
+@pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
+def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> None:
+    prepared, res = render("door", opening_width_m=0.9, open_angle_deg=40.0, distance_m=distance)
+    truth = res.object("door")
+    assert truth is not None
+    doors = _doors(prepared)
+    assert len(doors) == 1, doors
+    info = doors[0].door
+    assert info is not None and info.state == "ajar"
+    assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
+    assert not info.passable and info.reason == "too_narrow"
+
+
+def test_a_person_standing_in_the_opening_makes_it_not_passable() -> None:
+    # The door wall's front face is 3.5 m ahead of the camera (the chair starts at x = 1).
+    prepared, _ = render(
+        "door", opening_width_m=WIDE, open_angle_deg=90.0, distance_m=2.5, person_at=(3.4, 0.1)
+    )
+    for d in _doors(prepared):  # found or not, never a passable doorway with a person in it
+        assert d.door is not None and not d.door.passable
+        assert d.door.reason in ("blocked", "too_narrow")
+
+
+@pytest.mark.parametrize(
+    ("scene", "params"),
+    [
+        ("flat_wall", {"distance_m": 1.0, "pose": (0.0, 0.0, 0.0)}),
+        ("flat_wall", {"distance_m": 3.0, "pose": (0.0, 0.0, 0.0)}),
+        ("desk", {"distance_m": 2.0}),
+        ("bed", {"distance_m": 2.0, "against": "none"}),
+    ],
+)
+def test_no_doorway_is_invented_where_there_is_none(scene: str, params: dict) -> None:
+    prepared, _ = render(scene, **params)
+    assert _doors(prepared) == []
