@@ -21,6 +21,7 @@ from .sim_report import (
     summarize,
 )
 from .sim_trial import TASKS, SimConfig, TrialResult, TrialSpec, run_trial, trial_specs
+from .sim_variants import parse_variants
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +159,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="service mode: seconds to wait for a frame's DetectionSet before counting it "
         "missed (default 10)",
     )
+    ap.add_argument(
+        "--variants",
+        default=None,
+        metavar="V[,V...]",
+        help="scene variants dealt out in turn over the trials: door open, ajar (leaf "
+        "25-60°), ajar_wide (76-88°), closed; desk plain, pedestal; bed printed, plain "
+        "(default: door open, desk plain, bed printed)",
+    )
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--config", type=Path, default=None, help="controller config JSON")
     ap.add_argument(
@@ -183,10 +192,14 @@ def main(argv: list[str] | None = None) -> int:
     service = args.detections == "service"
     if service and args.no_recognition:
         ap.error("--detections service needs recognition (shared control uses no detections)")
+    try:
+        variants = parse_variants(args.task, args.variants) if args.variants else None
+    except ValueError as e:
+        ap.error(str(e))
     base = ControllerConfig.load(args.config)
     modes = [True, False] if args.compare else [not args.no_recognition]
     sim = SimConfig()
-    specs = trial_specs(args.task, args.trials, args.seed, base)
+    specs = trial_specs(args.task, args.trials, args.seed, base, variants=variants)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"sim_{args.task}_service" if service else f"sim_{args.task}"
     t0 = time.perf_counter()
@@ -248,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "wall_s": wall,
         "detections": args.detections,
+        "variants": list(variants) if variants else None,
         "model": str(model) if model else None,
         "sim": asdict(sim),
         "config": base.model_dump(),

@@ -179,13 +179,23 @@ class GroundTruthDetections:
         aff = obj.affordance
         need_w = self.chair.required_width_m
         if obj.label == "door":
-            w = float(aff["opening_width_m"]) + float(rng.normal(0, n.affordance_m))
-            app = obj.anchor.forward(-1.0)
+            # The clear width as the service reports it: what an ajar leaf leaves, a closed
+            # door's frame inner width (schemas.detections.DoorInfo).
+            state = str(aff.get("state", "open"))
+            clear = float(aff.get("clear_width_m", aff["opening_width_m"]))
+            closed = state == "closed"
+            w = float(aff["opening_width_m"]) if closed else clear
+            w = max(0.0, w + float(rng.normal(0, n.affordance_m)))
+            passable = not closed and w >= need_w
+            app = obj.anchor.forward(-1.0)  # the passage's centre line
             kw["door"] = DoorInfo(
                 opening_width_m=w,
                 required_width_m=need_w,
-                passable=w >= need_w,
+                closed=closed,
+                passable=passable,
                 approach=to_noisy_base(app),
+                state=state,  # type: ignore[arg-type]
+                reason=None if passable else ("closed" if closed else "too_narrow"),
             )
         elif obj.label == "desk":
             kh = float(aff["knee_height_m"]) + float(rng.normal(0, n.affordance_m))

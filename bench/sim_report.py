@@ -25,6 +25,27 @@ def _stats(xs: list[float]) -> dict[str, float] | None:
     return describe(xs, ("min", "p5", "median", "mean", "p90", "p95", "max")) if xs else None
 
 
+def _clear(r: TrialResult) -> float:
+    """A door trial's clear width (an ajar leaf's passage, else the opening), metres."""
+    return float(r.params.get("clear_width_m", r.params["opening_width_m"]))
+
+
+def _by_variant(results: list[TrialResult]) -> dict[str, Any]:
+    """Trials and successes per scene variant, and over the starts that saw the target."""
+    out: dict[str, Any] = {}
+    if any("variant" in r.params for r in results):
+        by: dict[str, dict[str, Any]] = {}
+        for r in results:
+            b = by.setdefault(str(r.params.get("variant")), {"n": 0, "success": 0, "outcomes": {}})
+            b["n"] += 1
+            b["success"] += int(r.success)
+            b["outcomes"][r.outcome] = b["outcomes"].get(r.outcome, 0) + 1
+        out["by_variant"] = by
+    seen = [r for r in results if r.target_in_view]
+    out["in_view"] = {"n": len(seen), "success": sum(r.success for r in seen)}
+    return out
+
+
 def summarize(results: list[TrialResult]) -> dict[str, Any]:
     """Figures of a set of trials (one task, one mode)."""
     if not results:
@@ -50,21 +71,19 @@ def summarize(results: list[TrialResult]) -> dict[str, Any]:
         "cpu_ms_max": float(max(r.cpu_ms[2] for r in results)),
         "mean_user_weight": float(np.mean([r.mean_k for r in results])),
     }
+    out.update(_by_variant(results))
     if task == "door":
-        fr = [
-            r.min_frame_clearance_m
-            for r in results
-            if r.success and r.min_frame_clearance_m is not None
-        ]
+        passed = [r for r in results if r.outcome == "passed"]
+        fr = [r.min_frame_clearance_m for r in passed if r.min_frame_clearance_m is not None]
         out["frame_clearance_m"] = _stats(fr)
         out["clearance_ge_5cm_rate"] = (
-            sum(r.success and (r.min_frame_clearance_m or 0) >= 0.05 for r in results) / n
+            sum(r.success and (r.min_frame_clearance_m or 0) >= 0.05 for r in passed) / n
         )
-        # The best a 0.90 m chair can do is (opening - 0.90) / 2 a side.
+        # The best a 0.90 m chair can do is (clear width - 0.90) / 2 a side.
         eff = [
-            r.min_frame_clearance_m / ((r.params["opening_width_m"] - 0.90) / 2)
-            for r in results
-            if r.success and r.min_frame_clearance_m is not None
+            r.min_frame_clearance_m / ((_clear(r) - 0.90) / 2)
+            for r in passed
+            if r.success and r.min_frame_clearance_m is not None and _clear(r) > 0.90
         ]
         out["clearance_of_ideal"] = _stats(eff)
         lat = [abs(r.lateral_offset_m) for r in results if r.lateral_offset_m is not None]

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
 import signal
 import socket
 import subprocess
@@ -15,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.clients.controller.geometry import Pose2
+from wheelchair_perception.clients.controller.targets import target_kind
 from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.plumbing.liveliness import apply_liveliness
 from wheelchair_perception.schemas import keys
@@ -39,12 +38,11 @@ def _free_port() -> int:
 
 
 def render_scene(world: SimWorld) -> Any:
-    """The drivers.synthetic Scene that looks like `world`.
+    """The drivers.synthetic Scene that looks like `world`: the one it was built from.
 
-    `build_world` models a door as an open doorway (its jambs only; the builder's leaf, closed
-    by default, is left out): the rendered scene drops the leaf's triangles too, so what the
-    camera sees and what the chair can collide with are the same geometry. Desk and bed scenes
-    are rendered as built (the world is sliced from their meshes).
+    What the camera sees and what the chair can collide with are the same geometry: an open
+    door's scene has no leaf (`world_for` removed it), an ajar or closed door's has it, and
+    `build_world` made the leaf an obstacle.
 
     Args:
         world: a SimWorld built by `world_for` (world.scene is its Scene).
@@ -52,44 +50,7 @@ def render_scene(world: SimWorld) -> Any:
     Returns:
         The Scene to render.
     """
-    from wheelchair_perception.drivers.synthetic.mesh import Mesh
-
-    scene = world.scene
-    objects = []
-    for obj in scene.objects:
-        if obj.label != "door":
-            objects.append(obj)
-            continue
-        box = obj.box
-        opening = float(obj.affordance["opening_width_m"])
-        height = float(obj.affordance["opening_height_m"])
-        c = np.asarray(box.center_m[:2], dtype=np.float64)
-        a = np.array([math.cos(box.yaw_rad), math.sin(box.yaw_rad)])
-        m = obj.mesh
-        tri = m.vertices[m.triangles]  # (T, 3, 3)
-        along = (tri[..., :2] - c) @ a
-        # The closed leaf (the scene's default, the only one build_world models): every corner
-        # between the jambs and under the head's underside (the leaf stops 4 mm below it).
-        leaf = np.all(np.abs(along) <= opening / 2 + 1e-6, axis=1) & np.all(
-            tri[..., 2] <= height - 0.002, axis=1
-        )
-        if int(leaf.sum()) != 12:  # one cuboid: 6 faces x 2 triangles
-            raise ValueError(f"door leaf: {int(leaf.sum())} triangles found, expected 12")
-        keep = ~leaf
-        face = m.face_ids()[keep]
-        _, face = np.unique(face, return_inverse=True)
-        frame = Mesh(
-            m.vertices,
-            m.triangles[keep],
-            m.uvs[keep],
-            m.material[keep],
-            m.texel_density[keep],
-            face.astype(np.int32),
-        )
-        aff = dict(obj.affordance, leaf_open_deg=90.0, passage_width_m=opening)
-        objects.append(dataclasses.replace(obj, mesh=frame, affordance=aff))
-        log.debug("event=door_leaf_removed triangles=%d", int(leaf.sum()))
-    return dataclasses.replace(scene, objects=objects)
+    return world.scene
 
 
 class ServiceLink:
@@ -101,7 +62,10 @@ class ServiceLink:
     Args:
         model: 2D model directory for `perception serve --model`.
         log_path: where the service's output goes.
-        workers: service worker processes (lockstep keeps one frame in flight: one does).
+        workers: service worker processes (2, the service's default: tracked mode, one
+            worker tracking every frame, one recognizing whenever it is free).
+        pipeline_mode: `--pipeline-mode` for the service (None: its default, tracked with
+            two workers or more).
         robot: robot id (key prefix).
         ready_timeout_s: how long to wait for the service's liveliness.
         serve_args: extra `perception serve` options (e.g. a config file).
@@ -111,10 +75,11 @@ class ServiceLink:
         self,
         model: Path,
         log_path: Path,
-        workers: int = 1,
+        workers: int = 2,
         robot: str = keys.DEFAULT_ROBOT,
         ready_timeout_s: float = 120.0,
         serve_args: list[str] | None = None,
+        pipeline_mode: str | None = None,
     ) -> None:
         import zenoh
         from wheelchair_perception.plumbing.bus import zenoh_config
@@ -146,10 +111,7 @@ class ServiceLink:
             robot,
             "--connect",
             self.endpoint,
-            # Every frame through the whole pipeline: the tracked mode recognizes only when a
-            # worker is free, which would make the results depend on machine speed.
-            "--pipeline-mode",
-            "full",
+            *(["--pipeline-mode", pipeline_mode] if pipeline_mode else []),
             # The frames' virtual clock runs a day ahead of the wall clock (CLOCK_LEAD_NS):
             # serve refuses frames stamped ahead of its clock beyond this tolerance.
             "--future-tolerance-s",
@@ -289,6 +251,8 @@ class ServiceDetections:
             "timeouts": 0,
             "with_target": 0,
             "target_usable": 0,
+            "sources": {},
+            "door_states": {},
             "render_ms": [],
             "round_trip_ms": [],
         }
@@ -318,10 +282,13 @@ class ServiceDetections:
         st["sets"] += 1
         st["round_trip_ms"].append((t2 - t1) * 1e3)
         label = self.world.objects[0].label
-        mine = [d for d in ds.detections if d.label == label]
+        mine = [d for d in ds.detections if target_kind(d) == label]
         if mine:
             st["with_target"] += 1
             d = mine[0]
+            st["sources"][d.source] = st["sources"].get(d.source, 0) + 1
+            if d.door is not None:
+                st["door_states"][d.door.state] = st["door_states"].get(d.door.state, 0) + 1
             usable = (
                 (d.door is not None and d.door.passable)
                 or (d.desk is not None and d.desk.dockable)

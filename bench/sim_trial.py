@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.clients.controller.config import ControllerConfig
+from wheelchair_perception.clients.controller.config import ChairConfig, ControllerConfig
 from wheelchair_perception.clients.controller.core import Controller
 from wheelchair_perception.clients.controller.geometry import Pose2, integrate_unicycle, wrap_angle
 from wheelchair_perception.clients.controller.safety import RateLimiter
@@ -15,9 +15,11 @@ from wheelchair_perception.schemas.control import ControlMode, Odometry, UserCom
 from wheelchair_perception.schemas.detections import DetectionSet
 
 from .sim_detections import DetectionSource, GroundTruthDetections
+from .sim_variants import variant_params
 from .sim_world import (
     SimCamera,
     SimWorld,
+    TruthObject,
     depth_scan,
     footprint_clearances,
     world_for,
@@ -69,7 +71,7 @@ class TrialSpec:
         index: trial number.
         seed: the run's seed.
         start: chair (axle) pose (x, y, yaw), world frame.
-        params: scene parameters (door: opening_width_m).
+        params: scene parameters (door: opening_width_m; variant and its parameters).
         user: scripted user's parameters.
     """
 
@@ -109,6 +111,7 @@ def trial_specs(
     seed: int,
     cfg: ControllerConfig,
     opening_range: tuple[float, float] = (1.0, 1.4),
+    variants: tuple[str, ...] | None = None,
 ) -> list[TrialSpec]:
     """Randomized starts: DISTANCES from the target (door 2-5 m, desk 2-4 m, bed 2.5-4 m to
     the parking spot), bearing within ±25° of the target's approach direction, heading within
@@ -120,6 +123,9 @@ def trial_specs(
         seed: run seed (trial i uses the generator seeded with [seed, i]).
         cfg: the controller (chair geometry).
         opening_range: door opening widths, metres (uniform).
+        variants: scene variants dealt out in turn (trial i: variants[i % len]; see
+            sim_variants), their own parameters drawn from a generator of their own, so the
+            starts are the same with any mix. None: the task's historic scene.
 
     Returns:
         The trials.
@@ -131,6 +137,9 @@ def trial_specs(
         params: dict[str, Any] = {}
         if task == "door":
             params["opening_width_m"] = round(float(rng.uniform(*opening_range)), 2)
+        if variants:
+            vrng = np.random.default_rng([seed, i, 23])
+            params.update(variant_params(task, variants[i % len(variants)], vrng))
         lo, hi = DISTANCES[task]
         world = make_world(task, params, cfg)
         tgt = world.objects[0]
@@ -161,6 +170,14 @@ def trial_specs(
         }
         specs.append(TrialSpec(task, i, seed, (ax, ay, yaw), params, user))
     return specs
+
+
+def door_passable(target: TruthObject, chair: ChairConfig) -> bool:
+    """Ground truth: the door is not closed and its clear passage fits the chair's required
+    width (chair plus both margins)."""
+    aff = target.affordance
+    clear = float(aff.get("clear_width_m", aff.get("opening_width_m", 0.0)))
+    return aff.get("state", "open") != "closed" and clear >= chair.required_width_m
 
 
 # --------------------------------------------------------------------------------------------
@@ -281,9 +298,13 @@ class TrialResult:
         task: door, desk or bed.
         index: trial number.
         recognition: target behaviours on.
-        outcome: passed / docked / parked / stopped / collision / stalled / timeout.
-        success: door: passed without collision; desk, bed: reached the goal within the
-            tolerances (5 cm, 5°) without collision.
+        outcome: passed / refused / docked / parked / stopped / collision / stalled /
+            timeout.
+        success: door: passed without collision, or, for a door the chair must not take
+            (closed, passage under the required width), refused with a reason while the
+            chair's front stayed out of the frame until the user gave up (outcome
+            'refused'); desk, bed: reached the goal within the tolerances (5 cm, 5°)
+            without collision.
         params: scene parameters.
         start: start pose.
         time_s: simulated duration, seconds.
@@ -305,6 +326,8 @@ class TrialResult:
         trajectory: [(t, x, y, yaw, v, omega, mode)], every record_every ticks.
         detection_stats: what the detection source reports about the trial (the service
             source: frames, sets, timeouts, frames with the target, times), or empty.
+        target_in_view: the target was in the camera's view (GroundTruthDetections.visible)
+            in at least one detection frame.
     """
 
     task: str
@@ -333,6 +356,7 @@ class TrialResult:
         default_factory=list, repr=False
     )
     detection_stats: dict[str, Any] = field(default_factory=dict)
+    target_in_view: bool = False
 
 
 def run_trial(
@@ -372,6 +396,9 @@ def run_trial(
     pose = Pose2(*spec.start)
     tgt = world.objects[0]
     depth_door = float(tgt.affordance.get("depth_m", 0.0))
+    view = GroundTruthDetections(chair, camera)  # only its field-of-view test
+    in_view = False
+    front_max = -math.inf  # door: the chair's front along the door's normal, at most
     pending: list[tuple[float, str, Any]] = []
     next_det, next_scan = 0.0, 0.0
     seq = 0
@@ -396,6 +423,7 @@ def run_trial(
         now_ns = EPOCH_NS + round(t * 1e9)
         # Sensors: capture now, deliver later.
         if t >= next_det - 1e-9:
+            in_view = in_view or view.visible(tgt, pose)
             ds = (
                 src.detect(pose, now_ns, seq)
                 if cfg.recognition
@@ -472,6 +500,7 @@ def run_trial(
                 lateral = float(d @ [-math.sin(o.yaw), math.cos(o.yaw)])
                 heading_x = math.degrees(wrap_angle(pose.yaw - o.yaw))
             prev_u = u
+            front_max = max(front_max, u + chair.length_m / 2)
             rear_u = u - chair.length_m / 2
             if rear_u > depth_door / 2 + 0.05:
                 outcome = "passed"
@@ -493,6 +522,9 @@ def run_trial(
         if abs(vu) > 0.05 and t - best_t > patience:
             outcome = "stalled"
             break
+    params = dict(spec.params)
+    if spec.task == "door":
+        params["clear_width_m"] = float(tgt.affordance.get("clear_width_m", 0.0))
     fe = fl = fa = fh = None
     if spec.task != "door":
         g = tgt.goal
@@ -501,7 +533,16 @@ def run_trial(
         fe = float(math.hypot(fa, fl))
         fh = math.degrees(wrap_angle(pose.yaw - g.yaw))
     collided = outcome == "collision"
-    if spec.task == "door":
+    if spec.task == "door" and not door_passable(tgt, chair):
+        # Closed, or too narrow a passage: success is refusing it (the reason in the status)
+        # and standing still before it while the user still pushes.
+        # (Shared control may still edge along the wall while the user pushes: what counts is
+        # that the chair's front never got into the frame.)
+        said = any(r.startswith("door") for r in refused)
+        if said and outcome in ("stalled", "timeout") and front_max < -depth_door / 2:
+            outcome = "refused"
+        success = outcome == "refused"
+    elif spec.task == "door":
         success = outcome == "passed"
     else:
         success = (
@@ -517,7 +558,7 @@ def run_trial(
         recognition=cfg.recognition,
         outcome=outcome,
         success=bool(success),
-        params=spec.params,
+        params=params,
         start=spec.start,
         time_s=round(t, 3),
         min_clearance_m=float(min_clear),
@@ -536,4 +577,5 @@ def run_trial(
         mean_k=float(np.mean(ks)) if ks else 1.0,
         trajectory=traj,
         detection_stats=det_stats,
+        target_in_view=in_view,
     )

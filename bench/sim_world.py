@@ -17,6 +17,8 @@ from wheelchair_perception.clients.controller.geometry import (
 )
 from wheelchair_perception.schemas.frames import CameraMount
 
+from .sim_variants import door_leaf_mask, door_state, passage_offset_m
+
 log = logging.getLogger(__name__)
 
 LOW_BAND_M = (0.05, 0.65)
@@ -112,7 +114,8 @@ class TruthObject:
         affordance: the scene's affordance ground truth.
         goal: where the behaviour should end (door: opening centre facing through; desk: the
             axle pose docked; bed: the axle pose parked).
-        anchor: door: opening centre on its mid-plane, heading through; desk: knee-space centre
+        anchor: door: centre of the clear passage (the opening's, unless an ajar leaf takes
+            part of it) on its mid-plane, heading through; desk: knee-space centre
             on the front edge, heading in; bed: parking pose of the footprint centre.
     """
 
@@ -212,8 +215,9 @@ def _bed_anchor(obj: Any, chair: ChairConfig) -> Pose2:
 def build_world(scene: Any, chair: ChairConfig, dock_insert_m: float = 0.30) -> SimWorld:
     """Reduce a drivers.synthetic Scene to floor obstacles and target ground truth.
 
-    The door's leaf is left out: the doorway is open (the builder's leaf only swings into the
-    room, where it would narrow the opening by its thickness).
+    A door's leaf is an obstacle when the scene has one (closed or ajar; `world_for` removes
+    it from an open door's scene); the door's truth gets its `state` and `clear_width_m`, and
+    its anchor is the centre of the passage an ajar leaf leaves.
 
     Args:
         scene: a drivers.synthetic.mesh.Scene.
@@ -234,10 +238,23 @@ def build_world(scene: Any, chair: ChairConfig, dock_insert_m: float = 0.30) -> 
             jambs, anchor, extra = _door_parts(obj)
             frame += jambs
             aff.update(extra)
-            goal = anchor
             for j in jambs:
                 low.append(polygon_edges(j))
                 high.append(polygon_edges(j))
+            if aff.get("leaf", True):  # closed or ajar: the leaf stands in the world
+                tri = obj.mesh.triangles[door_leaf_mask(obj)]
+                low.append(slice_mesh(obj.mesh.vertices, tri, *LOW_BAND_M))
+                high.append(slice_mesh(obj.mesh.vertices, tri, *HIGH_BAND_M))
+            state, clear = door_state(aff)
+            aff.update(state=state, clear_width_m=clear)
+            # The passage an ajar leaf leaves is beside it: that is where the user aims.
+            off = passage_offset_m(aff)
+            anchor = Pose2(
+                anchor.x + off * math.cos(box.yaw_rad),
+                anchor.y + off * math.sin(box.yaw_rad),
+                anchor.yaw,
+            )
+            goal = anchor
         else:
             low.append(slice_mesh(obj.mesh.vertices, obj.mesh.triangles, *LOW_BAND_M))
             high.append(slice_mesh(obj.mesh.vertices, obj.mesh.triangles, *HIGH_BAND_M))
@@ -283,13 +300,22 @@ def build_world(scene: Any, chair: ChairConfig, dock_insert_m: float = 0.30) -> 
 def _scene_cached(name: str, params: tuple[tuple[str, Any], ...]) -> Any:
     from wheelchair_perception.drivers.synthetic.scene import build_scene
 
-    return build_scene(name, seed=0, **dict(params))
+    from .sim_variants import VARIANTS, scene_params, with_variant
+
+    if name not in VARIANTS:
+        return build_scene(name, seed=0, **dict(params))
+    build, variant = scene_params(name, dict(params))
+    return with_variant(build_scene(name, seed=0, **build), name, variant)
 
 
 def world_for(
     name: str, chair: ChairConfig, dock_insert_m: float = 0.30, **params: Any
 ) -> SimWorld:
-    """Build (and cache) the scene `name` with `params`, reduced to a SimWorld."""
+    """Build (and cache) the scene `name` with `params`, reduced to a SimWorld.
+
+    `params` may name a `variant` (and an ajar door's `leaf_open_deg`): see sim_variants. A
+    door scene without one, or the 'open' variant, is the doorway without its leaf.
+    """
     scene = _scene_cached(name, tuple(sorted(params.items())))
     return build_world(scene, chair, dock_insert_m)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -171,7 +172,8 @@ class DoorPassing(Behaviour):
         good metre before it; the depth camera still sees the wall's face and each jamb. A line
         fitted to the points near the door's plane corrects the heading; the innermost points
         left and right of the centre line (the jambs' inner faces) correct its lateral
-        position. Both are smoothed, and frozen once the chair's front nears the plane.
+        position (not for an ajar door: see below). Both are smoothed, and frozen once the
+        chair's front nears the plane.
         """
         if points.shape[0] < 8 or self.phase == "pass":
             return
@@ -194,6 +196,11 @@ class DoorPassing(Behaviour):
             dyaw = math.atan2(-d[0], d[1])  # the wall's normal vs the line's heading
             if abs(dyaw) < math.radians(8):
                 self.yaw_fix_rad += 0.2 * dyaw
+        if target.flags.get("door_state") == "ajar":
+            # An ajar leaf bounds the passage with its edge out in the room, not at the wall:
+            # the innermost points by the plane (a jamb and the leaf's hinged end) would pull
+            # the line toward the leaf. The detection's passage stands.
+            return
         jamb = (np.abs(u) < depth / 2 + 0.03) & (np.abs(e) < opening / 2 + 0.25)
         left = e[jamb & (e > 0.1)]
         right = e[jamb & (e < -0.1)]
@@ -311,11 +318,29 @@ BEHAVIOURS: dict[str, type[Behaviour]] = {
 }
 
 
+def _door_refusal(v: dict[str, float], f: dict[str, Any], need_w: float) -> str | None:
+    """Why a door must not be taken: closed, blocked, too low, or a clear width (what an ajar
+    leaf leaves, as measured) under what the chair needs; None when it may."""
+    reason = f.get("door_reason")
+    if f.get("closed") or reason == "closed":
+        return "door closed: open it first"
+    if reason == "blocked":
+        return "door blocked: something stands in the opening"
+    if reason == "too_low":
+        return "door too low for the chair"
+    w = v.get("opening_width_m", 0.0)
+    if w < need_w or f.get("passable") is False or reason is not None:
+        what = "clear beside the leaf" if f.get("door_state") == "ajar" else "opening"
+        return f"door too narrow: {w:.2f} m {what}, the chair needs {need_w:.2f} m"
+    return None
+
+
 def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
     """Why the chair must not try this target (None when it may).
 
     The controller's own chair geometry decides; the perception service's flags (computed
-    with its own chair settings) can only make it stricter.
+    with its own chair settings) and reasons (a door 'closed', 'blocked', 'too_narrow',
+    'too_low') can only make it stricter.
 
     Args:
         target: a door, desk or bed.
@@ -327,12 +352,8 @@ def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
     v, f = target.values, target.flags
     need_w = chair.required_width_m
     if target.label == "door":
-        if f.get("closed"):
-            return "door closed: open it first"
-        w = v.get("opening_width_m", 0.0)
-        if w < need_w or f.get("passable") is False:
-            return f"door too narrow: {w:.2f} m opening, the chair needs {need_w:.2f} m"
-    elif target.label == "desk":
+        return _door_refusal(v, f, need_w)
+    if target.label == "desk":
         h, w = v.get("knee_height_m", 0.0), v.get("knee_width_m", 0.0)
         if h < chair.knee_height_m:
             return f"desk too low: {h:.2f} m under the top, knees need {chair.knee_height_m:.2f} m"
@@ -340,7 +361,7 @@ def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
             return f"desk too narrow: {w:.2f} m between the legs, the chair needs {need_w:.2f} m"
         if f.get("dockable") is False:
             return "desk not dockable (perception)"
-    elif target.label == "bed":
+    if target.label == "bed":
         if f.get("free_side") == "none" or f.get("no_approach"):
             return "bed: no free side to park alongside"
         space = v.get("free_space_m", 0.0)

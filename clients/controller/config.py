@@ -267,6 +267,22 @@ class ControllerConfig(_Config):
     obstacle_memory_s: float = Field(
         default=15.0, ge=0, description="Obstacle points are remembered (odom frame) this long."
     )
+    obstacle_keep_near_m: float = Field(
+        default=1.5,
+        ge=0,
+        description="... and longer while they are within this of the chair and out of the "
+        "camera's view (they cannot be seen again: turning on the spot after a long stop "
+        "would sweep into them), metres; 0: off.",
+    )
+    camera_x_m: float = Field(
+        default=0.45, description="Depth camera ahead of the rotation centre, metres."
+    )
+    camera_hfov_deg: float = Field(
+        default=57.0, gt=0, le=180, description="Depth camera's horizontal field of view, °."
+    )
+    camera_min_range_m: float = Field(
+        default=0.5, ge=0, description="Depth camera's nearest reading, metres."
+    )
     obstacles_from_boxes: bool = Field(
         default=True, description="Also treat detected 3D boxes as obstacles (door: its jambs)."
     )

@@ -31,11 +31,12 @@ from .safety import (
 )
 from .shared_control import blend, prepare_points
 from .targets import (
-    TARGET_LABELS,
+    CameraView,
     ObstacleMemory,
     OdomHistory,
     TargetTracker,
     box_obstacle_points,
+    target_kind,
     target_obstacle_points,
 )
 
@@ -127,7 +128,12 @@ class Controller:
             config.max_accel_mps2, config.max_decel_mps2, config.max_alpha_radps2
         )
         self.odom_history = OdomHistory(horizon_s=5.0)
-        self.obstacles = ObstacleMemory(config.obstacle_memory_s)
+        view = CameraView(
+            config.camera_x_m, math.radians(config.camera_hfov_deg / 2), config.camera_min_range_m
+        )
+        self.obstacles = ObstacleMemory(
+            config.obstacle_memory_s, keep_near_m=config.obstacle_keep_near_m, view=view
+        )
         self.require_obstacles = require_obstacles
         self.user: UserCommand | None = None
         self.odom: Odometry | None = None
@@ -206,11 +212,11 @@ class Controller:
             self.tracker.update(ds.detections, pose, ds.stamp_ns * 1e-9)
         if self.cfg.obstacles_from_boxes:
             # Tracked targets stand for themselves (obstacle_points); other boxes, as seen.
-            tracked = TARGET_LABELS if self.cfg.recognition else ()
+            tracked = self.cfg.recognition
             pts = [
                 box_obstacle_points(d, self.cfg.chair)
                 for d in ds.detections
-                if d.label not in tracked
+                if not (tracked and target_kind(d) is not None)
             ]
             pts_base = np.concatenate(pts) if pts else np.zeros((0, 3))
             xy = pose.to_world(pts_base[:, :2]) if pts_base.shape[0] else np.zeros((0, 2))

@@ -20,6 +20,16 @@ log = logging.getLogger(__name__)
 MODES = {"door": ControlMode.DOOR, "desk": ControlMode.DESK, "bed": ControlMode.BED}
 
 
+def door_shut(target: Target) -> bool:
+    """A door that the newest sighting says was shut or is blocked (someone in the opening)
+    while its behaviour drives. A width near the limit is judged once, at the start: its
+    measurement noise must not stop the chair half-way."""
+    if target.label != "door":
+        return False
+    f = target.flags
+    return bool(f.get("closed")) or f.get("door_reason") in ("closed", "blocked")
+
+
 class IntentionEstimator:
     """Does the user want to reach a target? Evidence of pointing at it, accumulated over time.
 
@@ -260,6 +270,10 @@ class BehaviourManager:
         self._reverse_s = self._reverse_s + dt_s if v_user < -b.cancel_reverse_mps else 0.0
         self._released_s = self._released_s + dt_s if abs(v_user) < b.intent_min_speed_mps else 0.0
         plan = self.active.command(pose, target, dt_s)
+        if plan.failed is None and not plan.done and door_shut(target):
+            # The target changed under way (a door shut, someone in the opening): stop.
+            plan.failed = str(refusal_reason(target, self.cfg.chair))
+            out.v_ref = out.omega_ref = 0.0
         against = abs(omega_user) > b.cancel_omega_radps and omega_user * plan.omega <= 0
         self._against_s = self._against_s + dt_s if against else 0.0
         label = self.active.label

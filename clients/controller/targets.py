@@ -61,22 +61,59 @@ class OdomHistory:
         )
 
 
+@dataclass(frozen=True)
+class CameraView:
+    """Where the depth camera looks from, on the floor plan of the chair's base frame.
+
+    Attributes:
+        x_m: camera ahead of the rotation centre, metres.
+        half_fov_rad: half the horizontal field of view, radians.
+        min_range_m: nearest reading, metres.
+    """
+
+    x_m: float = 0.45
+    half_fov_rad: float = math.radians(28.5)
+    min_range_m: float = 0.5
+
+    def sees(self, xy_base: np.ndarray) -> np.ndarray:
+        """(N,) True where a base-frame floor point is in the camera's view."""
+        rel = np.asarray(xy_base, dtype=np.float64).reshape(-1, 2) - [self.x_m, 0.0]
+        r = np.hypot(rel[:, 0], rel[:, 1])
+        return (np.abs(np.arctan2(rel[:, 1], rel[:, 0])) <= self.half_fov_rad) & (
+            r >= self.min_range_m
+        )
+
+
 class ObstacleMemory:
     """Obstacle points kept in the odometry frame for a while (the camera sees only ahead).
 
     A sparse voxel map: one point per floor cell and height band, the newest, with the time it
-    was seen; cells not seen again within memory_s are dropped.
+    was seen; cells not seen again within memory_s are dropped, except those within
+    keep_near_m of the chair that its camera cannot see now: they cannot be seen again, and a
+    chair that stood still longer than memory_s (a user pushing at a closed door) would
+    otherwise turn on the spot into a wall it saw on the way.
 
     Args:
         memory_s: how long a cell is kept, seconds.
         cell_m: cell side, metres.
         band_m: height band, metres.
+        keep_near_m: radius around the chair where cells out of view are kept, metres (0: off).
+        view: the camera's view (None: the default CameraView).
     """
 
-    def __init__(self, memory_s: float, cell_m: float = 0.025, band_m: float = 0.25) -> None:
+    def __init__(
+        self,
+        memory_s: float,
+        cell_m: float = 0.025,
+        band_m: float = 0.25,
+        keep_near_m: float = 0.0,
+        view: CameraView | None = None,
+    ) -> None:
         self.memory_s = memory_s
         self.cell_m = cell_m
         self.band_m = band_m
+        self.keep_near_m = keep_near_m
+        self.view = view or CameraView()
         self._cells: dict[tuple[int, int, int], tuple[float, float, float, float]] = {}
         self._last_prune = -math.inf
 
@@ -100,17 +137,27 @@ class ObstacleMemory:
         ):
             cells[(k0, k1, k2)] = (x, y, z, t_s)
 
+    def _kept(self, arr: np.ndarray, now_s: float, pose: Pose2) -> np.ndarray:
+        """(N,) which cells (rows x, y, z, t in the odom frame) are still remembered."""
+        keep = arr[:, 3] >= now_s - self.memory_s
+        if self.keep_near_m > 0 and not np.all(keep):
+            xy = pose.to_local(arr[:, :2])
+            near = np.hypot(xy[:, 0], xy[:, 1]) <= self.keep_near_m
+            keep |= near & ~self.view.sees(xy)
+        return np.asarray(keep)
+
     def points(self, now_s: float, pose: Pose2) -> np.ndarray:
         """(N, 3) remembered points in the base frame of `pose`."""
-        if now_s - self._last_prune > 0.5:
-            old = now_s - self.memory_s
-            for k in [k for k, v in self._cells.items() if v[3] < old]:
-                del self._cells[k]
-            self._last_prune = now_s
         if not self._cells:
             return np.zeros((0, 3))
+        keys = list(self._cells)
         arr = np.array(list(self._cells.values()), dtype=np.float64)
-        arr = arr[arr[:, 3] >= now_s - self.memory_s]
+        keep = self._kept(arr, now_s, pose)
+        if now_s - self._last_prune > 0.5:
+            for i in np.flatnonzero(~keep).tolist():
+                del self._cells[keys[i]]
+            self._last_prune = now_s
+        arr = arr[keep]
         xy = pose.to_local(arr[:, :2])
         return np.concatenate([xy, arr[:, 2:3]], axis=1)
 
@@ -163,9 +210,11 @@ class Sighting(Box):
 
     Attributes:
         distance_m: distance from the chair when seen, metres.
+        label: the target's kind ('door', 'desk', 'bed'; see :func:`target_kind`).
     """
 
     distance_m: float = 0.0
+    label: str = ""
 
 
 def _finite(*xs: float) -> bool:
@@ -207,8 +256,37 @@ def _bed_anchor(
     return anchor_xy, heading
 
 
+def target_kind(det: Detection) -> str | None:
+    """'door', 'desk' or 'bed' when the detection is a target, else None.
+
+    Every source counts alike ('appearance', 'geometry', 'both'): a target is named by its
+    label, or, for a detection the structure detectors measured ('geometry', 'both': the 2D
+    label may name the instance, "office_desk"), by the one affordance it carries.
+    """
+    if det.label in TARGET_LABELS:
+        return det.label
+    if det.source == "appearance":
+        return None
+    kinds = [k for k in TARGET_LABELS if getattr(det, k) is not None]
+    return kinds[0] if len(kinds) == 1 else None
+
+
+def _door_values(det: Detection, values: dict[str, float], flags: dict[str, Any]) -> None:
+    """A door's clear width, passability, state and the service's reason, into a sighting."""
+    door = det.door
+    assert door is not None
+    values["opening_width_m"] = float(door.opening_width_m)
+    flags["passable"] = bool(door.passable)
+    flags["closed"] = bool(door.closed) or door.state == "closed"
+    flags["door_state"] = door.state
+    flags["door_reason"] = door.reason
+
+
 def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     """Reduce a door / desk / bed detection to a Sighting in the odom frame.
+
+    A door's anchor is on the centre line of its clear passage: the detection's approach pose
+    gives it (an ajar leaf leaves a passage beside it, not at the opening's centre).
 
     Args:
         det: the detection (base-frame box needed: base_position_m, base_yaw_deg, size_m).
@@ -217,7 +295,8 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     Returns:
         The sighting, or None when the detection has no usable 3D box or affordance.
     """
-    if det.label not in TARGET_LABELS or det.base_position_m is None or det.size_m is None:
+    kind = target_kind(det)
+    if kind is None or det.base_position_m is None or det.size_m is None:
         return None
     if det.base_yaw_deg is None:
         return None
@@ -233,14 +312,12 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         n = -n
     values: dict[str, float] = {}
     flags: dict[str, Any] = {}
-    if det.label == "door":
+    if kind == "door":
         if det.door is None:
             return None
         anchor_xy, heading = _slid_to(c, det.door.approach, c, a), n
-        values["opening_width_m"] = float(det.door.opening_width_m)
-        flags["passable"] = bool(det.door.passable)
-        flags["closed"] = bool(getattr(det.door, "closed", False))
-    elif det.label == "desk":
+        _door_values(det, values, flags)
+    elif kind == "desk":
         if det.desk is None:
             return None
         front = c - (width / 2.0) * n  # the long side facing the chair
@@ -258,6 +335,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
     anchor = pose.compose(local)
     cw = pose.to_world(c[None, :])[0]
     return Sighting(
+        label=kind,
         anchor=anchor,
         centre_xy=(float(cw[0]), float(cw[1])),
         length_m=float(length),
@@ -341,7 +419,8 @@ class TargetTracker:
         """Fuse the target detections of one frame.
 
         Args:
-            detections: the frame's detections (others than door/desk/bed are ignored).
+            detections: the frame's detections (those that are no target, by
+                :func:`target_kind`, are ignored).
             pose: the chair's odom pose at the frame's capture time.
             t_s: capture time, seconds.
 
@@ -353,12 +432,12 @@ class TargetTracker:
             s = sighting_from_detection(det, pose)
             if s is None:
                 continue
-            key = self._associate(det.label, det.id, s)
+            key = self._associate(s.label, det.id, s)
             if key is None:
                 if det.id > 0:
-                    key = (det.label, det.id)
+                    key = (s.label, det.id)
                 else:
-                    key = (det.label, self._next_local)
+                    key = (s.label, self._next_local)
                     self._next_local += 1
                 self.targets[key] = self._new(key, det, s, t_s)
             else:
@@ -373,7 +452,7 @@ class TargetTracker:
     def _new(self, key: tuple[str, int], det: Detection, s: Sighting, t_s: float) -> Target:
         t = Target(
             key=key,
-            label=det.label,
+            label=s.label,
             track_id=det.id,
             first_seen_s=t_s,
             last_seen_s=t_s,
@@ -384,8 +463,9 @@ class TargetTracker:
         self._accumulate(t, s, 1.0)
         self._finish(t)
         log.info(
-            "event=target_new label=%s key=%s x=%.2f y=%.2f",
-            det.label,
+            "event=target_new label=%s source=%s key=%s x=%.2f y=%.2f",
+            s.label,
+            det.source,
             key[1],
             s.anchor.x,
             s.anchor.y,
@@ -455,7 +535,8 @@ def target_obstacle_points(target: Target, chair: ChairConfig, step_m: float = 0
     """Obstacle points (odom frame) standing for a tracked target's fused box (door: jambs).
 
     The camera sees only ahead: a door's jambs leave the view in the last metre before it,
-    while the fused target is still known.
+    while the fused target is still known. A door is an obstacle but for its clear passage,
+    centred on its anchor (an ajar leaf's side is blocked); a closed door is one whole.
 
     Args:
         target: a tracked target.
@@ -465,7 +546,12 @@ def target_obstacle_points(target: Target, chair: ChairConfig, step_m: float = 0
     Returns:
         (N, 3) points (x, y, height), odom frame.
     """
-    opening = target.values.get("opening_width_m") if target.label == "door" else None
+    opening, offset = None, 0.0
+    if target.label == "door" and not target.flags.get("closed"):
+        opening = target.values.get("opening_width_m")
+        a = np.array([math.cos(target.axis_yaw), math.sin(target.axis_yaw)])
+        d = np.array([target.anchor.x - target.centre_xy[0], target.anchor.y - target.centre_xy[1]])
+        offset = float(d @ a)
     return _outline_points(
         target.label,
         target.centre_xy[0],
@@ -477,6 +563,7 @@ def target_obstacle_points(target: Target, chair: ChairConfig, step_m: float = 0
         opening,
         chair,
         step_m,
+        offset,
     )
 
 
@@ -491,16 +578,20 @@ def _outline_points(
     opening: float | None,
     chair: ChairConfig,
     step_m: float,
+    offset: float = 0.0,
 ) -> np.ndarray:
-    if not _finite(cx, cy, length, width, height, yaw) or length <= 0 or width < 0:
+    """The outline points of a box; a door's with its passage (`opening` wide, centred
+    `offset` along the length axis) left out and at least 2 cm of frame kept on each side."""
+    if not _finite(cx, cy, length, width, height, yaw, offset) or length <= 0 or width < 0:
         return np.zeros((0, 3))
     z = min(height, chair.height_m) - 0.01
     rects: list[tuple[float, float, float, float]] = []  # local x0, x1, y0, y1
     if label == "door" and opening is not None and opening > 0:
-        jamb = max(0.02, (length - opening) / 2.0)
+        lo = min(max(offset - opening / 2, -length / 2 + 0.02), length / 2 - 0.04)
+        hi = max(min(offset + opening / 2, length / 2 - 0.02), lo + 0.02)
         rects += [
-            (-length / 2, -length / 2 + jamb, -width / 2, width / 2),
-            (length / 2 - jamb, length / 2, -width / 2, width / 2),
+            (-length / 2, lo, -width / 2, width / 2),
+            (hi, length / 2, -width / 2, width / 2),
         ]
     else:
         rects.append((-length / 2, length / 2, -width / 2, width / 2))
@@ -524,7 +615,8 @@ def _outline_points(
 def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05) -> np.ndarray:
     """Obstacle points (base frame) standing for a detected 3D box: its outline.
 
-    A door's box spans the whole frame, opening included: only its two jambs are obstacles.
+    A door's box spans the whole frame, opening included: all but its clear passage (centred
+    on the detection's approach pose) is an obstacle, a closed door's whole box.
 
     Args:
         det: a detection with base_position_m, base_yaw_deg and size_m.
@@ -538,16 +630,14 @@ def box_obstacle_points(det: Detection, chair: ChairConfig, step_m: float = 0.05
         return np.zeros((0, 3))
     cx, cy, _ = det.base_position_m
     length, width, height = det.size_m
-    opening = det.door.opening_width_m if det.label == "door" and det.door is not None else None
-    return _outline_points(
-        det.label,
-        cx,
-        cy,
-        length,
-        width,
-        height,
-        math.radians(det.base_yaw_deg),
-        opening,
-        chair,
-        step_m,
-    )
+    yaw = math.radians(det.base_yaw_deg)
+    kind = target_kind(det) or det.label
+    opening, offset = None, 0.0
+    door = det.door if kind == "door" else None
+    if door is not None and not (door.closed or door.state == "closed"):
+        opening = door.opening_width_m
+        if door.approach is not None:
+            offset = (door.approach.x_m - cx) * math.cos(yaw) + (door.approach.y_m - cy) * math.sin(
+                yaw
+            )
+    return _outline_points(kind, cx, cy, length, width, height, yaw, opening, chair, step_m, offset)

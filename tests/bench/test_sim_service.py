@@ -17,28 +17,31 @@ from wheelchair_perception.clients.controller.config import ControllerConfig
 from wheelchair_perception.clients.controller.geometry import Pose2
 
 
-def test_render_scene_removes_only_the_door_leaf() -> None:
-    """The rendered door is the sim's open doorway: jambs and head kept, the leaf gone."""
+def test_rendered_door_is_the_world_s_door() -> None:
+    """The open door is rendered without its leaf (the doorway the world models), the closed
+    one with it (the leaf the world makes an obstacle): jambs and head kept in both."""
     from wheelchair_perception.drivers.synthetic.render import Renderer
 
     cfg = ControllerConfig()
     world = world_for("door", cfg.chair, distance_m=5.5, opening_width_m=1.2)
+    shut = world_for("door", cfg.chair, distance_m=5.5, opening_width_m=1.2, variant="closed")
     scene = render_scene(world)
-    door, orig = scene.objects[0], world.scene.objects[0]
+    assert scene is world.scene and render_scene(shut) is shut.scene
+    door, orig = scene.objects[0], shut.scene.objects[0]
     assert door.mesh.n_triangles == orig.mesh.n_triangles - 12  # one cuboid: 6 faces × 2
-    assert scene.room is world.scene.room
+    assert np.array_equal(scene.room.vertices, shut.scene.room.vertices)  # the same room
     cam = SimCamera()
     # Straight at the opening from 3 m: the centre pixel sees through it (no leaf) with the
-    # rendered scene, the closed leaf with the original one.
+    # open door, the closed leaf with the closed one.
     anchor = world.objects[0].anchor
     pose = anchor.forward(-3.0 - cam.mount.x_m)
     seen = {}
-    for name, sc in (("open", scene), ("built", world.scene)):
+    for name, sc in (("open", scene), ("closed", shut.scene)):
         res = Renderer(sc, mount=cam.mount, noise=None).render(pose.as_tuple())
         h, w = res.depth_clean_m.shape
         seen[name] = float(np.nanmedian(res.depth_clean_m[h // 2 - 5 : h // 2 + 5, w // 2]))
     # Optical axis tilted 10° down: the door plane at 3 m is ~3.05 m along it.
-    assert seen["built"] < 3.2
+    assert seen["closed"] < 3.2
     assert seen["open"] > 3.3
 
 
@@ -133,3 +136,12 @@ def test_frames_run_on_a_virtual_clock_ahead_of_the_wall() -> None:
     assert list(d[3:]) == [200_000_000, 200_000_000]
     assert link.stamps[0] >= t_wall + CLOCK_LEAD_NS
     assert src.summary()["frames"] == 3
+
+
+def test_the_link_runs_the_service_in_its_default_tracked_mode(link: ServiceLink) -> None:
+    """Two workers (one tracking every frame, one recognizing) and no --pipeline-mode: the
+    service's default, tracked, is what the closed loop measures."""
+    args = [str(a) for a in link.proc.args]  # type: ignore[union-attr]
+    assert "--pipeline-mode" not in args
+    assert args[args.index("--workers") + 1] == "2"
+    assert {"serve-worker-0", "serve-worker-1"} <= link._alive
