@@ -20,6 +20,7 @@ from wheelchair_perception.schemas.detections import DetectionSet
 from .config import ControllerConfig
 from .geometry import Pose2, integrate_unicycle
 from .manager import BehaviourManager, ManagerOutput
+from .memory import CameraView, ObstacleMemory, OdomHistory
 from .safety import (
     Arrival,
     OdometryGate,
@@ -31,9 +32,6 @@ from .safety import (
 )
 from .shared_control import blend, prepare_points
 from .targets import (
-    CameraView,
-    ObstacleMemory,
-    OdomHistory,
     TargetTracker,
     box_obstacle_points,
     target_kind,

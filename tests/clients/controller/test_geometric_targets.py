@@ -13,9 +13,8 @@ from wheelchair_perception.clients.controller.config import (
     ControllerConfig,
 )
 from wheelchair_perception.clients.controller.geometry import Pose2
+from wheelchair_perception.clients.controller.memory import CameraView, ObstacleMemory
 from wheelchair_perception.clients.controller.targets import (
-    CameraView,
-    ObstacleMemory,
     TargetTracker,
     box_obstacle_points,
     target_kind,
