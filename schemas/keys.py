@@ -8,6 +8,9 @@ ROOT = "wheelchair"
 DEFAULT_ROBOT = "jiaolong"
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+#: Longest cluster member id: its worker tokens ``serve-<member>-worker-<i>`` stay one chunk of
+#: at most 64 characters, and its Metrics' component name within the field's 64.
+MAX_MEMBER_ID = 48
 
 
 def _chunk(value: str, what: str) -> str:
@@ -60,6 +63,39 @@ def alive(robot: str = DEFAULT_ROBOT, component: str = "**") -> str:
     return f"{robot_prefix(robot)}/alive/{tail}"
 
 
+def _member_id(member_id: str) -> str:
+    _chunk(member_id, "member id")
+    if len(member_id) > MAX_MEMBER_ID:
+        raise ValueError(f"member id {member_id!r}: at most {MAX_MEMBER_ID} characters")
+    return member_id
+
+
+def serve_component(member_id: str | None = None) -> str:
+    """The component name of a ``perception serve`` process: its ``alive/…`` token.
+
+    ``serve`` alone; ``serve-<member>`` for a cluster member, so that members on one robot each
+    have their own token (one leaving never hides another) and their own Metrics key.
+    """
+    return "serve" if member_id is None else f"serve-{_member_id(member_id)}"
+
+
+def serve_worker_component(index: int, member_id: str | None = None) -> str:
+    """The token name of serve's worker ``index``: ``serve-worker-<i>``, or
+    ``serve-<member>-worker-<i>`` for a cluster member's."""
+    return f"{serve_component(member_id)}-worker-{int(index)}"
+
+
+def member_metrics(robot: str = DEFAULT_ROBOT, member_id: str = "*") -> str:
+    """A cluster member's Metrics (component ``serve-<member>``; ``*`` for every member's).
+
+    Matched by :func:`metrics_all`, and named like the member's liveliness token, so that a
+    dashboard shows one row per member with both.
+    """
+    if member_id == "*":
+        return f"{robot_prefix(robot)}/serve-$*/metrics"
+    return metrics(robot, serve_component(member_id))
+
+
 def member(robot: str = DEFAULT_ROBOT, member_id: str = "*") -> str:
     """Liveliness token of a live ``perception serve --cluster`` member (``*`` to watch all)."""
     tail = member_id if member_id == "*" else _chunk(member_id, "member id")
@@ -99,6 +135,11 @@ LAYOUT: list[tuple[str, str, str]] = [
     ("wheelchair/<robot>/perception/latest/<label>", "Detection", "queryable, latest per label"),
     ("wheelchair/<robot>/perception/metrics", "Metrics", "service health, 1 Hz"),
     ("wheelchair/<robot>/alive/<component>", "liveliness", "one token per running process"),
+    (
+        "wheelchair/<robot>/serve-<member>/metrics",
+        "Metrics",
+        "a cluster member's health, 1 Hz (its tokens: alive/serve-<member>[-worker-<i>])",
+    ),
     ("wheelchair/<robot>/perception/member/<member>", "liveliness", "a live cluster member"),
     ("wheelchair/<robot>/perception/shard/<member>", "DetectionSet", "a member's raw results"),
     ("wheelchair/<robot>/cmd/user", "UserCommand", "the user's joystick"),

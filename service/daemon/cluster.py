@@ -35,9 +35,9 @@ TICK_S = 0.05  # timeouts of the sequencer are checked this often
 
 
 def default_member_id() -> str:
-    """``<hostname>-<pid>``, reduced to the characters a key chunk allows."""
-    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:48] or "host"
-    return f"{host}-{os.getpid()}"
+    """``<hostname>-<pid>``, reduced to the characters a key chunk allows (and 48 of them)."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:40] or "host"
+    return f"{host}-{os.getpid()}"[: keys.MAX_MEMBER_ID]
 
 
 class ClusterConfig(BaseModel):
@@ -51,8 +51,10 @@ class ClusterConfig(BaseModel):
     )
     member_id: str = Field(
         default_factory=default_member_id,
-        pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
-        description="This member's id (default <hostname>-<pid>); the lowest live id sequences.",
+        pattern=r"^[A-Za-z0-9_.\-]{1,48}$",
+        description="This member's id (default <hostname>-<pid>); the lowest live id sequences. "
+        "Its tokens are alive/serve-<id> and alive/serve-<id>-worker-<i>, its Metrics "
+        "serve-<id>/metrics (component serve-<id>): at most 48 characters.",
     )
     reorder_timeout_ms: float = Field(
         default=1000.0,

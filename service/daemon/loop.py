@@ -94,6 +94,11 @@ class PerceptionService:
         self.session = session
         self.config = config
         self.robot = config.robot
+        # A cluster member's tokens and Metrics carry its id: members never share a name.
+        self.member_id = config.cluster.member_id if config.cluster.enabled else None
+        self.component = (
+            "perception" if self.member_id is None else keys.serve_component(self.member_id)
+        )
         self.tracker = Tracker(config.tracker)
         self.stats = Stats()
         self.bad_input_log = BadInputLog(log, config.bad_input_log_s)
@@ -170,7 +175,7 @@ class PerceptionService:
         if tag == TAG_READY:
             w.ready = True
             w.token = self.session.liveliness().declare_token(
-                keys.alive(self.robot, f"serve-worker-{w.index}")
+                keys.alive(self.robot, keys.serve_worker_component(w.index, self.member_id))
             )
             log.info("event=worker_ready index=%d pid=%s", w.index, body.decode())
             self._idle.set()
@@ -402,7 +407,7 @@ class PerceptionService:
                 return
 
     async def _housekeeping(self, slot: Any) -> None:
-        metrics_pub = self.session.declare_publisher(keys.metrics(self.robot))
+        metrics_pub = self.session.declare_publisher(keys.metrics(self.robot, self.component))
         try:
             while not self._stop.is_set():
                 with contextlib.suppress(TimeoutError):
@@ -461,7 +466,7 @@ class PerceptionService:
         self.stats.window_in, self.stats.window_out = received, 0
         return Metrics(
             robot=self.robot,
-            component="perception",
+            component=self.component,
             stamp_ns=time.time_ns(),
             uptime_s=now - self._t_start,
             fps_in=fps_in,
@@ -498,7 +503,9 @@ class PerceptionService:
             )
         )
         self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
-        token = self.session.liveliness().declare_token(keys.alive(self.robot, "serve"))
+        token = self.session.liveliness().declare_token(
+            keys.alive(self.robot, keys.serve_component(self.member_id))
+        )
         queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
         self.workers = [self._spawn(i) for i in range(self.config.workers)]
         if self._cluster is not None:
