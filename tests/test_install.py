@@ -124,7 +124,11 @@ def test_the_locks_pin_every_requirement_with_hashes() -> None:
     bench = {canonicalize_name(r.name) for r in _requirements("bench")}
     assert bench and not bench & runtime.keys(), bench & runtime.keys()
     assert not {canonicalize_name(n) for n in DEV_ONLY} & runtime.keys()
-    differ = {n: (p.version, dev[n].version) for n, p in runtime.items() if dev[n] != p}
+    differ = {
+        n: (p.version, dev[n].version if n in dev else None)
+        for n, p in runtime.items()
+        if n not in dev or dev[n].version != p.version
+    }
     assert not differ, f"requirements.lock and requirements-dev.lock disagree: {differ}"
     # Upper bounds where a major (0.x: a minor) version breaks us.
     for name in ("numpy", "opencv-contrib-python-headless", "open3d", "pydantic", "eclipse-zenoh"):
