@@ -132,6 +132,10 @@ class ReplaySource(RgbdSource):
             (at most ``PRELOAD_MAX_BYTES``); a DriverError names the size when it is larger.
         max_consecutive_unreadable: stop (:class:`UnreadableRecording`) after this many
             unreadable pairs in a row, or after every pair of a shorter recording.
+        depth_scale: depth units per metre of the published frames: a TUM folder's depth (at
+            its ``intrinsics.json`` scale, TUM's 5000 without one) is converted to it, so that
+            replayed frames carry millimetres as the cameras deliver them; None keeps the
+            recording's scale. Bags are read into millimetres.
 
     An unreadable pair (missing, corrupt or oversized image, 8-bit depth, sizes that differ) is
     skipped and counted in ``skipped``, with one log line per ``SKIP_LOG_INTERVAL_S``.
@@ -146,12 +150,15 @@ class ReplaySource(RgbdSource):
         loop: bool = False,
         robot: str = "jiaolong",
         preload: bool = False,
+        depth_scale: float | None = 1000.0,
         max_consecutive_unreadable: int = MAX_CONSECUTIVE_UNREADABLE,
     ) -> None:
         if max_consecutive_unreadable < 1:
             raise ValueError("max_consecutive_unreadable must be at least 1")
         self.path = Path(path)
         self.preload = preload
+        self.depth_scale = depth_scale
+        self._file_scale = 0.0  # the TUM folder's depth scale (known once connected)
         self.max_consecutive_unreadable = max_consecutive_unreadable
         #: Unreadable pairs skipped so far (every pass counts).
         self.skipped = 0
@@ -248,6 +255,9 @@ class ReplaySource(RgbdSource):
         self._pairs = [RecordedPair(t, self.path / c, self.path / d) for t, c, d in pairs]
         k_path = self.path / "intrinsics.json"
         self.intrinsics = load_intrinsics(k_path) if k_path.exists() else TUM_FR1
+        self._file_scale = self.intrinsics.depth_scale
+        if self.depth_scale is not None:
+            self.intrinsics = self.intrinsics.model_copy(update={"depth_scale": self.depth_scale})
         m_path = self.path / "mount.json"
         if m_path.exists():
             self.mount = CameraMount(**json.loads(m_path.read_text()))
@@ -374,7 +384,17 @@ class ReplaySource(RgbdSource):
             raise DriverError(f"{pair.depth_path}: depth must be a 16-bit single-channel PNG")
         if color.shape[:2] != depth.shape:
             raise DriverError(f"{pair.color_path}: color {color.shape[:2]} != depth {depth.shape}")
-        return color, depth
+        return color, _rescale_depth(depth, self._file_scale, self.depth_scale)
+
+
+def _rescale_depth(depth: np.ndarray, from_scale: float, to_scale: float | None) -> np.ndarray:
+    """uint16 depth at ``from_scale`` units per metre → at ``to_scale`` (rounded; 0 stays no
+    reading, and so does a value out of the uint16 range or rounded to 0)."""
+    if to_scale is None or from_scale == to_scale:
+        return depth
+    units = depth.astype(np.float32) * np.float32(to_scale / from_scale) + np.float32(0.5)
+    units[(depth == 0) | (units >= 65535.5)] = 0.0
+    return units.astype(np.uint16)
 
 
 #: rosbag2 storage files read directly (no metadata.yaml beside them).

@@ -62,7 +62,11 @@ def _set(i: int) -> DetectionSet:
 
 
 def _replay(path: Path) -> tuple[list[RgbdFrame], ReplaySource]:
-    src = ReplaySource(path, realtime=False)
+    return _replay_at(path, 1000.0)
+
+
+def _replay_at(path: Path, depth_scale: float | None) -> tuple[list[RgbdFrame], ReplaySource]:
+    src = ReplaySource(path, realtime=False, depth_scale=depth_scale)
     with src:
         return list(src), src
 
@@ -75,12 +79,14 @@ def test_tum_depth_is_at_5000_per_metre_and_reads_back_the_same_metres(tmp_path:
     out = writer.close()
     assert "5000 units per metre" in (out / "depth.txt").read_text()
     got, src = _replay(out)
-    assert src.intrinsics is not None and src.intrinsics.depth_scale == 5000.0
     assert src.mount == MOUNT
-    for a, b in zip(frames, got, strict=True):
+    for a, b in zip(frames, got, strict=True):  # replayed in millimetres, as recorded
+        assert b.intrinsics == a.intrinsics and b.intrinsics.depth_scale == 1000.0
         assert np.array_equal(a.color_array(), b.color_array())
-        assert np.array_equal(np.isnan(a.depth_m()), np.isnan(b.depth_m()))
-        assert np.nanmax(np.abs(a.depth_m() - b.depth_m())) < 1e-6
+        assert np.array_equal(a.depth_array(), b.depth_array())
+    fine, _ = _replay_at(out, None)  # the recording's own scale
+    assert fine[0].intrinsics.depth_scale == 5000.0
+    assert np.array_equal(fine[0].depth_array(), frames[0].depth_array() * 5)
 
 
 def _third_party_tum(folder: Path) -> list[tuple[float, np.ndarray, np.ndarray]]:

@@ -76,7 +76,8 @@ def test_missing_intrinsics_defaults_to_tum_fr1(tmp_path: Path) -> None:
     # TUM_FR1 is 640x480: a 64x48 folder without intrinsics.json is inconsistent.
     with pytest.raises(Exception, match="color_shape"), src:
         src.read()
-    assert src.intrinsics in (None, TUM_FR1)
+    # TUM's Freiburg 1 camera, its depth (5000 per metre) published in millimetres.
+    assert src.intrinsics in (None, TUM_FR1.model_copy(update={"depth_scale": 1000.0}))
 
 
 def test_bad_inputs_name_the_problem(tmp_path: Path) -> None:
