@@ -15,6 +15,8 @@ from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 
+from .structures import detect_structures
+from .structures.fusion import fuse
 from .vision3d.extraction_config import ExtractionConfig
 from .vision3d.locate import (
     FrameArrays,
@@ -254,21 +256,23 @@ def _table(dets: list[Detection]) -> str:
             continue
         size = "x".join(f"{v:.2f}" for v in d.size_m)
         centre = ", ".join(f"{v:+.2f}" for v in d.center_m)
-        note = ""
+        note = "" if d.source == "appearance" else f"[{d.source}] "
         if d.door is not None:
             if d.door.closed:
-                note = f"door closed (frame clear width {d.door.opening_width_m:.2f} m)"
+                note += f"door closed (frame clear width {d.door.opening_width_m:.2f} m)"
             else:
-                note = (
-                    f"door open, opening {d.door.opening_width_m:.2f} m passable={d.door.passable}"
+                state = d.door.state if d.door.state != "unknown" else "open"
+                note += (
+                    f"door {state}, clear {d.door.opening_width_m:.2f} m "
+                    f"passable={d.door.passable}" + (f" ({d.door.reason})" if d.door.reason else "")
                 )
         elif d.desk is not None:
-            note = (
+            note += (
                 f"knee h {d.desk.knee_height_m:.2f} w {d.desk.knee_width_m:.2f} m "
                 f"dockable={d.desk.dockable}"
             )
         elif d.bed is not None:
-            note = f"free side {d.bed.free_side} {d.bed.free_space_m:.2f} m"
+            note += f"free side {d.bed.free_side} {d.bed.free_space_m:.2f} m"
         lines.append(
             f"{d.label:<10} {d.score:5.2f} {d.distance_m:7.2f} {size:>17} "
             f"{d.yaw_deg:6.1f} {centre:>22} {d.n_points:6d}  {note}"
@@ -302,6 +306,14 @@ def locate_main(argv: list[str] | None = None) -> int:
         default=None,
         help="extraction path (default: image)",
     )
+    ap.add_argument(
+        "--structures",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also run the doorway, desk and bed detectors on the depth (as the service "
+        "does), fused with the 2D results; without --model and --corners they run alone "
+        "(default: on)",
+    )
     ap.add_argument("--json", action="store_true", help="print the Detections as JSON")
     ap.add_argument("--annotate", type=Path, help="write the color image with quads and boxes")
     ap.add_argument("--cloud", type=Path, help="write the object clouds and boxes as PLY")
@@ -313,10 +325,10 @@ def locate_main(argv: list[str] | None = None) -> int:
         mount = load_mount(args.mount) if args.mount else None
         color, depth = load_images(args.color, args.depth, intr)
         dets2d: list[Any] = [parse_corners(s) for s in args.corners]
-        if not dets2d:
-            if args.model is None:
-                raise CliError("give --model MODEL or at least one --corners")
+        if not dets2d and args.model is not None:
             dets2d = detect_2d(args.model, color)
+        elif not dets2d and not args.structures:
+            raise CliError("give --model MODEL, --corners, or leave --structures on")
     except CliError as exc:
         print(f"perception locate: error: {exc}", file=sys.stderr)
         return 2
@@ -326,6 +338,9 @@ def locate_main(argv: list[str] | None = None) -> int:
     prepared = prepare_frame(FrameArrays(depth, intr, mount, color), config=config)
     located = [locate_object_full(prepared, d, config=config) for d in dets2d]
     dets = [lo.detection for lo in located]
+    if args.structures:
+        found = detect_structures(prepared, chair=config.chair)
+        dets = fuse(dets, found)
     try:
         if args.cloud:
             write_ply(args.cloud, located, color)

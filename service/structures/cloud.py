@@ -38,10 +38,10 @@ class LevelCloud:
     level: LevelFrame
     image_size: tuple[int, int]
 
-    @property
-    def ground(self) -> np.ndarray:
-        """(R, C, 2) the points' ground-plane coordinates (level x right, z forward)."""
-        return self.points[..., list(GROUND_AXES)]
+    ground: np.ndarray
+    """(R, C, 2) the points' ground-plane coordinates (level x right, z forward), metres."""
+    range_m: np.ndarray
+    """(R, C) the points' ground distance from the camera, metres."""
 
     @classmethod
     def from_depth(
@@ -80,4 +80,6 @@ class LevelCloud:
         rays = ray @ level.rotation.T
         pts = rays * sub[..., None]
         height = level.floor_y_m - pts[..., DOWN_AXIS]
-        return cls(pts, rays, height, np.isfinite(sub), u, v, level, (w, h))
+        ground = np.ascontiguousarray(pts[..., list(GROUND_AXES)])
+        rng = np.hypot(ground[..., 0], ground[..., 1])
+        return cls(pts, rays, height, np.isfinite(sub), u, v, level, (w, h), ground, rng)

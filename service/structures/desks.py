@@ -90,7 +90,7 @@ class Desk:
 def edge_samples(cloud: LevelCloud, config: DeskConfig) -> np.ndarray:
     """(R, C) the lowest samples of a surface at desk height with a view much farther below."""
     h, ok = cloud.height, cloud.valid
-    rng = np.linalg.norm(cloud.ground, axis=2)
+    rng = cloud.range_m
     lo, hi = config.top_heights_m
     below_rng = np.full_like(rng, np.nan)
     below_h = np.full_like(rng, np.nan)

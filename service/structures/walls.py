@@ -104,36 +104,38 @@ def _best_line(
     min_inliers: int,
     min_extent_m: float,
 ) -> Wall | None:
-    sub = idx[:: max(1, idx.size // 1000)]
-    a = pts[rng.choice(idx, iterations)]
-    b = pts[rng.choice(idx, iterations)]
-    v = b - a
-    norm = np.linalg.norm(v, axis=1)
+    sub = idx[:: max(1, idx.size // 800)]
+    pick = rng.integers(0, idx.size, size=(2, iterations))
+    a = pts[idx[pick[0]]]
+    v = pts[idx[pick[1]]] - a
+    norm = np.hypot(v[:, 0], v[:, 1])
     ok = norm > min(0.3, 0.5 * min_extent_m)  # hypotheses from well separated pairs
     if not ok.any():
         return None
     a, v = a[ok], v[ok] / norm[ok, None]
     n = np.stack([-v[:, 1], v[:, 0]], axis=1)
     dist = np.abs(pts[sub] @ n.T - np.sum(a * n, axis=1)[None, :])
-    counts = (dist <= thr[sub][:, None]).sum(axis=0)
+    counts = np.count_nonzero(dist <= thr[sub][:, None], axis=0)
     best = int(np.argmax(counts))
-    rel_all = pts[idx] - a[best]
-    inl = idx[np.abs(rel_all @ n[best]) <= thr[idx]]
-    if inl.size < min_inliers:
+    p = pts[idx]
+    inl = np.abs((p - a[best]) @ n[best]) <= thr[idx]
+    if np.count_nonzero(inl) < min_inliers:
         return None
-    c = pts[inl].mean(axis=0)
-    _, _, vt = np.linalg.svd(pts[inl] - c, full_matrices=False)
-    along = vt[0]
+    c = p[inl].mean(axis=0)
+    q = p[inl] - c
+    # The line's direction: the principal axis of the inliers (2x2 scatter, closed form).
+    sxx, syy, sxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
+    ang = 0.5 * math.atan2(2 * sxy, sxx - syy)
+    along = np.array([math.cos(ang), math.sin(ang)])
     normal = np.array([-along[1], along[0]])
     if float(-c @ normal) < 0:  # toward the camera at the ground origin
         normal = -normal
     # Re-collect the inliers of the refined line.
-    t_all = (pts[idx] - c) @ along
-    d_all = (pts[idx] - c) @ normal
-    on = np.abs(d_all) <= thr[idx]
+    rel = p - c
+    on = np.abs(rel @ normal) <= thr[idx]
     if np.count_nonzero(on) < min_inliers:
         return None
-    lo, hi = np.percentile(t_all[on], [1, 99])
+    lo, hi = np.percentile(rel[on] @ along, [1, 99])
     if hi - lo < min_extent_m:
         return None
     return Wall(c, along, normal, int(np.count_nonzero(on)), (float(lo), float(hi)))

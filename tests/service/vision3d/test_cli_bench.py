@@ -104,8 +104,8 @@ def test_locate_cli_bad_input_exits_2(files, tmp_path: Path, capsys, break_it: s
         cv2.imwrite(str(files["depth"]), np.zeros((480, 640), np.uint8))
     elif break_it == "bad_corners":
         args[-1] = "box:1,2,3"
-    elif break_it == "no_2d":
-        args = args[:-2]
+    elif break_it == "no_2d":  # no model, no corners and the geometric detectors off
+        args = [*args[:-2], "--no-structures"]
     assert locate_main(args) == 2
     err = capsys.readouterr().err
     assert "perception locate:" in err
