@@ -42,6 +42,12 @@ def _benroll() -> Callable[[list[str]], int]:
     return main
 
 
+def _bframes() -> Callable[[list[str]], int]:
+    from .frames import main
+
+    return main
+
+
 def _bkinect() -> Callable[[list[str]], int]:
     from .kinect_stats import main
 
@@ -60,6 +66,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "3d": _b3d,
     "pipeline": _bpipeline,
     "cluster": _bcluster,
+    "frames": _bframes,
     "controller": _bcontroller,
     "kinect": _bkinect,
     "enroll": _benroll,

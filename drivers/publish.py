@@ -26,8 +26,10 @@ log = logging.getLogger(__name__)
 
 #: ``--encoding`` choices: raw pixels (loopback: the default), or compressed for LAN links.
 ENCODINGS = ("raw", "lan")
-#: Depth codec of ``--encoding lan`` (``perception bench frames`` chose it; ``--lan-depth png``).
-DEFAULT_LAN_DEPTH: DepthEncoding = "rvl"
+#: Depth codec of ``--encoding lan``: PNG (zlib level 1) came out 25-40 % smaller than RVL on
+#: the synthetic and the real Kinect frames, and only it keeps the rooms under 8 MB/s at 30 Hz
+#: (``perception bench frames``, docs/RESULTS.md); ``--lan-depth rvl`` encodes faster.
+DEFAULT_LAN_DEPTH: DepthEncoding = "png"
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,8 @@
 ``XnStreamCompressDepth16Z`` / ``XnStreamCompressDepth16ZWithEmbTable``
 (Source/Drivers/OniFile/Formats/XnStreamCompression.cpp) step by step, so that tests can encode
 any frame the way OpenNI2's recorder does; a test checks that it reproduces the recorder's bytes.
+Like OpenNI2's, it writes a last pending nibble before a last pending run of zero pairs, so a
+frame that ends that way decodes with its last pixels changed (test_oni16z.py shows it).
 """
 
 from __future__ import annotations

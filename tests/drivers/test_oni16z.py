@@ -136,3 +136,14 @@ def test_random_and_corrupt_streams_fail_alike() -> None:
     for short in (b"", b"\x01", b"\x05\x00\x01\x00"):
         _same(short, 4, True)
         _same(short[:1], 4, False)
+
+
+def test_openni2s_encoder_flushes_its_last_nibble_before_its_last_run() -> None:
+    """A quirk of OpenNI2's encoder (XnStreamCompressDepth16Z ends with the pending nibble, then
+    the pending run of zero pairs), kept by the port: a frame ending in zero pairs and one more
+    difference comes back changed. Both decoders read the stream the same way."""
+    depth = np.array([100, 100, 100, 103], dtype=np.uint16)
+    data = encode_16z(depth, with_table=False)
+    assert data[2:] == bytes([0x30 + 0x0D, 0xE1])  # nibble 6 - 3 (value + 3), then the run
+    old = _same(data, 4, False)
+    np.testing.assert_array_equal(np.asarray(old), [100, 103, 103, 103])
