@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from wheelchair_perception.drivers.publish import FrameEncoding, run_publisher
+from wheelchair_perception.drivers.publish import DEFAULT_LAN_DEPTH, FrameEncoding, run_publisher
 from wheelchair_perception.plumbing.children import perception_argv
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.frames import RgbdFrame
@@ -93,7 +93,7 @@ def test_a_bad_jpeg_quality_is_a_usage_error(room_recording: Path) -> None:
 def test_serve_processes_lan_frames(
     room_model: Path, room_recording: Path, hub: Listener, tmp_path: Path
 ) -> None:
-    """The capture publishes rvl + jpeg; a remote viewer decodes them losslessly (depth), and
+    """The capture publishes png + jpeg; a remote viewer decodes them losslessly (depth), and
     serve's workers (tracked mode: the tracker, a recognizer, the 3D helpers) detect as on raw."""
     got: list[RgbdFrame] = []
     lock = threading.Lock()
@@ -128,6 +128,7 @@ def test_serve_processes_lan_frames(
     want = {f.seq: f for f in good_frames(room_recording, 1000)}
     with lock:
         frames = list(got)
-    assert frames and all(f.depth_encoding == "rvl" and f.color_encoding == "jpeg" for f in frames)
+    coded = {(f.depth_encoding, f.color_encoding) for f in frames}
+    assert frames and coded == {(DEFAULT_LAN_DEPTH, "jpeg")}
     for f in frames[:5]:
         np.testing.assert_array_equal(f.depth_array(), want[f.seq % len(want)].depth_array())
