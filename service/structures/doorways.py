@@ -46,10 +46,10 @@ class DoorwayConfig(BaseModel):
         default=0.15, gt=0, description="A leaf's inner end lies this close to a jamb, metres."
     )
     min_wall_samples: int = Field(
-        default=120, ge=10, description="Samples (every fourth sampled row) on a wall."
+        default=120, ge=10, description="Samples (every eighth pixel row) on a wall."
     )
     min_jamb_rows: int = Field(
-        default=6, ge=1, description="Sampled rows in which each jamb's edge is seen."
+        default=8, ge=1, description="Sampled rows in which each jamb's edge is seen."
     )
     max_jamb_spread_m: float = Field(
         default=0.06,
@@ -110,8 +110,8 @@ class _Samples:
     row: np.ndarray
 
     @classmethod
-    def of(cls, cloud: LevelCloud, row_step: int = 2) -> _Samples:
-        """Every `row_step`-th sampled row (jambs are vertical: rows are many)."""
+    def of(cls, cloud: LevelCloud, row_step: int = 1) -> _Samples:
+        """Every `row_step`-th sampled row."""
         ok = cloud.valid[::row_step]
         xz = cloud.ground[::row_step][ok]
         rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)[ok]
@@ -135,8 +135,8 @@ def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> lis
     if np.count_nonzero(band) < 60:
         return []
     out: list[Doorway] = []
-    # Walls from every fourth sampled row of the cloud: plenty for a line.
-    for wall in find_walls(s.xz[band & (s.row % 2 == 0)], min_inliers=cfg.min_wall_samples):
+    # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
+    for wall in find_walls(s.xz[band & (s.row % 4 == 0)], min_inliers=cfg.min_wall_samples):
         out += _openings_in(wall, s, cfg)
     out.sort(key=lambda d: -d.clear_width_m)
     return out

@@ -60,7 +60,7 @@ def find_walls(
     *,
     max_walls: int = 4,
     min_inliers: int = 60,
-    min_extent_m: float = 0.4,
+    min_extent_m: float = 0.3,
     iterations: int = 150,
     seed: int = 0,
 ) -> list[Wall]:
@@ -116,9 +116,26 @@ def _best_line(
     n = np.stack([-v[:, 1], v[:, 0]], axis=1)
     dist = np.abs(pts[sub] @ n.T - np.sum(a * n, axis=1)[None, :])
     counts = np.count_nonzero(dist <= thr[sub][:, None], axis=0)
-    best = int(np.argmax(counts))
     p = pts[idx]
-    inl = np.abs((p - a[best]) @ n[best]) <= thr[idx]
+    # The best-supported hypotheses in turn: a line that spans too little (a stub, or two
+    # far apart blobs) must not hide a real one.
+    for best in np.argsort(-counts)[:5]:
+        wall = _refine(p, thr[idx], a[best], n[best], min_inliers, min_extent_m)
+        if wall is not None:
+            return wall
+    return None
+
+
+def _refine(
+    p: np.ndarray,
+    thr: np.ndarray,
+    a: np.ndarray,
+    n: np.ndarray,
+    min_inliers: int,
+    min_extent_m: float,
+) -> Wall | None:
+    """Least-squares line through a hypothesis's inliers, and its checks."""
+    inl = np.abs((p - a) @ n) <= thr
     if np.count_nonzero(inl) < min_inliers:
         return None
     c = p[inl].mean(axis=0)
@@ -132,7 +149,7 @@ def _best_line(
         normal = -normal
     # Re-collect the inliers of the refined line.
     rel = p - c
-    on = np.abs(rel @ normal) <= thr[idx]
+    on = np.abs(rel @ normal) <= thr
     if np.count_nonzero(on) < min_inliers:
         return None
     lo, hi = np.percentile(rel[on] @ along, [1, 99])
