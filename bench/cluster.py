@@ -94,6 +94,8 @@ class Tally:
     sets: list[tuple[int, float]] = field(default_factory=list)  # (seq, latency ms)
     shards: Counter[str] = field(default_factory=Counter)
     members: set[str] = field(default_factory=set)
+    camera_bytes: int = 0  # RgbdFrame payload bytes seen (loopback runs)
+    camera_frames: int = 0
 
 
 def member_args(name: str, model: Path, max_age_ms: float, hub: str, listen: str) -> list[str]:
@@ -141,8 +143,12 @@ def run_members(
     rate_hz: float | None,
     workdir: Path,
     max_age_ms: float = 1000.0,
+    encoding: str = "raw",
 ) -> dict[str, Any]:
-    """Capture + one member per host; this process subscribes on host A's side."""
+    """Capture + one member per host; this process subscribes on host A's side.
+
+    ``encoding``: the capture's ``--encoding`` (raw, or lan: png depth + JPEG colour).
+    """
     import zenoh
     from wheelchair_perception.plumbing.bus import close_session, zenoh_config
 
@@ -165,6 +171,11 @@ def run_members(
         with tally.lock:
             apply_liveliness(tally.members, sample)
 
+    def on_frame(sample: Any) -> None:
+        with tally.lock:
+            tally.camera_bytes += len(sample.payload)
+            tally.camera_frames += 1
+
     procs: list[subprocess.Popen[bytes]] = []
     env = unbuffered_env()
 
@@ -185,6 +196,7 @@ def run_members(
             session.declare_subscriber(keys.detections(), on_set),
             session.declare_subscriber(keys.shard(), on_shard),
             session.liveliness().declare_subscriber(keys.member(), on_member, history=True),
+            session.declare_subscriber(keys.camera_rgbd(), on_frame),
         ]
     else:
         stream = workdir / "stream.jsonl"
@@ -237,6 +249,8 @@ def run_members(
                 str(recording),
                 *rate,
                 "--loop",
+                "--encoding",
+                encoding,
                 "--connect",
                 hub,
                 "--listen",
@@ -251,6 +265,7 @@ def run_members(
             _read_stream(workdir / "stream.jsonl", tally)
         with tally.lock:
             n0, shards0 = len(tally.sets), Counter(tally.shards)
+            bytes0, frames0 = tally.camera_bytes, tally.camera_frames
         cpu0 = {p.pid: _cpu_seconds(p.pid) for p in [*members, capture]}
         t0 = time.monotonic()
         time.sleep(duration_s)
@@ -261,6 +276,7 @@ def run_members(
         with tally.lock:
             window = tally.sets[n0:]
             shards = tally.shards - shards0
+            wire = (tally.camera_bytes - bytes0, tally.camera_frames - frames0)
     finally:
         for p in reversed(procs):
             sig = signal.SIGINT if p is not sub_proc else signal.SIGTERM
@@ -284,6 +300,17 @@ def run_members(
         "cpu_percent": {
             **{f"m-{chr(ord('a') + i)}": cpu[p.pid] for i, p in enumerate(members)},
             "capture": cpu[capture.pid],
+        },
+        "encoding": encoding,
+        # The camera stream as this subscriber saw it (loopback runs only), and what it would
+        # be at 30 Hz: every member receives every frame.
+        "camera": None
+        if session is None or not wire[1]
+        else {
+            "fps": wire[1] / elapsed,
+            "mb_s": wire[0] / elapsed / 1e6,
+            "bytes_per_frame": wire[0] / wire[1],
+            "mb_s_at_30hz": wire[0] / wire[1] * 30 / 1e6,
         },
     }
 
@@ -324,11 +351,19 @@ def report(r: dict[str, Any]) -> str:
             f"{x['latency_ms']['p95']:.0f} | {cpu} | {x['cpu_percent']['capture']:.0f} | "
             f"{'yes' if x['ordered'] else 'NO'} |"
         )
+    cams = [x["camera"] for x in r["runs"] if x.get("camera")]
+    if cams:
+        c = cams[-1]
+        lines += [
+            "",
+            f"camera stream: {c['bytes_per_frame'] / 1e3:.0f} KB a frame, {c['fps']:.1f} fps, "
+            f"{c['mb_s']:.1f} MB/s ({c['mb_s_at_30hz']:.1f} MB/s at 30 Hz) to every member",
+        ]
     m = r["machine"]
     lines += [
         "",
         f"two members / one member: {r['speedup']:.2f}×",
-        f"offered: {r['offered']}; transport: {r['transport']}",
+        f"offered: {r['offered']}; transport: {r['transport']}; frames: {r.get('encoding', 'raw')}",
         f"{NOTE}.",
         f"load average before: {m['load_before']}; after: {m['load_after']} ({m['cpus']} CPUs)",
     ]
@@ -353,6 +388,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--netns", action="store_true", help="each host in its own network namespace (root)"
+    )
+    ap.add_argument(
+        "--encoding",
+        choices=("raw", "lan"),
+        default="raw",
+        help="the capture's frame encoding (lan: png depth + JPEG colour)",
     )
     ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
     ap.add_argument(
@@ -397,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                     rate_hz=args.rate,
                     workdir=work,
                     max_age_ms=args.max_age_ms,
+                    encoding=args.encoding,
                 )
             )
     results = {
@@ -409,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         "note": NOTE,
         "offered": f"{args.rate} Hz replay" if args.rate else "replay as fast as possible",
         "transport": "veth between two network namespaces" if args.netns else "loopback",
+        "encoding": args.encoding,
         "runs": runs,
         "speedup": runs[1]["fps_out"] / runs[0]["fps_out"] if runs[0]["fps_out"] else 0.0,
     }

@@ -315,7 +315,13 @@ def test_bench_cluster_quick(room_model: Path, room_recording: Path, tmp_path: P
     # beside other work published nothing in the 3 s window (load average 10: every result
     # older than 1 s, so not published).
     max_age_ms = str(RESULT_TIMEOUT_S * 1e3)
-    _bench(room_model, room_recording, tmp_path / "bench", "--quick", "--max-age-ms", max_age_ms)
+    quick = ("--quick", "--max-age-ms", max_age_ms)
+    raw = _bench(room_model, room_recording, tmp_path / "raw", *quick)
+    lan = _bench(room_model, room_recording, tmp_path / "lan", *quick, "--encoding", "lan")
+    # Loopback: the bench sees the camera stream. LAN frames (png + JPEG) are a fraction of raw.
+    cam_raw, cam_lan = raw["runs"][0]["camera"], lan["runs"][0]["camera"]
+    assert cam_raw["bytes_per_frame"] > 1.4e6 and lan["encoding"] == "lan"
+    assert cam_lan["bytes_per_frame"] < cam_raw["bytes_per_frame"] / 4
 
 
 @pytest.mark.slow
