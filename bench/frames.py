@@ -85,10 +85,10 @@ def real_frames(folder: Path) -> list[RgbdFrame]:
     """The real Kinect frames (color.png, depth.png, intrinsics.json per folder)."""
     import cv2
 
-    out = []
+    out: list[RgbdFrame] = []
     for d in sorted(p for p in folder.iterdir() if (p / "depth.png").exists()):
-        depth = cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED)
-        color = cv2.imread(str(d / "color.png"), cv2.IMREAD_COLOR)
+        depth = np.asarray(cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED))
+        color = np.asarray(cv2.imread(str(d / "color.png"), cv2.IMREAD_COLOR))
         intr = CameraIntrinsics(**json.loads((d / "intrinsics.json").read_text()))
         out.append(RgbdFrame.from_arrays(color, depth, intr, seq=len(out), stamp_ns=0))
     return out
@@ -135,14 +135,17 @@ def color_codecs(frames: list[RgbdFrame], repeat: int, recognizer: Any | None) -
     raw_dets = [_detections(recognizer, f.color_array()) for f in frames] if recognizer else []
     for q in (None, *JPEG_QUALITIES):
         name = "bgr8" if q is None else f"jpeg{q}"
-        enc, dec, size, psnr, kept, found, shift = [], [], [], [], 0, 0, []
+        enc: list[float] = []
+        dec: list[float] = []
+        size: list[float] = []
+        psnr: list[float] = []
+        shift: list[float] = []
+        kept = found = 0
         for i, f in enumerate(frames):
             if q is None:
                 t_e, coded = 0.0, f
             else:
-                t_e, coded = _best_ms(
-                    lambda f=f, q=q: f.encoded("raw", "jpeg", jpeg_quality=q), repeat
-                )
+                t_e, coded = _best_ms(partial(f.encoded, "raw", "jpeg", jpeg_quality=q), repeat)
 
             def decode_once(c: RgbdFrame = coded) -> np.ndarray:
                 c._decoded.clear()

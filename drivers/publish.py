@@ -63,7 +63,7 @@ def add_encoding_args(p: argparse.ArgumentParser) -> None:
         choices=ENCODINGS,
         default="raw",
         help="raw pixels (default; loopback consumers) or lan: lossless depth and JPEG colour, "
-        "about 1/6 of the bytes for links between hosts",
+        "about 1/7 of the bytes for links between hosts",
     )
     p.add_argument(
         "--lan-depth",
