@@ -186,7 +186,9 @@ def _door_fields(
     clear = door.clear_width_m
     required = chair.required_width_m
     reason = None
-    if door.blocked and clear < required:
+    if door.state == "closed":
+        reason = "closed"
+    elif door.blocked and clear < required:
         reason = "blocked"
     elif clear < required:
         reason = "too_narrow"

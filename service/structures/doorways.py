@@ -10,6 +10,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
+from .doorframes import closed_frames, find_ridges, protrusion_profile
 from .walls import Wall, band_threshold_m, find_walls
 
 
@@ -55,6 +56,14 @@ class DoorwayConfig(BaseModel):
         default=0.06,
         gt=0,
         description="A jamb's edge is within this of the same place in 80 % of the rows, m.",
+    )
+    min_jamb_proud_m: float = Field(
+        default=0.005,
+        ge=0,
+        description="A closed door's jambs stand at least this far out of the wall, metres.",
+    )
+    max_closed_width_m: float = Field(
+        default=1.3, gt=0, description="Widest closed door (frame inner width), metres."
     )
     obstacle_heights_m: tuple[float, float] = Field(
         default=(0.05, 1.8), description="What stands in the opening between these heights, m."
@@ -108,6 +117,8 @@ class _Samples:
     h: np.ndarray
     rng: np.ndarray
     row: np.ndarray
+    col_pitch: float
+    """Angle between sampled columns, radians (a column's width at range r is r * pitch)."""
 
     @classmethod
     def of(cls, cloud: LevelCloud, row_step: int = 1) -> _Samples:
@@ -115,7 +126,8 @@ class _Samples:
         ok = cloud.valid[::row_step]
         xz = cloud.ground[::row_step][ok]
         rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)[ok]
-        return cls(xz, cloud.height[::row_step][ok], cloud.range_m[::row_step][ok], rows)
+        pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if ok.shape[1] > 1 else 0.0
+        return cls(xz, cloud.height[::row_step][ok], cloud.range_m[::row_step][ok], rows, pitch)
 
 
 def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:
@@ -137,8 +149,25 @@ def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> lis
     out: list[Doorway] = []
     # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
     for wall in find_walls(s.xz[band & (s.row % 4 == 0)], min_inliers=cfg.min_wall_samples):
-        out += _openings_in(wall, s, cfg)
+        found = _openings_in(wall, s, cfg)
+        out += found + _closed_in(wall, s, cfg, found)
     out.sort(key=lambda d: -d.clear_width_m)
+    return out
+
+
+def _closed_in(wall: Wall, s: _Samples, cfg: DoorwayConfig, found: list[Doorway]) -> list[Doorway]:
+    """Closed doors in a wall: two jambs standing proud of it, a leaf in its plane between."""
+    # A bin holds at least one sampled column at the wall's distance.
+    bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
+    edges, prof = protrusion_profile(wall, s.xz, s.h, s.rng, band_m=cfg.band_m, bin_m=bin_m)
+    ridges = find_ridges(edges, prof, min_proud_m=cfg.min_jamb_proud_m)
+    out = []
+    for a, b in closed_frames(
+        edges, prof, ridges, width_m=(cfg.min_width_m, cfg.max_closed_width_m)
+    ):
+        if any(abs(a - o.jambs_t[0]) < 0.15 or abs(b - o.jambs_t[1]) < 0.15 for o in found):
+            continue  # the frame of an opening already found
+        out.append(Doorway(wall, (a, b), (a, b), "closed", 0.0, False, None, 0.0, 0.0, 0))
     return out
 
 

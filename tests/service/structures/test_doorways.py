@@ -45,6 +45,20 @@ def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> No
     assert not info.passable and info.reason == "too_narrow"
 
 
+@pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
+def test_a_closed_door_is_found_by_its_frame_and_refused(distance: float) -> None:
+    prepared, res = render("door", opening_width_m=0.9, open_angle_deg=0.0, distance_m=distance)
+    truth = res.object("door")
+    assert truth is not None
+    doors = _doors(prepared)
+    assert len(doors) == 1, doors
+    info = doors[0].door
+    assert info is not None and info.state == "closed" and info.closed
+    assert not info.passable and info.reason == "closed"
+    # A closed door's clear width is its frame's inner width.
+    assert info.opening_width_m == pytest.approx(truth.affordance["opening_width_m"], abs=0.04)
+
+
 def test_a_person_standing_in_the_opening_makes_it_not_passable() -> None:
     # The door wall's front face is 3.5 m ahead of the camera (the chair starts at x = 1).
     prepared, _ = render(

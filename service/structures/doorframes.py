@@ -1,0 +1,155 @@
+"""Closed doors: no gap in the wall, but a door frame's two jambs standing proud of it."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .walls import Wall, band_threshold_m
+
+
+@dataclass
+class Ridge:
+    """A vertical strip of a wall standing out toward the camera (a jamb, a pilaster).
+
+    Attributes:
+        t0: start along the wall, metres.
+        t1: end along the wall, metres.
+        proud_m: median protrusion, metres.
+    """
+
+    t0: float
+    t1: float
+    proud_m: float
+
+
+def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int) -> np.ndarray:
+    """Median of `d` in each bin of `t` (NaN where a bin has fewer than min_count samples)."""
+    idx = np.digitize(t, edges) - 1
+    ok = (idx >= 0) & (idx < edges.size - 1)
+    idx, dd = idx[ok], d[ok]
+    order = np.lexsort((dd, idx))
+    idx, dd = idx[order], dd[order]
+    n_bins = edges.size - 1
+    counts = np.bincount(idx, minlength=n_bins)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.full(n_bins, np.nan)
+    have = counts >= min_count
+    out[have] = dd[starts[have] + counts[have] // 2]
+    return out
+
+
+def protrusion_profile(
+    wall: Wall,
+    xz: np.ndarray,
+    h: np.ndarray,
+    rng: np.ndarray,
+    *,
+    band_m: tuple[float, float],
+    bin_m: float = 0.02,
+    max_proud_m: float = 0.05,
+    min_count: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """How far the wall stands out toward the camera along its length, in two height halves.
+
+    Args:
+        wall: the wall.
+        xz: (N, 2) samples' ground coordinates, metres.
+        h: (N,) their heights, metres.
+        rng: (N,) their ground ranges, metres.
+        band_m: the heights used (split at the middle), metres.
+        bin_m: bin width along the wall, metres.
+        max_proud_m: samples up to this far in front of the wall line are taken, metres.
+        min_count: a bin's median needs this many samples.
+
+    Returns:
+        (edges (B + 1,), protrusion (2, B) metres toward the camera, NaN where unseen) for the
+        lower and upper half of the band.
+    """
+    t, d = wall.coords(xz)
+    thr = band_threshold_m(rng)
+    lo, hi = band_m
+    on = (h >= lo) & (h <= hi) & (d <= thr) & (d >= -(thr + max_proud_m))
+    t0, t1 = wall.t_range
+    edges = np.arange(t0, t1 + bin_m, bin_m)
+    if edges.size < 4:
+        return edges, np.full((2, max(0, edges.size - 1)), np.nan)
+    mid = 0.5 * (lo + hi)
+    halves = [
+        _bin_medians(t[on & sel], d[on & sel], edges, min_count) for sel in (h < mid, h >= mid)
+    ]
+    prof = np.vstack(halves)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a half with no samples: all NaN
+        base = np.nanmedian(prof, axis=1, keepdims=True)
+    return edges, base - prof
+
+
+def find_ridges(
+    edges: np.ndarray,
+    prof: np.ndarray,
+    *,
+    min_proud_m: float = 0.005,
+    width_m: tuple[float, float] = (0.03, 0.16),
+) -> list[Ridge]:
+    """Strips that stand out: in the mean of both height halves by 3 robust sigmas of the
+    profile (and `min_proud_m`), and in neither half below half of that."""
+    if prof.shape[1] == 0:
+        return []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a half with no samples: all NaN
+        both = np.nanmean(prof, axis=0)
+        noise = float(np.nanmedian(np.abs(both - np.nanmedian(both))))
+    need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
+    with np.errstate(invalid="ignore"):
+        up = (both >= need) & ~(np.nan_to_num(prof, nan=need) < 0.5 * need).any(axis=0)
+    out: list[Ridge] = []
+    i, n = 0, up.size
+    while i < n:
+        if not up[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and up[j + 1]:
+            j += 1
+        t0, t1 = float(edges[i]), float(edges[j + 1])
+        if width_m[0] <= t1 - t0 <= width_m[1]:
+            out.append(Ridge(t0, t1, float(np.nanmedian(both[i : j + 1]))))
+        i = j + 1
+    return out
+
+
+def closed_frames(
+    edges: np.ndarray,
+    prof: np.ndarray,
+    ridges: list[Ridge],
+    *,
+    width_m: tuple[float, float],
+    max_leaf_offset_m: float = 0.02,
+    min_leaf_seen: float = 0.7,
+) -> list[tuple[float, float]]:
+    """Pairs of ridges that frame a closed leaf: their inner edges (start, end), metres.
+
+    Between the two jambs the leaf is seen (in `min_leaf_seen` of the bins) within
+    `max_leaf_offset_m` of the wall plane: a door closes the opening.
+    """
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    out: list[tuple[float, float]] = []
+    for k, left in enumerate(ridges):
+        for right in ridges[k + 1 :]:
+            a, b = left.t1, right.t0
+            if not width_m[0] <= b - a <= width_m[1]:
+                continue
+            inside = (centres > a + 0.02) & (centres < b - 0.02)
+            leaf = prof[0, inside]
+            seen = np.isfinite(leaf)
+            if seen.mean() < min_leaf_seen:
+                continue
+            if float(np.median(np.abs(leaf[seen]))) > max_leaf_offset_m:
+                continue
+            out.append((a, b))
+            break
+    return out
