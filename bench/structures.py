@@ -140,6 +140,15 @@ def _affordance_scores(label: str, det: Detection, truth: dict[str, Any]) -> dic
     return out
 
 
+def _brief(det: Detection, mount: CameraMount | None) -> dict[str, Any]:
+    xy = _det_ground_xy(det, mount)
+    return {
+        "label": det.label,
+        "xy": None if xy is None else [round(float(v), 3) for v in xy],
+        "size_m": None if det.size_m is None else [round(float(v), 3) for v in det.size_m],
+    }
+
+
 def score_frame(frame: BenchFrame, dets: list[Detection]) -> dict[str, Any]:
     """The frame's row: detected or not, the matched detection's errors, false detections."""
     rec = dict(frame.truth)
@@ -166,6 +175,7 @@ def score_frame(frame: BenchFrame, dets: list[Detection]) -> dict[str, Any]:
     rec["detected"] = matched is not None
     false = [d for d in geo if d is not matched]
     rec["false_labels"] = [d.label for d in false]
+    rec["false"] = [_brief(d, mount) for d in false]  # where, for diagnosis
     rec["n_dets"] = len(geo)
     return rec
 

@@ -218,7 +218,14 @@ def floor_from_m(tilt_deg: float, cam_h: float = CAMERA_HEIGHT_M) -> float:
 
 def _tilt(rows: list[Row]) -> dict[str, Any]:
     sel = _scored(r for r in rows if r["set"] == "tilt")
-    out: dict[str, Any] = {"door": {}, "desk": {}, "head_in_view": {}, "geometry": {}}
+    out: dict[str, Any] = {
+        "door": {},
+        "door_by_state": {},
+        "desk": {},
+        "head_in_view": {},
+        "height_err_cm": {},
+        "geometry": {},
+    }
     for t in sorted({r["tilt_deg"] for r in sel}):
         for lab in ("door", "desk"):
             part = [r for r in sel if r["label"] == lab and r["tilt_deg"] == t]
@@ -231,6 +238,16 @@ def _tilt(rows: list[Row]) -> dict[str, Any]:
         doors = [r for r in sel if r["label"] == "door" and r["tilt_deg"] == t]
         seen = sorted({r["nominal_m"] for r in doors if r["truth"]["door"]["head_in_view"]})
         out["head_in_view"][f"{t:g}"] = seen[0] if seen else None
+        out["door_by_state"][f"{t:g}"] = {
+            st: _rate([r for r in doors if _measured(r) and r["truth"]["door"]["state"] == st])
+            for st in ("open", "ajar", "closed")
+        }
+        found = [r for r in doors if r["detected"]]
+        out["height_err_cm"][f"{t:g}"] = {
+            "error": _abs_cm(found, "height_err"),
+            "head_in_view": sum(r["truth"]["door"]["head_in_view"] for r in found),
+            "reported": sum(bool(r.get("height_reported")) for r in found),
+        }
     for t in TILTS_DEG:
         out["geometry"][f"{t:g}"] = {
             "door_top_from_m": door_top_from_m(t),
@@ -357,9 +374,11 @@ def tilt_table(summary: dict[str, Any]) -> str:
     """Detection rate against camera tilt (1 m high) and where the door's top leaves the view."""
     tl = summary["tilt"]
     lines = [
-        "| tilt | door 1–3.5 m | door all (0.8–5.5 m) | desk 1–3.5 m | desk all (0.8–3.5 m) "
-        "| door head in view from (frames) | head in view from (geometry) | floor seen from |",
-        "|---|---|---|---|---|---|---|---|",
+        "| tilt | door 1–3.5 m | open / ajar / closed | door all (0.8–5.5 m) | desk 1–3.5 m "
+        "| desk all (0.8–3.5 m) "
+        "| door head in view from (frames) | head in view from (geometry) | floor seen from "
+        "| opening height: reported / head in view (detected doors), error median / p95 cm |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t in TILTS_DEG:
         key = f"{t:g}"
@@ -368,12 +387,19 @@ def tilt_table(summary: dict[str, Any]) -> str:
             continue
         g = tl["geometry"][key]
         head = tl["head_in_view"].get(key)
+        hh = tl.get("height_err_cm", {}).get(key, {})
+        by_state = tl.get("door_by_state", {}).get(key, {})
+        states = " / ".join(
+            "–" if not (x := by_state.get(st)) or x["rate"] is None else f"{x['rate']:.0%}"
+            for st in ("open", "ajar", "closed")
+        )
         top = g["door_top_from_m"]
         lines.append(
-            f"| {key}° | {_pct(door.get('measured'))} | {_pct(door.get('all'))} "
+            f"| {key}° | {_pct(door.get('measured'))} | {states} | {_pct(door.get('all'))} "
             f"| {_pct(desk.get('measured'))} | {_pct(desk.get('all'))} "
             f"| {'not in the set' if head is None else f'{head:g} m'} "
-            f"| {'never' if top is None else f'{top:.1f} m'} | {g['floor_from_m']:.2f} m |"
+            f"| {'never' if top is None else f'{top:.1f} m'} | {g['floor_from_m']:.2f} m "
+            f"| {hh.get('reported', 0)} / {hh.get('head_in_view', 0)}, {_cm(hh.get('error'))} |"
         )
     return "\n".join(lines)
 
@@ -401,6 +427,13 @@ def tilt_paragraph(summary: dict[str, Any]) -> str:
     )
     floor = ", ".join(f"{t:g}°: {geo[f'{t:g}']['floor_from_m']:.2f} m" for t in tilts)
     doors = " / ".join(pct(_rate_at(tl, "door", t)) for t in tilts)
+    by_state = "; ".join(
+        f"{st} "
+        + " / ".join(
+            pct((tl["door_by_state"].get(f"{t:g}", {}).get(st) or {}).get("rate")) for t in tilts
+        )
+        for st in ("open", "ajar", "closed")
+    )
     desks = " / ".join(pct(_rate_at(tl, "desk", t)) for t in tilts)
     both = {t: (_rate_at(tl, "door", t) or 0.0) + (_rate_at(tl, "desk", t) or 0.0) for t in tilts}
     best = max(tilts, key=lambda t: (round(both[t], 6), -abs(t - 10.0)))
@@ -413,8 +446,9 @@ def tilt_paragraph(summary: dict[str, Any]) -> str:
         "about 2 m is out of the image; tilted down, the near floor comes into view and the "
         "head leaves it over more of the approach, where the opening height can only be "
         "unknown. "
-        f"Measured on centred approaches (doors 0.9 m open, ajar, closed; desks with and "
-        f"without a pedestal), frames detected at 1–3.5 m at {names}° down: doors {doors}, "
+        f"Measured on approaches centred, offset and turned (doors 0.9 m open, ajar, closed; "
+        "desks with and without a pedestal), frames detected at 1–3.5 m at "
+        f"{names}° down: doors {doors} ({by_state}), "
         f"desks {desks}. Highest door + desk rate at 1–3.5 m: {best:g}° down."
     )
 

@@ -251,6 +251,24 @@ def _negatives(quick: bool) -> list[Approach]:
     return out
 
 
+def _tilt_sweep(quick: bool, seed: int) -> list[Approach]:
+    """Door (0.9 m open, ajar, closed) and desk approaches at each tilt, 3 and 2 views."""
+    out: list[Approach] = []
+    doors = [("open", 0.9, 90.0), ("ajar", 0.9, 40.0), ("closed", 0.9, 0.0)]
+    for tilt in (0.0, 20.0) if quick else TILTS_DEG:
+        for state, w, ang in doors[:1] if quick else doors:
+            for view in DOOR_VIEWS[:1] if quick else DOOR_VIEWS[:3]:
+                seed += 1
+                dists = (2.5,) if quick else DOOR_DISTANCES
+                out.append(_door(state, w, ang, view, tilt, dists, seed, "tilt"))
+        for ped in (False,) if quick else (True, False):
+            for view in DESK_VIEWS[:1] if quick else DESK_VIEWS[:2]:
+                seed += 1
+                dists = (1.5,) if quick else (*NEAR_DISTANCES, 0.8)
+                out.append(_desk(ped, 0.74, view, tilt, dists, seed, "tilt"))
+    return out
+
+
 def structure_sets(
     quick: bool, sets: Iterable[str] = ("door", "desk", "bed", "negative", "tilt")
 ) -> list[Approach]:
@@ -294,39 +312,7 @@ def structure_sets(
     if "negative" in want:
         out += _negatives(quick)
     if "tilt" in want:
-        for tilt in (0.0, 20.0) if quick else TILTS_DEG:
-            doors = (
-                [("open", 0.9, 90.0)]
-                if quick
-                else [("open", 0.9, 90.0), ("ajar", 0.9, 40.0), ("closed", 0.9, 0.0)]
-            )
-            for state, w, ang in doors:
-                seed += 1
-                out.append(
-                    _door(
-                        state,
-                        w,
-                        ang,
-                        (0.0, 0.0),
-                        tilt,
-                        (2.5,) if quick else DOOR_DISTANCES,
-                        seed,
-                        "tilt",
-                    )
-                )
-            for ped in (False,) if quick else (True, False):
-                seed += 1
-                out.append(
-                    _desk(
-                        ped,
-                        0.74,
-                        (0.0, 0.0),
-                        tilt,
-                        (1.5,) if quick else (*NEAR_DISTANCES, 0.8),
-                        seed,
-                        "tilt",
-                    )
-                )
+        out += _tilt_sweep(quick, seed)
     return out
 
 

@@ -140,6 +140,9 @@ def test_oracle_gives_perfect_figures(tmp_path: Path, frames: list[sb.BenchFrame
     assert all(v["rate"] == 0.0 for v in s["negative"]["without_label"].values())
     assert all(v["all"]["rate"] == 1.0 for lab in ("door", "desk")
                for v in s["tilt"][lab].values())  # fmt: skip
+    h0 = s["tilt"]["height_err_cm"]["0"]  # level: the door's head is in view at 2.5 m
+    assert h0["head_in_view"] == h0["reported"] == 1 and h0["error"]["max"] < 1e-6
+    assert s["tilt"]["height_err_cm"]["20"]["reported"] == 0
     assert s["time"]["cpu_ms"]["n"] == sum(r.get("kind") != "real" for r in data["rows"])
     assert s["detector_errors"] == 0
     for png in ("rate", "errors", "time", "tilt"):
@@ -159,10 +162,13 @@ def test_nothing_gives_zero_rates(tmp_path: Path, frames: list[sb.BenchFrame]) -
 
 
 def test_false_detections_are_counted(tmp_path: Path, frames: list[sb.BenchFrame]) -> None:
-    s = _run(tmp_path, frames, door_everywhere)[0]["summary"]
+    data = _run(tmp_path, frames, door_everywhere)[0]
+    s = data["summary"]
     n = s["negative"]
     assert n["false_per_frame"] == 1.0 and n["frames_with_false"] == n["n_frames"]
     assert n["without_label"]["door"]["rate"] == 1.0
+    assert all(r["false"] == [{"label": "door", "xy": [2.0, 0.0], "size_m": None}]
+               for r in data["rows"] if r["set"] == "negative" and r.get("kind") != "real")  # fmt: skip
     assert n["without_label"]["desk"]["rate"] == 0.0
     # The quick doors stand 1.5, 2.5 or 3 m ahead: 2 m is outside each one's tolerance, so
     # none is found and the door reported on every positive frame is an extra detection.
