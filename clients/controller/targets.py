@@ -220,6 +220,7 @@ class Target(Box):
     n_seen: int = 1
     _w: float = 0.0
     _sums: dict[str, float] = field(default_factory=dict)
+    _votes: dict[str, float] = field(default_factory=dict)
 
     def box_polygon(self, grow_m: float = 0.0) -> np.ndarray:
         """(4, 2) odom-frame footprint of the box, grown by `grow_m` on every side."""
@@ -233,6 +234,52 @@ class Target(Box):
             ],
             1,
         )
+
+
+DOOR_VOTE_GAIN = 0.4
+"""Weight of the newest sighting in a door's state votes: one odd frame (0.4) does not change
+the state, two in a row (0.64) do, so a door shut or blocked is believed within 0.4 s at 5 Hz."""
+DOOR_PLANE_GATE_M = 0.3
+"""A door sighting this far off a door target's plane is another door (the structure
+detectors can report a second opening in the walls seen through the first)."""
+
+
+def _vote_door(t: Target, seen: dict[str, Any]) -> None:
+    """A door's state flags from votes over its sightings, not from the newest one alone."""
+    reason = seen.get("door_reason")
+    now = {
+        "closed": bool(seen.get("closed")),
+        "blocked": reason == "blocked",
+        "ajar": seen.get("door_state") == "ajar",
+        "passable": seen.get("passable") is not False,
+    }
+    votes = t._votes
+    for k, x in now.items():
+        old = votes.get(k)
+        votes[k] = float(x) if old is None else (1 - DOOR_VOTE_GAIN) * old + DOOR_VOTE_GAIN * x
+    f = t.flags
+    f["closed"] = votes["closed"] > 0.5
+    f["passable"] = votes["passable"] >= 0.5
+    f["door_state"] = "closed" if f["closed"] else "ajar" if votes["ajar"] > 0.5 else "open"
+    if f["closed"]:
+        f["door_reason"] = "closed"
+    elif votes["blocked"] > 0.5:
+        f["door_reason"] = "blocked"
+    elif f["passable"]:
+        f["door_reason"] = None
+    else:
+        f["door_reason"] = reason if reason not in (None, "closed", "blocked") else "too_narrow"
+
+
+def _gated_distance(t: Target, s: Sighting) -> float:
+    """Centre distance from a target to a sighting of its kind, metres (inf: not the same one;
+    a door must lie in the target door's plane)."""
+    dx, dy = s.centre_xy[0] - t.centre_xy[0], s.centre_xy[1] - t.centre_xy[1]
+    if t.label == "door":
+        normal = abs(-math.sin(t.axis_yaw) * dx + math.cos(t.axis_yaw) * dy)
+        if normal > DOOR_PLANE_GATE_M:
+            return math.inf
+    return math.hypot(dx, dy)
 
 
 class TargetTracker:
@@ -260,7 +307,7 @@ class TargetTracker:
         for key, t in self.targets.items():
             if t.label != label:
                 continue
-            d = math.hypot(t.centre_xy[0] - s.centre_xy[0], t.centre_xy[1] - s.centre_xy[1])
+            d = _gated_distance(t, s)
             if d < best_d:
                 best, best_d = key, d
         return best
@@ -350,6 +397,8 @@ class TargetTracker:
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + w * v
         t.flags.update(s.flags)
+        if t.label == "door":
+            _vote_door(t, s.flags)
 
     def _finish(self, t: Target) -> None:
         sums, w = t._sums, max(t._w, 1e-12)

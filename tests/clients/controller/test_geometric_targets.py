@@ -157,7 +157,9 @@ def test_a_door_shut_while_passing_stops_the_behaviour(feeder: Feeder) -> None:
     assert out.status.mode == ControlMode.DOOR
     shut = geometric_door(state="closed", reason="closed")
     out = feeder.tick(v=0.5, detections=[shut])
-    assert out.status.mode == ControlMode.SHARED
+    assert out.status.mode == ControlMode.DOOR  # one odd frame is not believed
+    out = feeder.tick(v=0.5, detections=[shut])
+    assert out.status.mode == ControlMode.SHARED  # two in a row are
     assert out.status.refused == "door closed: open it first"
     assert out.info.v_ref == 0.0  # that tick: no push from the plan nor the user, braking
     assert "failed" in out.info.events
@@ -214,13 +216,45 @@ def test_camera_view_from_ahead_of_the_axle() -> None:
     assert view.sees(pts).tolist() == [True, False, False, True]
 
 
-def test_tracker_keeps_the_newest_door_state() -> None:
+def test_tracker_votes_the_door_state_over_its_sightings() -> None:
     tracker = TargetTracker(BehaviourConfig())
     tracker.update([geometric_door()], Pose2(0, 0, 0), 0.0)
-    tracker.update([geometric_door(state="closed", reason="closed")], Pose2(0, 0, 0), 0.2)
+    tracker.update([geometric_door(reason="blocked")], Pose2(0, 0, 0), 0.2)
     (t,) = tracker.targets.values()
+    assert t.flags["door_reason"] is None and t.flags["passable"]  # one frame: no
+    for _ in range(2):
+        tracker.update([geometric_door(state="closed", reason="closed")], Pose2(0, 0, 0), 0.4)
     assert t.flags["closed"] and t.flags["door_state"] == "closed"
-    assert t.flags["door_reason"] == "closed"
+    assert t.flags["door_reason"] == "closed" and not t.flags["passable"]
+    for i in range(4):
+        tracker.update([geometric_door()], Pose2(0, 0, 0), 0.6 + 0.2 * i)
+    assert not t.flags["closed"] and t.flags["door_state"] == "open"
+    assert t.flags["door_reason"] is None
+
+
+def test_one_odd_blocked_frame_does_not_refuse_a_door(feeder: Feeder) -> None:
+    dets = [geometric_door() for _ in range(29)]
+    dets[20] = geometric_door(reason="blocked")
+    out = None
+    for d in dets:
+        out = feeder.tick(v=0.5, detections=[d])
+    assert out is not None and out.status.mode == ControlMode.DOOR
+    assert out.status.refused is None
+
+
+def test_a_door_seen_through_a_door_is_another_target() -> None:
+    """The walls behind an open doorway can show a second opening 0.8 m further on: it is no
+    sighting of the first door (whose flags it would otherwise set)."""
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([geometric_door(3.0)], Pose2(0, 0, 0), 0.0)
+    behind = geometric_door(3.8, state="ajar", clear_m=0.5).model_copy(update={"id": 8})
+    tracker.update([behind], Pose2(0, 0, 0), 0.2)
+    assert sorted(tracker.targets) == [("door", 7), ("door", 8)]
+    assert tracker.targets[("door", 7)].flags["passable"]
+    # Beside it in its own plane (a duplicate report of the same opening): the same door.
+    beside = geometric_door(3.05).model_copy(update={"id": 9})
+    tracker.update([beside], Pose2(0, 0, 0), 0.4)
+    assert ("door", 9) not in tracker.targets
 
 
 def test_appearance_door_without_state_still_works(feeder: Feeder) -> None:
