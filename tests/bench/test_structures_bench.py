@@ -167,8 +167,11 @@ def test_false_detections_are_counted(tmp_path: Path, frames: list[sb.BenchFrame
     n = s["negative"]
     assert n["false_per_frame"] == 1.0 and n["frames_with_false"] == n["n_frames"]
     assert n["without_label"]["door"]["rate"] == 1.0
-    assert all(r["false"] == [{"label": "door", "xy": [2.0, 0.0], "size_m": None}]
-               for r in data["rows"] if r["set"] == "negative" and r.get("kind") != "real")  # fmt: skip
+    synthetic_negatives = [
+        r for r in data["rows"] if r["set"] == "negative" and r.get("kind") != "real"
+    ]
+    want = [{"label": "door", "xy": [2.0, 0.0], "size_m": None}]
+    assert all(r["false"] == want for r in synthetic_negatives)
     assert n["without_label"]["desk"]["rate"] == 0.0
     # The quick doors stand 1.5, 2.5 or 3 m ahead: 2 m is outside each one's tolerance, so
     # none is found and the door reported on every positive frame is an extra detection.
