@@ -142,7 +142,8 @@ def _test_poses(quick: bool) -> list[Pose]:
 
 def run(quick: bool) -> dict[str, Any]:
     """The whole benchmark; returns the JSON document."""
-    from wheelchair_perception.service.enroll import enroll
+    from wheelchair_perception.service.enroll import EnrollConfig, enroll
+    from wheelchair_perception.service.enroll.follow import FollowConfig
 
     seconds, rate = (3.0, 8.0) if quick else (10.0, 15.0)
     renderer = PassRenderer(object_scene(LABEL), seed=1)
@@ -152,6 +153,10 @@ def run(quick: bool) -> dict[str, Any]:
     furniture = () if quick else BASE_FURNITURE
     photos = QUICK_PHOTOS if quick else BASE_PHOTOS
     base_tests = _base_tests(furniture, photos, 2 if quick else 6)
+    T_wc0 = renderer.render(poses[0], 0)[1].world_from_camera
+    plane = enrolled_plane(frames[0], T_wc0)
+    test_poses = _test_poses(quick)
+    tests = new_class_tests(renderer, LABEL, test_poses, plane)
     cv2.setNumThreads(1)
     with threadpool_limits(limits=1):
         t0 = time.perf_counter()
@@ -159,11 +164,11 @@ def run(quick: bool) -> dict[str, Any]:
         enroll_s = time.perf_counter() - t0
         before = score_classes(base, base_tests)
         after = score_classes(model, base_tests)
-        T_wc0 = renderer.render(poses[0], 0)[1].world_from_camera
-        plane = enrolled_plane(frames[0], T_wc0)
-        test_poses = _test_poses(quick)
-        tests = new_class_tests(renderer, LABEL, test_poses, plane)
         new = score_new_class(model, LABEL, tests, base_tests)
+        # The same with the tracked quadrilateral as every view's corners (the planar choice).
+        quad_cfg = EnrollConfig(follow=FollowConfig(view_corners="quad"))
+        quad_model, _ = enroll(frames, LABEL, base=base, config=quad_cfg)
+        quad = score_new_class(quad_model, LABEL, tests, base_tests)
     return {
         "benchmark": "enroll",
         "quick": quick,
@@ -183,6 +188,7 @@ def run(quick: bool) -> dict[str, Any]:
         },
         "base_classes": base.classes,
         "new_class": {"test_views": len(tests), **new.as_dict()},
+        "new_class_quad_corners": {"test_views": len(tests), **quad.as_dict()},
         "base_before": {c: t.as_dict() for c, t in before.items()},
         "base_after": {c: t.as_dict() for c, t in after.items() if c != LABEL},
         "base_changed": changed_classes(before, after, LABEL),
@@ -198,10 +204,25 @@ def _fmt(v: Any, pct: bool = False) -> str:
 
 def markdown(doc: dict[str, Any]) -> str:
     """The docs/RESULTS.md section."""
-    e, n, p, t = doc["enroll"], doc["new_class"], doc["pass"], doc["test"]
-    size = n["size_error_median_m"]
-    size_txt = " × ".join(f"{100 * v:.1f}" for v in size) + " cm" if size else "–"
+    e, n, q, p, t = (
+        doc["enroll"],
+        doc["new_class"],
+        doc["new_class_quad_corners"],
+        doc["pass"],
+        doc["test"],
+    )
+
+    def cm(values: list[float] | None) -> str:
+        return " × ".join(f"{100 * v:+.1f}" for v in values) + " cm" if values else "–"
+
+    def row(name: str, key: str, target: str = "", pct: bool = True) -> str:
+        return f"| {name} | {_fmt(n[key], pct)} | {_fmt(q[key], pct)} | {target} |"
+
     changed = doc["base_changed"]
+    shown = ", ".join(
+        f"{c} {v['before']['tp']}→{v['after']['tp']} TP, {v['before']['fp']}→{v['after']['fp']} FP"
+        for c, v in changed.items()
+    )
     lines = [
         "### Enrolment from a synthetic pass (`perception bench enroll`)",
         "",
@@ -211,23 +232,32 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{len(doc['base_classes'])}-class model that did not know it, on one core. Test: "
         f"{n['test_views']} viewpoints the pass did not keep (yaw within ±45°, pitch "
         f"{t['pitches_deg']}°, {t['distances_m']} m, new noise); the other classes on "
-        f"{doc['base_test_images']} images of "
-        "their own. Measured on the shared 2-core machine, other work running (times noisy).",
+        f"{doc['base_test_images']} images of their own. A detection is right when its box "
+        "overlaps the true box's image rectangle by IoU ≥ 0.5. Columns: each kept view's "
+        "corners are the box of its depth mask (the default) or the tracked quadrilateral. "
+        "Measured on the shared 2-core machine with other work running (times noisy).",
         "",
-        "| figure | value | target |",
-        "|---|---|---|",
-        f"| views kept | {e['views']} (yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
-        f"pitch {e['pitch_deg'][0]:+.0f}..{e['pitch_deg'][1]:+.0f}°, estimated) | |",
-        f"| enrol time, one core | {e['seconds_one_core']:.1f} s | ≤ 30 s |",
-        f"| precision | {_fmt(n['precision'], True)} ({n['tp']} TP, {n['fp']} FP) | ≥ 99 % |",
-        f"| recall | {_fmt(n['recall'], True)} ({n['fn']} missed) | ≥ 90 % |",
-        f"| corners within 5 % (of recognized) | {_fmt(n['corner_within_5pct'], True)} "
-        f"(median {_fmt(n['corner_error_median'], True)}) | thesis 5 % |",
-        f"| 3D size error, median (l × w × h) | {size_txt} | ≤ 2 cm |",
-        f"| 3D size within 2 cm (every side) | {_fmt(n['size_within_2cm'], True)} "
-        f"({n['located']} located) | |",
-        f"| other classes changed | {len(changed)} of {len(doc['base_before'])} "
-        f"({', '.join(changed) or 'none'}) | unchanged |",
+        f"Views kept: {e['views']} (estimated yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
+        f"pitch {e['pitch_deg'][0]:+.0f}..{e['pitch_deg'][1]:+.0f}°); enrol time on one core "
+        f"{e['seconds_one_core']:.1f} s (target ≤ 30 s); other classes changed: {len(changed)} of "
+        f"{len(doc['base_before'])}{' (' + shown + ')' if shown else ''} (target: unchanged).",
+        "",
+        "| figure | view corners: mask box | tracked quad | target |",
+        "|---|---|---|---|",
+        row("precision", "precision", "≥ 99 %"),
+        row("recall", "recall", "≥ 90 %"),
+        f"| TP / FP / missed | {n['tp']} / {n['fp']} / {n['fn']} | "
+        f"{q['tp']} / {q['fp']} / {q['fn']} | |",
+        row("corners within 5 % of the true box's rectangle", "corner_box_within_5pct", "5 %"),
+        row(
+            "corners within 5 %, enrolled quad on its plane (planar criterion)",
+            "corner_plane_within_5pct",
+            "5 %",
+        ),
+        row("3D size within 2 cm, every side", "size_within_2cm", "2 cm"),
+        f"| 3D size error, median l × w × h (signed) | {cm(n['size_error_signed_median_m'])} | "
+        f"{cm(q['size_error_signed_median_m'])} | |",
+        row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
     ]
     return "\n".join(lines)
 

@@ -151,31 +151,56 @@ def new_class_tests(
     return out
 
 
+def _corner_figures(name: str, errors: np.ndarray) -> dict[str, float | None]:
+    if not errors.size:
+        return {f"corner_{name}_median": None, f"corner_{name}_within_5pct": None}
+    return {
+        f"corner_{name}_median": round(float(np.median(errors)), 4),
+        f"corner_{name}_within_5pct": round(float(np.mean(errors <= CORNER_TOLERANCE)), 4),
+    }
+
+
 @dataclass
 class NewClassFigures:
     """Recognition, corner and 3D figures of the enrolled class."""
 
     tally: Tally = field(default_factory=Tally)
-    corner_errors: list[float] = field(default_factory=list)
+    #: Against the true box's image rectangle (what the 3D stage is handed).
+    box_corner_errors: list[float] = field(default_factory=list)
+    #: Against the enrolled quad cast on the first frame's plane (the planar criterion).
+    plane_corner_errors: list[float] = field(default_factory=list)
     size_errors_m: list[list[float]] = field(default_factory=list)
     located: int = 0
+    #: The 3D stage alone, on the ground-truth box of the same views (a reference).
+    truth_box_size_errors_m: list[list[float]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        ce = np.asarray(self.corner_errors)
+        box, plane = np.asarray(self.box_corner_errors), np.asarray(self.plane_corner_errors)
         se = np.asarray(self.size_errors_m).reshape(-1, 3)
         worst = np.max(np.abs(se), axis=1) if se.size else np.zeros(0)
+        ref = np.asarray(self.truth_box_size_errors_m).reshape(-1, 3)
+        ref_worst = np.max(np.abs(ref), axis=1) if ref.size else np.zeros(0)
         return {
             **self.tally.as_dict(),
-            "corner_error_median": round(float(np.median(ce)), 4) if ce.size else None,
-            "corner_within_5pct": round(float(np.mean(ce <= CORNER_TOLERANCE)), 4)
-            if ce.size
-            else None,
+            **_corner_figures("box", box),
+            **_corner_figures("plane", plane),
             "located": self.located,
             "size_error_median_m": [round(float(v), 4) for v in np.median(np.abs(se), axis=0)]
             if se.size
             else None,
+            "size_error_signed_median_m": [round(float(v), 4) for v in np.median(se, axis=0)]
+            if se.size
+            else None,
             "size_within_2cm": round(float(np.mean(worst <= SIZE_TOLERANCE_M)), 4)
             if se.size
+            else None,
+            "truth_box_size_error_median_m": [
+                round(float(v), 4) for v in np.median(np.abs(ref), axis=0)
+            ]
+            if ref.size
+            else None,
+            "truth_box_size_within_2cm": round(float(np.mean(ref_worst <= SIZE_TOLERANCE_M)), 4)
+            if ref.size
             else None,
         }
 
@@ -187,6 +212,13 @@ def score_new_class(
     positives)."""
     fig = NewClassFigures()
     for im in tests:
+        assert im.frame is not None and im.size_lwh is not None and im.corners_px is not None
+        prepared = prepare_frame(im.frame)
+        truth = {"label": label, "score": 1.0, "corners_px": im.corners_px}
+        ref3d = locate_object(prepared, truth)
+        if ref3d.size_m is not None:
+            ref_err = [a - b for a, b in zip(ref3d.size_m, im.size_lwh, strict=True)]
+            fig.truth_box_size_errors_m.append(ref_err)
         dets = [d for d in model.detect(im.image) if d.label == label]
         good = [d for d in dets if box_iou(d.corners_px, im.corners_px) >= MATCH_IOU]
         fig.tally.fp += len(dets) - min(len(good), 1)
@@ -195,10 +227,10 @@ def score_new_class(
             continue
         fig.tally.tp += 1
         d = good[0]
+        fig.box_corner_errors.append(corner_error_fraction(d.corners_px, im.corners_px))
         if im.plane_corners_px is not None:
-            fig.corner_errors.append(corner_error_fraction(d.corners_px, im.plane_corners_px))
-        assert im.frame is not None and im.size_lwh is not None
-        det3d = locate_object(prepare_frame(im.frame), d)
+            fig.plane_corner_errors.append(corner_error_fraction(d.corners_px, im.plane_corners_px))
+        det3d = locate_object(prepared, d)
         if det3d.size_m is not None:
             fig.located += 1
             err = [a - b for a, b in zip(det3d.size_m, im.size_lwh, strict=True)]

@@ -6,6 +6,7 @@ import logging
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -39,6 +40,13 @@ class FollowConfig(BaseModel):
         default=0.9, gt=0, le=1, description="Fraction of the quadrilateral inside the image."
     )
     margin_px: int = Field(default=8, ge=0, le=100, description="Crop margin around the object.")
+    view_corners: Literal["quad", "silhouette"] = Field(
+        default="silhouette",
+        description="A kept view's corners: the box around its depth mask (the whole object "
+        "as seen from there, sides included: what the 3D stage needs from a detection) or the "
+        "tracked quadrilateral (the dominant plane's: what the first frame's box became; "
+        "`perception bench enroll` compares both).",
+    )
     tracker: QuadTrackerConfig = Field(
         default_factory=lambda: QuadTrackerConfig(max_points=200, min_points=12, max_tracks=1)
     )
@@ -87,9 +95,12 @@ def _inside_fraction(quad: np.ndarray, width: int, height: int) -> float:
 
 
 def crop_view(
-    color: np.ndarray, mask: np.ndarray, quad: np.ndarray, margin_px: int
+    color: np.ndarray, mask: np.ndarray, quad: np.ndarray, margin_px: int, corners: str = "quad"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
-    """The object's crop (background grey), its mask, corners in the crop and the offset."""
+    """The object's crop (background grey), its mask, corners in the crop and the offset.
+
+    ``corners``: "quad" (the tracked quadrilateral) or "silhouette" (the mask's box).
+    """
     h, w = mask.shape
     vs, us = np.nonzero(mask)
     u0 = int(max(0, min(us.min(), quad[:, 0].min()) - margin_px))
@@ -99,6 +110,9 @@ def crop_view(
     crop = color[v0:v1, u0:u1].copy()
     m = mask[v0:v1, u0:u1]
     crop[~m] = BACKGROUND_GREY
+    if corners == "silhouette":
+        x0, x1, y0, y1 = float(us.min()), float(us.max()), float(vs.min()), float(vs.max())
+        quad = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
     return crop, m.copy(), (quad - [u0, v0]).astype(np.float32), (u0, v0)
 
 
@@ -155,7 +169,9 @@ def follow(
     out = FollowResult(views=[], frames=1)
     if not tracker.tracks:
         return out
-    image, m, corners, offset = crop_view(first.color_array(), target.mask, quad0, cfg.margin_px)
+    image, m, corners, offset = crop_view(
+        first.color_array(), target.mask, quad0, cfg.margin_px, cfg.view_corners
+    )
     out.views.append(KeptView(0, image, m, corners, 0.0, 0.0, offset))
     out.tracked_frames = 1
     for i, frame in enumerate(frames, start=1):
@@ -191,7 +207,9 @@ def follow(
         if mask is None or not mask.any():
             out.skipped["no_cloud"] = out.skipped.get("no_cloud", 0) + 1
             continue
-        image, m, corners, offset = crop_view(frame.color_array(), mask, quad, cfg.margin_px)
+        image, m, corners, offset = crop_view(
+            frame.color_array(), mask, quad, cfg.margin_px, cfg.view_corners
+        )
         out.views.append(KeptView(i, image, m, corners, vp[0], vp[1], offset))
         logger.info("event=view_kept frame=%d yaw_deg=%.1f pitch_deg=%.1f", i, vp[0], vp[1])
     return out
