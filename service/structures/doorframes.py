@@ -8,8 +8,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .walls import Wall, band_threshold_m
-
 
 @dataclass
 class Ridge:
@@ -42,24 +40,36 @@ def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int
     return out
 
 
+def _finite_median(x: np.ndarray, axis: int) -> np.ndarray:
+    """Median over `axis` of the finite values (NaN where none); numpy's nanmedian goes through
+    masked arrays on small inputs and costs milliseconds."""
+    out = []
+    for row in np.moveaxis(x, axis, 0).reshape(x.shape[axis], -1).T:
+        v = row[np.isfinite(row)]
+        out.append(float(np.median(v)) if v.size else math.nan)
+    return np.asarray(out)
+
+
 def protrusion_profile(
-    wall: Wall,
-    xz: np.ndarray,
+    t: np.ndarray,
+    d: np.ndarray,
+    thr: np.ndarray,
     h: np.ndarray,
-    rng: np.ndarray,
+    t_range: tuple[float, float],
     *,
     band_m: tuple[float, float],
     bin_m: float = 0.02,
     max_proud_m: float = 0.05,
     min_count: int = 4,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """How far the wall stands out toward the camera along its length, in two height halves.
+    """How far a wall stands out toward the camera along its length, in two height halves.
 
     Args:
-        wall: the wall.
-        xz: (N, 2) samples' ground coordinates, metres.
+        t: (N,) samples' positions along the wall, metres.
+        d: (N,) their distances behind the wall line (negative: in front), metres.
+        thr: (N,) the wall's inlier distance at each sample's range, metres.
         h: (N,) their heights, metres.
-        rng: (N,) their ground ranges, metres.
+        t_range: the wall's extent along its length, metres.
         band_m: the heights used (split at the middle), metres.
         bin_m: bin width along the wall, metres.
         max_proud_m: samples up to this far in front of the wall line are taken, metres.
@@ -69,11 +79,9 @@ def protrusion_profile(
         (edges (B + 1,), protrusion (2, B) metres toward the camera, NaN where unseen) for the
         lower and upper half of the band.
     """
-    t, d = wall.coords(xz)
-    thr = band_threshold_m(rng)
     lo, hi = band_m
     on = (h >= lo) & (h <= hi) & (d <= thr) & (d >= -(thr + max_proud_m))
-    t0, t1 = wall.t_range
+    t0, t1 = t_range
     edges = np.arange(t0, t1 + bin_m, bin_m)
     if edges.size < 4:
         return edges, np.full((2, max(0, edges.size - 1)), np.nan)
@@ -82,10 +90,7 @@ def protrusion_profile(
         _bin_medians(t[on & sel], d[on & sel], edges, min_count) for sel in (h < mid, h >= mid)
     ]
     prof = np.vstack(halves)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a half with no samples: all NaN
-        base = np.nanmedian(prof, axis=1, keepdims=True)
-    return edges, base - prof
+    return edges, _finite_median(prof, 1)[:, None] - prof
 
 
 def find_ridges(
@@ -100,9 +105,10 @@ def find_ridges(
     if prof.shape[1] == 0:
         return []
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a half with no samples: all NaN
+        warnings.simplefilter("ignore", RuntimeWarning)  # a bin with no samples: all NaN
         both = np.nanmean(prof, axis=0)
-        noise = float(np.nanmedian(np.abs(both - np.nanmedian(both))))
+    seen = both[np.isfinite(both)]
+    noise = float(np.median(np.abs(seen - np.median(seen)))) if seen.size else 0.0
     need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
     with np.errstate(invalid="ignore"):
         up = (both >= need) & ~(np.nan_to_num(prof, nan=need) < 0.5 * need).any(axis=0)

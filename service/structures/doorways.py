@@ -125,7 +125,7 @@ class _Samples:
         """Every `row_step`-th sampled row."""
         ok = cloud.valid[::row_step]
         xz = cloud.ground[::row_step][ok]
-        rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)[ok]
+        rows = np.nonzero(ok)[0]
         pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if ok.shape[1] > 1 else 0.0
         return cls(xz, cloud.height[::row_step][ok], cloud.range_m[::row_step][ok], rows, pitch)
 
@@ -147,19 +147,29 @@ def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> lis
     if np.count_nonzero(band) < 60:
         return []
     out: list[Doorway] = []
+    thr = band_threshold_m(s.rng)
     # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
     for wall in find_walls(s.xz[band & (s.row % 4 == 0)], min_inliers=cfg.min_wall_samples):
-        found = _openings_in(wall, s, cfg)
-        out += found + _closed_in(wall, s, cfg, found)
+        t, d = wall.coords(s.xz)
+        found = _openings_in(wall, s, t, d, thr, cfg)
+        out += found + _closed_in(wall, s, t, d, thr, cfg, found)
     out.sort(key=lambda d: -d.clear_width_m)
     return out
 
 
-def _closed_in(wall: Wall, s: _Samples, cfg: DoorwayConfig, found: list[Doorway]) -> list[Doorway]:
+def _closed_in(
+    wall: Wall,
+    s: _Samples,
+    t: np.ndarray,
+    d: np.ndarray,
+    thr: np.ndarray,
+    cfg: DoorwayConfig,
+    found: list[Doorway],
+) -> list[Doorway]:
     """Closed doors in a wall: two jambs standing proud of it, a leaf in its plane between."""
     # A bin holds at least one sampled column at the wall's distance.
     bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
-    edges, prof = protrusion_profile(wall, s.xz, s.h, s.rng, band_m=cfg.band_m, bin_m=bin_m)
+    edges, prof = protrusion_profile(t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m)
     ridges = find_ridges(edges, prof, min_proud_m=cfg.min_jamb_proud_m)
     out = []
     for a, b in closed_frames(
@@ -224,9 +234,9 @@ def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
     return reduce.reduceat(tt, starts)
 
 
-def _openings_in(wall: Wall, s: _Samples, cfg: DoorwayConfig) -> list[Doorway]:
-    t, d = wall.coords(s.xz)
-    thr = band_threshold_m(s.rng)
+def _openings_in(
+    wall: Wall, s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, cfg: DoorwayConfig
+) -> list[Doorway]:
     lo, hi = cfg.band_m
     band = (s.h >= lo) & (s.h <= hi)
     on_wall = (np.abs(d) <= thr) & band

@@ -152,7 +152,8 @@ def _refine(
     on = np.abs(rel @ normal) <= thr
     if np.count_nonzero(on) < min_inliers:
         return None
-    lo, hi = np.percentile(rel[on] @ along, [1, 99])
+    t_on = rel[on] @ along
+    lo, hi = np.percentile(t_on[:: max(1, t_on.size // 1500)], [1, 99])
     if hi - lo < min_extent_m:
         return None
     return Wall(c, along, normal, int(np.count_nonzero(on)), (float(lo), float(hi)))
