@@ -31,9 +31,12 @@ class DeskConfig(BaseModel):
         gt=0,
         description="Under the edge the view goes at least this much farther, m.",
     )
-    min_length_m: float = Field(default=0.5, gt=0, description="Shortest desk front, metres.")
+    min_length_m: float = Field(default=0.6, gt=0, description="Shortest desk front, metres.")
     max_length_m: float = Field(default=3.0, gt=0, description="Longest desk front, metres.")
     min_edge_samples: int = Field(default=8, ge=3, description="Edge samples on the front line.")
+    min_knee_width_m: float = Field(
+        default=0.35, ge=0, description="A desk has at least this free width under it, metres."
+    )
     default_depth_m: float = Field(
         default=0.6,
         gt=0,
@@ -163,6 +166,8 @@ def _measure(
         return None
     depth, seen = _top_depth(u, d, h, u_lo, u_hi, top, cfg)
     knee_u, knee_depth = _knee(u, d, h, u_lo, u_hi, knee_h, cfg)
+    if knee_u[1] - knee_u[0] < cfg.min_knee_width_m:
+        return None  # no room for knees under it: a shelf, a cabinet, a person's arms
     return Desk(
         line, (u_lo, u_hi), top, knee_h, knee_u, knee_depth, depth, seen, int(np.count_nonzero(on))
     )

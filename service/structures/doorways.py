@@ -85,6 +85,8 @@ class Doorway:
         top_seen_m: the highest height seen on the wall beside the opening, metres.
         see_through_m: width along the wall through which the space behind is seen, metres.
         floor_through: floor samples seen behind the wall through the opening.
+        jamb_spread_m: how far the jambs' edges wander over the rows (p10-p90, the worse
+            side), metres: the smaller, the straighter.
     """
 
     wall: Wall
@@ -97,6 +99,7 @@ class Doorway:
     top_seen_m: float
     see_through_m: float
     floor_through: int
+    jamb_spread_m: float = 0.0
 
     @property
     def width_m(self) -> float:
@@ -153,8 +156,29 @@ def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> lis
         t, d = wall.coords(s.xz)
         found = _openings_in(wall, s, t, d, thr, cfg)
         out += found + _closed_in(wall, s, t, d, thr, cfg, found)
-    out.sort(key=lambda d: -d.clear_width_m)
-    return out
+    return _one_per_place(out)
+
+
+def _same_place(a: Doorway, b: Doorway) -> bool:
+    """True when b's opening lies along a's wall and overlaps a's by a quarter of the
+    narrower one."""
+    ends = b.wall.origin_xz + np.outer(b.jambs_t, b.wall.along)
+    t, d = a.wall.coords(ends)
+    if float(np.max(np.abs(d))) > 0.3:
+        return False
+    lo, hi = max(min(t), a.jambs_t[0]), min(max(t), a.jambs_t[1])
+    return hi - lo >= 0.25 * min(a.width_m, b.width_m)
+
+
+def _one_per_place(doors: list[Doorway]) -> list[Doorway]:
+    """One doorway per place: of those that overlap along a wall, the one with the straightest
+    jambs (a person's side in an opening can pass for a jamb)."""
+    kept: list[Doorway] = []
+    for door in sorted(doors, key=lambda d: d.jamb_spread_m):
+        if not any(_same_place(k, door) for k in kept):
+            kept.append(door)
+    kept.sort(key=lambda d: -d.clear_width_m)
+    return kept
 
 
 def _closed_in(
@@ -202,9 +226,9 @@ def _jamb_edges(
     gap: tuple[float, float],
     reach: float,
     cfg: DoorwayConfig,
-) -> tuple[float, float] | None:
-    """The jambs' inner edges: per image row, the wall's last sample before the gap and first
-    after it; the median over rows (a coarse bin edge is refined to the samples).
+) -> tuple[float, float, float] | None:
+    """The jambs' inner edges and their spread: per image row, the wall's last sample before
+    the gap and first after it; the median over rows (a coarse bin edge is refined).
 
     None when either edge is not a jamb: a jamb is straight and vertical, so its edge is at
     the same place in every row (the gap between two people standing side by side is not).
@@ -212,7 +236,7 @@ def _jamb_edges(
     a, b = gap
     left = on_wall & (t < a + 1e-6) & (t > a - reach)
     right = on_wall & (t > b - 1e-6) & (t < b + reach)
-    edges = []
+    edges, spread = [], 0.0
     for side, fn in ((left, np.max), (right, np.min)):
         per_row = _per_row(t[side], rows[side], fn)
         if per_row.size < cfg.min_jamb_rows:
@@ -221,7 +245,8 @@ def _jamb_edges(
         if p90 - p10 > cfg.max_jamb_spread_m:
             return None
         edges.append(float(p50))
-    return edges[0], edges[1]
+        spread = max(spread, float(p90 - p10))
+    return edges[0], edges[1], spread
 
 
 def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
@@ -247,14 +272,16 @@ def _openings_in(
     for gap in _gaps(t[on_wall], t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
         if not cfg.min_width_m - 2 * cfg.bin_m <= gap[1] - gap[0] <= cfg.max_width_m:
             continue
-        jambs = _jamb_edges(t, on_wall, s.row, gap, 0.1, cfg)
-        if jambs is None:
+        edges = _jamb_edges(t, on_wall, s.row, gap, 0.1, cfg)
+        if edges is None:
             continue
+        jambs, spread = (edges[0], edges[1]), edges[2]
         width = jambs[1] - jambs[0]
         if not cfg.min_width_m <= width <= cfg.max_width_m:
             continue
         door = _measure(wall, s, t, d, thr, jambs, cfg)
         if door is not None:
+            door.jamb_spread_m = spread
             out.append(door)
     return out
 

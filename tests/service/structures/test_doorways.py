@@ -59,14 +59,22 @@ def test_a_closed_door_is_found_by_its_frame_and_refused(distance: float) -> Non
     assert info.opening_width_m == pytest.approx(truth.affordance["opening_width_m"], abs=0.04)
 
 
-def test_a_person_standing_in_the_opening_makes_it_not_passable() -> None:
+@pytest.mark.parametrize("x", [3.0, 3.4, 3.6])
+def test_a_person_standing_in_the_opening_makes_it_not_passable(x: float) -> None:
     # The door wall's front face is 3.5 m ahead of the camera (the chair starts at x = 1).
     prepared, _ = render(
-        "door", opening_width_m=WIDE, open_angle_deg=90.0, distance_m=2.5, person_at=(3.4, 0.1)
+        "door", opening_width_m=WIDE, open_angle_deg=90.0, distance_m=2.5, person_at=(x, 0.1)
     )
-    for d in _doors(prepared):  # found or not, never a passable doorway with a person in it
-        assert d.door is not None and not d.door.passable
-        assert d.door.reason in ("blocked", "too_narrow")
+    found = detect_structures(prepared)
+    # Nothing but the doorway (the person's arm over the view behind is no desk's edge), at
+    # most once; right behind the opening the person hides what is behind: then none.
+    assert [d.label for d in found] in (["door"], [])
+    for d in found:
+        assert d.door is not None and not d.door.passable and d.door.reason == "blocked"
+        assert d.door.opening_width_m < 0.6
+        assert d.base_position_m is not None and abs(d.base_position_m[1]) < 0.15
+    if x < 3.5:  # in front of the wall: the doorway is seen around the person
+        assert found
 
 
 @pytest.mark.parametrize(
