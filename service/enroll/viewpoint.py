@@ -1,14 +1,18 @@
 """Where the camera saw the object from: yaw and pitch from the tracked homography.
 
 The tracker carries the object's quadrilateral from the first frame to the current one; the
-homography between the two quadrilaterals is that of the object's dominant plane. Decomposed
-with the intrinsics (Malis & Vargas, ``cv2.decomposeHomographyMat``) it gives the camera's
-rotation R and translation t/d between the frames (``X_t = R X_0 + t``) and the plane's normal;
-of the up to four solutions the one whose normal agrees best with the plane fitted to the first
-frame's depth is kept, and the plane's distance d from the same fit scales t. The viewpoint is
-then the direction from the object's centre to the camera, in the first frame's level frame:
-yaw about the vertical, pitch in elevation, both relative to the first view. A pure pan of the
-camera (t = 0) is therefore the same viewpoint, as it should be: it shows the same side.
+homography between the two quadrilaterals is that of the object's dominant plane,
+``K⁻¹ H K ∝ R + t nᵀ / d`` (``X_t = R X_0 + t``) for the plane ``n·X = d`` of the first frame.
+The plane is known from the first frame's depth (least squares over the object's points), so
+the decomposition needs no choice between solutions: on the plane's own directions ``u ⟂ n``
+the homography is the rotation up to scale (``K⁻¹ H K u = λ R u``), R is the nearest rotation
+to what it does to two such directions (orthogonal Procrustes), and ``t/d = (K⁻¹ H K / λ − R) n``
+(OpenCV's ``decomposeHomographyMat`` was tried first: it returns NaN on some exact
+homographies, and four solutions to choose from). The viewpoint is then the direction from the
+object's centre to the camera, in the first frame's level frame: yaw about the vertical
+(counter-clockwise seen from above) and pitch in elevation, both relative to the first view. A
+pure pan of the camera (t = 0) is therefore the same viewpoint, as it should be: it shows the
+same side.
 """
 
 from __future__ import annotations
@@ -64,6 +68,33 @@ def _angles(direction_level: np.ndarray) -> tuple[float, float]:
     return azimuth, elevation
 
 
+def _plane_pose(
+    H: np.ndarray, camera_matrix: np.ndarray, normal: np.ndarray, centre_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t/d) of a plane homography whose plane normal is known (see the module)."""
+    Hn = np.linalg.inv(camera_matrix) @ H @ camera_matrix
+    # H's scale is arbitrary, its sign too: the plane's centre must stay in front (w > 0).
+    if float((H @ np.array([centre_px[0], centre_px[1], 1.0]))[2]) < 0:
+        Hn = -Hn
+    n = normal / np.linalg.norm(normal)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u1 = np.cross(n, helper)
+    u1 /= np.linalg.norm(u1)
+    u2 = np.cross(n, u1)  # u1 × u2 = n
+    a1, a2 = Hn @ u1, Hn @ u2
+    lam = 0.5 * (float(np.linalg.norm(a1)) + float(np.linalg.norm(a2)))
+    if not np.isfinite(lam) or lam <= 1e-9:
+        return None
+    A = np.column_stack([a1 / lam, a2 / lam, np.cross(a1, a2) / lam**2])
+    B = np.column_stack([u1, u2, n])
+    U, _, Vt = np.linalg.svd(A @ B.T)
+    R = U @ np.diag([1.0, 1.0, float(np.linalg.det(U @ Vt))]) @ Vt
+    t_over_d = (Hn / lam - R) @ n
+    if not np.all(np.isfinite(R)) or not np.all(np.isfinite(t_over_d)):
+        return None
+    return R, t_over_d
+
+
 def viewpoint_deg(
     quad0: np.ndarray, quad: np.ndarray, camera_matrix: np.ndarray, ref: Reference
 ) -> tuple[float, float] | None:
@@ -78,18 +109,15 @@ def viewpoint_deg(
     Returns:
         (yaw, pitch), or None when the homography cannot be decomposed.
     """
-    H = cv2.getPerspectiveTransform(
-        np.asarray(quad0, np.float32).reshape(4, 2), np.asarray(quad, np.float32).reshape(4, 2)
-    )
+    q0 = np.asarray(quad0, np.float32).reshape(4, 2)
+    H = cv2.getPerspectiveTransform(q0, np.asarray(quad, np.float32).reshape(4, 2))
     if H is None or not np.all(np.isfinite(H)):
         return None
-    n_sol, rotations, translations, normals = cv2.decomposeHomographyMat(H, camera_matrix)
-    if n_sol == 0:
+    pose = _plane_pose(H, camera_matrix, ref.normal, q0.mean(axis=0))
+    if pose is None:
         return None
-    best = max(range(n_sol), key=lambda i: float(normals[i].ravel() @ ref.normal))
-    R = rotations[best]
-    t = translations[best].ravel() * ref.distance_m
-    camera = -R.T @ t  # this frame's optical centre in frame 0, metres
+    R, t_over_d = pose
+    camera = -R.T @ (t_over_d * ref.distance_m)  # this frame's optical centre in frame 0, m
     level = ref.level_rotation
     az0, el0 = _angles(level @ (-ref.centre))
     az, el = _angles(level @ (camera - ref.centre))

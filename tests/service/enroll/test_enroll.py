@@ -39,7 +39,7 @@ def test_target_without_box_is_the_object_at_the_centre(cabinet_pass: Pass) -> N
 
 
 def test_viewpoint_follows_the_true_yaw(cabinet_pass: Pass) -> None:
-    """Estimated yaw has the true sign and stays within 20° (measured worst: ~16° after a
+    """Estimated yaw has the true sign and stays within 20° (measured worst: ~10° after a
     re-anchor at the far end of the swing; the estimate is about the visible surface's centre,
     which lies in front of the box centre the camera orbits, so it reads a little wide)."""
     f0 = cabinet_pass.frames[0]
