@@ -157,7 +157,9 @@ def color_codecs(frames: list[RgbdFrame], repeat: int, recognizer: Any | None) -
             size.append(float(len(coded.color)))
             psnr.append(_psnr(color, f.color_array()))
             if recognizer is not None:
-                again = _detections(recognizer, color) if q is not None else raw_dets[i]
+                # bgr8: recognition run again on the same raw image, the noise floor of the
+                # comparison (RANSAC and the FLANN search are randomized).
+                again = _detections(recognizer, color)
                 found += len(raw_dets[i])
                 for label, corners in raw_dets[i].items():
                     if label in again:
@@ -173,7 +175,8 @@ def color_codecs(frames: list[RgbdFrame], repeat: int, recognizer: Any | None) -
             row["recognition"] = {
                 "raw_detections": found,
                 "kept": kept / found if found else None,
-                "corner_shift_px": float(np.mean(shift)) if shift else None,
+                "corner_shift_px": float(np.median(shift)) if shift else None,
+                "corner_shift_px_max": float(np.max(shift)) if shift else None,
             }
         out[name] = row
     return out

@@ -35,19 +35,20 @@ def _set_tables(name: str, r: dict[str, Any]) -> list[str]:
     lines += [
         "",
         "| colour | encode ms | decode ms | KB / frame | PSNR dB (median) | 2D found again "
-        "| corner shift px |",
+        "| corner shift px (median / max) |",
         "|---|---|---|---|---|---|---|",
     ]
     for codec, row in r["color"].items():
         rec = row.get("recognition") or {}
-        if codec == "bgr8" and rec:
-            kept = f"reference: {rec['raw_detections']} detections"
+        if codec == "bgr8" and rec and rec.get("kept") is not None:
+            kept = f"{100 * rec['kept']:.0f} % of {rec['raw_detections']} (run again)"
         elif rec.get("kept") is not None:
             kept = f"{100 * rec['kept']:.0f} %"
         else:
             kept = "—"
         shift = rec.get("corner_shift_px")
-        shift = "—" if shift is None or codec == "bgr8" else f"{shift:.2f}"
+        top = rec.get("corner_shift_px_max")
+        shift = "—" if shift is None else f"{shift:.2f} / {top:.1f}"
         enc = "—" if codec == "bgr8" else _ms(row["encode_ms"])
         psnr = "exact" if codec == "bgr8" else f"{row['psnr_db']['median']:.1f}"
         lines.append(
@@ -98,7 +99,9 @@ def report(results: dict[str, Any]) -> str:
         "timings are noisy, compare only rows of one run). `--encoding lan` = "
         f"{lan['depth']} depth + JPEG quality {lan['jpeg_quality']}; target "
         f'≤ {results["target_mb_s"]:g} MB/s at 30 Hz. "2D found again": detections of the '
-        "demo model on the raw colour that it finds again on the decoded JPEG.",
+        "demo model on the raw colour that it finds again on the decoded JPEG, and how far "
+        "their corners moved (each detection: mean over its four corners); the bgr8 row runs "
+        "recognition on the raw colour a second time: the noise floor of both.",
         "",
     ]
     for name, r in results["sets"].items():

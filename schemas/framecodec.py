@@ -30,8 +30,10 @@ import numpy as np
 from .images import ImageHeaderError, check_image_pixels
 
 RVL_HEAD = struct.Struct("<II")
-#: Default JPEG quality of colour frames on LAN links (``perception bench frames`` chose it).
-DEFAULT_JPEG_QUALITY = 80
+#: Default JPEG quality of colour frames on LAN links: the lowest at which 2D recognition (the
+#: demo model, 20 room-tour frames) found every detection of the raw colour again, still under
+#: 8 MB/s at 30 Hz with PNG depth (``perception bench frames``, docs/RESULTS.md).
+DEFAULT_JPEG_QUALITY = 90
 #: PNG compression level of depth frames (1: fastest; higher levels measured slower, barely
 #: smaller: ``perception bench frames``).
 DEFAULT_PNG_LEVEL = 1
