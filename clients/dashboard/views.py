@@ -170,11 +170,13 @@ def affordance(det: Detection) -> dict[str, Any] | None:
     """What the chair may do with a detection: kind, verdict and the deciding measurement."""
     if det.door is not None:
         d = det.door
-        cmp = "≥" if d.passable else "<"
+        cmp = "≥" if d.opening_width_m >= d.required_width_m else "<"
+        state = "" if d.state == "unknown" else f"{d.state}, "
+        why = f" ({d.reason})" if d.reason and d.reason not in ("too_narrow",) else ""
         return {
             "kind": "passable",
             "ok": d.passable,
-            "text": f"opening {d.opening_width_m:.2f} {cmp} {d.required_width_m:.2f} m",
+            "text": f"{state}opening {d.opening_width_m:.2f} {cmp} {d.required_width_m:.2f} m{why}",
             "approach": _pose(d.approach),
         }
     if det.desk is not None:
@@ -209,6 +211,7 @@ def detection_row(det: Detection, camera_to_base: np.ndarray | None) -> dict[str
     return {
         "id": det.id,
         "label": det.label,
+        "source": det.source,
         "score": num(det.score, 3),
         "corners_px": [[num(u, 1), num(v, 1)] for u, v in det.corners_px],
         "size_m": None if det.size_m is None else [num(s, 3) for s in det.size_m],

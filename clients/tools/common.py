@@ -27,6 +27,8 @@ def tool_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
 
 def _det(d: Detection) -> str:
     parts = [f"{d.label}#{d.id}", f"score={d.score:.2f}"]
+    if d.source != "appearance":
+        parts.append(f"source={d.source}")
     if d.size_m is not None:
         parts.append("size={:.2f}x{:.2f}x{:.2f}m".format(*d.size_m))
     if d.distance_m is not None:
@@ -38,9 +40,12 @@ def _det(d: Detection) -> str:
             verdict = "closed"
         elif d.door.passable:
             verdict = "passable"
+        elif d.door.reason and d.door.reason != "too_narrow":
+            verdict = f"not passable ({d.door.reason})"
         else:
             verdict = f"too narrow (needs {d.door.required_width_m:.2f}m)"
-        parts.append(f"door={d.door.opening_width_m:.2f}m {verdict}")
+        state = "" if d.door.state == "unknown" else f" {d.door.state}"
+        parts.append(f"door{state}={d.door.opening_width_m:.2f}m {verdict}")
     if d.desk is not None:
         verdict = "dockable" if d.desk.dockable else "not dockable"
         parts.append(

@@ -490,7 +490,7 @@
     const items = st.detections.items;
     const status = st.controller.status;
     const targetId = status && status.target_id ? status.target_id : 0;
-    const key = JSON.stringify([targetId, items.map((d) => [d.id, d.label, d.score, d.size_m, d.distance_m, d.uncertainty_m, d.yaw_deg, d.position, d.affordance])]);
+    const key = JSON.stringify([targetId, items.map((d) => [d.id, d.label, d.source, d.score, d.size_m, d.distance_m, d.uncertainty_m, d.yaw_deg, d.position, d.affordance])]);
     const ds = st.detections;
     $("det-meta").textContent = ds.seq === null
       ? "waiting for the service…"
@@ -509,6 +509,7 @@
       const lab = el("td", "label");
       const sw = el("span", "swatch"); sw.style.background = labelColor(d.label);
       lab.append(sw, document.createTextNode(d.label));
+      if (d.source && d.source !== "appearance") lab.append(el("span", "source-chip", d.source));
       if (targetId && d.id === targetId) lab.append(el("span", "target-chip", "target"));
       const size = d.size_m ? d.size_m.map((v) => fmt(v, 2)).join(" × ") : "—";
       const pos = d.position ? `${fmt(d.position[0], 2)}, ${fmt(d.position[1], 2)}` : "—";
