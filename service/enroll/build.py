@@ -159,6 +159,30 @@ def _train(
     return model, summary.features_total
 
 
+def _summary(
+    label: str, how: str, res: FollowResult, model: Recognizer, n_features: int, seconds: float
+) -> EnrollSummary:
+    per_view = n_features / max(len(res.views), 1)
+    yaws = [v.yaw_deg for v in res.views]
+    pitches = [v.pitch_deg for v in res.views]
+    return EnrollSummary(
+        label=label,
+        found_by=how,
+        frames=res.frames,
+        tracked_frames=res.tracked_frames,
+        views=len(res.views),
+        yaw_deg=(float(np.min(yaws)), float(np.max(yaws))),
+        pitch_deg=(float(np.min(pitches)), float(np.max(pitches))),
+        features_per_view=per_view,
+        classes=model.classes,
+        seconds=seconds,
+        lost_at=res.lost_at,
+        skipped=res.skipped,
+        warnings=_warnings(label, res, per_view),
+        geometric=label in GEOMETRIC_LABELS,
+    )
+
+
 def enroll(
     frames: Iterable[RgbdFrame],
     label: str,
@@ -217,25 +241,7 @@ def enroll(
         )
     say("train", f"{len(res.views)} views, base {'none' if base is None else len(base.classes)}")
     model, n_features = _train(label, res, base, cfg, source)
-    per_view = n_features / max(len(res.views), 1)
-    yaws = [v.yaw_deg for v in res.views]
-    pitches = [v.pitch_deg for v in res.views]
-    summary = EnrollSummary(
-        label=label,
-        found_by=target.how,
-        frames=res.frames,
-        tracked_frames=res.tracked_frames,
-        views=len(res.views),
-        yaw_deg=(float(np.min(yaws)), float(np.max(yaws))),
-        pitch_deg=(float(np.min(pitches)), float(np.max(pitches))),
-        features_per_view=per_view,
-        classes=model.classes,
-        seconds=time.perf_counter() - t0,
-        lost_at=res.lost_at,
-        skipped=res.skipped,
-        warnings=_warnings(label, res, per_view),
-        geometric=label in GEOMETRIC_LABELS,
-    )
+    summary = _summary(label, target.how, res, model, n_features, time.perf_counter() - t0)
     logger.info(
         "event=enrolled label=%s views=%d yaw=%.0f..%.0f pitch=%.0f..%.0f s=%.1f",
         label,

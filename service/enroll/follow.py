@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from wheelchair_perception.schemas.frames import RgbdFrame
 
-from ..vision2d.quadtrack import QuadTracker, QuadTrackerConfig
+from ..vision2d.quadtrack import QuadTracker, QuadTrackerConfig, Track2D
 from ..vision3d.extraction import extract_object
 from ..vision3d.extraction_config import ExtractionConfig
 from ..vision3d.transforms import LevelFrame
@@ -132,6 +132,36 @@ def _frame_mask(
     return object_mask(ex, (frame.intrinsics.height, frame.intrinsics.width))
 
 
+def _view_at(
+    i: int,
+    frame: RgbdFrame,
+    track: Track2D,
+    vp: tuple[float, float],
+    cfg: FollowConfig,
+    ecfg: ExtractionConfig,
+    skipped: dict[str, int],
+) -> KeptView | None:
+    """The view of a frame at a new viewpoint, or None (why counted in ``skipped``)."""
+    quad = track.corners_px
+    w, h = frame.intrinsics.width, frame.intrinsics.height
+    if _inside_fraction(quad, w, h) < cfg.min_inside:
+        skipped["outside"] = skipped.get("outside", 0) + 1
+        return None
+    try:
+        check_depth(frame.depth_m(), f"frame {i}")
+    except EnrollError:
+        skipped["no_depth"] = skipped.get("no_depth", 0) + 1
+        return None
+    mask = _frame_mask(frame, quad, track.pts / cfg.tracker.scale, ecfg)
+    if mask is None or not mask.any():
+        skipped["no_cloud"] = skipped.get("no_cloud", 0) + 1
+        return None
+    image, m, corners, offset = crop_view(
+        frame.color_array(), mask, quad, cfg.margin_px, cfg.view_corners
+    )
+    return KeptView(i, image, m, corners, vp[0], vp[1], offset)
+
+
 def follow(
     first: RgbdFrame,
     target: Target,
@@ -140,7 +170,6 @@ def follow(
     level: LevelFrame,
     config: FollowConfig | None = None,
     extraction: ExtractionConfig | None = None,
-    progress: Callable[[int, int], object] | None = None,
 ) -> FollowResult:
     """Follow the object from the first frame through ``frames``, keeping distinct views.
 
@@ -156,7 +185,6 @@ def follow(
         level: the first frame's level frame.
         config: view selection.
         extraction: the 3D module's extraction parameters (for the masks).
-        progress: called with (frames seen, views kept) after each frame.
     """
     cfg = config or FollowConfig()
     ecfg = extraction or ExtractionConfig()
@@ -183,8 +211,6 @@ def follow(
             break
         out.tracked_frames += 1
         quad = tracks[0].corners_px
-        if progress is not None:
-            progress(out.frames, len(out.views))
         if len(out.views) >= cfg.max_views or ref is None:
             continue
         vp = viewpoint_deg(quad0, quad, K, ref)
@@ -193,23 +219,8 @@ def follow(
             continue
         if not _far_enough(vp[0], vp[1], out.views, cfg.spacing_deg):
             continue
-        w, h = frame.intrinsics.width, frame.intrinsics.height
-        if _inside_fraction(quad, w, h) < cfg.min_inside:
-            out.skipped["outside"] = out.skipped.get("outside", 0) + 1
-            continue
-        try:
-            check_depth(frame.depth_m(), f"frame {i}")
-        except EnrollError:
-            out.skipped["no_depth"] = out.skipped.get("no_depth", 0) + 1
-            continue
-        seeds = tracks[0].pts / cfg.tracker.scale
-        mask = _frame_mask(frame, quad, seeds, ecfg)
-        if mask is None or not mask.any():
-            out.skipped["no_cloud"] = out.skipped.get("no_cloud", 0) + 1
-            continue
-        image, m, corners, offset = crop_view(
-            frame.color_array(), mask, quad, cfg.margin_px, cfg.view_corners
-        )
-        out.views.append(KeptView(i, image, m, corners, vp[0], vp[1], offset))
-        logger.info("event=view_kept frame=%d yaw_deg=%.1f pitch_deg=%.1f", i, vp[0], vp[1])
+        view = _view_at(i, frame, tracks[0], vp, cfg, ecfg, out.skipped)
+        if view is not None:
+            out.views.append(view)
+            logger.info("event=view_kept frame=%d yaw_deg=%.1f pitch_deg=%.1f", i, *vp)
     return out
