@@ -199,6 +199,10 @@ def _negatives(rows: list[Row]) -> dict[str, Any]:
         "frames_with_false": sum(bool(r["false_labels"]) for r in neg),
         "by_kind": kinds,
         "without_label": without,
+        "extra_by_set": {
+            st: dict(Counter(lab for r in rows if r["set"] == st for lab in r["false_labels"]))
+            for st in (*LABELS, "tilt")
+        },
         "extra_on_positives": sum(len(r["false_labels"]) for r in rows if r["set"] in LABELS),
     }
 
@@ -359,7 +363,13 @@ def table(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             f"{lab} {_pct({'rate': v['rate'], 'n': v['n'], 'detected': v['reporting']})}"
             for lab, v in n["without_label"].items()
         )
-        + f". Extra detections on the positive sets: {n['extra_on_positives']}.",
+        + ". Detections other than the structure's own match, by set: "
+        + "; ".join(
+            f"{st} {'sweep' if st == 'tilt' else 'set'} "
+            + (", ".join(f"{c} {lab}" for lab, c in v.items()) or "none")
+            for st, v in n.get("extra_by_set", {}).items()
+        )
+        + ".",
         "",
         f"Time per frame of detect_structures (one thread, {meta.get('machine', '?')}, load "
         f"{meta.get('load_avg', '?')}): CPU {_cm(t['cpu_ms']).replace(' / ', ' ms median / ')}"
