@@ -112,7 +112,8 @@ def _door(rows: list[Row]) -> dict[str, Any]:
         }
         | {"all": _abs_cm(meas, "width_err")},
         "width_bias_cm": _signed_cm(meas, "width_err"),
-        "height_err_cm": _abs_cm(meas, "height_err"),
+        # The head is in view only from about 4 m at the default tilt: every distance counts.
+        "height_err_cm": _abs_cm([r for r in sel if r["detected"]], "height_err"),
         "height_reported_out_of_view": sum(
             bool(r.get("height_reported")) and not r["truth"]["door"]["head_in_view"] for r in meas
         ),
@@ -336,7 +337,7 @@ def table(summary: dict[str, Any], meta: dict[str, Any]) -> str:
             f"| {d['width_err_cm'][s].get('n', 0)} |"
             for s in ("open", "ajar", "closed")
         ),
-        f"| door opening height error, cm (head in view) | {_cm(d['height_err_cm'])} "
+        f"| door opening height error, cm (head in view, any distance) | {_cm(d['height_err_cm'])} "
         f"| {d['height_err_cm'].get('n', 0)} |",
         f"| desk top height error, cm | {_cm(k['top_err_cm'])} | {k['top_err_cm'].get('n', 0)} |",
         f"| desk knee height error, cm | {_cm(k['knee_h_err_cm'])} "

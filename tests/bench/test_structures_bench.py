@@ -176,6 +176,7 @@ def test_false_detections_are_counted(tmp_path: Path, frames: list[sb.BenchFrame
     # The quick doors stand 1.5, 2.5 or 3 m ahead: 2 m is outside each one's tolerance, so
     # none is found and the door reported on every positive frame is an extra detection.
     assert s["door"]["all"]["measured"]["rate"] == 0.0
+    assert n["extra_by_set"]["desk"] == {"door": s["desk"]["n_frames"]}
     positives = sum(s[k]["n_frames"] for k in ("door", "desk", "bed"))
     assert n["extra_on_positives"] == positives
 
