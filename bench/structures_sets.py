@@ -259,13 +259,13 @@ def _tilt_sweep(quick: bool, seed: int) -> list[Approach]:
         for state, w, ang in doors[:1] if quick else doors:
             for view in DOOR_VIEWS[:1] if quick else DOOR_VIEWS[:3]:
                 seed += 1
-                dists = (2.5,) if quick else DOOR_DISTANCES
-                out.append(_door(state, w, ang, view, tilt, dists, seed, "tilt"))
+                door_d: tuple[float, ...] = (2.5,) if quick else DOOR_DISTANCES
+                out.append(_door(state, w, ang, view, tilt, door_d, seed, "tilt"))
         for ped in (False,) if quick else (True, False):
             for view in DESK_VIEWS[:1] if quick else DESK_VIEWS[:2]:
                 seed += 1
-                dists = (1.5,) if quick else (*NEAR_DISTANCES, 0.8)
-                out.append(_desk(ped, 0.74, view, tilt, dists, seed, "tilt"))
+                desk_d: tuple[float, ...] = (1.5,) if quick else (*NEAR_DISTANCES, 0.8)
+                out.append(_desk(ped, 0.74, view, tilt, desk_d, seed, "tilt"))
     return out
 
 
