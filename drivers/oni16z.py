@@ -151,6 +151,9 @@ def _tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _STEP, _DB, _COUNTS = _tables()
+# Role 1 (a long code's first byte) below 0x80: an absolute value, not a difference.
+_ABSOLUTE = np.zeros(3 * 256, dtype=bool)
+_ABSOLUTE[256 : 256 + 0x80] = True
 
 
 def _chunk(b: np.ndarray, role: np.ndarray, v0: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -173,15 +176,17 @@ def _chunk(b: np.ndarray, role: np.ndarray, v0: int) -> tuple[np.ndarray, np.nda
     counts = np.take(_COUNTS, idx, axis=0)  # np.take: ~20x faster than fancy rows here
     # Wraps modulo 2^32, so modulo 2^16 too, as the values do (uint32 sums run faster).
     s = np.cumsum(np.take(_STEP, idx), dtype=np.uint32)
-    is_abs = idx < 256 + 0x80
-    is_abs &= idx >= 256
+    is_abs = np.take(_ABSOLUTE, idx)
     at = np.flatnonzero(is_abs)
     # base[k]: the value the k-th absolute code sets, less the sum up to it (k = 0: the start).
     base = np.empty(len(at) + 1, dtype=np.uint32)
     base[0] = v0
     base[1:] = ((b[at].astype(np.uint32) << 8) | b[at + 1]) - s[at]
     values = np.empty((len(idx), 2), dtype=np.uint16)
-    values[:, 1] = np.take(base, np.cumsum(is_abs, dtype=np.intp)) + s
+    if len(at):
+        values[:, 1] = np.take(base, np.cumsum(is_abs, dtype=np.intp)) + s
+    else:
+        values[:, 1] = s + np.uint32(v0)
     values[:, 0] = values[:, 1] - np.take(_DB, idx)
     return values.ravel(), counts.ravel(), int(values[-1, 1])
 
