@@ -34,6 +34,12 @@ class DeskConfig(BaseModel):
     min_length_m: float = Field(default=0.6, gt=0, description="Shortest desk front, metres.")
     max_length_m: float = Field(default=3.0, gt=0, description="Longest desk front, metres.")
     min_edge_samples: int = Field(default=8, ge=3, description="Edge samples on the front line.")
+    min_edge_density: float = Field(
+        default=0.4,
+        ge=0,
+        le=1,
+        description="Of the sampled columns across the knee space, this share sees the edge.",
+    )
     min_knee_width_m: float = Field(
         default=0.35, ge=0, description="A desk has at least this free width under it, metres."
     )
@@ -133,15 +139,26 @@ def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk
         min_extent_m=cfg.min_length_m * 0.5,
         iterations=100,
     ):
-        desk = _measure(line, xz_e, h_e, xz, h, cfg)
+        desk = _measure(line, xz_e, h_e, xz, h, cfg, _col_pitch(cloud))
         if desk is not None:
             out.append(desk)
     out.sort(key=lambda d: -d.length_m)
     return out
 
 
+def _col_pitch(cloud: LevelCloud) -> float:
+    """Angle between sampled columns, radians."""
+    return float(abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if cloud.rays.shape[1] > 1 else 0.0
+
+
 def _measure(
-    line: Wall, xz_e: np.ndarray, h_e: np.ndarray, xz: np.ndarray, h: np.ndarray, cfg: DeskConfig
+    line: Wall,
+    xz_e: np.ndarray,
+    h_e: np.ndarray,
+    xz: np.ndarray,
+    h: np.ndarray,
+    cfg: DeskConfig,
+    col_pitch: float,
 ) -> Desk | None:
     u_e, d_e = line.coords(xz_e)
     on = np.abs(d_e) <= band_threshold_m(np.linalg.norm(xz_e, axis=1))
@@ -168,6 +185,12 @@ def _measure(
     knee_u, knee_depth = _knee(u, d, h, u_lo, u_hi, knee_h, cfg)
     if knee_u[1] - knee_u[0] < cfg.min_knee_width_m:
         return None  # no room for knees under it: a shelf, a cabinet, a person's arms
+    # A desk's edge runs along the whole knee space: most sampled columns across it see the
+    # edge (hands hanging at a row of people line up too, but sparsely).
+    columns = (knee_u[1] - knee_u[0]) / max(1e-6, col_pitch * float(np.linalg.norm(line.origin_xz)))
+    in_knee = on & (u_e > knee_u[0]) & (u_e < knee_u[1])
+    if np.count_nonzero(in_knee) < cfg.min_edge_density * columns:
+        return None
     return Desk(
         line, (u_lo, u_hi), top, knee_h, knee_u, knee_depth, depth, seen, int(np.count_nonzero(on))
     )

@@ -101,7 +101,7 @@ def find_ridges(
     width_m: tuple[float, float] = (0.03, 0.16),
 ) -> list[Ridge]:
     """Strips that stand out: in the mean of both height halves by 3 robust sigmas of the
-    profile (and `min_proud_m`), and in neither half below half of that."""
+    profile (and `min_proud_m`), and in each half (seen) by at least half of that."""
     if prof.shape[1] == 0:
         return []
     with warnings.catch_warnings():
@@ -111,7 +111,9 @@ def find_ridges(
     noise = float(np.median(np.abs(seen - np.median(seen)))) if seen.size else 0.0
     need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
     with np.errstate(invalid="ignore"):
-        up = (both >= need) & ~(np.nan_to_num(prof, nan=need) < 0.5 * need).any(axis=0)
+        # In both halves: a door frame runs from the floor past the top of the band (a desk's
+        # legs standing out of its modesty panel do not).
+        up = (both >= need) & (np.nan_to_num(prof, nan=-np.inf) >= 0.5 * need).all(axis=0)
     out: list[Ridge] = []
     i, n = 0, up.size
     while i < n:
@@ -150,9 +152,9 @@ def closed_frames(
             if not width_m[0] <= b - a <= width_m[1]:
                 continue
             inside = (centres > a + 0.02) & (centres < b - 0.02)
-            leaf = prof[0, inside]
+            leaf = prof[:, inside]
             seen = np.isfinite(leaf)
-            if seen.mean() < min_leaf_seen:
+            if seen.mean(axis=1).min() < min_leaf_seen:  # the leaf in both halves
                 continue
             if float(np.median(np.abs(leaf[seen]))) > max_leaf_offset_m:
                 continue
