@@ -52,8 +52,10 @@ BASE_PHOTOS = ("page", "logo", "brick", "retina", "horse", "moon")
 QUICK_PHOTOS = ("logo", "retina")
 #: Distance of the pass and of the furniture test views, metres (bigger objects further).
 DISTANCE_M = {"cabinet": 2.5, "box": 1.6, "desk": 3.0, "door": 4.0, "bed": 4.0}
-BEGIN = "<!-- bench-enroll:begin -->"
-END = "<!-- bench-enroll:end -->"
+BEGIN = "<!-- BEGIN ENROLL -->"
+END = "<!-- END ENROLL -->"
+#: The block goes after the 2D module's.
+AFTER = "<!-- END 2D -->"
 
 
 def _photo(name: str) -> np.ndarray:
@@ -224,7 +226,7 @@ def markdown(doc: dict[str, Any]) -> str:
         for c, v in changed.items()
     )
     lines = [
-        "### Enrolment from a synthetic pass (`perception bench enroll`)",
+        "## Enrolment from a synthetic pass (`perception bench enroll`, issue 18)",
         "",
         f"A {p['seconds']:g} s pass at {p['rate_hz']:g} Hz ({p['frames']} frames) swinging "
         f"±{p['yaw_range_deg']:g}° round the printed `{p['label']}` at {p['distance_m']} m, "
@@ -258,6 +260,14 @@ def markdown(doc: dict[str, Any]) -> str:
         f"| 3D size error, median l × w × h (signed) | {cm(n['size_error_signed_median_m'])} | "
         f"{cm(q['size_error_signed_median_m'])} | |",
         row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
+        "",
+        "The reference row is the 3D stage on the true box of the same views: the gap between it "
+        "and the row above is the detection's box (a kept view's corners mapped by the "
+        "homography of the object's dominant plane, so an oblique view's depth side is cut "
+        "short: the width, here the cabinet's depth, is what suffers); the rest is the 3D "
+        "stage's own. The other classes are scored with the base model and with the enrolled "
+        "one on the same images; every one-vs-all SVM is refitted, so a class whose images "
+        "were near its gate may change.",
     ]
     return "\n".join(lines)
 
@@ -279,6 +289,6 @@ def main(argv: list[str] | None = None) -> int:
     print(section)
     print(f"\nwrote {path}")
     if args.results_md is not None:
-        write_block(args.results_md, BEGIN, END, section)
+        write_block(args.results_md, BEGIN, END, section, after=AFTER)
         print(f"updated {args.results_md}")
     return 0
