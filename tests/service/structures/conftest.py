@@ -11,7 +11,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from wheelchair_perception.drivers.synthetic.clutter import person
+from wheelchair_perception.drivers.synthetic.clutter import people_scene, person
 from wheelchair_perception.drivers.synthetic.mesh import Mesh, pose_matrix
 from wheelchair_perception.drivers.synthetic.noise import KinectNoise
 from wheelchair_perception.drivers.synthetic.render import Renderer
@@ -30,7 +30,7 @@ def _render(
 ) -> RenderResult:
     p = dict(params)
     people = p.pop("person_at", None)
-    scene = build_scene(name, seed=0, **p)
+    scene = people_scene(seed=0) if name == "people" else build_scene(name, seed=0, **p)
     if people is not None:
         rng = np.random.default_rng(3)
         mesh, _ = person(scene.materials, rng, textured=False)

@@ -8,7 +8,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics
 from wheelchair_perception.service.structures import detect_structures
 from wheelchair_perception.service.vision3d.locate import FrameArrays, prepare_frame
 
-from .conftest import REAL_FRAMES, real
+from .conftest import REAL_FRAMES, real, render
 
 K = CameraIntrinsics.kinect_v1()
 
@@ -37,4 +37,20 @@ def test_without_a_floor_nothing_is_reported() -> None:
     depth = np.full((480, 640), 2.0, np.float32)
     prepared = prepare_frame(FrameArrays(depth, K))
     assert prepared.level.floor_y_m is None
+    assert detect_structures(prepared) == []
+
+
+@pytest.mark.parametrize(
+    ("scene", "params"),
+    [
+        ("people", {}),
+        ("clutter", {"label": "cabinet", "distance_m": 2.0, "yaw_deg": 20.0}),
+        ("clutter", {"label": "box", "distance_m": 1.5, "yaw_deg": -30.0}),
+    ],
+)
+def test_people_and_clutter_make_no_structure(scene: str, params: dict) -> None:
+    """A row of people (hands hanging at desk height over the view behind) and shelves,
+    benches and plants around an object are no doorway, desk or bed."""
+    prepared, res = render(scene, pose=(0.0, 0.0, 0.0), **params)
+    assert not [o for o in res.objects if o.label in ("door", "desk", "bed")]
     assert detect_structures(prepared) == []
