@@ -92,6 +92,16 @@ def _check_header(field: str, check: Any, data: bytes, shape: tuple[int, int]) -
         raise ValueError(f"{field}: {exc}") from None
 
 
+class _DecodedCache(dict[str, tuple[bytes, np.ndarray]]):
+    """Decoded images of a frame: never part of its equality (pydantic compares private
+    attributes), so a frame that was looked at equals the same frame fresh from the wire."""
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, _DecodedCache)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
 ColorEncoding = Literal["bgr8", "jpeg"]
 DepthEncoding = Literal["raw", "rvl", "png"]
 
@@ -131,7 +141,7 @@ class RgbdFrame(WireModel):
         default=None, description="Camera-to-base transform, when known."
     )
     # Decoded images, keyed by the bytes object they came from (a model_copy shares this dict).
-    _decoded: dict[str, tuple[bytes, np.ndarray]] = PrivateAttr(default_factory=dict)
+    _decoded: _DecodedCache = PrivateAttr(default_factory=lambda: _DecodedCache())
 
     @model_validator(mode="after")
     def _sizes(self) -> RgbdFrame:

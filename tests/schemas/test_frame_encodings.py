@@ -69,6 +69,7 @@ def test_depth_codecs_are_lossless(encoding: str) -> None:
         np.testing.assert_array_equal(got, depth)
         assert not got.flags.writeable
         assert back.depth_array() is got  # decoded once, cached
+        assert back == decode(encode(frame), RgbdFrame)  # the cache is not part of equality
 
 
 def test_rvl_is_smaller_than_raw_on_real_frames() -> None:
