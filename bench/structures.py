@@ -243,8 +243,6 @@ def run_bench(
     """
     from tqdm import tqdm
 
-    from . import structures_report as report
-
     t0 = time.perf_counter()
     _one_core()
     if frames is None:
@@ -253,7 +251,6 @@ def run_bench(
             progress=lambda a: tqdm(a, desc="bench structures", unit="approach", file=sys.stderr),
         )
     rows = evaluate(frames, detector or real_detector())
-    summary = report.summarize(rows)
     meta = {
         "command": command,
         "quick": quick,
@@ -264,6 +261,16 @@ def run_bench(
         "load_avg": " ".join(f"{x:.1f}" for x in os.getloadavg()),
         "chair_required_width_m": CHAIR.required_width_m,
     }
+    return write_outputs(rows, meta, out, results_md)
+
+
+def write_outputs(
+    rows: list[dict[str, Any]], meta: dict[str, Any], out: Path, results_md: Path | None
+) -> dict[str, Any]:
+    """Summary, JSON, plots, the printed tables and (if asked) the RESULTS.md block."""
+    from . import structures_report as report
+
+    summary = report.summarize(rows)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_structures.json").write_text(
         json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
@@ -302,9 +309,26 @@ def main(argv: list[str] | None = None) -> int:
         help="write the structures block into this RESULTS.md (default: "
         "docs/RESULTS.md for a full run of every set, none for --quick)",
     )
+    ap.add_argument(
+        "--summarize",
+        type=Path,
+        default=None,
+        metavar="BENCH_JSON",
+        help="summarize the rows of an earlier bench_structures.json again (no rendering)",
+    )
     ap.add_argument("--log-level", default="WARNING")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
+    if args.summarize is not None:
+        try:
+            data = json.loads(args.summarize.read_text(encoding="utf-8"))
+            rows, meta = data["rows"], data["meta"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"perception bench structures: error: --summarize {args.summarize}: {exc}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        write_outputs(rows, meta, args.out, args.results_md)
+        return 0
     sets = [s.strip() for s in str(args.sets).split(",") if s.strip()]
     bad = sorted(set(sets) - {"door", "desk", "bed", "negative", "tilt"})
     if bad or not sets:

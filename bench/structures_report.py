@@ -470,8 +470,10 @@ def markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
         [
             "## Doorways, desks and beds by their geometry (issue 15)",
             "",
-            f"`{meta.get('command', 'perception bench structures')}` — {meta.get('n_frames')} "
-            "frames rendered with the Kinect artefacts fitted to the real frames "
+            f"`{meta.get('command', 'perception bench structures')}`"
+            + (f" (detectors and bench at commit {meta['commit']})" if meta.get("commit") else "")
+            + f" — {meta.get('n_frames')} frames rendered with the Kinect artefacts fitted to "
+            "the real frames "
             "(`KinectNoise.fitted_to_real()`), camera 1 m high, 10° down unless stated; "
             "`detect_structures` on the prepared depth alone. Doors 0.8–1.0 m wide, open (90°), "
             "ajar (25–60°), closed; desks with and without a pedestal, tops 0.65–0.90 m; beds "

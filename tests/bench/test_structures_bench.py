@@ -152,6 +152,26 @@ def test_oracle_gives_perfect_figures(tmp_path: Path, frames: list[sb.BenchFrame
     assert "| door open | 100% (" in text and "### Camera tilt" in text
 
 
+def test_summarize_again_from_the_json(tmp_path: Path, frames: list[sb.BenchFrame]) -> None:
+    data, _ = _run(tmp_path, frames, oracle)
+    md = tmp_path / "again.md"
+    src = tmp_path / "out" / "bench_structures.json"
+    assert (
+        sb.main(["--summarize", str(src), "--out", str(tmp_path / "b"), "--results-md", str(md)])
+        == 0
+    )
+    again = json.loads((tmp_path / "b" / "bench_structures.json").read_text())
+    assert again["summary"] == data["summary"] and sr.BEGIN in md.read_text()
+
+
+def test_summarize_a_missing_file_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    assert sb.main(["--summarize", str(tmp_path / "none.json"), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("perception bench structures: error: --summarize")
+
+
 def test_nothing_gives_zero_rates(tmp_path: Path, frames: list[sb.BenchFrame]) -> None:
     s = _run(tmp_path, frames, nothing)[0]["summary"]
     for set_name in ("door", "desk", "bed"):
