@@ -99,7 +99,7 @@ class _DecodedCache(dict[str, tuple[bytes, np.ndarray]]):
     def __eq__(self, other: object) -> bool:
         return isinstance(other, _DecodedCache)
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None
 
 
 ColorEncoding = Literal["bgr8", "jpeg"]
