@@ -16,8 +16,10 @@ Sets (`structure_sets`):
 - ``negative``: frames with no doorway, desk or bed in view: clutter scenes around a cabinet
   or a box, a flat wall filling the view, the room facing its bare walls, people standing, and
   the real frames of tests/data/real.
-- ``tilt``: the door and desk approaches again at camera tilts 0, 5, 10, 15 and 20° down (1 m
-  high): detection rate against tilt and distance, and where the door's top leaves the view.
+- ``tilt``: 0.9 m doors (open, ajar, closed; centred, offset, turned) and desks (with and
+  without a pedestal; centred, offset) approached at camera tilts 0, 5, 10, 15 and 20° down
+  (1 m high): detection rate against tilt and distance, and where the door's top leaves the
+  view.
 
 Conventions (shared with the detectors): a door's state is 'closed' below 5° of leaf angle,
 'open' from 80°, 'ajar' between; its clear width truth is the swung leaf's `passage_width_m`
