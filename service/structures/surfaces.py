@@ -173,7 +173,7 @@ def grazing_completion(
     assert floor_y is not None
     rows = np.arange(cloud.valid.shape[0])[:, None]
     on = surface.mask
-    has = on.any(axis=0)
+    has = np.asarray(on.any(axis=0), dtype=bool)
     if not has.any():
         return np.zeros((0, 2))
     top_row = np.where(has, np.argmax(on, axis=0), -1)
@@ -193,6 +193,6 @@ def grazing_completion(
         rng = np.linalg.norm(hit, axis=2)
         # The camera's elevation above the plane, seen from the hit point.
         elev = np.degrees(np.arctan2(floor_y - surface.height_m, rng))
-    take = (~cloud.valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
+    take: np.ndarray = (~cloud.valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
     take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (elev <= max_elevation_deg)
-    return hit[take]
+    return np.asarray(hit[take])
