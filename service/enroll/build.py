@@ -12,6 +12,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from wheelchair_perception.schemas.frames import RgbdFrame
 
+from ..structures.fusion import DEFAULT_KINDS
 from ..vision2d.bof import BagOfFeatures
 from ..vision2d.errors import DatasetError
 from ..vision2d.features import FeatureConfig
@@ -24,8 +25,6 @@ from .target import check_depth, find_target
 
 logger = logging.getLogger(__name__)
 
-#: Labels the geometric detectors (service/structures) find without an appearance model.
-GEOMETRIC_LABELS = ("door", "desk", "bed")
 #: Below this yaw spread the object is recognized only near the views seen, degrees.
 MIN_SPREAD_DEG = 30.0
 #: Below this many keypoints per view on average the object has too little texture.
@@ -97,6 +96,27 @@ class EnrollSummary:
         }
 
 
+def _geometry_note(label: str, weak: bool) -> list[str]:
+    """Whether the geometric detectors will find the object whatever its appearance."""
+    if label in DEFAULT_KINDS:
+        return [
+            f"'{label}' is also found by the geometric detectors (service/structures): a 2D "
+            f"detection and a geometric one at the same place are published as one"
+        ]
+    kind = next((k for k in sorted(set(DEFAULT_KINDS.values())) if k in label.lower()), None)
+    if kind is not None:
+        return [
+            f"if '{label}' is a {kind}, map it in the pipeline's structure_kinds "
+            f'({{"{label}": "{kind}"}}) so the {kind} detector\'s geometry is fused with it'
+        ]
+    if weak:
+        return [
+            f"'{label}' is not a structure the geometric detectors find (door/desk/bed): it is "
+            f"recognized by appearance only"
+        ]
+    return []
+
+
 def _warnings(label: str, res: FollowResult, per_view: float) -> list[str]:
     out = []
     yaws = [v.yaw_deg for v in res.views]
@@ -111,13 +131,7 @@ def _warnings(label: str, res: FollowResult, per_view: float) -> list[str]:
             f"little texture: {per_view:.0f} keypoints per view on average (fewer than "
             f"{MIN_FEATURES_PER_VIEW}); recognition from other angles will be weak"
         )
-    if label in GEOMETRIC_LABELS:
-        out.append(
-            f"'{label}' is also found by the geometric detectors (service/structures), "
-            f"which need no appearance model"
-        )
-    elif out:
-        out.append(f"'{label}' is not a class the geometric detectors cover (door/desk/bed)")
+    out += _geometry_note(label, bool(out))
     return out
 
 
@@ -179,7 +193,7 @@ def _summary(
         lost_at=res.lost_at,
         skipped=res.skipped,
         warnings=_warnings(label, res, per_view),
-        geometric=label in GEOMETRIC_LABELS,
+        geometric=label in DEFAULT_KINDS,
     )
 
 

@@ -90,7 +90,7 @@ def test_a_narrow_pass_warns(cabinet_pass: Pass) -> None:
     _, summary = enroll(cabinet_pass.frames[:2], "cabinet")
     assert summary.views >= 1
     assert any("span" in w for w in summary.warnings)
-    assert any("not a class the geometric detectors cover" in w for w in summary.warnings)
+    assert any("recognized by appearance only" in w for w in summary.warnings)
 
 
 def test_box_outside_the_image_is_refused(cabinet_pass: Pass) -> None:
@@ -112,3 +112,12 @@ def test_a_textureless_object_is_not_trackable(cabinet_pass: Pass) -> None:
     grey = f0.model_copy(update={"color": bytes([128]) * len(f0.color)})
     with pytest.raises(EnrollError, match="nothing trackable"):
         enroll([grey, grey], "cabinet")
+
+
+def test_geometry_notes() -> None:
+    from wheelchair_perception.service.enroll.build import _geometry_note
+
+    assert "also found by the geometric detectors" in _geometry_note("desk", False)[0]
+    assert 'structure_kinds ({"my_desk": "desk"})' in _geometry_note("my_desk", False)[0]
+    assert _geometry_note("cabinet", False) == []
+    assert "appearance only" in _geometry_note("cabinet", True)[0]
