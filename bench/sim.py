@@ -59,6 +59,17 @@ def run_trials(
     return list(tqdm(it, total=len(work), desc=desc, disable=not progress, file=sys.stderr))
 
 
+def _serve_mode(serve_args: list[str]) -> str:
+    """The service's pipeline mode with these extra arguments (its default: tracked)."""
+    mode = "tracked"
+    for i, a in enumerate(serve_args):
+        if a == "--pipeline-mode" and i + 1 < len(serve_args):
+            mode = serve_args[i + 1]
+        elif a.startswith("--pipeline-mode="):
+            mode = a.split("=", 1)[1]
+    return mode
+
+
 def _demo_model() -> Path:
     from .demo import demo_model
 
@@ -262,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": wall,
         "detections": args.detections,
         "variants": list(variants) if variants else None,
+        "pipeline_mode": _serve_mode(args.serve_arg) if service else None,
         "model": str(model) if model else None,
         "sim": asdict(sim),
         "config": base.model_dump(),

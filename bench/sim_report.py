@@ -121,9 +121,18 @@ def summarize(results: list[TrialResult]) -> dict[str, Any]:
             xs = [d[key] for d in det if d.get(key) is not None]
             return float(np.median(xs)) if xs else None
 
+        def merged(key: str) -> dict[str, int]:
+            m: dict[str, int] = {}
+            for d in det:
+                for k, v in d.get(key, {}).items():
+                    m[k] = m.get(k, 0) + int(v)
+            return m
+
         out["service"] = {
             "frames": frames,
             "sets": sets,
+            "sources": merged("sources"),
+            "door_states": merged("door_states"),
             "timeouts": sum(d["timeouts"] for d in det),
             "target_seen_rate": sum(d["with_target"] for d in det) / max(sets, 1),
             "target_usable_rate": sum(d["target_usable"] for d in det) / max(sets, 1),
@@ -356,9 +365,58 @@ SERVICE_BLOCK = "SIM-SERVICE"
 USABLE = {"door": "passable", "desk": "dockable", "bed": "accostable"}
 
 
+def _service_row(task: str, name: str, d: dict[str, Any]) -> str:
+    """One row of the service table (a task's service or ground-truth summary)."""
+    crit = "passed or refused" if task == "door" else "≤ 5 cm, ≤ 5°"
+    x = d.get("service")
+    seen = f"{_pct(x['target_seen_rate'])} of {x['sets']}" if x else "–"
+    usable = _pct(x["target_usable_rate"]) if x else "–"
+    missed = f"{x['timeouts']} of {x['frames']}" if x else "–"
+    times = f"{_fmt(x['render_ms_p50'], 1, 0)} / {_fmt(x['round_trip_ms_p50'], 1, 0)}" if x else "–"
+    by = d.get("by_variant") or {}
+    variants = ", ".join(f"{v} {b['success']}/{b['n']}" for v, b in by.items()) or "–"
+    if task == "bed":
+        iv = d.get("in_view") or {"n": 0, "success": 0}
+        variants += f"; bed in view: {iv['success']}/{iv['n']}"
+    succ = f"{round(d['success_rate'] * d['trials'])}/{d['trials']} {crit}"
+    return (
+        f"| {task} | {name} | {succ} | {variants} | {_outcomes(d)} | {seen} | {usable} | "
+        f"{missed} | {times} |"
+    )
+
+
+def _service_note(r: dict[str, Any]) -> str:
+    """What the service saw in one task's trials, from its report (no figure typed in)."""
+    task = r["task"]
+    res = r["results"].get("recognition", [])
+    refusals: dict[str, int] = {}
+    for t in res:
+        for m in t.get("refused", []):
+            key = m.split(":")[0]
+            refusals[key] = refusals.get(key, 0) + 1
+    engaged = sum(bool(t.get("behaviour_engaged")) for t in res)
+    sv = (r["summary"].get("recognition") or {}).get("service") or {}
+    sources = sv.get("sources") or {}
+    by_source = ", ".join(f"{k} {v}" for k, v in sorted(sources.items())) or "none"
+    line = (
+        f"- {task}: the service detected the {task} in {_pct(sv.get('target_seen_rate', 0.0))} "
+        f"of {sv.get('sets', 0)} frames (by source: {by_source}), {USABLE[task]} in "
+        f"{_pct(sv.get('target_usable_rate', 0.0))}; the behaviour engaged in {engaged} of "
+        f"{len(res)} trials"
+    )
+    if task == "door" and sv.get("door_states"):
+        line += "; door states reported: " + ", ".join(
+            f"{k} {v}" for k, v in sorted(sv["door_states"].items())
+        )
+    if refusals:
+        line += "; refusals: " + ", ".join(f"{k} ({n})" for k, n in refusals.items())
+    return line + "."
+
+
 def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
     """The service-mode block of the SIM section: each task with the real service beside
     ground-truth detections on the same starts."""
+    modes = sorted({str(r.get("pipeline_mode") or "tracked") for r in reports})
     lines = [
         "### With the real service (`--detections service`)",
         "",
@@ -366,75 +424,37 @@ def service_markdown(reports: list[dict[str, Any]], pngs: list[str]) -> str:
         + "`; `".join(r["command"] for r in reports)
         + "`. Every 5 Hz detection frame is rendered at the chair's pose by the synthetic driver "
         "(Kinect v1 noise, the sim's camera mount) and run through a real `perception serve` "
-        "(the full pipeline on every frame, model `"
+        f"(mode {', '.join(modes)}; tracked: two workers, one tracking every frame and doing "
+        "its per-frame 3D work, one recognizing the newest frame whenever it is free; model `"
         + str(Path(reports[0].get("model") or "?").name)
         + "`: the demo's) over Zenoh on loopback, in lockstep: the sim waits for each frame's "
         "DetectionSet (a set not back within the frame timeout counts as missed), and the "
         "frames carry a virtual clock that advances with simulated time, so the service's "
-        "tracker sees the simulated 0.2 s between frames and the figures do not depend on "
-        "machine speed. The rendered scene is the one the sim world "
-        "is built from; the door is rendered without its leaf, as the open doorway the world "
-        "models. Obstacles still come from the sim's 10 Hz scan. *gt* = the same starts with "
-        "ground-truth detections.",
+        "tracker sees the simulated 0.2 s between frames. In tracked mode a recognition "
+        "started on one frame reaches the tracker a frame or more later, as on the chair; "
+        "which frames get recognized depends on the machine's speed. The rendered scene is the "
+        "one the sim world is built from (an open door without its leaf, an ajar or closed "
+        "one with it). Obstacles still come from the sim's 10 Hz scan. *gt* = the same starts "
+        "with ground-truth detections. A door the chair must not take (closed, or a passage "
+        "under the 1.00 m it needs) succeeds when it is refused with the reason in "
+        "ControllerStatus and the chair's front stays out of the frame while the user pushes "
+        "(outcome *refused*).",
         "",
-        "| task | detections | trials | success | outcomes | frames with the target "
-        "detected | … passable / dockable | missed (timeout) | render / service round trip "
-        "p50 (ms) |",
+        "| task | detections | success | by variant | outcomes | frames with the target "
+        "detected | … passable / dockable / accostable | missed (timeout) | render / "
+        "service round trip p50 (ms) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in reports:
-        task = r["task"]
-        sv = r["summary"].get("recognition", {})
-        gt = r.get("gt_same_starts") or {}
-        crit = "passed" if task == "door" else "≤ 5 cm, ≤ 5°"
-        for name, d in (("service", sv), ("gt", gt)):
-            if not d:
-                continue
-            x = d.get("service")
-            seen = f"{_pct(x['target_seen_rate'])} of {x['sets']}" if x else "–"
-            usable = _pct(x["target_usable_rate"]) if x else "–"
-            missed = f"{x['timeouts']} of {x['frames']}" if x else "–"
-            times = (
-                f"{_fmt(x['render_ms_p50'], 1, 0)} / {_fmt(x['round_trip_ms_p50'], 1, 0)}"
-                if x
-                else "–"
-            )
-            lines.append(
-                f"| {task} | {name} | {d['trials']} | {_pct(d['success_rate'])} {crit} | "
-                f"{_outcomes(d)} | {seen} | {usable} | {missed} | {times} |"
-            )
-    lines += ["", "Reading the figures:", ""]
-    for r in reports:
-        task = r["task"]
-        res = r["results"].get("recognition", [])
-        refusals: dict[str, int] = {}
-        for t in res:
-            for m in t.get("refused", []):
-                key = m.split(":")[0]
-                refusals[key] = refusals.get(key, 0) + 1
-        engaged = sum(bool(t.get("behaviour_engaged")) for t in res)
-        sv = (r["summary"].get("recognition") or {}).get("service") or {}
-        seen = sv.get("target_seen_rate", 0.0)
-        ref = "; refusals: " + ", ".join(f"{k} ({n})" for k, n in refusals.items())
-        lines.append(
-            f"- {task}: the service detected the {task} in {_pct(seen)} of "
-            f"{sv.get('sets', 0)} frames, {USABLE[task]} in "
-            f"{_pct(sv.get('target_usable_rate', 0.0))}; the behaviour "
-            f"engaged in {engaged} of {len(res)} trials"
-            + (ref if refusals else "")
-            + "; the rest is shared control alone."
-        )
-    lines += [
-        "- Why: the demo model is trained on views of each object as built by default "
-        "(drivers.synthetic.views renders `make_object(label)`): a door with its leaf closed, a "
-        "desk with its pedestal. The sim's doorway is open (no leaf) and its desk has no "
-        "pedestal (its 1.09 m knee space is what a 0.90 m chair needs): the 2D stage rarely "
-        "recognizes either, and in these runs the 3D stage mostly measured the pedestal-free "
-        "desk's knee height at about 0.30 m (refused as too low). The plumbing is exercised "
-        "end to end (no frame lost, no timeout); the gap is the model's training views, not "
-        "the controller.",
-        "",
-    ]
+        for name, d in (
+            ("service", r["summary"].get("recognition", {})),
+            ("gt", r.get("gt_same_starts") or {}),
+        ):
+            if d:
+                lines.append(_service_row(r["task"], name, d))
+    lines += ["", "What the service saw:", ""]
+    lines += [_service_note(r) for r in reports]
+    lines.append("")
     return _markdown(lines, pngs)
 
 

@@ -168,3 +168,42 @@ def test_bed_success_is_also_counted_over_the_starts_that_saw_it() -> None:
     s = summarize([res(True, True), res(False, True), res(False, False)])
     assert s["in_view"] == {"n": 2, "success": 1}
     assert s["success_rate"] == pytest.approx(1 / 3)
+
+
+def test_service_block_reports_variants_sources_and_door_states() -> None:
+    from dataclasses import asdict
+
+    from wheelchair_perception.bench.sim_report import service_markdown
+    from wheelchair_perception.bench.sim_trial import TrialResult
+
+    z = (0.0, 0.0, 0.0)
+
+    def res(i: int, variant: str, outcome: str, success: bool) -> TrialResult:
+        stats = {
+            "frames": 10, "sets": 10, "timeouts": 0, "with_target": 4, "target_usable": 2,
+            "sources": {"geometry": 3, "both": 1}, "door_states": {"open": 3, "closed": 1},
+            "render_ms_p50": 50.0, "round_trip_ms_p50": 80.0, "round_trip_ms_p95": 90.0,
+        }  # fmt: skip
+        return TrialResult(
+            "door", i, True, outcome, success, {"opening_width_m": 1.2, "variant": variant},
+            z, 1.0, 0.1, 0.1, None, None, None, None, None, None, True, [],
+            ["door closed: open it first"] if outcome == "refused" else [], z, z, 1.0,
+            detection_stats=stats, target_in_view=True,
+        )  # fmt: skip
+
+    results = [res(0, "open", "passed", True), res(1, "closed", "refused", True)]
+    report = {
+        "command": "perception sim door --detections service --variants open,closed",
+        "task": "door",
+        "model": "/m/synthetic-x",
+        "pipeline_mode": "tracked",
+        "summary": {"recognition": summarize(results)},
+        "gt_same_starts": summarize(results),
+        "results": {"recognition": [asdict(r) for r in results]},
+    }
+    text = service_markdown([report], [])
+    assert "mode tracked" in text
+    assert "| door | service | 2/2 passed or refused | open 1/1, closed 1/1 |" in text
+    assert "by source: both 2, geometry 6" in text
+    assert "door states reported: closed 2, open 6" in text
+    assert "refusals: door closed (1)" in text
