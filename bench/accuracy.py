@@ -156,3 +156,75 @@ def compare(slow: Mapping[str, Any], fast: Mapping[str, Any]) -> dict[str, Any]:
     if "yaw_deg" in slow and "yaw_deg" in fast:
         out["yaw_deg"] = fast["yaw_deg"]["mean"] - slow["yaw_deg"]["mean"]
     return out
+
+
+def first_detection_delays(
+    sets: Iterable[DetectionSet],
+    truth: list[list[dict[str, Any]]],
+    rate_hz: float,
+    *,
+    max_wait_s: float = 5.0,
+) -> dict[str, Any]:
+    """Time to first detection: for every object entering the view (in view in frame s, not in
+    frame s - 1), the delay from frame s's capture to the publication of the first DetectionSet
+    (of frame s or later) that holds a detection of its label.
+
+    Args:
+        sets: the DetectionSets received, any order (``published_ns`` set by the service).
+        truth: the recording's ground truth per frame (frame ``seq`` ↦ truth[seq % len]).
+        rate_hz: the input rate (to date frames whose set was not received).
+        max_wait_s: an entry not detected within this is counted as missed.
+
+    Returns:
+        {"entries", "detected", "missed", "p50_ms", "p95_ms", "max_ms", "delays_ms"}.
+    """
+    by_seq = {ds.seq: ds for ds in sets}
+    if not by_seq or rate_hz <= 0:
+        return {"entries": 0, "detected": 0, "missed": 0, "p50_ms": None, "p95_ms": None}
+    seqs = sorted(by_seq)
+    known = np.asarray(seqs)
+    stamps = np.asarray([by_seq[s].stamp_ns for s in seqs], np.float64)
+    period_ns = 1e9 / rate_hz
+
+    def stamp_of(seq: int) -> float:  # the nearest received frame's stamp, moved by the period
+        i = int(np.argmin(np.abs(known - seq)))
+        return float(stamps[i] + (seq - known[i]) * period_ns)
+
+    def seen(seq: int) -> dict[str, set[int]]:
+        out: dict[str, set[int]] = {}
+        for i, o in enumerate(truth[seq % len(truth)]):
+            if in_view(o):
+                out.setdefault(str(o["label"]), set()).add(int(o.get("instance_id", i)))
+        return out
+
+    delays: list[float] = []
+    missed = 0
+    for s in range(seqs[0] + 1, seqs[-1] + 1):
+        before, now = seen(s - 1), seen(s)
+        for label, ids in now.items():
+            for _ in ids - before.get(label, set()):
+                t0 = stamp_of(s)
+                first = next(
+                    (
+                        by_seq[k]
+                        for k in seqs
+                        if k >= s
+                        and by_seq[k].published_ns
+                        and any(d.label == label for d in by_seq[k].detections)
+                    ),
+                    None,
+                )
+                if first is None or (first.published_ns - t0) / 1e9 > max_wait_s:
+                    missed += 1
+                else:
+                    delays.append((first.published_ns - t0) / 1e6)
+    arr = np.asarray(delays or [np.nan])
+    return {
+        "entries": len(delays) + missed,
+        "detected": len(delays),
+        "missed": missed,
+        "p50_ms": float(np.nanpercentile(arr, 50)) if delays else None,
+        "p95_ms": float(np.nanpercentile(arr, 95)) if delays else None,
+        "max_ms": float(np.nanmax(arr)) if delays else None,
+        "delays_ms": [round(x, 1) for x in delays],
+    }

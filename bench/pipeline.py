@@ -445,6 +445,16 @@ def accuracy(
     return {"frames": len(chosen), "slow": s, "fast": f, "fast_minus_slow": diff}
 
 
+def _first_detection(recording: Path, sets: list[DetectionSet]) -> dict[str, Any] | None:
+    """Time to first detection of the objects entering the view in a 30 Hz window."""
+    from .accuracy import first_detection_delays, load_truth
+
+    if not (recording / "groundtruth.json").exists():
+        return None
+    truth, _ = load_truth(recording)
+    return first_detection_delays(sets, truth, 30.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the pipeline benchmark; writes DIR/pipeline.json and the PNG plots."""
     from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
@@ -499,6 +509,7 @@ def main(argv: list[str] | None = None) -> int:
             models[str(n)], recording, duration, 30.0, args.workers, args.pipeline_mode
         )
         windows[str(n)] = run.pop("_sets")
+        run["first_detection"] = _first_detection(recording, windows[str(n)])
         results["e2e_30hz"][str(n)] = run
     print(f"end to end, as fast as possible, {target} classes …", flush=True)
     fast = end_to_end(models[target], recording, duration, None, args.workers, args.pipeline_mode)

@@ -122,6 +122,16 @@ def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
         ),
         ("no memory growth over the run (PSS last − first)", growth, "MB", lambda v: v <= 20),
     ]
+    fd = run.get("first_detection") or {}
+    if fd.get("detected"):
+        rows.append(
+            (
+                "time to first detection p95 ≤ 200 ms at 30 Hz",
+                fd["p95_ms"],
+                "ms",
+                lambda v: v <= 200,
+            )
+        )
     if d:
         rows += [
             (
@@ -210,6 +220,19 @@ def report(r: dict[str, Any]) -> str:
             f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) | "
             f"{x['pss_mb_first']:.0f} → {x['pss_mb_last']:.0f} ({x['pss_mb_peak']:.0f}) |"
         )
+    for n, x in r["e2e_30hz"].items():
+        fd = x.get("first_detection")
+        if fd and fd.get("entries"):
+            shown = (
+                f"p50 {fd['p50_ms']:.0f} ms, p95 {fd['p95_ms']:.0f} ms, max {fd['max_ms']:.0f} ms"
+                if fd["detected"]
+                else "none detected"
+            )
+            lines.append(
+                f"\ntime to first detection, 30 Hz, {n} classes: {fd['entries']} objects "
+                f"entering the view, {fd['detected']} detected within 5 s ({shown}), "
+                f"{fd['missed']} missed"
+            )
     lines.append(
         f"\ncapacity vs the sequential thesis baseline "
         f"({r['thesis_baseline']['fps_one_core']:.2f} fps): "

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import pytest
-from wheelchair_perception.bench.accuracy import compare, in_view, score_stream
+from wheelchair_perception.bench.accuracy import (
+    compare,
+    first_detection_delays,
+    in_view,
+    score_stream,
+)
 from wheelchair_perception.schemas.detections import Detection, DetectionSet
 
 SIZE = (640, 480)
@@ -105,3 +110,41 @@ def test_paired_comparison_uses_the_objects_both_modes_matched() -> None:
     assert d["paired"] == 1
     assert d["paired_center_mm"] == pytest.approx(10.0)
     assert d["center_mm"] == pytest.approx((0.02 + 0.5) / 2 * 1e3 - 10.0)
+
+
+def test_time_to_first_detection_of_objects_entering_the_view() -> None:
+    period = 33_333_333
+    desk = _gt("desk", (100, 100, 200, 200))
+    gone = _gt("desk", (100, 100, 200, 200), visible_fraction=0.1)
+    door = _gt("door", (300, 100, 400, 300))
+    # Frames 0-2: nothing in view; the desk enters at 3, the door at 5 (never detected).
+    truth = [[gone], [gone], [gone], [desk], [desk], [desk, door], [desk, door], [desk, door]]
+    sets = []
+    for s in range(8):
+        dets = [_det("desk", (150, 150))] if s >= 5 else []  # the desk first found in frame 5
+        stamp = 1_000_000_000 + s * period
+        sets.append(DetectionSet(seq=s, stamp_ns=stamp, published_ns=stamp + 40_000_000,
+                                 detections=dets))  # fmt: skip
+    got = first_detection_delays(sets, truth, 30.0, max_wait_s=0.5)
+    assert got["entries"] == 2 and got["detected"] == 1 and got["missed"] == 1
+    # Entered at frame 3, first held by frame 5's set, published 40 ms after its capture.
+    assert got["p50_ms"] == pytest.approx(2 * period / 1e6 + 40.0, abs=0.01)
+
+
+def test_time_to_first_detection_dates_frames_whose_set_was_lost() -> None:
+    period = 33_333_333
+    truth = [[_gt("desk", (0, 0, 10, 10), visible_fraction=0.0)], [_gt("desk", (0, 0, 10, 10))]]
+    truth += [[_gt("desk", (0, 0, 10, 10))]] * 3
+    sets = [
+        DetectionSet(seq=0, stamp_ns=0, published_ns=10),
+        # frame 1 (the entry) never arrived; frame 2's set holds the desk
+        DetectionSet(
+            seq=2,
+            stamp_ns=2 * period,
+            published_ns=2 * period + 50_000_000,
+            detections=[_det("desk", (5, 5))],
+        ),
+    ]
+    got = first_detection_delays(sets, truth, 30.0)
+    assert got["detected"] == 1
+    assert got["p50_ms"] == pytest.approx(period / 1e6 + 50.0, abs=0.01)
