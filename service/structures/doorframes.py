@@ -29,7 +29,8 @@ def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int
     idx = np.digitize(t, edges) - 1
     ok = (idx >= 0) & (idx < edges.size - 1)
     idx, dd = idx[ok], d[ok]
-    order = np.lexsort((dd, idx))
+    # One sort by bin, then by value inside the bin: |d| < 1 m, so bin + (d + 1) / 4 orders both.
+    order = np.argsort(idx + (np.clip(dd, -1.0, 1.0) + 1.0) * 0.25)
     idx, dd = idx[order], dd[order]
     n_bins = edges.size - 1
     counts = np.bincount(idx, minlength=n_bins)
