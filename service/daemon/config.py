@@ -28,6 +28,11 @@ class ServeConfig(BaseModel):
 
     robot: str = Field(default=keys.DEFAULT_ROBOT, description="Robot id in the key space.")
     model: Path | None = Field(default=None, description="2D model directory.")
+    watch_model: bool = Field(
+        default=True,
+        description="Load a new model found in the model directory (its manifest changed) "
+        "in fresh workers and switch to them when they are ready (service/daemon/swap.py).",
+    )
     workers: int = Field(default=2, ge=1, le=32, description="Worker processes.")
     threads_per_worker: int = Field(
         default=2, ge=1, le=8, description="Threads inside a worker (2D ∥ 3D, objects ∥)."

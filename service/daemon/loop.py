@@ -33,6 +33,7 @@ from ..tracking import Tracker
 from .cluster import Cluster, peek_frame
 from .config import ServeConfig
 from .handles import Role, WorkerHandle
+from .swap import ModelSwap
 from .workers import (
     JOB_FULL,
     JOB_RECOGNIZE,
@@ -114,6 +115,7 @@ class PerceptionService:
         self._t_start = time.monotonic()
         self._cpu_t = (time.process_time(), time.monotonic())
         self.fatal: str | None = None
+        self.swap = ModelSwap(self, config.model) if config.watch_model else None
 
     # -- workers -----------------------------------------------------------------------------
 
@@ -172,11 +174,12 @@ class PerceptionService:
             self._worker_lost(w, "exited")
             return
         tag, body = msg[:1], msg[1:]
+        if self.swap is not None and self.swap.owns(w):  # a new model's worker: ready or not
+            self.swap.on_candidate(w, tag == TAG_READY, body.decode(errors="replace"))
+            return
         if tag == TAG_READY:
             w.ready = True
-            w.token = self.session.liveliness().declare_token(
-                keys.alive(self.robot, keys.serve_worker_component(w.index, self.member_id))
-            )
+            self._declare_worker(w)
             log.info("event=worker_ready index=%d pid=%s", w.index, body.decode())
             self._idle.set()
             if all(x.ready for x in self.workers):
@@ -184,7 +187,17 @@ class PerceptionService:
             return
         if tag == TAG_RECOGNIZED:
             self._on_recognized(w, msg)
-            return
+        else:
+            self._on_result(w, tag, body)
+        if self.swap is not None:
+            self.swap.after_message(w)  # a replaced worker stops once it holds nothing
+
+    def _declare_worker(self, w: WorkerHandle) -> None:
+        w.token = self.session.liveliness().declare_token(
+            keys.alive(self.robot, keys.serve_worker_component(w.index, self.member_id))
+        )
+
+    def _on_result(self, w: WorkerHandle, tag: bytes, body: bytes) -> None:
         ticket = w.take()
         self._idle.set()
         if tag == TAG_RESULT:
@@ -208,6 +221,8 @@ class PerceptionService:
             self._complete(ticket, None)
 
     def _worker_lost(self, w: WorkerHandle, why: str) -> None:
+        if self.swap is not None and self.swap.lost(w, why):
+            return
         if w not in self.workers:
             return
         self._loop.remove_reader(w.conn.fileno())
@@ -429,6 +444,8 @@ class PerceptionService:
                         )
                         w.killed = True  # once: a starved process takes a while to die
                         w.proc.kill()
+                if self.swap is not None:
+                    self.swap.poll()  # a new model in the folder: fresh workers load it
                 ahead_ns = int(self.config.future_tolerance_s * 1e9)
                 if self.tracker.expire(time.time_ns(), ahead_ns):
                     self._latest = self.tracker.latest_by_label()
@@ -561,6 +578,8 @@ class PerceptionService:
         self._idle.set()
 
     async def _shutdown_workers(self) -> None:
+        if self.swap is not None:
+            self.swap.close()  # a new model's workers, and replaced ones finishing
         for w in self.workers:
             self._loop.remove_reader(w.conn.fileno())
             with contextlib.suppress(OSError):

@@ -59,9 +59,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--augment", action="store_true", help="add 15° synthetic views of each crop")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="--live: robot id")
-    p.add_argument(
-        "--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
-    )
+    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     try:
         from wheelchair_perception.plumbing.bus import add_zenoh_args
 
