@@ -152,6 +152,66 @@ def parse_corners(spec: str) -> dict[str, Any]:
     }
 
 
+def _seed_list(value: Any, where: str) -> list[list[float]]:
+    """One entry of a seeds file: a list of [u, v] pixel pairs."""
+    if not isinstance(value, list) or not all(
+        isinstance(p, list)
+        and len(p) == 2
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
+        for p in value
+    ):
+        raise CliError(f"{where}: expected a list of [u, v] pixel pairs")
+    return [[float(x) for x in p] for p in value]
+
+
+def load_seeds(path: Path, dets2d: list[dict[str, Any]]) -> None:
+    """Add a seeds file's pixels to the --corners results, in place (``seeds_px``).
+
+    The file is a JSON list with one list of [u, v] pixels per --corners entry, in order, or
+    an object label → list of [u, v] (a label of no --corners entry is an error; an entry
+    whose label is absent gets no seeds, and its quadrilateral decides alone).
+    """
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise CliError(f"--seeds {path}: no such file") from exc
+    except (OSError, ValueError) as exc:
+        raise CliError(f"--seeds {path}: not readable JSON ({exc})") from exc
+    if isinstance(data, list):
+        if len(data) != len(dets2d):
+            raise CliError(
+                f"--seeds {path}: {len(data)} seed lists for {len(dets2d)} --corners entries"
+            )
+        for i, (d, v) in enumerate(zip(dets2d, data, strict=True)):
+            d["seeds_px"] = _seed_list(v, f"--seeds {path}: entry {i}")
+    elif isinstance(data, dict):
+        labels = {d["label"] for d in dets2d}
+        unknown = sorted(set(data) - labels)
+        if unknown:
+            raise CliError(f"--seeds {path}: labels {unknown} name no --corners entry")
+        for d in dets2d:
+            if d["label"] in data:
+                d["seeds_px"] = _seed_list(data[d["label"]], f"--seeds {path}: {d['label']!r}")
+    else:
+        raise CliError(f"--seeds {path}: expected a JSON list or object")
+
+
+def auto_seeds(color: np.ndarray, dets2d: list[dict[str, Any]]) -> None:
+    """Seeds for the --corners results, in place: the 2D module's feature keypoints inside
+    each quadrilateral (what its homography's inliers would be; over a quadrilateral with a
+    margin, the margin's keypoints too)."""
+    import cv2
+
+    from .vision2d.features import extract_features
+
+    xy = extract_features(color).xy.astype(np.float32)
+    for d in dets2d:
+        quad = np.asarray(d["corners_px"], np.float32).reshape(-1, 1, 2)
+        inside = [cv2.pointPolygonTest(quad, (float(u), float(v)), False) >= 0 for u, v in xy]
+        d["seeds_px"] = xy[np.asarray(inside, bool)].astype(np.float64).reshape(-1, 2).tolist()
+        log.info("event=auto_seeds label=%s seeds=%d", d["label"], len(d["seeds_px"]))
+
+
 def detect_2d(model_dir: Path, color: np.ndarray) -> list[Any]:
     """Run the 2D stage of `service.vision2d` (imported lazily)."""
     try:
@@ -280,6 +340,22 @@ def _table(dets: list[Detection]) -> str:
     return "\n".join(lines)
 
 
+def _inputs_2d(args: argparse.Namespace, color: np.ndarray) -> list[Any]:
+    """The 2D results: --corners (with --seeds), else the --model's detections."""
+    dets2d: list[Any] = [parse_corners(s) for s in args.corners]
+    if args.seeds is not None and not dets2d:
+        raise CliError("--seeds: give the quadrilaterals with --corners")
+    if args.seeds == "auto":
+        auto_seeds(color, dets2d)
+    elif args.seeds is not None:
+        load_seeds(Path(args.seeds), dets2d)
+    if not dets2d and args.model is not None:
+        dets2d = detect_2d(args.model, color)
+    elif not dets2d and not args.structures:
+        raise CliError("give --model MODEL, --corners, or leave --structures on")
+    return dets2d
+
+
 def locate_main(argv: list[str] | None = None) -> int:
     """``perception locate``: returns 0, or 2 on bad input (the message names the file)."""
     ap = argparse.ArgumentParser(prog="perception locate", description=__doc__)
@@ -299,6 +375,13 @@ def locate_main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="LABEL:u1,v1,...,v4",
         help="a 2D result by hand (TL, TR, BR, BL pixels); repeatable",
+    )
+    ap.add_argument(
+        "--seeds",
+        metavar="FILE|auto",
+        help="seeds (pixels on the object) for the --corners quads: a JSON list with one list "
+        "of [u, v] per --corners entry, or an object label → [[u, v], ...]; 'auto': the 2D "
+        "module's feature keypoints inside each quad (without seeds the quad decides alone)",
     )
     ap.add_argument(
         "--method",
@@ -324,11 +407,7 @@ def locate_main(argv: list[str] | None = None) -> int:
         intr = load_intrinsics(args.intrinsics)
         mount = load_mount(args.mount) if args.mount else None
         color, depth = load_images(args.color, args.depth, intr)
-        dets2d: list[Any] = [parse_corners(s) for s in args.corners]
-        if not dets2d and args.model is not None:
-            dets2d = detect_2d(args.model, color)
-        elif not dets2d and not args.structures:
-            raise CliError("give --model MODEL, --corners, or leave --structures on")
+        dets2d = _inputs_2d(args, color)
     except CliError as exc:
         print(f"perception locate: error: {exc}", file=sys.stderr)
         return 2

@@ -13,11 +13,20 @@ mapped by the RANSAC homography anchor points → current points, so errors do n
 frame to frame. A track is re-anchored when it has lost half of its points, and dropped when
 too few points survive, when its quadrilateral stops being plausible, or when recognition misses
 it ``miss_limit`` times in a row while it was in view.
+
+The points are of two kinds. Generic corners (``goodFeaturesToTrack`` over the whole
+quadrilateral) keep the track alive, but a quadrilateral grown by a training photo's margin
+puts many of them on the background. The recognition's homography inliers (``seeds_px``, else
+``inlier_xy``) are pixels known to lie on the object: they join the track's points, marked
+(``Track2D.is_seed``), are carried by the same flow and checks, survive re-anchoring (only the
+generic corners are re-seeded), and are what :func:`as_dicts` gives the 3D stage as
+``seeds_px``. They thin out as points are lost, until the next recognition brings new ones.
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +38,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .geometry import interior_angles_deg, is_convex_quad
 
+log = logging.getLogger(__name__)
+
 
 class QuadTrackerConfig(BaseModel):
     """Tuning of the optical-flow tracker."""
@@ -36,7 +47,15 @@ class QuadTrackerConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     scale: float = Field(default=0.5, gt=0.1, le=1.0, description="Working image scale.")
-    max_points: int = Field(default=80, ge=8, le=1000, description="Points seeded per object.")
+    max_points: int = Field(
+        default=80, ge=8, le=1000, description="Generic corner points seeded per object."
+    )
+    max_seeds: int = Field(
+        default=200,
+        ge=0,
+        le=2000,
+        description="Recognition inliers carried per object (evenly taken when more); 0: none.",
+    )
     min_points: int = Field(
         default=10, ge=4, le=500, description="Fewer tracked points than this: the track is lost."
     )
@@ -84,6 +103,11 @@ class Track2D:
         recognized_seq: frame whose recognition confirmed it last.
         seq: frame of the current corners.
         misses: recognitions in a row that did not find it.
+        pts: (N, 2) tracked points in the current frame, working pixels (generic corners and
+            the recognition's inliers).
+        is_seed: (N,) bool, which of `pts` are the recognition's inliers (on the object).
+        has_seeds: the recognition that started it gave inliers (without them, the 3D stage
+            gets no seeds).
     """
 
     key: int
@@ -97,7 +121,22 @@ class Track2D:
     anchor_corners: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((4, 2)))
     anchor_pts: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     pts: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    is_seed: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, bool))
+    has_seeds: bool = False
     seeded: int = 0
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the points `mask` selects (anchor, current and their marks together)."""
+        self.anchor_pts, self.pts, self.is_seed = (
+            self.anchor_pts[mask],
+            self.pts[mask],
+            self.is_seed[mask],
+        )
+
+    @property
+    def seeds(self) -> np.ndarray:
+        """(M, 2) the recognition's inliers still tracked, working pixels."""
+        return self.pts[self.is_seed]
 
 
 def _quad_bbox(c: np.ndarray) -> tuple[float, float, float, float]:
@@ -160,6 +199,7 @@ class QuadTracker:
             "lost_missed": 0,
             "late_dropped": 0,
             "lost_resized": 0,
+            "bad_seeds": 0,
         }
 
     # -- images ------------------------------------------------------------------------------
@@ -211,17 +251,49 @@ class QuadTracker:
         )
         return np.zeros((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
 
-    def _anchor(self, t: Track2D, gray: np.ndarray, corners_full: np.ndarray) -> bool:
-        pts = self._seed(gray, corners_full)
+    def _anchor(
+        self,
+        t: Track2D,
+        gray: np.ndarray,
+        corners_full: np.ndarray,
+        seeds: np.ndarray | None = None,
+    ) -> bool:
+        """Anchor the track in this frame: fresh generic corners, and the inliers `seeds`
+        (working px; default: the track's surviving ones, carried over)."""
+        generic = self._seed(gray, corners_full).astype(np.float32)
+        kept = (t.seeds if seeds is None else seeds).astype(np.float32).reshape(-1, 2)
+        pts = np.concatenate([kept, generic])
         if len(pts) < self.config.min_points:
             return False
         t.anchor_corners = corners_full.astype(np.float64).copy()
         t.corners_px = t.anchor_corners.copy()
         t.anchor_pts = pts.copy()
         t.pts = pts.copy()
+        t.is_seed = np.arange(len(pts)) < len(kept)
         t.seeded = len(pts)
         t.inliers = len(pts)
         return True
+
+    def _seeds_of(self, d: Any, shape: tuple[int, ...]) -> np.ndarray | None:
+        """A recognition's inliers in working pixels (at most `max_seeds`, those inside the
+        image), or None when it gave none; malformed ones are counted and ignored."""
+        raw = _get(d, "seeds_px")
+        if raw is None:
+            raw = _get(d, "inlier_xy")
+        if raw is None or self.config.max_seeds == 0:
+            return None
+        try:
+            s = np.asarray(raw, np.float64).reshape(-1, 2)
+        except (TypeError, ValueError) as exc:
+            self.stats["bad_seeds"] += 1
+            log.warning("event=bad_seeds label=%s error=%r", _get(d, "label"), str(exc))
+            return None
+        s = s[np.all(np.isfinite(s), axis=1)] * self.config.scale
+        h, w = shape[:2]
+        s = s[(s[:, 0] >= 0) & (s[:, 0] <= w - 1) & (s[:, 1] >= 0) & (s[:, 1] <= h - 1)]
+        if len(s) > self.config.max_seeds:
+            s = s[np.linspace(0, len(s) - 1, self.config.max_seeds).astype(np.int64)]
+        return s
 
     def _fit(self, t: Track2D, frame_shape: tuple[int, int]) -> bool:
         """Corners from the anchor → current homography; False when implausible."""
@@ -236,7 +308,7 @@ class QuadTracker:
             self.stats["lost_points"] += 1
             return False
         keep = inl.ravel().astype(bool)
-        t.anchor_pts, t.pts = t.anchor_pts[keep], t.pts[keep]
+        t.keep(keep)
         # H maps working pixels; corners are full-size: S⁻¹ H S.
         s = c.scale
         S = np.diag([s, s, 1.0])
@@ -278,7 +350,8 @@ class QuadTracker:
             if prev is None:
                 continue
             p1, good = self._flow(prev, gray, t.pts)
-            t.anchor_pts, t.pts = t.anchor_pts[good], p1[good]
+            t.pts = p1
+            t.keep(good)
             t.seq = seq
             if not self._fit(t, gray.shape):
                 continue
@@ -294,10 +367,12 @@ class QuadTracker:
     def recognized(self, seq: int, detections: Iterable[Any]) -> None:
         """Merge a recognition result of frame ``seq`` (≤ the last stepped frame).
 
-        Each detection (anything with ``label``, ``score``, ``corners_px``) is carried from
-        frame ``seq`` to the current frame through the kept images; one that overlaps a live
-        track of its label re-anchors that track, the others start new tracks. Live tracks in
-        view at ``seq`` that the recognition did not find count a miss.
+        Each detection (anything with ``label``, ``score``, ``corners_px``, and optionally its
+        homography inliers ``seeds_px`` or ``inlier_xy``, full-size pixels of frame ``seq``) is
+        carried from frame ``seq`` to the current frame through the kept images; one that
+        overlaps a live track of its label re-anchors that track (its inliers replace the old
+        ones), the others start new tracks. Live tracks in view at ``seq`` that the recognition
+        did not find count a miss.
         """
         if self.seq is None or seq not in self._grays:
             self.stats["late_dropped"] += 1
@@ -316,11 +391,14 @@ class QuadTracker:
                 recognized_seq=seq,
                 seq=seq,
             )
-            if not self._anchor(t, self._grays[seq], corners):
+            seeds = self._seeds_of(d, self._grays[seq].shape)
+            t.has_seeds = seeds is not None
+            if not self._anchor(t, self._grays[seq], corners, seeds):
                 continue
             for a, b in itertools.pairwise(frames):
                 p1, good = self._flow(self._grays[a], self._grays[b], t.pts)
-                t.anchor_pts, t.pts = t.anchor_pts[good], p1[good]
+                t.pts = p1
+                t.keep(good)
                 if len(t.pts) < self.config.min_points:
                     break
             t.seq = self.seq
@@ -364,8 +442,18 @@ def _get(d: Any, name: str, default: Any = None) -> Any:
 
 
 def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, Any]]:
-    """Tracks as the 2D results the 3D stage takes (label, score, corners_px, inliers, and
-    seeds_px: the tracked points; `scale` is the tracker's working scale)."""
+    """Tracks as the 2D results the 3D stage takes.
+
+    Each has label, score, corners_px, inliers, recognized_seq, and seeds_px: the
+    recognition's inliers still tracked, full-size pixels (fewer as points are lost; the 3D
+    stage says ``too_few_seeds`` below its ``min_seeds``), or None when the recognition gave
+    none (the quadrilateral-based selection then decides alone, as for a quad by hand). The
+    generic corners are never seeds: over a grown quadrilateral many lie on the background.
+
+    Args:
+        tracks: the live tracks.
+        scale: the tracker's working scale.
+    """
     return [
         {
             "label": t.label,
@@ -373,8 +461,7 @@ def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, An
             "corners_px": t.corners_px,
             "inliers": t.inliers,
             "recognized_seq": t.recognized_seq,
-            # The tracked points (full-size pixels): the 3D stage's seeds in tracked mode.
-            "seeds_px": np.round(t.pts / scale, 1).tolist(),
+            "seeds_px": np.round(t.seeds / scale, 1).tolist() if t.has_seeds else None,
         }
         for t in tracks
     ]

@@ -1,7 +1,8 @@
-"""2D evidence reaches the 3D selection: inliers when recognized, tracked points when tracked."""
+"""2D evidence reaches the 3D selection: the inliers, when recognized and when tracked."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -57,19 +58,58 @@ def test_recognition_gives_the_homography_inliers(room_model: Path, seen) -> Non
         np.testing.assert_allclose(s, d2.inlier_xy)
 
 
-def test_tracking_gives_the_tracked_points_in_full_size_pixels(room_model: Path, seen) -> None:
+def test_tracking_gives_the_recognition_inliers_carried_in_full_size_pixels(
+    room_model: Path, seen
+) -> None:
     pipe = Pipeline.from_model(room_model)
     tracked = TrackedPipeline(pipe)
     frames = _frames(3)
     tracked.track(frames[0])
-    tracked.recognized(frames[0].seq, pipe.detect_2d(frames[0], {}))
+    dets = pipe.detect_2d(frames[0], {})
+    tracked.recognized(frames[0].seq, dets)
     for f in frames[1:]:
         out = tracked.process(f)
-    assert out.detections and seen
-    s = seen[-1]
-    assert s is not None and s.shape[0] >= tracked.tracker.config.min_points
-    # Full-size pixels on the object: inside its (tracked) quadrilateral.
-    assert _inside(s, out.detections[-1].corners_px) > 0.95
+    tracks, scale = tracked.tracker.tracks, tracked.tracker.config.scale
+    assert out.detections and tracks and len(seen) >= len(tracks)
+    inliers = {d.label: d.inliers for d in dets}
+    for t, s in zip(tracks, seen[-len(tracks) :], strict=True):
+        assert s is not None and 0 < s.shape[0] <= inliers[t.label]
+        # The recognition's inliers the tracker carried (full-size pixels), not its generic
+        # corners: the seeds are exactly the tracked points marked as inliers.
+        np.testing.assert_allclose(s, t.seeds / scale, atol=0.051)
+        assert int(t.is_seed.sum()) < len(t.pts)
+        assert _inside(s, t.corners_px) > 0.95
+
+
+def _box_after_one_frame(room_model: Path, keep: slice) -> Any:
+    """The box located one frame after a recognition that gave only `keep` of its inliers."""
+    pipe = Pipeline.from_model(room_model)
+    tracked = TrackedPipeline(pipe)
+    f0, f1 = _frames(2)
+    tracked.track(f0)
+    dets = [
+        dataclasses.replace(d, inlier_xy=d.inlier_xy[keep]) if d.label == "box" else d
+        for d in pipe.detect_2d(f0, {})
+    ]
+    assert any(d.label == "box" for d in dets), "the room frame shows the box"
+    tracked.recognized(f0.seq, dets)
+    [box] = [d for d in tracked.process(f1).detections if d.label == "box"]
+    return box
+
+
+def test_few_tracked_seeds_confirm_the_quad_choice_and_too_few_are_a_reason(
+    room_model: Path,
+) -> None:
+    full = _box_after_one_frame(room_model, slice(None))
+    assert full.reason is None and full.size_m is not None
+    # A tenth of the inliers: the quad-based choice holds them, the box is the same.
+    few = _box_after_one_frame(room_model, slice(None, None, 10))
+    assert few.reason is None and few.size_m is not None
+    np.testing.assert_allclose(few.size_m, full.size_m, atol=0.01)
+    # Fewer than min_seeds (4): a reason, not a guess.
+    three = _box_after_one_frame(room_model, slice(0, 3))
+    assert three.size_m is None and three.reason is not None
+    assert three.reason.startswith("too_few_seeds"), three.reason
 
 
 def test_the_recognizer_sends_at_most_max_seeds() -> None:

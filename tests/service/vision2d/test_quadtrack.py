@@ -6,7 +6,12 @@ import cv2
 import numpy as np
 import pytest
 from wheelchair_perception.service.vision2d.geometry import corner_error_fraction
-from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig, box_iou
+from wheelchair_perception.service.vision2d.quadtrack import (
+    QuadTracker,
+    QuadTrackerConfig,
+    as_dicts,
+    box_iou,
+)
 
 W, H = 640, 480
 
@@ -170,3 +175,122 @@ def test_a_degenerate_or_resized_frame_drops_the_tracks_and_tracking_resumes(
     tracker.recognized(5, [_det("coffee", corners[5])])
     [t] = tracker.step(6, frames[6])
     assert corner_error_fraction(t.corners_px, corners[6]) < 0.05
+
+
+# -- the recognition's inliers, carried as the 3D stage's seeds ----------------------------------
+
+
+def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+
+
+def _grown(c: np.ndarray, f: float = 0.3) -> np.ndarray:
+    centre = c.mean(axis=0)
+    return centre + (c - centre) * (1.0 + 2.0 * f)
+
+
+def _inliers(frame: np.ndarray, corners: np.ndarray, n: int = 60) -> np.ndarray:
+    """Corner points well inside the object's true outline (what a homography's inliers are)."""
+    mask = np.zeros(frame.shape[:2], np.uint8)
+    cv2.fillConvexPoly(mask, np.round(_grown(corners, -0.1)).astype(np.int32), 255)
+    gray = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    pts = cv2.goodFeaturesToTrack(gray, n, 0.01, 6, mask=mask)
+    return pts.reshape(-1, 2).astype(np.float64)
+
+
+def _back_to_first(seeds: np.ndarray, truth: list[np.ndarray], i: int) -> np.ndarray:
+    """Seeds of frame i mapped to frame 0 by the true motion."""
+    H = _homography(truth[i], truth[0])
+    return cv2.perspectiveTransform(seeds.reshape(1, -1, 2).astype(np.float64), H).reshape(-1, 2)
+
+
+def _on_object(pts: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    quad = corners.astype(np.float32).reshape(-1, 1, 2)
+    return np.array([cv2.pointPolygonTest(quad, (float(u), float(v)), True) >= -1 for u, v in pts])
+
+
+def test_the_inliers_are_carried_as_the_seeds(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    frames, truth = sequence
+    inl = _inliers(frames[0], truth[0])
+    qt = QuadTracker()
+    qt.step(0, frames[0])
+    # A quadrilateral grown 30 % on every side: its margin is the textured background.
+    qt.recognized(0, [_det("coffee", _grown(truth[0])) | {"seeds_px": inl.tolist()}])
+    [t] = qt.tracks
+    assert t.is_seed.sum() == len(inl) and (~t.is_seed).sum() > 0  # inliers and corners
+    np.testing.assert_allclose(as_dicts([t])[0]["seeds_px"], inl, atol=0.05)
+    for i in range(1, 20):
+        [t] = qt.step(i, frames[i])
+        [d] = as_dicts([t], qt.config.scale)
+        seeds = np.asarray(d["seeds_px"])
+        assert qt.config.min_points <= len(seeds) <= len(inl)
+        # Every seed is on the object, and is one of the inliers carried with it: mapped back
+        # by the true motion, it is within the flow's drift of one (19 frames, the object
+        # moved 160 px and grew 40 %: about 1 px, full-size, the spacing of the inliers is 6).
+        assert _on_object(seeds, truth[i]).all()
+        back = _back_to_first(seeds, truth, i)
+        nearest = np.linalg.norm(back[:, None] - inl[None], axis=2).min(axis=1)
+        assert np.median(nearest) < 1.5 and nearest.max() < 3.0, np.percentile(nearest, [50, 100])
+
+
+def test_a_late_recognition_carries_its_inliers_to_the_current_frame(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    frames, truth = sequence
+    qt = QuadTracker()
+    for i in range(12):
+        qt.step(i, frames[i])
+    inl = _inliers(frames[3], truth[3])
+    qt.recognized(3, [_det("coffee", _grown(truth[3])) | {"inlier_xy": inl.astype(np.float32)}])
+    [d] = as_dicts(qt.tracks, qt.config.scale)
+    seeds = np.asarray(d["seeds_px"])
+    assert len(seeds) >= 0.8 * len(inl) and _on_object(seeds, truth[11]).all()
+    # In frame 11's coordinates: mapped back to frame 3 they are the inliers.
+    back = cv2.perspectiveTransform(
+        seeds.reshape(1, -1, 2), _homography(truth[11], truth[3])
+    ).reshape(-1, 2)
+    assert np.median(np.linalg.norm(back[:, None] - inl[None], axis=2).min(axis=1)) < 1.0
+
+
+def test_the_inliers_survive_reanchoring_and_a_new_recognition_replaces_them(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    frames, truth = sequence
+    # Re-anchor on every lost point: only the generic corners are re-seeded.
+    qt = QuadTracker(QuadTrackerConfig(reseed_fraction=1.0))
+    qt.step(0, frames[0])
+    inl = _inliers(frames[0], truth[0])
+    qt.recognized(0, [_det("coffee", _grown(truth[0])) | {"seeds_px": inl.tolist()}])
+    counts = []
+    for i in range(1, 10):
+        [t] = qt.step(i, frames[i])
+        counts.append(int(t.is_seed.sum()))
+        assert _on_object(t.seeds / qt.config.scale, truth[i]).all()
+    assert counts == sorted(counts, reverse=True) and counts[-1] >= 0.5 * len(inl)
+    # The next recognition's inliers replace the carried ones (no duplicates).
+    new = _inliers(frames[9], truth[9], n=25)
+    qt.recognized(9, [_det("coffee", _grown(truth[9])) | {"seeds_px": new.tolist()}])
+    [t] = qt.tracks
+    np.testing.assert_allclose(t.seeds / qt.config.scale, new, atol=0.01)
+
+
+def test_without_inliers_no_seeds_and_malformed_ones_are_counted(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    frames, truth = sequence
+    qt = QuadTracker()
+    qt.step(0, frames[0])
+    bad = _det("chelsea", truth[0]) | {"seeds_px": [[1.0, 2.0, 3.0]]}
+    qt.recognized(0, [_det("coffee", truth[0]), bad])
+    assert qt.stats["bad_seeds"] == 1
+    # Both tracked (by the generic corners), neither gives seeds: its quad decides alone.
+    assert [d["seeds_px"] for d in as_dicts(qt.step(1, frames[1]))] == [None, None]
+    # Inliers outside the image are left out; max_seeds bounds them.
+    qt = QuadTracker(QuadTrackerConfig(max_seeds=10))
+    qt.step(0, frames[0])
+    inl = _inliers(frames[0], truth[0])
+    qt.recognized(0, [_det("coffee", truth[0]) | {"seeds_px": [[-5, 10], *inl.tolist()]}])
+    [t] = qt.tracks
+    assert int(t.is_seed.sum()) == 10 and (t.seeds >= 0).all()
