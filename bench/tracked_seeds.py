@@ -20,7 +20,8 @@ ground-truth quadrilateral grown 30 % and its keypoints on the object), as ``ben
 
 Per frame and tracker: the seeds, the share of them off the object (the renderer's instance
 ids at the seed pixels), the 3D stage's reason and size / centre errors against the ground
-truth. Prints a summary and writes ``tracked_seeds.json`` (rows and summary).
+truth, and the tracker's step time (wall ms, every object's points; noisy on a loaded
+machine). Prints a summary and writes ``tracked_seeds.json`` (rows and summary).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import itertools
 import json
 import math
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -135,8 +137,11 @@ def run_case(
     for k, shot in enumerate(shots):
         gt = shot.object(case.label)
         inputs: dict[str, dict[str, Any] | None] = {}
+        step_ms: dict[str, float] = {}
         for name, tracker in trackers.items():
+            t0 = time.perf_counter()
             tracks = tracker.step(k, shot.color)
+            step_ms[name] = (time.perf_counter() - t0) * 1e3
             if k == lag:
                 tracker.recognized(0, [rec])
                 tracks = list(tracker.tracks)
@@ -162,6 +167,7 @@ def run_case(
                 "in_view": _in_view(gt, intr),
                 "n_seeds0": len(seeds0),
                 "tracked": d2 is not None,
+                "step_ms": step_ms.get(name),
             }
             rows.append(row)
             if d2 is not None:
@@ -211,6 +217,9 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "center_err_m": describe([r["errors"]["center"] for r in ok], ("median", "p90")),
             "big_error_share": (sum(s > BIG_ERROR_M for s in size) / len(size)) if size else None,
             "reasons": reasons,
+            "step_ms": describe(
+                [r["step_ms"] for r in live if r.get("step_ms") is not None], ("median", "p90")
+            ),
         }
     return out
 
@@ -248,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             f"p90={_fmt(s['size_max_err_m'].get('p90'))} "
             f"max={_fmt(s['size_max_err_m'].get('max'))} "
             f"centre median={_fmt(s['center_err_m'].get('median'))} "
-            f">10cm={_fmt(s['big_error_share'])} reasons={s['reasons']}"
+            f">10cm={_fmt(s['big_error_share'])} reasons={s['reasons']} "
+            f"step_ms median={_fmt(s['step_ms'].get('median'))}"
         )
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "tracked_seeds.json"

@@ -120,3 +120,47 @@ def test_the_recognizer_sends_at_most_max_seeds() -> None:
     assert s.shape == (MAX_SEEDS, 2)
     np.testing.assert_array_equal(s[[0, -1]], [[0, 1], [998, 999]])
     assert _seeds_of(object()).shape == (0, 2)
+
+
+class _Conn:
+    """A worker's pipe: the messages to receive, the ones sent."""
+
+    def __init__(self, *msgs: bytes) -> None:
+        self.inbox, self.sent = list(msgs), []
+
+    def recv_bytes(self) -> bytes:
+        if not self.inbox:
+            raise EOFError
+        return self.inbox.pop(0)
+
+    def send_bytes(self, b: bytes) -> None:
+        self.sent.append(b)
+
+
+def test_a_forwarded_recognition_brings_its_inliers_to_the_tracker(room_model: Path) -> None:
+    # The recognizer's message, as the service forwards it to the tracking worker.
+    from wheelchair_perception.schemas.wire import encode
+    from wheelchair_perception.service.daemon.config import ServeConfig
+    from wheelchair_perception.service.daemon.workers import (
+        JOB_RECOGNIZE,
+        TAG_RECOGNIZED,
+        _serve_jobs,
+    )
+
+    pipe = Pipeline.from_model(room_model)
+    [f0] = _frames(1)
+    rec = _Conn(JOB_RECOGNIZE, encode(f0))
+    _serve_jobs(rec, ServeConfig(), 1, pipe, None, None)
+    [msg] = rec.sent
+    assert msg[:1] == TAG_RECOGNIZED
+    tracked = TrackedPipeline(pipe)
+    tracked.track(f0)
+    _serve_jobs(_Conn(msg), ServeConfig(), 0, pipe, tracked, None)
+    dets = {d.label: d for d in pipe.detect_2d(f0, {})}
+    assert tracked.tracker.tracks and tracked.tracker.stats["bad_seeds"] == 0
+    for t in tracked.tracker.tracks:
+        want = _seeds_of(dets[t.label])
+        np.testing.assert_allclose(t.seeds / tracked.tracker.config.scale, want, atol=0.051)
+    # A malformed message is logged, never fatal; the tracks stay.
+    _serve_jobs(_Conn(TAG_RECOGNIZED + b"{not json"), ServeConfig(), 0, pipe, tracked, None)
+    assert tracked.tracker.tracks
