@@ -161,8 +161,15 @@ def run(quick: bool) -> dict[str, Any]:
     tests = new_class_tests(renderer, LABEL, test_poses, plane)
     cv2.setNumThreads(1)
     with threadpool_limits(limits=1):
+        marks: dict[str, float] = {}
         t0 = time.perf_counter()
-        model, summary = enroll(frames, LABEL, base=base, source="bench:synthetic-pass")
+        model, summary = enroll(
+            frames,
+            LABEL,
+            base=base,
+            source="bench:synthetic-pass",
+            progress=lambda stage, _d: marks.setdefault(stage, time.perf_counter() - t0),
+        )
         enroll_s = time.perf_counter() - t0
         before = score_classes(base, base_tests)
         after = score_classes(model, base_tests)
@@ -183,7 +190,12 @@ def run(quick: bool) -> dict[str, Any]:
             "pitch_deg": 15.0,
             "distance_m": DISTANCE_M[LABEL],
         },
-        "enroll": {**summary.to_dict(), "seconds_one_core": round(enroll_s, 2)},
+        "enroll": {
+            **summary.to_dict(),
+            "seconds_one_core": round(enroll_s, 2),
+            # When each stage began, s after the start (find, follow, train).
+            "stage_start_s": {k: round(v, 2) for k, v in marks.items()},
+        },
         "test": {
             "pitches_deg": sorted({q.pitch_deg for q in test_poses}),
             "distances_m": sorted({q.distance_m for q in test_poses}),
