@@ -131,6 +131,12 @@ class BehaviourConfig(_Config):
     target_memory_s: float = Field(
         default=20.0, gt=0, description="A target not seen for this long is forgotten, s."
     )
+    outline_min_sightings: int = Field(
+        default=5,
+        ge=1,
+        description="A target's box outline is an obstacle once it was seen this often (or "
+        "while its behaviour is active): a false target seen once or twice must not block.",
+    )
     fusion_time_constant_s: float = Field(
         default=8.0, gt=0, description="Old sightings of a target fade with this time constant."
     )

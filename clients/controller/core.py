@@ -279,8 +279,14 @@ class Controller:
         pts = self.obstacles.points(now_ns * 1e-9, pose)
         odom_pts = [self._box_points_odom]
         if self.cfg.obstacles_from_boxes and self.cfg.recognition:
+            # A target seen a few times only may be a false one (the structure detectors can
+            # report an opening in the walls seen through a doorway): its outline would block
+            # the way through the real door. The active target always counts.
+            active = self.manager.active_key
             odom_pts += [
-                target_obstacle_points(t, self.cfg.chair) for t in self.tracker.targets.values()
+                target_obstacle_points(t, self.cfg.chair)
+                for k, t in self.tracker.targets.items()
+                if k == active or t.n_seen >= self.cfg.behaviour.outline_min_sightings
             ]
         extra = np.concatenate(odom_pts)
         if extra.shape[0]:

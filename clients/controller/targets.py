@@ -301,7 +301,10 @@ class TargetTracker:
         self._next_local = 1_000_000
 
     def _associate(self, label: str, track_id: int, s: Sighting) -> tuple[str, int] | None:
-        if track_id > 0 and (label, track_id) in self.targets:
+        # The service's track id first, unless it jumped to another place (its tracker can
+        # carry a door's id over to a false opening seen through the doorway).
+        t = self.targets.get((label, track_id)) if track_id > 0 else None
+        if t is not None and _gated_distance(t, s) < ASSOCIATION_RADIUS_M:
             return (label, track_id)
         best, best_d = None, ASSOCIATION_RADIUS_M
         for key, t in self.targets.items():
@@ -331,7 +334,7 @@ class TargetTracker:
                 continue
             key = self._associate(s.label, det.id, s)
             if key is None:
-                if det.id > 0:
+                if det.id > 0 and (s.label, det.id) not in self.targets:
                     key = (s.label, det.id)
                 else:
                     key = (s.label, self._next_local)

@@ -281,3 +281,30 @@ def test_ajar_door_centre_line_is_not_pulled_toward_the_leaf() -> None:
         beh.observe(pts, Pose2(0.0, 0.0, 0.0), t)
     assert beh.centre_line(t).y == pytest.approx(-0.08, abs=1e-6)
     assert beh.measured_opening_m is None
+
+
+def test_a_track_id_that_jumps_off_the_door_plane_is_not_that_door() -> None:
+    """The service's tracker can carry a door's id over to a false opening seen through it:
+    the controller keeps the door it had and makes the other a target of its own."""
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([geometric_door(3.0)], Pose2(0, 0, 0), 0.0)
+    jumped = geometric_door(3.6, state="ajar", clear_m=0.9, reason="too_narrow")
+    tracker.update([jumped], Pose2(0, 0, 0), 0.2)  # the same id 7, 0.6 m behind the plane
+    assert len(tracker.targets) == 2
+    door = tracker.targets[("door", 7)]
+    assert door.centre_xy[0] == pytest.approx(3.0, abs=1e-6) and door.flags["passable"]
+
+
+def test_outline_obstacles_only_from_targets_seen_often_or_active() -> None:
+    f = Feeder()
+    # A door seen twice, standing still: not yet an obstacle outline.
+    for _ in range(2):
+        f.tick(v=0.0, detections=[geometric_door(2.0)])
+    pose = Pose2(0.0, 0.0, 0.0)
+    few = f.ctrl.obstacle_points(f.t_ns, pose)
+    for _ in range(4):
+        f.tick(v=0.0, detections=[geometric_door(2.0)])
+    many = f.ctrl.obstacle_points(f.t_ns, pose)
+    assert many.shape[0] > few.shape[0]
+    at_door = np.abs(many[:, 0] - 2.0) < 0.1
+    assert np.any(at_door) and not np.any(np.abs(few[:, 0] - 2.0) < 0.1)
