@@ -13,7 +13,6 @@ COMMANDS: dict[str, str] = {
     "serve": "the perception daemon",
     "train": "train a 2D model from DATASET/<label>/*",
     "enroll": "teach the 2D model a new object from a camera pass around it",
-    "enroll": "teach the 2D model a new object from a camera pass around it",
     "detect": "2D detection on one image",
     "evaluate": "confusion matrix, error rate",
     "locate": "2D + 3D on one color/depth pair",
@@ -106,12 +105,6 @@ def resolve(name: str) -> Callable[[list[str]], int]:
         from .service.cli2d import train_main as run_train
 
         return run_train
-    if name == "enroll":
-        from .drivers.replay import ReplaySource
-        from .service.enroll.cli import main as run_enroll
-
-        # The service may not import the drivers: the recording reader is handed in here.
-        return lambda argv: run_enroll(argv, open_recording=ReplaySource)
     if name == "enroll":
         from .drivers.replay import ReplaySource
         from .service.enroll.cli import main as run_enroll
