@@ -362,6 +362,8 @@ def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
         if f.get("dockable") is False:
             return "desk not dockable (perception)"
     if target.label == "bed":
+        if f.get("free_side") == "unknown":
+            return "bed: the floor beside it is not seen yet: come closer"
         if f.get("free_side") == "none" or f.get("no_approach"):
             return "bed: no free side to park alongside"
         space = v.get("free_space_m", 0.0)

@@ -333,6 +333,9 @@ class TargetTracker:
             if s is None:
                 continue
             key = self._associate(s.label, det.id, s)
+            if key is not None and s.label == "bed" and self._bed_kept(key, s, det, t_s):
+                n += 1
+                continue
             if key is None:
                 if det.id > 0 and (s.label, det.id) not in self.targets:
                     key = (s.label, det.id)
@@ -344,6 +347,19 @@ class TargetTracker:
                 self._fuse(self.targets[key], s, t_s)
             n += 1
         return n
+
+    def _bed_kept(self, key: tuple[str, int], s: Sighting, det: Detection, t_s: float) -> bool:
+        """A bed sighting without a parking pose (its free side not seen: 'unknown') keeps
+        a target that has one as it is (its anchor would be the box centre); the first one
+        with a pose replaces a target made of such sightings. True when `s` is dealt with."""
+        t = self.targets[key]
+        if s.flags.get("no_approach") and not t.flags.get("no_approach"):
+            t.last_seen_s = max(t.last_seen_s, t_s)
+            return True
+        if t.flags.get("no_approach") and not s.flags.get("no_approach"):
+            self.targets[key] = self._new(key, det, s, t_s)
+            return True
+        return False
 
     def _weight(self, s: Sighting) -> float:
         sigma = self.cfg.sigma_base_m + self.cfg.sigma_per_m * s.distance_m

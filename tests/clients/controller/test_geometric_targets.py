@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from wheelchair_perception.clients.controller.behaviours import refusal_reason
 from wheelchair_perception.clients.controller.config import (
     BehaviourConfig,
     ChairConfig,
@@ -308,3 +309,45 @@ def test_outline_obstacles_only_from_targets_seen_often_or_active() -> None:
     assert many.shape[0] > few.shape[0]
     at_door = np.abs(many[:, 0] - 2.0) < 0.1
     assert np.any(at_door) and not np.any(np.abs(few[:, 0] - 2.0) < 0.1)
+
+
+def _bed(side: str, approach: bool) -> Detection:
+    """A geometric bed ahead, long axis along the chair's heading, its parking spot on the
+    right when its free side is seen."""
+    from wheelchair_perception.schemas.detections import BedInfo
+
+    return Detection(
+        id=11,
+        label="bed",
+        score=0.8,
+        corners_px=[(0, 0), (10, 0), (10, 10), (0, 10)],
+        source="geometry",
+        size_m=(2.0, 0.9, 0.55),
+        base_position_m=(3.5, 0.3, 0.27),
+        base_yaw_deg=0.0,
+        distance_m=2.5,
+        bed=BedInfo(
+            free_side=side,
+            free_space_m=2.0 if side != "unknown" else 0.0,
+            accostable=side != "unknown",
+            approach=Pose2D(x_m=3.5, y_m=-0.8, yaw_deg=0.0) if approach else None,
+        ),
+    )
+
+
+def test_a_bed_whose_free_side_is_not_seen_yet_keeps_or_waits_for_its_parking_spot() -> None:
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([_bed("unknown", False)], Pose2(0, 0, 0), 0.0)
+    (t,) = tracker.targets.values()
+    reason = refusal_reason(t, ChairConfig())
+    assert reason is not None and "not seen yet" in reason
+    # Seen from closer: the parking spot replaces the box-centre guess of the first sighting.
+    tracker.update([_bed("right", True)], Pose2(0, 0, 0), 0.2)
+    (t,) = tracker.targets.values()
+    assert (t.anchor.x, t.anchor.y) == pytest.approx((3.5, -0.8))
+    assert refusal_reason(t, ChairConfig()) is None
+    # Then unseen again (the chair turned): the spot and the free side stand.
+    tracker.update([_bed("unknown", False)], Pose2(0, 0, 0), 0.4)
+    (t,) = tracker.targets.values()
+    assert (t.anchor.x, t.anchor.y) == pytest.approx((3.5, -0.8))
+    assert t.flags["free_side"] == "right" and t.last_seen_s == 0.4
