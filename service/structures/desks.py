@@ -9,6 +9,7 @@ the knee space and what closes it at the back are measured around that line.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,12 @@ class DeskConfig(BaseModel):
         default=0.6,
         gt=0,
         description="A top's depth when neither it nor what is behind is seen, m.",
+    )
+    back_overhang_m: float = Field(
+        default=0.05,
+        ge=0,
+        description="An unseen top reaches this far past the first structure behind the knee "
+        "space (back legs, modesty panel), metres.",
     )
     leg_heights_m: tuple[float, float] = Field(
         default=(0.05, 0.45), description="Heights where legs and pedestals stand, metres."
@@ -181,8 +188,8 @@ def _measure(
     lo, hi = cfg.top_heights_m
     if not lo <= top <= hi + 0.03:
         return None
-    depth, seen = _top_depth(u, d, h, u_lo, u_hi, top, cfg)
     knee_u, knee_depth = _knee(u, d, h, u_lo, u_hi, knee_h, cfg)
+    depth, seen = _top_depth(u, d, h, u_lo, u_hi, top, knee_depth, cfg)
     if knee_u[1] - knee_u[0] < cfg.min_knee_width_m:
         return None  # no room for knees under it: a shelf, a cabinet, a person's arms
     # A desk's edge runs along the whole knee space: most sampled columns across it see the
@@ -218,19 +225,26 @@ def _top_depth(
     u_lo: float,
     u_hi: float,
     top: float,
+    knee_depth: float | None,
     cfg: DeskConfig,
 ) -> tuple[float, bool]:
-    """The top's depth: as far back as its surface is seen, else up to what stands behind it
-    (a wall) when that is nearer than the default, else the default."""
+    """The top's depth front to back, and whether it was measured.
+
+    What stands behind the desk (a wall, seen above the top) bounds it. The top's surface,
+    where seen, gives its back edge (its samples nearer than what is behind: a wall behind
+    has samples at the top's height too). Unseen (too oblique from afar), the top reaches a
+    little past the first structure behind the knee space (the back legs, a modesty panel).
+    """
     over = (u > u_lo) & (u < u_hi) & (d > 0.05) & (d < 1.5)
-    surface = over & (np.abs(h - top) <= 0.025)
-    if np.count_nonzero(surface) >= 10:
-        return float(np.percentile(d[surface], 98)), True
     above = over & (h > top + 0.05)
-    if np.count_nonzero(above) >= 10:
-        behind = float(np.percentile(d[above], 5))
-        if behind < cfg.default_depth_m * 1.5:
-            return behind, True
+    behind = float(np.percentile(d[above], 5)) if np.count_nonzero(above) >= 10 else math.inf
+    surface = over & (np.abs(h - top) <= 0.025) & (d < behind - 0.03)
+    if np.count_nonzero(surface) >= 10:
+        return min(float(np.percentile(d[surface], 98)), behind), True
+    if knee_depth is not None:
+        return min(knee_depth + cfg.back_overhang_m, behind), True
+    if behind < cfg.default_depth_m * 1.5:
+        return behind, True
     return cfg.default_depth_m, False
 
 

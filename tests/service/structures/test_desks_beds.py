@@ -30,6 +30,9 @@ def test_a_desk_is_found_with_its_knee_space(pedestal: bool, distance: float) ->
     assert d.base_position_m is not None
     assert np.linalg.norm(np.asarray(d.base_position_m[:2]) - base_xy_of(res, "desk")) < 0.15
     assert d.size_m is not None and d.size_m[0] == pytest.approx(1.2, abs=0.05)
+    # Its depth: from the top where seen, else a little past the back of the knee space (a
+    # wall right behind it has samples at the top's height too: they are not the top).
+    assert d.size_m[1] == pytest.approx(0.6, abs=0.04)
 
 
 @pytest.mark.parametrize("cover", ["plain", "printed"])
