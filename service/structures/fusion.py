@@ -10,8 +10,10 @@ from wheelchair_perception.schemas.detections import Detection
 #: The structure kind each appearance label is, by default: the generic labels themselves.
 DEFAULT_KINDS: dict[str, str] = {"door": "door", "desk": "desk", "bed": "bed"}
 
-# What the geometry measures, copied onto the appearance detection it is fused with.
-_MEASURED = (
+# The geometry's box, copied onto an appearance detection that has none (its own box, made
+# from the cloud its quadrilateral and seeds selected, is kept when it has one: it follows the
+# class's box convention, e.g. a bed's headboard, which a mattress top does not).
+_BOX = (
     "center_m",
     "size_m",
     "yaw_deg",
@@ -21,10 +23,9 @@ _MEASURED = (
     "base_yaw_deg",
     "n_points",
     "uncertainty_m",
-    "door",
-    "desk",
-    "bed",
 )
+# What the structure detectors measure for the chair, always taken from them.
+_AFFORDANCE = ("door", "desk", "bed")
 
 
 def _ground_distance_m(a: Detection, b: Detection) -> float | None:
@@ -71,8 +72,9 @@ def fuse(
 
     A geometric detection that is the same structure as an appearance detection of its kind
     is merged into it (source 'both': the 2D label, score, quadrilateral and track id name the
-    instance; the geometry's box and affordance measure it). The others are kept as they are
-    (geometric ones with their generic label, source 'geometry').
+    instance; the structure detectors' affordance measures what the chair needs — clear width,
+    knee room, free side —, and their box stands in where the appearance one has none). The
+    others are kept as they are (geometric ones with their generic label, source 'geometry').
 
     Args:
         appearance: the located 2D detections, in order.
@@ -98,6 +100,8 @@ def fuse(
             out.append(det)
             continue
         left.remove(match)
-        fields = {k: getattr(match, k) for k in _MEASURED}
+        fields = {k: getattr(match, k) for k in _AFFORDANCE}
+        if det.size_m is None:
+            fields.update({k: getattr(match, k) for k in _BOX})
         out.append(det.model_copy(update={**fields, "source": "both", "reason": None}))
     return out + left

@@ -25,7 +25,10 @@ def _geo(label: str, x: float, z: float) -> Detection:
 
 def _app(label: str, x: float | None, z: float | None, **kw) -> Detection:  # type: ignore[no-untyped-def]
     center = None if x is None or z is None else (x, 0.3, z)
-    return Detection(id=7, label=label, score=0.95, corners_px=QUAD, center_m=center, **kw)
+    size = None if center is None else (0.95, 0.1, 2.0)
+    return Detection(
+        id=7, label=label, score=0.95, corners_px=QUAD, center_m=center, size_m=size, **kw
+    )
 
 
 def test_the_same_door_becomes_one_detection_named_by_2d_and_measured_by_geometry() -> None:
@@ -33,8 +36,9 @@ def test_the_same_door_becomes_one_detection_named_by_2d_and_measured_by_geometr
     assert len(out) == 1
     d = out[0]
     assert d.source == "both" and d.label == "door" and d.id == 7 and d.score == 0.95
-    assert d.inliers == 40 and d.center_m == (0.0, 0.0, 3.0)
-    assert d.door is not None and d.door.state == "open"
+    assert d.inliers == 40
+    assert d.center_m == (0.1, 0.3, 3.1)  # its own box kept (a class's box convention)
+    assert d.door is not None and d.door.state == "open"  # the geometry's affordance
 
 
 def test_an_instance_label_maps_to_its_kind() -> None:
@@ -45,6 +49,7 @@ def test_an_instance_label_maps_to_its_kind() -> None:
 def test_a_2d_detection_without_a_box_is_matched_by_its_image_rectangle() -> None:
     out = fuse([_app("door", None, None, reason="too_few_seeds")], [_geo("door", 0.0, 3.0)])
     assert [(d.source, d.reason) for d in out] == [("both", None)]
+    assert out[0].center_m == (0.0, 0.0, 3.0)  # no box of its own: the geometry's
 
 
 def test_different_places_or_kinds_stay_apart() -> None:
