@@ -351,8 +351,19 @@ class TargetTracker:
     def _bed_kept(self, key: tuple[str, int], s: Sighting, det: Detection, t_s: float) -> bool:
         """A bed sighting without a parking pose (its free side not seen: 'unknown') keeps
         a target that has one as it is (its anchor would be the box centre); the first one
-        with a pose replaces a target made of such sightings. True when `s` is dealt with."""
+        with a pose replaces a target made of such sightings; a lone 'none' does not undo a
+        known free side. True when `s` is dealt with."""
         t = self.targets[key]
+        # 'none' (no side free) from one frame against a known free side is voted like a
+        # door's state: the structure detectors' odd frame must not refuse the bed.
+        said_none = s.flags.get("free_side") == "none"
+        vote = (1 - DOOR_VOTE_GAIN) * t._votes.get("bed_none", 0.0) + DOOR_VOTE_GAIN * said_none
+        t._votes["bed_none"] = vote
+        if said_none and t.flags.get("free_side") in ("left", "right"):
+            if vote > 0.5:  # believed: no side free now (its parking spot is kept)
+                t.flags.update(free_side="none", accostable=False)
+            t.last_seen_s = max(t.last_seen_s, t_s)
+            return True
         if s.flags.get("no_approach") and not t.flags.get("no_approach"):
             t.last_seen_s = max(t.last_seen_s, t_s)
             return True

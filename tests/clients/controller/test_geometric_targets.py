@@ -351,3 +351,15 @@ def test_a_bed_whose_free_side_is_not_seen_yet_keeps_or_waits_for_its_parking_sp
     (t,) = tracker.targets.values()
     assert (t.anchor.x, t.anchor.y) == pytest.approx((3.5, -0.8))
     assert t.flags["free_side"] == "right" and t.last_seen_s == 0.4
+
+
+def test_one_frame_saying_no_side_is_free_does_not_refuse_a_known_bed() -> None:
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([_bed("right", True)], Pose2(0, 0, 0), 0.0)
+    tracker.update([_bed("none", False)], Pose2(0, 0, 0), 0.2)
+    (t,) = tracker.targets.values()
+    assert t.flags["free_side"] == "right" and refusal_reason(t, ChairConfig()) is None
+    tracker.update([_bed("none", False)], Pose2(0, 0, 0), 0.4)  # twice in a row: believed
+    (t,) = tracker.targets.values()
+    reason = refusal_reason(t, ChairConfig())
+    assert reason is not None and "no free side" in reason
