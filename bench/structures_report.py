@@ -448,6 +448,16 @@ def tilt_paragraph(summary: dict[str, Any]) -> str:
     desks = " / ".join(pct(_rate_at(tl, "desk", t)) for t in tilts)
     both = {t: (_rate_at(tl, "door", t) or 0.0) + (_rate_at(tl, "desk", t) or 0.0) for t in tilts}
     best = max(tilts, key=lambda t: (round(both[t], 6), -abs(t - 10.0)))
+    counts = [
+        (tl["door"].get(f"{t:g}", {}).get("measured") or {}).get("detected", 0) for t in tilts
+    ]
+    n_door = max(
+        ((tl["door"].get(f"{t:g}", {}).get("measured") or {}).get("n", 0) for t in tilts),
+        default=0,
+    )
+    heights = ", ".join(
+        f"{t:g}°: {(tl['height_err_cm'].get(f'{t:g}') or {}).get('reported', 0)}" for t in tilts
+    )
     names = "/".join(f"{t:g}" for t in tilts)
     return (
         f"A Kinect v1 1 m above the floor sees {2 * HALF_FOV_DEG:.0f}° vertically, so its "
@@ -460,7 +470,10 @@ def tilt_paragraph(summary: dict[str, Any]) -> str:
         f"Measured on approaches centred, offset and turned (doors 0.9 m open, ajar, closed; "
         "desks with and without a pedestal), frames detected at 1–3.5 m at "
         f"{names}° down: doors {doors} ({by_state}), "
-        f"desks {desks}. Highest door + desk rate at 1–3.5 m: {best:g}° down."
+        f"desks {desks}. Highest door + desk rate at 1–3.5 m: {best:g}° down; the tilts differ "
+        f"by at most {max(counts) - min(counts)} of {n_door} door frames, so the rates alone "
+        "hardly choose. What the tilt does decide is the opening height: detected doors with "
+        f"their height measured, {heights}."
     )
 
 
