@@ -42,6 +42,16 @@ class LevelCloud:
     """(R, C, 2) the points' ground-plane coordinates (level x right, z forward), metres."""
     range_m: np.ndarray
     """(R, C) the points' ground distance from the camera, metres."""
+    _flat: tuple[np.ndarray, ...] | None = None
+
+    def flat(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The valid samples flattened once for every detector: (xz (N, 2), height (N,),
+        range (N,), sampled row (N,))."""
+        if self._flat is None:
+            ok = self.valid
+            self._flat = (self.ground[ok], self.height[ok], self.range_m[ok], np.nonzero(ok)[0])
+        xz, h, rng, rows = self._flat
+        return xz, h, rng, rows
 
     @classmethod
     def from_depth(

@@ -136,8 +136,7 @@ def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk
     if np.count_nonzero(edge) < cfg.min_edge_samples:
         return []
     xz_e, h_e = cloud.ground[edge], cloud.height[edge]
-    ok = cloud.valid
-    xz, h = cloud.ground[ok], cloud.height[ok]
+    xz, h, _, _ = cloud.flat()
     out: list[Desk] = []
     for line in find_walls(
         xz_e,
@@ -174,6 +173,11 @@ def _measure(
     knee_h = float(np.median(h_e[on]))
     if np.std(h_e[on]) > 0.04:
         return None
+    # Only what lies near the desk's front matters: a box around its edge samples first.
+    lo_xz = xz_e[on].min(axis=0) - cfg.max_length_m / 2 - 0.2
+    hi_xz = xz_e[on].max(axis=0) + cfg.max_length_m / 2 + 0.2
+    near = np.all((xz >= lo_xz) & (xz <= hi_xz), axis=1)
+    xz, h = xz[near], h[near]
     u, d = line.coords(xz)
     thr = band_threshold_m(np.linalg.norm(xz, axis=1))
     # The front face: near the line, from the edge up to the top.

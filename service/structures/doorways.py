@@ -124,13 +124,11 @@ class _Samples:
     """Angle between sampled columns, radians (a column's width at range r is r * pitch)."""
 
     @classmethod
-    def of(cls, cloud: LevelCloud, row_step: int = 1) -> _Samples:
-        """Every `row_step`-th sampled row."""
-        ok = cloud.valid[::row_step]
-        xz = cloud.ground[::row_step][ok]
-        rows = np.nonzero(ok)[0]
-        pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if ok.shape[1] > 1 else 0.0
-        return cls(xz, cloud.height[::row_step][ok], cloud.range_m[::row_step][ok], rows, pitch)
+    def of(cls, cloud: LevelCloud) -> _Samples:
+        """The cloud's valid samples (shared with the other detectors)."""
+        xz, h, rng, rows = cloud.flat()
+        pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if xz.size else 0.0
+        return cls(xz, h, rng, rows, pitch)
 
 
 def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:

@@ -49,7 +49,9 @@ def horizontal_mask(
     """
     h, g, ok = cloud.height, cloud.ground, cloud.valid
     dh = np.abs(h[rows:] - h[:-rows])
-    dg = np.linalg.norm(g[rows:] - g[:-rows], axis=2)
+    dgx = g[rows:, :, 0] - g[:-rows, :, 0]
+    dgz = g[rows:, :, 1] - g[:-rows, :, 1]
+    dg = np.hypot(dgx, dgz)
     with np.errstate(invalid="ignore"):
         flat = ok[rows:] & ok[:-rows] & (dh <= max_step_m)
         flat &= dh <= math.tan(math.radians(max_slope_deg)) * dg
@@ -171,28 +173,34 @@ def grazing_completion(
     """
     floor_y = cloud.level.floor_y_m
     assert floor_y is not None
-    rows = np.arange(cloud.valid.shape[0])[:, None]
     on = surface.mask
-    has = np.asarray(on.any(axis=0), dtype=bool)
-    if not has.any():
+    has_all = np.asarray(on.any(axis=0), dtype=bool)
+    if not has_all.any():
         return np.zeros((0, 2))
-    top_row = np.where(has, np.argmax(on, axis=0), -1)
+    # Only the surface's columns, from the image's top down to its lowest topmost sample.
+    c0, c1 = int(np.argmax(has_all)), int(has_all.size - np.argmax(has_all[::-1]))
+    has = has_all[c0:c1]
+    top_row = np.where(has, np.argmax(on[:, c0:c1], axis=0), -1)
+    r1 = int(top_row.max()) + 1
+    valid = cloud.valid[:r1, c0:c1]
+    rows = np.arange(r1)[:, None]
     # The last reading above each column's topmost surface sample.
-    valid_rows = np.where(cloud.valid, rows, -1)
-    above = valid_rows < top_row[None, :]
-    last_valid = np.where(above, valid_rows, -1).max(axis=0)
+    valid_rows = np.where(valid, rows, -1)
+    last_valid = np.where(valid_rows < top_row[None, :], valid_rows, -1).max(axis=0)
     bound = np.full(top_row.shape, np.inf)
     cols = np.flatnonzero(last_valid >= 0)
-    g = cloud.ground
-    bound[cols] = np.linalg.norm(g[last_valid[cols], cols], axis=1)
-    rays = cloud.rays
+    bound[cols] = cloud.range_m[last_valid[cols], c0 + cols]
+    rays = cloud.rays[:r1, c0:c1]
     dy = rays[..., 1]
+    below = floor_y - surface.height_m  # the plane's depth below the camera, metres
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = (floor_y - surface.height_m) / dy
+        s = below / dy
         hit = s[..., None] * rays[..., [0, 2]]
-        rng = np.linalg.norm(hit, axis=2)
-        # The camera's elevation above the plane, seen from the hit point.
-        elev = np.degrees(np.arctan2(floor_y - surface.height_m, rng))
-    take: np.ndarray = (~cloud.valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
-    take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (elev <= max_elevation_deg)
+        rng = np.hypot(hit[..., 0], hit[..., 1])
+    # The camera's elevation above the plane, seen from the hit point, below the bound:
+    # tan(elev) = below / rng.
+    tan_max = math.tan(math.radians(max_elevation_deg))
+    take: np.ndarray = (~valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
+    with np.errstate(invalid="ignore"):
+        take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (below <= tan_max * rng)
     return np.asarray(hit[take])
