@@ -390,9 +390,8 @@ def _service_note(r: dict[str, Any]) -> str:
     task = r["task"]
     res = r["results"].get("recognition", [])
     refusals: dict[str, int] = {}
-    for t in res:
-        for m in t.get("refused", []):
-            key = m.split(":")[0]
+    for t in res:  # trials that heard each kind of refusal
+        for key in {m.split(":")[0] for m in t.get("refused", [])}:
             refusals[key] = refusals.get(key, 0) + 1
     engaged = sum(bool(t.get("behaviour_engaged")) for t in res)
     sv = (r["summary"].get("recognition") or {}).get("service") or {}
@@ -409,7 +408,7 @@ def _service_note(r: dict[str, Any]) -> str:
             f"{k} {v}" for k, v in sorted(sv["door_states"].items())
         )
     if refusals:
-        line += "; refusals: " + ", ".join(f"{k} ({n})" for k, n in refusals.items())
+        line += "; trials with a refusal: " + ", ".join(f"{k} ({n})" for k, n in refusals.items())
     return line + "."
 
 

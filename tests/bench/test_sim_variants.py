@@ -206,4 +206,4 @@ def test_service_block_reports_variants_sources_and_door_states() -> None:
     assert "| door | service | 2/2 passed or refused | open 1/1, closed 1/1 |" in text
     assert "by source: both 2, geometry 6" in text
     assert "door states reported: closed 2, open 6" in text
-    assert "refusals: door closed (1)" in text
+    assert "trials with a refusal: door closed (1)" in text
