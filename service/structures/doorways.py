@@ -296,10 +296,10 @@ def _measure(
     a, b = jambs
     width = b - a
     behind = d > thr
-    cross = wall.crossing_t(s.xz)
-    through = behind & (cross > a) & (cross < b)
+    cross = wall.crossing_t(s.xz[behind])
+    through = (cross > a) & (cross < b)
     see = _covered_m(cross[through], a, b, cfg.bin_m)
-    floor_through = int(np.count_nonzero(through & (np.abs(s.h) < 0.04)))
+    floor_through = int(np.count_nonzero(through & (np.abs(s.h[behind]) < 0.04)))
     h0, h1 = cfg.obstacle_heights_m
     inside = (t > a) & (t < b) & (s.h >= h0) & (s.h <= h1) & (np.abs(d) <= width)
     inside &= ~((np.abs(d) <= thr) & ((t < a + 0.02) | (t > b - 0.02)))
