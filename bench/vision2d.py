@@ -544,9 +544,16 @@ def main(argv: list[str] | None = None) -> int:
         "(default: docs/ for a full run, nothing for --quick)",
     )
     p.add_argument("--no-docs", action="store_true", help="never touch docs/")
+    p.add_argument(
+        "--corners", action="store_true", help="only the corner-refinement sub-benchmark"
+    )
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     args = p.parse_args(argv)
     setup_logging(args.log_level)
+    if args.corners:
+        from .vision2d_corners import corners_main
+
+        return corners_main(args)
     s = settings(args.quick, args.seed)
     res = run_bench(s)
     args.out.mkdir(parents=True, exist_ok=True)

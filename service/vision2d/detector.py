@@ -13,11 +13,7 @@ import numpy as np
 
 from .classindex import ClassIndex, build_class_index, index_views
 from .errors import DatasetError, NotFittedError
-from .features import (
-    FeatureConfig,
-    Features,
-    extract_features,
-)
+from .features import FeatureConfig, Features, extract_features
 from .geometry import (
     points_in_quad,
     polygon_area,
@@ -26,6 +22,7 @@ from .geometry import (
     rect_corners,
     signed_area,
 )
+from .refine import DEFAULT_REFINE, RefineConfig, refine_all
 
 logger = logging.getLogger(__name__)
 
@@ -83,6 +80,7 @@ class Detection2D:
         matches: ratio-test matches that went into RANSAC.
         inlier_xy: (n, 2) float32 frame positions of the inlier keypoints.
         inlier_rows: (n,) indices of the inlier keypoints in the frame's Features.
+        inlier_ref_xy: (n, 2) float32 the inliers' positions in the reference frame.
     """
 
     label: str
@@ -95,6 +93,7 @@ class Detection2D:
     matches: int = 0
     inlier_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
     inlier_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    inlier_ref_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: label, score, corners_px ([[u, v] × 4]), inliers, view."""
@@ -177,6 +176,7 @@ class MultiViewDetector:
             (in the reference frame).
         overlap_iou: detections overlapping more than this are the same object.
         inlier_scale: ``n0`` in the inlier confidence ``n / (n + n0)``.
+        refine: sub-pixel refinement of each reported homography (None: off; not saved).
         feature_config: used to extract features when :meth:`fit` receives images.
     """
 
@@ -203,6 +203,7 @@ class MultiViewDetector:
         min_inlier_spread: float = 0.02,
         overlap_iou: float = 0.4,
         inlier_scale: float = 20.0,
+        refine: RefineConfig | None = DEFAULT_REFINE,
         feature_config: FeatureConfig | None = None,
     ) -> None:
         self.ratio = ratio
@@ -225,6 +226,7 @@ class MultiViewDetector:
         self.min_inlier_spread = min_inlier_spread
         self.overlap_iou = overlap_iou
         self.inlier_scale = inlier_scale
+        self.refine = refine
         self.feature_config = feature_config
 
     _PARAMS = (
@@ -423,7 +425,7 @@ class MultiViewDetector:
         Args:
             features: the frame's features (same descriptor as the model).
             labels: classes to look for (default: all).
-            timings: when given, ``matching`` and ``homography`` milliseconds are added to it.
+            timings: when given, ``matching``, ``homography`` and ``refine`` ms are added to it.
 
         Returns:
             Detections, most inliers first; empty when nothing verifies.
@@ -435,8 +437,7 @@ class MultiViewDetector:
                 f"{self.descriptor_!r}: extract with the model's FeatureConfig"
             )
         todo = [str(x) for x in (self.classes_ if labels is None else labels)]
-        t_match = 0.0
-        t_geom = 0.0
+        t_match = t_geom = 0.0
         found: list[Detection2D] = []
         if len(features) >= self.min_inliers:
             for label in todo:
@@ -449,6 +450,7 @@ class MultiViewDetector:
                 t_geom += tg
                 found.extend(dets)
         found = self._suppress(found)
+        found = refine_all(found, self.refine, features.sizes, timings)
         if timings is not None:
             timings["matching"] = timings.get("matching", 0.0) + t_match * 1e3
             timings["homography"] = timings.get("homography", 0.0) + t_geom * 1e3
@@ -586,6 +588,7 @@ class MultiViewDetector:
             matches=int(rows.size),
             inlier_xy=dst[inl].astype(np.float32),
             inlier_rows=rows[inl],
+            inlier_ref_xy=src[inl].astype(np.float32),
         )
 
     def _suppress(self, dets: list[Detection2D]) -> list[Detection2D]:

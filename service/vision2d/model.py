@@ -184,6 +184,7 @@ class Recognizer:
             timings["svm"] = (t2 - t1) * 1e3
             timings["matching"] = stage.get("matching", 0.0)
             timings["homography"] = stage.get("homography", 0.0)
+            timings["refine"] = stage.get("refine", 0.0)
             timings.setdefault("features", 0.0)
         logger.debug(
             "event=detect n=%d labels=%s verified_classes=%d",
