@@ -13,7 +13,9 @@ trackers give the 3D stage its seeds:
 
 - ``generic``: the tracker's corner points over the whole quadrilateral (what ``as_dicts``
   gave before: ``QuadTrackerConfig(max_seeds=0)`` and every tracked point);
-- ``inliers``: the recognition's inliers carried by the tracker (``as_dicts`` now);
+- ``inliers``: the recognition's inliers carried by the tracker (``as_dicts`` now; at most
+  ``QuadTrackerConfig.max_seeds`` of them, ``--also-max-seeds N ...`` adds trackers carrying
+  at most N, ``inliers@N``);
 
 and, for reference, ``fresh``: what a recognition of that very frame would give (the frame's
 ground-truth quadrilateral grown 30 % and its keypoints on the object), as ``bench 3d`` does.
@@ -100,9 +102,14 @@ def _off_object(seeds: np.ndarray, instance_ids: np.ndarray, instance_id: int) -
 
 
 def run_case(
-    case: ClutterCase, frames: int, lag: int, config: LocateConfig
+    case: ClutterCase,
+    frames: int,
+    lag: int,
+    config: LocateConfig,
+    also_max_seeds: tuple[int, ...] = (),
 ) -> list[dict[str, Any]]:
-    """Rows of one case: (frame, tracker) for every frame after the recognition arrived."""
+    """Rows of one case: (frame, tracker) for every frame after the recognition arrived
+    (`also_max_seeds`: more trackers carrying at most that many inliers, ``inliers@N``)."""
     from ..drivers.synthetic.clutter import clutter_scene
     from ..drivers.synthetic.noise import KinectNoise
     from ..drivers.synthetic.render import Renderer
@@ -132,6 +139,7 @@ def run_case(
     trackers = {
         "generic": QuadTracker(QuadTrackerConfig(max_seeds=0)),
         "inliers": QuadTracker(),
+        **{f"inliers@{n}": QuadTracker(QuadTrackerConfig(max_seeds=n)) for n in also_max_seeds},
     }
     rows: list[dict[str, Any]] = []
     for k, shot in enumerate(shots):
@@ -197,7 +205,8 @@ def _measure(
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Per tracker: seeds, off-object share, boxes, reasons, size / centre error statistics."""
     out: dict[str, Any] = {}
-    for name, view in itertools.product(("generic", "inliers", "fresh"), ("all", "in_view")):
+    names = list(dict.fromkeys(r["tracker"] for r in rows))
+    for name, view in itertools.product(names, ("all", "in_view")):
         sel = [r for r in rows if r["tracker"] == name and (view == "all" or r["in_view"])]
         live = [r for r in sel if r["tracked"]]
         off = [r["off_object"] for r in live if r.get("off_object") is not None]
@@ -234,6 +243,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", choices=["quick", "default", "full"], default="default")
     ap.add_argument("--frames", type=int, default=10, help="frames per case (30 Hz)")
     ap.add_argument("--lag", type=int, default=3, help="frames the recognition arrives late")
+    ap.add_argument(
+        "--also-max-seeds",
+        type=int,
+        nargs="*",
+        default=[],
+        help="more trackers carrying at most N inliers each (cost against evidence)",
+    )
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     if not 0 <= args.lag < args.frames:
@@ -243,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     for case in cases(args.cases):
         try:
-            rows += run_case(case, args.frames, args.lag, config)
+            rows += run_case(case, args.frames, args.lag, config, tuple(args.also_max_seeds))
         except ValueError as exc:  # the scene builder refuses a case (too close)
             print(f"skipped {case}: {exc}", file=sys.stderr)
     summary = summarize(rows)

@@ -50,8 +50,11 @@ class QuadTrackerConfig(BaseModel):
     max_points: int = Field(
         default=80, ge=8, le=1000, description="Generic corner points seeded per object."
     )
+    # 100: in the clutter set (bench/tracked_seeds.py) the 3D results equal those with all
+    # 200 the recognizer sends, at about 2 ms less per object and frame; 50 began to leave
+    # objects with too few seeds.
     max_seeds: int = Field(
-        default=200,
+        default=100,
         ge=0,
         le=2000,
         description="Recognition inliers carried per object (evenly taken when more); 0: none.",

@@ -18,5 +18,5 @@ def test_tracked_seeds_quick(tmp_path: Path, capsys) -> None:
     # The carried inliers stay on the object; the generic corners take the quad's margin.
     assert s["inliers|all"]["off_object"]["max"] < 0.02
     assert s["generic|all"]["off_object"]["median"] > 0.2
-    assert s["inliers|all"]["seeds"]["min"] >= 100
+    assert s["inliers|all"]["seeds"]["min"] >= 50
     assert s["inliers|all"]["boxes"] == 4
