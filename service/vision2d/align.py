@@ -39,6 +39,16 @@ def _with_gradients(ref: np.ndarray) -> np.ndarray:
     return np.asarray(cv2.merge([ref.astype(np.float32), gx, gy]))
 
 
+def _crop(image: np.ndarray, quad: np.ndarray, margin: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(gray float32 crop of ``image`` round ``quad`` within the image, its (u, v) origin)."""
+    h, w = image.shape[:2]
+    lo = np.clip(np.floor(quad.min(axis=0)).astype(int) - margin, 0, [w, h])
+    hi = np.clip(np.ceil(quad.max(axis=0)).astype(int) + margin + 1, 0, [w, h])
+    if np.any(hi - lo < 1):
+        return np.zeros((0, 0), np.float32), lo
+    return gray32(image[lo[1] : hi[1], lo[0] : hi[0]]), lo
+
+
 def _points(crop: np.ndarray, quad: np.ndarray, cfg: RefineConfig) -> np.ndarray:
     """Pixels of ``crop`` to align on: inside the quad (in crop pixels) away from its edges,
     every second row and column, the strongest ``lk_points`` Sobel gradients."""
@@ -49,10 +59,10 @@ def _points(crop: np.ndarray, quad: np.ndarray, cfg: RefineConfig) -> np.ndarray
         cv2.Sobel(crop, cv2.CV_32F, 1, 0, ksize=3)[::2, ::2],
         cv2.Sobel(crop, cv2.CV_32F, 0, 1, ksize=3)[::2, ::2],
     )
-    mask = np.zeros(sub.shape, np.uint8)
-    cv2.fillConvexPoly(mask, np.round(quad / 2.0).astype(np.int32), 255)
+    poly = np.zeros(sub.shape, np.uint8)
+    cv2.fillConvexPoly(poly, np.round(quad / 2.0).astype(np.int32), 255)
     # Keep off the object's outline and the image border: those pixels blend in the background.
-    mask = cv2.erode(mask, np.ones((4, 4), np.uint8))
+    mask = np.asarray(cv2.erode(poly, np.ones((4, 4), np.uint8)))
     mask[[0, -1], :] = 0
     mask[:, [0, -1]] = 0
     g = np.where(mask > 0, mag, 0.0).ravel()
@@ -185,15 +195,9 @@ def align_direct(
         return StepResult(H0, False, math.nan, math.nan, math.nan, "degenerate")
     quad = project(H0, corners)
     # Only the region the quad covers is converted, blurred and differentiated (both images).
-    fh, fw = frame.shape[:2]
-    lo_f = np.clip(np.floor(quad.min(axis=0)).astype(int) - 8, 0, [fw, fh])
-    hi_f = np.clip(np.ceil(quad.max(axis=0)).astype(int) + 9, 0, [fw, fh])
-    fcrop = gray32(frame[lo_f[1] : hi_f[1], lo_f[0] : hi_f[0]])
-    rh, rw = reference.shape[:2]
-    lo_r = np.clip(np.floor(corners.min(axis=0)).astype(int) - 8, 0, [rw, rh])
-    hi_r = np.clip(np.ceil(corners.max(axis=0)).astype(int) + 9, 0, [rw, rh])
-    rcrop = gray32(reference[lo_r[1] : hi_r[1], lo_r[0] : hi_r[0]])
-    xc = _points(fcrop, quad - lo_f, cfg)
+    fcrop, lo_f = _crop(frame, quad)
+    rcrop, lo_r = _crop(reference, corners)
+    xc = _points(fcrop, quad - lo_f, cfg) if min(rcrop.shape) >= 16 else np.zeros((0, 2))
     if xc.shape[0] < cfg.lk_min_points:
         return StepResult(H0, False, math.nan, math.nan, math.nan, "flat")
     x = xc + lo_f

@@ -22,6 +22,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Literal
 
@@ -172,6 +173,47 @@ def _huber_cost(r: np.ndarray, delta: float) -> tuple[float, np.ndarray]:
     return float(rho.sum()), np.repeat(w[:, None, :], 2, axis=1).ravel()
 
 
+def _lm(
+    h: np.ndarray, resid: Callable[[np.ndarray], np.ndarray | None], cfg: RefineConfig
+) -> tuple[np.ndarray, float]:
+    """Levenberg–Marquardt with IRLS Huber weights from ``h`` (8,): (the solution, its cost).
+
+    ``resid`` maps (m, 8) parameter vectors to (m, 4n) residuals (None: singular); the
+    Jacobian is its forward difference, all 8 columns in one call.
+    """
+    r0 = resid(h[None])
+    assert r0 is not None  # the caller evaluated h already
+    r = r0[0]
+    cost, w = _huber_cost(r, cfg.huber_px)
+    lam, eps = 1e-3, 1e-7
+    for _ in range(cfg.lm_iters):
+        rj = resid(h + eps * np.eye(8))
+        if rj is None:
+            break
+        J = ((rj - r) / eps).T
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        improved = False
+        for _try in range(6):
+            try:
+                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+            except np.linalg.LinAlgError:
+                break
+            rn = resid((h + step)[None])
+            if rn is not None:
+                c_new, w_new = _huber_cost(rn[0], cfg.huber_px)
+                if c_new < cost:
+                    h, r, w = h + step, rn[0], w_new
+                    improved = cost - c_new > 1e-6 * cost
+                    cost = c_new
+                    lam = max(lam / 10.0, 1e-9)
+                    break
+            lam *= 10.0
+        if not improved:
+            break
+    return h, cost
+
+
 def refine_geometric(
     H: np.ndarray,
     src: np.ndarray,
@@ -215,34 +257,8 @@ def refine_geometric(
     r0 = _sym_residuals(h[None], src_n, dst_n, ks, kd)
     if r0 is None:
         return StepResult(H0, False, math.nan, math.nan, math.nan, "degenerate")
-    r = r0[0]
-    cost, w = _huber_cost(r, cfg.huber_px)
-    cost0 = cost
-    lam = 1e-3
-    eps = 1e-7
-    for _ in range(cfg.lm_iters):
-        rj = _sym_residuals(h + eps * np.eye(8), src_n, dst_n, ks, kd)
-        if rj is not None:
-            J = ((rj - r) / eps).T
-            A = J.T @ (J * w[:, None])
-            g = J.T @ (w * r)
-            improved = False
-            for _try in range(6):
-                step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
-                rn = _sym_residuals((h + step)[None], src_n, dst_n, ks, kd)
-                if rn is not None:
-                    r_new = rn[0]
-                    c_new, w_new = _huber_cost(r_new, cfg.huber_px)
-                    if c_new < cost:
-                        h, r, w = h + step, r_new, w_new
-                        improved = cost - c_new > 1e-6 * cost
-                        cost = c_new
-                        lam = max(lam / 10.0, 1e-9)
-                        break
-                lam *= 10.0
-            if improved:
-                continue
-        break
+    cost0 = _huber_cost(r0[0], cfg.huber_px)[0]
+    h, cost = _lm(h, lambda hs: _sym_residuals(hs, src_n, dst_n, ks, kd), cfg)
     H1 = np.linalg.inv(Td) @ np.append(h, 1.0).reshape(3, 3) @ Ts
     H1 = H1 / H1[2, 2]
     before = math.sqrt(cost0 / (2 * n))
@@ -291,6 +307,65 @@ def _correlation(ref: np.ndarray, frame: np.ndarray, H: np.ndarray, mask: np.nda
     return float(a @ b / den) if den > 1e-9 else math.nan
 
 
+def _pyramids(
+    ref: np.ndarray, mask: np.ndarray, img: np.ndarray, work: int, levels: int
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], int]:
+    """Reference and mask pyramids down to ``work + levels``, the frame's from the working level.
+
+    Returns:
+        (reference levels, mask levels, frame levels, the working level actually reached).
+    """
+    refs: list[np.ndarray] = [ref]
+    masks: list[np.ndarray] = [mask]
+    for _ in range(work + levels):
+        if min(refs[-1].shape) < 32:
+            break
+        refs.append(np.asarray(cv2.pyrDown(refs[-1])))
+        size = refs[-1].shape[::-1]
+        masks.append(np.asarray(cv2.resize(masks[-1], size, interpolation=cv2.INTER_NEAREST)))
+    work = min(work, len(refs) - 1)
+    frames: list[np.ndarray] = [img]
+    for _ in range(len(refs) - 1 - work):
+        frames.append(np.asarray(cv2.pyrDown(frames[-1])))
+    return refs, masks, frames, work
+
+
+def _ecc_levels(
+    Hc: np.ndarray,
+    refs: list[np.ndarray],
+    masks: list[np.ndarray],
+    frames: list[np.ndarray],
+    work: int,
+    cfg: RefineConfig,
+    t0: float,
+) -> np.ndarray | None:
+    """ECC from the coarsest level to the working one: the crop → frame homography, or None."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.ecc_iters, cfg.ecc_eps)
+    Hw = Hc.copy()
+    for level in range(len(refs) - 1, work - 1, -1):
+        if (time.perf_counter() - t0) * 1e3 > cfg.photometric_budget_ms:
+            break
+        s_ref, s_frame = 0.5**level, 0.5 ** (level - work)
+        warp = _scaled(Hw, s_ref, s_frame).astype(np.float32)
+        warp /= warp[2, 2]
+        fr = frames[level - work]
+        valid = np.full(fr.shape, 255, np.uint8)
+        try:
+            _rho, found = cv2.findTransformECCWithMask(
+                refs[level], fr, masks[level], valid, warp, cv2.MOTION_HOMOGRAPHY, crit,
+                cfg.ecc_blur,
+            )  # fmt: skip
+        except cv2.error as exc:
+            msg = str(exc).splitlines()[-1][:80] if str(exc) else ""
+            logger.debug("event=ecc_failed level=%d reason=%s", level, msg)
+            return None
+        Hw = _scaled(np.asarray(found, np.float64), 1.0 / s_ref, 1.0 / s_frame)
+        if not np.all(np.isfinite(Hw)) or abs(Hw[2, 2]) < 1e-12:
+            return None
+        Hw = Hw / Hw[2, 2]
+    return Hw
+
+
 def refine_photometric(
     H: np.ndarray,
     reference: np.ndarray,
@@ -337,51 +412,15 @@ def refine_photometric(
         / max(abs(cv2.contourArea(corners.astype(np.float32))), 1.0)
     )
     work = int(np.clip(round(-math.log2(max(scale, 1e-6))), 0, 4))
-    refs = [ref]
-    masks = [mask]
-    for _ in range(work + cfg.ecc_levels):
-        if min(refs[-1].shape) < 32:
-            break
-        refs.append(cv2.pyrDown(refs[-1]))
-        masks.append(cv2.resize(masks[-1], refs[-1].shape[::-1], interpolation=cv2.INTER_NEAREST))
-    work = min(work, len(refs) - 1)
-    frames = [img]
-    for _ in range(len(refs) - 1 - work):
-        frames.append(cv2.pyrDown(frames[-1]))
+    refs, masks, frames, work = _pyramids(ref, mask, img, work, cfg.ecc_levels)
     # Level l of the reference pairs with frame level l - work (both halve per level).
     s_work = 0.5**work
     before = _correlation(refs[work], img, _scaled(Hc, s_work, 1.0), masks[work])
     if not math.isfinite(before):
         return StepResult(H0, False, before, math.nan, math.nan, "no_overlap")
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, cfg.ecc_iters, cfg.ecc_eps)
-    Hw = Hc.copy()
-    for level in range(len(refs) - 1, work - 1, -1):
-        if (time.perf_counter() - t0) * 1e3 > cfg.photometric_budget_ms:
-            break
-        s_ref, s_frame = 0.5**level, 0.5 ** (level - work)
-        warp = _scaled(Hw, s_ref, s_frame).astype(np.float32)
-        warp /= warp[2, 2]
-        fr = frames[level - work]
-        valid = np.full(fr.shape, 255, np.uint8)
-        try:
-            _rho, warp = cv2.findTransformECCWithMask(
-                refs[level],
-                fr,
-                masks[level],
-                valid,
-                warp,
-                cv2.MOTION_HOMOGRAPHY,
-                crit,
-                cfg.ecc_blur,
-            )
-        except cv2.error as exc:
-            msg = str(exc).splitlines()[-1][:80] if str(exc) else ""
-            logger.debug("event=ecc_failed level=%d reason=%s", level, msg)
-            return StepResult(H0, False, before, math.nan, math.nan, "ecc_failed")
-        Hw = _scaled(np.asarray(warp, np.float64), 1.0 / s_ref, 1.0 / s_frame)
-        if not np.all(np.isfinite(Hw)) or abs(Hw[2, 2]) < 1e-12:
-            return StepResult(H0, False, before, math.nan, math.nan, "ecc_failed")
-        Hw = Hw / Hw[2, 2]
+    Hw = _ecc_levels(Hc, refs, masks, frames, work, cfg, t0)
+    if Hw is None:
+        return StepResult(H0, False, before, math.nan, math.nan, "ecc_failed")
     H1 = Hw @ np.linalg.inv(shift_ref)
     H1 = H1 / H1[2, 2]
     after = _correlation(refs[work], img, _scaled(Hw, s_work, 1.0), masks[work])

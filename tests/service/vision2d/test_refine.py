@@ -115,6 +115,11 @@ def test_photometric_step_refuses_wrong_texture_and_flat_frames(
     res = step(H0, photo, flat, ref, cfg)
     assert not res.accepted and res.reason
     assert np.array_equal(res.homography, H0)
+    # The quadrilateral entirely outside the frame: nothing to align on.
+    away = np.array([[1.0, 0.0, 5000.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) @ H0
+    res = step(away, photo, frame, ref, cfg)
+    assert not res.accepted and res.reason
+    assert np.array_equal(res.homography, away)
 
 
 def test_refine_detection_keeps_the_detection_when_nothing_is_accepted(
