@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .surfaces import Surface, find_surfaces, grazing_completion
+from .walls import find_walls
 
 
 class BedConfig(BaseModel):
@@ -66,21 +67,62 @@ def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
     cfg = config or BedConfig()
     lo, hi = cfg.top_heights_m
     out: list[Bed] = []
-    for s in find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3):
-        g = np.vstack([cloud.ground[s.mask], grazing_completion(cloud, s)]).astype(np.float32)
-        hull = cv2.convexHull(g)
-        area = float(cv2.contourArea(hull))
-        (cx, cz), (a, b), angle = cv2.minAreaRect(g)
-        length, width, yaw = (a, b, angle) if a >= b else (b, a, angle + 90.0)
-        if area < cfg.min_area_m2 or not cfg.min_length_m <= length <= cfg.max_length_m:
-            continue
-        if width > cfg.max_width_m:
-            continue
-        centre = np.array([cx, cz], dtype=np.float64)
-        yaw = (yaw + 90.0) % 180.0 - 90.0
-        head = _head_sign(cloud, s, centre, yaw, length, width)
-        out.append(Bed(s, centre, float(yaw), float(length), float(width), area, head))
+    seen = find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3)
+    for s in [*seen, *_hidden_tops(cloud, cfg)]:
+        bed = _bed_of(cloud, s, cfg)
+        if bed is not None and all(
+            np.linalg.norm(bed.centre_xz - o.centre_xz) > 0.5 * o.width_m for o in out
+        ):
+            out.append(bed)
     out.sort(key=lambda b: -b.area_m2)
+    return out
+
+
+def _bed_of(cloud: LevelCloud, s: Surface, cfg: BedConfig) -> Bed | None:
+    """The bed a top (seen, or only its edge) makes once completed, if it is one."""
+    g = np.vstack([cloud.ground[s.mask], grazing_completion(cloud, s)]).astype(np.float32)
+    if g.shape[0] < 5:
+        return None
+    hull = cv2.convexHull(g)
+    area = float(cv2.contourArea(hull))
+    (cx, cz), (a, b), angle = cv2.minAreaRect(g)
+    length, width, yaw = (a, b, angle) if a >= b else (b, a, angle + 90.0)
+    if area < cfg.min_area_m2 or not cfg.min_length_m <= length <= cfg.max_length_m:
+        return None
+    if width > cfg.max_width_m:
+        return None
+    centre = np.array([cx, cz], dtype=np.float64)
+    yaw = (yaw + 90.0) % 180.0 - 90.0
+    head = _head_sign(cloud, s, centre, yaw, length, width)
+    return Bed(s, centre, float(yaw), float(length), float(width), area, head)
+
+
+def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
+    """Tops seen only by their edge: from afar a mattress is met at grazing incidence and
+    gives no reading at all, but the top edge of its foot (the highest samples at mattress
+    height with nothing read right above them) is seen; grazing completion then finds how far
+    the top goes back."""
+    h, ok = cloud.height, cloud.valid
+    lo, hi = cfg.top_heights_m
+    above_ok = np.zeros_like(ok)
+    above_ok[1:] = ok[:-1]
+    above_ok[2:] |= ok[:-2]
+    with np.errstate(invalid="ignore"):
+        edge = ok & (h >= lo) & (h <= hi) & ~above_ok
+    if np.count_nonzero(edge) < 20:
+        return []
+    out = []
+    xz = cloud.ground[edge]
+    for line in find_walls(xz, max_walls=2, min_inliers=20, min_extent_m=0.6, iterations=80):
+        _, d = line.coords(cloud.ground)
+        with np.errstate(invalid="ignore"):
+            on = edge & (np.abs(d) <= 0.05)
+        heights = h[on]
+        if heights.size < 20 or float(np.std(heights)) > 0.08:
+            continue
+        # The top is the highest of them (a few columns see a sliver of the top itself).
+        top = float(np.percentile(heights, 90))
+        out.append(Surface(top, on, line.origin_xz, line.yaw_deg, 0.0, 0.0, 0.0))
     return out
 
 

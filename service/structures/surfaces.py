@@ -203,4 +203,25 @@ def grazing_completion(
     take: np.ndarray = (~valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
     with np.errstate(invalid="ignore"):
         take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (below <= tan_max * rng)
-    return np.asarray(hit[take])
+    return np.vstack([hit[take], _up_to_occluder(take, hit, rng, last_valid, bound)])
+
+
+def _up_to_occluder(
+    take: np.ndarray, hit: np.ndarray, rng: np.ndarray, last_valid: np.ndarray, bound: np.ndarray
+) -> np.ndarray:
+    """Where the completed top meets what hides its far end (a headboard, a wall).
+
+    Far away one sampled row spans tens of centimetres of the plane: the last completed row
+    stops short of the occluder. When the occluder's own ray would cut the plane only beyond
+    the occluder, the occluder stands on the top: the top reaches it.
+    """
+    cols = np.flatnonzero(take.any(axis=0) & (last_valid >= 0))
+    if cols.size == 0:
+        return np.zeros((0, 2))
+    r_last = np.where(take[:, cols], rng[:, cols], -np.inf).max(axis=0)
+    r_occ_ray = rng[last_valid[cols], cols]
+    b = bound[cols]
+    with np.errstate(invalid="ignore"):
+        meet = (b > r_last) & (b <= r_occ_ray)
+    direction = hit[last_valid[cols], cols] / r_occ_ray[:, None]
+    return np.asarray(direction[meet] * b[meet, None])

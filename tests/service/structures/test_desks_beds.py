@@ -54,3 +54,20 @@ def test_a_bed_is_found_by_its_top_even_where_grazing_incidence_hides_it(
     # Seen from its foot, the floor along its sides is hidden by the bed itself: the free
     # side is not known (floor not seen is not free), never guessed.
     assert b.bed.free_side == "unknown" and not b.bed.accostable
+
+
+@pytest.mark.parametrize("distance", [2.5, 3.0])
+def test_a_high_bed_seen_only_by_its_foot_edge_is_completed_to_its_headboard(
+    distance: float,
+) -> None:
+    """A 0.7 m mattress top is met at grazing incidence beyond ~2 m from a 1 m mount: no
+    reading on it at all. Its foot's top edge is seen, and the missing readings behind it cut
+    the top's plane up to the headboard."""
+    prepared, res = render("bed", distance_m=distance, against="none", mattress_top_m=0.7)
+    beds = [d for d in detect_structures(prepared) if d.label == "bed"]
+    assert len(beds) == 1, beds
+    b = beds[0]
+    assert b.bed is not None and b.bed.top_height_m == pytest.approx(0.7, abs=0.02)
+    assert b.size_m is not None and 1.85 <= b.size_m[0] <= 2.2
+    assert b.base_position_m is not None
+    assert np.linalg.norm(np.asarray(b.base_position_m[:2]) - base_xy_of(res, "bed")) < 0.2
