@@ -204,7 +204,7 @@ def _lm(
                 c_new, w_new = _huber_cost(rn[0], cfg.huber_px)
                 if c_new < cost:
                     h, r, w = h + step, rn[0], w_new
-                    improved = cost - c_new > 1e-6 * cost
+                    improved = cost - c_new > 1e-4 * cost
                     cost = c_new
                     lam = max(lam / 10.0, 1e-9)
                     break
