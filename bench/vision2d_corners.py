@@ -238,7 +238,10 @@ def corners_markdown(res: dict[str, Any], cmd: str) -> str:
     lines += [
         "",
         f"The detector with its default refinement reproduces the *lm* rows "
-        f"({chk['frames']} frames, same corners: {chk['same']}).",
+        f"({chk['frames']} frames, same corners: {chk['same']}). The detector runs *lm* by "
+        "default (`MultiViewDetector(refine=...)`); the photometric steps need the class's "
+        "reference image, which a stored model does not keep, so they run only where the caller "
+        "holds it (`refine_detection(..., reference=, frame=)`).",
     ]
     return "\n".join(lines)
 
