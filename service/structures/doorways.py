@@ -57,13 +57,23 @@ class DoorwayConfig(BaseModel):
         gt=0,
         description="A jamb's edge is within this of the same place in 80 % of the rows, m.",
     )
+    side_strip_m: float = Field(
+        default=0.25, gt=0, description="The strip of wall checked beside each jamb, metres."
+    )
+    max_recess_share: float = Field(
+        default=0.15,
+        ge=0,
+        le=1,
+        description="Of what is seen through that strip, at most this share lies behind the "
+        "wall line (a wall is solid; shelves and people in a row are not).",
+    )
     min_jamb_proud_m: float = Field(
         default=0.005,
         ge=0,
         description="A closed door's jambs stand at least this far out of the wall, metres.",
     )
     max_closed_width_m: float = Field(
-        default=1.3, gt=0, description="Widest closed door (frame inner width), metres."
+        default=1.45, gt=0, description="Widest closed door (frame inner width), metres."
     )
     obstacle_heights_m: tuple[float, float] = Field(
         default=(0.05, 1.8), description="What stands in the opening between these heights, m."
@@ -297,6 +307,8 @@ def _measure(
     width = b - a
     behind = d > thr
     cross = wall.crossing_t(s.xz[behind])
+    if not _solid_beside(t, d, thr, s.h, cross, behind, a, b, cfg):
+        return None
     through = (cross > a) & (cross < b)
     see = _covered_m(cross[through], a, b, cfg.bin_m)
     floor_through = int(np.count_nonzero(through & (np.abs(s.h[behind]) < 0.04)))
@@ -332,6 +344,37 @@ def _measure(
     return Doorway(
         wall, (a, b), (c0, c1), state, angle, blocked, head, top_seen, see, floor_through
     )
+
+
+def _solid_beside(
+    t: np.ndarray,
+    d: np.ndarray,
+    thr: np.ndarray,
+    h: np.ndarray,
+    cross_behind: np.ndarray,
+    behind: np.ndarray,
+    a: float,
+    b: float,
+    cfg: DoorwayConfig,
+) -> bool:
+    """A doorway's wall is solid beside it: of what is seen through the strips of wall line
+    next to each jamb (`side_strip_m` wide), at most `max_recess_share` lies behind the line.
+    The gap between two shelves or two people standing in a row is framed by their fronts,
+    but the view goes into the shelves' compartments and between the people (what stands in
+    front of a wall does not count against it: an open leaf hides its hinge side)."""
+    lo, hi = cfg.band_m
+    band = (h >= lo) & (h <= hi)
+    on = band & (np.abs(d) <= thr)
+    w = cfg.side_strip_m
+    band_b = band[behind]
+    for s0, s1 in ((a - w, a), (b, b + w)):
+        n_on = int(np.count_nonzero(on & (t > s0) & (t < s1)))
+        n_back = int(np.count_nonzero(band_b & (cross_behind > s0) & (cross_behind < s1)))
+        if n_on + n_back < 20:
+            continue  # too little seen there to judge (a leaf open toward the camera hides it)
+        if n_back > cfg.max_recess_share * (n_on + n_back):
+            return False
+    return True
 
 
 def _covered_m(values: np.ndarray, a: float, b: float, bin_m: float) -> float:

@@ -46,6 +46,9 @@ def test_without_a_floor_nothing_is_reported() -> None:
         ("people", {}),
         ("clutter", {"label": "cabinet", "distance_m": 2.0, "yaw_deg": 20.0}),
         ("clutter", {"label": "box", "distance_m": 1.5, "yaw_deg": -30.0}),
+        # Two shelves side by side with the wall seen between them frame a gap like jambs.
+        ("clutter", {"label": "box", "distance_m": 1.8, "yaw_deg": 20.0}),
+        ("clutter", {"label": "cabinet", "distance_m": 2.5, "yaw_deg": -25.0}),
     ],
 )
 def test_people_and_clutter_make_no_structure(scene: str, params: dict) -> None:

@@ -59,6 +59,14 @@ def test_a_closed_door_is_found_by_its_frame_and_refused(distance: float) -> Non
     assert info.opening_width_m == pytest.approx(truth.affordance["opening_width_m"], abs=0.04)
 
 
+def test_a_wide_closed_door_is_found_too() -> None:
+    prepared, _ = render("door", opening_width_m=1.36, open_angle_deg=0.0, distance_m=2.5)
+    doors = _doors(prepared)
+    assert len(doors) == 1 and doors[0].door is not None
+    assert doors[0].door.state == "closed"
+    assert doors[0].door.opening_width_m == pytest.approx(1.36, abs=0.04)
+
+
 @pytest.mark.parametrize("x", [3.0, 3.4, 3.6])
 def test_a_person_standing_in_the_opening_makes_it_not_passable(x: float) -> None:
     # The door wall's front face is 3.5 m ahead of the camera (the chair starts at x = 1).
