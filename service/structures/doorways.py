@@ -199,6 +199,8 @@ def _closed_in(
     found: list[Doorway],
 ) -> list[Doorway]:
     """Closed doors in a wall: two jambs standing proud of it, a leaf in its plane between."""
+    if wall.t_range[1] - wall.t_range[0] < cfg.min_width_m + 0.1:
+        return []  # too short a wall to hold a frame
     # A bin holds at least one sampled column at the wall's distance.
     bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
     edges, prof = protrusion_profile(t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m)

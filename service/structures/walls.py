@@ -117,9 +117,9 @@ def _best_line(
     dist = np.abs(pts[sub] @ n.T - np.sum(a * n, axis=1)[None, :])
     counts = np.count_nonzero(dist <= thr[sub][:, None], axis=0)
     p = pts[idx]
-    # The best-supported hypotheses in turn: a line that spans too little (a stub, or two
+    # The best-supported hypotheses in turn (three): a line that spans too little (a stub, or two
     # far apart blobs) must not hide a real one.
-    for best in np.argsort(-counts)[:5]:
+    for best in np.argsort(-counts)[:3]:
         wall = _refine(p, thr[idx], a[best], n[best], min_inliers, min_extent_m)
         if wall is not None:
             return wall
