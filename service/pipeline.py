@@ -39,6 +39,15 @@ class PipelineConfig(BaseModel):
         description="service.structures StructuresConfig fields (overrides): the doorway, "
         "desk and bed detectors run on every frame; None turns them off.",
     )
+    structures_hz: float = Field(
+        default=10.0,
+        ge=0,
+        description="The structure detectors run on at most this many frames a second (by "
+        "the frames' stamps; 0 = every frame): at 30 Hz input every third frame, at 10 Hz or "
+        "less every frame. At 11-22 ms a frame on one core they would take the tracking "
+        "worker's whole frame period at 30 Hz (measured: 176 of 900 frames lost, p95 360 ms); "
+        "doors, desks and beds do not move, and the controller votes over sightings.",
+    )
     structure_kinds: dict[str, str] = Field(
         default_factory=lambda: {"door": "door", "desk": "desk", "bed": "bed"},
         description="The structure kind of each 2D label that is one: a 2D detection and a "
@@ -64,6 +73,7 @@ class Pipeline:
         self.locate_config = LocateConfig(**self.config.locate)
         st = self.config.structures
         self.structures_config = None if st is None else StructuresConfig(**st)
+        self._structures_stamp_ns: int | None = None
 
     @classmethod
     def from_model(cls, model_dir: Path | str, config: PipelineConfig | None = None) -> Pipeline:
@@ -98,8 +108,20 @@ class Pipeline:
 
     @property
     def geometry(self) -> bool:
-        """True when the structure detectors run on every frame."""
+        """True when the structure detectors run (on every `structures_every`-th frame)."""
         return self.structures_config is not None
+
+    def geometry_on(self, frame: RgbdFrame) -> bool:
+        """True when the structure detectors run on this frame: at most `structures_hz` times a
+        second of the frames' stamps (every frame of a slower stream, or an earlier stamp)."""
+        if self.structures_config is None:
+            return False
+        hz = self.config.structures_hz
+        last = self._structures_stamp_ns
+        due = hz <= 0 or last is None or not 0 <= frame.stamp_ns - last < 1e9 / hz * 0.95
+        if due:
+            self._structures_stamp_ns = frame.stamp_ns
+        return due
 
     def detect_structures(self, prepared: Any) -> tuple[list[Detection], dict[str, float]]:
         """The geometric detectors on a prepared frame; never raises (nothing instead)."""
@@ -141,7 +163,7 @@ class Pipeline:
             prepared, t_prep = prep_future.result()
         else:
             dets2d = self.detect_2d(frame, timings)
-            need = dets2d or self.geometry
+            need = dets2d or self.geometry_on(frame)
             prepared, t_prep = self._timed_prepare(frame) if need else (None, 0.0)
         timings["3d.prepare"] = t_prep
         return self.finish(frame, dets2d, timings, t0, executor, prepared)
@@ -156,20 +178,21 @@ class Pipeline:
         prepared: Any = None,
     ) -> DetectionSet:
         """The 3D stage of a frame's 2D results and its structures, and its DetectionSet."""
-        if (dets2d or self.geometry) and prepared is None:
+        geometry = self.geometry_on(frame)
+        if (dets2d or geometry) and prepared is None:
             prepared, timings["3d.prepare"] = self._timed_prepare(frame)
         timings.setdefault("3d.prepare", 0.0)
         t3 = time.perf_counter()
         results: list[tuple[Detection, dict[str, float]]]
         structures: tuple[list[Detection], dict[str, float]] = ([], {})
-        if executor is not None and (len(dets2d) > 1 or (dets2d and self.geometry)):
-            future = executor.submit(self.detect_structures, prepared) if self.geometry else None
+        if executor is not None and (len(dets2d) > 1 or (dets2d and geometry)):
+            future = executor.submit(self.detect_structures, prepared) if geometry else None
             results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
             if future is not None:
                 structures = future.result()
         else:
             results = [self.locate_one(prepared, d) for d in dets2d]
-            if self.geometry:
+            if geometry:
                 structures = self.detect_structures(prepared)
         return self.assemble(frame, results, timings, t0, t3, structures)
 

@@ -361,7 +361,7 @@ class _TrackLoop:
 
     def structures(self, job: _TrackJob) -> None:
         """The frame's doorways, desks and beds, here, while the helpers locate its objects."""
-        if not self.pipeline.geometry or job.error is not None:
+        if job.error is not None or not self.pipeline.geometry_on(job.frame):
             return
         try:
             if job.prepared is None:

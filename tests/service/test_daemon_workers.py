@@ -72,6 +72,9 @@ class FakePipeline:
 
     geometry = False  # no structure detectors: only the objects' 3D stage is under test
 
+    def geometry_on(self, frame: RgbdFrame) -> bool:
+        return False
+
     def prepare_3d(self, frame: RgbdFrame) -> str:
         return "prepared"
 
