@@ -40,13 +40,14 @@ class PipelineConfig(BaseModel):
         "desk and bed detectors run on every frame; None turns them off.",
     )
     structures_hz: float = Field(
-        default=10.0,
+        default=5.0,
         ge=0,
         description="The structure detectors run on at most this many frames a second (by "
-        "the frames' stamps; 0 = every frame): at 30 Hz input every third frame, at 10 Hz or "
-        "less every frame. At 11-22 ms a frame on one core they would take the tracking "
-        "worker's whole frame period at 30 Hz (measured: 176 of 900 frames lost, p95 360 ms); "
-        "doors, desks and beds do not move, and the controller votes over sightings.",
+        "the frames' stamps; 0 = every frame): at 30 Hz input every sixth frame, at 5 Hz or "
+        "less every frame. They cost 11-22 ms a frame on one core: on every frame of a 30 Hz "
+        "stream they took the tracking worker past its frame period (bench pipeline, 10 "
+        "classes: 176 of 900 frames lost, p95 360 ms; at 10 Hz 43 lost, p95 323 ms); doors, "
+        "desks and beds do not move, and the controller votes over sightings at 5 Hz.",
     )
     structure_kinds: dict[str, str] = Field(
         default_factory=lambda: {"door": "door", "desk": "desk", "bed": "bed"},

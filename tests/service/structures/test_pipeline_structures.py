@@ -22,8 +22,8 @@ def test_the_detectors_run_at_most_structures_hz_by_the_frames_stamps() -> None:
     p = Pipeline(None, PipelineConfig(structures_hz=10.0))
     at_30 = [p.geometry_on(_frame(i, 10**9 + i * 33_333_333)) for i in range(9)]
     assert at_30 == [True, False, False] * 3  # every third frame of a 30 Hz stream
-    q = Pipeline(None, PipelineConfig(structures_hz=10.0))
-    assert all(q.geometry_on(_frame(i, 10**9 + i * 200_000_000)) for i in range(5))  # 5 Hz
+    q = Pipeline(None)  # the default, 5 Hz: every frame of a 5 Hz stream
+    assert all(q.geometry_on(_frame(i, 10**9 + i * 200_000_000)) for i in range(5))
     # A stamp earlier than the last run (a replay looping, a clock set back) runs them.
     assert q.geometry_on(_frame(9, 10**9))
     every = Pipeline(None, PipelineConfig(structures_hz=0.0))
