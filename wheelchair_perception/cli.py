@@ -88,7 +88,8 @@ def version() -> str:
 
 
 def resolve(name: str) -> Callable[[list[str]], int]:
-    """The ``main(argv)`` function of a subcommand, imported on first use."""
+    """The ``main(argv)`` function of a subcommand, imported on first use (``enroll`` is
+    handed the recording reader here: the service may not import the drivers)."""
     if name == "demo":
         from .bench.demo import main as run_demo
 
@@ -109,7 +110,6 @@ def resolve(name: str) -> Callable[[list[str]], int]:
         from .drivers.replay import ReplaySource
         from .service.enroll.cli import main as run_enroll
 
-        # The service may not import the drivers: the recording reader is handed in here.
         return lambda argv: run_enroll(argv, open_recording=ReplaySource)
     if name == "detect":
         from .service.cli2d import detect_main as run_detect

@@ -13,7 +13,8 @@ from wheelchair_perception.schemas.chair import ChairConfig
 from wheelchair_perception.schemas.detections import DeskInfo, Detection, DoorInfo
 
 from ..vision3d.affordances import AffordanceConfig, BoxAxes, bed_sides, pose_on_floor
-from ..vision3d.geometry import BoxEstimate, box_from_rectangle
+from ..vision3d.boxes import box_from_rectangle
+from ..vision3d.geometry import BoxEstimate
 from ..vision3d.transforms import LevelFrame, project
 from .beds import Bed, BedConfig, find_beds
 from .cloud import LevelCloud
