@@ -87,9 +87,9 @@ def version() -> str:
         return "unknown (not installed)"
 
 
+# ``enroll`` is handed the recording reader here: the service may not import the drivers.
 def resolve(name: str) -> Callable[[list[str]], int]:
-    """The ``main(argv)`` function of a subcommand, imported on first use (``enroll`` is
-    handed the recording reader here: the service may not import the drivers)."""
+    """The ``main(argv)`` function of a subcommand, imported on first use."""
     if name == "demo":
         from .bench.demo import main as run_demo
 
