@@ -28,6 +28,8 @@ TRACK_TTL_GAP_S = 2.0
 """Virtual time between two trials: more than the service tracker's 1.5 s time-to-live, so a
 new trial's first frame never inherits the previous trial's smoothed boxes."""
 CLOCK_LEAD_NS = 86_400 * 10**9
+#: A lockstep frame not answered within this is published again, seconds.
+RESEND_S = 5.0
 """How far ahead of the wall clock the frames' virtual clock starts (one day)."""
 
 
@@ -93,6 +95,7 @@ class ServiceLink:
         self._waiting: int | None = None
         self.bad = 0
         self.late = 0
+        self.resent = 0  # frames published again (no answer within RESEND_S)
         self._alive: set[str] = set()
         self._sub = self.session.declare_subscriber(keys.detections(robot), self._on_set)
         self._alive_sub = self.session.liveliness().declare_subscriber(
@@ -162,19 +165,34 @@ class ServiceLink:
             else:
                 self.late += 1  # a set for a frame we stopped waiting for
 
-    def request(self, frame: Any, timeout_s: float) -> DetectionSet | None:
-        """Publish `frame` and wait for its DetectionSet (None after timeout_s)."""
+    def request(
+        self, frame: Any, timeout_s: float, resend_s: float = RESEND_S
+    ) -> DetectionSet | None:
+        """Publish `frame` and wait for its DetectionSet (None after timeout_s).
+
+        A frame not answered within `resend_s` is published again (a sample can be lost, e.g.
+        the first one while the service's subscription is still reaching this session: under
+        load the loaded suite once waited the whole timeout for frame 0); a second answer for
+        the same frame is counted as late and dropped.
+        """
         with self._cond:
             self._waiting = frame.seq
-        self._pub.put(encode(frame))
+        payload = encode(frame)
+        self._pub.put(payload)
         deadline = time.monotonic() + timeout_s
+        resend_at = time.monotonic() + resend_s
         with self._cond:
             while frame.seq not in self._results:
-                left = deadline - time.monotonic()
+                now = time.monotonic()
+                left = deadline - now
                 if left <= 0 or self.proc.poll() is not None:
                     self._waiting = None
                     return None
-                self._cond.wait(left)
+                if now >= resend_at:
+                    self.resent += 1
+                    self._pub.put(payload)
+                    resend_at = now + resend_s
+                self._cond.wait(min(left, max(0.01, resend_at - now)))
             self._waiting = None
             return self._results.pop(frame.seq)
 

@@ -145,3 +145,34 @@ def test_the_link_runs_the_service_in_its_default_tracked_mode(link: ServiceLink
     assert "--pipeline-mode" not in args
     assert args[args.index("--workers") + 1] == "2"
     assert {"serve-worker-0", "serve-worker-1"} <= link._alive
+
+
+def test_a_lost_lockstep_frame_is_published_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first put is lost (as a sample can be while a subscription propagates); the link
+    publishes the frame again after resend_s and takes the answer to that."""
+    import threading
+    import types
+
+    from wheelchair_perception.schemas.detections import DetectionSet as DSet
+
+    link = object.__new__(ServiceLink)
+    link._cond = threading.Condition()
+    link._results = {}
+    link._waiting = None
+    link.resent = 0
+    link.proc = types.SimpleNamespace(poll=lambda: None)
+    puts: list[bytes] = []
+
+    def put(payload: bytes) -> None:
+        puts.append(payload)
+        if len(puts) == 2:  # the second copy gets through and is answered
+            with link._cond:
+                link._results[7] = DSet(seq=7, stamp_ns=1)
+                link._cond.notify_all()
+
+    link._pub = types.SimpleNamespace(put=put)
+    frame = types.SimpleNamespace(seq=7)
+    monkeypatch.setattr("wheelchair_perception.bench.sim_service.encode", lambda f: b"frame")
+    got = link.request(frame, timeout_s=5.0, resend_s=0.2)
+    assert got is not None and got.seq == 7
+    assert len(puts) == 2 and link.resent == 1
