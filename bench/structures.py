@@ -60,6 +60,7 @@ from .structures_sets import (
     ground_xy,
     structure_sets,
 )
+from .vision3d import _one_core as one_core  # one thread for every library
 
 log = logging.getLogger(__name__)
 
@@ -182,19 +183,6 @@ def score_frame(frame: BenchFrame, dets: list[Detection]) -> dict[str, Any]:
     return rec
 
 
-def _one_core() -> None:
-    """One thread for OpenCV / BLAS / Open3D: the time per frame is one core's."""
-    import cv2
-
-    cv2.setNumThreads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(1)
-    except ImportError:  # pragma: no cover
-        pass
-
-
 def real_detector() -> Detector:
     """`detect_structures` on the prepared frame (it never sees the truth)."""
     from wheelchair_perception.service.structures import detect_structures
@@ -246,7 +234,7 @@ def run_bench(
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    _one_core()
+    one_core()
     if frames is None:
         frames = bench_frames(
             structure_sets(quick, sets),
