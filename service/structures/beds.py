@@ -10,6 +10,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
+from .desks import overhangs
 from .surfaces import Surface, find_surfaces, grazing_completion
 from .walls import find_walls
 
@@ -26,6 +27,18 @@ class BedConfig(BaseModel):
     min_length_m: float = Field(default=1.8, gt=0, description="Shortest long side, metres.")
     max_length_m: float = Field(default=2.6, gt=0, description="Longest long side, metres.")
     max_width_m: float = Field(default=2.2, gt=0, description="Widest short side, metres.")
+    min_top_depth_m: float = Field(
+        default=0.5,
+        gt=0,
+        description="A top seen only by its edge: the next reading above the edge is at least "
+        "this much farther (what stands behind the bed), metres.",
+    )
+    max_overhang_m: float = Field(
+        default=0.4,
+        gt=0,
+        description="A top whose edge overhangs free room under it (the view going on at "
+        "least 0.25 m farther right below) along more than this is a table or a desk, metres.",
+    )
 
 
 @dataclass
@@ -68,11 +81,12 @@ def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
     lo, hi = cfg.top_heights_m
     out: list[Bed] = []
     seen = find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3)
+    over = overhangs(cloud, (lo - 0.12, hi + 0.03), 0.25)
     for s in [*seen, *_hidden_tops(cloud, cfg)]:
         bed = _bed_of(cloud, s, cfg)
-        if bed is not None and all(
-            np.linalg.norm(bed.centre_xz - o.centre_xz) > 0.5 * o.width_m for o in out
-        ):
+        if bed is None or _overhung_m(cloud, over, bed) > cfg.max_overhang_m:
+            continue
+        if all(np.linalg.norm(bed.centre_xz - o.centre_xz) > 0.5 * o.width_m for o in out):
             out.append(bed)
     out.sort(key=lambda b: -b.area_m2)
     return out
@@ -97,6 +111,27 @@ def _bed_of(cloud: LevelCloud, s: Surface, cfg: BedConfig) -> Bed | None:
     return Bed(s, centre, float(yaw), float(length), float(width), area, head)
 
 
+def _overhung_m(cloud: LevelCloud, over: np.ndarray, bed: Bed) -> float:
+    """How far along one side the top's edge overhangs free room under it, metres: a
+    mattress's side goes down to its frame (or the floor), a desk's front edge has knee
+    room under it."""
+    h = cloud.height[over]
+    top = bed.top_height_m
+    at = (h >= top - 0.12) & (h <= top + 0.03)
+    if np.count_nonzero(at) < 5:
+        return 0.0
+    t = math.radians(bed.yaw_deg)
+    e_len = np.array([math.cos(t), math.sin(t)])
+    e_wid = np.array([-math.sin(t), math.cos(t)])
+    rel = cloud.ground[over][at] - bed.centre_xz
+    u, v = rel @ e_len, rel @ e_wid
+    inside = (np.abs(u) <= bed.length_m / 2 + 0.1) & (np.abs(v) <= bed.width_m / 2 + 0.1)
+    if np.count_nonzero(inside) < 5:
+        return 0.0
+    spread = [float(np.percentile(x[inside], 95) - np.percentile(x[inside], 5)) for x in (u, v)]
+    return max(spread)
+
+
 def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
     """Tops seen only by their edge: from afar a mattress is met at grazing incidence and
     gives no reading at all, but the top edge of its foot (the highest samples at mattress
@@ -107,8 +142,17 @@ def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
     above_ok = np.zeros_like(ok)
     above_ok[1:] = ok[:-1]
     above_ok[2:] |= ok[:-2]
+    # The next reading above, across the missing band: far behind the top (a headboard, a
+    # wall) or nothing. A hole in a wall (a dark paint, a shadow) has the wall right above.
+    rows = np.arange(ok.shape[0])[:, None]
+    last = np.maximum.accumulate(np.where(ok, rows, -1), axis=0)
+    above = np.full_like(last, -1)
+    above[1:] = last[:-1]
+    cols = np.broadcast_to(np.arange(ok.shape[1]), ok.shape)
+    above_rng = np.where(above >= 0, cloud.range_m[np.maximum(above, 0), cols], np.inf)
     with np.errstate(invalid="ignore"):
         edge = ok & (h >= lo) & (h <= hi) & ~above_ok
+        edge &= above_rng > cloud.range_m + cfg.min_top_depth_m
     if np.count_nonzero(edge) < 20:
         return []
     out = []

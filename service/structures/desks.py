@@ -105,9 +105,17 @@ class Desk:
 
 def edge_samples(cloud: LevelCloud, config: DeskConfig) -> np.ndarray:
     """(R, C) the lowest samples of a surface at desk height with a view much farther below."""
+    lo, hi = config.top_heights_m
+    return overhangs(cloud, (lo - 0.05, hi), config.min_jump_m)
+
+
+def overhangs(cloud: LevelCloud, heights_m: tuple[float, float], min_jump_m: float) -> np.ndarray:
+    """(R, C) samples at these heights below which (one or two sampled rows down) the view
+    goes on lower and at least `min_jump_m` farther: the front edge of a top with free room
+    under it."""
     h, ok = cloud.height, cloud.valid
     rng = cloud.range_m
-    lo, hi = config.top_heights_m
+    lo, hi = heights_m
     below_rng = np.full_like(rng, np.nan)
     below_h = np.full_like(rng, np.nan)
     # The next reading below (one or two sampled rows down: an edge pixel may be missing).
@@ -115,8 +123,8 @@ def edge_samples(cloud: LevelCloud, config: DeskConfig) -> np.ndarray:
         below_rng[:-k] = np.where(ok[k:], rng[k:], below_rng[:-k])
         below_h[:-k] = np.where(ok[k:], h[k:], below_h[:-k])
     with np.errstate(invalid="ignore"):
-        edge = ok & (h >= lo - 0.05) & (h <= hi)
-        edge &= below_rng > rng + config.min_jump_m
+        edge = ok & (h >= lo) & (h <= hi)
+        edge &= below_rng > rng + min_jump_m
         edge &= below_h < h
     return edge
 

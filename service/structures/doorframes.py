@@ -100,9 +100,12 @@ def find_ridges(
     *,
     min_proud_m: float = 0.005,
     width_m: tuple[float, float] = (0.03, 0.16),
+    flank_m: float = 0.15,
 ) -> list[Ridge]:
     """Strips that stand out: in the mean of both height halves by 3 robust sigmas of the
-    profile (and `min_proud_m`), and in each half (seen) by at least half of that."""
+    profile (and `min_proud_m`), and in each half (seen) by at least half of that; with the
+    wall seen back in its plane on both sides within `flank_m` (a room's corner, where the
+    wall ends against a side wall, stands out too, but has no wall beyond it)."""
     if prof.shape[1] == 0:
         return []
     with warnings.catch_warnings():
@@ -125,10 +128,25 @@ def find_ridges(
         while j + 1 < n and up[j + 1]:
             j += 1
         t0, t1 = float(edges[i]), float(edges[j + 1])
-        if width_m[0] <= t1 - t0 <= width_m[1]:
+        if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(edges, both, i, j, need, flank_m):
             out.append(Ridge(t0, t1, float(np.nanmedian(both[i : j + 1]))))
         i = j + 1
     return out
+
+
+def _flanked(
+    edges: np.ndarray, both: np.ndarray, i: int, j: int, need: float, flank_m: float
+) -> bool:
+    """Bins i..j have the wall in its plane beside them on both sides: within `flank_m`, at
+    least two seen bins, their median less than half of `need` proud."""
+    left = (edges[1:] <= edges[i]) & (edges[1:] > edges[i] - flank_m)
+    right = (edges[:-1] >= edges[j + 1]) & (edges[:-1] < edges[j + 1] + flank_m)
+    for side in (left, right):
+        v = both[side]
+        v = v[np.isfinite(v)]
+        if v.size < 2 or float(np.median(v)) >= 0.5 * need:
+            return False
+    return True
 
 
 def closed_frames(
