@@ -6,6 +6,8 @@ from .control import (
     ControllerStatus,
     ControlMode,
     Odometry,
+    ReloadReply,
+    ReloadRequest,
     UserCommand,
     VelocityCommand,
 )
@@ -35,6 +37,8 @@ __all__ = [
     "Metrics",
     "Odometry",
     "Pose2D",
+    "ReloadReply",
+    "ReloadRequest",
     "RgbdFrame",
     "StageStats",
     "UserCommand",

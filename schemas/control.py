@@ -1,4 +1,5 @@
-"""Control messages: the user's joystick, odometry, velocity commands and controller status."""
+"""Control messages: the user's joystick, odometry, velocity commands, controller status, and
+the service's model reload request and reply."""
 
 from __future__ import annotations
 
@@ -72,4 +73,40 @@ class ControllerStatus(WireModel):
     user_weight: float = Field(default=1.0, ge=0, le=1, description="k, the user's weight.")
     stale_inputs: list[str] = Field(
         default_factory=list, max_length=16, description="Inputs too old to trust."
+    )
+
+
+class ReloadRequest(WireModel):
+    """A query on ``…/perception/control/reload``: load a model and switch to it.
+
+    ``model_dir`` names the folder to load; it must lie under the service's configured allowed
+    root (``ServeConfig.reload_root``), else the reply is a refusal. None reloads the service's
+    own model folder (the same swap as a change seen by the folder watch).
+    """
+
+    model_dir: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=4096,
+        description="Model folder to load, under the service's allowed root; None = its own.",
+    )
+    requested_by: str = Field(
+        default="", max_length=64, description="Who asks (a user or node name), for the log."
+    )
+
+
+class ReloadReply(WireModel):
+    """The service's answer to a ReloadRequest, sent after the switch or the failure."""
+
+    ok: bool = Field(description="True when the new model serves every recognizer now.")
+    model_id: str | None = Field(
+        max_length=256,
+        description="The model now serving ('<folder>@<first 12 hex of manifest sha256>'); "
+        "after a failure, the old one that keeps running.",
+    )
+    error: str | None = Field(
+        max_length=2048, description="Why the request was refused or the load failed; None if ok."
+    )
+    switched_ns: int | None = Field(
+        ge=0, description="Wall clock of the switch, ns since epoch; None when nothing switched."
     )

@@ -108,6 +108,11 @@ def shard(robot: str = DEFAULT_ROBOT, member_id: str = "*") -> str:
     return f"{robot_prefix(robot)}/perception/shard/{tail}"
 
 
+def control_reload(robot: str = DEFAULT_ROBOT) -> str:
+    """Queryable of ``perception serve``: a ReloadRequest swaps the model, a ReloadReply answers."""
+    return f"{robot_prefix(robot)}/perception/control/reload"
+
+
 def cmd_user(robot: str = DEFAULT_ROBOT) -> str:
     """UserCommand: the user's joystick."""
     return f"{robot_prefix(robot)}/cmd/user"
@@ -142,6 +147,11 @@ LAYOUT: list[tuple[str, str, str]] = [
     ),
     ("wheelchair/<robot>/perception/member/<member>", "liveliness", "a live cluster member"),
     ("wheelchair/<robot>/perception/shard/<member>", "DetectionSet", "a member's raw results"),
+    (
+        "wheelchair/<robot>/perception/control/reload",
+        "ReloadRequest",
+        "queryable: swap the model (operator roles only), answered by a ReloadReply",
+    ),
     ("wheelchair/<robot>/cmd/user", "UserCommand", "the user's joystick"),
     ("wheelchair/<robot>/cmd/vel", "VelocityCommand", "commands to the motors"),
     ("wheelchair/<robot>/odom", "Odometry", "wheel odometry"),

@@ -10,7 +10,14 @@ import msgpack
 from pydantic import ValidationError
 
 from .base import WireModel
-from .control import ControllerStatus, Odometry, UserCommand, VelocityCommand
+from .control import (
+    ControllerStatus,
+    Odometry,
+    ReloadReply,
+    ReloadRequest,
+    UserCommand,
+    VelocityCommand,
+)
 from .detections import Detection, DetectionSet, Metrics
 from .frames import RgbdFrame
 
@@ -35,6 +42,8 @@ MESSAGES: dict[str, type[WireModel]] = {
         Odometry,
         VelocityCommand,
         ControllerStatus,
+        ReloadRequest,
+        ReloadReply,
     )
 }
 

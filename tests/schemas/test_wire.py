@@ -21,6 +21,8 @@ from wheelchair_perception.schemas import (
     Metrics,
     Odometry,
     Pose2D,
+    ReloadReply,
+    ReloadRequest,
     RgbdFrame,
     StageStats,
     UserCommand,
@@ -89,6 +91,8 @@ SAMPLES = [
     Odometry(stamp_ns=5, x_m=1.0, y_m=2.0, yaw_rad=0.3),
     VelocityCommand(stamp_ns=6, v_mps=0.4, omega_radps=0.2, mode=ControlMode.DOOR, user_weight=0.3),
     ControllerStatus(stamp_ns=7, mode=ControlMode.SHARED, message="door 0.82 m: too narrow"),
+    ReloadRequest(model_dir="/var/lib/wheelchair/models/home", requested_by="dashboard"),
+    ReloadReply(ok=False, model_id="home@0123456789ab", error="no manifest", switched_ns=None),
 ]
 
 
