@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "bench": "benchmarks: 2d | 3d | pipeline | cluster | controller",
     "echo": "print decoded messages live",
     "query": "query the latest detections by label",
+    "reload": "ask the running service to swap its model (control key)",
     "record": "record frames and detections for replay",
     "controller": "the wheelchair's shared controller",
     "sim": "closed-loop door / desk / bed simulation",
@@ -131,10 +132,10 @@ def resolve(name: str) -> Callable[[list[str]], int]:
         from .clients.tools.echo import main as run_echo
 
         return run_echo
-    if name == "query":
-        from .clients.tools.query import main as run_query
+    if name in ("query", "reload"):  # the service's queryables
+        from .clients.tools import query, reload
 
-        return run_query
+        return query.main if name == "query" else reload.main
     if name == "record":
         from .clients.tools.record import main as run_record
 
