@@ -372,9 +372,10 @@ def report(r: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the scale-out benchmark; writes DIR/cluster.json and prints the table."""
-    from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+    from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+    from wheelchair_perception.plumbing.logs import setup_logging
 
-    ap = argparse.ArgumentParser(prog="perception bench cluster", description=__doc__)
+    ap = CommandParser(prog="perception bench cluster", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="output directory")
     ap.add_argument("--model", type=Path, help="2D model (default: the demo's)")
     ap.add_argument("--recording", type=Path, help="recording (default: the demo's room tour)")
@@ -402,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
         default=1000.0,
         help="the members' max_age_ms: older results are not published (default 1000)",
     )
-    add_log_arg(ap)
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     from .demo import demo_model, demo_recording

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 from wheelchair_perception.clients.controller.config import ControllerConfig
 from wheelchair_perception.plumbing.children import stop_child
-from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas import keys
 
 log = logging.getLogger(__name__)
@@ -289,7 +290,7 @@ def markdown(r: dict[str, Any], command: str) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `perception bench controller` options."""
-    ap = argparse.ArgumentParser(
+    ap = CommandParser(
         prog="perception bench controller",
         description="The controller node's loop over loopback Zenoh with live inputs: achieved "
         "rate, period percentiles, overruns, compute per tick.",
@@ -309,14 +310,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DOCS_DIR",
         help="also write the figures into the SIM section of DOCS_DIR/RESULTS.md",
     )
-    add_log_arg(ap)
+    add_log_arg(ap, daemon=False)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     """`perception bench controller [--duration S] [--out DIR]`: figures to stdout and JSON."""
     args = build_parser().parse_args(argv)
-    setup_logging(args.log_level if args.log_level != "INFO" else "WARNING")
+    setup_logging(args.log_level)
     if args.duration <= 0:
         print("perception bench controller: --duration must be > 0", file=sys.stderr)
         return 2

@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 from wheelchair_perception.plumbing.bus import close_session, decode_sample, zenoh_config
 from wheelchair_perception.plumbing.children import perception_argv, stop_children
-from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics
 
@@ -210,13 +211,13 @@ def summary(view: ConsoleView, duration_s: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run capture + service + console view for ``--duration`` seconds (Ctrl-C stops)."""
-    ap = argparse.ArgumentParser(prog="perception demo", description=__doc__)
+    ap = CommandParser(prog="perception demo", description=__doc__)
     ap.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
     ap.add_argument("--rate", type=float, default=30.0, help="capture rate, Hz")
     ap.add_argument("--workers", type=int, default=2, help="service worker processes")
     ap.add_argument("--model", type=Path, help="2D model (default: trained on first use)")
     ap.add_argument("--json", type=Path, help="also write the summary figures as JSON")
-    add_log_arg(ap)
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     import zenoh

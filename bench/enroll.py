@@ -31,6 +31,7 @@ from typing import Any
 import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.plumbing.logs import setup_logging
 
 from .enroll_eval import (
@@ -286,11 +287,11 @@ def markdown(doc: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``perception bench enroll [--out DIR] [--results-md PATH] [--quick]``."""
-    ap = argparse.ArgumentParser(prog="perception bench enroll", description=__doc__)
+    ap = CommandParser(prog="perception bench enroll", description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--results-md", type=Path, default=None, help="update this RESULTS.md")
     ap.add_argument("--quick", action="store_true", help="a short pass, a small model")
-    ap.add_argument("--log-level", default="WARNING")
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     doc = run(args.quick)

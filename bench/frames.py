@@ -34,6 +34,7 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import CommandParser
 from wheelchair_perception.drivers.publish import DEFAULT_LAN_DEPTH
 from wheelchair_perception.schemas.framecodec import DEFAULT_JPEG_QUALITY
 from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
@@ -295,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     """``perception bench frames [--out DIR] [--results-md PATH] [--quick] …``."""
     from .frames_report import report, write_results
 
-    ap = argparse.ArgumentParser(prog="perception bench frames", description=__doc__)
+    ap = CommandParser(prog="perception bench frames", description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("bench_out/frames"), help="output folder")
     ap.add_argument("--results-md", type=Path, default=None, help="docs/RESULTS.md to update")
     ap.add_argument("--frames", type=int, default=20, help="synthetic frames (default 20)")

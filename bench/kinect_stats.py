@@ -36,6 +36,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.plumbing.logs import setup_logging
 
 from .kinect_report import JUMP_BANDS, Z_BANDS, compare, markdown, shadow_plot, write_results_md
@@ -359,7 +360,7 @@ def run(real_dir: Path | None, quick: bool) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """``perception bench kinect [--real DIR] [--out DIR] [--results-md PATH] [--quick]``."""
-    ap = argparse.ArgumentParser(prog="perception bench kinect", description=__doc__.split("\n")[0])
+    ap = CommandParser(prog="perception bench kinect", description=__doc__.split("\n")[0])
     ap.add_argument(
         "--real",
         type=Path,
@@ -370,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--results-md", type=Path, default=None)
     ap.add_argument("--quick", action="store_true", help="fewer synthetic frames")
-    ap.add_argument("--log-level", default="WARNING")
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     real = args.real if args.real.is_dir() else None

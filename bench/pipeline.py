@@ -457,11 +457,12 @@ def _first_detection(recording: Path, sets: list[DetectionSet]) -> dict[str, Any
 
 def main(argv: list[str] | None = None) -> int:
     """Run the pipeline benchmark; writes DIR/pipeline.json and the PNG plots."""
-    from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+    from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+    from wheelchair_perception.plumbing.logs import setup_logging
 
     from .models import bench_model
 
-    ap = argparse.ArgumentParser(prog="perception bench pipeline", description=__doc__)
+    ap = CommandParser(prog="perception bench pipeline", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="output directory")
     ap.add_argument(
         "--model", type=Path, help="one 2D model for every run (default: 1, 5, 10 classes)"
@@ -480,7 +481,7 @@ def main(argv: list[str] | None = None) -> int:
         "--pipeline-mode", default="auto", choices=("auto", "tracked", "full"), help="serve mode"
     )
     ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
-    add_log_arg(ap)
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
 

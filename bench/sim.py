@@ -13,7 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from wheelchair_perception.clients.controller.config import ControllerConfig
-from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+from wheelchair_perception.plumbing.logs import setup_logging
 
 from .sim_report import (
     _update_docs,
@@ -122,7 +123,7 @@ def run_service_trials(
 
 def build_parser() -> argparse.ArgumentParser:
     """The `perception sim` options."""
-    ap = argparse.ArgumentParser(
+    ap = CommandParser(
         prog="perception sim",
         description="Closed-loop simulation: the chair passes a door, docks at a desk or parks "
         "by a bed, with and without recognition (thesis Figs 6.20-6.22).",
@@ -189,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
         "of DOCS_DIR/RESULTS.md",
     )
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_log_arg(ap)
+    add_log_arg(ap, daemon=False)
     return ap
 
 
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     """`perception sim door|desk|bed [--trials N] [--out DIR] [--seed S] [--no-recognition]`."""
     ap = build_parser()
     args = ap.parse_args(argv)
-    setup_logging(args.log_level if args.log_level != "INFO" else "WARNING")
+    setup_logging(args.log_level)
     if args.trials < 1:
         ap.error("--trials must be >= 1")
     service = args.detections == "service"

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraMount
@@ -280,7 +281,7 @@ def write_outputs(
 
 def main(argv: list[str] | None = None) -> int:
     """``perception bench structures --out DIR [--quick]``."""
-    ap = argparse.ArgumentParser(
+    ap = CommandParser(
         prog="perception bench structures",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -306,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="BENCH_JSON",
         help="summarize the rows of an earlier bench_structures.json again (no rendering)",
     )
-    ap.add_argument("--log-level", default="WARNING")
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     if args.summarize is not None:

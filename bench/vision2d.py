@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.service.cli2d import (
     confusion_percent,
     error_rate,
@@ -529,7 +530,7 @@ def targets(res: dict[str, Any]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """``perception bench 2d --out DIR [--quick] [--docs DOCS_DIR]``."""
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="perception bench 2d",
         description="Reproduce the thesis's 2D evaluation on the real-photo benchmark.",
     )
@@ -547,7 +548,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--corners", action="store_true", help="only the corner-refinement sub-benchmark"
     )
-    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_log_arg(p, daemon=False)
     args = p.parse_args(argv)
     setup_logging(args.log_level)
     if args.corners:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.service.vision3d.errors import GeometryError
@@ -313,7 +314,7 @@ def _one_core() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``perception bench 3d --out DIR [--quick]``."""
-    ap = argparse.ArgumentParser(prog="perception bench 3d", description=__doc__)
+    ap = CommandParser(prog="perception bench 3d", description=__doc__)
     ap.add_argument("--out", type=Path, required=True, help="output folder (JSON + PNG)")
     ap.add_argument("--quick", action="store_true", help="bounded smoke run (< 60 s)")
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D (thesis) path")
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="BENCH_JSON",
         help="re-summarize the rows of an earlier bench_3d.json (no rendering)",
     )
-    ap.add_argument("--log-level", default="WARNING")
+    add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     if args.summarize is not None:

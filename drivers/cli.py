@@ -7,6 +7,12 @@ import logging
 import sys
 from collections.abc import Callable
 
+from wheelchair_perception.plumbing.cliopts import (
+    DAEMON_LOG_LEVEL,
+    CommandParser,
+    add_zenoh_args,
+    common_parser,
+)
 from wheelchair_perception.plumbing.logs import setup_logging
 
 from .errors import DriverError
@@ -18,20 +24,11 @@ DRIVERS: tuple[str, ...] = ("synthetic", "replay", "openni2", "ros2")
 
 def _common() -> argparse.ArgumentParser:
     """Options every level accepts (so `--log-level` may follow any subcommand)."""
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument(
-        "--log-level",
-        default=argparse.SUPPRESS,
-        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-        help="logging level (default INFO)",
-    )
-    return p
+    return common_parser(daemon=True, zenoh=False, nested=True)
 
 
 def _publish_opts() -> argparse.ArgumentParser:
     """Options of publishing drivers: robot id, rate and the Zenoh session."""
-    from wheelchair_perception.plumbing.bus import add_zenoh_args
-
     from .publish import add_encoding_args
 
     p = argparse.ArgumentParser(add_help=False)
@@ -331,11 +328,17 @@ _ADDERS: dict[str, Callable[[argparse._SubParsersAction[argparse.ArgumentParser]
 
 def build_parser() -> argparse.ArgumentParser:
     """The `capture` command line: one subparser per driver."""
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="perception", description="RGB-D capture drivers.", parents=[_common()]
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    capture = commands.add_parser("capture", help="run a capture driver", parents=[_common()])
+    capture = commands.add_parser(
+        "capture",
+        help="run a capture driver",
+        description="Publish RgbdFrames on wheelchair/<robot>/camera/rgbd from a driver "
+        "(`perception capture DRIVER --help` for its options), or write a synthetic recording.",
+        parents=[_common()],
+    )
     drivers = capture.add_subparsers(dest="driver", required=True, metavar="DRIVER")
     for name in DRIVERS:
         _ADDERS[name](drivers)
@@ -345,17 +348,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: `capture synthetic --scene room --record DIR …`.
 
-    The leading "capture" may be left out (the `perception` dispatcher may already have
-    consumed it).
+    The leading "capture" may be left out (the `perception` dispatcher has consumed it):
+    ``perception capture --help`` is then the capture level's help, listing the drivers.
 
     Returns:
         Process exit status.
     """
     args_in = list(sys.argv[1:] if argv is None else argv)
-    if args_in and args_in[0] in DRIVERS:
+    if not args_in or args_in[0] != "capture":
         args_in.insert(0, "capture")
     args = build_parser().parse_args(args_in)
-    setup_logging(getattr(args, "log_level", "INFO"))
+    setup_logging(getattr(args, "log_level", DAEMON_LOG_LEVEL))
     try:
         return int(args.run(args))
     except (FileExistsError, ValueError, DriverError) as exc:

@@ -202,12 +202,14 @@ def publish_source(source: RgbdSource, args: argparse.Namespace, *, pace: bool =
         pace: publish at ``args.rate`` (False: as the source delivers frames).
     """
     from wheelchair_perception.plumbing.bus import open_session
+    from wheelchair_perception.plumbing.reach import watch_reach
 
     stop = threading.Event()
     install_stop_handlers(stop)
     rate = getattr(args, "rate", None) if pace else None
     robot = getattr(args, "robot", keys.DEFAULT_ROBOT)
     session = open_session(args)
+    watch_reach(session, args, "perception capture")
     opened = False
     try:
         with source:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.plumbing.logs import BadInputLog
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.plumbing.ros2msgs import (
     CAMERA_INFO,
     IMAGE,
@@ -301,6 +302,7 @@ def capture(args: argparse.Namespace, mount: CameraMount | None) -> int:
         print(f"perception capture ros2: error: {exc}", file=sys.stderr)
         return 2
     source.session = open_session(args)
+    watch_reach(source.session, args, "perception capture ros2")
     try:
         with source:
             n = run_publisher(

@@ -7,7 +7,7 @@ import json
 import sys
 from importlib.resources import files
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from .wire import MESSAGES, SCHEMA_KEY, VERSION_KEY, WIRE_VERSION, max_payload_bytes
 
@@ -55,9 +55,17 @@ def stale_files(directory: Path = JSON_DIR) -> list[str]:
     return sorted(bad + sorted(have - set(want)))
 
 
+class _Parser(argparse.ArgumentParser):
+    """plumbing.cliopts.CommandParser's one-line errors (schemas may import nothing of ours)."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {' '.join(message.split())}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``perception schemas [--check] [--out DIR]``."""
-    ap = argparse.ArgumentParser(prog="perception schemas", description=__doc__)
+    ap = _Parser(prog="perception schemas", description=__doc__)
     ap.add_argument("--check", action="store_true", help="exit 1 when the files are stale")
     ap.add_argument("--out", type=Path, default=JSON_DIR, help="directory (default: schemas/json)")
     args = ap.parse_args(argv)

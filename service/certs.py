@@ -18,7 +18,8 @@ from dataclasses import dataclass
 from importlib.resources import files
 from pathlib import Path
 
-from wheelchair_perception.plumbing.logs import add_log_arg, setup_logging
+from wheelchair_perception.plumbing.cliopts import CommandParser, common_parser
+from wheelchair_perception.plumbing.logs import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -414,12 +415,13 @@ def _split(value: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception certs``."""
-    ap = argparse.ArgumentParser(prog="perception certs", description=__doc__)
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = CommandParser(prog="perception certs", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="ACTION")
     p = sub.add_parser(
         "init",
         help="make or complete a certificate directory",
         description=init.__doc__.split("\n")[0] if init.__doc__ else None,
+        parents=[common_parser(daemon=False, zenoh=False)],
     )
     p.add_argument("dir", type=Path, help="certificate directory (e.g. /etc/wheelchair/certs)")
     p.add_argument(
@@ -444,12 +446,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--router",
         default=DEFAULT_ROUTER_ENDPOINT,
-        help=f"router endpoint in the clients' configs ({DEFAULT_ROUTER_ENDPOINT})",
+        help="router endpoint in the clients' configs",
     )
     p.add_argument(
         "--listen",
         default=DEFAULT_LISTEN_ENDPOINT,
-        help=f"router listen endpoint ({DEFAULT_LISTEN_ENDPOINT})",
+        help="router listen endpoint",
     )
     p.add_argument(
         "--robot",
@@ -464,10 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=ZENOH_DIR,
         help=f"directory of the Zenoh config templates (default {ZENOH_DIR})",
     )
-    add_log_arg(p)
-    s = sub.add_parser("show", help="list the certificates of a directory and their expiry")
-    s.add_argument("dir", type=Path)
-    add_log_arg(s)
+    s = sub.add_parser(
+        "show",
+        help="list the certificates of a directory and their expiry",
+        parents=[common_parser(daemon=False, zenoh=False)],
+    )
+    s.add_argument("dir", type=Path, help="certificate directory")
     return ap
 
 

@@ -13,6 +13,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
 from wheelchair_perception.plumbing.logs import setup_logging as plumbing_setup_logging
 
 from .vision2d.errors import Vision2DError
@@ -30,12 +31,7 @@ def setup_logging(level: str) -> None:
 
 
 def _add_log_level(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--log-level",
-        default="WARNING",
-        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-        help="logging threshold on stderr (default WARNING)",
-    )
+    add_log_arg(p, daemon=False)
 
 
 def _run(prog: str, body: Callable[[], int]) -> int:
@@ -51,7 +47,7 @@ def _run(prog: str, body: Callable[[], int]) -> int:
 
 # ---------------------------------------------------------------------------- train
 def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="perception train",
         description="Train the 2D model (BoF recognizer + multi-view detector) from "
         "DATASET/<label>/*.png|jpg|jpeg (optional <image>.json side files give the object's "
@@ -65,7 +61,7 @@ def _train_parser() -> argparse.ArgumentParser:
         help="replace --out even when it is not a model (its files are deleted); without it "
         "only a model folder, an empty folder or a new path is accepted",
     )
-    p.add_argument("--vocab-size", type=int, default=2000, help="visual words K (default 2000)")
+    p.add_argument("--vocab-size", type=int, default=2000, help="visual words K")
     p.add_argument(
         "--descriptor",
         choices=["sift", "rootsift", "orb", "akaze"],
@@ -179,12 +175,18 @@ def annotate(image: np.ndarray, detections: Sequence[Any]) -> np.ndarray:
 
 def detect_main(argv: list[str] | None = None) -> int:
     """``perception detect --model MODEL IMAGE [--json] [--annotate OUT.png]``."""
-    p = argparse.ArgumentParser(
-        prog="perception detect", description="Detect the trained objects in one image."
+    p = CommandParser(
+        prog="perception detect",
+        description="Detect the trained objects in one image.",
+        epilog="Output: a table on stdout (label, score, inliers, corners), then the stage "
+        'timings; with --json one document {"image": PATH, "detections": [{"label", "score", '
+        '"corners_px", "inliers"}, ...], "timings_ms": {stage: ms}} on stdout.',
     )
     p.add_argument("image", type=Path, help="image file (PNG/JPEG)")
     p.add_argument("--model", type=Path, required=True, help="model directory")
-    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument(
+        "--json", action="store_true", help="machine-readable: one JSON document on stdout"
+    )
     p.add_argument("--annotate", type=Path, metavar="OUT.png", help="write an annotated copy")
     _add_log_level(p)
     args = p.parse_args(argv)
@@ -394,20 +396,20 @@ def evaluate_samples(
 
 def evaluate_main(argv: list[str] | None = None) -> int:
     """``perception evaluate DATASET --model MODEL [--out DIR]``."""
-    p = argparse.ArgumentParser(
+    p = CommandParser(
         prog="perception evaluate",
         description="Confusion matrix (thesis Table 6.1), error rate R (§6.2), per-class "
         f"precision and recall on DATASET/<label>/* (a '{NEGATIVE_CLASS}' folder holds images "
         "with none of the objects).",
     )
-    p.add_argument("dataset", type=Path)
+    p.add_argument("dataset", type=Path, help="dataset folder, one sub-folder per class")
     p.add_argument("--model", type=Path, required=True, help="model directory")
     p.add_argument("--out", type=Path, help="write evaluation.json and confusion PNGs here")
     p.add_argument(
         "--corner-tolerance",
         type=float,
         default=0.05,
-        help="max mean corner error / diagonal for a correct detection (default 0.05)",
+        help="max mean corner error / diagonal for a correct detection",
     )
     _add_log_level(p)
     args = p.parse_args(argv)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing.cliopts import command_parser, first_paragraph
 from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
@@ -358,7 +359,14 @@ def _inputs_2d(args: argparse.Namespace, color: np.ndarray) -> list[Any]:
 
 def locate_main(argv: list[str] | None = None) -> int:
     """``perception locate``: returns 0, or 2 on bad input (the message names the file)."""
-    ap = argparse.ArgumentParser(prog="perception locate", description=__doc__)
+    ap = command_parser(
+        "perception locate",
+        first_paragraph(__doc__),
+        daemon=False,
+        zenoh=False,
+        epilog="Output: a table on stdout, one row a detection; with --json one document "
+        '{"detections": [Detection, ...]} (schemas/json/Detection.json) on stdout.',
+    )
     ap.add_argument("--model", type=Path, help="2D model folder (service.vision2d)")
     ap.add_argument("--color", type=Path, required=True, help="color image (PNG/JPEG, BGR)")
     ap.add_argument("--depth", type=Path, required=True, help="16-bit depth PNG, registered")
@@ -397,10 +405,11 @@ def locate_main(argv: list[str] | None = None) -> int:
         "does), fused with the 2D results; without --model and --corners they run alone "
         "(default: on)",
     )
-    ap.add_argument("--json", action="store_true", help="print the Detections as JSON")
+    ap.add_argument(
+        "--json", action="store_true", help="machine-readable: one JSON document on stdout"
+    )
     ap.add_argument("--annotate", type=Path, help="write the color image with quads and boxes")
     ap.add_argument("--cloud", type=Path, help="write the object clouds and boxes as PLY")
-    ap.add_argument("--log-level", default="WARNING", help="DEBUG, INFO, WARNING, ERROR")
     args = ap.parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     try:

@@ -17,10 +17,9 @@ log = logging.getLogger(__name__)
 
 def build_parser() -> argparse.ArgumentParser:
     """Options of ``perception router``."""
-    from wheelchair_perception.plumbing.bus import add_zenoh_args
-    from wheelchair_perception.plumbing.logs import add_log_arg
+    from wheelchair_perception.plumbing.cliopts import command_parser
 
-    ap = argparse.ArgumentParser(prog="perception router", description=__doc__)
+    ap = command_parser("perception router", __doc__, daemon=True, zenoh=True)
     ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (liveliness token)")
     ap.add_argument(
         "--status-period",
@@ -28,8 +27,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=30.0,
         help="seconds between status log lines (0: never)",
     )
-    add_zenoh_args(ap)
-    add_log_arg(ap)
     return ap
 
 
@@ -61,19 +58,22 @@ def main(argv: list[str] | None = None) -> int:
     from wheelchair_perception.plumbing.bus import open_session
     from wheelchair_perception.plumbing.logs import setup_logging
 
-    args = build_parser().parse_args(argv)
+    from wheelchair_perception.plumbing.reach import watch_reach
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
     setup_logging(args.log_level)
     if args.mode is None:
         args.mode = "router"
     elif args.mode != "router":
-        print("perception router: error: --mode must be router", file=sys.stderr)
-        return 2
+        parser.error(f"argument --mode: must be router (got {args.mode})")
     stop = threading.Event()
     install_stop_handlers(stop)  # SIGINT and SIGTERM: a clean shutdown
     # A missing or invalid config (ZenohConfigError, exit 2) and a session Zenoh refuses to
     # open (SessionError: a busy port, a bad certificate; exit 1) reach the dispatcher, which
     # prints them as one line.
     session = open_session(args)
+    watch_reach(session, args, "perception router")
     try:
         run(session, stop, robot=args.robot, status_period_s=args.status_period)
     finally:

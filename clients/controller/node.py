@@ -13,9 +13,11 @@ from typing import Any
 
 import numpy as np
 from wheelchair_perception.plumbing import sdnotify
-from wheelchair_perception.plumbing.bus import add_zenoh_args, open_session, subscribe_threadsafe
+from wheelchair_perception.plumbing.bus import open_session, subscribe_threadsafe
+from wheelchair_perception.plumbing.cliopts import command_parser, one_line
 from wheelchair_perception.plumbing.children import install_stop_handlers
-from wheelchair_perception.plumbing.logs import BadInputLog, add_log_arg, setup_logging
+from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import Odometry, UserCommand
 from wheelchair_perception.schemas.detections import DetectionSet
@@ -340,10 +342,12 @@ class ControllerNode:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `perception controller` options."""
-    ap = argparse.ArgumentParser(
-        prog="perception controller",
-        description="Shared control with target behaviours: joystick, odometry and detections "
+    ap = command_parser(
+        "perception controller",
+        "Shared control with target behaviours: joystick, odometry and detections "
         "in, velocity commands and status out.",
+        daemon=True,
+        zenoh=True,
     )
     ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (key prefix)")
     ap.add_argument("--config", type=Path, default=None, help="controller config JSON")
@@ -355,7 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config field, e.g. max_speed_mps=0.5 or "
         "shared.alpha_per_m=2 (repeatable; VALUE is JSON)",
     )
-    ap.add_argument("--rate", type=float, default=None, help="loop rate, Hz (>= 20)")
+    ap.add_argument(
+        "--rate", type=float, default=None, help="loop rate, Hz, >= 20 (default: the config's)"
+    )
     ap.add_argument(
         "--no-depth",
         action="store_true",
@@ -363,8 +369,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--depth-stride", type=int, default=8, help="depth pixel step for obstacles")
     ap.add_argument("--no-recognition", action="store_true", help="shared control alone")
-    add_zenoh_args(ap)
-    add_log_arg(ap)
     return ap
 
 
@@ -394,11 +398,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = ControllerConfig.load(args.config, _overrides(args))
     except ConfigError as exc:
-        print(f"perception controller: {exc}", file=sys.stderr)
+        print(f"perception controller: error: {one_line(exc)}", file=sys.stderr)
         return 2
     stop = threading.Event()
     install_stop_handlers(stop)  # SIGINT and SIGTERM end node.run: a clean shutdown
     session = open_session(args)
+    watch_reach(session, args, "perception controller")
     node = None
     try:
         node = ControllerNode(

@@ -115,6 +115,33 @@ class DashboardConfig(BaseModel):
         default_factory=lambda: {"serve": "perception"},
         description="Liveliness token name -> metrics component name, where they differ.",
     )
+    enroll_model: Path | None = Field(
+        default=None,
+        description="Model folder that enrolment from the page writes (on confirm, by a "
+        "temporary folder and a rename) and adds its class to: the serve's watched --model "
+        "folder on this machine. None: enrolment is off. It needs a token too.",
+    )
+    enroll_rate_hz: float = Field(
+        default=10.0, gt=0, le=30, description="Frames a second kept while recording a pass."
+    )
+    enroll_max_seconds: float = Field(
+        default=30.0, gt=0, le=120, description="Longest pass the page may ask for, seconds."
+    )
+    enroll_timeout_s: float = Field(
+        default=300.0, gt=0, le=3600, description="`perception enroll` is stopped after this, s."
+    )
+    enroll_reload: bool = Field(
+        default=True,
+        description="After confirming, also ask the service to reload on its control key "
+        "(…/perception/control/reload) and show its reply.",
+    )
+    enroll_reload_timeout_s: float = Field(
+        default=60.0,
+        gt=0,
+        le=600,
+        description="Seconds to wait for the service's reload reply (a swap loads the model "
+        "in fresh processes first: about 13 s on a loaded 2-core machine).",
+    )
 
     @field_validator("robot")
     @classmethod
@@ -128,6 +155,18 @@ class DashboardConfig(BaseModel):
         for entry in v:
             if entry != "*":
                 parse_host(entry)  # raises ValueError naming the bad entry
+        return v
+
+    @field_validator("enroll_model")
+    @classmethod
+    def _enroll_model(cls, v: Path | None) -> Path | None:
+        if v is None:
+            return v
+        v = v.expanduser().absolute()
+        if v.exists() and not v.is_dir():
+            raise ValueError(f"{v} is not a folder")
+        if not v.parent.is_dir():
+            raise ValueError(f"{v.parent} (the model folder's parent) does not exist")
         return v
 
     @property

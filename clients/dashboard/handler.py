@@ -13,6 +13,7 @@ from importlib import resources
 from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlsplit
 
+from . import enroll_http
 from .access import redact
 
 if TYPE_CHECKING:
@@ -164,7 +165,24 @@ class Handler(BaseHTTPRequestHandler):
                 self._send(HTTPStatus.OK, self.server.legend, "image/png", cache=True)
             elif path == "/healthz":
                 self._send(HTTPStatus.OK, b"ok\n", "text/plain")
+            elif path in enroll_http.GET_PATHS:
+                enroll_http.handle_get(self, path, url.query)
             else:
+                self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain")
+        except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
+
+    def do_POST(self) -> None:
+        """The write actions (enrolment), behind the same Host and token checks."""
+        url = urlsplit(self.path)
+        try:
+            if not self._host_ok() or not self._authorized(url.query):
+                self.close_connection = True  # the body is not read
+                return
+            if url.path in enroll_http.POST_PATHS:
+                enroll_http.handle_post(self, url.path)
+            else:
+                self.close_connection = True
                 self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain")
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True

@@ -14,6 +14,7 @@ from typing import Any
 
 from . import views
 from .access import HostPolicy
+from .enroll import Enroller
 from .handler import Handler, load_static
 from .state import DashboardState
 
@@ -50,14 +51,18 @@ class DashboardHTTPServer(ThreadingHTTPServer):
     Args:
         address: (host, port) to bind; port 0 picks a free one.
         state: the state it serves (its ``config`` holds the limits).
+        enroller: enrolment from the page (None: its API says it is off).
     """
 
     daemon_threads = True
     allow_reuse_address = True
     request_queue_size = 64
 
-    def __init__(self, address: tuple[str, int], state: DashboardState) -> None:
+    def __init__(
+        self, address: tuple[str, int], state: DashboardState, enroller: Enroller | None = None
+    ) -> None:
         self.state = state
+        self.enroller = enroller
         self.config = state.config
         self.stopping = threading.Event()
         self.static = load_static()

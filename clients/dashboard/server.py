@@ -13,6 +13,7 @@ from wheelchair_perception.schemas import keys
 
 from .access import exposure_warning, is_wildcard
 from .config import DashboardConfig, token_from_env
+from .enroll import Enroller
 from .errors import ConfigError, DashboardError
 from .httpd import DashboardHTTPServer
 from .state import DashboardState
@@ -37,6 +38,7 @@ class Dashboard:
         self.config = config
         self.session = session
         self.state = DashboardState(config)
+        self.enroller = Enroller(config, self.state, session)
         self._subs: list[Any] = []
         self._http: DashboardHTTPServer | None = None
         self._thread: threading.Thread | None = None
@@ -48,7 +50,9 @@ class Dashboard:
             DashboardError: the HTTP port cannot be bound.
         """
         try:
-            self._http = DashboardHTTPServer((self.config.host, self.config.port), self.state)
+            self._http = DashboardHTTPServer(
+                (self.config.host, self.config.port), self.state, self.enroller
+            )
         except OSError as exc:
             raise DashboardError(
                 f"cannot listen on {self.config.host}:{self.config.port} ({exc}); "
@@ -125,6 +129,7 @@ class Dashboard:
 
     def close(self) -> None:
         """Stop serving and undeclare the subscribers (the session stays open)."""
+        self.enroller.close()
         if self._http is not None:
             self._http.stopping.set()
             self._http.shutdown()
@@ -147,10 +152,9 @@ class Dashboard:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``perception dashboard``."""
-    from wheelchair_perception.plumbing.bus import add_zenoh_args
-    from wheelchair_perception.plumbing.logs import add_log_arg
+    from wheelchair_perception.plumbing.cliopts import command_parser
 
-    ap = argparse.ArgumentParser(prog="perception dashboard", description=__doc__)
+    ap = command_parser("perception dashboard", __doc__, daemon=True, zenoh=True)
     ap.add_argument("--config", type=Path, default=None, help="DashboardConfig JSON file")
     ap.add_argument("--port", type=int, default=None, help="HTTP port (default 8080)")
     ap.add_argument(
@@ -199,8 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="liveliness token name shown as a metrics component (repeatable; "
         "default serve=perception)",
     )
-    add_zenoh_args(ap)
-    add_log_arg(ap)
+    ap.add_argument(
+        "--enroll-model",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="enrolment from the page (needs a token): the model folder it adds classes to "
+        "and writes on confirm, the serve's --model folder on this machine (default: off)",
+    )
     return ap
 
 
@@ -209,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     from wheelchair_perception.plumbing.bus import open_session
     from wheelchair_perception.plumbing.children import install_stop_handlers
     from wheelchair_perception.plumbing.logs import setup_logging
+    from wheelchair_perception.plumbing.reach import watch_reach
 
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
@@ -235,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             depth_max_m=args.depth_max_m,
             aliases=aliases,
             allow_hosts=tuple(args.allow_host) or None,
+            enroll_model=args.enroll_model,
         )
     except ConfigError as exc:
         log.error("event=bad_config error=%s", exc)
@@ -243,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)  # SIGINT and SIGTERM: a clean shutdown
     session = open_session(args)
+    watch_reach(session, args, "perception dashboard")
     try:
         dashboard = Dashboard(config, session)
         try:

@@ -33,6 +33,7 @@ from typing import Any
 from wheelchair_perception.plumbing.bus import open_session
 from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.plumbing.ros2msgs import (
     CAMERA_INFO,
     DETECTION3D_ARRAY,
@@ -240,20 +241,22 @@ def _info_topic(image_topic: str) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = tool_parser("perception ros-bridge", __doc__.split("\n\n")[0] if __doc__ else None)
+    ap = tool_parser(
+        "perception ros-bridge", __doc__.split("\n\n")[0] if __doc__ else None, daemon=True
+    )
     ap.add_argument(
         "--namespace",
         default="/",
-        help="the namespace configured on zenoh-bridge-ros2dds: prefixes every key (default /)",
+        help="the namespace configured on zenoh-bridge-ros2dds: prefixes every key (default: /)",
     )
     ap.add_argument("--detections-topic", default=msgs.DETECTIONS_TOPIC, help="camera frame")
     ap.add_argument(
         "--base-topic", default=msgs.BASE_DETECTIONS_TOPIC, help="base_link frame ('' = off)"
     )
     ap.add_argument("--frames", action="store_true", help="also publish images + CameraInfo")
-    ap.add_argument("--color-topic", default=msgs.COLOR_TOPIC)
-    ap.add_argument("--depth-topic", default=msgs.DEPTH_TOPIC)
-    ap.add_argument("--frame-id", default=None, help="camera frame id (default camera_optical)")
+    ap.add_argument("--color-topic", default=msgs.COLOR_TOPIC, help="with --frames: colour Image")
+    ap.add_argument("--depth-topic", default=msgs.DEPTH_TOPIC, help="with --frames: depth Image")
+    ap.add_argument("--frame-id", default=None, help="camera frame id (default: camera_optical)")
     ap.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     ap.add_argument(
         "--future-tolerance-s",
@@ -283,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)
     session = open_session(args)
+    watch_reach(session, args, "perception ros-bridge")
     try:
         bridge = Ros2Bridge(
             session,

@@ -7,8 +7,7 @@ import contextlib
 import threading
 from typing import Any
 
-from wheelchair_perception.plumbing.bus import add_zenoh_args
-from wheelchair_perception.plumbing.logs import add_log_arg
+from wheelchair_perception.plumbing.cliopts import command_parser
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.control import ControllerStatus, UserCommand, VelocityCommand
@@ -16,12 +15,19 @@ from wheelchair_perception.schemas.detections import Detection, DetectionSet, Me
 from wheelchair_perception.schemas.frames import RgbdFrame
 
 
-def tool_parser(prog: str, description: str | None) -> argparse.ArgumentParser:
-    """A parser with ``--robot``, the Zenoh options and ``--log-level``."""
-    ap = argparse.ArgumentParser(prog=prog, description=description)
+def tool_parser(
+    prog: str, description: str | None, *, daemon: bool = False, epilog: str | None = None
+) -> argparse.ArgumentParser:
+    """A parser with ``--robot``, the Zenoh options and ``--log-level``.
+
+    Args:
+        prog: ``perception <command>``.
+        description: the command's description.
+        daemon: a long-running process (``--log-level`` INFO) rather than a tool (WARNING).
+        epilog: text after the options (the output shapes).
+    """
+    ap = command_parser(prog, description, daemon=daemon, zenoh=True, epilog=epilog)
     ap.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id")
-    add_zenoh_args(ap)
-    add_log_arg(ap)
     return ap
 
 

@@ -11,6 +11,7 @@ from typing import Any
 
 from wheelchair_perception.plumbing.bus import open_session
 from wheelchair_perception.plumbing.logs import setup_logging
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.wire import WireError, decode_any
 
@@ -18,12 +19,21 @@ from .common import payload_of, summarize, tool_parser, wait_until_stopped
 
 log = logging.getLogger(__name__)
 
+_EPILOG = (
+    "Output: one line a message on stdout, `HH:MM:SS KEY: summary`; with --json one JSON object "
+    'a line (JSON Lines): {"key": KEY, "schema": "DetectionSet", "message": {...}}, the '
+    "message as in schemas/json/ without the color and depth bytes. A message that does not "
+    "decode prints `KEY: rejected: why`; their count goes to stderr at the end."
+)
+
 
 def main(argv: list[str] | None = None) -> int:
     """Subscribe to KEY (default: everything of the robot) and print one line a message."""
-    ap = tool_parser("perception echo", __doc__)
-    ap.add_argument("key", nargs="?", help="key expression (default wheelchair/<robot>/**)")
-    ap.add_argument("--json", action="store_true", help="print each message as JSON")
+    ap = tool_parser("perception echo", __doc__, epilog=_EPILOG)
+    ap.add_argument("key", nargs="?", help="key expression (default: wheelchair/<robot>/**)")
+    ap.add_argument(
+        "--json", action="store_true", help="machine-readable: one JSON object a line on stdout"
+    )
     ap.add_argument("--count", type=int, help="stop after N messages")
     ap.add_argument("--duration", type=float, help="stop after S seconds")
     ap.add_argument("--no-frames", action="store_true", help="skip camera frames")
@@ -57,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                 stop.set()
 
     session = open_session(args)
+    watch_reach(session, args, "perception echo")
     try:
         sub = session.declare_subscriber(key, on_sample)
         wait_until_stopped(stop, args.duration)

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from wheelchair_perception.plumbing.bus import open_session
 from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.frames import RgbdFrame
@@ -263,7 +264,7 @@ def _parser() -> argparse.ArgumentParser:
         choices=("tum", "mcap"),
         default="tum",
         help="tum: TUM RGB-D folder (+ detections.jsonl); mcap: rosbag2 MCAP of ROS 2 messages "
-        "(Image, CameraInfo, /tf_static, vision_msgs/Detection3DArray) (default tum)",
+        "(Image, CameraInfo, /tf_static, vision_msgs/Detection3DArray) (default: tum)",
     )
     ap.add_argument("--duration", type=float, help="stop after S seconds")
     ap.add_argument("--frames", type=int, help="stop after N frames")
@@ -272,7 +273,7 @@ def _parser() -> argparse.ArgumentParser:
         type=float,
         default=DEFAULT_FUTURE_TOLERANCE_S,
         help="refuse messages stamped more than this far ahead of this host's clock "
-        f"(default {DEFAULT_FUTURE_TOLERANCE_S:g} s)",
+        f"(default: {DEFAULT_FUTURE_TOLERANCE_S:g} s)",
     )
     return ap
 
@@ -402,6 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException:
         writer.abort()  # the dispatcher reports the error; leave no empty partial folder
         raise
+    watch_reach(session, args, "perception record")
     thread = threading.Thread(target=write_loop, name="record-writer")
     t0 = time.monotonic()
     thread.start()

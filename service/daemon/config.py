@@ -33,6 +33,23 @@ class ServeConfig(BaseModel):
         description="Load a new model found in the model directory (its manifest changed) "
         "in fresh workers and switch to them when they are ready (service/daemon/swap.py).",
     )
+    reload_control: bool = Field(
+        default=True,
+        description="Answer ReloadRequests on the control key …/perception/control/reload "
+        "with the same swap as the folder watch (service/daemon/control.py; not in a cluster).",
+    )
+    reload_root: Path | None = Field(
+        default=None,
+        description="A ReloadRequest may name a model folder under this folder only (a "
+        "relative name is taken inside it; symbolic links are resolved first). None: only "
+        "the service's own model folder may be reloaded.",
+    )
+    reload_timeout_s: float = Field(
+        default=180.0,
+        gt=0,
+        description="A new model's workers not ready this long after their start fail the "
+        "swap (the old model keeps running), s; the unit's TimeoutStartSec is 180 s.",
+    )
     workers: int = Field(default=2, ge=1, le=32, description="Worker processes.")
     threads_per_worker: int = Field(
         default=2, ge=1, le=8, description="Threads inside a worker (2D ∥ 3D, objects ∥)."

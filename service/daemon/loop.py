@@ -32,8 +32,8 @@ from wheelchair_perception.schemas.wire import (
 from ..tracking import Tracker
 from .cluster import Cluster, peek_frame
 from .config import ServeConfig
+from .control import swap_and_control
 from .handles import Role, WorkerHandle
-from .swap import ModelSwap
 from .workers import (
     JOB_FULL,
     JOB_RECOGNIZE,
@@ -115,7 +115,7 @@ class PerceptionService:
         self._t_start = time.monotonic()
         self._cpu_t = (time.process_time(), time.monotonic())
         self.fatal: str | None = None
-        self.swap = ModelSwap(self, config.model) if config.watch_model else None
+        self.swap, self.control = swap_and_control(self)  # the folder watch, the reload key
 
     # -- workers -----------------------------------------------------------------------------
 
@@ -125,7 +125,8 @@ class PerceptionService:
             return "full"
         return "track" if index == 0 else "recognize"
 
-    def _spawn(self, index: int) -> WorkerHandle:
+    def _spawn(self, index: int, model: str | None = None) -> WorkerHandle:
+        model = model or str(self.config.model)  # a new model's candidate: its folder
         parent, child = self._ctx.Pipe(duplex=True)
         role = self.role_of(index)
         proc = self._ctx.Process(
@@ -134,7 +135,7 @@ class PerceptionService:
             # A daemonic process may not start children: the tracking worker starts its 3D
             # helper. Every worker ends when its pipe to this process closes, daemon or not.
             daemon=role != "track",
-            args=(child, str(self.config.model), self.config.model_dump_json(), index, role),
+            args=(child, model, self.config.model_dump_json(), index, role),
         )
         proc.start()
         child.close()
@@ -524,6 +525,7 @@ class PerceptionService:
             keys.alive(self.robot, keys.serve_component(self.member_id))
         )
         queryable = self.session.declare_queryable(keys.latest(self.robot), self._on_query)
+        self.control.declare()  # the reload key (when enabled)
         self.workers = [self._spawn(i) for i in range(self.config.workers)]
         if self._cluster is not None:
             self._cluster.start()
@@ -554,6 +556,7 @@ class PerceptionService:
             await asyncio.gather(*tasks, return_exceptions=True)
             await self._shutdown_workers()
             queryable.undeclare()
+            self.control.undeclare()
             token.undeclare()
             self._det_pub.undeclare()
             log.info(

@@ -20,7 +20,7 @@ from ..vision2d.model import Recognizer, TrainingImage, add_class, train_recogni
 from ..vision3d.extraction_config import ExtractionConfig
 from ..vision3d.locate import prepare_frame
 from .errors import EnrollError
-from .follow import FollowConfig, FollowResult, follow
+from .follow import FollowConfig, FollowResult, KeptView, follow
 from .target import check_depth, find_target
 
 logger = logging.getLogger(__name__)
@@ -65,6 +65,10 @@ class EnrollSummary:
     skipped: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     geometric: bool = False
+    kept: list[dict[str, Any]] = field(default_factory=list)
+    """Per kept view: its frame's index in the input, viewpoint (degrees), the crop's box
+    ``box_px`` (u0, v0, u1, v1) and its corners ``corners_px`` in that frame's pixels (the
+    dashboard draws its thumbnails from them)."""
 
     @property
     def yaw_spread_deg(self) -> float:
@@ -93,6 +97,7 @@ class EnrollSummary:
             "skipped": dict(self.skipped),
             "warnings": list(self.warnings),
             "geometric": self.geometric,
+            "kept": [dict(k) for k in self.kept],
         }
 
 
@@ -194,7 +199,22 @@ def _summary(
         skipped=res.skipped,
         warnings=_warnings(label, res, per_view),
         geometric=label in DEFAULT_KINDS,
+        kept=[_kept(v) for v in res.views],
     )
+
+
+def _kept(v: KeptView) -> dict[str, Any]:
+    """Where a kept view lies in its frame (JSON-ready)."""
+    u0, v0 = v.offset_px
+    h, w = v.image.shape[:2]
+    corners = np.asarray(v.corners_px, np.float64) + np.array([u0, v0], np.float64)
+    return {
+        "frame": int(v.frame),
+        "yaw_deg": round(float(v.yaw_deg), 1),
+        "pitch_deg": round(float(v.pitch_deg), 1),
+        "box_px": [int(u0), int(v0), int(u0 + w), int(v0 + h)],
+        "corners_px": [[round(float(a), 1), round(float(b), 1)] for a, b in corners],
+    }
 
 
 def enroll(

@@ -37,12 +37,20 @@ OpenRecording = Callable[..., Any]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=PROG,
-        description="Teach the 2D model a new object from a pass of the chair's RGB-D camera "
+    from wheelchair_perception.plumbing.cliopts import command_parser
+
+    p = command_parser(
+        PROG,
+        "Teach the 2D model a new object from a pass of the chair's RGB-D camera "
         "around it (about 10 s, moving round it by ±45°): the object is found in the first "
         "frame (--box, else the depth cluster on the floor nearest the image centre), "
         "followed, and crops at distinct viewpoints are added to --model as a new class.",
+        daemon=False,
+        zenoh=True,  # --live
+        epilog="Output: the stages as `[stage] detail` on stderr, a summary table on stdout; "
+        "with --json "
+        'one JSON document {"model": OUT, "label": ..., "views": ..., ...} (the summary\'s '
+        "fields) on stdout, its warnings on stderr.",
     )
     p.add_argument("label", help="name of the new class")
     src = p.add_mutually_exclusive_group(required=True)
@@ -53,19 +61,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, help="model to add the class to (default: a new one)")
     p.add_argument("--out", type=Path, required=True, help="model directory to write")
     p.add_argument(
-        "--spacing-deg", type=float, default=15.0, help="angle between kept views (default 15)"
+        "--spacing-deg", type=float, default=15.0, help="angle between kept views, degrees"
     )
     p.add_argument("--max-frames", type=int, default=600, help="frames read at most")
     p.add_argument("--augment", action="store_true", help="add 15° synthetic views of each crop")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument(
+        "--json", action="store_true", help="machine-readable: the summary as JSON on stdout"
+    )
     p.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="--live: robot id")
-    p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    try:
-        from wheelchair_perception.plumbing.bus import add_zenoh_args
-
-        add_zenoh_args(p)
-    except ImportError:  # pragma: no cover - zenoh is a dependency of the package
-        pass
     return p
 
 
@@ -102,7 +105,10 @@ def _live_frames(args: argparse.Namespace) -> list[RgbdFrame]:
     from wheelchair_perception.schemas.wire import WireError, check_stamp, decode
 
     payloads: queue.Queue[bytes] = queue.Queue(maxsize=4)
+    from wheelchair_perception.plumbing.reach import watch_reach
+
     session = open_session(args)
+    watch_reach(session, args, PROG)
     frames: list[RgbdFrame] = []
     done = threading.Event()
 

@@ -101,11 +101,13 @@ def find_ridges(
     min_proud_m: float = 0.005,
     width_m: tuple[float, float] = (0.03, 0.16),
     flank_m: float = 0.15,
+    view_t: tuple[float, float] = (-math.inf, math.inf),
 ) -> list[Ridge]:
     """Strips that stand out: in the mean of both height halves by 3 robust sigmas of the
     profile (and `min_proud_m`), and in each half (seen) by at least half of that; with the
     wall seen back in its plane on both sides within `flank_m` (a room's corner, where the
-    wall ends against a side wall, stands out too, but has no wall beyond it)."""
+    wall ends against a side wall, stands out too, but has no wall beyond it) unless that side
+    lies outside the field of view (`view_t`, metres along the wall)."""
     if prof.shape[1] == 0:
         return []
     with warnings.catch_warnings():
@@ -128,24 +130,37 @@ def find_ridges(
         while j + 1 < n and up[j + 1]:
             j += 1
         t0, t1 = float(edges[i]), float(edges[j + 1])
-        if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(edges, both, i, j, need, flank_m):
+        if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(
+            edges, both, i, j, need, flank_m, view_t
+        ):
             out.append(Ridge(t0, t1, float(np.nanmedian(both[i : j + 1]))))
         i = j + 1
     return out
 
 
 def _flanked(
-    edges: np.ndarray, both: np.ndarray, i: int, j: int, need: float, flank_m: float
+    edges: np.ndarray,
+    both: np.ndarray,
+    i: int,
+    j: int,
+    need: float,
+    flank_m: float,
+    view_t: tuple[float, float],
 ) -> bool:
     """Bins i..j have the wall in its plane beside them on both sides: within `flank_m`, at
-    least two seen bins, their median less than half of `need` proud."""
-    left = (edges[1:] <= edges[i]) & (edges[1:] > edges[i] - flank_m)
-    right = (edges[:-1] >= edges[j + 1]) & (edges[:-1] < edges[j + 1] + flank_m)
-    for side in (left, right):
+    least two seen bins, their median less than half of `need` proud; a side that runs out of
+    the field of view within `flank_m` needs only that what is seen of it is wall."""
+    t0, t1 = float(edges[i]), float(edges[j + 1])
+    left = (edges[1:] <= t0) & (edges[1:] > t0 - flank_m)
+    right = (edges[:-1] >= t1) & (edges[:-1] < t1 + flank_m)
+    out_of_view = (t0 - flank_m < view_t[0], t1 + flank_m > view_t[1])
+    for side, unseen in zip((left, right), out_of_view, strict=True):
         v = both[side]
         v = v[np.isfinite(v)]
-        if v.size < 2 or float(np.median(v)) >= 0.5 * need:
-            return False
+        if v.size >= 2 and float(np.median(v)) >= 0.5 * need:
+            return False  # something else stands beside it
+        if v.size < 2 and not unseen:
+            return False  # in view, yet no wall beside it: the wall ends there
     return True
 
 

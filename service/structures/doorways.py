@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..vision3d.transforms import GROUND_AXES
 from .cloud import LevelCloud
 from .doorframes import closed_frames, find_ridges, protrusion_profile
 from .walls import Wall, band_threshold_m, find_walls
@@ -132,13 +133,24 @@ class _Samples:
     row: np.ndarray
     col_pitch: float
     """Angle between sampled columns, radians (a column's width at range r is r * pitch)."""
+    edge_rays_xz: np.ndarray
+    """(2, 2) ground directions of the image's first and last columns (the field of view)."""
 
     @classmethod
     def of(cls, cloud: LevelCloud) -> _Samples:
         """The cloud's valid samples (shared with the other detectors)."""
         xz, h, rng, rows = cloud.flat()
         pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if xz.size else 0.0
-        return cls(xz, h, rng, rows, pitch)
+        mid = cloud.rays.shape[0] // 2
+        edges = cloud.rays[mid, [0, -1]][:, list(GROUND_AXES)]
+        return cls(xz, h, rng, rows, pitch, np.asarray(edges, dtype=np.float64))
+
+    def view_t(self, wall: Wall) -> tuple[float, float]:
+        """The part of a wall line inside the image's field of view, metres along it."""
+        t = wall.crossing_t(self.edge_rays_xz)
+        if not np.all(np.isfinite(t)):
+            return (-math.inf, math.inf)
+        return (float(t.min()), float(t.max()))
 
 
 def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:
@@ -204,7 +216,7 @@ def _closed_in(
     # A bin holds at least one sampled column at the wall's distance.
     bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
     edges, prof = protrusion_profile(t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m)
-    ridges = find_ridges(edges, prof, min_proud_m=cfg.min_jamb_proud_m)
+    ridges = find_ridges(edges, prof, min_proud_m=cfg.min_jamb_proud_m, view_t=s.view_t(wall))
     out = []
     for a, b in closed_frames(
         edges, prof, ridges, width_m=(cfg.min_width_m, cfg.max_closed_width_m)
