@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import logging
@@ -15,7 +16,7 @@ import threading
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 from wheelchair_perception.plumbing.bus import close_session, decode_sample, zenoh_config
@@ -211,15 +212,34 @@ def summary(view: ConsoleView, duration_s: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run capture + service + console view for ``--duration`` seconds (Ctrl-C stops)."""
-    ap = CommandParser(prog="perception demo", description=__doc__)
-    ap.add_argument("--duration", type=float, default=30.0, help="seconds (default 30)")
+    ap = CommandParser(
+        prog="perception demo",
+        description=__doc__,
+        epilog="Output: the live detections, then a summary, on stdout; with --json the live "
+        'lines go to stderr and stdout holds one JSON document {"sets", "duration_s", '
+        '"out_of_order", "latency_ms_p50", "latency_ms_p95", "metrics", "labels"}.',
+    )
+    ap.add_argument("--duration", type=float, default=30.0, help="seconds")
     ap.add_argument("--rate", type=float, default=30.0, help="capture rate, Hz")
     ap.add_argument("--workers", type=int, default=2, help="service worker processes")
     ap.add_argument("--model", type=Path, help="2D model (default: trained on first use)")
-    ap.add_argument("--json", type=Path, help="also write the summary figures as JSON")
+    ap.add_argument(
+        "--json",
+        action="store_true",
+        help="machine-readable: the summary figures as one JSON document on stdout",
+    )
     add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    if not args.json:
+        return _run(args, sys.stdout)
+    out = sys.stdout
+    with contextlib.redirect_stdout(sys.stderr):  # stdout: the JSON document only
+        return _run(args, out)
+
+
+def _run(args: argparse.Namespace, out: TextIO) -> int:
+    """The demo; ``out`` receives the summary (text, or JSON with ``--json``)."""
     import zenoh
 
     model = args.model or demo_model()
@@ -295,9 +315,10 @@ def main(argv: list[str] | None = None) -> int:
     # The capture first: serve then sees no new frames while it shuts down.
     stop_children(reversed(procs), signals=(signal.SIGINT,), timeout_s=10, kill_timeout_s=0)
     close_session(session, subs)
-    print(summary(view, elapsed))
-    if args.json:
-        args.json.write_text(
+    if not args.json:
+        print(summary(view, elapsed), file=out)
+    else:
+        print(
             json.dumps(
                 {
                     "sets": view.sets,
@@ -313,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
                     "labels": {k: len(v) for k, v in view.by_label.items()},
                 },
                 indent=2,
-            )
+            ),
+            file=out,
         )
     return 0
