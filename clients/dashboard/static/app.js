@@ -67,6 +67,9 @@
   const withToken = (url) => (TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url);
   const api = (url) => fetch(url, { cache: "no-store", headers: authHeaders });
   dash.hasToken = TOKEN !== null;
+  // For the page's other scripts (enroll.js): a request that carries the token.
+  dash.request = (url, opts = {}) =>
+    fetch(url, { cache: "no-store", ...opts, headers: { ...authHeaders, ...(opts.headers || {}) } });
 
   const updateMeter = new RateMeter();
   const imageMeter = new RateMeter();
@@ -189,7 +192,9 @@
     const fw = st.frame.width || bmp.width;
     const fh = st.frame.height || bmp.height;
     drawQuads(ctx, w / fw, h / fh, st.detections.items);
+    if (dash.colorOverlay) dash.colorOverlay(ctx, w / fw, h / fh);
   }
+  dash.redrawColor = () => drawColor();
 
   function drawDepth() {
     const { ctx, w, h } = prepare($("depth"));
