@@ -1,4 +1,4 @@
-"""``perception bench 2d|3d|pipeline|cluster|frames|controller|kinect|enroll|structures``: routes."""
+"""``perception bench BENCH``: routes to each benchmark (2d, 3d, pipeline, cluster, …)."""
 
 from __future__ import annotations
 

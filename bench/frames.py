@@ -34,8 +34,8 @@ from types import ModuleType
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.cliopts import CommandParser
 from wheelchair_perception.drivers.publish import DEFAULT_LAN_DEPTH
+from wheelchair_perception.plumbing.cliopts import CommandParser
 from wheelchair_perception.schemas.framecodec import DEFAULT_JPEG_QUALITY
 from wheelchair_perception.schemas.frames import CameraIntrinsics, RgbdFrame
 from wheelchair_perception.schemas.wire import encode

@@ -26,7 +26,6 @@ section "Kinect artefacts: real and synthetic" into docs/RESULTS.md.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys

@@ -30,7 +30,6 @@ the distance) of the truth centre, on the ground plane of the chair's base frame
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -43,7 +42,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing.cliopts import CommandParser, add_log_arg
+from wheelchair_perception.plumbing.cliopts import (
+    CommandParser,
+    RawDescriptionHelpFormatter,
+    add_log_arg,
+)
 from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraMount
@@ -284,14 +287,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = CommandParser(
         prog="perception bench structures",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=RawDescriptionHelpFormatter,
     )
     ap.add_argument("--out", type=Path, required=True, help="output folder (JSON + PNG)")
     ap.add_argument("--quick", action="store_true", help="small bounded subset (< 60 s)")
     ap.add_argument(
         "--sets",
         default="door,desk,bed,negative,tilt",
-        help="comma-separated subset of door, desk, bed, negative, tilt",
+        help="comma-separated subset of door, desk, bed, negative, tilt (default: all of them)",
     )
     ap.add_argument(
         "--results-md",

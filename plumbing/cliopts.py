@@ -52,6 +52,10 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: %(default)s)" if text else "default: %(default)s"
 
 
+class RawDescriptionHelpFormatter(HelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """:class:`HelpFormatter` that keeps the description's and epilog's line breaks."""
+
+
 class CommandParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose errors are one line: ``<prog>: error: <message>``, exit 2.
 
@@ -190,10 +194,11 @@ def validation_summary(exc: Any, flags: dict[str, str] | None = None) -> str:
     """
     parts = []
     for err in _errors(exc):
-        loc = ".".join(str(p) for p in err.get("loc", ())) or "(whole)"
-        what = (flags or {}).get(loc) or f"field {loc}"
-        got = "" if err.get("type") in ("missing", "extra_forbidden") else _got(err)
-        parts.append(f"{what}: {one_line(err.get('msg', ''))}{got}")
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        what = (flags or {}).get(loc) or (f"field {loc}" if loc else "")
+        got = "" if err.get("type") in ("missing", "extra_forbidden") or not loc else _got(err)
+        msg = one_line(err.get("msg", "")).removeprefix("Value error, ")
+        parts.append(f"{what}: {msg}{got}" if what else msg)
     return "; ".join(parts) or one_line(exc)
 
 

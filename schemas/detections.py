@@ -111,7 +111,10 @@ class Detection(WireModel):
         default=None, description="Box length, width, height, metres (length ≥ width)."
     )
     yaw_deg: float | None = Field(
-        default=None, description="Rotation of the box about the vertical axis, degrees."
+        default=None,
+        description="Heading of the box's length axis in the camera's level frame, degrees, "
+        "from the camera's horizontal right axis toward its forward axis (counter-clockwise "
+        "seen from above), wrapped to (-90, 90]; 0 = parallel to the image rows.",
     )
     distance_m: float | None = Field(
         default=None, description="Distance from the camera to the nearest box corner, metres."
@@ -128,7 +131,10 @@ class Detection(WireModel):
     base_yaw_deg: float | None = Field(
         default=None,
         description="Heading of the box's length axis in the base frame, degrees, "
-        "counter-clockwise from base +x, wrapped to (-90, 90], when the mount is known.",
+        "counter-clockwise from base +x (ahead; +y is the chair's left), wrapped to (-90, 90], "
+        "when the mount is known; 0 = the length axis points ahead. yaw_deg is measured from "
+        "the camera's right instead: for a camera looking ahead base_yaw_deg = yaw_deg - 90, "
+        "wrapped.",
     )
     n_points: int = Field(default=0, ge=0, description="Points in the extracted object cloud.")
     uncertainty_m: float | None = Field(

@@ -57,7 +57,6 @@ def main(argv: list[str] | None = None) -> int:
     """``perception router --zenoh-config CERTS/zenoh-router.json5``."""
     from wheelchair_perception.plumbing.bus import open_session
     from wheelchair_perception.plumbing.logs import setup_logging
-
     from wheelchair_perception.plumbing.reach import watch_reach
 
     parser = build_parser()

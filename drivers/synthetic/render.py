@@ -491,7 +491,7 @@ class Renderer:
                     yaw_deg=_axis_yaw_deg(right_xy, obj.box.yaw_rad),
                     corners_cam=cc,
                     center_base=c_w @ T_bw[:3, :3].T + T_bw[:3, 3],
-                    yaw_base_deg=_axis_yaw_deg(base_right_xy, obj.box.yaw_rad),
+                    yaw_from_base_right_deg=_axis_yaw_deg(base_right_xy, obj.box.yaw_rad),
                     corners_px=rect,
                     projected_corners_px=px,
                     visible_fraction=min(1.0, visible / alone),

@@ -57,8 +57,10 @@ class GroundTruthObject:
         corners_cam: (8, 3) box corners, camera frame, metres: bottom 4 CCW seen from above
             (starting at the object's front-left), then the top 4 in the same order.
         center_base: (3,) box centre in the chair's base frame, metres.
-        yaw_base_deg: the same yaw measured from the base -y axis (equals yaw_deg without
-            camera roll).
+        yaw_from_base_right_deg: the same yaw measured in the chair's base frame from the
+            chair's right (base -y), CCW seen from above, wrapped to (-90, 90]: equals yaw_deg
+            without camera roll. Not the wire's ``Detection.base_yaw_deg``, which is measured
+            from base +x (ahead): that one is this one minus 90°, wrapped.
         corners_px: (4, 2) TL, TR, BR, BL of the axis-aligned rectangle around
             projected_corners_px, pixels (not clipped to the image).
         projected_corners_px: (8, 2) corners_cam projected through K, pixels.
@@ -81,7 +83,7 @@ class GroundTruthObject:
     yaw_deg: float
     corners_cam: np.ndarray
     center_base: np.ndarray
-    yaw_base_deg: float
+    yaw_from_base_right_deg: float
     corners_px: np.ndarray
     projected_corners_px: np.ndarray
     visible_fraction: float

@@ -34,6 +34,7 @@ from .cluster import Cluster, peek_frame
 from .config import ServeConfig
 from .control import swap_and_control
 from .handles import Role, WorkerHandle
+from .summary import RateSummary
 from .workers import (
     JOB_FULL,
     JOB_RECOGNIZE,
@@ -424,6 +425,7 @@ class PerceptionService:
 
     async def _housekeeping(self, slot: Any) -> None:
         metrics_pub = self.session.declare_publisher(keys.metrics(self.robot, self.component))
+        summary = RateSummary()  # one INFO line every 10 s: rate, drops, latency
         try:
             while not self._stop.is_set():
                 with contextlib.suppress(TimeoutError):
@@ -450,7 +452,7 @@ class PerceptionService:
                 ahead_ns = int(self.config.future_tolerance_s * 1e9)
                 if self.tracker.expire(time.time_ns(), ahead_ns):
                     self._latest = self.tracker.latest_by_label()
-                metrics_pub.put(encode(self.metrics(slot)))
+                metrics_pub.put(encode(summary.observe(self.metrics(slot))))
                 watchdog_ping()  # from the loop whose progress matters
         finally:
             metrics_pub.undeclare()

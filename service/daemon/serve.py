@@ -31,9 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="2D model directory (perception train --out); required unless --config sets model",
     )
-    ap.add_argument(
-        "--config", type=Path, metavar="FILE", help="JSON file of ServeConfig fields"
-    )
+    ap.add_argument("--config", type=Path, metavar="FILE", help="JSON file of ServeConfig fields")
     ap.add_argument("--robot", help=f"robot id (default: {keys.DEFAULT_ROBOT})")
     ap.add_argument("--workers", type=int, help="worker processes (default: 2)")
     ap.add_argument(

@@ -14,7 +14,7 @@ from .extraction_config import ExtractionConfig
 from .planes import _background_planes, _support_height, _unit_normals
 from .region import Job, QuadRoi, _jump_broken, _median_depth, _Timer
 from .seeds import seeds_below, seeds_on_grid, select_seeded
-from .selection import _door_frame, _select_iou, _wall_band, select_clusters
+from .selection import _door_frame, _select_iou, _wall_band, no_cluster_reason, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
 log = logging.getLogger(__name__)
@@ -218,7 +218,7 @@ def _choose_clusters(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
             f"({n_labels - 1} components, {n_kept * n_eq_per_px:.0f} voxel-equivalent points "
             "after filtering)",
-            reason="too_few_points",
+            reason=no_cluster_reason(counts, cfg),
         )
     lut = np.zeros(n_labels, dtype=bool)
     lut[np.asarray(chosen) + 1] = True

@@ -15,7 +15,7 @@ from .extraction_config import ExtractionConfig
 from .planes import _background_planes
 from .region import Job, QuadRoi
 from .seeds import seeds_below, seeds_on_grid, select_seeded
-from .selection import _select_iou, select_clusters
+from .selection import _select_iou, no_cluster_reason, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
 
 log = logging.getLogger(__name__)
@@ -173,7 +173,7 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
         raise ExtractionError(
             f"no cluster within [{cfg.min_cluster_size}, {cfg.max_cluster_size}] points "
             f"({n_lab} clusters from {n} points)",
-            reason="too_few_points",
+            reason=no_cluster_reason(np.bincount(labels[labels >= 0], minlength=n_lab), cfg),
         )
     out = pts[np.isin(labels, chosen)]
     uv = np.round(project(out, intrinsics)).astype(np.int32)

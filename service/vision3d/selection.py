@@ -14,6 +14,24 @@ from .transforms import DOWN_AXIS, GROUND_AXES
 log = logging.getLogger(__name__)
 
 
+def no_cluster_reason(counts: np.ndarray, cfg: ExtractionConfig) -> str:
+    """The reason code when no cluster was chosen: which side of the size test failed.
+
+    ``too_many_points``: no cluster is within [min_cluster_size, max_cluster_size] and the
+    largest is above the cap (the object fills the view: too close, or merged with a wall
+    or the floor); ``too_few_points`` otherwise.
+
+    Args:
+        counts: (K,) points (voxel-equivalent on the image path) per cluster.
+        cfg: the size limits.
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    admissible = (counts >= cfg.min_cluster_size) & (counts <= cfg.max_cluster_size)
+    if counts.size and not admissible.any() and counts.max() > cfg.max_cluster_size:
+        return "too_many_points"
+    return "too_few_points"
+
+
 def select_clusters(
     counts: np.ndarray,
     mean_z: np.ndarray,

@@ -14,6 +14,7 @@ from wheelchair_perception.drivers.synthetic.scene import build_scene
 from wheelchair_perception.drivers.synthetic.single import single_object_scene
 from wheelchair_perception.drivers.synthetic.truth import RenderResult
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
+from wheelchair_perception.service.vision3d.transforms import wrap_yaw_deg
 
 POSE = (2.0, -0.1, 0.0)  # sees door and desk in scene "room"
 
@@ -75,7 +76,15 @@ def _check_geometry(r: RenderResult) -> None:
         assert o.size_lwh[0] >= o.size_lwh[1]
         assert math.isclose(o.distance_m, float(np.linalg.norm(o.corners_cam, axis=1).min()))
         assert -90.0 < o.yaw_deg <= 90.0
-        assert o.yaw_base_deg == pytest.approx(o.yaw_deg, abs=1e-6)
+        assert o.yaw_from_base_right_deg == pytest.approx(o.yaw_deg, abs=1e-6)
+        # The wire's base_yaw_deg convention (from base +x, ahead) is 90° from this one: the
+        # length edge of the box's bottom, in the base frame, measured from +x.
+        e1, e2 = base[1, :2] - base[0, :2], base[2, :2] - base[1, :2]
+        edge = e1 if np.linalg.norm(e1) >= np.linalg.norm(e2) else e2
+        from_x = wrap_yaw_deg(math.degrees(math.atan2(edge[1], edge[0])))
+        if o.size_lwh[0] - o.size_lwh[1] > 1e-3:  # a square footprint has no length axis
+            diff = wrap_yaw_deg(o.yaw_from_base_right_deg - 90.0 - from_x)
+            assert abs(diff) < 1e-4, (o.label, o.yaw_from_base_right_deg, from_x)
         # Every pixel the object owns lies inside its 2D ground-truth rectangle.
         v, u = np.nonzero(r.instance_ids == o.instance_id)
         if u.size:
