@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.log_level)
     if args.duration <= 0:
-        print("perception bench controller: --duration must be > 0", file=sys.stderr)
+        print("perception bench controller: error: --duration must be > 0", file=sys.stderr)
         return 2
     r = run(
         args.duration,

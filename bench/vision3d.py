@@ -354,7 +354,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _driver()
     except ImportError as exc:
-        print(f"perception bench 3d: drivers.synthetic is not importable ({exc})", file=sys.stderr)
+        print(
+            f"perception bench 3d: error: drivers.synthetic is not importable ({exc})",
+            file=sys.stderr,
+        )
         return 2
     from tqdm import tqdm
 
@@ -377,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sweeps = {w.strip() for w in str(args.sweeps).split(",") if w.strip()}
     if not sweeps <= {"single", "room", "clutter"}:
-        print(f"perception bench 3d: --sweeps {args.sweeps}: expected single, room, clutter",
+        print(f"perception bench 3d: error: --sweeps {args.sweeps}: expected single, room, clutter",
               file=sys.stderr)  # fmt: skip
         return 2
     if "single" not in sweeps:
@@ -502,7 +505,7 @@ def _resummarize(src: Path, out_dir: Path, md_path: Path | None) -> int:
         data = json.loads(src.read_text(encoding="utf-8"))
         rows, meta = data["rows"], data["meta"]
     except (OSError, ValueError, KeyError) as exc:
-        print(f"perception bench 3d: --summarize {src}: {exc}", file=sys.stderr)
+        print(f"perception bench 3d: error: --summarize {src}: {exc}", file=sys.stderr)
         return 2
     room_rows = data.get("room_rows", [])
     clutter_rows = data.get("clutter_rows", [])

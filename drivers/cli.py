@@ -236,7 +236,7 @@ def _run_synthetic(args: argparse.Namespace) -> int:
             print(f"wrote montage {make_montage(out, args.montage)}")
         return 0
     if args.montage:
-        log.error("event=bad_arguments reason=--montage needs --record")
+        print("perception capture synthetic: error: --montage needs --record", file=sys.stderr)
         return 2
     from .publish import publish_source
     from .synthetic.source import SyntheticSource

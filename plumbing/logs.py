@@ -1,24 +1,16 @@
-"""Logging of every process: ``--log-level``, :func:`setup_logging`, rate-limited bad input."""
+"""Logging of every process: :func:`setup_logging`, rate-limited bad input.
+
+``--log-level`` itself (INFO for daemons, WARNING for tools) is in ``plumbing.cliopts``.
+"""
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 import time
 
 #: The line format of every command (one line per event, key=value fields).
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s %(message)s"
-
-
-def add_log_arg(ap: argparse.ArgumentParser) -> None:
-    """``--log-level`` for every command."""
-    ap.add_argument(
-        "--log-level",
-        default="INFO",
-        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
-        help="logging level",
-    )
 
 
 def setup_logging(level: str | int, *, fmt: str = LOG_FORMAT, force: bool = False) -> None:

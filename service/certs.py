@@ -501,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         certs = sorted(p for p in args.dir.glob("*.pem"))
         if not certs:
-            print(f"perception certs: no certificates in {args.dir}", file=sys.stderr)
+            print(f"perception certs: error: no certificates in {args.dir}", file=sys.stderr)
             return 1
         if (args.dir / "ca.pem").exists():
             print(f"robot: {ca_robot(args.dir) or '(CA not bound to a robot: re-key it)'}")

@@ -59,10 +59,11 @@ def seen(monkeypatch: pytest.MonkeyPatch) -> Iterator[_Seen]:
 
 
 def _exit(argv: list[str]) -> int:
-    with pytest.raises(SystemExit) as info:
-        cli.main(argv)
-    code = info.value.code
-    return code if isinstance(code, int) else 1
+    """The exit status of ``perception ARGV``: argparse's SystemExit or the returned status."""
+    try:
+        return cli.main(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 1
 
 
 def _help(argv: list[str], seen: _Seen, capsys: pytest.CaptureFixture[str]) -> tuple[str, object]:
@@ -178,6 +179,7 @@ BAD = [
     (["ros-bridge", "--duration", "x"], "--duration"),
     (["capture", "replay", "rec", "--rate", "x"], "--rate"),
     (["capture", "synthetic", "--scene", "nowhere"], "--scene"),
+    (["capture", "synthetic", "--montage", "m.png"], "--montage"),
     (["bench", "3d", "--out", "o", "--bogus"], "--bogus"),
     (["bench", "structures"], "--out"),
     (["sim", "door", "--trials", "x"], "--trials"),
