@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 from wheelchair_perception.plumbing import sdnotify
 from wheelchair_perception.plumbing.bus import open_session, subscribe_threadsafe
-from wheelchair_perception.plumbing.cliopts import command_parser, one_line
 from wheelchair_perception.plumbing.children import install_stop_handlers
+from wheelchair_perception.plumbing.cliopts import command_parser, one_line
 from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
 from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
