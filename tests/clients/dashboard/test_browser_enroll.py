@@ -1,9 +1,11 @@
-"""Enrolment from the page, end to end: a real dashboard process, Zenoh on loopback, Chromium.
+"""Enrolment from the page, end to end: real processes, Zenoh on loopback, Chromium.
 
 A synthetic pass round a cabinet plays on the camera key; in the page a box is dragged round
 the cabinet on the live colour image, a 3 s pass is recorded, the kept views appear as
 thumbnails, and confirming writes the model folder the dashboard was given (a copy of the
-room model: the new class is added to its classes).
+room model: the new class is added to its classes). A real ``perception serve`` on that folder
+switches to the new model (the dashboard's reload query, and its folder watch) and then
+recognizes the cabinet under its new label.
 """
 
 from __future__ import annotations
@@ -12,20 +14,20 @@ import json
 import shutil
 import signal
 import subprocess
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
-import zenoh
 from wheelchair_perception.bench.screenshot import CHROMIUM, CHROMIUM_ARGS
 from wheelchair_perception.clients.dashboard.config import TOKEN_ENV
-from wheelchair_perception.plumbing.bus import zenoh_config
+from wheelchair_perception.clients.dashboard.enroll_files import model_id
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.wire import encode
 
-from tests.helpers import free_port, perception, stop
+from tests.helpers import Listener, perception, start_serve, stop, wait_for, wait_ready
 
 from .enroll_pass import CABINET_BOX, Player, cabinet_frames
 from .helpers import wait_for_url
@@ -40,31 +42,58 @@ LABEL = "my_cabinet"
 #: Recording (3 s) plus `perception enroll` in a child (imports, find, follow, add the class
 #: to the room model: about 10 s on a quiet machine), with a wide margin for a loaded one.
 ENROL_TIMEOUT_MS = 240_000
+#: The dashboard's wait for the service's reload reply (its --config): fresh workers load the
+#: model first (about 13 s on the loaded 2-core machine; the serve's own bound is 180 s).
+RELOAD_TIMEOUT_S = 200.0
+#: The new class recognized after the switch: a recognizer's turn on the repeated last frame
+#: of the pass (one of the kept views' viewpoints), with a wide margin.
+DETECTION_TIMEOUT_S = 120.0
 
 
 @dataclass
 class Running:
     proc: subprocess.Popen[bytes]
     url: str
-    endpoint: str
     log: Path
     model: Path
 
 
 @pytest.fixture()
-def dashboard(tmp_path: Path, room_model: Path) -> Iterator[Running]:
-    model = tmp_path / "model"
-    shutil.copytree(room_model, model)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def model(tmp_path: Path, room_model: Path) -> Path:
+    """The serve's model folder, which the dashboard enrols into: a copy of the room model."""
+    folder = tmp_path / "models" / "room"
+    shutil.copytree(room_model, folder)
+    return folder
+
+
+@pytest.fixture()
+def serve(model: Path, hub: Listener, tmp_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    config = {"workers": 2, "metrics_period_s": 0.5, "watch_model": True}
+    proc = start_serve(model, hub, tmp_path, config=config)
+    try:
+        wait_ready(hub, 2, proc, tmp_path / "serve.log")
+        yield proc
+    finally:
+        stop(proc, signal.SIGINT, timeout_s=60)
+
+
+@pytest.fixture()
+def dashboard(
+    tmp_path: Path, model: Path, hub: Listener, serve: subprocess.Popen[bytes]
+) -> Iterator[Running]:
     log = tmp_path / "dashboard.log"
+    config = tmp_path / "dashboard.json"
+    config.write_text(json.dumps({"enroll_reload_timeout_s": RELOAD_TIMEOUT_S}))
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv(TOKEN_ENV, TOKEN)
         proc = perception(
             "dashboard",
             "--port",
             "0",
-            "--listen",
-            endpoint,
+            "--config",
+            str(config),
+            "--connect",
+            hub.endpoint,
             "--enroll-model",
             str(model),
             "--log-level",
@@ -72,25 +101,22 @@ def dashboard(tmp_path: Path, room_model: Path) -> Iterator[Running]:
             log=log,
         )
     try:
-        yield Running(proc, wait_for_url(proc, log, 30), endpoint, log, model)
+        yield Running(proc, wait_for_url(proc, log, 30), log, model)
     finally:
         code = stop(proc, signal.SIGTERM)
         assert code == 0, log.read_text()[-3000:]
 
 
 @pytest.fixture()
-def player(dashboard: Running) -> Iterator[Player]:
+def player(hub: Listener) -> Iterator[Player]:
     cabinet_frames()  # rendered before the clock of any wait starts
-    zenoh.init_log_from_env_or("error")
-    session = zenoh.open(zenoh_config(connect=[dashboard.endpoint]))
-    pub = session.declare_publisher(keys.camera_rgbd())
+    pub = hub.session.declare_publisher(keys.camera_rgbd())
     p = Player(lambda frame: pub.put(encode(frame)), rate_hz=10.0)
     try:
         yield p.start()
     finally:
         p.close()
         pub.undeclare()
-        session.close()
 
 
 @pytest.fixture()
@@ -134,7 +160,9 @@ def _drag_box(page: Any, box: tuple[float, float, float, float]) -> None:
     page.mouse.up()
 
 
-def test_enrol_from_the_page(page: Any, dashboard: Running, player: Player) -> None:
+def test_enrol_from_the_page_and_the_service_switches(
+    page: Any, dashboard: Running, player: Player, hub: Listener, tmp_path: Path
+) -> None:
     base_classes = json.loads((dashboard.model / "manifest.json").read_text())["classes"]
     assert LABEL not in base_classes
     page.wait_for_function("dashboard.enroll.status.available === true", timeout=10_000)
@@ -145,11 +173,13 @@ def test_enrol_from_the_page(page: Any, dashboard: Running, player: Player) -> N
     page.fill("#enroll-label", LABEL)
     page.fill("#enroll-seconds", "3")
     page.click("#enroll-record")
+    t_record = time.monotonic()
     player.go()  # the camera starts round the cabinet as the pass is recorded
     page.wait_for_function(
         "['ready', 'failed'].includes(document.getElementById('enroll-state').textContent)",
         timeout=ENROL_TIMEOUT_MS,
     )
+    t_ready = time.monotonic()
     job = page.evaluate("dashboard.enroll.status.job")
     assert job["state"] == "ready", (job, dashboard.log.read_text()[-3000:])
     assert job["box"] == pytest.approx(drawn, abs=0.1), "the drawn box went to the enroll command"
@@ -169,20 +199,39 @@ def test_enrol_from_the_page(page: Any, dashboard: Running, player: Player) -> N
     # Nothing is written before the user confirms.
     assert json.loads((dashboard.model / "manifest.json").read_text())["classes"] == base_classes
     page.click("#enroll-confirm")
+    t_confirm = time.monotonic()
     page.wait_for_function(
         "['done', 'failed'].includes(document.getElementById('enroll-state').textContent)",
         timeout=ENROL_TIMEOUT_MS,
     )
+    t_done = time.monotonic()
     job = page.evaluate("dashboard.enroll.status.job")
     assert job["state"] == "done", job
     classes = json.loads((dashboard.model / "manifest.json").read_text())["classes"]
-    assert classes == sorted([*base_classes, LABEL]) or set(classes) == {*base_classes, LABEL}
+    assert set(classes) == {*base_classes, LABEL}
+    assert not [p for p in dashboard.model.parent.iterdir() if p.name.startswith(".")]
+    # The service answered the reload query once its new workers served the new model.
+    reload = job["reload"]
+    serve_log = (tmp_path / "serve.log").read_text()
+    assert reload["answered"] and reload["ok"], (reload, serve_log[-3000:])
+    assert reload["model_id"] == job["model_id"] == model_id(dashboard.model)
     switch = page.inner_text("#enroll-switch")
-    assert job["model_id"] in switch
-    # No service runs here: the reload query finds nobody, and the page says so.
-    assert "no service answered" in switch, switch
-    assert not [p for p in dashboard.model.parent.iterdir() if p.name.startswith(".model")]
+    assert f"the service switched to {job['model_id']}" in switch, switch
+    assert "event=model_swapped" in serve_log
     page.wait_for_function(
         f"document.getElementById('enroll-meta').textContent.includes('{LABEL}')",
         timeout=10_000,
+    )
+
+    # And it recognizes the cabinet by its new name (the camera rests at the pass's end).
+    def recognized() -> bool:
+        with hub.lock:
+            return any(d.label == LABEL for ds in hub.sets[-50:] for d in ds.detections)
+
+    wait_for(recognized, DETECTION_TIMEOUT_S, f"a detection labelled {LABEL}")
+    print(
+        f"record {job['seconds']:g} s + enrol: ready {t_ready - t_record:.1f} s after Record "
+        f"({job['frames']} frames, {views} views); confirm -> service switched (page shows "
+        f"done) {t_done - t_confirm:.1f} s; first '{LABEL}' detection seen "
+        f"{time.monotonic() - t_done:.1f} s after that"
     )

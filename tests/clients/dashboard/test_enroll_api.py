@@ -18,12 +18,15 @@ import pytest
 from pydantic import SecretStr
 from wheelchair_perception.clients.dashboard.config import DashboardConfig
 from wheelchair_perception.clients.dashboard.enroll import Enroller
+from wheelchair_perception.clients.dashboard.enroll_reload import request_reload
 from wheelchair_perception.clients.dashboard.feed import numpy_frame
 from wheelchair_perception.clients.dashboard.httpd import DashboardHTTPServer
 from wheelchair_perception.clients.dashboard.state import DashboardState
-from wheelchair_perception.schemas.wire import encode
+from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.control import ReloadReply, ReloadRequest
+from wheelchair_perception.schemas.wire import decode, encode
 
-from tests.helpers import wait_for
+from tests.helpers import Listener, wait_for
 
 TOKEN = "enroll-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -185,3 +188,32 @@ def test_nothing_to_enrol_shows_the_enroll_error(api: Api) -> None:
     assert stages[:4] == ["record", "enroll", "read", "find"], job["stages"]
     assert "no object in --box" in job["error"] or "nothing trackable" in job["error"], job
     assert not api.model.exists()
+
+
+def test_the_reload_query_and_its_replies(hub: Listener) -> None:
+    """What the page says after confirming: no service, a failed switch, a malformed reply."""
+    key = keys.control_reload()
+    got = request_reload(hub.session, keys.DEFAULT_ROBOT, 5.0)
+    assert not got["answered"] and "no service answered on " + key in got["text"]
+
+    answers: list[bytes] = []
+    asked: list[ReloadRequest] = []
+
+    def on_query(query: Any) -> None:
+        asked.append(decode(bytes(query.payload.to_bytes()), ReloadRequest))
+        query.reply(key, answers.pop(0))
+
+    queryable = hub.session.declare_queryable(key, on_query)
+    try:
+        failed = ReloadReply(ok=False, model_id="room@0123456789ab", error="boom", switched_ns=None)
+        answers += [encode(failed), b"\x93not a reply"]
+        got = request_reload(hub.session, keys.DEFAULT_ROBOT, 5.0)
+        assert got["answered"] and got["ok"] is False and got["model_id"] == "room@0123456789ab"
+        assert got["text"] == "the service did not switch: boom (still serving room@0123456789ab)"
+        got = request_reload(hub.session, keys.DEFAULT_ROBOT, 5.0)
+        assert got["answered"] and got["ok"] is False and "malformed reply" in got["error"]
+    finally:
+        queryable.undeclare()
+    # The request names no folder: the service reloads its own, which the dashboard wrote.
+    assert [a.model_dir for a in asked] == [None, None]
+    assert {a.requested_by for a in asked} == {"dashboard"}
