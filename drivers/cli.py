@@ -22,23 +22,23 @@ log = logging.getLogger(__name__)
 DRIVERS: tuple[str, ...] = ("synthetic", "replay", "openni2", "ros2")
 
 
-def _common() -> argparse.ArgumentParser:
+def _common() -> CommandParser:
     """Options every level accepts (so `--log-level` may follow any subcommand)."""
     return common_parser(daemon=True, zenoh=False, nested=True)
 
 
-def _publish_opts() -> argparse.ArgumentParser:
+def _publish_opts() -> CommandParser:
     """Options of publishing drivers: robot id, rate and the Zenoh session."""
     from .publish import add_encoding_args
 
-    p = argparse.ArgumentParser(add_help=False)
+    p = CommandParser(add_help=False)
     p.add_argument("--robot", default="jiaolong", help="robot id in the key space")
     add_encoding_args(p)
     add_zenoh_args(p)
     return p
 
 
-def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_replay(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "replay",
         parents=[_common(), _publish_opts()],
@@ -85,7 +85,7 @@ def _run_replay(args: argparse.Namespace) -> int:
     return rc
 
 
-def _add_openni2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_openni2(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "openni2",
         parents=[_common(), _publish_opts()],
@@ -175,7 +175,7 @@ def _run_openni2(args: argparse.Namespace) -> int:
     return int(publish_source(source, args, pace=False))
 
 
-def _add_synthetic(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_synthetic(sub: argparse._SubParsersAction[CommandParser]) -> None:
     from .synthetic.furniture import LABELS
     from .synthetic.paths import PATH_NAMES
     from .synthetic.scene import SCENE_NAMES
@@ -254,7 +254,7 @@ def _run_synthetic(args: argparse.Namespace) -> int:
     return int(publish_source(source, args))
 
 
-def _add_ros2(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+def _add_ros2(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "ros2",
         parents=[_common(), _publish_opts()],
@@ -318,7 +318,7 @@ def _run_ros2(args: argparse.Namespace) -> int:
     return capture(args, mount)
 
 
-_ADDERS: dict[str, Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], None]] = {
+_ADDERS: dict[str, Callable[[argparse._SubParsersAction[CommandParser]], None]] = {
     "synthetic": _add_synthetic,
     "replay": _add_replay,
     "openni2": _add_openni2,

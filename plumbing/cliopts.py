@@ -140,9 +140,9 @@ def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
     )
 
 
-def common_parser(*, daemon: bool, zenoh: bool, nested: bool = False) -> argparse.ArgumentParser:
+def common_parser(*, daemon: bool, zenoh: bool, nested: bool = False) -> CommandParser:
     """The parent parser (``parents=[...]``) of ``--log-level`` and, with ``zenoh``, its options."""
-    p = argparse.ArgumentParser(add_help=False)
+    p = CommandParser(add_help=False)
     add_log_arg(p, daemon=daemon, nested=nested)
     if zenoh:
         add_zenoh_args(p)
@@ -156,7 +156,7 @@ def command_parser(
     daemon: bool,
     zenoh: bool,
     epilog: str | None = None,
-    parents: Sequence[argparse.ArgumentParser] = (),
+    parents: Sequence[CommandParser] = (),
 ) -> CommandParser:
     """A ``perception <command>`` parser with the shared options.
 
