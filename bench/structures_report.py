@@ -86,6 +86,7 @@ def _group_rates(sel: list[Row], key: Callable[[Row], str]) -> dict[str, Any]:
         part = [r for r in sel if key(r) == g]
         out[g] = {
             "measured": _rate([r for r in part if _measured(r)]),
+            "in_image": _rate([r for r in part if _measured(r) and r["truth"].get("in_image")]),
             "approaches": _approaches(part),
             "by_distance": _by_distance(part),
         }
@@ -314,7 +315,10 @@ def _rate_rows(groups: dict[str, Any], name: str) -> list[str]:
             f"{d}:" + ("–" if x["rate"] is None else f"{x['rate']:.0%}")
             for d, x in v["by_distance"].items()
         )
-        out.append(f"| {name} {g} | {_pct(v['measured'])} | {_pct(v['approaches'])} | {dist} |")
+        out.append(
+            f"| {name} {g} | {_pct(v['measured'])} | {_pct(v.get('in_image'))} "
+            f"| {_pct(v['approaches'])} | {dist} |"
+        )
     return out
 
 
@@ -322,8 +326,9 @@ def table(summary: dict[str, Any], meta: dict[str, Any]) -> str:
     """The markdown tables (printed, and the body of the RESULTS.md block)."""
     d, k, b, n, t = (summary[x] for x in ("door", "desk", "bed", "negative", "time"))
     lines = [
-        "| set | frames 1–3.5 m | approaches | rate by nominal distance (m) |",
-        "|---|---|---|---|",
+        "| set | frames 1–3.5 m | of them, whole in the image | approaches "
+        "| rate by nominal distance (m) |",
+        "|---|---|---|---|---|",
         *_rate_rows(d["by_state"], "door"),
         *_rate_rows(k["by_kind"], "desk"),
         *_rate_rows(b["by_cover"], "bed"),

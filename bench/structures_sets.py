@@ -406,6 +406,11 @@ def structure_truth(ap: Approach, obj: Any, gt: Any, res: Any) -> dict[str, Any]
         "visible_fraction": float(gt.visible_fraction),
         "visible_px": int(gt.visible_px),
         "truncated": bool(gt.truncated),
+        # Its box's projection lies within the image's columns: both jambs, both ends in view.
+        "in_image": bool(
+            np.min(np.asarray(gt.corners_px)[:, 0]) >= 0
+            and np.max(np.asarray(gt.corners_px)[:, 0]) <= res.intrinsics.width - 1
+        ),
     }
     if ap.label == "door":
         state = door_state(float(aff["leaf_open_deg"]))

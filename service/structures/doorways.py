@@ -348,10 +348,13 @@ def _measure(
     angle: float | None = None
     if leaf is not None:
         angle, hinge_t, _ = leaf
-        # The leaf can hide the wall beyond its hinge: then the frame ends at the hinge.
-        if a < hinge_t < a + 0.5 * width:
+        # The leaf can hide the wall beyond its hinge: then the frame ends at the hinge (a
+        # leaf swung toward the camera hides the wall next to it too, so its hinge may lie a
+        # little outside the jambs seen).
+        reach = cfg.hinge_reach_m
+        if a - reach < hinge_t < a + 0.5 * width:
             a = min(hinge_t, c0)
-        elif b - 0.5 * width < hinge_t < b:
+        elif b - 0.5 * width < hinge_t < b + reach:
             b = max(hinge_t, c1)
     state = "open" if angle is None or angle >= cfg.open_angle_deg else "ajar"
     blocked = angle is None and c1 - c0 < (b - a) - 0.05
@@ -402,14 +405,28 @@ def _head(
     s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, a: float, b: float
 ) -> tuple[float | None, float]:
     """The head's underside over the opening (None when not in view), and how high the wall
-    beside the opening is seen."""
+    beside the opening is seen.
+
+    The head spans the opening: in bins of 5 cm across it, the samples on the wall line above
+    1 m, where at least half the bins see it; the bins whose lowest sample is far below the
+    others' are not the head (an ajar leaf crosses the wall line near its hinge, from the floor
+    up, in a bin or two)."""
     on = np.abs(d) <= thr
     over = on & (t > a + 0.05) & (t < b - 0.05) & (s.h > 1.0)
     beside = on & (((t > a - 0.3) & (t < a)) | ((t > b) & (t < b + 0.3)))
     top_seen = float(np.percentile(s.h[beside], 98)) if np.any(beside) else 0.0
+    n_bins = max(1, int((b - a - 0.1) / 0.05))
     if not np.any(over):
         return None, top_seen
-    return float(np.percentile(s.h[over], 2)), top_seen
+    idx = np.minimum(((t[over] - (a + 0.05)) / 0.05).astype(int), n_bins - 1)
+    lowest = np.full(n_bins, np.inf)
+    np.minimum.at(lowest, idx, s.h[over])
+    seen = np.isfinite(lowest)
+    if np.count_nonzero(seen) < 0.5 * n_bins:
+        return None, top_seen
+    # The bins of the head: not far below the bins' median (the leaf's bins are).
+    head_bins = seen & (lowest >= float(np.median(lowest[seen])) - 0.15)
+    return float(np.percentile(s.h[over][head_bins[idx]], 2)), top_seen
 
 
 def _leaf(
