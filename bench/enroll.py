@@ -15,11 +15,14 @@ on one core. Then:
 - the other classes' TP/FP/FN on their own test images, before and after enrolment.
 
 ``--quick`` (tests): a 3 s pass at 8 Hz into a 2-class photo model, 6 test views.
+
+``--swap``: the model swap's targets instead (the enrolled model swapped into a running service
+under 30 Hz input: frames lost or reordered, the first detection of the new class;
+``bench/enroll_swap.py``).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -286,14 +289,23 @@ def markdown(doc: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``perception bench enroll [--out DIR] [--results-md PATH] [--quick]``."""
+    """``perception bench enroll [--out DIR] [--results-md PATH] [--quick] [--swap]``."""
     ap = CommandParser(prog="perception bench enroll", description=__doc__)
     ap.add_argument("--out", type=Path, default=Path("out/bench"))
     ap.add_argument("--results-md", type=Path, default=None, help="update this RESULTS.md")
     ap.add_argument("--quick", action="store_true", help="a short pass, a small model")
+    ap.add_argument(
+        "--swap",
+        action="store_true",
+        help="instead: the model swap under 30 Hz input through a real serve (enroll_swap.py)",
+    )
     add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    if args.swap:
+        from .enroll_swap import main_swap
+
+        return main_swap(args.out, args.quick)
     doc = run(args.quick)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "enroll.json"

@@ -50,6 +50,14 @@ class ServeConfig(BaseModel):
         description="A new model's workers not ready this long after their start fail the "
         "swap (the old model keeps running), s; the unit's TimeoutStartSec is 180 s.",
     )
+    reload_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="Niceness of a new model's workers while they load (a swap is never urgent: "
+        "the old workers serve meanwhile, and the load must not take their CPU). Recognizers "
+        "go to recognizer_nice once loaded, as always.",
+    )
     workers: int = Field(default=2, ge=1, le=32, description="Worker processes.")
     threads_per_worker: int = Field(
         default=2, ge=1, le=8, description="Threads inside a worker (2D ∥ 3D, objects ∥)."

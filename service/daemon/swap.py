@@ -137,6 +137,10 @@ class ModelSwap:
         for old in olds:
             cand = s._spawn(old.index, str(model_dir))
             self.candidates[id(cand)] = (cand, old)
+            if s.config.reload_nice and cand.proc.pid is not None:
+                # Its main thread, before its imports start others (they inherit it).
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, cand.proc.pid, s.config.reload_nice)
         if not self.candidates:
             self._fail(None, "no worker holds the 2D model")
 
