@@ -380,7 +380,13 @@ class Enroller:
         out: list[bytes] = []
         reader = threading.Thread(target=lambda: out.append(proc.stdout.read()), daemon=True)  # type: ignore[union-attr]
         reader.start()
-        timer = threading.Timer(self.config.enroll_timeout_s, lambda: stop_child(proc))
+        timed_out = threading.Event()
+
+        def too_long() -> None:
+            timed_out.set()
+            stop_child(proc)
+
+        timer = threading.Timer(self.config.enroll_timeout_s, too_long)
         timer.start()
         errors: list[str] = []
         try:
@@ -394,8 +400,10 @@ class Enroller:
             self._proc = None
         if code != 0:
             why = errors[-1] if errors else f"perception enroll exited with {code}"
-            if code < 0 or self._stop.is_set():
-                why = f"perception enroll was stopped (after {self.config.enroll_timeout_s:g} s?)"
+            if timed_out.is_set():
+                why = f"perception enroll did not finish within {self.config.enroll_timeout_s:g} s"
+            elif self._stop.is_set():
+                why = "the dashboard is stopping"
             self._fail(job, why)
             return
         try:
@@ -425,7 +433,8 @@ class Enroller:
             if line.startswith(prefix):
                 if kind == "warning":
                     with self._lock:
-                        job.warnings.append(line[len(prefix) :])
+                        if len(job.warnings) < MAX_LOG_LINES:
+                            job.warnings.append(line[len(prefix) :])
                 else:
                     errors.append(line[len(prefix) :])
                 return

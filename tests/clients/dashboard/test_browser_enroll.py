@@ -170,6 +170,10 @@ def test_enrol_from_the_page_and_the_service_switches(
     drawn = page.evaluate("dashboard.enroll.box")
     # The canvas is smaller than the image: a CSS pixel is more than one image pixel.
     assert all(abs(a - b) <= 3 for a, b in zip(drawn, CABINET_BOX, strict=True)), drawn
+    # A refused request is said on the page (here: no label), and nothing starts.
+    page.click("#enroll-record")
+    page.wait_for_selector("#enroll-refused:not([hidden])", timeout=10_000)
+    assert "label ''" in page.inner_text("#enroll-refused")
     page.fill("#enroll-label", LABEL)
     page.fill("#enroll-seconds", "3")
     page.click("#enroll-record")
@@ -180,11 +184,12 @@ def test_enrol_from_the_page_and_the_service_switches(
         timeout=ENROL_TIMEOUT_MS,
     )
     t_ready = time.monotonic()
+    assert page.locator("#enroll-refused").is_hidden(), "the refusal is gone once one succeeds"
     job = page.evaluate("dashboard.enroll.status.job")
     assert job["state"] == "ready", (job, dashboard.log.read_text()[-3000:])
     assert job["box"] == pytest.approx(drawn, abs=0.1), "the drawn box went to the enroll command"
     assert job["summary"]["found_by"] == "box" and job["summary"]["label"] == LABEL
-    assert job["frames"] >= 10, job["frames"]
+    assert job["frames"] >= 5, job["frames"]  # 13-26 of the 30 offered, by the load
     views = job["summary"]["views"]
     assert views >= 2 and job["thumbs"] == views, job["summary"]
     page.wait_for_function(

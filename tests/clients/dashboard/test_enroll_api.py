@@ -6,6 +6,7 @@ The whole path (a box drawn on the live image, thumbnails, confirm, the model fo
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import threading
@@ -21,6 +22,7 @@ from wheelchair_perception.clients.dashboard.enroll import Enroller
 from wheelchair_perception.clients.dashboard.enroll_reload import request_reload
 from wheelchair_perception.clients.dashboard.feed import numpy_frame
 from wheelchair_perception.clients.dashboard.httpd import DashboardHTTPServer
+from wheelchair_perception.clients.dashboard.server import main
 from wheelchair_perception.clients.dashboard.state import DashboardState
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import ReloadReply, ReloadRequest
@@ -109,6 +111,15 @@ def test_enrolment_needs_the_token(api: Api, tmp_path: Path) -> None:
     assert not (tmp_path / "open" / "model").exists()
 
 
+def test_a_model_folder_without_a_parent_is_refused_at_start(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--port", "0", "--enroll-model", str(tmp_path / "nope" / "model")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "perception dashboard: error: " in err and "does not exist" in err
+
+
 def test_enrolment_is_off_without_a_model_folder() -> None:
     state = DashboardState(DashboardConfig(port=0, token=SecretStr(TOKEN)))
     enroller = Enroller(state.config, state)
@@ -162,25 +173,11 @@ def test_no_frames_received(api: Api) -> None:
 
 def test_nothing_to_enrol_shows_the_enroll_error(api: Api) -> None:
     """Frames without an object the enroll command can find: its error reaches the page."""
-    stop = threading.Event()
-
-    def play() -> None:
-        seq = 0
-        while not stop.is_set():
-            api.srv.state.on_frame(encode(numpy_frame(1).model_copy(update={"seq": seq})))
-            seq += 1
-            stop.wait(0.1)
-
-    t = threading.Thread(target=play, daemon=True)
-    t.start()
-    try:
+    with _numpy_frames(api.srv.state):
         # A box on the plain wall above the moving block: no object in its depth.
         body = {"label": "wall", "box": [420, 20, 620, 110], "seconds": 1}
         assert api.call("POST", "/api/enroll/start", body)[0] == 202
         wait_for(lambda: api.job()["state"] in ("failed", "ready"), CHILD_S, "enroll to end")
-    finally:
-        stop.set()
-        t.join(5)
     job = api.job()
     assert job["state"] == "failed", job
     assert job["frames"] >= 3
@@ -217,3 +214,41 @@ def test_the_reload_query_and_its_replies(hub: Listener) -> None:
     # The request names no folder: the service reloads its own, which the dashboard wrote.
     assert [a.model_dir for a in asked] == [None, None]
     assert {a.requested_by for a in asked} == {"dashboard"}
+
+
+@contextlib.contextmanager
+def _numpy_frames(state: DashboardState) -> Iterator[None]:
+    """The dashboard feed's synthetic frames (a plain block on a wall) into ``state``, 10 Hz."""
+    stop = threading.Event()
+
+    def play() -> None:
+        seq = 1
+        while not stop.is_set():
+            state.on_frame(encode(numpy_frame(1).model_copy(update={"seq": seq})))
+            seq += 1
+            stop.wait(0.1)
+
+    t = threading.Thread(target=play, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def _stopped_by_the_timeout(api: Api) -> None:
+    with _numpy_frames(api.srv.state):
+        assert api.call("POST", "/api/enroll/start", {"label": "x", "seconds": 0.5})[0] == 202
+        wait_for(lambda: api.job()["state"] == "failed", CHILD_S, "the job to be stopped")
+    assert api.job()["error"] == "perception enroll did not finish within 0.5 s"
+    assert api.enroller._proc is None
+
+
+def test_an_enrolment_that_takes_too_long_is_stopped(tmp_path: Path) -> None:
+    """``enroll_timeout_s`` bounds the child (here shorter than its imports)."""
+    config = DashboardConfig(
+        port=0, token=SecretStr(TOKEN), enroll_model=tmp_path / "model", enroll_timeout_s=0.5
+    )
+    for api in _serve(config):
+        _stopped_by_the_timeout(api)
