@@ -99,7 +99,7 @@ def find_ridges(
     prof: np.ndarray,
     *,
     min_proud_m: float = 0.005,
-    width_m: tuple[float, float] = (0.03, 0.16),
+    width_m: tuple[float, float] = (0.025, 0.16),
     flank_m: float = 0.15,
     view_t: tuple[float, float] = (-math.inf, math.inf),
 ) -> list[Ridge]:
@@ -107,7 +107,9 @@ def find_ridges(
     profile (and `min_proud_m`), and in each half (seen) by at least half of that; with the
     wall seen back in its plane on both sides within `flank_m` (a room's corner, where the
     wall ends against a side wall, stands out too, but has no wall beyond it) unless that side
-    lies outside the field of view (`view_t`, metres along the wall)."""
+    lies outside the field of view (`view_t`, metres along the wall). A 6 cm jamb 1 cm proud
+    stands out in one bin only from about 3 m on (the bins widen with range): one bin of
+    `width_m[0]` or more counts."""
     if prof.shape[1] == 0:
         return []
     with warnings.catch_warnings():
