@@ -148,6 +148,8 @@ class Enroller:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._proc: subprocess.Popen[bytes] | None = None
+        if config.enroll_model is not None:
+            files.remove_stale_work(config.enroll_model)
 
     # ------------------------------------------------------------------ requests (HTTP threads)
 

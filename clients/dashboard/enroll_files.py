@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -93,6 +95,41 @@ def work_dir(dest: Path, job: int) -> Path:
     return Path(
         tempfile.mkdtemp(prefix=f".{dest.name}.enroll-{os.getpid()}-{job}-", dir=dest.parent)
     )
+
+
+def remove_stale_work(dest: Path) -> list[Path]:
+    """Remove the work folders that dashboards which are gone left beside ``dest``.
+
+    A dashboard killed during an enrolment cannot remove its recording (up to a few hundred
+    MB); the folder names its process id (`work_dir`), so a later start removes those whose
+    process no longer runs.
+
+    Returns:
+        The folders removed.
+    """
+    removed = []
+    pattern = re.compile(rf"\.{re.escape(dest.name)}\.enroll-(\d+)-\d+-")
+    with contextlib.suppress(OSError):
+        for path in dest.parent.iterdir():
+            m = pattern.match(path.name)
+            if m is None or not path.is_dir() or _running(int(m.group(1))):
+                continue
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+            log.info("event=enroll_stale_removed dir=%s", path)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process: not ours to judge
+    return True
 
 
 def swap_in(staged: Path, dest: Path, work: Path) -> None:

@@ -9,6 +9,8 @@ from __future__ import annotations
 import contextlib
 import http.client
 import json
+import os
+import subprocess
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -252,3 +254,16 @@ def test_an_enrolment_that_takes_too_long_is_stopped(tmp_path: Path) -> None:
     )
     for api in _serve(config):
         _stopped_by_the_timeout(api)
+
+
+def test_work_left_by_a_dashboard_that_is_gone_is_removed(tmp_path: Path) -> None:
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    stale = tmp_path / f".model.enroll-{gone.pid}-3-abc"
+    live = tmp_path / f".model.enroll-{os.getpid()}-1-def"
+    other = tmp_path / ".model.tmp-123"
+    for d in (stale, live, other):
+        (d / "pass").mkdir(parents=True)
+    config = DashboardConfig(port=0, token=SecretStr(TOKEN), enroll_model=tmp_path / "model")
+    Enroller(config, DashboardState(config))
+    assert not stale.exists() and live.exists() and other.exists()
