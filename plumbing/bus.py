@@ -1,4 +1,15 @@
-"""Zenoh adapter: session options shared by every command, and the bridge into asyncio."""
+"""Zenoh adapter: session options shared by every command, and the bridge into asyncio.
+
+Two ways to publish and subscribe. State-like keys (detections, metrics, the controller's
+status) go through zenoh-ext's advanced publisher and subscriber
+(`declare_advanced_publisher`, `subscribe_advanced`): the publisher keeps its last samples
+in a cache, so that a subscriber opened late gets them at once, and numbers its samples, so
+that a gap is recovered from that cache or, when the cache no longer holds it, counted
+(`MissCounter`). High-rate bulk keys (camera frames) stay plain (`session.declare_publisher`,
+`subscribe_threadsafe`): a cache of full frames would hold megabytes per frame, and a late
+frame is worthless to every reader (latest-frame-wins), so neither history nor recovery
+would help.
+"""
 
 from __future__ import annotations
 
@@ -8,12 +19,15 @@ import json
 import logging
 import re
 import socket
+import threading
+import time
 from collections.abc import Callable, Iterable
 from importlib.resources import files
 from pathlib import Path
 from typing import Any, TypeVar
 
 import zenoh
+import zenoh.ext
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.wire import WireError, decode
 
@@ -23,6 +37,16 @@ DEPLOY_DIR = Path(str(files("wheelchair_perception.deploy") / "zenoh"))
 DEFAULT_CONFIG = DEPLOY_DIR / "local.json5"
 LOCAL_PORT = 7447
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+#: Samples an advanced publisher keeps (per key) for late joiners and for recovering gaps: at
+#: 30 Hz a third of a second of detections; DetectionSets are a few KiB (at most 1 MiB).
+ADVANCED_CACHE_SAMPLES = 10
+#: Period of an advanced publisher's heartbeat, s: its last sequence number, sent when it has
+#: changed, so that a subscriber notices a lost *last* sample within this time.
+HEARTBEAT_S = 1.0
+#: At most one ``event=samples_missed`` line per key and source per this many seconds.
+MISS_LOG_INTERVAL_S = 10.0
+#: Publishers whose key an advanced subscriber remembers (to name the key of a miss).
+MAX_TRACKED_SOURCES = 256
 
 _log_started = False
 
@@ -273,3 +297,177 @@ def subscribe_threadsafe(
             log.exception("event=callback_error key=%s", key)
 
     return session.declare_subscriber(key, _cb)
+
+
+def declare_advanced_publisher(
+    session: zenoh.Session,
+    key: str,
+    *,
+    cache_samples: int = ADVANCED_CACHE_SAMPLES,
+    heartbeat_s: float = HEARTBEAT_S,
+) -> Any:
+    """Declare a zenoh-ext advanced publisher on ``key``: cached, detectable, gap-checked.
+
+    The publisher keeps its last ``cache_samples`` samples (late joiners' history, recovery of
+    gaps), declares a liveliness token so that subscribers opened before it query its cache
+    when it appears (publisher detection), numbers its samples and sends a sporadic heartbeat
+    every ``heartbeat_s`` when its last sequence number changed (sample-miss detection).
+    Plain subscribers receive its samples unchanged. Not for camera frames (see the module
+    docstring): the cache would hold ``cache_samples`` full frames.
+
+    Args:
+        session: an open session.
+        key: the key expression published on (no wildcard).
+        cache_samples: samples kept for history and recovery (>= 1).
+        heartbeat_s: heartbeat period, s (> 0).
+
+    Returns:
+        The ``zenoh.ext.AdvancedPublisher`` (``put`` and ``undeclare`` as a plain publisher).
+    """
+    if cache_samples < 1 or heartbeat_s <= 0:
+        raise ValueError(f"cache_samples {cache_samples} must be >= 1 and heartbeat_s > 0")
+    return zenoh.ext.declare_advanced_publisher(
+        session,
+        key,
+        cache=zenoh.ext.CacheConfig(max_samples=cache_samples),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=heartbeat_s),
+        publisher_detection=True,
+    )
+
+
+class MissCounter:
+    """Samples that advanced subscribers reported missed, by key and source; thread-safe.
+
+    A miss is a gap in a publisher's sequence numbers that its cache could no longer fill
+    (the link was down longer than the cache lasts, or samples were dropped under
+    congestion). Each is counted and logged as ``event=samples_missed key=… source=… n=…``:
+    the first for a key and source at once, later ones within ``interval_s`` only counted and
+    summed into the next line, so that a lossy link never floods the journal.
+
+    Args:
+        logger: where the lines go.
+        interval_s: at most one line per key and source per this many seconds.
+    """
+
+    def __init__(
+        self, logger: logging.Logger = log, interval_s: float = MISS_LOG_INTERVAL_S
+    ) -> None:
+        self._logger = logger
+        self.interval_s = interval_s
+        self._lock = threading.Lock()
+        self._counts: dict[tuple[str, str], int] = {}
+        self._pending: dict[tuple[str, str], int] = {}
+        self._last_s: dict[tuple[str, str], float] = {}
+
+    def add(self, key: str, source: str, n: int) -> None:
+        """Count ``n`` samples of ``key`` missed from publisher ``source``; log, rate-limited."""
+        k = (key, source)
+        now = time.monotonic()
+        with self._lock:
+            self._counts[k] = self._counts.get(k, 0) + n
+            self._pending[k] = self._pending.get(k, 0) + n
+            last = self._last_s.get(k)
+            if last is not None and now - last < self.interval_s:
+                return
+            self._last_s[k] = now
+            pending, total = self._pending.pop(k), self._counts[k]
+        self._logger.warning(
+            "event=samples_missed key=%s source=%s n=%d total=%d", key, source, pending, total
+        )
+
+    @property
+    def total(self) -> int:
+        """Samples missed since start, every key and source."""
+        with self._lock:
+            return sum(self._counts.values())
+
+    def by_key(self) -> dict[str, int]:
+        """Samples missed since start, by key (every source of a key summed)."""
+        out: dict[str, int] = {}
+        with self._lock:
+            for (key, _source), n in self._counts.items():
+                out[key] = out.get(key, 0) + n
+        return out
+
+
+def _source_name(entity: Any) -> str:
+    """``<zid>/<eid>``: an advanced publisher's global id (its session, its entity number)."""
+    return f"{entity.zid}/{entity.eid}"
+
+
+class AdvancedSubscription:
+    """An advanced subscriber and its sample-miss listener, undeclared together."""
+
+    def __init__(self, subscriber: Any, miss_listener: Any) -> None:
+        self.subscriber = subscriber
+        self.miss_listener = miss_listener
+
+    def undeclare(self) -> None:
+        """Undeclare the miss listener, then the subscriber."""
+        self.miss_listener.undeclare()
+        self.subscriber.undeclare()
+
+
+def subscribe_advanced(
+    session: zenoh.Session,
+    key: str,
+    on_payload: Callable[[bytes, str], None],
+    misses: MissCounter,
+    *,
+    history: int | None = 1,
+) -> AdvancedSubscription:
+    """Declare a zenoh-ext advanced subscriber whose callback hands ``(payload, key)`` on.
+
+    With ``history``, the last ``history`` cached samples of every matching advanced
+    publisher are delivered at once (a late joiner sees the state without waiting for the
+    next sample), also from a publisher that appears later. Gaps are recovered from the
+    publishers' caches (heartbeat recovery); what cannot be recovered is counted in
+    ``misses``. Samples of plain publishers arrive as on a plain subscriber (no history, no
+    gap check). The callback runs on a Zenoh thread and must not block; its exceptions are
+    logged.
+
+    Args:
+        session: an open session.
+        key: key expression (wildcards allowed).
+        on_payload: called with each sample's payload and key.
+        misses: where missed samples are counted, by the key they were published on (this
+            ``key`` for a publisher not yet heard from) and the publisher's id.
+        history: cached samples fetched per publisher on joining; None for none (a
+            recording starts when it starts).
+
+    Returns:
+        The subscription; ``undeclare()`` ends it.
+    """
+
+    # The key each publisher was last heard on: a Miss names its source only, and under a
+    # wildcard the subscribed expression would not say which key lost samples.
+    key_of: dict[str, str] = {}
+
+    def _cb(sample: Any) -> None:
+        try:
+            k = str(sample.key_expr)
+            info = sample.source_info
+            if info is not None:
+                source = _source_name(info.source_id)
+                if source not in key_of:
+                    if len(key_of) >= MAX_TRACKED_SOURCES:  # a publisher restarted many times
+                        key_of.pop(next(iter(key_of)))
+                    key_of[source] = k
+            on_payload(payload_bytes(sample), k)
+        except Exception:  # never let a callback die silently
+            log.exception("event=callback_error key=%s", key)
+
+    def _on_miss(miss: Any) -> None:
+        try:
+            source = _source_name(miss.source)
+            misses.add(key_of.get(source, key), source, int(miss.nb))
+        except Exception:
+            log.exception("event=callback_error key=%s what=sample_miss", key)
+
+    hist = None
+    if history is not None:
+        hist = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history)
+    sub = zenoh.ext.declare_advanced_subscriber(
+        session, key, _cb, history=hist, recovery=zenoh.ext.RecoveryConfig(heartbeat=True)
+    )
+    return AdvancedSubscription(sub, sub.sample_miss_listener(_on_miss))

@@ -4,6 +4,7 @@ the service's model reload request and reply."""
 from __future__ import annotations
 
 from enum import Enum
+from typing import ClassVar
 
 from pydantic import Field
 
@@ -74,6 +75,17 @@ class ControllerStatus(WireModel):
     stale_inputs: list[str] = Field(
         default_factory=list, max_length=16, description="Inputs too old to trust."
     )
+    samples_missed: int = Field(
+        default=0,
+        ge=0,
+        description="Detection sets the controller missed since it started: gaps in the "
+        "service's sequence that its cache could no longer fill (left out of the payload "
+        "while 0).",
+    )
+
+    #: Fields added after wire version 2 shipped: left out of the payload while at their
+    #: default, so that a reader without them (unknown fields are refused) still decodes it.
+    WIRE_OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("samples_missed",)
 
 
 class ReloadRequest(WireModel):

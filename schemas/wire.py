@@ -156,6 +156,10 @@ def encode(msg: WireModel) -> bytes:
         body["depth"] = memoryview(msg.depth)
     else:
         body = _plain(msg.model_dump(mode="json"))
+        for omit in getattr(msg, "WIRE_OMIT_AT_DEFAULT", ()):
+            # An additive field at its default is left out: older readers refuse unknown keys.
+            if body.get(omit) == type(msg).model_fields[omit].default:
+                del body[omit]
     body[SCHEMA_KEY] = name
     body[VERSION_KEY] = WIRE_VERSION
     return bytes(_packer().pack(body))

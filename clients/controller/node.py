@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from wheelchair_perception.plumbing import sdnotify
+from wheelchair_perception.plumbing import bus, sdnotify
 from wheelchair_perception.plumbing.bus import open_session, subscribe_threadsafe
 from wheelchair_perception.plumbing.children import install_stop_handlers
 from wheelchair_perception.plumbing.cliopts import command_parser, one_line
@@ -142,6 +142,9 @@ class ControllerNode:
         self.use_depth = use_depth
         self.controller = Controller(config, robot=robot, require_obstacles=use_depth)
         self.inbox = Inbox()
+        # Detection sets lost on the way (gaps the service's cache could not fill): counted
+        # and sent in every ControllerStatus (samples_missed).
+        self.misses = bus.MissCounter(log)
         self.ticks = 0
         self.overruns = 0
         self.compute_ms: deque[float] = deque(maxlen=2000)
@@ -150,7 +153,9 @@ class ControllerNode:
         self._subs.append(self._subscribe(keys.cmd_user(robot), UserCommand, self.inbox.put_user))
         self._subs.append(self._subscribe(keys.odom(robot), Odometry, self.inbox.put_odom))
         self._subs.append(
-            self._subscribe(keys.detections(robot), DetectionSet, self.inbox.put_detections)
+            self._subscribe(
+                keys.detections(robot), DetectionSet, self.inbox.put_detections, advanced=True
+            )
         )
         if use_depth:
             self._subs.append(
@@ -159,7 +164,9 @@ class ControllerNode:
                 )
             )
         self._pub_vel = session.declare_publisher(keys.cmd_vel(robot))
-        self._pub_status = session.declare_publisher(keys.controller_status(robot))
+        # Advanced (cached): a dashboard opened late shows the controller's state at once.
+        # cmd/vel stays plain: a motor bridge joining late must never get an old command.
+        self._pub_status = bus.declare_advanced_publisher(session, keys.controller_status(robot))
         self._token = session.liveliness().declare_token(keys.alive(robot, "controller"))
         self._closed = False
         log.info(
@@ -170,7 +177,7 @@ class ControllerNode:
             config.recognition,
         )
 
-    def _subscribe(self, key: str, cls: type[Any], put: Any) -> Any:
+    def _subscribe(self, key: str, cls: type[Any], put: Any, advanced: bool = False) -> Any:
         name = cls.__name__
 
         tolerance = self.cfg.future_tolerance_s
@@ -189,6 +196,8 @@ class ControllerNode:
                 return
             put(msg)
 
+        if advanced:  # the last set at once (history), gaps recovered or counted
+            return bus.subscribe_advanced(self.session, key, on_payload, self.misses)
         return subscribe_threadsafe(self.session, key, on_payload)
 
     @property
@@ -255,6 +264,7 @@ class ControllerNode:
         self._feed()
         out = self.controller.step(time.time_ns(), time.monotonic())
         self._pub_vel.put(encode(out.command))
+        out.status.samples_missed = self.misses.total
         self._pub_status.put(encode(out.status))
         self.compute_ms.append((time.perf_counter() - t0) * 1e3)
         self.ticks += 1
@@ -300,13 +310,14 @@ class ControllerNode:
         mode = self.last_output.status.mode.value if self.last_output else "none"
         log.info(
             "event=controller_stats ticks=%d overruns=%d compute_ms_p50=%.2f "
-            "compute_ms_p95=%.2f compute_ms_max=%.2f bad=%s mode=%s",
+            "compute_ms_p95=%.2f compute_ms_max=%.2f bad=%s samples_missed=%d mode=%s",
             s["ticks"],
             s["overruns"],
             s["compute_ms_p50"],
             s["compute_ms_p95"],
             s["compute_ms_max"],
             bad,
+            self.misses.total,
             mode,
         )
 

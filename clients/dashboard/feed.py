@@ -1,4 +1,9 @@
-"""A synthetic perception stream on Zenoh (frames, detections, metrics, controller) for demos."""
+"""A synthetic perception stream on Zenoh (frames, detections, metrics, controller) for demos.
+
+Published as the real processes publish: detections, metrics and the controller's status on
+advanced publishers (`plumbing.bus.declare_advanced_publisher`), frames and velocity commands
+plain.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from wheelchair_perception.plumbing.bus import declare_advanced_publisher
 from wheelchair_perception.schemas import DeskInfo, DoorInfo, Pose2D, keys
 from wheelchair_perception.schemas.control import ControllerStatus, ControlMode, VelocityCommand
 from wheelchair_perception.schemas.detections import Detection, DetectionSet, Metrics, StageStats
@@ -215,15 +221,14 @@ class Feed:
     def start(self) -> Feed:
         """Declare the publishers and tokens and start publishing."""
         r = self.robot
-        for name, key in (
-            ("frame", keys.camera_rgbd(r)),
-            ("dets", keys.detections(r)),
-            ("status", keys.controller_status(r)),
-            ("vel", keys.cmd_vel(r)),
-        ):
+        # As the real processes publish them: frames and velocity commands plain, the
+        # state-like keys advanced (cached: a dashboard opened late shows them at once).
+        for name, key in (("frame", keys.camera_rgbd(r)), ("vel", keys.cmd_vel(r))):
             self._pubs[name] = self.session.declare_publisher(key)
-        for c in self.components:
-            self._pubs[f"metrics:{c}"] = self.session.declare_publisher(keys.metrics(r, c))
+        advanced = {"dets": keys.detections(r), "status": keys.controller_status(r)}
+        advanced.update({f"metrics:{c}": keys.metrics(r, c) for c in self.components})
+        for name, key in advanced.items():
+            self._pubs[name] = declare_advanced_publisher(self.session, key)
         for t in self._token_names:
             self.declare_token(t)
         self._thread = threading.Thread(target=self._run, name="dashboard-feed", daemon=True)

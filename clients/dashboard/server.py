@@ -62,10 +62,12 @@ class Dashboard:
         alive_prefix = keys.alive(robot, "**")[: -len("**")]
         self._subs = [
             self._subscribe(keys.camera_rgbd(robot), st.on_frame, "camera_rgbd"),
-            self._subscribe(keys.detections(robot), st.on_detections, "detections"),
-            self._subscribe(metrics_key(robot), st.on_metrics, "metrics"),
+            # Advanced: a page opened late shows the last detections, metrics and status at
+            # once, and a gap the publishers' caches cannot fill is counted (samples_missed).
+            self._subscribe(keys.detections(robot), st.on_detections, "detections", True),
+            self._subscribe(metrics_key(robot), st.on_metrics, "metrics", True),
             self._subscribe(
-                keys.controller_status(robot), st.on_controller_status, "controller_status"
+                keys.controller_status(robot), st.on_controller_status, "controller_status", True
             ),
             self._subscribe(keys.cmd_vel(robot), st.on_velocity, "cmd_vel"),
         ]
@@ -99,17 +101,21 @@ class Dashboard:
             log.warning("event=unauthenticated_exposure host=%s %s", self.config.host, warning)
         return self
 
-    def _subscribe(self, key: str, handler: Any, source: str) -> Any:
+    def _subscribe(self, key: str, handler: Any, source: str, advanced: bool = False) -> Any:
+        from wheelchair_perception.plumbing import bus
+
         st = self.state
 
-        def cb(sample: Any) -> None:
+        def on_payload(payload: bytes, _key: str = "") -> None:
             try:
-                handler(bytes(sample.payload.to_bytes()))
+                handler(payload)
             except Exception as exc:  # never let a callback die silently
                 log.exception("event=callback_error key=%s", key)
                 st.count_error(source, f"internal: {exc!r}")
 
-        return self.session.declare_subscriber(key, cb)
+        if advanced:
+            return bus.subscribe_advanced(self.session, key, on_payload, st.misses)
+        return self.session.declare_subscriber(key, lambda s: on_payload(bus.payload_bytes(s)))
 
     @property
     def port(self) -> int:

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+from wheelchair_perception.plumbing.bus import MissCounter
 from wheelchair_perception.plumbing.logs import BadInputLog
 from wheelchair_perception.schemas.base import WireModel
 from wheelchair_perception.schemas.control import ControllerStatus, VelocityCommand
@@ -124,6 +125,7 @@ class DashboardState:
         self._clock = clock
         self._wall_ns = wall_ns
         self.bad_input = BadInputLog(log, interval_s=self.config.bad_input_log_interval_s)
+        self.misses = MissCounter(log)  # samples the advanced subscriptions missed
         self._t0 = clock()
         self._lock = threading.Lock()
         self._frame: RgbdFrame | None = None
@@ -444,6 +446,7 @@ class DashboardState:
             "recent": recent_view[::-1],
             "components_dropped": dropped,
         }
+        out["samples_missed"] = {"total": self.misses.total, "by_key": self.misses.by_key()}
         out["received"] = received
         out["server"] = {
             "uptime_s": round(now - self._t0, 1),
@@ -559,6 +562,7 @@ def _controller_view(
             "obedience": views.num(status.obedience),
             "user_weight": views.num(status.user_weight),
             "stale_inputs": list(status.stale_inputs),
+            "samples_missed": status.samples_missed,
             "age_s": _age(now, status_t),
         }
     if vel is not None:

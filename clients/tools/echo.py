@@ -7,15 +7,14 @@ import logging
 import sys
 import threading
 import time
-from typing import Any
 
-from wheelchair_perception.plumbing.bus import open_session
+from wheelchair_perception.plumbing.bus import MissCounter, open_session, subscribe_advanced
 from wheelchair_perception.plumbing.logs import setup_logging
 from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.wire import WireError, decode_any
 
-from .common import payload_of, summarize, tool_parser, wait_until_stopped
+from .common import summarize, tool_parser, wait_until_stopped
 
 log = logging.getLogger(__name__)
 
@@ -43,13 +42,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     lock = threading.Lock()
     seen = {"n": 0, "bad": 0}
+    misses = MissCounter(log)
 
-    def on_sample(sample: Any) -> None:
-        k = str(sample.key_expr)
+    def on_sample(payload: bytes, k: str) -> None:
         if args.no_frames and k.endswith("/camera/rgbd"):
             return
         try:
-            msg = decode_any(payload_of(sample))
+            msg = decode_any(payload)
         except WireError as exc:
             with lock:
                 seen["bad"] += 1
@@ -69,11 +68,16 @@ def main(argv: list[str] | None = None) -> int:
     session = open_session(args)
     watch_reach(session, args, "perception echo")
     try:
-        sub = session.declare_subscriber(key, on_sample)
+        # Advanced: the last cached sample of each detections / metrics / status publisher
+        # at once (echo --count 1 answers without waiting), gaps counted; frames as ever.
+        sub = subscribe_advanced(session, key, on_sample, misses)
         wait_until_stopped(stop, args.duration)
         sub.undeclare()
     finally:
         session.close()
     if seen["bad"]:
         print(f"{seen['bad']} malformed messages rejected", file=sys.stderr)
+    if misses.total:
+        where = ", ".join(f"{k}: {n}" for k, n in sorted(misses.by_key().items()))
+        print(f"{misses.total} samples missed ({where})", file=sys.stderr)
     return 0

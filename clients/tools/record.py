@@ -20,13 +20,13 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Union
 
 import cv2
 import numpy as np
-from wheelchair_perception.plumbing.bus import open_session
+from wheelchair_perception.plumbing.bus import MissCounter, open_session, subscribe_advanced
 from wheelchair_perception.plumbing.logs import BadInputLog, setup_logging
 from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
@@ -319,8 +319,17 @@ def _rejected(counts: Mapping[str, int]) -> str:
     return rejected
 
 
-def _finish(writer: AnyWriter, bad: BadInputLog, failed: list[RecordingError], t0: float) -> int:
-    """Close the recording and print its summary; ``main``'s exit status."""
+def _finish(
+    writer: AnyWriter,
+    bad: BadInputLog,
+    failed: list[RecordingError],
+    t0: float,
+    missed: int = 0,
+) -> int:
+    """Close the recording and print its summary; ``main``'s exit status.
+
+    ``missed``: detection sets lost on the way (gaps the service's cache could not fill).
+    """
     try:
         out: Path | None = writer.close()
     except RuntimeError as exc:
@@ -332,6 +341,8 @@ def _finish(writer: AnyWriter, bad: BadInputLog, failed: list[RecordingError], t
         failed.append(exc)
         out = None
     rejected = _rejected(bad.counts)
+    if missed:
+        rejected += f", {missed} detection sets missed"
     if failed:
         kept = f"kept {writer.frames} frames in {out}" if out is not None else "nothing kept"
         print(f"perception record: error: {failed[0]}; {kept}", file=sys.stderr)
@@ -341,6 +352,20 @@ def _finish(writer: AnyWriter, bad: BadInputLog, failed: list[RecordingError], t
         f"in {time.monotonic() - t0:.1f} s to {out} ({rejected})"
     )
     return 0
+
+
+def _subscribe(
+    session: Any, robot: str, put: Callable[[str, bytes], None], misses: MissCounter
+) -> list[Any]:
+    """The recording's subscriptions: frames plain; detection sets advanced, without history
+    (a recording starts when it starts): a gap is recovered from the service's cache, or
+    counted in ``misses`` (the summary says how many)."""
+    return [
+        session.declare_subscriber(keys.camera_rgbd(robot), lambda s: put("frame", payload_of(s))),
+        subscribe_advanced(
+            session, keys.detections(robot), lambda p, _k: put("dets", p), misses, history=None
+        ),
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -367,16 +392,14 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     bad = BadInputLog(log)
     failed: list[RecordingError] = []
+    misses = MissCounter(log)  # detection sets lost on the way
 
-    def feed(kind: str) -> Any:
-        def cb(sample: Any) -> None:
-            try:
-                items.put_nowait((kind, payload_of(sample)))
-            except queue.Full:
-                # The writer is behind (a slow disk): counted, one line per interval.
-                bad.report(f"{kind}.overflow", "writer behind, message dropped")
-
-        return cb
+    def put(kind: str, payload: bytes) -> None:
+        try:
+            items.put_nowait((kind, payload))
+        except queue.Full:
+            # The writer is behind (a slow disk): counted, one line per interval.
+            bad.report(f"{kind}.overflow", "writer behind, message dropped")
 
     def write_loop() -> None:
         while not (stop.is_set() and items.empty()):
@@ -408,10 +431,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     thread.start()
     try:
-        subs = [
-            session.declare_subscriber(keys.camera_rgbd(args.robot), feed("frame")),
-            session.declare_subscriber(keys.detections(args.robot), feed("dets")),
-        ]
+        subs = _subscribe(session, args.robot, put, misses)
         wait_until_stopped(stop, args.duration)
         for s in subs:
             s.undeclare()
@@ -419,4 +439,4 @@ def main(argv: list[str] | None = None) -> int:
         stop.set()
         thread.join()
         session.close()
-    return _finish(writer, bad, failed, t0)
+    return _finish(writer, bad, failed, t0, misses.total)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from wheelchair_perception.plumbing import bus
 from wheelchair_perception.plumbing.children import stop_child
 from wheelchair_perception.plumbing.logs import BadInputLog
 from wheelchair_perception.plumbing.sdnotify import notify_ready, notify_stopping, watchdog_ping
@@ -424,9 +425,11 @@ class PerceptionService:
                 return
 
     async def _housekeeping(self, slot: Any) -> None:
-        metrics_pub = self.session.declare_publisher(keys.metrics(self.robot, self.component))
         summary = RateSummary()  # one INFO line every 10 s: rate, drops, latency
-        try:
+        # Advanced (cached): a dashboard opened late shows the last Metrics at once.
+        with bus.declare_advanced_publisher(
+            self.session, keys.metrics(self.robot, self.component)
+        ) as metrics_pub:
             while not self._stop.is_set():
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._stop.wait(), self.config.metrics_period_s)
@@ -454,8 +457,6 @@ class PerceptionService:
                     self._latest = self.tracker.latest_by_label()
                 metrics_pub.put(encode(summary.observe(self.metrics(slot))))
                 watchdog_ping()  # from the loop whose progress matters
-        finally:
-            metrics_pub.undeclare()
 
     def metrics(self, slot: Any) -> Metrics:
         """The current Metrics message."""
@@ -505,7 +506,6 @@ class PerceptionService:
 
     async def run(self) -> int:
         """Serve until SIGINT/SIGTERM (or ``stop()``)."""
-        from wheelchair_perception.plumbing.bus import subscribe_threadsafe
         from wheelchair_perception.plumbing.slots import LatestSlot
 
         self._loop = asyncio.get_running_loop()
@@ -522,7 +522,7 @@ class PerceptionService:
                 self.config.slot_frames or (2 if self.config.effective_mode == "tracked" else 1),
             )
         )
-        self._det_pub = self.session.declare_publisher(keys.detections(self.robot))
+        self._det_pub = bus.declare_advanced_publisher(self.session, keys.detections(self.robot))
         token = self.session.liveliness().declare_token(
             keys.alive(self.robot, keys.serve_component(self.member_id))
         )
@@ -531,7 +531,7 @@ class PerceptionService:
         self.workers = [self._spawn(i) for i in range(self.config.workers)]
         if self._cluster is not None:
             self._cluster.start()
-        sub = subscribe_threadsafe(
+        sub = bus.subscribe_threadsafe(  # frames stay plain: no cache of full frames
             self.session,
             keys.camera_rgbd(self.robot),
             lambda payload, _key: self._on_frame_payload(payload, slot),

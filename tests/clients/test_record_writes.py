@@ -200,6 +200,14 @@ def _record(
 ) -> int:
     session = _FakeSession(samples)
     monkeypatch.setattr(record, "open_session", lambda args: session)
+    # The detections' advanced subscriber, on the fake session: a plain one, payloads handed on.
+    monkeypatch.setattr(
+        record,
+        "subscribe_advanced",
+        lambda s, key, on_payload, _misses, **_kw: s.declare_subscriber(
+            key, lambda sample: on_payload(sample.payload.to_bytes(), key)
+        ),
+    )
     return record.main([str(out), "--frames", str(frames), "--duration", "60"])
 
 
