@@ -32,16 +32,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="2D model directory (perception train --out); required unless --config sets model",
     )
     ap.add_argument("--config", type=Path, metavar="FILE", help="JSON file of ServeConfig fields")
+    fields = ServeConfig.model_fields  # the flags' defaults are the config's
     ap.add_argument("--robot", help=f"robot id (default: {keys.DEFAULT_ROBOT})")
-    ap.add_argument("--workers", type=int, help="worker processes (default: 2)")
     ap.add_argument(
-        "--max-age-ms", type=float, help="skip frames older than this, ms (default: 500)"
+        "--workers", type=int, help=f"worker processes (default: {fields['workers'].default})"
+    )
+    ap.add_argument(
+        "--max-age-ms",
+        type=float,
+        help=f"skip frames older than this, ms (default: {fields['max_age_ms'].default:g})",
     )
     ap.add_argument(
         "--future-tolerance-s",
         type=float,
         help="refuse frames stamped more than this ahead of this host's clock "
-        f"(default {DEFAULT_FUTURE_TOLERANCE_S:g})",
+        f"(default: {DEFAULT_FUTURE_TOLERANCE_S:g} s)",
     )
     ap.add_argument(
         "--pipeline-mode",
@@ -74,7 +79,7 @@ _EPILOG = (
     "Output: DetectionSet messages on wheelchair/<robot>/perception/detections, Metrics about "
     "1 Hz on …/perception/metrics, the latest Detection per label queryable on "
     "…/perception/latest/<label> (schemas/json/); at INFO, one event=serve_summary log line "
-    "every summary_interval_s with the rate, drops and latency."
+    "every 10 s with the rate, drops and latency."
 )
 
 
