@@ -18,6 +18,7 @@ from typing import Any
 
 from wheelchair_perception.plumbing.bus import open_session
 from wheelchair_perception.plumbing.logs import setup_logging
+from wheelchair_perception.plumbing.reach import watch_reach
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import ReloadReply, ReloadRequest
 from wheelchair_perception.schemas.wire import WireError, decode, encode
@@ -94,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(f"--model: {str(exc).splitlines()[-1]}")
     session = open_session(args)
+    watch_reach(session, args, "perception reload")
     try:
         replies = ask(session, args.robot, request, args.timeout)
     finally:
