@@ -94,7 +94,8 @@ def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
 
 def _bed_of(cloud: LevelCloud, s: Surface, cfg: BedConfig) -> Bed | None:
     """The bed a top (seen, or only its edge) makes once completed, if it is one."""
-    g = np.vstack([cloud.ground[s.mask], grazing_completion(cloud, s)]).astype(np.float32)
+    done = grazing_completion(cloud, s, max_extent_m=cfg.max_length_m)
+    g = np.vstack([cloud.ground[s.mask], done]).astype(np.float32)
     if g.shape[0] < 5:
         return None
     hull = cv2.convexHull(g)

@@ -153,7 +153,11 @@ def _surface_of(cloud: LevelCloud, mask: np.ndarray) -> Surface | None:
 
 
 def grazing_completion(
-    cloud: LevelCloud, surface: Surface, *, max_elevation_deg: float = 12.0
+    cloud: LevelCloud,
+    surface: Surface,
+    *,
+    max_elevation_deg: float = 12.0,
+    max_extent_m: float = 2.6,
 ) -> np.ndarray:
     """Ground points where a surface continues unseen because it is seen too obliquely.
 
@@ -167,6 +171,8 @@ def grazing_completion(
         cloud: the levelled sample.
         surface: a surface found in it.
         max_elevation_deg: the surface is taken as unseen only below this elevation, degrees.
+        max_extent_m: the completion ends this far beyond the surface's topmost sample in
+            each column, metres (a bed's longest side).
 
     Returns:
         (N, 2) ground points of the completed part.
@@ -190,6 +196,12 @@ def grazing_completion(
     bound = np.full(top_row.shape, np.inf)
     cols = np.flatnonzero(last_valid >= 0)
     bound[cols] = cloud.range_m[last_valid[cols], c0 + cols]
+    # A column with no reading above (an IR shadow, a hole) is bounded like the others, and
+    # nothing goes on beyond `max_extent_m` past the surface's own topmost sample.
+    if cols.size:
+        bound[last_valid < 0] = float(np.median(bound[cols]))
+    top_rng = np.where(has, cloud.range_m[np.maximum(top_row, 0), c0 + np.arange(has.size)], 0.0)
+    bound = np.minimum(bound, top_rng + max_extent_m)
     rays = cloud.rays[:r1, c0:c1]
     dy = rays[..., 1]
     below = floor_y - surface.height_m  # the plane's depth below the camera, metres
@@ -203,11 +215,13 @@ def grazing_completion(
     take: np.ndarray = (~valid) & (rows > last_valid[None, :]) & (rows < top_row[None, :])
     with np.errstate(invalid="ignore"):
         take &= has[None, :] & (dy > 0) & (rng < bound[None, :]) & (below <= tan_max * rng)
-    return np.vstack([hit[take], _up_to_occluder(take, hit, rng, last_valid, bound)])
+    # A ray level with the plane or above it never cuts it ahead of the camera.
+    rng = np.where(dy > 0, rng, np.inf)
+    return np.vstack([hit[take], _up_to_occluder(take, rays, rng, last_valid, bound)])
 
 
 def _up_to_occluder(
-    take: np.ndarray, hit: np.ndarray, rng: np.ndarray, last_valid: np.ndarray, bound: np.ndarray
+    take: np.ndarray, rays: np.ndarray, rng: np.ndarray, last_valid: np.ndarray, bound: np.ndarray
 ) -> np.ndarray:
     """Where the completed top meets what hides its far end (a headboard, a wall).
 
@@ -223,5 +237,6 @@ def _up_to_occluder(
     b = bound[cols]
     with np.errstate(invalid="ignore"):
         meet = (b > r_last) & (b <= r_occ_ray)
-    direction = hit[last_valid[cols], cols] / r_occ_ray[:, None]
+    ground = rays[last_valid[cols], cols][:, [0, 2]]
+    direction = ground / np.linalg.norm(ground, axis=1, keepdims=True)
     return np.asarray(direction[meet] * b[meet, None])
