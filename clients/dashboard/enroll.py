@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import queue
 import re
 import shutil
 import subprocess
@@ -24,6 +25,7 @@ from typing import Any
 from wheelchair_perception.clients.tools.record import RecordingError, RecordingWriter
 from wheelchair_perception.plumbing.children import perception_argv, stop_child, unbuffered_env
 from wheelchair_perception.schemas import keys
+from wheelchair_perception.schemas.frames import RgbdFrame
 
 from . import enroll_files as files
 from .config import DashboardConfig
@@ -38,6 +40,9 @@ item, so no '/', no key-expression wildcards, no leading '-'."""
 
 MAX_LOG_LINES = 40
 """Lines of the enroll command's stderr kept per job (stages, warnings, the error)."""
+
+MAX_QUEUED_FRAMES = 48
+"""Recorded frames waiting for the disk at most (640x480 raw: about 70 MB)."""
 
 BUSY = ("recording", "enrolling", "confirming")
 """Job states during which no other job may start."""
@@ -323,40 +328,79 @@ class Enroller:
             self._fail(job, f"internal error: {exc!r}")
 
     def _record(self, job: Job) -> Path | None:
-        """Write the live frames of ``job.seconds`` into a recording; its path, or None."""
+        """Write the live frames of ``job.seconds`` into a recording; its path, or None.
+
+        Frames are taken at ``enroll_rate_hz`` and written by a thread of their own through a
+        bounded queue: on a loaded machine the PNG encoding lags behind, but the pass keeps
+        its frames evenly spaced in time (what the tracker needs); a frame that finds the
+        queue full is skipped and counted.
+        """
         cfg = self.config
         key = keys.camera_rgbd(cfg.robot)
         self._stage(job, "record", f"{job.seconds:g} s from {key}")
         writer = RecordingWriter(job.work / "pass")
-        # A quarter period of slack: frames arriving at the rate itself, with jitter, all count.
-        period = 0.75 / cfg.enroll_rate_hz
-        t_end = self._clock() + job.seconds
-        rev, last = self.state.frame_rev, -math.inf
-        try:
-            while self._clock() < t_end and not self._stop.is_set():
-                now, new_rev = self._clock(), self.state.frame_rev
-                frame = self.state.latest_frame() if new_rev != rev else None
-                if frame is None or now - last < period:
-                    self._stop.wait(0.01)
-                    continue
-                rev, last = new_rev, now
-                if writer.add_frame(frame):
-                    job.colors.append(job.work / "pass" / f"rgb/{frame.stamp_ns / 1e9:.6f}.png")
-                    self._set(job, frames=writer.frames)
-                    self._stage(job, "record", f"{writer.frames} frames")
-        except RecordingError as exc:
+        frames: queue.Queue[RgbdFrame | None] = queue.Queue(maxsize=MAX_QUEUED_FRAMES)
+        failed: list[RecordingError] = []
+        t = threading.Thread(
+            target=self._write_frames, args=(job, writer, frames, failed), daemon=True
+        )
+        t.start()
+        taken, skipped = self._take_frames(job, frames)
+        frames.put(None)
+        t.join()
+        if skipped:
+            self._stage(job, "record", f"{writer.frames} frames ({skipped} skipped: disk slow)")
+        if failed or self._stop.is_set():
             writer.abort()
-            self._fail(job, f"cannot record the pass: {exc}")
-            return None
-        if self._stop.is_set():
-            writer.abort()
-            self._fail(job, "the dashboard is stopping")
+            why = f"cannot record the pass: {failed[0]}" if failed else "the dashboard is stopping"
+            self._fail(job, why)
             return None
         if writer.frames == 0:
             writer.abort()
             self._fail(job, f"no frame on {key} in {job.seconds:g} s: is the capture running?")
             return None
+        log.info("event=enroll_recorded job=%d frames=%d skipped=%d", job.id, taken, skipped)
         return writer.close()
+
+    def _take_frames(self, job: Job, out: queue.Queue[RgbdFrame | None]) -> tuple[int, int]:
+        """Put the newest live frame into ``out`` at the rate, for the pass; (taken, skipped)."""
+        # A quarter period of slack: frames arriving at the rate itself, with jitter, all count.
+        period = 0.75 / self.config.enroll_rate_hz
+        t_end = self._clock() + job.seconds
+        rev, last = self.state.frame_rev, -math.inf
+        taken = skipped = 0
+        while self._clock() < t_end and not self._stop.is_set():
+            now, new_rev = self._clock(), self.state.frame_rev
+            frame = self.state.latest_frame() if new_rev != rev else None
+            if frame is None or now - last < period:
+                self._stop.wait(0.01)
+                continue
+            rev, last = new_rev, now
+            try:
+                out.put_nowait(frame)
+                taken += 1
+            except queue.Full:
+                skipped += 1
+        return taken, skipped
+
+    def _write_frames(
+        self,
+        job: Job,
+        writer: RecordingWriter,
+        frames: queue.Queue[RgbdFrame | None],
+        failed: list[RecordingError],
+    ) -> None:
+        """The recording's writer thread: frames until None (after a failure, only drained)."""
+        while (frame := frames.get()) is not None:
+            if failed or self._stop.is_set():
+                continue
+            try:
+                if writer.add_frame(frame):
+                    job.colors.append(job.work / "pass" / f"rgb/{frame.stamp_ns / 1e9:.6f}.png")
+                    self._set(job, frames=writer.frames)
+                    self._stage(job, "record", f"{writer.frames} frames")
+            except RecordingError as exc:
+                failed.append(exc)
 
     def _argv(self, job: Job, rec: Path) -> list[str]:
         dest = self.config.enroll_model

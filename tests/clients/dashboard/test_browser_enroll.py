@@ -179,6 +179,14 @@ def test_enrol_from_the_page_and_the_service_switches(
     page.click("#enroll-record")
     t_record = time.monotonic()
     player.go()  # the camera starts round the cabinet as the pass is recorded
+    # The page stays live while the pass is enrolled (the work is in another process).
+    page.wait_for_function(
+        "document.getElementById('enroll-state').textContent === 'enrolling'", timeout=30_000
+    )
+    updates, seq = page.evaluate("[dashboard.updates, dashboard.frameSeq]")
+    page.wait_for_function(
+        f"dashboard.updates > {updates} + 10 && dashboard.frameSeq > {seq}", timeout=30_000
+    )
     page.wait_for_function(
         "['ready', 'failed'].includes(document.getElementById('enroll-state').textContent)",
         timeout=ENROL_TIMEOUT_MS,
@@ -189,7 +197,7 @@ def test_enrol_from_the_page_and_the_service_switches(
     assert job["state"] == "ready", (job, dashboard.log.read_text()[-3000:])
     assert job["box"] == pytest.approx(drawn, abs=0.1), "the drawn box went to the enroll command"
     assert job["summary"]["found_by"] == "box" and job["summary"]["label"] == LABEL
-    assert job["frames"] >= 5, job["frames"]  # 13-26 of the 30 offered, by the load
+    assert job["frames"] >= 5, job["frames"]  # 26-29 of the 30 offered at load 12-15
     views = job["summary"]["views"]
     assert views >= 2 and job["thumbs"] == views, job["summary"]
     page.wait_for_function(
