@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
@@ -69,6 +69,16 @@ class DeskInfo(WireModel):
         description="Free depth under the top, from its front edge back to the first "
         "structure, metres, when seen.",
     )
+    knee_width_complete: bool = Field(
+        default=True,
+        description="False when the knee space runs out of the image: knee_width_m is then "
+        "what is seen of it, a lower bound, and `dockable` judges that part only (left out of "
+        "the payload while True).",
+    )
+
+    #: Fields added after wire version 2 shipped: left out of the payload while at their
+    #: default, so that a reader without them (unknown fields are refused) still decodes it.
+    WIRE_OMIT_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("knee_width_complete",)
 
 
 class BedInfo(WireModel):

@@ -128,6 +128,22 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _omit_defaults(msg: WireModel, body: dict[str, Any]) -> None:
+    """Leave out the additive fields at their default (a message's WIRE_OMIT_AT_DEFAULT),
+    in nested messages too: older readers refuse unknown keys."""
+    for omit in getattr(msg, "WIRE_OMIT_AT_DEFAULT", ()):
+        if omit in body and body[omit] == type(msg).model_fields[omit].default:
+            del body[omit]
+    for name in type(msg).model_fields:
+        value, sub = getattr(msg, name), body.get(name)
+        if isinstance(value, WireModel) and isinstance(sub, dict):
+            _omit_defaults(value, sub)
+        elif isinstance(value, (list, tuple)) and isinstance(sub, list):
+            for v, b in zip(value, sub, strict=False):
+                if isinstance(v, WireModel) and isinstance(b, dict):
+                    _omit_defaults(v, b)
+
+
 def encode(msg: WireModel) -> bytes:
     """Encode a message as a msgpack map with ``schema`` and ``version`` keys.
 
@@ -156,10 +172,7 @@ def encode(msg: WireModel) -> bytes:
         body["depth"] = memoryview(msg.depth)
     else:
         body = _plain(msg.model_dump(mode="json"))
-        for omit in getattr(msg, "WIRE_OMIT_AT_DEFAULT", ()):
-            # An additive field at its default is left out: older readers refuse unknown keys.
-            if body.get(omit) == type(msg).model_fields[omit].default:
-                del body[omit]
+        _omit_defaults(msg, body)
     body[SCHEMA_KEY] = name
     body[VERSION_KEY] = WIRE_VERSION
     return bytes(_packer().pack(body))

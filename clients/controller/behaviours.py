@@ -354,10 +354,12 @@ def refusal_reason(target: Target, chair: ChairConfig) -> str | None:
     if target.label == "door":
         return _door_refusal(v, f, need_w)
     if target.label == "desk":
-        h, w = v.get("knee_height_m", 0.0), v.get("knee_width_m", 0.0)
+        h, w = v.get("knee_height_m", 0.0), v.get("knee_width_m")
         if h < chair.knee_height_m:
             return f"desk too low: {h:.2f} m under the top, knees need {chair.knee_height_m:.2f} m"
-        if w < need_w:
+        # No width yet: the knee space was only seen running out of the image (judged when
+        # it is seen whole: BehaviourManager._follow).
+        if w is not None and w < need_w:
             return f"desk too narrow: {w:.2f} m between the legs, the chair needs {need_w:.2f} m"
         if f.get("dockable") is False:
             return "desk not dockable (perception)"

@@ -149,6 +149,7 @@ class BehaviourManager:
         self._last_refusal: str | None = None
         self.completed: list[tuple[str, str]] = []
         self._moved_at: tuple[float, Pose2] | None = None
+        self._width_unjudged = False  # a desk started before its knee space was seen whole
 
     @property
     def active_key(self) -> tuple[str, int] | None:
@@ -237,6 +238,7 @@ class BehaviourManager:
                 self._last_refusal = reason
             return out
         self.active = BEHAVIOURS[target.label](target, self.cfg)
+        self._width_unjudged = target.label == "desk" and "knee_width_m" not in target.values
         log.info(
             "event=behaviour_start label=%s key=%s x=%.2f y=%.2f",
             target.label,
@@ -274,6 +276,13 @@ class BehaviourManager:
             # The target changed under way (a door shut, someone in the opening): stop.
             plan.failed = str(refusal_reason(target, self.cfg.chair))
             out.v_ref = out.omega_ref = 0.0
+        if self._width_unjudged and "knee_width_m" in target.values:
+            # The desk's knee space seen whole for the first time: judged once, now.
+            self._width_unjudged = False
+            reason = refusal_reason(target, self.cfg.chair)
+            if plan.failed is None and not plan.done and reason is not None:
+                plan.failed = reason
+                out.v_ref = out.omega_ref = 0.0
         against = abs(omega_user) > b.cancel_omega_radps and omega_user * plan.omega <= 0
         self._against_s = self._against_s + dt_s if against else 0.0
         label = self.active.label

@@ -173,8 +173,11 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         front = c - (width / 2.0) * n  # the long side facing the chair
         anchor_xy, heading = _slid_to(front, det.desk.approach, c, a), n
         values["knee_height_m"] = float(det.desk.knee_height_m)
-        values["knee_width_m"] = float(det.desk.knee_width_m)
-        flags["dockable"] = bool(det.desk.dockable)
+        if det.desk.knee_width_complete:
+            values["knee_width_m"] = float(det.desk.knee_width_m)
+            flags["dockable"] = bool(det.desk.dockable)
+        # else: the knee space runs out of the image: its width is only a lower bound, which
+        # must neither be averaged in nor refuse the desk (a later whole view measures it)
     else:
         if det.bed is None:
             return None
@@ -424,6 +427,9 @@ class TargetTracker:
             "a2s": math.sin(ax2),
         }
         terms.update({f"v:{k}": v for k, v in s.values.items()})
+        # Each value's own weight: a sighting may not measure every value (a desk's knee
+        # width while its knee space runs out of the image).
+        terms.update({f"w:{k}": 1.0 for k in s.values})
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + w * v
         t.flags.update(s.flags)
@@ -436,7 +442,11 @@ class TargetTracker:
         t.centre_xy = (sums["cx"] / w, sums["cy"] / w)
         t.length_m, t.width_m, t.height_m = sums["l"] / w, sums["wd"] / w, sums["ht"] / w
         t.axis_yaw = 0.5 * math.atan2(sums["a2s"], sums["a2c"])
-        t.values = {k[2:]: v / w for k, v in sums.items() if k.startswith("v:")}
+        t.values = {
+            k[2:]: v / max(sums.get(f"w:{k[2:]}", w), 1e-12)
+            for k, v in sums.items()
+            if k.startswith("v:")
+        }
 
     def _fuse(self, t: Target, s: Sighting, t_s: float) -> None:
         decay = math.exp(-max(0.0, t_s - t.last_seen_s) / self.cfg.fusion_time_constant_s)

@@ -44,6 +44,12 @@ class LevelCloud:
     """(R, C) the points' ground distance from the camera, metres."""
     _flat: tuple[np.ndarray, ...] | None = None
 
+    def edge_rays_xz(self) -> np.ndarray:
+        """(2, 2) ground directions of the image's first and last columns (mid-image row):
+        the horizontal field of view."""
+        mid = self.rays.shape[0] // 2
+        return np.asarray(self.rays[mid, [0, -1]][:, list(GROUND_AXES)], dtype=np.float64)
+
     def flat(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The valid samples flattened once for every detector: (xz (N, 2), height (N,),
         range (N,), sampled row (N,))."""

@@ -80,6 +80,8 @@ class Desk:
         depth_m: the top's depth front to back, metres.
         depth_seen: True when the top or what closes it behind was seen.
         n_edge: edge samples on the front line.
+        knee_cut: the free interval runs out of the image's field of view: knee_u and the
+            knee width are then lower bounds (the desk is partly out of view).
     """
 
     front: Wall
@@ -91,6 +93,7 @@ class Desk:
     depth_m: float
     depth_seen: bool
     n_edge: int
+    knee_cut: bool = False
 
     @property
     def length_m(self) -> float:
@@ -155,6 +158,10 @@ def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk
     ):
         desk = _measure(line, xz_e, h_e, xz, h, cfg, _col_pitch(cloud))
         if desk is not None:
+            v0, v1 = line.view_t(cloud.edge_rays_xz())
+            # Within a sampled column or two of the image's border: cut by the view.
+            near = max(0.05, 2.5 * _col_pitch(cloud) * float(np.linalg.norm(line.origin_xz)))
+            desk.knee_cut = desk.knee_u[0] - v0 < near or v1 - desk.knee_u[1] < near
             out.append(desk)
     out.sort(key=lambda d: -d.length_m)
     return out

@@ -266,6 +266,7 @@ def _desk_fields(desk: Desk, prepared: PreparedFrame, chair: ChairConfig) -> dic
         approach=approach,
         top_height_m=float(desk.top_height_m),
         knee_depth_m=desk.knee_depth_m,
+        knee_width_complete=not desk.knee_cut,
     )
     return fields
 

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..vision3d.transforms import GROUND_AXES
 from .cloud import LevelCloud
 from .doorframes import closed_frames, find_ridges, protrusion_profile
 from .walls import Wall, band_threshold_m, find_walls
@@ -141,16 +140,7 @@ class _Samples:
         """The cloud's valid samples (shared with the other detectors)."""
         xz, h, rng, rows = cloud.flat()
         pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if xz.size else 0.0
-        mid = cloud.rays.shape[0] // 2
-        edges = cloud.rays[mid, [0, -1]][:, list(GROUND_AXES)]
-        return cls(xz, h, rng, rows, pitch, np.asarray(edges, dtype=np.float64))
-
-    def view_t(self, wall: Wall) -> tuple[float, float]:
-        """The part of a wall line inside the image's field of view, metres along it."""
-        t = wall.crossing_t(self.edge_rays_xz)
-        if not np.all(np.isfinite(t)):
-            return (-math.inf, math.inf)
-        return (float(t.min()), float(t.max()))
+        return cls(xz, h, rng, rows, pitch, cloud.edge_rays_xz())
 
 
 def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:
@@ -216,7 +206,9 @@ def _closed_in(
     # A bin holds at least one sampled column at the wall's distance.
     bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
     edges, prof = protrusion_profile(t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m)
-    ridges = find_ridges(edges, prof, min_proud_m=cfg.min_jamb_proud_m, view_t=s.view_t(wall))
+    ridges = find_ridges(
+        edges, prof, min_proud_m=cfg.min_jamb_proud_m, view_t=wall.view_t(s.edge_rays_xz)
+    )
     out = []
     for a, b in closed_frames(
         edges, prof, ridges, width_m=(cfg.min_width_m, cfg.max_closed_width_m)

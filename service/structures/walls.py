@@ -43,6 +43,14 @@ class Wall:
         t = (hit - self.origin_xz) @ self.along
         return np.where(np.abs(denom) > 1e-9, t, np.nan)
 
+    def view_t(self, edge_rays_xz: np.ndarray) -> tuple[float, float]:
+        """The part of the line inside the field of view bounded by two ground rays from the
+        camera (`LevelCloud.edge_rays_xz`), metres along it (unbounded where a ray misses)."""
+        t = self.crossing_t(edge_rays_xz)
+        if not np.all(np.isfinite(t)):
+            return (-math.inf, math.inf)
+        return (float(t.min()), float(t.max()))
+
     @property
     def yaw_deg(self) -> float:
         """Heading of the wall line (level x toward z), wrapped to (-90, 90]."""

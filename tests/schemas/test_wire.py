@@ -15,6 +15,7 @@ from wheelchair_perception.schemas import (
     CameraMount,
     ControllerStatus,
     ControlMode,
+    DeskInfo,
     Detection,
     DetectionSet,
     DoorInfo,
@@ -240,3 +241,23 @@ def test_a_version_1_detection_decodes_with_the_defaults_of_the_fields_added_sin
     raw["version"] = 0
     with pytest.raises(WireError, match="version"):
         decode(_pack(raw), DetectionSet)
+
+
+@pytest.mark.parametrize("complete", [True, False])
+def test_a_field_added_to_a_nested_message_is_left_out_at_its_default(complete: bool) -> None:
+    """DeskInfo.knee_width_complete came after wire version 2 shipped: a reader without it
+    refuses unknown keys, so it goes out only when it says something (False)."""
+    desk = DeskInfo(
+        knee_height_m=0.7,
+        knee_width_m=0.8,
+        required_height_m=0.65,
+        required_width_m=1.0,
+        dockable=False,
+        knee_width_complete=complete,
+    )
+    det = Detection(label="desk", score=0.9, corners_px=[(0, 0), (9, 0), (9, 9), (0, 9)], desk=desk)
+    msg = DetectionSet(seq=1, stamp_ns=1, detections=[det])
+    raw = _raw(msg)
+    assert ("knee_width_complete" in raw["detections"][0]["desk"]) is (not complete)
+    got = decode(encode(msg), DetectionSet).detections[0].desk
+    assert got is not None and got.knee_width_complete is complete

@@ -363,3 +363,46 @@ def test_one_frame_saying_no_side_is_free_does_not_refuse_a_known_bed() -> None:
     (t,) = tracker.targets.values()
     reason = refusal_reason(t, ChairConfig())
     assert reason is not None and "no free side" in reason
+
+
+def _cut_desk(knee_width_m: float) -> Detection:
+    """A desk whose knee space runs out of the image: its width is a lower bound."""
+    det = desk_detection(3.0, knee_width_m=knee_width_m)
+    assert det.desk is not None
+    return det.model_copy(
+        update={"desk": det.desk.model_copy(update={"knee_width_complete": False})}
+    )
+
+
+def test_a_desk_cut_by_the_view_is_not_refused_for_the_width_it_does_not_show(
+    feeder: Feeder,
+) -> None:
+    # 0.81 m seen of a 1.10 m knee space (the rest out of the image): no width to judge yet.
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([_cut_desk(0.81)], Pose2(0, 0, 0), 0.0)
+    (t,) = tracker.targets.values()
+    assert "knee_width_m" not in t.values and "dockable" not in t.flags
+    assert refusal_reason(t, ChairConfig()) is None
+    out = _drive(feeder, 40, v=0.5, detections=[_cut_desk(0.81)])
+    assert out.status.mode == ControlMode.DESK and out.status.refused is None
+
+
+def test_a_desk_started_unjudged_is_judged_once_its_knee_space_is_seen_whole(
+    feeder: Feeder,
+) -> None:
+    out = _drive(feeder, 40, v=0.5, detections=[_cut_desk(0.6)])
+    assert out.status.mode == ControlMode.DESK
+    # Seen whole now, and too narrow for the chair: the behaviour stops and says why.
+    out = feeder.tick(v=0.5, detections=[desk_detection(3.0, knee_width_m=0.75)])
+    assert out.status.mode == ControlMode.SHARED
+    assert out.status.refused is not None and "too narrow: 0.75 m" in out.status.refused
+    assert feeder.ctrl.manager.completed[-1] == ("desk", "failed")
+
+
+def test_a_desk_seen_whole_keeps_its_width_when_later_views_cut_it() -> None:
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([desk_detection(3.0, knee_width_m=1.1)], Pose2(0, 0, 0), 0.0)
+    tracker.update([_cut_desk(0.5)], Pose2(0, 0, 0), 0.2)
+    (t,) = tracker.targets.values()
+    assert t.values["knee_width_m"] == pytest.approx(1.1)
+    assert refusal_reason(t, ChairConfig()) is None

@@ -71,3 +71,18 @@ def test_a_high_bed_seen_only_by_its_foot_edge_is_completed_to_its_headboard(
     assert b.size_m is not None and 1.85 <= b.size_m[0] <= 2.2
     assert b.base_position_m is not None
     assert np.linalg.norm(np.asarray(b.base_position_m[:2]) - base_xy_of(res, "bed")) < 0.2
+
+
+def test_a_desk_running_out_of_the_image_says_its_knee_width_is_a_lower_bound() -> None:
+    # A desk without a pedestal (1.10 m of knee room) 1.5 m ahead, the chair 0.6 m to the
+    # left of its centre line: the desk's far end lies outside the 57° view.
+    whole, _ = render("desk", distance_m=1.5, pedestal=False)
+    cut, res = render("desk", distance_m=1.5, pose=(1.0, 0.6, 0.0), pedestal=False)
+    (w,) = [d for d in detect_structures(whole) if d.label == "desk"]
+    assert w.desk is not None and w.desk.knee_width_complete
+    desks = [d for d in detect_structures(cut) if d.label == "desk"]
+    assert len(desks) == 1, desks
+    d = desks[0].desk
+    assert d is not None and not d.knee_width_complete
+    truth = res.object("desk")
+    assert truth is not None and d.knee_width_m < truth.affordance["knee_width_m"] - 0.1
