@@ -357,8 +357,7 @@ def _inputs_2d(args: argparse.Namespace, color: np.ndarray) -> list[Any]:
     return dets2d
 
 
-def locate_main(argv: list[str] | None = None) -> int:
-    """``perception locate``: returns 0, or 2 on bad input (the message names the file)."""
+def _locate_parser() -> argparse.ArgumentParser:
     ap = command_parser(
         "perception locate",
         first_paragraph(__doc__),
@@ -410,7 +409,12 @@ def locate_main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--annotate", type=Path, help="write the color image with quads and boxes")
     ap.add_argument("--cloud", type=Path, help="write the object clouds and boxes as PLY")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def locate_main(argv: list[str] | None = None) -> int:
+    """``perception locate``: returns 0, or 2 on bad input (the message names the file)."""
+    args = _locate_parser().parse_args(argv)
     setup_logging(args.log_level, fmt="%(levelname)s %(name)s %(message)s")
     try:
         intr = load_intrinsics(args.intrinsics)
