@@ -40,8 +40,11 @@ MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 #: Samples an advanced publisher keeps (per key) for late joiners and for recovering gaps: at
 #: 30 Hz a third of a second of detections; DetectionSets are a few KiB (at most 1 MiB).
 ADVANCED_CACHE_SAMPLES = 10
-#: Period of an advanced publisher's heartbeat, s: its last sequence number, sent when it has
-#: changed, so that a subscriber notices a lost *last* sample within this time.
+#: Period of an advanced publisher's heartbeat, s: its last sequence number, sent every period
+#: (a few bytes), so that a subscriber notices a lost *last* sample within this time, also after
+#: a link came back. (The sporadic heartbeat, sent only when the number changed, was tried: a
+#: burst published while the link was down left no heartbeat after it came back, and the gap
+#: stayed unseen until the next sample.)
 HEARTBEAT_S = 1.0
 #: At most one ``event=samples_missed`` line per key and source per this many seconds.
 MISS_LOG_INTERVAL_S = 10.0
@@ -310,8 +313,8 @@ def declare_advanced_publisher(
 
     The publisher keeps its last ``cache_samples`` samples (late joiners' history, recovery of
     gaps), declares a liveliness token so that subscribers opened before it query its cache
-    when it appears (publisher detection), numbers its samples and sends a sporadic heartbeat
-    every ``heartbeat_s`` when its last sequence number changed (sample-miss detection).
+    when it appears (publisher detection), numbers its samples and sends its last sequence
+    number every ``heartbeat_s`` (heartbeat: sample-miss detection).
     Plain subscribers receive its samples unchanged. Not for camera frames (see the module
     docstring): the cache would hold ``cache_samples`` full frames.
 
@@ -330,7 +333,7 @@ def declare_advanced_publisher(
         session,
         key,
         cache=zenoh.ext.CacheConfig(max_samples=cache_samples),
-        sample_miss_detection=zenoh.ext.MissDetectionConfig(sporadic_heartbeat=heartbeat_s),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=heartbeat_s),
         publisher_detection=True,
     )
 

@@ -5,6 +5,19 @@ from __future__ import annotations
 import contextlib
 import socket
 import threading
+from collections.abc import Callable, Iterator
+
+import zenoh
+from wheelchair_perception.plumbing import bus
+
+from tests.helpers import free_port, wait_for
+
+# The connecting side retries every 0.2-0.5 s (set below); the heartbeat says the last sequence
+# number within HEARTBEAT_S; Zenoh's queries (history, recovery) time out after 10 s by default.
+# Every bound of these tests is that sum with a wide margin, for a loaded 2-core machine.
+RETRY_MAX_S = 0.5
+QUERY_TIMEOUT_S = 10.0
+BOUND_S = 3 * (RETRY_MAX_S + bus.HEARTBEAT_S + QUERY_TIMEOUT_S)
 
 
 class CuttableLink:
@@ -88,3 +101,57 @@ class CuttableLink:
         """Cut, and stop listening."""
         self.cut()
         self._server.close()
+
+
+def connecting_config(endpoint: str) -> zenoh.Config:
+    """A peer that reaches the other side only through ``endpoint`` (no listener, no gossip)."""
+    conf = bus.zenoh_config(connect=[endpoint])
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5(
+        "connect/retry",
+        f"{{period_init_ms: 200, period_max_ms: {int(RETRY_MAX_S * 1000)}, "
+        "period_increase_factor: 2}",
+    )
+    return conf
+
+
+def connected(session: zenoh.Session) -> bool:
+    """True while the session has a peer."""
+    return bool(list(session.info.peers_zid()))
+
+
+@contextlib.contextmanager
+def linked_sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session, CuttableLink]]:
+    """(listening side, connecting side, the cuttable link between them), closed after."""
+    port = free_port()
+    a = zenoh.open(bus.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    link = CuttableLink(port)
+    b = zenoh.open(connecting_config(link.endpoint))
+    try:
+        wait_for(lambda: connected(a), BOUND_S, "the two sessions linked")
+        yield a, b, link
+    finally:
+        b.close()
+        a.close()
+        link.close()
+
+
+def wait_matched(session: zenoh.Session, key: str) -> None:
+    """Wait until ``session`` knows a subscriber of ``key`` (a sample put before is lost)."""
+    probe = session.declare_publisher(key)
+    try:
+        wait_for(lambda: probe.matching_status, BOUND_S, f"a subscriber of {key}")
+    finally:
+        probe.undeclare()
+
+
+def cut_while(
+    a: zenoh.Session, b: zenoh.Session, link: CuttableLink, publish: Callable[[], object]
+) -> None:
+    """Cut the link, call ``publish`` once both sides know it is down, restore the link."""
+    link.cut()
+    wait_for(lambda: not connected(a) and not connected(b), BOUND_S, "both sides unlinked")
+    publish()
+    link.restore()
+    wait_for(lambda: connected(a), BOUND_S, "the sessions linked again")

@@ -19,60 +19,18 @@ from wheelchair_perception.schemas.control import ControllerStatus
 from wheelchair_perception.schemas.detections import DetectionSet, Metrics
 from wheelchair_perception.schemas.wire import decode, encode
 
-from tests.helpers import free_port, wait_for
-from tests.plumbing.linkcut import CuttableLink
+from tests.helpers import wait_for
+from tests.plumbing.linkcut import BOUND_S, CuttableLink, cut_while, linked_sessions, wait_matched
 
 KEY = keys.detections()
 CACHE = 3
-# The connecting side retries every 0.2-0.5 s (set below); the heartbeat says the last sequence
-# number within HEARTBEAT_S; Zenoh's queries (history, recovery) time out after 10 s by default.
-# Every bound below is that sum with a wide margin, for a loaded 2-core machine.
-RETRY_MAX_S = 0.5
-QUERY_TIMEOUT_S = 10.0
-BOUND_S = 3 * (RETRY_MAX_S + bus.HEARTBEAT_S + QUERY_TIMEOUT_S)
-
-
-def connecting_config(endpoint: str) -> zenoh.Config:
-    """A peer that reaches the other side only through ``endpoint`` (no listener, no gossip)."""
-    conf = bus.zenoh_config(connect=[endpoint])
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5(
-        "connect/retry",
-        f"{{period_init_ms: 200, period_max_ms: {int(RETRY_MAX_S * 1000)}, "
-        "period_increase_factor: 2}",
-    )
-    return conf
 
 
 @pytest.fixture
 def linked() -> Iterator[tuple[zenoh.Session, zenoh.Session, CuttableLink]]:
     """(publisher side, subscriber side, the link between them that the test can cut)."""
-    port = free_port()
-    a = zenoh.open(bus.zenoh_config(listen=[f"tcp/127.0.0.1:{port}"]))
-    link = CuttableLink(port)
-    b = zenoh.open(connecting_config(link.endpoint))
-    try:
-        wait_for(lambda: connected(a), BOUND_S, "the two sessions linked")
-        yield a, b, link
-    finally:
-        b.close()
-        a.close()
-        link.close()
-
-
-def connected(session: zenoh.Session) -> bool:
-    """True while the session has a peer."""
-    return bool(list(session.info.peers_zid()))
-
-
-def wait_matched(session: zenoh.Session, key: str) -> None:
-    """Wait until ``session`` knows a subscriber of ``key`` (a sample put before is lost)."""
-    probe = session.declare_publisher(key)
-    try:
-        wait_for(lambda: probe.matching_status, BOUND_S, f"a subscriber of {key}")
-    finally:
-        probe.undeclare()
+    with linked_sessions() as sessions:
+        yield sessions
 
 
 def dets(seq: int) -> bytes:
@@ -98,20 +56,8 @@ def seqs_into(out: list[int]) -> Callable[[bytes, str], None]:
     return lambda payload, _key: out.append(decode(payload, DetectionSet).seq)
 
 
-def cut_publish_restore(
-    a: zenoh.Session, b: zenoh.Session, link: CuttableLink, pub: object, seqs: range
-) -> None:
-    """Cut the link, publish ``seqs`` while both sides know it is down, restore it."""
-    link.cut()
-    wait_for(lambda: not connected(a) and not connected(b), BOUND_S, "both sides unlinked")
-    for i in seqs:
-        pub.put(dets(i))  # type: ignore[attr-defined]
-    link.restore()
-    wait_for(lambda: connected(a), BOUND_S, "the sessions linked again")
-
-
 def test_a_late_subscriber_gets_the_last_cached_samples_at_once(linked) -> None:
-    a, b, _link = linked
+    a, _b, link = linked
     pub = bus.declare_advanced_publisher(a, KEY, cache_samples=CACHE)
     metrics = [
         bus.declare_advanced_publisher(a, keys.metrics(component=c))
@@ -122,26 +68,30 @@ def test_a_late_subscriber_gets_the_last_cached_samples_at_once(linked) -> None:
     for m in metrics:
         name = str(m.key_expr).split("/")[-2]
         m.put(encode(metrics_of(name)))
+    # A process started after the samples were sent (a session opened now: nothing can reach
+    # it but what a cache holds).
+    late = zenoh.open(bus.zenoh_config(connect=[f"tcp/127.0.0.1:{link.target_port}"]))
     misses = bus.MissCounter()
     last: list[int] = []
     last3: list[int] = []
     components: list[str] = []
     plain: list[bytes] = []
     subs = [
-        bus.subscribe_advanced(b, KEY, seqs_into(last), misses),
-        bus.subscribe_advanced(b, KEY, seqs_into(last3), misses, history=3),
+        bus.subscribe_advanced(late, KEY, seqs_into(last), misses),
+        bus.subscribe_advanced(late, KEY, seqs_into(last3), misses, history=3),
         bus.subscribe_advanced(
-            b,
+            late,
             keys.metrics_all(),
             lambda p, _k: components.append(decode(p, Metrics).component),
             misses,
         ),
-        b.declare_subscriber(KEY, lambda s: plain.append(bus.payload_bytes(s))),
+        late.declare_subscriber(KEY, lambda s: plain.append(bus.payload_bytes(s))),
     ]
     try:
         # Nothing was published since they subscribed: these come from the caches.
-        wait_for(lambda: last == [4] and last3 == [2, 3, 4], BOUND_S, "the cached sets")
-        wait_for(lambda: len(components) == 2, BOUND_S, "each component's cached metrics")
+        wait_for(lambda: last and len(last3) >= 3, BOUND_S, "the cached sets")
+        wait_for(lambda: len(components) >= 2, BOUND_S, "each component's cached metrics")
+        assert last == [4] and last3 == [2, 3, 4]
         assert sorted(components) == ["capture", "perception"]
         assert plain == []  # a plain subscriber gets no history
         # Live samples follow, once each, and reach plain subscribers unchanged.
@@ -153,6 +103,7 @@ def test_a_late_subscriber_gets_the_last_cached_samples_at_once(linked) -> None:
     finally:
         for s in subs:
             s.undeclare()
+        late.close()
         for p in [pub, *metrics]:
             p.undeclare()
 
@@ -179,7 +130,8 @@ def test_a_gap_the_cache_cannot_fill_is_detected_and_counted(
         # (A subscriber meeting a publisher may get its first sets late, from the cache.)
         wait_for(lambda: got[-1:] == [4], BOUND_S, "the first sets")
         before = list(got)
-        cut_publish_restore(a, b, link, pub, range(5, 15))  # 10 sets while the link is down
+        # 10 sets while the link is down:
+        cut_while(a, b, link, lambda: [pub.put(dets(i)) for i in range(5, 15)])
         wait_for(lambda: misses.total > 0, BOUND_S, "a sample-miss report")
         pub.put(dets(15))
         wait_for(lambda: got[-1:] == [15], BOUND_S, "the set after the gap")
