@@ -333,7 +333,9 @@ def declare_advanced_publisher(
         session,
         key,
         cache=zenoh.ext.CacheConfig(max_samples=cache_samples),
-        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=heartbeat_s),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(
+            heartbeat=heartbeat_s, sporadic_heartbeat=None
+        ),
         publisher_detection=True,
     )
 
@@ -471,6 +473,10 @@ def subscribe_advanced(
     if history is not None:
         hist = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=history)
     sub = zenoh.ext.declare_advanced_subscriber(
-        session, key, _cb, history=hist, recovery=zenoh.ext.RecoveryConfig(heartbeat=True)
+        session,
+        key,
+        _cb,
+        history=hist,
+        recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
     )
     return AdvancedSubscription(sub, sub.sample_miss_listener(_on_miss))
