@@ -437,8 +437,8 @@ def subscribe_advanced(
         on_payload: called with each sample's payload and key.
         misses: where missed samples are counted, by the key they were published on (this
             ``key`` for a publisher not yet heard from) and the publisher's id.
-        history: cached samples fetched per publisher on joining; None for none (a
-            recording starts when it starts).
+        history: cached samples fetched per publisher on joining; None for none (the
+            first heartbeat's recovery may still bring what the publisher cached just before).
 
     Returns:
         The subscription; ``undeclare()`` ends it.

@@ -358,8 +358,9 @@ def _subscribe(
     session: Any, robot: str, put: Callable[[str, bytes], None], misses: MissCounter
 ) -> list[Any]:
     """The recording's subscriptions: frames plain; detection sets advanced, without history
-    (a recording starts when it starts): a gap is recovered from the service's cache, or
-    counted in ``misses`` (the summary says how many)."""
+    (no query for older sets on joining; the first heartbeat may still bring the few sets the
+    service cached just before): a gap is recovered from the service's cache, or counted in
+    ``misses`` (the summary says how many)."""
     return [
         session.declare_subscriber(keys.camera_rgbd(robot), lambda s: put("frame", payload_of(s))),
         subscribe_advanced(

@@ -17,6 +17,7 @@ from wheelchair_perception.clients.controller.node import ControllerNode
 from wheelchair_perception.clients.dashboard.config import DashboardConfig
 from wheelchair_perception.clients.dashboard.feed import Feed
 from wheelchair_perception.clients.dashboard.server import Dashboard
+from wheelchair_perception.clients.tools import record
 from wheelchair_perception.plumbing import bus
 from wheelchair_perception.schemas import keys
 from wheelchair_perception.schemas.control import ControllerStatus, ControlMode
@@ -90,6 +91,36 @@ def test_controller_and_dashboard_count_the_detection_sets_they_missed(linked) -
         dashboard.close()
         node.close()
         status_sub.undeclare()
+        pub.undeclare()
+
+
+def test_record_gets_a_gap_back_from_the_cache_and_counts_the_rest(linked) -> None:
+    service, clients, link = linked
+    pub = bus.declare_advanced_publisher(service, KEY)  # 10 cached
+    got: list[int] = []
+    misses = bus.MissCounter()
+    subs = record._subscribe(
+        clients,
+        keys.DEFAULT_ROBOT,
+        lambda _kind, p: got.append(decode(p, DetectionSet).seq),
+        misses,
+    )
+    try:
+        wait_matched(service, KEY)
+        for i in range(5):
+            pub.put(dets(i))
+        wait_for(lambda: got[-1:] == [4], BOUND_S, "the first sets")
+        before = list(got)
+        cut_while(service, clients, link, lambda: [pub.put(dets(i)) for i in range(5, 25)])
+        wait_for(lambda: misses.total > 0, BOUND_S, "a sample-miss report")
+        pub.put(dets(25))
+        wait_for(lambda: got[-1:] == [25], BOUND_S, "the set after the gap")
+        # No history: the heartbeat's recovery query gets the whole cache back, 10 of the 20.
+        assert got == [*before, *range(15, 25), 25]
+        assert misses.total == 10
+    finally:
+        for s in subs:
+            s.undeclare()
         pub.undeclare()
 
 
