@@ -22,7 +22,10 @@ _EPILOG = (
     "Output: one line a message on stdout, `HH:MM:SS KEY: summary`; with --json one JSON object "
     'a line (JSON Lines): {"key": KEY, "schema": "DetectionSet", "message": {...}}, the '
     "message as in schemas/json/ without the color and depth bytes. A message that does not "
-    "decode prints `KEY: rejected: why`; their count goes to stderr at the end."
+    "decode prints `KEY: rejected: why`; their count goes to stderr at the end. Detections, "
+    "metrics and the controller's status come from cached (advanced) publishers: their last "
+    "sample is printed at once, and samples missed (gaps the caches could not fill) are counted "
+    "on stderr at the end."
 )
 
 
