@@ -146,6 +146,7 @@ def train_main(argv: list[str] | None = None) -> int:
                 augment=args.augment,
                 progress=bar.update,
                 metadata=meta,
+                stage=lambda msg: _stage(bar, msg, t0),
             )
         save_model(model, args.out, force=args.force)
         _print_training(args, summary)
@@ -153,6 +154,11 @@ def train_main(argv: list[str] | None = None) -> int:
         return 0
 
     return _run("perception train", body)
+
+
+def _stage(bar: Any, msg: str, t0: float) -> None:
+    """One line on stderr as a training step starts: `[train] <stage> (N s)`."""
+    bar.write(f"[train] {msg} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------- detect

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -222,13 +222,19 @@ class BagOfFeatures:
 
     # ------------------------------------------------------------------ fit
     def fit(
-        self, features_per_image: Sequence[Features | np.ndarray], labels: Sequence[str]
+        self,
+        features_per_image: Sequence[Features | np.ndarray],
+        labels: Sequence[str],
+        *,
+        stage: Callable[[str], object] | None = None,
     ) -> BagOfFeatures:
         """Learn the vocabulary, the SVMs and their calibration.
 
         Args:
             features_per_image: one :class:`Features` (or (N, D) descriptor array) per image.
             labels: class name of each image.
+            stage: called with a stage's name and size as each long step starts (k-means,
+                the SVMs and their calibration).
 
         Returns:
             self.
@@ -260,6 +266,8 @@ class BagOfFeatures:
             raise DatasetError(
                 "the training images gave no descriptors: nothing to build words from"
             )
+        say = stage or (lambda _msg: None)
+        say(f"vocabulary: k-means of {n_total} descriptors into {self.vocab_size} words")
         k = self._fit_vocabulary(descs, n_total)
         t_vocab = time.perf_counter() - t0
 
@@ -269,6 +277,7 @@ class BagOfFeatures:
             np.float64
         )
         X = self._encode(counts)
+        say(f"svm: {len(self.classes_)} one-vs-all SVMs + calibration, {len(descs)} images")
         self._fit_svms(X, y)
         self.n_features_in_ = int(X.shape[1])
         self.training_accuracy_ = float(np.mean(self._predict_index(X) == y))

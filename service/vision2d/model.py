@@ -292,6 +292,7 @@ def train_recognizer(
     max_classes: int | None = 3,
     progress: Callable[[int], object] | None = None,
     metadata: dict[str, Any] | None = None,
+    stage: Callable[[str], object] | None = None,
 ) -> tuple[Recognizer, TrainingSummary]:
     """Train the whole 2D module from labelled images.
 
@@ -311,6 +312,8 @@ def train_recognizer(
         max_classes: the recognizer's limit on verified classes.
         progress: called with 1 after each feature extraction (e.g. ``tqdm.update``).
         metadata: stored with the model.
+        stage: called with a stage's name and size as each step after the features starts
+            (k-means, the SVMs, the view indexes).
 
     Returns:
         (the fitted Recognizer, a TrainingSummary).
@@ -331,7 +334,10 @@ def train_recognizer(
     )
     labels = sorted(per_class)
     _check_training_set(labels, per_class, views, bof_labels)
-    bof_model.fit(bof_feats, bof_labels)
+    bof_model.fit(bof_feats, bof_labels, stage=stage)
+    if stage is not None:
+        n_views = sum(len(v) for v in views.values())
+        stage(f"views: FLANN indexes of {n_views} views in {len(views)} classes")
     det.fit(views)
     model = Recognizer(cfg, bof_model, det, gate=gate, max_classes=max_classes, metadata=metadata)
     summary = TrainingSummary(

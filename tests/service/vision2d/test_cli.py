@@ -131,3 +131,16 @@ def test_bad_inputs_exit_2_with_a_clear_message(
     image = sorted((dataset / "test" / "coins").glob("*.png"))[0]
     _fails(cli.detect_main, ["--model", str(old), str(image)], capsys, "version 0", "manifest.json")
     _fails(cli.evaluate_main, [str(tmp_path / "nodata"), "--model", str(trained)], capsys, "nodata")
+
+
+def test_train_names_each_long_stage_on_stderr(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """k-means, the SVMs and the view indexes each say when they start (issue 17.6)."""
+    out = tmp_path / "m"
+    args = [str(dataset / "train"), "--out", str(out), "--vocab-size", "20"]
+    assert cli.train_main([*args, "--max-features", "200"]) == 0
+    err = capsys.readouterr().err
+    stages = [ln.split()[1] for ln in err.splitlines() if ln.startswith("[train] ")]
+    assert stages == ["vocabulary:", "svm:", "views:"], err
+    assert "k-means" in err and "20 words" in err
