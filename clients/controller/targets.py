@@ -61,10 +61,17 @@ class Sighting(Box):
     Attributes:
         distance_m: distance from the chair when seen, metres.
         label: the target's kind ('door', 'desk', 'bed'; see :func:`target_kind`).
+        partial: the object ran out of the image (a desk's knee space cut by the view): its
+            box and approach are of the part seen, so it moves the target only a little.
     """
 
     distance_m: float = 0.0
     label: str = ""
+    partial: bool = False
+
+
+#: A partial sighting's weight against a whole one's at the same distance.
+PARTIAL_WEIGHT = 0.05
 
 
 def _finite(*xs: float) -> bool:
@@ -162,6 +169,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         n = -n
     values: dict[str, float] = {}
     flags: dict[str, Any] = {}
+    partial = False
     if kind == "door":
         if det.door is None:
             return None
@@ -173,6 +181,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         front = c - (width / 2.0) * n  # the long side facing the chair
         anchor_xy, heading = _slid_to(front, det.desk.approach, c, a), n
         values["knee_height_m"] = float(det.desk.knee_height_m)
+        partial = not det.desk.knee_width_complete
         if det.desk.knee_width_complete:
             values["knee_width_m"] = float(det.desk.knee_width_m)
             flags["dockable"] = bool(det.desk.dockable)
@@ -198,6 +207,7 @@ def sighting_from_detection(det: Detection, pose: Pose2) -> Sighting | None:
         values=values,
         flags=flags,
         distance_m=float(np.hypot(cx, cy)),
+        partial=partial,
     )
 
 
@@ -377,7 +387,7 @@ class TargetTracker:
 
     def _weight(self, s: Sighting) -> float:
         sigma = self.cfg.sigma_base_m + self.cfg.sigma_per_m * s.distance_m
-        return 1.0 / (sigma * sigma)
+        return (PARTIAL_WEIGHT if s.partial else 1.0) / (sigma * sigma)
 
     def _new(self, key: tuple[str, int], det: Detection, s: Sighting, t_s: float) -> Target:
         t = Target(

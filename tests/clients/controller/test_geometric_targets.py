@@ -406,3 +406,25 @@ def test_a_desk_seen_whole_keeps_its_width_when_later_views_cut_it() -> None:
     (t,) = tracker.targets.values()
     assert t.values["knee_width_m"] == pytest.approx(1.1)
     assert refusal_reason(t, ChairConfig()) is None
+
+
+def test_a_desk_cut_by_the_view_barely_moves_where_the_whole_desk_was_seen() -> None:
+    # Close to the desk the view cuts it: the part seen is off to one side of the whole.
+    tracker = TargetTracker(BehaviourConfig())
+    tracker.update([desk_detection(3.0)], Pose2(0, 0, 0), 0.0)
+    (t,) = tracker.targets.values()
+    y0 = t.anchor.y
+    cut = _cut_desk(0.6)
+    assert cut.base_position_m is not None and cut.desk is not None and cut.desk.approach
+    shifted = cut.model_copy(
+        update={
+            "base_position_m": (cut.base_position_m[0], 0.3, cut.base_position_m[2]),
+            "desk": cut.desk.model_copy(
+                update={"approach": cut.desk.approach.model_copy(update={"y_m": 0.3})}
+            ),
+        }
+    )
+    for k in range(5):
+        tracker.update([shifted], Pose2(0, 0, 0), 0.2 * (k + 1))
+    (t,) = tracker.targets.values()
+    assert abs(t.anchor.y - y0) < 0.08, t.anchor
