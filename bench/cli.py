@@ -65,6 +65,7 @@ def _bstructures() -> Callable[[list[str]], int]:
 # Each benchmark is imported only when asked for.
 BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "2d": _b2d,
+    "speed2d": lambda: __import__(f"{__package__}.vision2d_speed", fromlist=["main"]).main,
     "3d": _b3d,
     "pipeline": _bpipeline,
     "cluster": _bcluster,
@@ -79,6 +80,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
 #: import the benchmarks, some of which import Open3D or the simulator).
 SUMMARIES: dict[str, str] = {
     "2d": "the thesis's 2D evaluation (§6.2–6.3) on real photos: BoF error, detection, corners",
+    "speed2d": "full 2D recognition's CPU ms per stage and P/R for feature/matching variants",
     "3d": "accuracy and time of the 3D stage on synthetic ground truth",
     "pipeline": "stage costs, the thesis baseline, and the service end to end",
     "cluster": "processed frames per second with one and with two serve members",

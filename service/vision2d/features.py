@@ -56,6 +56,28 @@ class FeatureConfig(BaseModel):
         "low-contrast keypoints: recall at σ = 3 px blur 0.68 → 0.95, docs/RESULTS.md).",
     )
     sift_edge_threshold: float = Field(default=10.0, gt=0, description="SIFT edge rejection.")
+    sift_octave_layers: int = Field(
+        default=3, ge=1, le=8, description="SIFT scale levels per octave (Lowe: 3)."
+    )
+    pyramid_scale: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=1.0,
+        description="Further downscale factor after working_width_px (0.5: detect on the next "
+        "pyramid level, about 4× fewer pixels; positions are mapped back to full resolution).",
+    )
+    keypoint_grid: tuple[int, int] | None = Field(
+        default=None,
+        description="(columns, rows): spread the max_features budget over this grid, the "
+        "strongest keypoints of each cell first (None: the strongest over the whole image).",
+    )
+    grid_oversample: float = Field(
+        default=2.0,
+        ge=1.0,
+        le=8.0,
+        description="With keypoint_grid: the detector keeps this many times max_features "
+        "strongest candidates before the per-cell selection.",
+    )
     orb_fast_threshold: int = Field(default=20, ge=1, description="ORB FAST threshold.")
     akaze_threshold: float = Field(default=0.001, gt=0, description="AKAZE detector threshold.")
 
@@ -164,19 +186,79 @@ def _detector(config: FeatureConfig) -> Any:
     if det is None:
         if config.descriptor in ("sift", "rootsift"):
             det = cv2.SIFT.create(
-                nfeatures=config.max_features,
+                nfeatures=_candidates(config),
+                nOctaveLayers=config.sift_octave_layers,
                 contrastThreshold=config.sift_contrast_threshold,
                 edgeThreshold=config.sift_edge_threshold,
             )
         elif config.descriptor == "orb":
             det = cv2.ORB.create(
-                nfeatures=config.max_features, fastThreshold=config.orb_fast_threshold
+                nfeatures=_candidates(config), fastThreshold=config.orb_fast_threshold
             )
         else:
             det = cv2.xfeatures2d.AKAZE.create(threshold=config.akaze_threshold)
         cache[config] = det
         logger.debug("event=detector_created descriptor=%s", config.descriptor)
     return det
+
+
+def _candidates(config: FeatureConfig) -> int:
+    """Keypoints the cv2 detector keeps: the budget, or more when a grid selects among them."""
+    if config.keypoint_grid is None:
+        return config.max_features
+    return round(config.max_features * config.grid_oversample)
+
+
+def grid_select(
+    xy: np.ndarray,
+    response: np.ndarray,
+    budget: int,
+    grid: tuple[int, int],
+    image_size: tuple[int, int],
+) -> np.ndarray:
+    """Indices of at most ``budget`` keypoints spread over a grid, strongest per cell first.
+
+    Each of the ``cols × rows`` cells gets an equal quota (``budget // cells``, at least 1); the
+    budget the sparse cells leave unused goes to the strongest remaining keypoints anywhere, so
+    textured regions still get more than plain quotas would allow.
+
+    Args:
+        xy: (N, 2) keypoint positions (u, v), pixels of the image that was searched.
+        response: (N,) detector response (larger: stronger).
+        budget: keypoints to keep.
+        grid: (columns, rows) of the grid, each ≥ 1.
+        image_size: (width, height) of that image, pixels.
+
+    Returns:
+        (M,) int64 indices into the keypoints, M = min(N, budget), strongest first.
+    """
+    n = int(xy.shape[0])
+    if n <= budget:
+        return np.argsort(-response, kind="stable").astype(np.int64)
+    cols, rows = max(int(grid[0]), 1), max(int(grid[1]), 1)
+    w, h = max(image_size[0], 1), max(image_size[1], 1)
+    cu = np.clip((xy[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
+    cv = np.clip((xy[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
+    cell = cv * cols + cu
+    order = np.argsort(-response, kind="stable")
+    # Rank of each keypoint among its cell's, strongest = 0 (a stable sort by cell keeps the
+    # response order inside each cell).
+    by_cell = order[np.argsort(cell[order], kind="stable")]
+    sorted_cells = cell[by_cell]
+    first = np.searchsorted(sorted_cells, sorted_cells, side="left")
+    rank = np.empty(n, np.int64)
+    rank[by_cell] = np.arange(n) - first
+    quota = max(budget // (cols * rows), 1)
+    keep = rank < quota
+    if int(keep.sum()) > budget:
+        keep[:] = False
+        keep[order[rank[order] < quota][:budget]] = True
+    spare = budget - int(keep.sum())
+    if spare > 0:
+        rest = order[~keep[order]][:spare]
+        keep[rest] = True
+    chosen = order[keep[order]]
+    return np.asarray(chosen, np.int64)
 
 
 def root_sift(descriptors: np.ndarray) -> np.ndarray:
@@ -223,20 +305,30 @@ def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> 
     cfg = config or FeatureConfig()
     gray = to_gray(image)
     h, w = gray.shape
-    scale = 1.0
+    scale = cfg.pyramid_scale
     if cfg.working_width_px is not None and w > cfg.working_width_px:
-        scale = cfg.working_width_px / w
-        gray = cv2.resize(
-            gray, (cfg.working_width_px, max(1, round(h * scale))), interpolation=cv2.INTER_AREA
-        )
+        scale *= cfg.working_width_px / w
+    if scale != 1.0:
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        # The exact factor of the resized image (rounding), so positions map back exactly.
+        scale = size[0] / w
     keypoints, desc = _detector(cfg).detectAndCompute(gray, None)
     if desc is None or len(keypoints) == 0:
         return Features.empty(cfg.descriptor, (w, h))
-    if cfg.descriptor == "akaze" and len(keypoints) > cfg.max_features:
-        order = np.argsort([-k.response for k in keypoints])[: cfg.max_features]
+    xy = np.asarray(cv2.KeyPoint.convert(keypoints), np.float32).reshape(-1, 2)
+    if cfg.keypoint_grid is not None or (
+        cfg.descriptor == "akaze" and len(keypoints) > cfg.max_features
+    ):
+        response = np.array([k.response for k in keypoints], np.float32)
+        if cfg.keypoint_grid is None:
+            order = np.argsort(-response, kind="stable")[: cfg.max_features]
+        else:
+            small = (gray.shape[1], gray.shape[0])
+            order = grid_select(xy, response, cfg.max_features, cfg.keypoint_grid, small)
         keypoints = [keypoints[i] for i in order]
         desc = desc[order]
-    xy = np.asarray(cv2.KeyPoint.convert(keypoints), np.float32).reshape(-1, 2)
+        xy = xy[order]
     sizes = np.array([k.size for k in keypoints], np.float32)
     angles = np.array([k.angle for k in keypoints], np.float32)
     if scale != 1.0:
