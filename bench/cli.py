@@ -74,6 +74,7 @@ BENCHES: dict[str, Callable[[], Callable[[list[str]], int]]] = {
     "kinect": _bkinect,
     "enroll": _benroll,
     "structures": _bstructures,
+    "memory": lambda: __import__(f"{__package__}.memory", fromlist=["main"]).main,
 }
 
 #: One line per benchmark for ``perception bench --help`` (kept here: the help must not
@@ -89,6 +90,7 @@ SUMMARIES: dict[str, str] = {
     "kinect": "Kinect v1 depth artefacts measured on real and synthetic frames",
     "enroll": "teach a model an object from a 10 s synthetic pass, then score it",
     "structures": "doorways, desks and beds found by their geometry: rates, errors, tilt sweep",
+    "memory": "RSS, PSS and USS of each perception serve process, PSS by library",
 }
 
 

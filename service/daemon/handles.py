@@ -2,13 +2,15 @@
 
 A worker silent ``result_timeout_s`` on a frame is replaced, but time its threads spent
 runnable and waiting for a CPU does not count (a loaded machine makes it slow, not hung). That
-wait is read per thread from Linux ``schedstat``, for the worker and its children (the tracking
-worker's 3D helpers, which do its work while it waits).
+wait is read per thread from Linux ``schedstat``, for the worker and its descendants (the
+tracking worker's 3D helpers, which do its work while it waits, and the forkserver that starts
+them).
 """
 
 from __future__ import annotations
 
 import contextlib
+import multiprocessing as mp
 import os
 import time
 from collections import deque
@@ -16,6 +18,50 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 Role = Literal["full", "track", "recognize"]
+
+#: What a forkserver imports before it forks workers (``PERCEPTION_WORKER_START=forkserver``):
+#: what every worker and 3D helper imports before its role's own modules. Not scikit-learn or
+#: SciPy (only the recognizer uses them) nor Open3D (only its backend).
+WORKER_PRELOAD = (
+    "numpy",
+    "cv2",
+    "pydantic",
+    "threadpoolctl",
+    "wheelchair_perception.service.daemon.workers",
+    "wheelchair_perception.service.pipeline",
+    "wheelchair_perception.service.vision2d.quadtrack",
+    "wheelchair_perception.service.vision3d.locate",
+)
+
+
+def name_process(name: str) -> None:
+    """Name this process for ``ps``/``top`` (``/proc/self/comm``, at most 15 bytes).
+
+    Spawned workers all show the same ``spawn_main`` command line (forked ones the
+    forkserver's); the name tells them apart (``perception-w0``, ``perception-3d``).
+    Nothing happens without procfs.
+    """
+    with contextlib.suppress(OSError), open("/proc/self/comm", "w") as fh:
+        fh.write(name[:15])
+
+
+def worker_context() -> Any:
+    """The multiprocessing context workers and 3D helpers start from: ``spawn`` by default.
+
+    ``PERCEPTION_WORKER_START=forkserver`` starts them from a forkserver that has imported
+    :data:`WORKER_PRELOAD` (never ``fork``: the parent holds Zenoh's threads and an asyncio
+    loop). Measured with ``perception bench memory`` (10 classes, docs/PERFORMANCE.md): each
+    forked process shares 7–13 MB more than a spawned one, but each forkserver (the parent's,
+    and the tracking worker's for its helpers) holds about 29 MB PSS of its own, so the daemon
+    as a whole used 6–20 MB more PSS and 58–74 MB more RSS; spawn stays the default.
+    """
+    method = os.environ.get("PERCEPTION_WORKER_START", "spawn")
+    if method not in ("forkserver", "spawn"):  # a comparison knob (bench memory)
+        raise ValueError(f"PERCEPTION_WORKER_START={method!r}: expected forkserver or spawn")
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+    return ctx
 
 
 def _thread_delays(pid: int | str, out: dict[int, int], children: list[str] | None) -> None:
@@ -36,7 +82,7 @@ def _thread_delays(pid: int | str, out: dict[int, int], children: list[str] | No
 
 
 def thread_delays(pid: int | None) -> dict[int, int]:
-    """CPU wait of every thread of process ``pid`` and of its children, ns, by thread id.
+    """CPU wait of every thread of process ``pid`` and of its descendants, ns, by thread id.
 
     Empty where it cannot be read (no procfs, the process ended): timeouts then fall back to
     wall time.
@@ -44,11 +90,17 @@ def thread_delays(pid: int | None) -> dict[int, int]:
     out: dict[int, int] = {}
     if pid is None:
         return out
-    children: list[str] = []
-    _thread_delays(pid, out, children)
-    for child in children:
-        with contextlib.suppress(ValueError):
-            _thread_delays(child, out, None)
+    # Its descendants, not only its children: a worker's 3D helpers are its forkserver's.
+    todo: list[str] = []
+    _thread_delays(pid, out, todo)
+    for _ in range(64):  # bounded: a worker's tree is two levels deep
+        if not todo:
+            break
+        found: list[str] = []
+        for child in todo:
+            with contextlib.suppress(ValueError):
+                _thread_delays(child, out, found)
+        todo = found
     return out
 
 

@@ -7,7 +7,6 @@ import contextlib
 import functools
 import json
 import logging
-import multiprocessing as mp
 import signal
 import time
 from collections import Counter, deque
@@ -34,7 +33,7 @@ from ..tracking import Tracker
 from .cluster import Cluster, peek_frame
 from .config import ServeConfig
 from .control import swap_and_control
-from .handles import Role, WorkerHandle
+from .handles import Role, WorkerHandle, worker_context
 from .summary import RateSummary
 from .workers import (
     JOB_FULL,
@@ -111,7 +110,7 @@ class PerceptionService:
         self._ticket = 0
         self._last_seq = 0
         self._last_keyframe = 0.0
-        self._ctx = mp.get_context("spawn")
+        self._ctx = worker_context()  # spawn (handles.py)
         self._stop = asyncio.Event()
         self._idle = asyncio.Event()
         self._t_start = time.monotonic()
@@ -468,15 +467,11 @@ class PerceptionService:
         cpu = proc.cpu_times()
         child_cpu = 0.0
         rss = proc.memory_info().rss
-        for w in self.workers:
-            try:
-                p = psutil.Process(w.proc.pid)
-                # The worker and its own helpers (the tracking worker's 3D helpers).
-                for q in [p, *p.children()]:
-                    child_cpu += sum(q.cpu_times()[:2])
-                    rss += q.memory_info().rss
-            except (psutil.Error, TypeError):
-                pass
+        # Every process under this one: the workers, their 3D helpers, the forkservers.
+        for q in proc.children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                child_cpu += sum(q.cpu_times()[:2])
+                rss += q.memory_info().rss
         total_cpu = cpu.user + cpu.system + child_cpu
         dt = max(now - wall_t, 1e-6)
         cpu_pct = max(0.0, (total_cpu - cpu_t) / dt * 100.0)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import multiprocessing as mp
 import os
 import signal
 import time
@@ -24,7 +23,7 @@ from wheelchair_perception.schemas.wire import (
 )
 
 from .config import ServeConfig
-from .handles import Role
+from .handles import Role, name_process, worker_context
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +39,21 @@ JOB_FULL, JOB_TRACK, JOB_RECOGNIZE = b"F", b"T", b"R"
 # ----------------------------------------------------------------------------- worker process
 
 
-def _limit_threads() -> None:
+def uses_open3d(config: ServeConfig) -> bool:
+    """Whether this configuration's 3D stage runs the Open3D backend (for any label).
+
+    Only then does a worker import Open3D: the default image-space backend does not need it,
+    and the import alone costs every process about 85 MB of private memory (bench memory).
+    """
+    from ..vision3d.locate import LocateConfig
+
+    ext = LocateConfig(**config.pipeline.locate).extraction
+    return ext.method == "open3d" or any(
+        o.get("method") == "open3d" for o in ext.class_overrides.values()
+    )
+
+
+def _limit_threads(config: ServeConfig) -> None:
     # Two worker processes on two cores: each library gets one thread per process, or BLAS
     # busy-waits and TBB oversubscribes (GUIDE: 148 → 197 ms a frame with BLAS at 2 threads).
     import cv2
@@ -48,6 +61,8 @@ def _limit_threads() -> None:
 
     cv2.setNumThreads(1)
     threadpool_limits(1)
+    if not uses_open3d(config):
+        return
     try:
         import open3d as o3d
 
@@ -80,13 +95,14 @@ def locate_helper_main(conn: Any, config_json: str) -> None:
     died), ends it.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    name_process("perception-3d")
     from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
     from ..pipeline import Pipeline
     from ..vision3d.locate import FrameArrays
 
     config = ServeConfig.model_validate_json(config_json)
-    _limit_threads()
+    _limit_threads(config)
     pipeline = Pipeline(None, config.pipeline)
     conn.send_bytes(TAG_READY)
     while True:
@@ -123,7 +139,7 @@ class LocateHelper:
 
     def __init__(self, config_json: str) -> None:
         self._config_json = config_json
-        self._ctx = mp.get_context("spawn")
+        self._ctx = worker_context()
         self._proc: Any = None
         self._conn: Any = None
         self._next_start = 0.0
@@ -224,11 +240,12 @@ def worker_main(
     per-frame path goes first, and runs full frames while the tracker is being replaced.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent shuts us down
+    name_process(f"perception-w{index}")
     from ..pipeline import Pipeline, TrackedPipeline
     from ..vision2d.quadtrack import QuadTracker
 
     config = ServeConfig.model_validate_json(config_json)
-    _limit_threads()
+    _limit_threads(config)
     try:
         # The tracking worker never recognizes: it does not need (nor hold) the 2D model.
         pipeline = (
