@@ -447,6 +447,7 @@ def subscribe_advanced(
     # The key each publisher was last heard on: a Miss names its source only, and under a
     # wildcard the subscribed expression would not say which key lost samples.
     key_of: dict[str, str] = {}
+    lock = threading.Lock()  # Zenoh may call the two callbacks from different threads
 
     def _cb(sample: Any) -> None:
         try:
@@ -454,10 +455,11 @@ def subscribe_advanced(
             info = sample.source_info
             if info is not None:
                 source = _source_name(info.source_id)
-                if source not in key_of:
-                    if len(key_of) >= MAX_TRACKED_SOURCES:  # a publisher restarted many times
-                        key_of.pop(next(iter(key_of)))
-                    key_of[source] = k
+                with lock:
+                    if source not in key_of:
+                        if len(key_of) >= MAX_TRACKED_SOURCES:  # a publisher restarted often
+                            key_of.pop(next(iter(key_of)))
+                        key_of[source] = k
             on_payload(payload_bytes(sample), k)
         except Exception:  # never let a callback die silently
             log.exception("event=callback_error key=%s", key)
@@ -465,7 +467,9 @@ def subscribe_advanced(
     def _on_miss(miss: Any) -> None:
         try:
             source = _source_name(miss.source)
-            misses.add(key_of.get(source, key), source, int(miss.nb))
+            with lock:
+                where = key_of.get(source, key)
+            misses.add(where, source, int(miss.nb))
         except Exception:
             log.exception("event=callback_error key=%s what=sample_miss", key)
 

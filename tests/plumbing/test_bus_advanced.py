@@ -122,7 +122,10 @@ def test_a_gap_the_cache_cannot_fill_is_detected_and_counted(
     pub = bus.declare_advanced_publisher(a, KEY, cache_samples=CACHE)
     got: list[int] = []
     misses = bus.MissCounter()
-    sub = bus.subscribe_advanced(b, KEY, seqs_into(got), misses, history=history)
+    # Through a wildcard, as echo subscribes: the miss is still named by the key it was on.
+    sub = bus.subscribe_advanced(
+        b, f"{keys.robot_prefix()}/perception/*", seqs_into(got), misses, history=history
+    )
     try:
         wait_matched(a, KEY)
         for i in range(5):
