@@ -282,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    if args.pid is not None and not Path(f"/proc/{args.pid}").is_dir():
+        ap.error(f"--pid {args.pid}: no such process")
     args.out.mkdir(parents=True, exist_ok=True)
     serve = capture = session = None
     metrics: list[Any] = []

@@ -78,3 +78,37 @@ def test_worker_start_method_knob() -> None:
     env["PERCEPTION_WORKER_START"] = "fork"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode != 0 and "expected forkserver or spawn" in out.stderr
+
+
+def test_main_reads_a_running_process_and_writes_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from wheelchair_perception.bench.memory import main
+
+    assert main(["--out", str(tmp_path), "--pid", str(os.getpid()), "--samples", "1"]) == 0
+    m = json.loads((tmp_path / "memory.json").read_text())
+    assert m["processes"][0]["pid"] == os.getpid() and m["pss_sum_mb"] > 0
+    assert "PSS by library" in capsys.readouterr().out
+
+
+def test_main_refuses_a_pid_that_does_not_exist(tmp_path: Path) -> None:
+    from wheelchair_perception.bench.memory import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path), "--pid", "999999999"])
+    assert exc.value.code == 2
+
+
+def test_bench_memory_reads_a_real_daemon(
+    room_model: Path, room_recording: Path, tmp_path: Path
+) -> None:
+    """Smoke: serve + 30 Hz replay started, every process read, roles from the tree."""
+    from wheelchair_perception.bench.memory import main
+
+    args = ["--out", str(tmp_path), "--model", str(room_model), "--recording", str(room_recording)]
+    assert main([*args, "--settle", "4", "--samples", "1"]) == 0
+    m = json.loads((tmp_path / "memory.json").read_text())
+    roles = sorted(r["role"] for r in m["processes"] if r["role"] != "resource tracker")
+    assert roles == ["3D helper", "3D helper", "parent", "worker", "worker"], roles
+    assert all("open3d" not in r["by_group"] for r in m["processes"])  # default backend
+    assert m["rss_sum_mb"] >= m["pss_sum_mb"] > 0
