@@ -670,3 +670,53 @@ def test_clients_reconnect_after_a_router_restart(router: Router, pki: dict[str,
                 s.close()
         if router.proc is None:
             router.start()
+
+
+# (key, advanced publisher, late advanced subscribers)
+CACHED = [
+    (keys.detections(), "perception", ["controller", "dashboard"]),
+    (keys.controller_status(), "controller", ["dashboard"]),
+]
+
+
+@pytest.mark.parametrize(("key", "publisher", "subscribers"), CACHED)
+def test_late_joiners_get_the_cache_through_the_secure_router(
+    nodes: dict[str, zenoh.Session], key: str, publisher: str, subscribers: list[str]
+) -> None:
+    """The advanced publishers' cache, liveliness and heartbeat live under `<key>/@adv/…`,
+    which no `**` of the other rules matches (a verbatim chunk): history for late joiners
+    must pass the ACL too, for the roles that read the key."""
+    from wheelchair_perception.plumbing.bus import (
+        MissCounter,
+        declare_advanced_publisher,
+        subscribe_advanced,
+    )
+
+    pub = declare_advanced_publisher(nodes[publisher], key)
+    # A node that may not publish the key cannot serve a cache of it either.
+    forger = "capture" if publisher == "perception" else "joystick"
+    forged = declare_advanced_publisher(nodes[forger], key)
+    subs = []
+    try:
+        time.sleep(SETTLE_S)
+        for i in range(3):
+            pub.put(f"{publisher}-{i}".encode())
+            forged.put(f"{forger}-{i}".encode())
+        time.sleep(SETTLE_S)
+        got: dict[str, list[bytes]] = {n: [] for n in subscribers}
+        for n in subscribers:
+            subs.append(
+                subscribe_advanced(
+                    nodes[n], key, lambda p, _k, n=n: got[n].append(p), MissCounter(), history=3
+                )
+            )
+        # History is a query to the publisher's cache: answered within Zenoh's query timeout.
+        wait_for(lambda: all(len(v) >= 3 for v in got.values()), 15, f"the cache of {key}")
+        time.sleep(2 * SETTLE_S)
+        for n in subscribers:
+            assert got[n] == [f"{publisher}-{i}".encode() for i in range(3)], n
+    finally:
+        for s in subs:
+            s.undeclare()
+        pub.undeclare()
+        forged.undeclare()
