@@ -206,31 +206,39 @@ def _add_synthetic(sub: argparse._SubParsersAction[CommandParser]) -> None:
 
 def _run_synthetic(args: argparse.Namespace) -> int:
     if args.training_views:
+        from tqdm import tqdm
+
         from .synthetic.views import write_training_views
 
-        recs = write_training_views(
-            args.training_views,
-            labels=args.labels,
-            yaw_step_deg=args.yaw_step,
-            size_px=args.size,
-            seed=args.seed,
-        )
+        with tqdm(desc="rendering training views", unit="view", file=sys.stderr) as bar:
+            recs = write_training_views(
+                args.training_views,
+                labels=args.labels,
+                yaw_step_deg=args.yaw_step,
+                size_px=args.size,
+                seed=args.seed,
+                progress=bar.update,
+            )
         print(f"wrote {len(recs)} training views to {args.training_views}")
         return 0
     if args.record:
+        from tqdm import tqdm
+
         from .synthetic.record import make_montage, write_recording
 
         frames = args.frames if args.frames is not None else 90
-        out = write_recording(
-            args.record,
-            scene=args.scene,
-            path=args.path,
-            seed=args.seed,
-            frames=frames,
-            noise=not args.no_noise,
-            rate_hz=args.rate,
-            overwrite=args.overwrite,
-        )
+        with tqdm(total=frames, desc="rendering", unit="frame", file=sys.stderr) as bar:
+            out = write_recording(
+                args.record,
+                scene=args.scene,
+                path=args.path,
+                seed=args.seed,
+                frames=frames,
+                noise=not args.no_noise,
+                rate_hz=args.rate,
+                overwrite=args.overwrite,
+                progress=bar.update,
+            )
         print(f"wrote {frames} frames to {out}")
         if args.montage:
             print(f"wrote montage {make_montage(out, args.montage)}")

@@ -8,6 +8,7 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,7 +124,12 @@ def _move_into_place(tmp: Path, out: Path) -> None:
 
 
 def _write_sequence(
-    tmp: Path, src: SyntheticSource, frames: int, name: str, header: dict[str, Any]
+    tmp: Path,
+    src: SyntheticSource,
+    frames: int,
+    name: str,
+    header: dict[str, Any],
+    progress: Callable[[int], object] | None = None,
 ) -> None:
     """Render the frames of src and write the whole recording into the folder tmp."""
     (tmp / "rgb").mkdir()
@@ -136,6 +142,8 @@ def _write_sequence(
             depth_lines.append(depth_line)
             pose_lines.append(pose_line)
             gt_frames.append(gt_frame)
+            if progress is not None:
+                progress(1)
         assert src.renderer is not None
         intr = src.renderer.intrinsics
         mount = src.renderer.mount
@@ -156,6 +164,7 @@ def write_recording(
     rate_hz: float = 30.0,
     scene_params: dict[str, Any] | None = None,
     overwrite: bool = False,
+    progress: Callable[[int], object] | None = None,
 ) -> Path:
     """Render a sequence and write it in the TUM RGB-D layout, with ground truth.
 
@@ -178,6 +187,7 @@ def write_recording(
         rate_hz: frame rate of the stamps, Hz.
         scene_params: extra build_scene parameters.
         overwrite: replace an existing out_dir.
+        progress: called with 1 after each frame is written (e.g. ``tqdm.update``).
 
     Returns:
         out_dir as a Path.
@@ -200,7 +210,8 @@ def write_recording(
             start_ns=RECORDING_START_NS,
         )
         header = {"scene": scene, "path": path, "seed": seed, "noise": noise, "rate_hz": rate_hz}
-        _write_sequence(tmp, src, frames, f"synthetic_{scene}_{path}_seed{seed}", header)
+        name = f"synthetic_{scene}_{path}_seed{seed}"
+        _write_sequence(tmp, src, frames, name, header, progress)
         _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

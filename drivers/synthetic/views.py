@@ -7,7 +7,7 @@ import logging
 import math
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -142,6 +142,7 @@ def write_training_views(
     color: ColorEffects | None = None,
     seed: int = 0,
     overwrite: bool = True,
+    progress: Callable[[int], object] | None = None,
 ) -> list[dict[str, Any]]:
     """Render every object alone from its front half-space, Caltech-style, with views.json.
 
@@ -165,6 +166,7 @@ def write_training_views(
         color: optional photometric effects.
         seed: noise seed for `color`.
         overwrite: replace an existing out_dir.
+        progress: called with 1 after each view is written (e.g. ``tqdm.update``).
 
     Returns:
         The views.json records.
@@ -195,6 +197,8 @@ def write_training_views(
                     gt = res.object(label)
                     name = f"{label}_yaw{round(yaw):+03d}_pitch{round(pitch):02d}_l{li}.png"
                     cv2.imwrite(str(out / label / name), res.color)
+                    if progress is not None:
+                        progress(1)
                     records.append(_view_record(label, name, yaw, pitch, li, intr, gt, distance_m))
     (out / "views.json").write_text(json.dumps(_views_index(labels, lights, records), indent=1))
     log.info(

@@ -209,20 +209,23 @@ def _check_views(root: Path, recs: list[dict], n_expected: int) -> None:
 # CLI
 
 
-def test_cli_record_and_montage(tmp_path: Path) -> None:
+def test_cli_record_and_montage(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rec, png = tmp_path / "rec", tmp_path / "docs" / "m.png"
     argv = ["capture", "synthetic", "--scene", "desk", "--path", "drive_to_desk", "--seed", "1"]
     argv += ["--frames", "3", "--record", str(rec), "--montage", str(png), "--log-level", "WARNING"]
     assert main(argv) == 0
     assert len(list((rec / "rgb").iterdir())) == 3 and png.exists()
+    err = capsys.readouterr().err  # the rendering shows its progress (issue 17.6)
+    assert "rendering" in err and "3/3" in err
     assert main(argv) == 2  # refuses to overwrite
     assert main([*argv, "--overwrite", "--no-noise"]) == 0
 
 
-def test_cli_training_views(tmp_path: Path) -> None:
+def test_cli_training_views(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     argv = ["synthetic", "--training-views", str(tmp_path / "v"), "--labels", "box"]
     assert main([*argv, "--yaw-step", "75"]) == 0
     assert (tmp_path / "v" / "box" / "box_yaw+00_pitch00_l0.png").exists()
+    assert "rendering training views" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["capture", "synthetic", "--scene", "nowhere"])
 
