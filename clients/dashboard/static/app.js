@@ -675,6 +675,11 @@
     $("frame-rate").textContent = fmt(st.frame.rx_hz, 1);
     $("det-rate").textContent = fmt(st.detections.rx_hz, 1);
     $("pipeline-ms").textContent = fmt(st.detections.pipeline_ms, 0);
+    const missed = st.samples_missed || { total: 0, by_key: {} };
+    $("missed-count").textContent = String(missed.total);
+    $("missed-stat").title = Object.keys(missed.by_key || {}).length
+      ? Object.entries(missed.by_key).map(([k, n]) => `${k}: ${n}`).join("\n")
+      : "samples lost on the way that the publishers' caches could not refill";
     $("depth-max").textContent = `${st.depth_max_m} m`;
     const f = st.frame;
     $("color-meta").textContent = f.seq === null
