@@ -9,6 +9,7 @@ for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(var, "1")
 
 
+import logging  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -17,6 +18,24 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from tests.helpers import Listener, free_port  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _root_logging_restored() -> Iterator[None]:
+    """A command's main run in-process configures the root logger (logging.basicConfig with
+    the test's captured stderr): its handler must not outlive the test, or a later test's log
+    record goes to a closed stream and prints a 'Logging error' traceback on that test's
+    stderr (seen in the whole suite: test_reach read it as extra warning lines)."""
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    for h in root.handlers[:]:
+        if h not in handlers:
+            root.removeHandler(h)
+    for h in handlers:
+        if h not in root.handlers:
+            root.addHandler(h)
+    root.setLevel(level)
 
 
 def _crops(results, min_visible: float = 0.8):  # type: ignore[no-untyped-def]
