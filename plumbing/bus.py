@@ -56,37 +56,6 @@ _log_started = False
 M = TypeVar("M", bound=WireModel)
 
 
-def add_zenoh_args(ap: argparse.ArgumentParser) -> None:
-    """The Zenoh options every command takes: ``--zenoh-config``, ``--connect``, ``--listen``."""
-    g = ap.add_argument_group("zenoh")
-    g.add_argument(
-        "--zenoh-config",
-        type=Path,
-        default=None,
-        help="Zenoh JSON5 config file (default: deploy/zenoh/local.json5 behaviour)",
-    )
-    g.add_argument(
-        "--mode",
-        choices=("peer", "client", "router"),
-        default=None,
-        help="Zenoh mode (overrides the config file)",
-    )
-    g.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    g.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-
-
 class BusError(RuntimeError):
     """A Zenoh session could not be set up; the message says why (one line for the user)."""
 
@@ -242,7 +211,7 @@ def _port_free(port: int) -> bool:
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:
-    """Open a Zenoh session from parsed ``add_zenoh_args`` options.
+    """Open a Zenoh session from parsed ``plumbing.cliopts.add_zenoh_args`` options.
 
     Raises:
         ZenohConfigError: the options are unusable (see ``zenoh_config``).
