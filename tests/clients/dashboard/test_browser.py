@@ -169,7 +169,7 @@ def test_bad_payload_is_counted_on_the_page(page: Any, feed: Feed) -> None:
 
 def test_the_samples_missed_count_is_shown(page: Any) -> None:
     """The state's count of samples the caches could not refill (counted over a real link
-    cut in tests/clients/test_late_joiners.py) is on the status line."""
+    cut in tests/clients/test_late_joiners.py) is in the Components card."""
     page.wait_for_function("dashboard.state && dashboard.state.samples_missed", timeout=10_000)
     total = page.evaluate("dashboard.state.samples_missed.total")
     assert int(page.inner_text("#missed-count")) == total == 0  # a healthy loopback feed
