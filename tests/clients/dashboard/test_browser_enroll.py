@@ -145,11 +145,13 @@ def page(dashboard: Running, player: Player, tmp_path: Path) -> Iterator[Any]:
 
 
 def _drag_box(page: Any, box: tuple[float, float, float, float]) -> None:
-    """Drag ``box`` (image pixels) on the colour canvas, as a user would."""
+    """Drag ``box`` (image pixels) on the colour canvas, as a user would: aiming at the image
+    where it is at each step (the status line above the grid wraps as its figures change
+    width, moving the canvas; measured once, the drag had landed 40 px off or missed it)."""
     width, height = page.evaluate("[dashboard.state.frame.width, dashboard.state.frame.height]")
-    r = page.locator("#color").bounding_box()
 
     def at(u: float, v: float) -> tuple[float, float]:
+        r = page.locator("#color").bounding_box()
         return r["x"] + u / width * r["width"], r["y"] + v / height * r["height"]
 
     page.click("#enroll-draw")
