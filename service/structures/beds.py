@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .desks import overhangs
+from .stages import NO_CLOCK, StageClock
 from .surfaces import Surface, find_surfaces, grazing_completion
 from .walls import find_walls
 
@@ -70,21 +71,29 @@ class Bed:
         return self.surface.height_m
 
 
-def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
+def find_beds(
+    cloud: LevelCloud, config: BedConfig | None = None, *, clock: StageClock = NO_CLOCK
+) -> list[Bed]:
     """Bed tops in the frame, largest first.
 
     Args:
         cloud: the levelled sample of the frame.
         config: detector options.
+        clock: CPU time of the horizontal surface search ('surfaces').
     """
     cfg = config or BedConfig()
     lo, hi = cfg.top_heights_m
     out: list[Bed] = []
-    seen = find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3)
-    over = overhangs(cloud, (lo - 0.12, hi + 0.03), 0.25)
+    with clock.stage("surfaces"):
+        seen = find_surfaces(cloud, min_height_m=lo, max_height_m=hi, min_area_m2=0.3)
+    over: np.ndarray | None = None  # only once a top makes a bed
     for s in [*seen, *_hidden_tops(cloud, cfg)]:
         bed = _bed_of(cloud, s, cfg)
-        if bed is None or _overhung_m(cloud, over, bed) > cfg.max_overhang_m:
+        if bed is None:
+            continue
+        if over is None:
+            over = overhangs(cloud, (lo - 0.12, hi + 0.03), 0.25)
+        if _overhung_m(cloud, over, bed) > cfg.max_overhang_m:
             continue
         if all(np.linalg.norm(bed.centre_xz - o.centre_xz) > 0.5 * o.width_m for o in out):
             out.append(bed)
@@ -95,7 +104,7 @@ def find_beds(cloud: LevelCloud, config: BedConfig | None = None) -> list[Bed]:
 def _bed_of(cloud: LevelCloud, s: Surface, cfg: BedConfig) -> Bed | None:
     """The bed a top (seen, or only its edge) makes once completed, if it is one."""
     done = grazing_completion(cloud, s, max_extent_m=cfg.max_length_m)
-    g = np.vstack([cloud.ground[s.mask], done]).astype(np.float32)
+    g = np.vstack([cloud.ground_of(s.mask), done]).astype(np.float32)
     if g.shape[0] < 5:
         return None
     hull = cv2.convexHull(g)
@@ -122,10 +131,9 @@ def _overhung_m(cloud: LevelCloud, over: np.ndarray, bed: Bed) -> float:
     if np.count_nonzero(at) < 5:
         return 0.0
     t = math.radians(bed.yaw_deg)
-    e_len = np.array([math.cos(t), math.sin(t)])
-    e_wid = np.array([-math.sin(t), math.cos(t)])
-    rel = cloud.ground[over][at] - bed.centre_xz
-    u, v = rel @ e_len, rel @ e_wid
+    c, s = math.cos(t), math.sin(t)
+    rx, rz = cloud.gx[over][at] - bed.centre_xz[0], cloud.gz[over][at] - bed.centre_xz[1]
+    u, v = rx * c + rz * s, rz * c - rx * s
     inside = (np.abs(u) <= bed.length_m / 2 + 0.1) & (np.abs(v) <= bed.width_m / 2 + 0.1)
     if np.count_nonzero(inside) < 5:
         return 0.0
@@ -143,28 +151,30 @@ def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
     above_ok = np.zeros_like(ok)
     above_ok[1:] = ok[:-1]
     above_ok[2:] |= ok[:-2]
+    with np.errstate(invalid="ignore"):
+        r, c = np.nonzero(ok & (h >= lo) & (h <= hi) & ~above_ok)
+    if r.size < 20:
+        return []  # the edge samples are among these
     # The next reading above, across the missing band: far behind the top (a headboard, a
     # wall) or nothing. A hole in a wall (a dark paint, a shadow) has the wall right above.
     rows = np.arange(ok.shape[0])[:, None]
     last = np.maximum.accumulate(np.where(ok, rows, -1), axis=0)
-    above = np.full_like(last, -1)
-    above[1:] = last[:-1]
-    cols = np.broadcast_to(np.arange(ok.shape[1]), ok.shape)
-    above_rng = np.where(above >= 0, cloud.range_m[np.maximum(above, 0), cols], np.inf)
-    with np.errstate(invalid="ignore"):
-        edge = ok & (h >= lo) & (h <= hi) & ~above_ok
-        edge &= above_rng > cloud.range_m + cfg.min_top_depth_m
-    if np.count_nonzero(edge) < 20:
+    above = np.where(r > 0, last[np.maximum(r - 1, 0), c], -1)
+    above_rng = np.where(above >= 0, cloud.range_m[np.maximum(above, 0), c], np.inf)
+    keep = above_rng > cloud.range_m[r, c] + cfg.min_top_depth_m
+    r, c = r[keep], c[keep]  # the edge samples, in row-major order
+    if r.size < 20:
         return []
     out = []
-    xz = cloud.ground[edge]
-    for line in find_walls(xz, max_walls=2, min_inliers=20, min_extent_m=0.6, iterations=80):
-        _, d = line.coords(cloud.ground)
-        with np.errstate(invalid="ignore"):
-            on = edge & (np.abs(d) <= 0.05)
-        heights = h[on]
+    x, z = cloud.gx[r, c], cloud.gz[r, c]
+    for line in find_walls((x, z), max_walls=2, min_inliers=20, min_extent_m=0.6, iterations=80):
+        _, d = line.coords_xz(x, z)
+        sel = np.abs(d) <= 0.05
+        heights = h[r[sel], c[sel]]
         if heights.size < 20 or float(np.std(heights)) > 0.08:
             continue
+        on = np.zeros_like(ok)
+        on[r[sel], c[sel]] = True
         # The top is the highest of them (a few columns see a sliver of the top itself).
         top = float(np.percentile(heights, 90))
         out.append(Surface(top, on, line.origin_xz, line.yaw_deg, 0.0, 0.0, 0.0))
@@ -176,12 +186,11 @@ def _head_sign(
 ) -> float:
     """Which end of the long side has tall things (a headboard, the wall) right at it."""
     t = math.radians(yaw)
-    e_len = np.array([math.cos(t), math.sin(t)])
-    e_wid = np.array([-math.sin(t), math.cos(t)])
-    ok = cloud.valid
-    rel = cloud.ground[ok] - centre
-    u, v = rel @ e_len, rel @ e_wid
-    tall = cloud.height[ok] > s.height_m + 0.15
+    c, sn = math.cos(t), math.sin(t)
+    f = cloud.flat()
+    rx, rz = f.x - centre[0], f.z - centre[1]
+    u, v = rx * c + rz * sn, rz * c - rx * sn
+    tall = f.h > s.height_m + 0.15
     near = (
         tall
         & (np.abs(v) < width / 2)

@@ -119,16 +119,17 @@ def overhangs(cloud: LevelCloud, heights_m: tuple[float, float], min_jump_m: flo
     h, ok = cloud.height, cloud.valid
     rng = cloud.range_m
     lo, hi = heights_m
-    below_rng = np.full_like(rng, np.nan)
-    below_h = np.full_like(rng, np.nan)
-    # The next reading below (one or two sampled rows down: an edge pixel may be missing).
-    for k in (2, 1):
-        below_rng[:-k] = np.where(ok[k:], rng[k:], below_rng[:-k])
-        below_h[:-k] = np.where(ok[k:], h[k:], below_h[:-k])
     with np.errstate(invalid="ignore"):
-        edge = ok & (h >= lo) & (h <= hi)
-        edge &= below_rng > rng + min_jump_m
-        edge &= below_h < h
+        r, c = np.nonzero(ok & (h >= lo) & (h <= hi))
+    # The next reading below (one or two sampled rows down: an edge pixel may be missing).
+    last = ok.shape[0] - 1
+    r1, r2 = np.minimum(r + 1, last), np.minimum(r + 2, last)
+    ok1 = (r + 1 <= last) & ok[r1, c]
+    ok2 = (r + 2 <= last) & ok[r2, c]
+    b = np.where(ok1, r1, r2)
+    keep = (ok1 | ok2) & (rng[b, c] > rng[r, c] + min_jump_m) & (h[b, c] < h[r, c])
+    edge = np.zeros_like(ok)
+    edge[r[keep], c[keep]] = True
     return edge
 
 
@@ -146,8 +147,8 @@ def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk
     edge = edge_samples(cloud, cfg)
     if np.count_nonzero(edge) < cfg.min_edge_samples:
         return []
-    xz_e, h_e = cloud.ground[edge], cloud.height[edge]
-    xz, h, _, _ = cloud.flat()
+    xz_e, h_e = cloud.ground_of(edge), cloud.height[edge]
+    f = cloud.flat()
     out: list[Desk] = []
     for line in find_walls(
         xz_e,
@@ -156,7 +157,7 @@ def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk
         min_extent_m=cfg.min_length_m * 0.5,
         iterations=100,
     ):
-        desk = _measure(line, xz_e, h_e, xz, h, cfg, _col_pitch(cloud))
+        desk = _measure(line, xz_e, h_e, (f.x, f.z, f.h), cfg, _col_pitch(cloud))
         if desk is not None:
             v0, v1 = line.view_t(cloud.edge_rays_xz())
             # Within a sampled column or two of the image's border: cut by the view.
@@ -176,11 +177,12 @@ def _measure(
     line: Wall,
     xz_e: np.ndarray,
     h_e: np.ndarray,
-    xz: np.ndarray,
-    h: np.ndarray,
+    samples: tuple[np.ndarray, np.ndarray, np.ndarray],
     cfg: DeskConfig,
     col_pitch: float,
 ) -> Desk | None:
+    """The desk along a line of edge samples (xz_e (M, 2), their heights h_e), measured
+    among the frame's valid samples (x, z, height (N,) each), if it is one."""
     u_e, d_e = line.coords(xz_e)
     on = np.abs(d_e) <= band_threshold_m(np.linalg.norm(xz_e, axis=1))
     if np.count_nonzero(on) < cfg.min_edge_samples:
@@ -191,10 +193,11 @@ def _measure(
     # Only what lies near the desk's front matters: a box around its edge samples first.
     lo_xz = xz_e[on].min(axis=0) - cfg.max_length_m / 2 - 0.2
     hi_xz = xz_e[on].max(axis=0) + cfg.max_length_m / 2 + 0.2
-    near = np.all((xz >= lo_xz) & (xz <= hi_xz), axis=1)
-    xz, h = xz[near], h[near]
-    u, d = line.coords(xz)
-    thr = band_threshold_m(np.linalg.norm(xz, axis=1))
+    x, z, h = samples
+    near = (x >= lo_xz[0]) & (x <= hi_xz[0]) & (z >= lo_xz[1]) & (z <= hi_xz[1])
+    x, z, h = x[near], z[near], h[near]
+    u, d = line.coords_xz(x, z)
+    thr = band_threshold_m(np.sqrt(x * x + z * z))
     # The front face: near the line, from the edge up to the top.
     face = (np.abs(d) <= thr) & (h >= knee_h - 0.02) & (h <= knee_h + 0.12)
     e_lo, e_hi = np.percentile(u_e[on], [2, 98])

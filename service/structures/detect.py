@@ -20,6 +20,7 @@ from .beds import Bed, BedConfig, find_beds
 from .cloud import LevelCloud
 from .desks import Desk, DeskConfig, find_desks
 from .doorways import Doorway, DoorwayConfig, find_doorways
+from .stages import NO_CLOCK, StageClock
 
 if TYPE_CHECKING:
     from ..vision3d.locate import PreparedFrame
@@ -64,6 +65,7 @@ def detect_structures(
     config: StructuresConfig | None = None,
     chair: ChairConfig | None = None,
     timings: dict[str, float] | None = None,
+    clock: StageClock | None = None,
 ) -> list[Detection]:
     """Doorways, desks and beds in one frame, from its depth and floor alone.
 
@@ -75,6 +77,9 @@ def detect_structures(
         config: detector options.
         chair: the chair the affordances are judged for.
         timings: if given, per-detector milliseconds are added ("structures.<stage>").
+        clock: if given, each stage's thread CPU time is added to it (`stages.STAGES`: the
+            cloud, wall fits, doorway search, closed-door profiles, desks, horizontal
+            surfaces, beds; each exclusive of the stages inside it).
 
     Returns:
         One Detection per structure found, label 'door', 'desk' or 'bed', source 'geometry',
@@ -82,16 +87,20 @@ def detect_structures(
     """
     cfg = config or StructuresConfig()
     ch = chair or ChairConfig()
+    clk = clock or NO_CLOCK
     stage: dict[str, float] = {}
     t = time.perf_counter()
-    cloud = LevelCloud.from_depth(
-        prepared.depth_m,
-        prepared.intrinsics,
-        prepared.level,
-        row_step=cfg.row_step_px,
-        col_step=cfg.col_step_px,
-        max_depth_m=cfg.max_depth_m,
-    )
+    with clk.stage("cloud"):
+        cloud = LevelCloud.from_depth(
+            prepared.depth_m,
+            prepared.intrinsics,
+            prepared.level,
+            row_step=cfg.row_step_px,
+            col_step=cfg.col_step_px,
+            max_depth_m=cfg.max_depth_m,
+        )
+        if cloud is not None:
+            cloud.flat()  # shared by the detectors: counted once, here
     stage["cloud"] = (time.perf_counter() - t) * 1e3
     out: list[Detection] = []
     if cloud is not None:
@@ -100,7 +109,8 @@ def detect_structures(
                 continue
             t = time.perf_counter()
             try:
-                out += run(cloud, prepared, cfg, ch)
+                with clk.stage(name):
+                    out += run(cloud, prepared, cfg, ch, clk)
             except Exception as exc:  # one detector's bug must not cost the frame
                 log.warning("event=structure_failed detector=%s error=%r", name, exc)
             stage[name] = (time.perf_counter() - t) * 1e3
@@ -158,11 +168,15 @@ def _level_y(level: LevelFrame, height_m: float) -> float:
 
 
 def _doors(
-    cloud: LevelCloud, prepared: PreparedFrame, cfg: StructuresConfig, chair: ChairConfig
+    cloud: LevelCloud,
+    prepared: PreparedFrame,
+    cfg: StructuresConfig,
+    chair: ChairConfig,
+    clock: StageClock,
 ) -> list[Detection]:
     assert cfg.doorways is not None
     out = []
-    for door in find_doorways(cloud, cfg.doorways):
+    for door in find_doorways(cloud, cfg.doorways, clock=clock):
         out.append(Detection(**_door_fields(door, prepared, cfg, chair)))
     return out
 
@@ -224,7 +238,11 @@ def _door_fields(
 
 
 def _desks(
-    cloud: LevelCloud, prepared: PreparedFrame, cfg: StructuresConfig, chair: ChairConfig
+    cloud: LevelCloud,
+    prepared: PreparedFrame,
+    cfg: StructuresConfig,
+    chair: ChairConfig,
+    clock: StageClock,
 ) -> list[Detection]:
     assert cfg.desks is not None
     return [Detection(**_desk_fields(d, prepared, chair)) for d in find_desks(cloud, cfg.desks)]
@@ -272,11 +290,15 @@ def _desk_fields(desk: Desk, prepared: PreparedFrame, chair: ChairConfig) -> dic
 
 
 def _beds(
-    cloud: LevelCloud, prepared: PreparedFrame, cfg: StructuresConfig, chair: ChairConfig
+    cloud: LevelCloud,
+    prepared: PreparedFrame,
+    cfg: StructuresConfig,
+    chair: ChairConfig,
+    clock: StageClock,
 ) -> list[Detection]:
     assert cfg.beds is not None
     out = []
-    for bed in find_beds(cloud, cfg.beds):
+    for bed in find_beds(cloud, cfg.beds, clock=clock):
         out.append(Detection(**_bed_fields(bed, prepared, cfg, chair)))
     return out
 

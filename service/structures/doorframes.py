@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,26 +28,41 @@ def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int
     idx = np.digitize(t, edges) - 1
     ok = (idx >= 0) & (idx < edges.size - 1)
     idx, dd = idx[ok], d[ok]
-    # One sort by bin, then by value inside the bin: |d| < 1 m, so bin + (d + 1) / 4 orders both.
-    order = np.argsort(idx + (np.clip(dd, -1.0, 1.0) + 1.0) * 0.25)
-    idx, dd = idx[order], dd[order]
+    # One sort by bin, then by value inside the bin: |d| < 1 m, so bin + (d + 1) / 4 orders
+    # both. The keys are sorted themselves (three times faster than sorting their indices)
+    # and each median is read back from its key (to ~1e-13 m).
     n_bins = edges.size - 1
     counts = np.bincount(idx, minlength=n_bins)
+    key = np.sort(idx + (np.clip(dd, -1.0, 1.0) + 1.0) * 0.25)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     out = np.full(n_bins, np.nan)
-    have = counts >= min_count
-    out[have] = dd[starts[have] + counts[have] // 2]
+    have = np.flatnonzero(counts >= min_count)
+    out[have] = (key[starts[have] + counts[have] // 2] - have) * 4.0 - 1.0
     return out
+
+
+def _median(v: np.ndarray) -> float:
+    """np.median of a small 1-D array of finite values (NaN when empty): the same number,
+    without its ~20 µs of checks."""
+    v = np.sort(v)
+    n = v.size
+    if n == 0:
+        return math.nan
+    return float(v[n // 2]) if n % 2 else float((v[n // 2 - 1] + v[n // 2]) / 2.0)
+
+
+def _nanmean0(x: np.ndarray) -> np.ndarray:
+    """np.nanmean(x, axis=0) without its warnings machinery (NaN where a column has none)."""
+    fin = np.isfinite(x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.asarray(np.where(fin, x, 0.0).sum(axis=0) / fin.sum(axis=0))
 
 
 def _finite_median(x: np.ndarray, axis: int) -> np.ndarray:
     """Median over `axis` of the finite values (NaN where none); numpy's nanmedian goes through
     masked arrays on small inputs and costs milliseconds."""
-    out = []
-    for row in np.moveaxis(x, axis, 0).reshape(x.shape[axis], -1).T:
-        v = row[np.isfinite(row)]
-        out.append(float(np.median(v)) if v.size else math.nan)
-    return np.asarray(out)
+    rows = np.moveaxis(x, axis, 0).reshape(x.shape[axis], -1).T
+    return np.asarray([_median(row[np.isfinite(row)]) for row in rows])
 
 
 def protrusion_profile(
@@ -62,6 +76,7 @@ def protrusion_profile(
     bin_m: float = 0.02,
     max_proud_m: float = 0.05,
     min_count: int = 4,
+    band: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """How far a wall stands out toward the camera along its length, in two height halves.
 
@@ -75,22 +90,23 @@ def protrusion_profile(
         bin_m: bin width along the wall, metres.
         max_proud_m: samples up to this far in front of the wall line are taken, metres.
         min_count: a bin's median needs this many samples.
+        band: (N,) the samples within `band_m`, when the caller has it already.
 
     Returns:
         (edges (B + 1,), protrusion (2, B) metres toward the camera, NaN where unseen) for the
         lower and upper half of the band.
     """
     lo, hi = band_m
-    on = (h >= lo) & (h <= hi) & (d <= thr) & (d >= -(thr + max_proud_m))
     t0, t1 = t_range
     edges = np.arange(t0, t1 + bin_m, bin_m)
     if edges.size < 4:
         return edges, np.full((2, max(0, edges.size - 1)), np.nan)
-    mid = 0.5 * (lo + hi)
-    halves = [
-        _bin_medians(t[on & sel], d[on & sel], edges, min_count) for sel in (h < mid, h >= mid)
-    ]
-    prof = np.vstack(halves)
+    if band is None:
+        band = (h >= lo) & (h <= hi)
+    on = np.flatnonzero(band & (d <= thr) & (d >= -(thr + max_proud_m)))
+    t_on, d_on = t[on], d[on]
+    low = h[on] < 0.5 * (lo + hi)
+    prof = np.vstack([_bin_medians(t_on[sel], d_on[sel], edges, min_count) for sel in (low, ~low)])
     return edges, _finite_median(prof, 1)[:, None] - prof
 
 
@@ -112,11 +128,9 @@ def find_ridges(
     `width_m[0]` or more counts."""
     if prof.shape[1] == 0:
         return []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # a bin with no samples: all NaN
-        both = np.nanmean(prof, axis=0)
+    both = _nanmean0(prof)  # NaN in a bin with no samples
     seen = both[np.isfinite(both)]
-    noise = float(np.median(np.abs(seen - np.median(seen)))) if seen.size else 0.0
+    noise = _median(np.abs(seen - _median(seen))) if seen.size else 0.0
     need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
     with np.errstate(invalid="ignore"):
         # In both halves: a door frame runs from the floor past the top of the band (a desk's
@@ -135,7 +149,7 @@ def find_ridges(
         if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(
             edges, both, i, j, need, flank_m, view_t
         ):
-            out.append(Ridge(t0, t1, float(np.nanmedian(both[i : j + 1]))))
+            out.append(Ridge(t0, t1, _median(both[i : j + 1])))  # all seen: `up`
         i = j + 1
     return out
 
@@ -159,7 +173,7 @@ def _flanked(
     for side, unseen in zip((left, right), out_of_view, strict=True):
         v = both[side]
         v = v[np.isfinite(v)]
-        if v.size >= 2 and float(np.median(v)) >= 0.5 * need:
+        if v.size >= 2 and _median(v) >= 0.5 * need:
             return False  # something else stands beside it
         if v.size < 2 and not unseen:
             return False  # in view, yet no wall beside it: the wall ends there

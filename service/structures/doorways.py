@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .doorframes import closed_frames, find_ridges, protrusion_profile
+from .stages import NO_CLOCK, StageClock
 from .walls import Wall, band_threshold_m, find_walls
 
 
@@ -124,9 +125,11 @@ class Doorway:
 
 @dataclass
 class _Samples:
-    """The cloud's valid samples, flattened, with their wall coordinates filled per wall."""
+    """The cloud's valid samples, flattened (as x and z arrays: numpy's row-wise ops on (N, 2)
+    arrays cost about ten times more), with what every wall's search uses."""
 
-    xz: np.ndarray
+    x: np.ndarray
+    z: np.ndarray
     h: np.ndarray
     rng: np.ndarray
     row: np.ndarray
@@ -134,38 +137,51 @@ class _Samples:
     """Angle between sampled columns, radians (a column's width at range r is r * pitch)."""
     edge_rays_xz: np.ndarray
     """(2, 2) ground directions of the image's first and last columns (the field of view)."""
+    band: np.ndarray
+    """(N,) True for the samples between the band's heights (`DoorwayConfig.band_m`)."""
 
     @classmethod
-    def of(cls, cloud: LevelCloud) -> _Samples:
+    def of(cls, cloud: LevelCloud, band_m: tuple[float, float]) -> _Samples:
         """The cloud's valid samples (shared with the other detectors)."""
-        xz, h, rng, rows = cloud.flat()
-        pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if xz.size else 0.0
-        return cls(xz, h, rng, rows, pitch, cloud.edge_rays_xz())
+        f = cloud.flat()
+        pitch = float(np.abs(cloud.rays[0, 1, 0] - cloud.rays[0, 0, 0])) if f.x.size else 0.0
+        lo, hi = band_m
+        band = (f.h >= lo) & (f.h <= hi)
+        return cls(f.x, f.z, f.h, f.rng, f.row, pitch, cloud.edge_rays_xz(), band)
+
+    def xz(self, mask: np.ndarray) -> np.ndarray:
+        """(M, 2) ground coordinates of the samples where `mask` is True, metres."""
+        return np.column_stack((self.x[mask], self.z[mask]))
 
 
-def find_doorways(cloud: LevelCloud, config: DoorwayConfig | None = None) -> list[Doorway]:
+def find_doorways(
+    cloud: LevelCloud, config: DoorwayConfig | None = None, *, clock: StageClock = NO_CLOCK
+) -> list[Doorway]:
     """Openings between jambs in the frame's wall planes.
 
     Args:
         cloud: the levelled sample of the frame.
         config: detector options.
+        clock: CPU time of the wall fits ('walls') and closed-door profiles ('doorframes').
 
     Returns:
         The doorways found, widest clear passage first.
     """
     cfg = config or DoorwayConfig()
-    s = _Samples.of(cloud)
-    lo, hi = cfg.band_m
-    band = (s.h >= lo) & (s.h <= hi)
-    if np.count_nonzero(band) < 60:
+    s = _Samples.of(cloud, cfg.band_m)
+    if np.count_nonzero(s.band) < 60:
         return []
     out: list[Doorway] = []
     thr = band_threshold_m(s.rng)
     # Walls from every fourth sampled row: plenty for a line, a quarter of the cost.
-    for wall in find_walls(s.xz[band & (s.row % 4 == 0)], min_inliers=cfg.min_wall_samples):
-        t, d = wall.coords(s.xz)
+    sel = s.band & (s.row % 4 == 0)
+    with clock.stage("walls"):
+        walls = find_walls((s.x[sel], s.z[sel]), min_inliers=cfg.min_wall_samples)
+    for wall in walls:
+        t, d = wall.coords_xz(s.x, s.z)
         found = _openings_in(wall, s, t, d, thr, cfg)
-        out += found + _closed_in(wall, s, t, d, thr, cfg, found)
+        with clock.stage("doorframes"):
+            out += found + _closed_in(wall, s, t, d, thr, cfg, found)
     return _one_per_place(out)
 
 
@@ -205,7 +221,9 @@ def _closed_in(
         return []  # too short a wall to hold a frame
     # A bin holds at least one sampled column at the wall's distance.
     bin_m = max(cfg.bin_m, 1.2 * s.col_pitch * float(np.linalg.norm(wall.origin_xz)))
-    edges, prof = protrusion_profile(t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m)
+    edges, prof = protrusion_profile(
+        t, d, thr, s.h, wall.t_range, band_m=cfg.band_m, bin_m=bin_m, band=s.band
+    )
     ridges = find_ridges(
         edges, prof, min_proud_m=cfg.min_jamb_proud_m, view_t=wall.view_t(s.edge_rays_xz)
     )
@@ -224,8 +242,7 @@ def _gaps(t_wall: np.ndarray, t0: float, t1: float, bin_m: float) -> list[tuple[
     edges = np.arange(t0, t1 + bin_m, bin_m)
     if edges.size < 3:
         return []
-    occ = np.histogram(t_wall, bins=edges)[0] > 0
-    idx = np.flatnonzero(occ)
+    idx = np.flatnonzero(_occupied(t_wall, edges))
     out = []
     for i, j in itertools.pairwise(idx):
         if j - i > 1:
@@ -233,9 +250,19 @@ def _gaps(t_wall: np.ndarray, t0: float, t1: float, bin_m: float) -> list[tuple[
     return out
 
 
+def _occupied(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(B,) bool: the bins of `edges` (B + 1, increasing) holding at least one value, as
+    `np.histogram(values, bins=edges)[0] > 0` (the last bin closed) without its sort."""
+    n_bins = edges.size - 1
+    i = np.searchsorted(edges, values, side="right") - 1
+    i[values == edges[-1]] = n_bins - 1
+    out = np.zeros(n_bins, bool)
+    out[i[(i >= 0) & (i < n_bins)]] = True
+    return out
+
+
 def _jamb_edges(
     t: np.ndarray,
-    on_wall: np.ndarray,
     rows: np.ndarray,
     gap: tuple[float, float],
     reach: float,
@@ -244,12 +271,21 @@ def _jamb_edges(
     """The jambs' inner edges and their spread: per image row, the wall's last sample before
     the gap and first after it; the median over rows (a coarse bin edge is refined).
 
-    None when either edge is not a jamb: a jamb is straight and vertical, so its edge is at
-    the same place in every row (the gap between two people standing side by side is not).
+    Args:
+        t: (M,) the wall's own samples (on its line, in the band): along the wall, metres.
+        rows: (M,) their sampled rows.
+        gap: the gap's (start, end) along the wall, metres.
+        reach: the edges are looked for this far outside the gap, metres.
+        cfg: detector options.
+
+    Returns:
+        (left edge, right edge, spread) in metres; None when either edge is not a jamb: a
+        jamb is straight and vertical, so its edge is at the same place in every row (the
+        gap between two people standing side by side is not).
     """
     a, b = gap
-    left = on_wall & (t < a + 1e-6) & (t > a - reach)
-    right = on_wall & (t > b - 1e-6) & (t < b + reach)
+    left = (t < a + 1e-6) & (t > a - reach)
+    right = (t > b - 1e-6) & (t < b + reach)
     edges, spread = [], 0.0
     for side, fn in ((left, np.max), (right, np.min)):
         per_row = _per_row(t[side], rows[side], fn)
@@ -276,17 +312,16 @@ def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
 def _openings_in(
     wall: Wall, s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, cfg: DoorwayConfig
 ) -> list[Doorway]:
-    lo, hi = cfg.band_m
-    band = (s.h >= lo) & (s.h <= hi)
-    on_wall = (np.abs(d) <= thr) & band
+    on_wall = (np.abs(d) <= thr) & s.band
+    t_on, rows_on = t[on_wall], s.row[on_wall]
     # A leaf swung toward the camera can hide one side of the wall: the opening may end at
     # the few samples where the leaf meets the wall line, beyond the wall's own extent.
     t0, t1 = wall.t_range
     out = []
-    for gap in _gaps(t[on_wall], t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
+    for gap in _gaps(t_on, t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
         if not cfg.min_width_m - 2 * cfg.bin_m <= gap[1] - gap[0] <= cfg.max_width_m:
             continue
-        edges = _jamb_edges(t, on_wall, s.row, gap, 0.1, cfg)
+        edges = _jamb_edges(t_on, rows_on, gap, 0.1, cfg)
         if edges is None:
             continue
         jambs, spread = (edges[0], edges[1]), edges[2]
@@ -312,8 +347,8 @@ def _measure(
     a, b = jambs
     width = b - a
     behind = d > thr
-    cross = wall.crossing_t(s.xz[behind])
-    if not _solid_beside(t, d, thr, s.h, cross, behind, a, b, cfg):
+    cross = wall.crossing_t_xz(s.x[behind], s.z[behind])
+    if not _solid_beside(t, d, thr, s.band, cross, behind, a, b, cfg):
         return None
     through = (cross > a) & (cross < b)
     see = _covered_m(cross[through], a, b, cfg.bin_m)
@@ -321,7 +356,7 @@ def _measure(
     h0, h1 = cfg.obstacle_heights_m
     inside = (t > a) & (t < b) & (s.h >= h0) & (s.h <= h1) & (np.abs(d) <= width)
     inside &= ~((np.abs(d) <= thr) & ((t < a + 0.02) | (t > b - 0.02)))
-    leaf = _leaf(s.xz[inside], d[inside], wall, a, b, cfg)
+    leaf = _leaf(s.xz(inside), d[inside], wall, a, b, cfg)
     # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
     seen = see >= cfg.min_see_through_m and floor_through >= cfg.min_floor_through
     if not seen:
@@ -359,7 +394,7 @@ def _solid_beside(
     t: np.ndarray,
     d: np.ndarray,
     thr: np.ndarray,
-    h: np.ndarray,
+    band: np.ndarray,
     cross_behind: np.ndarray,
     behind: np.ndarray,
     a: float,
@@ -371,8 +406,6 @@ def _solid_beside(
     The gap between two shelves or two people standing in a row is framed by their fronts,
     but the view goes into the shelves' compartments and between the people (what stands in
     front of a wall does not count against it: an open leaf hides its hinge side)."""
-    lo, hi = cfg.band_m
-    band = (h >= lo) & (h <= hi)
     on = band & (np.abs(d) <= thr)
     w = cfg.side_strip_m
     band_b = band[behind]
@@ -390,7 +423,7 @@ def _covered_m(values: np.ndarray, a: float, b: float, bin_m: float) -> float:
     if values.size == 0:
         return 0.0
     edges = np.arange(a, b + bin_m, bin_m)
-    return float(np.count_nonzero(np.histogram(values, bins=edges)[0]) * bin_m)
+    return float(np.count_nonzero(_occupied(values, edges)) * bin_m)
 
 
 def _head(

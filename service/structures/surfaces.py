@@ -47,10 +47,10 @@ def horizontal_mask(
     Returns:
         (R, C) bool.
     """
-    h, g, ok = cloud.height, cloud.ground, cloud.valid
+    h, gx, gz, ok = cloud.height, cloud.gx, cloud.gz, cloud.valid
     dh = np.abs(h[rows:] - h[:-rows])
-    dgx = g[rows:, :, 0] - g[:-rows, :, 0]
-    dgz = g[rows:, :, 1] - g[:-rows, :, 1]
+    dgx = gx[rows:] - gx[:-rows]
+    dgz = gz[rows:] - gz[:-rows]
     dg = np.hypot(dgx, dgz)
     with np.errstate(invalid="ignore"):
         flat = ok[rows:] & ok[:-rows] & (dh <= max_step_m)
@@ -130,7 +130,7 @@ def find_surfaces(
 
 
 def _surface_of(cloud: LevelCloud, mask: np.ndarray) -> Surface | None:
-    g = cloud.ground[mask].astype(np.float32)
+    g = cloud.ground_of(mask).astype(np.float32)
     if g.shape[0] < 5:
         return None
     hull = cv2.convexHull(g)

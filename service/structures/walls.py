@@ -29,18 +29,28 @@ class Wall:
     t_range: tuple[float, float]
 
     def coords(self, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 2) ground points → t along the wall and d behind it (negative: in front), m."""
-        rel = xz - self.origin_xz
-        return rel @ self.along, -(rel @ self.normal)
+        """(..., 2) ground points → t along the wall and d behind it (negative: in front), m."""
+        return self.coords_xz(xz[..., 0], xz[..., 1])
+
+    def coords_xz(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`coords` of points given by their x and z arrays (any shape), metres."""
+        # Component arrays, not (N, 2) rows: numpy's row-wise ops on two columns cost ~10x.
+        rx, rz = x - self.origin_xz[0], z - self.origin_xz[1]
+        (ax, az), (nx, nz) = self.along, self.normal
+        return rx * ax + rz * az, -(rx * nx + rz * nz)
 
     def crossing_t(self, xz: np.ndarray) -> np.ndarray:
-        """t where the rays from the camera (ground origin) to `xz` cross the wall line (NaN
-        for a ray parallel to it)."""
-        denom = xz @ self.normal
+        """t where the rays from the camera (ground origin) to `xz` (N, 2) cross the wall line
+        (NaN for a ray parallel to it)."""
+        return self.crossing_t_xz(xz[:, 0], xz[:, 1])
+
+    def crossing_t_xz(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """`crossing_t` of points given by their x and z arrays, metres."""
+        (ox, oz), (ax, az), (nx, nz) = self.origin_xz, self.along, self.normal
+        denom = x * nx + z * nz
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (self.origin_xz @ self.normal) / denom
-        hit = s[:, None] * xz
-        t = (hit - self.origin_xz) @ self.along
+            s = float(self.origin_xz @ self.normal) / denom
+            t = (s * x - ox) * ax + (s * z - oz) * az
         return np.where(np.abs(denom) > 1e-9, t, np.nan)
 
     def view_t(self, edge_rays_xz: np.ndarray) -> tuple[float, float]:
@@ -64,7 +74,7 @@ def band_threshold_m(range_m: np.ndarray | float, floor_m: float = 0.03) -> np.n
 
 
 def find_walls(
-    ground_xz: np.ndarray,
+    ground_xz: np.ndarray | tuple[np.ndarray, np.ndarray],
     *,
     max_walls: int = 4,
     min_inliers: int = 60,
@@ -75,7 +85,8 @@ def find_walls(
     """Vertical planes among the band's samples, most supported first (sequential RANSAC).
 
     Args:
-        ground_xz: (N, 2) ground coordinates of the samples between jamb heights, metres.
+        ground_xz: (N, 2) ground coordinates of the samples between jamb heights, metres, or
+            their (x (N,), z (N,)) arrays.
         max_walls: at most this many walls.
         min_inliers: a wall has at least this many samples on it.
         min_extent_m: and spans at least this length, metres.
@@ -85,26 +96,31 @@ def find_walls(
     Returns:
         The walls, by decreasing support.
     """
+    if isinstance(ground_xz, tuple):
+        x, z = (np.asarray(c, dtype=np.float64) for c in ground_xz)
+    else:
+        pts = np.asarray(ground_xz, dtype=np.float64)
+        x, z = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
     rng = np.random.default_rng(seed)
-    pts = np.asarray(ground_xz, dtype=np.float64)
-    thr = band_threshold_m(np.linalg.norm(pts, axis=1))
-    alive = np.ones(pts.shape[0], bool)
+    thr = band_threshold_m(np.sqrt(x * x + z * z))
+    alive = np.ones(x.shape[0], bool)
     walls: list[Wall] = []
     for _ in range(max_walls):
         idx = np.flatnonzero(alive)
         if idx.size < min_inliers:
             break
-        wall = _best_line(pts, thr, idx, rng, iterations, min_inliers, min_extent_m)
+        wall = _best_line(x, z, thr, idx, rng, iterations, min_inliers, min_extent_m)
         if wall is None:
             break
-        _, d = wall.coords(pts)
+        _, d = wall.coords_xz(x, z)
         alive &= ~(np.abs(d) <= thr)
         walls.append(wall)
     return walls
 
 
 def _best_line(
-    pts: np.ndarray,
+    x: np.ndarray,
+    z: np.ndarray,
     thr: np.ndarray,
     idx: np.ndarray,
     rng: np.random.Generator,
@@ -114,28 +130,34 @@ def _best_line(
 ) -> Wall | None:
     sub = idx[:: max(1, idx.size // 800)]
     pick = rng.integers(0, idx.size, size=(2, iterations))
-    a = pts[idx[pick[0]]]
-    v = pts[idx[pick[1]]] - a
+    i0, i1 = idx[pick[0]], idx[pick[1]]
+    a = np.column_stack((x[i0], z[i0]))
+    v = np.column_stack((x[i1], z[i1])) - a
     norm = np.hypot(v[:, 0], v[:, 1])
     ok = norm > min(0.3, 0.5 * min_extent_m)  # hypotheses from well separated pairs
     if not ok.any():
         return None
     a, v = a[ok], v[ok] / norm[ok, None]
     n = np.stack([-v[:, 1], v[:, 0]], axis=1)
-    dist = np.abs(pts[sub] @ n.T - np.sum(a * n, axis=1)[None, :])
+    # |p·n - a·n| of every subsample to every hypothesis, in place (the matrix is ~2 MB: each
+    # temporary of that size costs fresh pages).
+    dist = np.column_stack((x[sub], z[sub])) @ n.T
+    dist -= np.sum(a * n, axis=1)[None, :]
+    np.abs(dist, out=dist)
     counts = np.count_nonzero(dist <= thr[sub][:, None], axis=0)
-    p = pts[idx]
+    px, pz, pt = x[idx], z[idx], thr[idx]
     # The best-supported hypotheses in turn (three): a line that spans too little (a stub, or two
     # far apart blobs) must not hide a real one.
     for best in np.argsort(-counts)[:3]:
-        wall = _refine(p, thr[idx], a[best], n[best], min_inliers, min_extent_m)
+        wall = _refine(px, pz, pt, a[best], n[best], min_inliers, min_extent_m)
         if wall is not None:
             return wall
     return None
 
 
 def _refine(
-    p: np.ndarray,
+    x: np.ndarray,
+    z: np.ndarray,
     thr: np.ndarray,
     a: np.ndarray,
     n: np.ndarray,
@@ -143,25 +165,27 @@ def _refine(
     min_extent_m: float,
 ) -> Wall | None:
     """Least-squares line through a hypothesis's inliers, and its checks."""
-    inl = np.abs((p - a) @ n) <= thr
+    inl = np.abs((x - a[0]) * n[0] + (z - a[1]) * n[1]) <= thr
     if np.count_nonzero(inl) < min_inliers:
         return None
-    c = p[inl].mean(axis=0)
-    q = p[inl] - c
+    xi, zi = x[inl], z[inl]
+    cx, cz = float(xi.mean()), float(zi.mean())
+    qx, qz = xi - cx, zi - cz
     # The line's direction: the principal axis of the inliers (2x2 scatter, closed form).
-    sxx, syy, sxy = float(q[:, 0] @ q[:, 0]), float(q[:, 1] @ q[:, 1]), float(q[:, 0] @ q[:, 1])
+    sxx, syy, sxy = float(qx @ qx), float(qz @ qz), float(qx @ qz)
     ang = 0.5 * math.atan2(2 * sxy, sxx - syy)
     along = np.array([math.cos(ang), math.sin(ang)])
     normal = np.array([-along[1], along[0]])
-    if float(-c @ normal) < 0:  # toward the camera at the ground origin
+    if -(cx * normal[0] + cz * normal[1]) < 0:  # toward the camera at the ground origin
         normal = -normal
     # Re-collect the inliers of the refined line.
-    rel = p - c
-    on = np.abs(rel @ normal) <= thr
-    if np.count_nonzero(on) < min_inliers:
+    rx, rz = x - cx, z - cz
+    on = np.abs(rx * normal[0] + rz * normal[1]) <= thr
+    n_on = int(np.count_nonzero(on))
+    if n_on < min_inliers:
         return None
-    t_on = rel[on] @ along
+    t_on = rx[on] * along[0] + rz[on] * along[1]
     lo, hi = np.percentile(t_on[:: max(1, t_on.size // 1500)], [1, 99])
     if hi - lo < min_extent_m:
         return None
-    return Wall(c, along, normal, int(np.count_nonzero(on)), (float(lo), float(hi)))
+    return Wall(np.array([cx, cz]), along, normal, n_on, (float(lo), float(hi)))
