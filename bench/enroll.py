@@ -182,6 +182,14 @@ def run(quick: bool) -> dict[str, Any]:
         quad_cfg = EnrollConfig(follow=FollowConfig(view_corners="quad"))
         quad_model, _ = enroll(frames, LABEL, base=base, config=quad_cfg)
         quad = score_new_class(quad_model, LABEL, tests, base_tests)
+        # The masks searched in the tracked quadrilateral only (an oblique view's side cut off).
+        narrow_cfg = EnrollConfig(follow=FollowConfig(mask_grow=0.0))
+        narrow_model, _ = enroll(frames, LABEL, base=base, config=narrow_cfg)
+        narrow = score_new_class(narrow_model, LABEL, tests, base_tests)
+        # Every one-vs-all SVM refitted instead of the new class's alone.
+        all_model, _ = enroll(frames, LABEL, base=base, config=EnrollConfig(refit="all"))
+        after_all = score_classes(all_model, base_tests)
+        new_all = score_new_class(all_model, LABEL, tests, base_tests)
     return {
         "benchmark": "enroll",
         "quick": quick,
@@ -205,8 +213,15 @@ def run(quick: bool) -> dict[str, Any]:
             "distances_m": sorted({q.distance_m for q in test_poses}),
         },
         "base_classes": base.classes,
+        "max_classes": base.max_classes,
         "new_class": {"test_views": len(tests), **new.as_dict()},
         "new_class_quad_corners": {"test_views": len(tests), **quad.as_dict()},
+        "new_class_mask_in_quad": {"test_views": len(tests), **narrow.as_dict()},
+        "refit_all": {
+            "new_class": {"test_views": len(tests), **new_all.as_dict()},
+            "base_after": {c: t.as_dict() for c, t in after_all.items() if c != LABEL},
+            "base_changed": changed_classes(before, after_all, LABEL),
+        },
         "base_before": {c: t.as_dict() for c, t in before.items()},
         "base_after": {c: t.as_dict() for c, t in after.items() if c != LABEL},
         "base_changed": changed_classes(before, after, LABEL),
@@ -220,27 +235,30 @@ def _fmt(v: Any, pct: bool = False) -> str:
     return f"{100 * v:.1f} %" if pct else f"{v}"
 
 
+def _changed_text(doc: dict[str, Any], changed: dict[str, Any]) -> str:
+    shown = ", ".join(
+        f"{c} {v['before']['tp']}→{v['after']['tp']} TP, {v['before']['fp']}→{v['after']['fp']} FP"
+        for c, v in changed.items()
+    )
+    return f"{len(changed)} of {len(doc['base_before'])}" + (f" ({shown})" if shown else "")
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The docs/RESULTS.md section."""
-    e, n, q, p, t = (
-        doc["enroll"],
-        doc["new_class"],
-        doc["new_class_quad_corners"],
-        doc["pass"],
-        doc["test"],
-    )
+    e, p, t = doc["enroll"], doc["pass"], doc["test"]
+    n, m, q = doc["new_class"], doc["new_class_mask_in_quad"], doc["new_class_quad_corners"]
+    r = doc["refit_all"]
+    rn = r["new_class"]
 
     def cm(values: list[float] | None) -> str:
         return " × ".join(f"{100 * v:+.1f}" for v in values) + " cm" if values else "–"
 
     def row(name: str, key: str, target: str = "", pct: bool = True) -> str:
-        return f"| {name} | {_fmt(n[key], pct)} | {_fmt(q[key], pct)} | {target} |"
+        cells = " | ".join(_fmt(c[key], pct) for c in (n, m, q))
+        return f"| {name} | {cells} | {target} |"
 
-    changed = doc["base_changed"]
-    shown = ", ".join(
-        f"{c} {v['before']['tp']}→{v['after']['tp']} TP, {v['before']['fp']}→{v['after']['fp']} FP"
-        for c, v in changed.items()
-    )
+    tally = " | ".join(f"{c['tp']} / {c['fp']} / {c['fn']}" for c in (n, m, q))
+    signed = " | ".join(cm(c["size_error_signed_median_m"]) for c in (n, m, q))
     lines = [
         "## Enrolment from a synthetic pass (`perception bench enroll`, issue 18)",
         "",
@@ -252,20 +270,23 @@ def markdown(doc: dict[str, Any]) -> str:
         f"{t['pitches_deg']}°, {t['distances_m']} m, new noise); the other classes on "
         f"{doc['base_test_images']} images of their own. A detection is right when its box "
         "overlaps the true box's image rectangle by IoU ≥ 0.5. Columns: each kept view's "
-        "corners are the box of its depth mask (the default) or the tracked quadrilateral. "
+        "corners are the box of its depth mask, the mask searched in the tracked "
+        "quadrilateral's box grown by its size on every side with the tracked points as seeds "
+        "(the default); the same with the mask searched in the quadrilateral only "
+        "(`mask_grow=0`, as before issue 18's H18 work); or the tracked quadrilateral itself. "
         "Measured on the shared 2-core machine with other work running (times noisy).",
         "",
         f"Views kept: {e['views']} (estimated yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
         f"pitch {e['pitch_deg'][0]:+.0f}..{e['pitch_deg'][1]:+.0f}°); enrol time on one core "
-        f"{e['seconds_one_core']:.1f} s (target ≤ 30 s); other classes changed: {len(changed)} of "
-        f"{len(doc['base_before'])}{' (' + shown + ')' if shown else ''} (target: unchanged).",
+        f"{e['seconds_one_core']:.1f} s (target ≤ 30 s); other classes changed: "
+        f"{_changed_text(doc, doc['base_changed'])} (target: unchanged).",
         "",
-        "| figure | view corners: mask box | tracked quad | target |",
-        "|---|---|---|---|",
+        "| figure | view corners: mask box | mask box, mask in the quad only | tracked quad "
+        "| target |",
+        "|---|---|---|---|---|",
         row("precision", "precision", "≥ 99 %"),
         row("recall", "recall", "≥ 90 %"),
-        f"| TP / FP / missed | {n['tp']} / {n['fp']} / {n['fn']} | "
-        f"{q['tp']} / {q['fp']} / {q['fn']} | |",
+        f"| TP / FP / missed | {tally} | |",
         row("corners within 5 % of the true box's rectangle", "corner_box_within_5pct", "5 %"),
         row(
             "corners within 5 %, enrolled quad on its plane (planar criterion)",
@@ -273,17 +294,25 @@ def markdown(doc: dict[str, Any]) -> str:
             "5 %",
         ),
         row("3D size within 2 cm, every side", "size_within_2cm", "2 cm"),
-        f"| 3D size error, median l × w × h (signed) | {cm(n['size_error_signed_median_m'])} | "
-        f"{cm(q['size_error_signed_median_m'])} | |",
+        f"| 3D size error, median l × w × h (signed) | {signed} | |",
         row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
         "",
-        "The reference row is the 3D stage on the true box of the same views: the gap between it "
-        "and the row above is the detection's box (a kept view's corners mapped by the "
-        "homography of the object's dominant plane, so an oblique view's depth side is cut "
-        "short: the width, here the cabinet's depth, is what suffers); the rest is the 3D "
-        "stage's own. The other classes are scored with the base model and with the enrolled "
-        "one on the same images; every one-vs-all SVM is refitted, so a class whose images "
-        "were near its gate may change.",
+        "The reference row is the 3D stage on the true box of the same views, the rest of the "
+        "gap to 100 % is the 3D stage's own. A detection's corners are a kept view's corners "
+        "mapped by the homography of the object's dominant plane: when the view's mask was "
+        "searched in the tracked quadrilateral only, an oblique view's side was cut off the "
+        "mask, its box and so the detection's (the width, here the cabinet's depth, suffered); "
+        "searched around it with the tracked points choosing the cluster, the mask holds the "
+        "whole object as seen from there.",
+        "",
+        "The new class is added by fitting its own one-vs-all SVM and Platt calibration "
+        "(negatives: the base's stored views); the other classes keep theirs exactly (their "
+        "probabilities can still move a little: they are normalised over the classes, and at "
+        f"most {doc['max_classes']} classes are verified per image). Refitting every SVM "
+        "instead (`refit='all'`): "
+        f"other classes changed {_changed_text(doc, r['base_changed'])}; the new class "
+        f"{_fmt(rn['precision'], True)} precision, {_fmt(rn['recall'], True)} recall "
+        f"({rn['tp']} / {rn['fp']} / {rn['fn']}).",
     ]
     return "\n".join(lines)
 

@@ -6,7 +6,7 @@ import logging
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -41,6 +41,12 @@ class EnrollConfig(BaseModel):
     follow: FollowConfig = Field(default_factory=FollowConfig)
     extraction: ExtractionConfig = Field(default_factory=ExtractionConfig)
     augment: bool = Field(default=False, description="Add the 15° synthetic views of each crop.")
+    refit: Literal["new", "all"] = Field(
+        default="new",
+        description="Adding to a base: fit only the new class's one-vs-all SVM, the other "
+        "classes' SVMs and calibration kept exactly ('new'), or refit every SVM ('all', which "
+        "moves the other classes' gates; `perception bench enroll` compares both).",
+    )
     vocab_size: int = Field(default=1000, ge=2, description="Words of a model made from scratch.")
     features: FeatureConfig = Field(
         default_factory=FeatureConfig, description="Features of a model made from scratch."
@@ -171,7 +177,7 @@ def _train(
             )
         else:
             model, summary = add_class(
-                base, items, augment=cfg.augment, metadata={"enrolled": enrolled}
+                base, items, augment=cfg.augment, metadata={"enrolled": enrolled}, refit=cfg.refit
             )
     except DatasetError as exc:
         raise EnrollError(f"'{label}' cannot be learnt from its {len(items)} views: {exc}") from exc

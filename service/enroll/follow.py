@@ -40,6 +40,16 @@ class FollowConfig(BaseModel):
         default=0.9, gt=0, le=1, description="Fraction of the quadrilateral inside the image."
     )
     margin_px: int = Field(default=8, ge=0, le=100, description="Crop margin around the object.")
+    mask_grow: float = Field(
+        default=1.0,
+        ge=0,
+        le=5,
+        description="The region a later frame's depth mask is searched in: the tracked "
+        "quadrilateral's box grown by this fraction of its width (height) beyond each side. "
+        "The quadrilateral is the dominant plane's, so an oblique view's side lies outside it; "
+        "the tracked points (seeds) say which cluster is the object, the region only bounds "
+        "the search (0: the quadrilateral alone, which cuts the side off).",
+    )
     view_corners: Literal["quad", "silhouette"] = Field(
         default="silhouette",
         description="A kept view's corners: the box around its depth mask (the whole object "
@@ -120,12 +130,26 @@ def _far_enough(yaw: float, pitch: float, kept: list[KeptView], spacing: float) 
     return all(math.hypot(yaw - v.yaw_deg, pitch - v.pitch_deg) >= spacing for v in kept)
 
 
+def search_region(quad: np.ndarray, width: int, height: int, grow: float) -> np.ndarray:
+    """The box around ``quad`` grown by ``grow`` of its width (height) on every side, clipped
+    to the image: corners TL, TR, BR, BL, pixels."""
+    q = np.asarray(quad, np.float64)
+    (u0, v0), (u1, v1) = q.min(axis=0), q.max(axis=0)
+    du, dv = grow * (u1 - u0), grow * (v1 - v0)
+    u0, u1 = max(0.0, u0 - du), min(width - 1.0, u1 + du)
+    v0, v1 = max(0.0, v0 - dv), min(height - 1.0, v1 + dv)
+    return np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], np.float64)
+
+
 def _frame_mask(
-    frame: RgbdFrame, quad: np.ndarray, seeds: np.ndarray, cfg: ExtractionConfig
+    frame: RgbdFrame, quad: np.ndarray, seeds: np.ndarray, cfg: ExtractionConfig, grow: float
 ) -> np.ndarray | None:
-    """The object's pixels in a frame by depth (the tracked quad and points as seeds)."""
+    """The object's pixels in a frame by depth: the tracked points as seeds, searched in the
+    tracked quad's box grown by ``grow`` (the object's sides lie beyond the quad)."""
+    w, h = frame.intrinsics.width, frame.intrinsics.height
+    region = search_region(quad, w, h, grow) if grow > 0 else quad
     ex = extract_object(
-        frame.depth_m(), frame.intrinsics, quad, mount=frame.mount, config=cfg, seeds_px=seeds
+        frame.depth_m(), frame.intrinsics, region, mount=frame.mount, config=cfg, seeds_px=seeds
     )
     if not ex.ok or ex.n_points == 0:
         return None
@@ -152,7 +176,7 @@ def _view_at(
     except EnrollError:
         skipped["no_depth"] = skipped.get("no_depth", 0) + 1
         return None
-    mask = _frame_mask(frame, quad, track.pts / cfg.tracker.scale, ecfg)
+    mask = _frame_mask(frame, quad, track.pts / cfg.tracker.scale, ecfg, cfg.mask_grow)
     if mask is None or not mask.any():
         skipped["no_cloud"] = skipped.get("no_cloud", 0) + 1
         return None

@@ -7,12 +7,13 @@ import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from sklearn.model_selection import StratifiedKFold
 
 from .augment import synthesize_views
-from .bof import BagOfFeatures
+from .bof import BagOfFeatures, _platt
 from .classindex import index_views
 from .detector import Detection2D, MultiViewDetector, View
 from .errors import DatasetError
@@ -380,6 +381,52 @@ def _stored_view_counts(base: Recognizer, skip: str) -> tuple[list[np.ndarray], 
     return counts, labels
 
 
+def _with_new_svm(
+    base: BagOfFeatures, label: str, counts: np.ndarray, labels: Sequence[str]
+) -> BagOfFeatures:
+    """``base``'s SVMs and calibration as they are, plus ``label``'s one-vs-all SVM.
+
+    The new SVM is fitted on every row (``label``'s positive, the rest negative) with the
+    base's parameters, its Platt sigmoid on out-of-fold decision values (as in training); a
+    ``label`` the base has is replaced. The other classes' rows are copied unchanged, so their
+    decision values and probabilities before normalisation are exactly the base's.
+    """
+    bof = BagOfFeatures.from_state(base.get_params(), base.state_arrays())
+    X = bof._encode(np.asarray(counts, np.float64))
+    positive = np.array([lb == label for lb in labels])
+    # `_ovr` with one class fits the SVM of the rows whose index is 0: here the new class's.
+    y = (~positive).astype(np.int64)
+    coef, intercept = bof._ovr(X, y, 1)
+    decision = X @ coef[0] + intercept[0]
+    folds = min(bof.calibration_folds, int(positive.sum()), int((~positive).sum()))
+    if folds >= 2:
+        skf = StratifiedKFold(folds, shuffle=True, random_state=bof.random_state)
+        for train, test in skf.split(X, y):
+            c_k, i_k = bof._ovr(X[train], y[train], 1)
+            decision[test] = X[test] @ c_k[0] + i_k[0]
+    else:
+        logger.warning("event=calibration_in_sample label=%s", label)
+    a, b = _platt(decision, positive)
+    others = [i for i, c in enumerate(bof.classes_) if c != label]
+    names = [str(bof.classes_[i]) for i in others] + [label]
+    order = np.argsort(names, kind="stable")
+    bof.classes_ = np.array(names, dtype=str)[order]
+    bof.coef_ = np.vstack([bof.coef_[others], coef])[order]
+    bof.intercept_ = np.r_[bof.intercept_[others], intercept][order]
+    bof.platt_a_ = np.r_[bof.platt_a_[others], a][order]
+    bof.platt_b_ = np.r_[bof.platt_b_[others], b][order]
+    y_all = np.searchsorted(bof.classes_, np.array(labels, dtype=str))
+    bof.training_accuracy_ = float(np.mean(bof._predict_index(X) == y_all))
+    logger.info(
+        "event=bof_class_added label=%s images=%d positives=%d train_acc=%.3f",
+        label,
+        X.shape[0],
+        int(positive.sum()),
+        bof.training_accuracy_,
+    )
+    return bof
+
+
 def add_class(
     base: Recognizer,
     images: Sequence[TrainingImage],
@@ -388,14 +435,18 @@ def add_class(
     augment_options: Mapping[str, Any] | None = None,
     progress: Callable[[int], object] | None = None,
     metadata: dict[str, Any] | None = None,
+    refit: Literal["new", "all"] = "new",
 ) -> tuple[Recognizer, TrainingSummary]:
     """A new model: ``base`` plus one class, without re-clustering the vocabulary.
 
-    The new class's images are quantized on the base's words; every one-vs-all SVM and its
-    calibration are refitted on them and on the base's stored views (see
-    :func:`_stored_view_counts`); the new class's FLANN index is built alone and the other
-    classes' indexes are shared with ``base``, which is left unchanged. A label the base
-    already has is replaced (re-enrolment).
+    The new class's images are quantized on the base's words. With ``refit="new"`` (default)
+    only the new class's one-vs-all SVM and its calibration are fitted (negatives: the base's
+    stored views, see :func:`_stored_view_counts`) and every other class keeps its SVM and
+    calibration exactly; with ``"all"`` every SVM is refitted on them (each class's negatives
+    then include the new class, and its gate moves). With fewer than two other classes every
+    SVM is refitted (a lone class's SVM never saw a negative). The new class's FLANN index is
+    built alone and the other classes' indexes are shared with ``base``, which is left
+    unchanged. A label the base already has is replaced (re-enrolment).
 
     Args:
         base: the trained model.
@@ -404,14 +455,18 @@ def add_class(
         augment_options: keyword arguments for ``synthesize_views``.
         progress: called with 1 after each feature extraction.
         metadata: merged into the base's metadata.
+        refit: "new" (only the new class's SVM) or "all" (every SVM).
 
     Returns:
-        (the new Recognizer, a TrainingSummary of the new class and the whole model).
+        (the new Recognizer, a TrainingSummary of the new class and the whole model; its
+        ``extra["refit"]`` says which SVMs were fitted).
 
     Raises:
         DatasetError: no images, several labels, or too few features for a view index.
     """
     t0 = time.perf_counter()
+    if refit not in ("new", "all"):
+        raise ValueError(f"refit={refit!r}: use 'new' or 'all'")
     labels = sorted({im.label for im in images})
     if len(labels) != 1:
         raise DatasetError(f"add_class takes the images of one class, got labels {labels}")
@@ -429,8 +484,12 @@ def add_class(
     counts, count_labels = _stored_view_counts(base, label)
     counts += [base.bof.word_counts(f) for f in bof_feats]
     count_labels += bof_labels
-    bof = BagOfFeatures.from_state(base.bof.get_params(), base.bof.state_arrays())
-    bof.refit(np.stack(counts), count_labels)
+    if refit == "all" or len(set(count_labels) - {label}) < 2:
+        refit = "all"
+        bof = BagOfFeatures.from_state(base.bof.get_params(), base.bof.state_arrays())
+        bof.refit(np.stack(counts), count_labels)
+    else:
+        bof = _with_new_svm(base.bof, label, np.stack(counts), count_labels)
     new_det = copy.copy(det)
     new_det._indexes = {**det._indexes, label: index}
     new_det.views_ = {**getattr(det, "views_", {}), label: views[label]}
@@ -447,13 +506,16 @@ def add_class(
         vocabulary_words=int(bof.vocabulary_.shape[0]),
         training_accuracy=float(bof.training_accuracy_),
         seconds=time.perf_counter() - t0,
+        extra={"refit": refit},
     )
     logger.info(
-        "event=class_added label=%s classes=%d images=%d features=%d train_acc=%.3f s=%.1f",
+        "event=class_added label=%s classes=%d images=%d features=%d refit=%s train_acc=%.3f "
+        "s=%.1f",
         label,
         len(model.classes),
         len(images),
         n_features,
+        refit,
         summary.training_accuracy,
         summary.seconds,
     )

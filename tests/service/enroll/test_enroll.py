@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from wheelchair_perception.bench.enroll_pass import Pose
 from wheelchair_perception.service.enroll import EnrollError, enroll
-from wheelchair_perception.service.enroll.target import find_target
+from wheelchair_perception.service.enroll.follow import FollowConfig, follow, search_region
+from wheelchair_perception.service.enroll.target import find_target, mask_box
 from wheelchair_perception.service.enroll.viewpoint import reference_of, viewpoint_deg
 from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig
 from wheelchair_perception.service.vision3d.locate import prepare_frame
@@ -121,3 +122,41 @@ def test_geometry_notes() -> None:
     assert 'structure_kinds ({"my_desk": "desk"})' in _geometry_note("my_desk", False)[0]
     assert _geometry_note("cabinet", False) == []
     assert "appearance only" in _geometry_note("cabinet", True)[0]
+
+
+def test_search_region_grows_the_quad_within_the_image() -> None:
+    quad = np.array([[100.0, 50.0], [200.0, 60.0], [190.0, 150.0], [110.0, 140.0]])
+    region = search_region(quad, 640, 480, 0.5)
+    np.testing.assert_allclose(region, [[50, 0], [250, 0], [250, 200], [50, 200]])
+    # Clipped to the image on every side.
+    big = search_region(quad, 640, 480, 5.0)
+    assert big.min() == 0.0 and big[:, 0].max() == 639.0 and big[:, 1].max() == 479.0
+
+
+def test_kept_views_mask_the_whole_object_sides_included(cabinet_pass: Pass) -> None:
+    """Every kept view's depth mask is the cabinet as seen from there, its side included at an
+    oblique view (the tracked quad is the front's: searched in it alone, a 40° view's mask
+    covered 82 % of the cabinet's pixels; measured with the default: 90-96 %, all its pixels
+    the cabinet's)."""
+    f0 = cabinet_pass.frames[0]
+    target = find_target(f0.depth_m(), f0.intrinsics, f0.mount, None)
+    level = prepare_frame(f0).level
+    res = follow(f0, target, iter(cabinet_pass.frames[1:]), level=level, config=FollowConfig())
+    assert len(res.views) >= 5
+    yaws = []
+    for view in res.views:
+        _, truth = cabinet_pass.renderer.render(cabinet_pass.poses[view.frame], view.frame)
+        gt = truth.object("cabinet")
+        assert gt is not None
+        on_object = truth.instance_ids == gt.instance_id
+        mask = np.zeros(on_object.shape, bool)
+        u0, v0 = view.offset_px
+        h, w = view.mask.shape
+        mask[v0 : v0 + h, u0 : u0 + w] = view.mask
+        both = float(np.count_nonzero(mask & on_object))
+        assert both / np.count_nonzero(on_object) > 0.88, view.frame  # covers the object
+        assert both / np.count_nonzero(mask) > 0.97, view.frame  # and nothing else
+        # The view's corners are its mask's box (in the crop).
+        np.testing.assert_allclose(view.corners_px, mask_box(view.mask), atol=1e-6)
+        yaws.append(cabinet_pass.poses[view.frame].yaw_deg)
+    assert max(np.abs(yaws)) > 30  # an oblique view was among them

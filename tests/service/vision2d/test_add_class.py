@@ -1,4 +1,5 @@
-"""Adding a class to a trained model: vocabulary kept, SVMs refitted, one new index."""
+"""Adding a class to a trained model: vocabulary kept, the new class's SVM fitted (the others'
+kept, or every one refitted), one new index."""
 
 from __future__ import annotations
 
@@ -32,7 +33,11 @@ def test_add_class_keeps_the_vocabulary_and_the_other_indexes(
 ) -> None:
     vocab = base.bof.vocabulary_.copy()
     coef = base.bof.coef_.copy()
-    model, summary = add_class(base, [TrainingImage(photos["coins"], "coins")], augment=True)
+    # Every SVM refitted: the base's two are complements of each other (never trained against
+    # anything else), so the new class's images score high as either; refitted, they do not.
+    model, summary = add_class(
+        base, [TrainingImage(photos["coins"], "coins")], augment=True, refit="all"
+    )
     assert model.classes == ["astronaut", "coffee", "coins"]
     assert summary.views_per_class["coins"] > 1
     np.testing.assert_array_equal(model.bof.vocabulary_, vocab)
@@ -52,6 +57,58 @@ def test_add_class_keeps_the_vocabulary_and_the_other_indexes(
     a = [(d.label, d.inliers) for d in model.detect(s.image)]
     b = [(d.label, d.inliers) for d in loaded.detect(s.image)]
     assert a == b
+
+
+def _rows(bof: BagOfFeatures, label: str) -> list[np.ndarray]:
+    i = list(bof.classes_).index(label)
+    return [bof.coef_[i], np.array([bof.intercept_[i], bof.platt_a_[i], bof.platt_b_[i]])]
+
+
+def test_add_class_keeps_the_other_classes_svms_exactly(
+    base: Recognizer, photos: dict[str, np.ndarray]
+) -> None:
+    items = [TrainingImage(photos["coins"], "coins")]
+    model, summary = add_class(base, items, augment=True)
+    assert summary.extra["refit"] == "new"
+    assert list(model.bof.classes_) == ["astronaut", "coffee", "coins"]
+    for label in ("astronaut", "coffee"):
+        for new, old in zip(_rows(model.bof, label), _rows(base.bof, label), strict=True):
+            np.testing.assert_array_equal(new, old)
+    # The other classes' calibrated outputs (before normalising over the classes) are the
+    # base's on any image.
+    labels = ("astronaut", "coffee", "coins")
+    scenes = list(benchmark_scenes(21, 3, objects=photos, labels=labels))
+    for s in scenes:
+        feats = base.extract(s.image)
+        p_base = base.bof.predict_proba(feats, normalize=False)
+        p_new = model.bof.predict_proba(feats, normalize=False)
+        assert {c: p_new[c] for c in p_base} == p_base
+    # The new class is found in scenes it never saw (measured: 2 of its 3 and 7 of the 9
+    # scenes; refitting every SVM, 3 and 8: this tiny base's SVMs, never trained against a
+    # third class, also fire on it and take its share of the normalised probability).
+    found = [s.label in {d.label for d in model.detect(s.image)} for s in scenes]
+    assert sum(f for f, s in zip(found, scenes, strict=True) if s.label == "coins") >= 2
+    assert sum(found) >= len(scenes) - 2
+    # Refitting every SVM moves the others' (their negatives now include the new class).
+    refit, summary_all = add_class(base, items, augment=True, refit="all")
+    assert summary_all.extra["refit"] == "all"
+    assert not np.array_equal(_rows(refit.bof, "astronaut")[0], _rows(base.bof, "astronaut")[0])
+    with pytest.raises(ValueError, match="refit"):
+        add_class(base, items, refit="some")  # type: ignore[arg-type]
+
+
+def test_add_class_to_a_one_class_base_refits_every_svm(photos: dict[str, np.ndarray]) -> None:
+    one, _ = train_recognizer(
+        [TrainingImage(photos["astronaut"], "astronaut")],
+        feature_config=FEATURES,
+        bof=BagOfFeatures(50),
+        augment=True,
+    )
+    model, summary = add_class(one, [TrainingImage(photos["coins"], "coins")], augment=True)
+    # The lone class's SVM never saw a negative: it is refitted against the new class.
+    assert summary.extra["refit"] == "all"
+    assert model.classes == ["astronaut", "coins"]
+    assert np.any(model.bof.coef_[0] != 0)
 
 
 def test_add_class_replaces_an_existing_label(
