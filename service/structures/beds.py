@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .desks import overhangs
+from .order import percentile, percentiles
 from .stages import NO_CLOCK, StageClock
 from .surfaces import Surface, find_surfaces, grazing_completion
 from .walls import find_walls
@@ -137,7 +138,7 @@ def _overhung_m(cloud: LevelCloud, over: np.ndarray, bed: Bed) -> float:
     inside = (np.abs(u) <= bed.length_m / 2 + 0.1) & (np.abs(v) <= bed.width_m / 2 + 0.1)
     if np.count_nonzero(inside) < 5:
         return 0.0
-    spread = [float(np.percentile(x[inside], 95) - np.percentile(x[inside], 5)) for x in (u, v)]
+    spread = [p95 - p5 for p5, p95 in (percentiles(x[inside], (5, 95)) for x in (u, v))]
     return max(spread)
 
 
@@ -168,7 +169,7 @@ def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
     out = []
     x, z = cloud.gx[r, c], cloud.gz[r, c]
     for line in find_walls((x, z), max_walls=2, min_inliers=20, min_extent_m=0.6, iterations=80):
-        _, d = line.coords_xz(x, z)
+        d = line.behind_xz(x, z)
         sel = np.abs(d) <= 0.05
         heights = h[r[sel], c[sel]]
         if heights.size < 20 or float(np.std(heights)) > 0.08:
@@ -176,7 +177,7 @@ def _hidden_tops(cloud: LevelCloud, cfg: BedConfig) -> list[Surface]:
         on = np.zeros_like(ok)
         on[r[sel], c[sel]] = True
         # The top is the highest of them (a few columns see a sliver of the top itself).
-        top = float(np.percentile(heights, 90))
+        top = percentile(heights, 90)
         out.append(Surface(top, on, line.origin_xz, line.yaw_deg, 0.0, 0.0, 0.0))
     return out
 

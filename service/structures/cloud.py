@@ -188,15 +188,20 @@ class LevelCloud:
         """
         if level.floor_y_m is None:
             return None
-        sub = depth_m[::row_step, ::col_step]
+        sub = depth_m[::row_step, ::col_step].copy()  # one strided read
         with np.errstate(invalid="ignore"):
-            sub = np.where((sub >= min_depth_m) & (sub <= max_depth_m), sub, np.nan)
+            sub[~((sub >= min_depth_m) & (sub <= max_depth_m))] = np.nan
         h, w = depth_m.shape
         rays, rx, ry, rz = _sample_rays(intrinsics, level, sub.shape, row_step, col_step)
         # Each coordinate is its ray component times the depth (the same products as the
         # whole (R, C, 3) point array, one component at a time).
         gx, gz = rx * sub, rz * sub
         height = level.floor_y_m - ry * sub
+        # The ground range: sqrt(x² + z²) in place (np.hypot's extra care costs four times
+        # as much; the two differ by at most an ulp).
+        rng = gx * gx
+        rng += gz * gz
+        np.sqrt(rng, out=rng)
         return cls(
             sub,
             rays,
@@ -208,5 +213,5 @@ class LevelCloud:
             (w, h),
             gx,
             gz,
-            np.hypot(gx, gz),
+            rng,
         )

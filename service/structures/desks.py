@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
+from .order import median, percentile, percentiles
 from .walls import Wall, band_threshold_m, find_walls
 
 
@@ -116,20 +117,21 @@ def overhangs(cloud: LevelCloud, heights_m: tuple[float, float], min_jump_m: flo
     """(R, C) samples at these heights below which (one or two sampled rows down) the view
     goes on lower and at least `min_jump_m` farther: the front edge of a top with free room
     under it."""
-    h, ok = cloud.height, cloud.valid
-    rng = cloud.range_m
+    h, ok, rng = cloud.height.ravel(), cloud.valid.ravel(), cloud.range_m.ravel()
     lo, hi = heights_m
     with np.errstate(invalid="ignore"):
-        r, c = np.nonzero(ok & (h >= lo) & (h <= hi))
-    # The next reading below (one or two sampled rows down: an edge pixel may be missing).
-    last = ok.shape[0] - 1
-    r1, r2 = np.minimum(r + 1, last), np.minimum(r + 2, last)
-    ok1 = (r + 1 <= last) & ok[r1, c]
-    ok2 = (r + 2 <= last) & ok[r2, c]
-    b = np.where(ok1, r1, r2)
-    keep = (ok1 | ok2) & (rng[b, c] > rng[r, c] + min_jump_m) & (h[b, c] < h[r, c])
-    edge = np.zeros_like(ok)
-    edge[r[keep], c[keep]] = True
+        at = np.flatnonzero(ok & (h >= lo) & (h <= hi))
+    # The next reading below (one or two sampled rows down: an edge pixel may be missing),
+    # by flat index in the (R, C) grid.
+    cols, last = cloud.valid.shape[1], ok.size - 1
+    i1, i2 = np.minimum(at + cols, last), np.minimum(at + 2 * cols, last)
+    ok1 = (at + cols <= last) & ok[i1]
+    ok2 = (at + 2 * cols <= last) & ok[i2]
+    b = np.where(ok1, i1, i2)
+    keep = (ok1 | ok2) & (rng[b] > rng[at] + min_jump_m) & (h[b] < h[at])
+    edge = np.zeros(ok.size, bool)
+    edge[at[keep]] = True
+    edge = edge.reshape(cloud.valid.shape)
     return edge
 
 
@@ -187,7 +189,7 @@ def _measure(
     on = np.abs(d_e) <= band_threshold_m(np.linalg.norm(xz_e, axis=1))
     if np.count_nonzero(on) < cfg.min_edge_samples:
         return None
-    knee_h = float(np.median(h_e[on]))
+    knee_h = median(h_e[on])
     if np.std(h_e[on]) > 0.04:
         return None
     # Only what lies near the desk's front matters: a box around its edge samples first.
@@ -200,13 +202,13 @@ def _measure(
     thr = band_threshold_m(np.sqrt(x * x + z * z))
     # The front face: near the line, from the edge up to the top.
     face = (np.abs(d) <= thr) & (h >= knee_h - 0.02) & (h <= knee_h + 0.12)
-    e_lo, e_hi = np.percentile(u_e[on], [2, 98])
+    e_lo, e_hi = percentiles(u_e[on], (2, 98))
     along = face & (u > e_lo - 0.8) & (u < e_hi + 0.8)
     u_lo, u_hi = _contiguous(u[along], e_lo, e_hi, 0.1)
     length = u_hi - u_lo
     if not cfg.min_length_m <= length <= cfg.max_length_m:
         return None
-    top = float(np.percentile(h[along & (u >= u_lo) & (u <= u_hi)], 98))
+    top = percentile(h[along & (u >= u_lo) & (u <= u_hi)], 98)
     lo, hi = cfg.top_heights_m
     if not lo <= top <= hi + 0.03:
         return None
@@ -259,10 +261,10 @@ def _top_depth(
     """
     over = (u > u_lo) & (u < u_hi) & (d > 0.05) & (d < 1.5)
     above = over & (h > top + 0.05)
-    behind = float(np.percentile(d[above], 5)) if np.count_nonzero(above) >= 10 else math.inf
+    behind = percentile(d[above], 5) if np.count_nonzero(above) >= 10 else math.inf
     surface = over & (np.abs(h - top) <= 0.025) & (d < behind - 0.03)
     if np.count_nonzero(surface) >= 10:
-        return min(float(np.percentile(d[surface], 98)), behind), True
+        return min(percentile(d[surface], 98), behind), True
     if knee_depth is not None:
         return min(knee_depth + cfg.back_overhang_m, behind), True
     if behind < cfg.default_depth_m * 1.5:
@@ -289,5 +291,5 @@ def _knee(
     k0, k1 = float(v[i]), float(v[i + 1])
     inner = (u > k0 + 0.03) & (u < k1 - 0.03) & (d > 0.03) & (d < cfg.max_knee_depth_m)
     inner &= (h >= 0.2) & (h <= knee_h - 0.05)
-    depth = float(np.percentile(d[inner], 2)) if np.count_nonzero(inner) >= 5 else None
+    depth = percentile(d[inner], 2) if np.count_nonzero(inner) >= 5 else None
     return (k0, k1), depth

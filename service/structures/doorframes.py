@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .order import median
+
 
 @dataclass
 class Ridge:
@@ -23,9 +25,34 @@ class Ridge:
     proud_m: float
 
 
+def bin_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """`np.digitize(values, edges) - 1` for evenly spaced increasing `edges` (B + 1,): the bin
+    j with edges[j] <= v < edges[j + 1], -1 below the first edge, B from the last one on (and
+    for NaN). Estimated from the spacing, then corrected by one step against the edges
+    themselves (rounding moves the estimate by less than a bin): the same bins, without
+    digitize's binary search per value."""
+    n = edges.size
+    v = np.asarray(values, dtype=np.float64)
+    if n < 2 or v.size == 0:
+        return np.digitize(v, edges) - 1
+    step = (float(edges[-1]) - float(edges[0])) / (n - 1)
+    est = np.floor((v - edges[0]) / step)
+    nan = np.isnan(est)
+    has_nan = bool(nan.any())
+    if has_nan:
+        est[nan] = 0.0
+    np.clip(est, 0, n - 2, out=est)
+    j = est.astype(np.intp)
+    j -= edges[j] > v
+    j += edges[j + 1] <= v
+    if has_nan:
+        j[np.isnan(v)] = n - 1
+    return j
+
+
 def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int) -> np.ndarray:
     """Median of `d` in each bin of `t` (NaN where a bin has fewer than min_count samples)."""
-    idx = np.digitize(t, edges) - 1
+    idx = bin_index(t, edges)
     ok = (idx >= 0) & (idx < edges.size - 1)
     idx, dd = idx[ok], d[ok]
     # One sort by bin, then by value inside the bin: |d| < 1 m, so bin + (d + 1) / 4 orders
@@ -41,16 +68,6 @@ def _bin_medians(t: np.ndarray, d: np.ndarray, edges: np.ndarray, min_count: int
     return out
 
 
-def _median(v: np.ndarray) -> float:
-    """np.median of a small 1-D array of finite values (NaN when empty): the same number,
-    without its ~20 µs of checks."""
-    v = np.sort(v)
-    n = v.size
-    if n == 0:
-        return math.nan
-    return float(v[n // 2]) if n % 2 else float((v[n // 2 - 1] + v[n // 2]) / 2.0)
-
-
 def _nanmean0(x: np.ndarray) -> np.ndarray:
     """np.nanmean(x, axis=0) without its warnings machinery (NaN where a column has none)."""
     fin = np.isfinite(x)
@@ -62,7 +79,7 @@ def _finite_median(x: np.ndarray, axis: int) -> np.ndarray:
     """Median over `axis` of the finite values (NaN where none); numpy's nanmedian goes through
     masked arrays on small inputs and costs milliseconds."""
     rows = np.moveaxis(x, axis, 0).reshape(x.shape[axis], -1).T
-    return np.asarray([_median(row[np.isfinite(row)]) for row in rows])
+    return np.asarray([median(row[np.isfinite(row)]) for row in rows])
 
 
 def protrusion_profile(
@@ -130,7 +147,7 @@ def find_ridges(
         return []
     both = _nanmean0(prof)  # NaN in a bin with no samples
     seen = both[np.isfinite(both)]
-    noise = _median(np.abs(seen - _median(seen))) if seen.size else 0.0
+    noise = median(np.abs(seen - median(seen))) if seen.size else 0.0
     need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
     with np.errstate(invalid="ignore"):
         # In both halves: a door frame runs from the floor past the top of the band (a desk's
@@ -149,7 +166,7 @@ def find_ridges(
         if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(
             edges, both, i, j, need, flank_m, view_t
         ):
-            out.append(Ridge(t0, t1, _median(both[i : j + 1])))  # all seen: `up`
+            out.append(Ridge(t0, t1, median(both[i : j + 1])))  # all seen: `up`
         i = j + 1
     return out
 
@@ -173,7 +190,7 @@ def _flanked(
     for side, unseen in zip((left, right), out_of_view, strict=True):
         v = both[side]
         v = v[np.isfinite(v)]
-        if v.size >= 2 and _median(v) >= 0.5 * need:
+        if v.size >= 2 and median(v) >= 0.5 * need:
             return False  # something else stands beside it
         if v.size < 2 and not unseen:
             return False  # in view, yet no wall beside it: the wall ends there
@@ -206,7 +223,7 @@ def closed_frames(
             seen = np.isfinite(leaf)
             if seen.mean(axis=1).min() < min_leaf_seen:  # the leaf in both halves
                 continue
-            if float(np.median(np.abs(leaf[seen]))) > max_leaf_offset_m:
+            if median(np.abs(leaf[seen])) > max_leaf_offset_m:
                 continue
             out.append((a, b))
             break

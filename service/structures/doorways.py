@@ -10,7 +10,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
-from .doorframes import closed_frames, find_ridges, protrusion_profile
+from .doorframes import bin_index, closed_frames, find_ridges, protrusion_profile
+from .order import median, percentile, percentiles
 from .stages import NO_CLOCK, StageClock
 from .walls import Wall, band_threshold_m, find_walls
 
@@ -254,7 +255,7 @@ def _occupied(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """(B,) bool: the bins of `edges` (B + 1, increasing) holding at least one value, as
     `np.histogram(values, bins=edges)[0] > 0` (the last bin closed) without its sort."""
     n_bins = edges.size - 1
-    i = np.searchsorted(edges, values, side="right") - 1
+    i = bin_index(values, edges)
     i[values == edges[-1]] = n_bins - 1
     out = np.zeros(n_bins, bool)
     out[i[(i >= 0) & (i < n_bins)]] = True
@@ -291,7 +292,7 @@ def _jamb_edges(
         per_row = _per_row(t[side], rows[side], fn)
         if per_row.size < cfg.min_jamb_rows:
             return None
-        p10, p50, p90 = np.percentile(per_row, [10, 50, 90])
+        p10, p50, p90 = percentiles(per_row, (10, 50, 90))
         if p90 - p10 > cfg.max_jamb_spread_m:
             return None
         edges.append(float(p50))
@@ -439,7 +440,7 @@ def _head(
     on = np.abs(d) <= thr
     over = on & (t > a + 0.05) & (t < b - 0.05) & (s.h > 1.0)
     beside = on & (((t > a - 0.3) & (t < a)) | ((t > b) & (t < b + 0.3)))
-    top_seen = float(np.percentile(s.h[beside], 98)) if np.any(beside) else 0.0
+    top_seen = percentile(s.h[beside], 98) if np.any(beside) else 0.0
     n_bins = max(1, int((b - a - 0.1) / 0.05))
     if not np.any(over):
         return None, top_seen
@@ -450,8 +451,8 @@ def _head(
     if np.count_nonzero(seen) < 0.5 * n_bins:
         return None, top_seen
     # The bins of the head: not far below the bins' median (the leaf's bins are).
-    head_bins = seen & (lowest >= float(np.median(lowest[seen])) - 0.15)
-    return float(np.percentile(s.h[over][head_bins[idx]], 2)), top_seen
+    head_bins = seen & (lowest >= median(lowest[seen]) - 0.15)
+    return percentile(s.h[over][head_bins[idx]], 2), top_seen
 
 
 def _leaf(
@@ -486,7 +487,7 @@ def _leaf(
         cosang = abs(float(line.along @ wall.along))
         # How close the leaf's seen samples come to its hinge.
         hinge = wall.origin_xz + hinge_t * wall.along
-        _, ld = line.coords(pts)
+        ld = line.behind_xz(pts[:, 0], pts[:, 1])
         on = np.abs(ld) <= band_threshold_m(np.linalg.norm(pts, axis=1))
         touch = float(np.min(np.linalg.norm(pts[on] - hinge, axis=1))) if on.any() else math.inf
         best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from .cloud import LevelCloud
+from .order import median
 
 
 @dataclass
@@ -61,6 +62,37 @@ def horizontal_mask(
     return out
 
 
+def _horizontal_in(
+    cloud: LevelCloud,
+    lo: float,
+    hi: float,
+    *,
+    max_slope_deg: float = 15.0,
+    max_step_m: float = 0.03,
+    rows: int = 2,
+) -> np.ndarray:
+    """`horizontal_mask(cloud) & (lo <= height <= hi)`, computed only at the samples between
+    the two heights (the same pairs and the same tests, by flat index in the grid)."""
+    h, gx, gz = cloud.height.ravel(), cloud.gx.ravel(), cloud.gz.ravel()
+    ok = cloud.valid.ravel()
+    with np.errstate(invalid="ignore"):
+        at = np.flatnonzero(ok & (h >= lo) & (h <= hi))
+    step = rows * cloud.valid.shape[1]
+    tan = math.tan(math.radians(max_slope_deg))
+    out = np.zeros(ok.size, bool)
+    # The pair with the sample `rows` rows below, then with the one `rows` rows above.
+    for a, b in ((at, at + step), (at - step, at)):
+        inside = (a >= 0) & (b < ok.size)
+        a, b = a[inside], b[inside]
+        dh = np.abs(h[b] - h[a])
+        dg = np.hypot(gx[b] - gx[a], gz[b] - gz[a])
+        with np.errstate(invalid="ignore"):
+            flat = ok[a] & ok[b] & (dh <= max_step_m)
+            flat &= dh <= tan * dg
+        out[at[inside][flat]] = True
+    return out.reshape(cloud.valid.shape)
+
+
 def _peaks(values: np.ndarray, lo: float, hi: float, bin_m: float, min_count: int) -> list[float]:
     """Heights where the histogram of `values` peaks (local maxima of a smoothed count)."""
     edges = np.arange(lo, hi + bin_m, bin_m)
@@ -101,10 +133,7 @@ def find_surfaces(
     Returns:
         The surfaces, by decreasing area.
     """
-    horiz = horizontal_mask(cloud)
-    with np.errstate(invalid="ignore"):
-        band = horiz & (cloud.height >= min_height_m - tolerance_m)
-        band &= cloud.height <= max_height_m + tolerance_m
+    band = _horizontal_in(cloud, min_height_m - tolerance_m, max_height_m + tolerance_m)
     if np.count_nonzero(band) < min_samples:
         return []
     surfaces: list[Surface] = []
@@ -142,7 +171,7 @@ def _surface_of(cloud: LevelCloud, mask: np.ndarray) -> Surface | None:
         length, width, yaw = b, a, angle + 90.0
     yaw = (yaw + 90.0) % 180.0 - 90.0
     return Surface(
-        height_m=float(np.median(cloud.height[mask])),
+        height_m=median(cloud.height[mask]),
         mask=mask,
         centre_xz=np.array([cx, cz], dtype=np.float64),
         yaw_deg=float(yaw),
@@ -199,7 +228,7 @@ def grazing_completion(
     # A column with no reading above (an IR shadow, a hole) is bounded like the others, and
     # nothing goes on beyond `max_extent_m` past the surface's own topmost sample.
     if cols.size:
-        bound[last_valid < 0] = float(np.median(bound[cols]))
+        bound[last_valid < 0] = median(bound[cols])
     top_rng = np.where(has, cloud.range_m[np.maximum(top_row, 0), c0 + np.arange(has.size)], 0.0)
     bound = np.minimum(bound, top_rng + max_extent_m)
     rays = cloud.rays[:r1, c0:c1]

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..vision3d.transforms import kinect_sigma_z_m
+from .order import percentiles
 
 
 @dataclass
@@ -38,6 +39,11 @@ class Wall:
         rx, rz = x - self.origin_xz[0], z - self.origin_xz[1]
         (ax, az), (nx, nz) = self.along, self.normal
         return rx * ax + rz * az, -(rx * nx + rz * nz)
+
+    def behind_xz(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """d of `coords_xz` alone: how far behind the wall (negative: in front), metres."""
+        (nx, nz) = self.normal
+        return -((x - self.origin_xz[0]) * nx + (z - self.origin_xz[1]) * nz)
 
     def crossing_t(self, xz: np.ndarray) -> np.ndarray:
         """t where the rays from the camera (ground origin) to `xz` (N, 2) cross the wall line
@@ -112,8 +118,7 @@ def find_walls(
         wall = _best_line(x, z, thr, idx, rng, iterations, min_inliers, min_extent_m)
         if wall is None:
             break
-        _, d = wall.coords_xz(x, z)
-        alive &= ~(np.abs(d) <= thr)
+        alive &= ~(np.abs(wall.behind_xz(x, z)) <= thr)
         walls.append(wall)
     return walls
 
@@ -185,7 +190,7 @@ def _refine(
     if n_on < min_inliers:
         return None
     t_on = rx[on] * along[0] + rz[on] * along[1]
-    lo, hi = np.percentile(t_on[:: max(1, t_on.size // 1500)], [1, 99])
+    lo, hi = percentiles(t_on[:: max(1, t_on.size // 1500)], (1, 99))
     if hi - lo < min_extent_m:
         return None
     return Wall(np.array([cx, cz]), along, normal, n_on, (float(lo), float(hi)))
