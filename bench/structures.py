@@ -188,17 +188,16 @@ def score_frame(frame: BenchFrame, dets: list[Detection]) -> dict[str, Any]:
 
 
 def real_detector() -> Detector:
-    """`detect_structures` on the prepared frame (it never sees the truth)."""
-    from wheelchair_perception.service.structures import detect_structures
+    """`detect_structures` on the prepared frame (it never sees the truth), with its CPU time
+    per stage (`structures_profile.ProfiledDetector`)."""
+    from .structures_profile import ProfiledDetector
 
-    def run(prepared: PreparedFrame, _truth: dict[str, Any]) -> list[Detection]:
-        return detect_structures(prepared, chair=CHAIR)
-
-    return run
+    return ProfiledDetector(CHAIR)
 
 
 def evaluate(frames: Iterable[BenchFrame], detector: Detector) -> list[dict[str, Any]]:
-    """Run the detector on every frame (timed: wall and this process's CPU) and score it."""
+    """Run the detector on every frame (timed: wall and this process's CPU) and score it;
+    a detector that keeps `last_stages_ms` (the real one) adds its per-stage CPU time."""
     rows = []
     for fr in frames:
         t0, c0 = time.perf_counter(), time.process_time()
@@ -211,6 +210,9 @@ def evaluate(frames: Iterable[BenchFrame], detector: Detector) -> list[dict[str,
         wall, cpu = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
         row = score_frame(fr, dets)
         row.update(ms=wall, cpu_ms=cpu, error=error)
+        stages = getattr(detector, "last_stages_ms", None)
+        if stages is not None and error is None:
+            row["stage_cpu_ms"] = dict(stages)
         rows.append(row)
     return rows
 
@@ -262,22 +264,31 @@ def write_outputs(
     rows: list[dict[str, Any]], meta: dict[str, Any], out: Path, results_md: Path | None
 ) -> dict[str, Any]:
     """Summary, JSON, plots, the printed tables and (if asked) the RESULTS.md block."""
+    from . import structures_profile as profile
     from . import structures_report as report
 
     summary = report.summarize(rows)
+    summary["time"]["stages_cpu_ms"] = profile.stage_summary(rows)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_structures.json").write_text(
         json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
         encoding="utf-8",
     )
     pngs = report.plots(rows, out)
+    stages = profile.stage_table(summary["time"]["stages_cpu_ms"])
     if results_md is not None:
-        report.write_md(report.markdown(summary, meta), results_md)
+        md = report.markdown(summary, meta)
+        if stages:  # after the time line, before the tilt section
+            md = md.replace("\n### Camera tilt", f"\n{stages}\n\n### Camera tilt", 1)
+        report.write_md(md, results_md)
         for p in pngs:
             if p.parent.resolve() != results_md.parent.resolve():
                 (results_md.parent / p.name).write_bytes(p.read_bytes())
     print(report.table(summary, meta))
     print()
+    if stages:
+        print(stages)
+        print()
     print(report.tilt_table(summary))
     return summary
 
