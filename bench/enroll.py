@@ -215,6 +215,8 @@ def run(quick: bool) -> dict[str, Any]:
         "base_classes": base.classes,
         "max_classes": base.max_classes,
         "new_class": {"test_views": len(tests), **new.as_dict()},
+        "truth_box_misses": new.truth_box_misses(),
+        "per_view": new.per_view,
         "new_class_quad_corners": {"test_views": len(tests), **quad.as_dict()},
         "new_class_mask_in_quad": {"test_views": len(tests), **narrow.as_dict()},
         "refit_all": {
@@ -241,6 +243,17 @@ def _changed_text(doc: dict[str, Any], changed: dict[str, Any]) -> str:
         for c, v in changed.items()
     )
     return f"{len(changed)} of {len(doc['base_before'])}" + (f" ({shown})" if shown else "")
+
+
+def _misses_text(m: dict[str, Any]) -> str:
+    if not m["views"]:
+        return "it misses no view"
+    sides = [
+        f"{name} in {k} ({100 * lo:+.1f}..{100 * hi:+.1f} cm)"
+        for name, k, (lo, hi) in zip(("l", "w", "h"), m["by_side"], m["range_m"], strict=True)
+        if k
+    ]
+    return f"of the {m['views']} views it has beyond 2 cm, the side beyond is " + ", ".join(sides)
 
 
 def markdown(doc: dict[str, Any]) -> str:
@@ -273,7 +286,7 @@ def markdown(doc: dict[str, Any]) -> str:
         "corners are the box of its depth mask, the mask searched in the tracked "
         "quadrilateral's box grown by its size on every side with the tracked points as seeds "
         "(the default); the same with the mask searched in the quadrilateral only "
-        "(`mask_grow=0`, as before issue 18's H18 work); or the tracked quadrilateral itself. "
+        "(`mask_grow=0`, how views were masked before); or the tracked quadrilateral itself. "
         "Measured on the shared 2-core machine with other work running (times noisy).",
         "",
         f"Views kept: {e['views']} (estimated yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
@@ -298,7 +311,8 @@ def markdown(doc: dict[str, Any]) -> str:
         row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
         "",
         "The reference row is the 3D stage on the true box of the same views, the rest of the "
-        "gap to 100 % is the 3D stage's own. A detection's corners are a kept view's corners "
+        f"gap to 100 % is the 3D stage's own: {_misses_text(doc['truth_box_misses'])}. "
+        "A detection's corners are a kept view's corners "
         "mapped by the homography of the object's dominant plane: when the view's mask was "
         "searched in the tracked quadrilateral only, an oblique view's side was cut off the "
         "mask, its box and so the detection's (the width, here the cabinet's depth, suffered); "

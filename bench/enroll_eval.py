@@ -173,6 +173,22 @@ class NewClassFigures:
     located: int = 0
     #: The 3D stage alone, on the ground-truth box of the same views (a reference).
     truth_box_size_errors_m: list[list[float]] = field(default_factory=list)
+    #: Per test view: its pose and both size errors (l, w, h; None where none was measured).
+    per_view: list[dict[str, Any]] = field(default_factory=list)
+
+    def truth_box_misses(self) -> dict[str, Any]:
+        """The reference's views beyond 2 cm: how many per side (l, w, h), and the worst
+        signed error of each side among them (metres)."""
+        ref = np.asarray(self.truth_box_size_errors_m).reshape(-1, 3)
+        bad = ref[np.max(np.abs(ref), axis=1) > SIZE_TOLERANCE_M] if ref.size else ref
+        lo = bad.min(axis=0) if bad.size else []
+        hi = bad.max(axis=0) if bad.size else []
+        ranges = [[round(float(a), 4), round(float(b), 4)] for a, b in zip(lo, hi, strict=True)]
+        return {
+            "views": int(bad.shape[0]),
+            "by_side": [int(v) for v in np.sum(np.abs(bad) > SIZE_TOLERANCE_M, axis=0)],
+            "range_m": ranges,
+        }
 
     def as_dict(self) -> dict[str, Any]:
         box, plane = np.asarray(self.box_corner_errors), np.asarray(self.plane_corner_errors)
@@ -205,6 +221,10 @@ class NewClassFigures:
         }
 
 
+def _rounded(values: Sequence[float] | None) -> list[float] | None:
+    return None if values is None else [round(float(v), 4) for v in values]
+
+
 def score_new_class(
     model: Recognizer, label: str, tests: Sequence[TestImage], negatives: Sequence[TestImage]
 ) -> NewClassFigures:
@@ -216,9 +236,19 @@ def score_new_class(
         prepared = prepare_frame(im.frame)
         truth = {"label": label, "score": 1.0, "corners_px": im.corners_px}
         ref3d = locate_object(prepared, truth)
+        ref_err: list[float] | None = None
         if ref3d.size_m is not None:
             ref_err = [a - b for a, b in zip(ref3d.size_m, im.size_lwh, strict=True)]
             fig.truth_box_size_errors_m.append(ref_err)
+        pose = im.pose
+        view: dict[str, Any] = {
+            "yaw_deg": pose.yaw_deg if pose else None,
+            "pitch_deg": pose.pitch_deg if pose else None,
+            "distance_m": pose.distance_m if pose else None,
+            "truth_box_error_m": _rounded(ref_err),
+            "error_m": None,
+        }
+        fig.per_view.append(view)
         dets = [d for d in model.detect(im.image) if d.label == label]
         good = [d for d in dets if box_iou(d.corners_px, im.corners_px) >= MATCH_IOU]
         fig.tally.fp += len(dets) - min(len(good), 1)
@@ -235,6 +265,7 @@ def score_new_class(
             fig.located += 1
             err = [a - b for a, b in zip(det3d.size_m, im.size_lwh, strict=True)]
             fig.size_errors_m.append(err)
+            view["error_m"] = _rounded(err)
     for im in negatives:
         fig.tally.fp += sum(d.label == label for d in model.detect(im.image))
     return fig

@@ -27,6 +27,15 @@ def test_quick_bench_writes_json_and_results_block(tmp_path: Path) -> None:
     for c, t in doc["base_before"].items():
         a = doc["base_after"][c]
         assert t["tp"] + t["fn"] == a["tp"] + a["fn"]
+    # The variants: masks searched in the quad only, every SVM refitted; the reference's misses.
+    for key in ("new_class_quad_corners", "new_class_mask_in_quad"):
+        assert doc[key]["tp"] + doc[key]["fn"] == new["test_views"]
+    refit = doc["refit_all"]
+    assert refit["new_class"]["tp"] + refit["new_class"]["fn"] == new["test_views"]
+    assert set(refit["base_after"]) == set(doc["base_classes"])
+    misses = doc["truth_box_misses"]
+    assert 0 <= misses["views"] <= new["test_views"] and len(misses["by_side"]) == 3
+    assert len(doc["per_view"]) == new["test_views"]
     text = md.read_text()
     assert "kept text" in text and BEGIN in text and END in text
     assert "Enrolment from a synthetic pass" in text
