@@ -83,13 +83,13 @@ def _horizontal_in(
     # The pair with the sample `rows` rows below, then with the one `rows` rows above.
     for a, b in ((at, at + step), (at - step, at)):
         inside = (a >= 0) & (b < ok.size)
-        a, b = a[inside], b[inside]
+        a, b, at_in = a[inside], b[inside], at[inside]
         dh = np.abs(h[b] - h[a])
-        dg = np.hypot(gx[b] - gx[a], gz[b] - gz[a])
         with np.errstate(invalid="ignore"):
-            flat = ok[a] & ok[b] & (dh <= max_step_m)
-            flat &= dh <= tan * dg
-        out[at[inside][flat]] = True
+            step_ok = np.flatnonzero(ok[a] & ok[b] & (dh <= max_step_m))
+        a, b = a[step_ok], b[step_ok]
+        dg = np.hypot(gx[b] - gx[a], gz[b] - gz[a])
+        out[at_in[step_ok][dh[step_ok] <= tan * dg]] = True
     return out.reshape(cloud.valid.shape)
 
 

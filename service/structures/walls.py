@@ -35,15 +35,26 @@ class Wall:
 
     def coords_xz(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`coords` of points given by their x and z arrays (any shape), metres."""
-        # Component arrays, not (N, 2) rows: numpy's row-wise ops on two columns cost ~10x.
+        # Component arrays, not (N, 2) rows: numpy's row-wise ops on two columns cost ~10x;
+        # in place, as few fresh arrays as possible (each costs its pages).
         rx, rz = x - self.origin_xz[0], z - self.origin_xz[1]
         (ax, az), (nx, nz) = self.along, self.normal
-        return rx * ax + rz * az, -(rx * nx + rz * nz)
+        t = rx * ax
+        t += rz * az
+        rx *= nx
+        rz *= nz
+        rx += rz
+        return t, np.negative(rx, out=rx)
 
     def behind_xz(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
         """d of `coords_xz` alone: how far behind the wall (negative: in front), metres."""
         (nx, nz) = self.normal
-        return -((x - self.origin_xz[0]) * nx + (z - self.origin_xz[1]) * nz)
+        d = x - self.origin_xz[0]
+        d *= nx
+        rz = z - self.origin_xz[1]
+        rz *= nz
+        d += rz
+        return np.negative(d, out=d)
 
     def crossing_t(self, xz: np.ndarray) -> np.ndarray:
         """t where the rays from the camera (ground origin) to `xz` (N, 2) cross the wall line
@@ -75,8 +86,17 @@ class Wall:
 
 
 def band_threshold_m(range_m: np.ndarray | float, floor_m: float = 0.03) -> np.ndarray:
-    """How far off a wall line a sample may lie and still be on it: 2.5 σ of depth, ≥ floor_m."""
-    return np.maximum(floor_m, 2.5 * np.asarray(kinect_sigma_z_m(np.asarray(range_m))))
+    """How far off a wall line a sample may lie and still be on it: 2.5 σ of depth, ≥ floor_m
+    (`kinect_sigma_z_m`'s formula, 0.0012 + 0.0019 (z - 0.4)², computed in place)."""
+    r = np.asarray(range_m, dtype=np.float64)
+    if r.ndim == 0:
+        return np.maximum(floor_m, 2.5 * np.asarray(kinect_sigma_z_m(r)))
+    s = r - 0.4
+    s *= s
+    s *= 0.0019
+    s += 0.0012
+    s *= 2.5
+    return np.maximum(s, floor_m, out=s)
 
 
 def find_walls(

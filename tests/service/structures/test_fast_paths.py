@@ -16,9 +16,9 @@ from wheelchair_perception.service.structures.doorframes import bin_index
 from wheelchair_perception.service.structures.doorways import _occupied
 from wheelchair_perception.service.structures.order import median, percentile, percentiles
 from wheelchair_perception.service.structures.surfaces import _horizontal_in, horizontal_mask
-from wheelchair_perception.service.structures.walls import find_walls
+from wheelchair_perception.service.structures.walls import band_threshold_m, find_walls
 from wheelchair_perception.service.vision3d.locate import PreparedFrame
-from wheelchair_perception.service.vision3d.transforms import LevelFrame
+from wheelchair_perception.service.vision3d.transforms import LevelFrame, kinect_sigma_z_m
 
 from .conftest import real, render
 
@@ -165,3 +165,10 @@ def _crossing_reference(wall, xz):  # type: ignore[no-untyped-def]
         s = (wall.origin_xz @ wall.normal) / denom
     t = (s[:, None] * xz - wall.origin_xz) @ wall.along
     return np.where(np.abs(denom) > 1e-9, t, np.nan)
+
+
+def test_band_threshold_is_the_kinect_noise_formula() -> None:
+    r = np.random.default_rng(2).uniform(0.0, 7.0, 5000)
+    want = np.maximum(0.03, 2.5 * np.asarray(kinect_sigma_z_m(r)))
+    np.testing.assert_array_equal(band_threshold_m(r), want)
+    assert float(band_threshold_m(5.0)) == float(np.maximum(0.03, 2.5 * kinect_sigma_z_m(5.0)))
