@@ -16,6 +16,7 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,8 +35,10 @@ from wheelchair_perception.service.vision2d.datasets import (
     negative_scenes,
 )
 from wheelchair_perception.service.vision2d.detector import MultiViewDetector, View
+from wheelchair_perception.service.vision2d.errors import Vision2DError
 from wheelchair_perception.service.vision2d.features import FeatureConfig, extract_features
 from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision2d.store import is_model_dir, load_model, save_model
 
 from .vision2d_score import Tally, _pct
 from .vision2d_train import FeatureCache, bof_training, photo_views
@@ -64,11 +67,46 @@ class Variant:
     detector: dict[str, Any] = field(default_factory=dict)
 
 
+#: Every variant's baseline: the settings before checks 16 became the detector's default.
+TODAY_DETECTOR: dict[str, Any] = {"checks": 64}
+
+
 def default_variants(max_features: int) -> list[Variant]:
-    """Today's settings first, then each lever alone, then combinations."""
+    """The second session's set: grid budgets at scales 1.0/0.75/0.6, selected before or after
+    the descriptors, all with checks 16; today's settings first (checks 64)."""
+    grid = (8, 6)
+    c16 = {"checks": 16}
+    out = [
+        Variant("today", detector=dict(TODAY_DETECTOR)),
+        Variant("checks 16", detector=c16),
+        Variant("scale 0.75, checks 16", {"pyramid_scale": 0.75}, c16),
+        Variant("scale 0.6, checks 16", {"pyramid_scale": 0.6}, c16),
+        Variant("scale 0.5, checks 16", {"pyramid_scale": 0.5}, c16),
+    ]
+    for scale in (1.0, 0.75, 0.6):
+        for budget in (max_features // 2, round(max_features * 0.7)):
+            feats: dict[str, Any] = {"max_features": budget, "keypoint_grid": grid}
+            if scale != 1.0:
+                feats["pyramid_scale"] = scale
+            prefix = f"scale {scale}, " if scale != 1.0 else ""
+            out.append(Variant(f"{prefix}grid budget {budget}, checks 16", feats, c16))
+            if scale != 0.6:
+                out.append(
+                    Variant(
+                        f"{prefix}grid budget {budget}, checks 16, describe selected",
+                        {**feats, "describe_selected": True},
+                        c16,
+                    )
+                )
+    return out
+
+
+def lever_variants(max_features: int) -> list[Variant]:
+    """The first session's set: today's settings first, then each lever alone, then
+    combinations (``--set levers``)."""
     half = max_features // 2
-    return [
-        Variant("today"),
+    levers = [
+        Variant("today", detector=dict(TODAY_DETECTOR)),
         Variant("scale 0.75", {"pyramid_scale": 0.75}),
         Variant("scale 0.5", {"pyramid_scale": 0.5}),
         Variant("octave layers 2", {"sift_octave_layers": 2}),
@@ -104,6 +142,15 @@ def default_variants(max_features: int) -> list[Variant]:
             {"checks": 16},
         ),
     ]
+    # Checks 64 unless the variant says otherwise: the rows keep the first session's meaning.
+    return [Variant(v.name, v.features, {**TODAY_DETECTOR, **v.detector}) for v in levers]
+
+
+#: ``--set`` choices.
+VARIANT_SETS: dict[str, Callable[[int], list[Variant]]] = {
+    "budget": default_variants,
+    "levers": lever_variants,
+}
 
 
 @dataclass
@@ -142,31 +189,48 @@ class _Row:
 
 
 def _build_model(
-    s: SpeedSettings,
-) -> tuple[Recognizer, dict[str, list[View]], list[Scene], list[Scene], float]:
-    """Train as ``bench 2d`` does (same seeds, scenes, views, vocabulary); returns the model,
-    its detector views, the test renders, the background-only frames and the training s."""
+    s: SpeedSettings, model_dir: Path | None = None
+) -> tuple[Recognizer, Callable[[], dict[str, list[View]]], list[Scene], list[Scene], float]:
+    """Train as ``bench 2d`` does (same seeds, scenes, views, vocabulary), or load the model a
+    previous run saved in ``model_dir``; returns the model, its detector views (computed on
+    demand: only a ``trees`` variant needs them), the test renders, the background-only frames
+    and the training (or loading) seconds."""
     t0 = time.perf_counter()
     all_photos = benchmark_objects()
     photos = {k: all_photos[k] for k in s.labels}
     cache = FeatureCache(s.max_features)
-    train = list(
-        benchmark_scenes(s.seed + 1000, s.train_per_class, objects=all_photos, labels=s.labels)
-    )
     test = list(
         benchmark_scenes(s.seed + 2000, s.test_per_class, objects=all_photos, labels=s.labels)
     )
     negs = list(negative_scenes(s.seed + 3000, s.negatives))
     main = FeatureConfig().descriptor
+    views_memo: dict[str, list[View]] = {}
+
+    def views() -> dict[str, list[View]]:
+        if not views_memo:
+            views_memo.update(photo_views(photos, cache, main, True))
+        return views_memo
+
+    if model_dir is not None and is_model_dir(model_dir):
+        model = load_model(model_dir)
+        if sorted(model.classes) != sorted(s.labels) or model.bof.vocab_size != s.vocab_size:
+            raise ValueError(f"{model_dir}: a model of other classes or vocabulary size")
+        logger.info("event=speed_model_loaded dir=%s", model_dir)
+        return model, views, test, negs, time.perf_counter() - t0
+    train = list(
+        benchmark_scenes(s.seed + 1000, s.train_per_class, objects=all_photos, labels=s.labels)
+    )
     x, y = bof_training(photos, train, cache, main)
     bof = BagOfFeatures(s.vocab_size, descriptor=main, random_state=s.seed).fit(x, y)
-    views = photo_views(photos, cache, main, True)
-    model = Recognizer(cache.config(main), bof, MultiViewDetector().fit(views))
+    model = Recognizer(cache.config(main), bof, MultiViewDetector().fit(views()))
+    if model_dir is not None:
+        save_model(model, model_dir)
+        logger.info("event=speed_model_saved dir=%s", model_dir)
     return model, views, test, negs, time.perf_counter() - t0
 
 
 def _variant_models(
-    model: Recognizer, views: dict[str, list[View]], variants: list[Variant]
+    model: Recognizer, views: Callable[[], dict[str, list[View]]], variants: list[Variant]
 ) -> list[Recognizer]:
     """One Recognizer per variant sharing the model's BoF and (unless trees change) indexes."""
     by_trees: dict[int, MultiViewDetector] = {model.detector.trees: model.detector}
@@ -174,7 +238,7 @@ def _variant_models(
     for v in variants:
         trees = int(v.detector.get("trees", model.detector.trees))
         if trees not in by_trees:
-            by_trees[trees] = MultiViewDetector(trees=trees).fit(views)
+            by_trees[trees] = MultiViewDetector(trees=trees).fit(views())
         det = copy.copy(by_trees[trees])
         for k, val in v.detector.items():
             if k != "trees":
@@ -211,13 +275,16 @@ def _measure(model: Recognizer, scene: Scene, row: _Row, negative: bool) -> None
         row.tally.add(dets, scene)
 
 
-def run_speed(s: SpeedSettings, variants: list[Variant] | None = None) -> dict[str, Any]:
-    """Train once, then measure every variant on the same frames; JSON-ready results."""
+def run_speed(
+    s: SpeedSettings, variants: list[Variant] | None = None, model_dir: Path | None = None
+) -> dict[str, Any]:
+    """Train once (or load ``model_dir``), then measure every variant on the same frames;
+    JSON-ready results."""
     t_start = time.perf_counter()
     cv2.setNumThreads(1)
     vs = variants if variants is not None else default_variants(s.max_features)
     with threadpool_limits(limits=1):
-        model, views, test, negs, train_s = _build_model(s)
+        model, views, test, negs, train_s = _build_model(s, model_dir)
         models = _variant_models(model, views, vs)
         rows = [_Row() for _ in vs]
         frames = [(sc, False) for sc in test] + [(sc, True) for sc in negs]
@@ -299,7 +366,7 @@ def table(res: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``perception bench speed2d --out DIR [--quick] [--seed N]``."""
+    """``perception bench speed2d --out DIR [--quick] [--seed N] [--set S] [--model DIR]``."""
     p = CommandParser(
         prog="perception bench speed2d",
         description="Per-stage CPU time of full 2D recognition and its precision/recall, for "
@@ -308,11 +375,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="folder for results_2d_speed.json")
     p.add_argument("--quick", action="store_true", help="bounded smoke version (< 60 s)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--set",
+        choices=sorted(VARIANT_SETS),
+        default="budget",
+        help="variants: 'budget' (grid budgets before/after the descriptors, checks 16; the "
+        "default) or 'levers' (the first session's single levers and combinations)",
+    )
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="model folder: loaded when it holds a model of these settings, otherwise the "
+        "trained model is saved there (saves the training on the next run)",
+    )
     add_log_arg(p, daemon=False)
     args = p.parse_args(argv)
     setup_logging(args.log_level)
     load0 = _load()
-    res = run_speed(settings(args.quick, args.seed))
+    s = settings(args.quick, args.seed)
+    try:
+        res = run_speed(s, VARIANT_SETS[args.set](s.max_features), args.model)
+    except (ValueError, OSError, Vision2DError) as exc:
+        p.error(str(exc))
     res["load_average"] = {"start": load0, "end": _load()}
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "results_2d_speed.json"

@@ -158,7 +158,7 @@ class MultiViewDetector:
         min_inliers: homography inliers needed to accept a detection.
         ransac_reproj_px: RANSAC reprojection threshold, pixels.
         trees: randomized kd-trees in each FLANN index.
-        checks: leaves FLANN visits per query (precision/speed trade-off).
+        checks: leaves FLANN visits per query (64: same recall, +33 ms; docs/PERFORMANCE.md).
         knn: neighbours per query (≥ 2).
         pool_views: pool synthetic views of one photo into one reference frame.
         duplicate_px: neighbours closer than this in the reference frame are the same point.
@@ -188,7 +188,7 @@ class MultiViewDetector:
         min_inliers: int = 12,
         ransac_reproj_px: float = 5.0,
         trees: int = 4,
-        checks: int = 64,
+        checks: int = 16,
         knn: int = 8,
         pool_views: bool = True,
         duplicate_px: float = 4.0,

@@ -78,6 +78,13 @@ class FeatureConfig(BaseModel):
         description="With keypoint_grid: the detector keeps this many times max_features "
         "strongest candidates before the per-cell selection.",
     )
+    describe_selected: bool = Field(
+        default=False,
+        description="With keypoint_grid (SIFT, RootSIFT): detect the candidates first, select "
+        "the budget, then compute descriptors only for the kept ones (False: descriptors for "
+        "every candidate, then the selection). OpenCV's SIFT builds its Gaussian pyramid again "
+        "for the descriptors, so this costs more than it saves (docs/PERFORMANCE.md, speed2d).",
+    )
     orb_fast_threshold: int = Field(default=20, ge=1, description="ORB FAST threshold.")
     akaze_threshold: float = Field(default=0.001, gt=0, description="AKAZE detector threshold.")
 
@@ -313,22 +320,17 @@ def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> 
         gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         # The exact factor of the resized image (rounding), so positions map back exactly.
         scale = size[0] / w
-    keypoints, desc = _detector(cfg).detectAndCompute(gray, None)
+    if (
+        cfg.describe_selected
+        and cfg.keypoint_grid is not None
+        and not is_binary_descriptor(cfg.descriptor)
+    ):
+        keypoints, desc = _detect_select_describe(gray, cfg)
+    else:
+        keypoints, desc = _describe_then_select(gray, cfg)
     if desc is None or len(keypoints) == 0:
         return Features.empty(cfg.descriptor, (w, h))
     xy = np.asarray(cv2.KeyPoint.convert(keypoints), np.float32).reshape(-1, 2)
-    if cfg.keypoint_grid is not None or (
-        cfg.descriptor == "akaze" and len(keypoints) > cfg.max_features
-    ):
-        response = np.array([k.response for k in keypoints], np.float32)
-        if cfg.keypoint_grid is None:
-            order = np.argsort(-response, kind="stable")[: cfg.max_features]
-        else:
-            small = (gray.shape[1], gray.shape[0])
-            order = grid_select(xy, response, cfg.max_features, cfg.keypoint_grid, small)
-        keypoints = [keypoints[i] for i in order]
-        desc = desc[order]
-        xy = xy[order]
     sizes = np.array([k.size for k in keypoints], np.float32)
     angles = np.array([k.angle for k in keypoints], np.float32)
     if scale != 1.0:
@@ -347,3 +349,41 @@ def extract_features(image: np.ndarray, config: FeatureConfig | None = None) -> 
         image_size=(w, h),
         descriptor=cfg.descriptor,
     )
+
+
+def _describe_then_select(gray: np.ndarray, cfg: FeatureConfig) -> tuple[Any, np.ndarray | None]:
+    """Descriptors for every candidate in one pass (one pyramid), then the budget selection."""
+    keypoints, desc = _detector(cfg).detectAndCompute(gray, None)
+    if desc is None or len(keypoints) == 0:
+        return [], None
+    if cfg.keypoint_grid is not None or (
+        cfg.descriptor == "akaze" and len(keypoints) > cfg.max_features
+    ):
+        order = _select(keypoints, gray, cfg)
+        keypoints = [keypoints[i] for i in order]
+        desc = desc[order]
+    return keypoints, desc
+
+
+def _detect_select_describe(gray: np.ndarray, cfg: FeatureConfig) -> tuple[Any, np.ndarray | None]:
+    """Detect the candidates, select the budget, then describe only the kept keypoints."""
+    det = _detector(cfg)
+    candidates = det.detect(gray, None)
+    if len(candidates) == 0:
+        return [], None
+    kept = [candidates[i] for i in _select(candidates, gray, cfg)]
+    # compute() may drop keypoints it cannot describe: use the keypoints it returns.
+    keypoints, desc = det.compute(gray, kept)
+    if desc is None or len(keypoints) == 0:
+        return [], None
+    return list(keypoints), desc
+
+
+def _select(keypoints: Any, gray: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """Indices of the kept keypoints: grid-spread (``keypoint_grid``) or the strongest."""
+    response = np.array([k.response for k in keypoints], np.float32)
+    if cfg.keypoint_grid is None:
+        return np.argsort(-response, kind="stable")[: cfg.max_features]
+    xy = np.asarray(cv2.KeyPoint.convert(keypoints), np.float32).reshape(-1, 2)
+    small = (gray.shape[1], gray.shape[0])
+    return grid_select(xy, response, cfg.max_features, cfg.keypoint_grid, small)

@@ -1,0 +1,89 @@
+"""Detect, select, then describe (issue 16, point 1), and the detector's FLANN checks default."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from wheelchair_perception.service.vision2d.detector import MultiViewDetector
+from wheelchair_perception.service.vision2d.features import FeatureConfig, extract_features
+
+
+def _grid(**kw: object) -> FeatureConfig:
+    return FeatureConfig(
+        max_features=200,
+        working_width_px=None,
+        keypoint_grid=(4, 3),
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+@pytest.mark.parametrize("descriptor", ["rootsift", "sift"])
+def test_describe_selected_keeps_the_same_keypoints(
+    photos: dict[str, np.ndarray], descriptor: str
+) -> None:
+    img = photos["astronaut"]
+    after = extract_features(img, _grid(descriptor=descriptor))
+    before = extract_features(img, _grid(descriptor=descriptor, describe_selected=True))
+    assert len(after) == 200
+    assert before.descriptors.shape == after.descriptors.shape
+    assert before.descriptors.dtype == np.float32
+    # The same grid selection: every kept keypoint is one of the other path's (same position).
+    d = np.linalg.norm(before.xy[:, None, :] - after.xy[None, :, :], axis=2)
+    assert float(d.min(axis=1).max()) < 1e-3
+    # Descriptors of the same keypoints agree: compute() builds its pyramid from the kept
+    # keypoints' lowest octave, so they are close rather than bit-identical.
+    nearest = d.argmin(axis=1)
+    a = before.descriptors / np.linalg.norm(before.descriptors, axis=1, keepdims=True)
+    b = after.descriptors[nearest]
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    cos = np.sum(a * b, axis=1)
+    assert float(np.median(cos)) > 0.99, float(np.median(cos))
+    if descriptor == "rootsift":
+        np.testing.assert_allclose(np.linalg.norm(before.descriptors, axis=1), 1.0, atol=1e-3)
+
+
+def test_describe_selected_maps_positions_like_the_one_pass(
+    photos: dict[str, np.ndarray],
+) -> None:
+    img = photos["coffee"]
+    kw = {"pyramid_scale": 0.5}
+    after = extract_features(img, _grid(**kw))
+    before = extract_features(img, _grid(describe_selected=True, **kw))
+    assert before.image_size == after.image_size
+    d = np.linalg.norm(before.xy[:, None, :] - after.xy[None, :, :], axis=2)
+    assert float(d.min(axis=1).max()) < 1e-3
+    np.testing.assert_allclose(np.sort(before.sizes), np.sort(after.sizes), rtol=1e-5)
+
+
+def test_describe_selected_without_a_grid_or_with_binary_is_the_one_pass(
+    photos: dict[str, np.ndarray],
+) -> None:
+    img = photos["coins"]
+    plain = FeatureConfig(max_features=150, working_width_px=None)
+    a = extract_features(img, plain)
+    b = extract_features(img, plain.model_copy(update={"describe_selected": True}))
+    np.testing.assert_array_equal(a.xy, b.xy)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    orb = _grid(descriptor="orb")
+    c = extract_features(img, orb)
+    e = extract_features(img, orb.model_copy(update={"describe_selected": True}))
+    np.testing.assert_array_equal(c.descriptors, e.descriptors)
+
+
+def test_describe_selected_on_a_blank_image_is_empty() -> None:
+    f = extract_features(np.full((120, 160), 128, np.uint8), _grid(describe_selected=True))
+    assert len(f) == 0 and f.descriptors.shape == (0, 128)
+
+
+def test_describe_selected_defaults_off_and_round_trips() -> None:
+    assert FeatureConfig().describe_selected is False
+    cfg = _grid(describe_selected=True)
+    assert FeatureConfig.model_validate(cfg.model_dump(mode="json")) == cfg
+    with pytest.raises(ValidationError):
+        FeatureConfig.model_validate({"describe_selected": "sometimes"})
+
+
+def test_detector_checks_default_is_16_and_explicit_values_stay() -> None:
+    assert MultiViewDetector().checks == 16
+    assert MultiViewDetector(checks=64).get_params()["checks"] == 64
