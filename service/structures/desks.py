@@ -131,8 +131,7 @@ def overhangs(cloud: LevelCloud, heights_m: tuple[float, float], min_jump_m: flo
     keep = (ok1 | ok2) & (rng[b] > rng[at] + min_jump_m) & (h[b] < h[at])
     edge = np.zeros(ok.size, bool)
     edge[at[keep]] = True
-    edge = edge.reshape(cloud.valid.shape)
-    return edge
+    return edge.reshape(cloud.valid.shape)
 
 
 def find_desks(cloud: LevelCloud, config: DeskConfig | None = None) -> list[Desk]:

@@ -156,25 +156,27 @@ def _best_line(
     sub = idx[:: max(1, idx.size // 800)]
     pick = rng.integers(0, idx.size, size=(2, iterations))
     i0, i1 = idx[pick[0]], idx[pick[1]]
-    a = np.column_stack((x[i0], z[i0]))
-    v = np.column_stack((x[i1], z[i1])) - a
-    norm = np.hypot(v[:, 0], v[:, 1])
+    ax, az = x[i0], z[i0]
+    vx, vz = x[i1] - ax, z[i1] - az
+    norm = np.hypot(vx, vz)
     ok = norm > min(0.3, 0.5 * min_extent_m)  # hypotheses from well separated pairs
     if not ok.any():
         return None
-    a, v = a[ok], v[ok] / norm[ok, None]
-    n = np.stack([-v[:, 1], v[:, 0]], axis=1)
+    ax, az, norm = ax[ok], az[ok], norm[ok]
+    nx, nz = -(vz[ok] / norm), vx[ok] / norm  # the unit normal of each hypothesis
     # |p·n - a·n| of every subsample to every hypothesis, in place (the matrix is ~2 MB: each
-    # temporary of that size costs fresh pages).
-    dist = np.column_stack((x[sub], z[sub])) @ n.T
-    dist -= np.sum(a * n, axis=1)[None, :]
+    # temporary of that size costs fresh pages), one row per hypothesis: the counts then sum
+    # contiguous rows (three times faster than down the columns).
+    dist = np.column_stack((nx, nz)) @ np.vstack((x[sub], z[sub]))
+    dist -= (ax * nx + az * nz)[:, None]
     np.abs(dist, out=dist)
-    counts = np.count_nonzero(dist <= thr[sub][:, None], axis=0)
+    counts = np.count_nonzero(dist <= thr[sub][None, :], axis=1)
     px, pz, pt = x[idx], z[idx], thr[idx]
     # The best-supported hypotheses in turn (three): a line that spans too little (a stub, or two
     # far apart blobs) must not hide a real one.
     for best in np.argsort(-counts)[:3]:
-        wall = _refine(px, pz, pt, a[best], n[best], min_inliers, min_extent_m)
+        a, n = (ax[best], az[best]), (nx[best], nz[best])
+        wall = _refine(px, pz, pt, a, n, min_inliers, min_extent_m)
         if wall is not None:
             return wall
     return None
@@ -184,8 +186,8 @@ def _refine(
     x: np.ndarray,
     z: np.ndarray,
     thr: np.ndarray,
-    a: np.ndarray,
-    n: np.ndarray,
+    a: tuple[float, float],
+    n: tuple[float, float],
     min_inliers: int,
     min_extent_m: float,
 ) -> Wall | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -18,7 +19,9 @@ from wheelchair_perception.service.structures.stages import STAGES
 
 
 def test_stage_summary_and_table() -> None:
-    rows = [{"kind": None, "stage_cpu_ms": {k: float(i + 1) for k in sp.ROWS}} for i in range(20)]
+    rows: list[dict[str, Any]] = [
+        {"kind": None, "stage_cpu_ms": {k: float(i + 1) for k in sp.ROWS}} for i in range(20)
+    ]
     rows.append({"kind": "real", "stage_cpu_ms": {k: 1000.0 for k in sp.ROWS}})  # left out
     rows.append({"kind": None})  # a frame without a breakdown (another detector)
     s = sp.stage_summary(rows)

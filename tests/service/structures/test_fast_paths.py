@@ -16,7 +16,7 @@ from wheelchair_perception.service.structures.doorframes import bin_index
 from wheelchair_perception.service.structures.doorways import _occupied
 from wheelchair_perception.service.structures.order import median, percentile, percentiles
 from wheelchair_perception.service.structures.surfaces import _horizontal_in, horizontal_mask
-from wheelchair_perception.service.structures.walls import band_threshold_m, find_walls
+from wheelchair_perception.service.structures.walls import Wall, band_threshold_m, find_walls
 from wheelchair_perception.service.vision3d.locate import PreparedFrame
 from wheelchair_perception.service.vision3d.transforms import LevelFrame, kinect_sigma_z_m
 
@@ -72,7 +72,9 @@ def test_bin_index_is_digitize_and_occupancy_is_histogram() -> None:
         np.testing.assert_array_equal(_occupied(v, edges), np.histogram(v, bins=edges)[0] > 0)
 
 
-def _overhangs_reference(cloud: LevelCloud, heights_m: tuple[float, float], jump: float):  # type: ignore[no-untyped-def]
+def _overhangs_reference(
+    cloud: LevelCloud, heights_m: tuple[float, float], jump: float
+) -> np.ndarray:
     """The whole-grid formulation `overhangs` replaced."""
     h, ok, rng = cloud.height, cloud.valid, cloud.range_m
     lo, hi = heights_m
@@ -82,7 +84,8 @@ def _overhangs_reference(cloud: LevelCloud, heights_m: tuple[float, float], jump
         below_rng[:-k] = np.where(ok[k:], rng[k:], below_rng[:-k])
         below_h[:-k] = np.where(ok[k:], h[k:], below_h[:-k])
     with np.errstate(invalid="ignore"):
-        return ok & (h >= lo) & (h <= hi) & (below_rng > rng + jump) & (below_h < h)
+        out: np.ndarray = ok & (h >= lo) & (h <= hi) & (below_rng > rng + jump) & (below_h < h)
+    return out
 
 
 def test_band_restricted_masks_are_the_whole_grid_ones() -> None:
@@ -159,12 +162,13 @@ def test_coords_of_rows_and_of_arrays_agree(index: int) -> None:
     )
 
 
-def _crossing_reference(wall, xz):  # type: ignore[no-untyped-def]
+def _crossing_reference(wall: Wall, xz: np.ndarray) -> np.ndarray:
     denom = xz @ wall.normal
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (wall.origin_xz @ wall.normal) / denom
     t = (s[:, None] * xz - wall.origin_xz) @ wall.along
-    return np.where(np.abs(denom) > 1e-9, t, np.nan)
+    out: np.ndarray = np.where(np.abs(denom) > 1e-9, t, np.nan)
+    return out
 
 
 def test_band_threshold_is_the_kinect_noise_formula() -> None:
