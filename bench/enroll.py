@@ -311,7 +311,11 @@ def markdown(doc: dict[str, Any]) -> str:
         row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
         "",
         "The reference row is the 3D stage on the true box of the same views, the rest of the "
-        f"gap to 100 % is the 3D stage's own: {_misses_text(doc['truth_box_misses'])}. "
+        f"gap to 100 % is the 3D stage's own: {_misses_text(doc['truth_box_misses'])}. Of the "
+        f"detections, {n['prior_used']} took the depth from the 3D stage's class prior for "
+        f"`{p['label']}` (a footprint thinner than its `thin_width_m` was seen from one face), "
+        f"{n['prior_within_2cm']} of them within 2 cm: the prior is the test object's own depth "
+        "here, which an enrolled label without a prior does not have. "
         "A detection's corners are a kept view's corners "
         "mapped by the homography of the object's dominant plane: when the view's mask was "
         "searched in the tracked quadrilateral only, an oblique view's side was cut off the "

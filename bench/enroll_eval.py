@@ -12,7 +12,11 @@ from wheelchair_perception.service.enroll.target import find_target
 from wheelchair_perception.service.enroll.viewpoint import reference_of
 from wheelchair_perception.service.vision2d.geometry import corner_error_fraction
 from wheelchair_perception.service.vision2d.model import Recognizer
-from wheelchair_perception.service.vision3d.locate import locate_object, prepare_frame
+from wheelchair_perception.service.vision3d.locate import (
+    LocatedObject,
+    locate_object_full,
+    prepare_frame,
+)
 
 from .enroll_pass import PassRenderer, Pose
 
@@ -218,7 +222,26 @@ class NewClassFigures:
             "truth_box_size_within_2cm": round(float(np.mean(ref_worst <= SIZE_TOLERANCE_M)), 4)
             if ref.size
             else None,
+            **self._prior_counts(),
         }
+
+    def _prior_counts(self) -> dict[str, int]:
+        """Views whose depth came from the 3D stage's class prior, and those of them within
+        2 cm (detections, and the reference on the true box)."""
+        out = {}
+        for key, name in (("error_m", "prior"), ("truth_box_error_m", "truth_box_prior")):
+            used = [v for v in self.per_view if v[name] and v[key] is not None]
+            ok = [v for v in used if max(abs(e) for e in v[key]) <= SIZE_TOLERANCE_M]
+            out[f"{name}_used"] = len(used)
+            out[f"{name}_within_2cm"] = len(ok)
+        return out
+
+
+def _prior(located: LocatedObject) -> bool | None:
+    """Whether the 3D stage took the box's depth from its class prior (the object seen from
+    one face only), None without a box."""
+    box = located.box
+    return None if box is None else box.footprint.method.endswith("+prior")
 
 
 def _rounded(values: Sequence[float] | None) -> list[float] | None:
@@ -235,7 +258,8 @@ def score_new_class(
         assert im.frame is not None and im.size_lwh is not None and im.corners_px is not None
         prepared = prepare_frame(im.frame)
         truth = {"label": label, "score": 1.0, "corners_px": im.corners_px}
-        ref3d = locate_object(prepared, truth)
+        ref_full = locate_object_full(prepared, truth)
+        ref3d = ref_full.detection
         ref_err: list[float] | None = None
         if ref3d.size_m is not None:
             ref_err = [a - b for a, b in zip(ref3d.size_m, im.size_lwh, strict=True)]
@@ -246,7 +270,9 @@ def score_new_class(
             "pitch_deg": pose.pitch_deg if pose else None,
             "distance_m": pose.distance_m if pose else None,
             "truth_box_error_m": _rounded(ref_err),
+            "truth_box_prior": _prior(ref_full),
             "error_m": None,
+            "prior": None,
         }
         fig.per_view.append(view)
         dets = [d for d in model.detect(im.image) if d.label == label]
@@ -260,12 +286,14 @@ def score_new_class(
         fig.box_corner_errors.append(corner_error_fraction(d.corners_px, im.corners_px))
         if im.plane_corners_px is not None:
             fig.plane_corner_errors.append(corner_error_fraction(d.corners_px, im.plane_corners_px))
-        det3d = locate_object(prepared, d)
+        det_full = locate_object_full(prepared, d)
+        det3d = det_full.detection
         if det3d.size_m is not None:
             fig.located += 1
             err = [a - b for a, b in zip(det3d.size_m, im.size_lwh, strict=True)]
             fig.size_errors_m.append(err)
             view["error_m"] = _rounded(err)
+            view["prior"] = _prior(det_full)
     for im in negatives:
         fig.tally.fp += sum(d.label == label for d in model.detect(im.image))
     return fig

@@ -36,6 +36,8 @@ def test_quick_bench_writes_json_and_results_block(tmp_path: Path) -> None:
     misses = doc["truth_box_misses"]
     assert 0 <= misses["views"] <= new["test_views"] and len(misses["by_side"]) == 3
     assert len(doc["per_view"]) == new["test_views"]
+    assert 0 <= new["prior_within_2cm"] <= new["prior_used"] <= new["tp"]
+    assert 0 <= new["truth_box_prior_within_2cm"] <= new["truth_box_prior_used"]
     text = md.read_text()
     assert "kept text" in text and BEGIN in text and END in text
     assert "Enrolment from a synthetic pass" in text
