@@ -427,6 +427,40 @@ def _with_new_svm(
     return bof
 
 
+def _detector_with_class(
+    det: MultiViewDetector, label: str, views: list[View]
+) -> MultiViewDetector:
+    """A copy of ``det`` with ``label``'s index built from its views alone (the others'
+    shared)."""
+    index = index_views(
+        label, views, pool_views=det.pool_views, min_inliers=det.min_inliers, trees=det.trees
+    )
+    new_det = copy.copy(det)
+    new_det._indexes = {**det._indexes, label: index}
+    new_det.views_ = {**getattr(det, "views_", {}), label: views}
+    new_det.classes_ = np.array(sorted(new_det._indexes), dtype=str)
+    return new_det
+
+
+def _bof_with_class(
+    base: Recognizer,
+    label: str,
+    feats: Sequence[Features],
+    labels: Sequence[str],
+    refit: Literal["new", "all"],
+) -> tuple[BagOfFeatures, Literal["new", "all"]]:
+    """The BoF with ``label`` (its images ``feats``) added to the base's, and which SVMs were
+    fitted: the new class's alone, or all of them when asked or when the base has fewer than
+    two other classes."""
+    counts, count_labels = _stored_view_counts(base, label)
+    counts += [base.bof.word_counts(f) for f in feats]
+    count_labels += list(labels)
+    if refit == "new" and len(set(count_labels) - {label}) >= 2:
+        return _with_new_svm(base.bof, label, np.stack(counts), count_labels), "new"
+    bof = BagOfFeatures.from_state(base.bof.get_params(), base.bof.state_arrays())
+    return bof.refit(np.stack(counts), count_labels), "all"
+
+
 def add_class(
     base: Recognizer,
     images: Sequence[TrainingImage],
@@ -476,24 +510,8 @@ def add_class(
         images, cfg, augment, dict(augment_options or {}), progress
     )
     _check_training_set([label], per_class, views, bof_labels)
-    det = base.detector
-    index = index_views(
-        label, views[label], pool_views=det.pool_views, min_inliers=det.min_inliers,
-        trees=det.trees,
-    )  # fmt: skip
-    counts, count_labels = _stored_view_counts(base, label)
-    counts += [base.bof.word_counts(f) for f in bof_feats]
-    count_labels += bof_labels
-    if refit == "all" or len(set(count_labels) - {label}) < 2:
-        refit = "all"
-        bof = BagOfFeatures.from_state(base.bof.get_params(), base.bof.state_arrays())
-        bof.refit(np.stack(counts), count_labels)
-    else:
-        bof = _with_new_svm(base.bof, label, np.stack(counts), count_labels)
-    new_det = copy.copy(det)
-    new_det._indexes = {**det._indexes, label: index}
-    new_det.views_ = {**getattr(det, "views_", {}), label: views[label]}
-    new_det.classes_ = np.array(sorted(new_det._indexes), dtype=str)
+    new_det = _detector_with_class(base.detector, label, views[label])
+    bof, refit = _bof_with_class(base, label, bof_feats, bof_labels, refit)
     meta = {**base.metadata, **(metadata or {})}
     model = Recognizer(
         cfg, bof, new_det, gate=base.gate, max_classes=base.max_classes, metadata=meta
