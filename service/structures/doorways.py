@@ -150,10 +150,6 @@ class _Samples:
         band = (f.h >= lo) & (f.h <= hi)
         return cls(f.x, f.z, f.h, f.rng, f.row, pitch, cloud.edge_rays_xz(), band)
 
-    def xz(self, mask: np.ndarray) -> np.ndarray:
-        """(M, 2) ground coordinates of the samples where `mask` is True, metres."""
-        return np.column_stack((self.x[mask], self.z[mask]))
-
 
 def find_doorways(
     cloud: LevelCloud, config: DoorwayConfig | None = None, *, clock: StageClock = NO_CLOCK
@@ -310,10 +306,39 @@ def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
     return reduce.reduceat(tt, starts)
 
 
+@dataclass
+class _WallView:
+    """One wall's coordinates of the frame's samples, and what every opening in it uses."""
+
+    wall: Wall
+    t: np.ndarray
+    """(N,) along the wall, metres."""
+    d: np.ndarray
+    """(N,) behind it (negative: in front), metres."""
+    thr: np.ndarray
+    """(N,) the wall's inlier distance at each sample's range, metres."""
+    near: np.ndarray
+    """(N,) on the wall's line (|d| <= thr), at any height."""
+    on_wall: np.ndarray
+    """(N,) on its line within the band's heights."""
+    _behind: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def behind(self, s: _Samples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(where d > thr (N,) bool, t where their rays cross the wall line, their band
+        flags): the view through the wall, computed once per wall."""
+        if self._behind is None:
+            behind = self.d > self.thr
+            cross = self.wall.crossing_t_xz(s.x[behind], s.z[behind])
+            self._behind = (behind, cross, s.band[behind])
+        return self._behind
+
+
 def _openings_in(
     wall: Wall, s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, cfg: DoorwayConfig
 ) -> list[Doorway]:
-    on_wall = (np.abs(d) <= thr) & s.band
+    near = np.abs(d) <= thr
+    on_wall = near & s.band
+    view = _WallView(wall, t, d, thr, near, on_wall)
     t_on, rows_on = t[on_wall], s.row[on_wall]
     # A leaf swung toward the camera can hide one side of the wall: the opening may end at
     # the few samples where the leaf meets the wall line, beyond the wall's own extent.
@@ -329,7 +354,7 @@ def _openings_in(
         width = jambs[1] - jambs[0]
         if not cfg.min_width_m <= width <= cfg.max_width_m:
             continue
-        door = _measure(wall, s, t, d, thr, jambs, cfg)
+        door = _measure(view, s, jambs, cfg)
         if door is not None:
             door.jamb_spread_m = spread
             out.append(door)
@@ -337,27 +362,25 @@ def _openings_in(
 
 
 def _measure(
-    wall: Wall,
-    s: _Samples,
-    t: np.ndarray,
-    d: np.ndarray,
-    thr: np.ndarray,
-    jambs: tuple[float, float],
-    cfg: DoorwayConfig,
+    view: _WallView, s: _Samples, jambs: tuple[float, float], cfg: DoorwayConfig
 ) -> Doorway | None:
+    wall, t, d = view.wall, view.t, view.d
     a, b = jambs
     width = b - a
-    behind = d > thr
-    cross = wall.crossing_t_xz(s.x[behind], s.z[behind])
-    if not _solid_beside(t, d, thr, s.band, cross, behind, a, b, cfg):
+    behind, cross, band_b = view.behind(s)
+    if not _solid_beside(t, view.on_wall, cross, band_b, a, b, cfg):
         return None
     through = (cross > a) & (cross < b)
     see = _covered_m(cross[through], a, b, cfg.bin_m)
     floor_through = int(np.count_nonzero(through & (np.abs(s.h[behind]) < 0.04)))
     h0, h1 = cfg.obstacle_heights_m
-    inside = (t > a) & (t < b) & (s.h >= h0) & (s.h <= h1) & (np.abs(d) <= width)
-    inside &= ~((np.abs(d) <= thr) & ((t < a + 0.02) | (t > b - 0.02)))
-    leaf = _leaf(s.xz(inside), d[inside], wall, a, b, cfg)
+    # What stands in the opening, tested on the samples between the jambs only.
+    inside = np.flatnonzero((t > a) & (t < b))
+    ti, di, hi = t[inside], d[inside], s.h[inside]
+    keep = (hi >= h0) & (hi <= h1) & (np.abs(di) <= width)
+    keep &= ~(view.near[inside] & ((ti < a + 0.02) | (ti > b - 0.02)))
+    inside = inside[keep]
+    leaf = _leaf(np.column_stack((s.x[inside], s.z[inside])), d[inside], wall, a, b, cfg)
     # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
     seen = see >= cfg.min_see_through_m and floor_through >= cfg.min_floor_through
     if not seen:
@@ -369,7 +392,7 @@ def _measure(
             return None
         if leaf[2] > 2 * cfg.hinge_reach_m:  # the leaf must be seen reaching its hinge
             return None
-    head, top_seen = _head(s, t, d, thr, a, b)
+    head, top_seen = _head(s, t, view.near, a, b)
     if head is not None and head < cfg.min_height_m:
         return None
     c0, c1 = _largest_gap(t[inside], a, b)
@@ -393,11 +416,9 @@ def _measure(
 
 def _solid_beside(
     t: np.ndarray,
-    d: np.ndarray,
-    thr: np.ndarray,
-    band: np.ndarray,
+    on: np.ndarray,
     cross_behind: np.ndarray,
-    behind: np.ndarray,
+    band_b: np.ndarray,
     a: float,
     b: float,
     cfg: DoorwayConfig,
@@ -406,10 +427,11 @@ def _solid_beside(
     next to each jamb (`side_strip_m` wide), at most `max_recess_share` lies behind the line.
     The gap between two shelves or two people standing in a row is framed by their fronts,
     but the view goes into the shelves' compartments and between the people (what stands in
-    front of a wall does not count against it: an open leaf hides its hinge side)."""
-    on = band & (np.abs(d) <= thr)
+    front of a wall does not count against it: an open leaf hides its hinge side).
+
+    `on`: the samples on the wall line in the band; `cross_behind`, `band_b`: where the rays
+    of the samples behind it cross the line, and which of those are in the band."""
     w = cfg.side_strip_m
-    band_b = band[behind]
     for s0, s1 in ((a - w, a), (b, b + w)):
         n_on = int(np.count_nonzero(on & (t > s0) & (t < s1)))
         n_back = int(np.count_nonzero(band_b & (cross_behind > s0) & (cross_behind < s1)))
@@ -428,7 +450,7 @@ def _covered_m(values: np.ndarray, a: float, b: float, bin_m: float) -> float:
 
 
 def _head(
-    s: _Samples, t: np.ndarray, d: np.ndarray, thr: np.ndarray, a: float, b: float
+    s: _Samples, t: np.ndarray, near: np.ndarray, a: float, b: float
 ) -> tuple[float | None, float]:
     """The head's underside over the opening (None when not in view), and how high the wall
     beside the opening is seen.
@@ -436,23 +458,25 @@ def _head(
     The head spans the opening: in bins of 5 cm across it, the samples on the wall line above
     1 m, where at least half the bins see it; the bins whose lowest sample is far below the
     others' are not the head (an ajar leaf crosses the wall line near its hinge, from the floor
-    up, in a bin or two)."""
-    on = np.abs(d) <= thr
-    over = on & (t > a + 0.05) & (t < b - 0.05) & (s.h > 1.0)
-    beside = on & (((t > a - 0.3) & (t < a)) | ((t > b) & (t < b + 0.3)))
-    top_seen = percentile(s.h[beside], 98) if np.any(beside) else 0.0
+    up, in a bin or two). `near`: the samples on the wall line (any height)."""
+    # Only the wall's samples from 0.3 m before the opening to 0.3 m after it matter.
+    win = np.flatnonzero(near & (t > a - 0.3) & (t < b + 0.3))
+    t, h = t[win], s.h[win]
+    over = (t > a + 0.05) & (t < b - 0.05) & (h > 1.0)
+    beside = ((t > a - 0.3) & (t < a)) | ((t > b) & (t < b + 0.3))
+    top_seen = percentile(h[beside], 98) if np.any(beside) else 0.0
     n_bins = max(1, int((b - a - 0.1) / 0.05))
     if not np.any(over):
         return None, top_seen
     idx = np.minimum(((t[over] - (a + 0.05)) / 0.05).astype(int), n_bins - 1)
     lowest = np.full(n_bins, np.inf)
-    np.minimum.at(lowest, idx, s.h[over])
+    np.minimum.at(lowest, idx, h[over])
     seen = np.isfinite(lowest)
     if np.count_nonzero(seen) < 0.5 * n_bins:
         return None, top_seen
     # The bins of the head: not far below the bins' median (the leaf's bins are).
     head_bins = seen & (lowest >= median(lowest[seen]) - 0.15)
-    return percentile(s.h[over][head_bins[idx]], 2), top_seen
+    return percentile(h[over][head_bins[idx]], 2), top_seen
 
 
 def _leaf(
