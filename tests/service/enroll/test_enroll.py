@@ -2,11 +2,25 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
-from wheelchair_perception.bench.enroll_pass import Pose
+from wheelchair_perception.bench.enroll_pass import (
+    OBJECT_XY,
+    PassRenderer,
+    Pose,
+    object_scene,
+    orbit,
+)
+from wheelchair_perception.drivers.synthetic.furniture import make_object
 from wheelchair_perception.service.enroll import EnrollError, enroll
-from wheelchair_perception.service.enroll.follow import FollowConfig, follow, search_region
+from wheelchair_perception.service.enroll.follow import (
+    FollowConfig,
+    KeptView,
+    follow,
+    search_region,
+)
 from wheelchair_perception.service.enroll.target import find_target, mask_box
 from wheelchair_perception.service.enroll.viewpoint import reference_of, viewpoint_deg
 from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig
@@ -133,6 +147,15 @@ def test_search_region_grows_the_quad_within_the_image() -> None:
     assert big.min() == 0.0 and big[:, 0].max() == 639.0 and big[:, 1].max() == 479.0
 
 
+def _frame_mask(view: KeptView, shape: tuple[int, int]) -> np.ndarray:
+    """A kept view's mask in its frame's pixels."""
+    mask = np.zeros(shape, bool)
+    u0, v0 = view.offset_px
+    h, w = view.mask.shape
+    mask[v0 : v0 + h, u0 : u0 + w] = view.mask
+    return mask
+
+
 def test_kept_views_mask_the_whole_object_sides_included(cabinet_pass: Pass) -> None:
     """Every kept view's depth mask is the cabinet as seen from there, its side included at an
     oblique view (the tracked quad is the front's: searched in it alone, a 40° view's mask
@@ -149,10 +172,7 @@ def test_kept_views_mask_the_whole_object_sides_included(cabinet_pass: Pass) -> 
         gt = truth.object("cabinet")
         assert gt is not None
         on_object = truth.instance_ids == gt.instance_id
-        mask = np.zeros(on_object.shape, bool)
-        u0, v0 = view.offset_px
-        h, w = view.mask.shape
-        mask[v0 : v0 + h, u0 : u0 + w] = view.mask
+        mask = _frame_mask(view, on_object.shape)
         both = float(np.count_nonzero(mask & on_object))
         assert both / np.count_nonzero(on_object) > 0.88, view.frame  # covers the object
         assert both / np.count_nonzero(mask) > 0.97, view.frame  # and nothing else
@@ -160,3 +180,31 @@ def test_kept_views_mask_the_whole_object_sides_included(cabinet_pass: Pass) -> 
         np.testing.assert_allclose(view.corners_px, mask_box(view.mask), atol=1e-6)
         yaws.append(cabinet_pass.poses[view.frame].yaw_deg)
     assert max(np.abs(yaws)) > 30  # an oblique view was among them
+
+
+def test_a_neighbour_beside_the_object_stays_out_of_the_masks() -> None:
+    """The wider search region takes in what stands beside the object; the tracked points
+    choose the cluster, so a box 20 cm beside the cabinet's side is in no kept view's mask.
+    (5 cm beside it, the first frame's cluster already joins it: a limit of the 3D module's
+    footprint rules, not of the search.)"""
+    scene = object_scene("cabinet")
+    cabinet = scene.objects[0]
+    # The cabinet's 0.8 m length runs along world y; the 0.4 m box 0.2 m beyond its end.
+    box = make_object(
+        scene.materials, "box", 2, OBJECT_XY[0], OBJECT_XY[1] + 0.4 + 0.2 + 0.2, -math.pi / 2
+    )
+    scene.objects.append(box)
+    renderer = PassRenderer(scene, seed=3)
+    poses = orbit(6.0, 4.0, 40.0, 15.0, 2.5)
+    frames = [renderer.render(p, i)[0] for i, p in enumerate(poses)]
+    f0 = frames[0]
+    target = find_target(f0.depth_m(), f0.intrinsics, f0.mount, None)
+    level = prepare_frame(f0).level
+    res = follow(f0, target, iter(frames[1:]), level=level)
+    assert len(res.views) >= 4
+    for view in res.views:
+        _, truth = renderer.render(poses[view.frame], view.frame)
+        mask = _frame_mask(view, truth.instance_ids.shape)
+        on_cabinet = truth.instance_ids == cabinet.instance_id
+        assert np.count_nonzero(mask & (truth.instance_ids == box.instance_id)) <= 5, view.frame
+        assert np.count_nonzero(mask & on_cabinet) / np.count_nonzero(on_cabinet) > 0.88
