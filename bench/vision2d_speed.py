@@ -101,6 +101,93 @@ def default_variants(max_features: int) -> list[Variant]:
     return out
 
 
+def octave_variants(max_features: int) -> list[Variant]:
+    """The first octave (``--set octave``): OpenCV doubles the frame, so ``pyramid_scale`` s
+    puts the first octave at 2s × native; a smaller ``sift_sigma`` (1.6 s) keeps today's
+    finest scale (0.8 full-resolution px) when the first octave is coarser. s = 0.5: the first
+    octave at native resolution."""
+    c16 = {"checks": 16}
+    out = [
+        Variant("today", detector=dict(TODAY_DETECTOR)),
+        Variant("checks 16", detector=c16),
+    ]
+    for scale in (0.75, 0.6, 0.5):
+        out.append(Variant(f"scale {scale}, checks 16", {"pyramid_scale": scale}, c16))
+        for sigma in (round(1.6 * scale, 2), round(0.8 * scale + 0.8, 2)):
+            out.append(
+                Variant(
+                    f"scale {scale}, sigma {sigma}, checks 16",
+                    {"pyramid_scale": scale, "sift_sigma": sigma},
+                    c16,
+                )
+            )
+    half = max_features // 2
+    out.append(
+        Variant(
+            f"scale 0.5, sigma 0.8, grid budget {round(max_features * 0.7)}, checks 16",
+            {
+                "pyramid_scale": 0.5,
+                "sift_sigma": 0.8,
+                "max_features": round(max_features * 0.7),
+                "keypoint_grid": (8, 6),
+            },
+            c16,
+        )
+    )
+    out.append(
+        Variant(
+            f"scale 0.5, sigma 0.8, grid budget {half}, checks 16",
+            {
+                "pyramid_scale": 0.5,
+                "sift_sigma": 0.8,
+                "max_features": half,
+                "keypoint_grid": (8, 6),
+            },
+            c16,
+        )
+    )
+    return out
+
+
+def native_variants(max_features: int) -> list[Variant]:
+    """The first octave at native resolution (``--set native``: scale 0.5, σ 0.8–1.2) with
+    cheaper matching (checks 8/12, 2 trees, a smaller budget) toward the 50 ms target."""
+    out = [
+        Variant("today", detector=dict(TODAY_DETECTOR)),
+        Variant("checks 16", detector={"checks": 16}),
+    ]
+    budget = round(max_features * 0.8)
+    for sigma, checks, extra, trees in (
+        (0.8, 16, {}, None),
+        (1.0, 16, {}, None),
+        (1.2, 16, {}, None),
+        (0.8, 12, {}, None),
+        (0.8, 8, {}, None),
+        (1.0, 8, {}, None),
+        (1.2, 8, {}, None),
+        (1.0, 8, {}, 2),
+        (1.0, 16, {"max_features": budget}, None),
+        (1.0, 8, {"max_features": budget}, None),
+    ):
+        det: dict[str, Any] = {"checks": checks}
+        name = f"scale 0.5, sigma {sigma}"
+        if extra:
+            name += f", budget {budget}"
+        name += f", checks {checks}"
+        if trees is not None:
+            det["trees"] = trees
+            name += f", trees {trees}"
+        out.append(Variant(name, {"pyramid_scale": 0.5, "sift_sigma": sigma, **extra}, det))
+    out.append(
+        Variant(
+            "scale 0.6, sigma 0.96, checks 8",
+            {"pyramid_scale": 0.6, "sift_sigma": 0.96},
+            {"checks": 8},
+        )
+    )
+    return out
+
+
 def lever_variants(max_features: int) -> list[Variant]:
     """The first session's set: today's settings first, then each lever alone, then
     combinations (``--set levers``)."""
@@ -150,6 +237,8 @@ def lever_variants(max_features: int) -> list[Variant]:
 VARIANT_SETS: dict[str, Callable[[int], list[Variant]]] = {
     "budget": default_variants,
     "levers": lever_variants,
+    "octave": octave_variants,
+    "native": native_variants,
 }
 
 
@@ -380,7 +469,9 @@ def main(argv: list[str] | None = None) -> int:
         choices=sorted(VARIANT_SETS),
         default="budget",
         help="variants: 'budget' (grid budgets before/after the descriptors, checks 16; the "
-        "default) or 'levers' (the first session's single levers and combinations)",
+        "default), 'octave' (the first octave's resolution and blur), 'native' (the first "
+        "octave at native resolution with cheaper matching) or 'levers' (the first session's "
+        "single levers and combinations)",
     )
     p.add_argument(
         "--model",

@@ -59,6 +59,14 @@ class FeatureConfig(BaseModel):
     sift_octave_layers: int = Field(
         default=3, ge=1, le=8, description="SIFT scale levels per octave (Lowe: 3)."
     )
+    sift_sigma: float = Field(
+        default=1.6,
+        gt=0.0,
+        le=8.0,
+        description="SIFT blur of each octave's base, in pixels of that octave (Lowe: 1.6). "
+        "OpenCV doubles the image first, so the finest scale is sift_sigma / (2 × "
+        "pyramid_scale) full-resolution pixels: 1.6 × pyramid_scale keeps today's 0.8 px.",
+    )
     pyramid_scale: float = Field(
         default=1.0,
         gt=0.0,
@@ -197,6 +205,7 @@ def _detector(config: FeatureConfig) -> Any:
                 nOctaveLayers=config.sift_octave_layers,
                 contrastThreshold=config.sift_contrast_threshold,
                 edgeThreshold=config.sift_edge_threshold,
+                sigma=config.sift_sigma,
             )
         elif config.descriptor == "orb":
             det = cv2.ORB.create(

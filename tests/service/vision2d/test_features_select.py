@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 from wheelchair_perception.service.vision2d.detector import MultiViewDetector
-from wheelchair_perception.service.vision2d.features import FeatureConfig, extract_features
+from wheelchair_perception.service.vision2d.features import (
+    FeatureConfig,
+    _detector,
+    extract_features,
+)
 
 
 def _grid(**kw: object) -> FeatureConfig:
@@ -87,3 +91,31 @@ def test_describe_selected_defaults_off_and_round_trips() -> None:
 def test_detector_checks_default_is_16_and_explicit_values_stay() -> None:
     assert MultiViewDetector().checks == 16
     assert MultiViewDetector(checks=64).get_params()["checks"] == 64
+
+
+def test_sift_sigma_reaches_the_detector_and_defaults_to_lowe() -> None:
+    assert FeatureConfig().sift_sigma == 1.6
+    assert _detector(FeatureConfig()).getSigma() == pytest.approx(1.6)
+    assert _detector(FeatureConfig(sift_sigma=0.8)).getSigma() == pytest.approx(0.8)
+    for bad in (0.0, -1.0, 9.0):
+        with pytest.raises(ValidationError):
+            FeatureConfig(sift_sigma=bad)
+
+
+def test_smaller_sigma_at_a_coarser_level_keeps_the_fine_scales(
+    photos: dict[str, np.ndarray],
+) -> None:
+    img = photos["astronaut"]
+    full = extract_features(img, FeatureConfig(working_width_px=None, max_features=2000))
+    half = extract_features(
+        img, FeatureConfig(working_width_px=None, max_features=2000, pyramid_scale=0.5)
+    )
+    half_fine = extract_features(
+        img,
+        FeatureConfig(working_width_px=None, max_features=2000, pyramid_scale=0.5, sift_sigma=0.8),
+    )
+    # Keypoint diameters in full-resolution pixels: the first octave at native resolution
+    # with σ 1.6 starts at twice today's finest scale; σ 0.8 starts where today's does.
+    finest = [float(np.percentile(f.sizes, 5)) for f in (full, half, half_fine)]
+    assert finest[1] > 1.6 * finest[0], finest
+    assert finest[2] < 1.25 * finest[0], finest
