@@ -14,7 +14,7 @@ from ..vision3d.transforms import DOWN_AXIS, GROUND_AXES, LevelFrame
 # frame, so the (R, C, 3) rotation of the rays (a third of the cloud's cost) is done once.
 _RAYS: dict[tuple[object, ...], tuple[np.ndarray, ...]] = {}
 _RAYS_LOCK = threading.Lock()
-_RAYS_MAX = 8
+_RAYS_MAX = 4  # ~1.8 MB each; a mounted camera needs one
 
 
 def _sample_rays(
