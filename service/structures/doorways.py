@@ -380,7 +380,7 @@ def _measure(
     keep = (hi >= h0) & (hi <= h1) & (np.abs(di) <= width)
     keep &= ~(view.near[inside] & ((ti < a + 0.02) | (ti > b - 0.02)))
     inside = inside[keep]
-    leaf = _leaf(np.column_stack((s.x[inside], s.z[inside])), d[inside], wall, a, b, cfg)
+    leaf = _leaf(s.x[inside], s.z[inside], d[inside], wall, a, b, cfg)
     # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
     seen = see >= cfg.min_see_through_m and floor_through >= cfg.min_floor_through
     if not seen:
@@ -480,11 +480,17 @@ def _head(
 
 
 def _leaf(
-    xz: np.ndarray, d: np.ndarray, wall: Wall, a: float, b: float, cfg: DoorwayConfig
+    x: np.ndarray,
+    z: np.ndarray,
+    d: np.ndarray,
+    wall: Wall,
+    a: float,
+    b: float,
+    cfg: DoorwayConfig,
 ) -> tuple[float, float, float] | None:
     """A leaf in the opening: a straight vertical panel in front of or behind the wall whose
     line meets the wall near a jamb or inside the opening (its hinge end may be unseen: a
-    leaf seen edge-on gives no depth).
+    leaf seen edge-on gives no depth). `x`, `z`, `d`: the samples in the opening.
 
     Returns:
         (angle to the wall in degrees, t where its line meets the wall, how near its seen
@@ -493,10 +499,10 @@ def _leaf(
     best: tuple[float, float, float] | None = None
     best_n = 0
     for side in (d < 0, d > 0):
-        pts = xz[side]
-        if pts.shape[0] < 15:
+        px, pz = x[side], z[side]
+        if px.size < 15:
             continue
-        lines = find_walls(pts, max_walls=1, min_inliers=15, min_extent_m=cfg.min_leaf_m)
+        lines = find_walls((px, pz), max_walls=1, min_inliers=15, min_extent_m=cfg.min_leaf_m)
         if not lines or lines[0].n_inliers <= best_n:
             continue
         line = lines[0]
@@ -510,10 +516,13 @@ def _leaf(
             continue
         cosang = abs(float(line.along @ wall.along))
         # How close the leaf's seen samples come to its hinge.
-        hinge = wall.origin_xz + hinge_t * wall.along
-        ld = line.behind_xz(pts[:, 0], pts[:, 1])
-        on = np.abs(ld) <= band_threshold_m(np.linalg.norm(pts, axis=1))
-        touch = float(np.min(np.linalg.norm(pts[on] - hinge, axis=1))) if on.any() else math.inf
+        hx, hz = wall.origin_xz + hinge_t * wall.along
+        on = np.abs(line.behind_xz(px, pz)) <= band_threshold_m(np.sqrt(px * px + pz * pz))
+        if on.any():
+            dx, dz = px[on] - hx, pz[on] - hz
+            touch = float(np.min(np.sqrt(dx * dx + dz * dz)))
+        else:
+            touch = math.inf
         best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)
         best_n = line.n_inliers
     return best

@@ -192,7 +192,13 @@ def _refine(
     min_extent_m: float,
 ) -> Wall | None:
     """Least-squares line through a hypothesis's inliers, and its checks."""
-    inl = np.abs((x - a[0]) * n[0] + (z - a[1]) * n[1]) <= thr
+    # |(p - a)·n| <= thr, in place.
+    dist = x - a[0]
+    dist *= n[0]
+    dz = z - a[1]
+    dz *= n[1]
+    dist += dz
+    inl = np.abs(dist, out=dist) <= thr
     if np.count_nonzero(inl) < min_inliers:
         return None
     xi, zi = x[inl], z[inl]
@@ -207,7 +213,10 @@ def _refine(
         normal = -normal
     # Re-collect the inliers of the refined line.
     rx, rz = x - cx, z - cz
-    on = np.abs(rx * normal[0] + rz * normal[1]) <= thr
+    np.multiply(rx, normal[0], out=dist)
+    np.multiply(rz, normal[1], out=dz)
+    dist += dz
+    on = np.abs(dist, out=dist) <= thr
     n_on = int(np.count_nonzero(on))
     if n_on < min_inliers:
         return None
