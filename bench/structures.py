@@ -2,7 +2,10 @@
 
 Every frame is rendered by the synthetic driver with the Kinect artefacts fitted to the real
 frames (``KinectNoise.fitted_to_real()``) and carries its ground truth; the structure detectors
-(``service.structures.detect_structures``) run on its prepared depth alone.
+(``service.structures.detect_structures``) run on its prepared depth alone, timed per frame
+(wall and CPU, one thread for every library) and per stage (thread CPU: the level cloud, wall
+fits, doorway search, closed-door profiles, desks, horizontal surfaces, beds, fusion; see
+`structures_profile`), against the issue's budget of 15 ms a frame on one core.
 
 Sets (`structure_sets`):
 
