@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from wheelchair_perception.service.vision2d.datasets import negative_scenes, render_scene
 from wheelchair_perception.service.vision2d.detector import MultiViewDetector
 from wheelchair_perception.service.vision2d.features import (
     FeatureConfig,
     _detector,
     extract_features,
 )
+from wheelchair_perception.service.vision2d.geometry import corner_error_fraction
+from wheelchair_perception.service.vision2d.model import Recognizer
 
 
 def _grid(**kw: object) -> FeatureConfig:
@@ -119,3 +124,31 @@ def test_smaller_sigma_at_a_coarser_level_keeps_the_fine_scales(
     finest = [float(np.percentile(f.sizes, 5)) for f in (full, half, half_fine)]
     assert finest[1] > 1.6 * finest[0], finest
     assert finest[2] < 1.25 * finest[0], finest
+
+
+#: The frame settings that met issue 16's cost target in `perception bench speed2d --set native`
+#: (first octave at native resolution, σ 1.0, 80 % of the budget, checks 8); views keep today's.
+FAST_FRAMES = {"pyramid_scale": 0.5, "sift_sigma": 1.0}
+
+
+def test_fast_frame_settings_recognize_with_todays_views(
+    model: Recognizer, photos: dict[str, np.ndarray]
+) -> None:
+    cfg = model.feature_config.model_copy(
+        update={**FAST_FRAMES, "max_features": round(0.8 * model.feature_config.max_features)}
+    )
+    det = copy.copy(model.detector)
+    det.checks = 8
+    fast = Recognizer(cfg, model.bof, det, gate=model.gate, max_classes=model.max_classes)
+    rng = np.random.default_rng(5)
+    for label, pitch, yaw in (("coffee", 20.0, -30.0), ("astronaut", -40.0, 10.0)):
+        scene = render_scene(
+            photos[label], label, rng, pitch_deg=pitch, yaw_deg=yaw, occlusion_prob=0.0
+        )
+        dets = fast.detect(scene.image)
+        assert [d.label for d in dets] == [label]
+        assert scene.corners_px is not None
+        # Coarser than full-resolution frames (bench: 0.24 % against 0.09 % mean), still < 2 %.
+        assert corner_error_fraction(dets[0].corners_px, scene.corners_px) < 0.02
+    for scene in negative_scenes(17, 4):
+        assert fast.detect(scene.image) == []
