@@ -11,9 +11,10 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics
 
 from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
+from .neighbours import neighbour_mask, top_role
 from .planes import _background_planes, _support_height, _unit_normals
 from .region import Job, QuadRoi, _jump_broken, _median_depth, _Timer
-from .seeds import seeds_below, seeds_on_grid, select_seeded
+from .seeds import seeds_on_grid, select_seeded
 from .selection import _door_frame, _select_iou, _wall_band, no_cluster_reason, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject
 
@@ -72,12 +73,16 @@ def _remove_floor_and_support(
     cfg: ExtractionConfig,
     timer: _Timer,
     seeds: tuple[np.ndarray, np.ndarray] | None = None,
+    pixel_m: float = 0.0,
 ) -> float | None:
     """Clears the floor's and a support plane's points from `keep` (in place).
 
-    With `seeds` (grid rows, cols on the object), a horizontal surface is the object's support
-    only if the seeds stand on it: one with seeds below it is a neighbour's top (a box beside
-    a laptop), not a table under it.
+    A horizontal surface is the object's support only when what stands above it stands over
+    its outline (`neighbours.top_role`; with `seeds`, grid rows and cols on the object: the
+    seeds above it). One with seeds below it and none over it is the object's own top; one
+    beside the object is a neighbour's top (a box beside a laptop): the neighbour alone goes.
+
+    `pixel_m` is a grid step's size at the object's depth, metres.
 
     Returns the support plane's level-frame height, or None.
     """
@@ -99,19 +104,52 @@ def _remove_floor_and_support(
         timer.lap("normals")
         k_in = keep & inside
         h_support = _support_height(height[k_in], horiz[k_in], cfg)
-        if (
-            h_support is not None
-            and seeds is not None
-            and seeds_below(height[seeds], h_support, 0.0, cfg)
-        ):
-            log.debug("event=support_rejected height_m=%.3f", h_support)
-            h_support = None
         if h_support is not None:
-            with np.errstate(invalid="ignore"):
-                keep &= height > h_support + cfg.distance_threshold
-            support_y = level.floor_y_m - h_support
+            support_y = _support_or_neighbour(
+                p_level, height, (keep, horiz, k_in), h_support, cfg, seeds, pixel_m
+            )
+            if support_y is not None:
+                support_y = level.floor_y_m - support_y
         timer.lap("plane")
     return support_y
+
+
+def _support_or_neighbour(
+    p_level: np.ndarray,
+    height: np.ndarray,
+    masks: tuple[np.ndarray, np.ndarray, np.ndarray],
+    h_top: float,
+    cfg: ExtractionConfig,
+    seeds: tuple[np.ndarray, np.ndarray] | None,
+    pixel_m: float,
+) -> float | None:
+    """Removes the surface at `h_top` (above the floor) as a support or as a neighbour's top
+    from `keep` (in place); the support's height, or None.
+
+    `masks` are (keep, horizontal, kept inside the quadrilateral).
+    """
+    keep, horiz, k_in = masks
+    ground = p_level[..., list(GROUND_AXES)]
+    thr = cfg.distance_threshold
+    with np.errstate(invalid="ignore"):
+        plane = keep & horiz & (np.abs(height - h_top) <= thr)
+        above = k_in & (height > h_top + 2 * thr)
+    seeds_up = seeds_g = None
+    if seeds is not None:
+        seeds_up, seeds_g = height[seeds], ground[seeds]
+    # The normals span 2 grid steps on each side: the top's horizontal points stop that far
+    # inside its edge.
+    role, outline = top_role(
+        ground[plane], h_top, ground[above], cfg, seeds_up, seeds_g, edge_m=2 * pixel_m
+    )
+    log.debug("event=horizontal_surface height_m=%.3f role=%s", h_top, role)
+    if role == "support":
+        with np.errstate(invalid="ignore"):
+            keep &= height > h_top + thr
+        return h_top
+    if role == "neighbour" and outline is not None:
+        keep &= ~neighbour_mask(ground, height, outline, h_top, thr)
+    return None
 
 
 def _plane_selection(
@@ -141,10 +179,18 @@ def _remove_clutter(
     inside: np.ndarray,
     cfg: ExtractionConfig,
     timer: _Timer,
+    seeds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> None:
-    """Clears background planes, depth-jump edges and isolated points from `keep` (in place)."""
+    """Clears background planes, depth-jump edges and isolated points from `keep` (in place).
+
+    `seeds` (grid rows, cols) are the 2D stage's seeds: a wall they all stand in front of is
+    background even where the quad covers the whole image.
+    """
     if cfg.remove_background_planes and cfg.max_background_planes > 0 and keep.any():
-        bg, planes = _background_planes(p_level, z, keep, inside, cfg)
+        seeds_gz = None
+        if seeds is not None:
+            seeds_gz = (p_level[seeds][:, list(GROUND_AXES)], z[seeds])
+        bg, planes = _background_planes(p_level, z, keep, inside, cfg, seeds_gz)
         keep &= ~bg
         if planes:
             log.debug(
@@ -191,8 +237,13 @@ def _choose_clusters(
     # Surface area in voxel-equivalent points: a pixel at depth z covers (step z / f)^2.
     counts = area[1:] * (step * mean_z / intrinsics.fx / cfg.voxel_size) ** 2
     if cfg.selection == "iou":
+        seeded = None
+        if seeds is not None:
+            on = np.bincount(labels[seeds[0], seeds[1]], minlength=n_labels)
+            seeded = on >= cfg.seed_min_per_cluster
+            seeded[0] = False
         chosen, n_ok = _select_iou(
-            labels, n_labels, inside, p_level[..., list(GROUND_AXES)], counts, cfg
+            labels, n_labels, inside, p_level[..., list(GROUND_AXES)], counts, cfg, seeded
         )
     else:
         bbox = (stats[:, cv2.CC_STAT_WIDTH] * stats[:, cv2.CC_STAT_HEIGHT]).astype(np.float64)
@@ -253,7 +304,9 @@ def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int,
     grid_seeds = None
     if seeds_px is not None:
         grid_seeds = seeds_on_grid(seeds_px, roi.u0, roi.v0, step, keep.shape)
-    support_y = _remove_floor_and_support(p_level, keep, inside, level, cfg, timer, grid_seeds)
+    support_y = _remove_floor_and_support(
+        p_level, keep, inside, level, cfg, timer, grid_seeds, step * z_med / intrinsics.fx
+    )
     if cfg.selection == "plane":
         wall = _plane_selection(p_level, keep, inside, level, cfg)
         if wall is not None:
@@ -263,7 +316,9 @@ def _extract_image(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int,
             return out, uv, support_y, 1, step
     if cfg.selection != "iou":
         keep &= inside
-    _remove_clutter(p_level, z, keep, inside, cfg, timer)
+    _remove_clutter(
+        p_level, z, keep, inside, cfg, timer, grid_seeds if cfg.selection != "plane" else None
+    )
     seeds = None
     # Doors keep their wall-band selection (the fallback above included): their keypoints
     # lie on a leaf or a frame, the band is what bounds the door.

@@ -12,9 +12,10 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics
 
 from .errors import ExtractionError
 from .extraction_config import ExtractionConfig
+from .neighbours import neighbour_mask, top_role
 from .planes import _background_planes
 from .region import Job, QuadRoi
-from .seeds import seeds_below, seeds_on_grid, select_seeded
+from .seeds import seeds_on_grid, select_seeded
 from .selection import _select_iou, no_cluster_reason, select_clusters
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
 
@@ -137,16 +138,16 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     pcd.orient_normals_towards_camera_location(camera_location=np.zeros(3))
     timer.lap("normals")
     support_y: float | None = None
+    seed_pl = None if seeds_px is None else _seed_points(depth, intrinsics, seeds_px, level)
     if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
-        seed_y = None
-        if seeds_px is not None:
-            seed_y = _seed_heights(depth, intrinsics, seeds_px, level)
-        pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg, seed_y)
+        pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg, seed_pl)
     timer.lap("plane")
     z_probe = crop[roi.mask & valid]
     step = max(1, int(cfg.voxel_size * intrinsics.fx / float(np.percentile(z_probe, 10.0))))
     if cfg.remove_background_planes and cfg.max_background_planes > 0 and len(pcd.points) > 50:
-        pcd = _remove_background_o3d(pcd, intrinsics, roi, level, step, cfg)
+        pcd = _remove_background_o3d(
+            pcd, intrinsics, roi, level, step, cfg, seed_pl if cfg.selection != "plane" else None
+        )
     timer.lap("background")
     if cfg.nb_points > 0 and len(pcd.points) > 0:
         pcd, _ = pcd.remove_radius_outlier(nb_points=cfg.nb_points, radius=cfg.radius)
@@ -232,6 +233,7 @@ def _remove_background_o3d(
     level: LevelFrame,
     step: int,
     cfg: ExtractionConfig,
+    seed_pl: np.ndarray | None = None,
 ) -> Any:
     """The Open3D path's background planes: found as in the image path on the points laid
     back on the pixel grid, then removed point by point (within the band, unless the point's
@@ -240,7 +242,10 @@ def _remove_background_o3d(
     pts = np.asarray(pcd.points)
     grid = _Raster.of(pts, intrinsics, roi, level, step)
     keep = np.isfinite(grid.z)
-    _, planes = _background_planes(grid.p_level, grid.z, keep, grid.inside, cfg)
+    seeds = None
+    if seed_pl is not None:
+        seeds = (seed_pl[:, list(GROUND_AXES)], level.to_camera(seed_pl)[:, 2])
+    _, planes = _background_planes(grid.p_level, grid.z, keep, grid.inside, cfg, seeds)
     bg = [pl for pl in planes if pl.background]
     if not bg:
         return pcd
@@ -263,17 +268,17 @@ def _remove_background_o3d(
     return pcd.select_by_index(np.flatnonzero(~drop).tolist())
 
 
-def _seed_heights(
+def _seed_points(
     depth: np.ndarray, intrinsics: CameraIntrinsics, seeds_px: np.ndarray, level: LevelFrame
 ) -> np.ndarray:
-    """(M,) level-frame heights (the down axis) of the seeds with a depth reading."""
+    """(M, 3) level-frame points of the seeds with a depth reading."""
     u = np.clip(np.rint(seeds_px[:, 0]).astype(np.int64), 0, intrinsics.width - 1)
     v = np.clip(np.rint(seeds_px[:, 1]).astype(np.int64), 0, intrinsics.height - 1)
     z = np.asarray(depth, dtype=np.float64)[v, u]
     ok = np.isfinite(z) & (z > 0)
     x = (u[ok] - intrinsics.cx) / intrinsics.fx * z[ok]
     y = (v[ok] - intrinsics.cy) / intrinsics.fy * z[ok]
-    return level.to_level(np.stack([x, y, z[ok]], axis=1))[:, DOWN_AXIS]
+    return level.to_level(np.stack([x, y, z[ok]], axis=1))
 
 
 def _remove_horizontal_planes(
@@ -281,16 +286,18 @@ def _remove_horizontal_planes(
     pcd: Any,
     level: LevelFrame,
     cfg: ExtractionConfig,
-    seed_y: np.ndarray | None = None,
+    seed_pl: np.ndarray | None = None,
 ) -> tuple[Any, float | None]:
     """RANSAC planes perpendicular to the vertical axis: remove the floor and a support plane.
 
     Each round fits a plane to the points with near-vertical normals that are still candidates;
     the floor (at the known floor height, or the lowest such plane) and a support plane (one with
-    enough points above it) are removed with everything below them; the object's own top is
-    only taken out of the candidates. With `seed_y` (the seeds' heights), a plane with more
-    than `seed_cluster_fraction` of the seeds below it is not a support (the object's own top,
-    a neighbour's).
+    enough points above it, standing over its outline) are removed with everything below them;
+    the object's own top is only taken out of the candidates, a neighbour's top (beside the
+    object) is removed with what stands under its outline (`neighbours.top_role`, as on the
+    image path). With `seed_pl` (the seeds' level points) the seeds above a plane are the
+    object's footprint, and a plane with more than `seed_cluster_fraction` of the seeds below
+    it is not a support.
     """
     cos_max = math.cos(math.radians(cfg.plane_max_tilt_deg))
     support_y: float | None = None
@@ -319,9 +326,12 @@ def _remove_horizontal_planes(
             continue
         plane_y = float(np.median(y[inl]))
         if floor_y is not None:
-            is_floor = abs(plane_y - floor_y) < 0.1
+            # Near the known floor (a mount's error allows 10 cm) and with nothing under it: a
+            # box's top 9 cm up, over the floor's points, is not the floor.
+            below = np.count_nonzero(alive & (y > plane_y + 2 * cfg.distance_threshold))
+            is_floor = bool(abs(plane_y - floor_y) < 0.1 and below < cfg.support_min_points)
         else:
-            is_floor = plane_y >= float(np.percentile(y[alive], 95)) - cfg.distance_threshold
+            is_floor = bool(plane_y >= float(np.percentile(y[alive], 95)) - cfg.distance_threshold)
         n_alive = int(np.count_nonzero(alive))
         above = int(np.count_nonzero(alive & (y < plane_y - 2 * cfg.distance_threshold)))
         if is_floor and cfg.remove_floor:
@@ -329,13 +339,28 @@ def _remove_horizontal_planes(
         elif (
             not is_floor
             and cfg.remove_support_plane
-            and above >= cfg.support_min_above_fraction * n_alive
-            and not (
-                seed_y is not None and seeds_below(-seed_y, -plane_y, cfg.distance_threshold, cfg)
-            )
+            # Enough above it to be a support; with seeds, those above it decide.
+            and (seed_pl is not None or above >= cfg.support_min_above_fraction * n_alive)
         ):
-            alive &= y < plane_y - cfg.distance_threshold
-            support_y = plane_y
+            over = alive & (y < plane_y - 2 * cfg.distance_threshold)
+            role, outline = top_role(
+                pl[inl][:, list(GROUND_AXES)],
+                -plane_y,
+                pl[over][:, list(GROUND_AXES)],
+                cfg,
+                None if seed_pl is None else -seed_pl[:, DOWN_AXIS],
+                None if seed_pl is None else seed_pl[:, list(GROUND_AXES)],
+                # Horizontal normals stop about a normal radius inside the top's edge.
+                edge_m=cfg.normals_radius_m,
+            )
+            log.debug("event=horizontal_surface up_m=%.3f role=%s", -plane_y, role)
+            if role == "support" and above >= cfg.support_min_above_fraction * n_alive:
+                alive &= y < plane_y - cfg.distance_threshold
+                support_y = plane_y
+            elif role == "neighbour" and outline is not None:
+                alive &= ~neighbour_mask(
+                    pl[:, list(GROUND_AXES)], -y, outline, -plane_y, cfg.distance_threshold
+                )
         cand[inl] = False
     if floor_y is not None and cfg.remove_floor:
         # Below-the-floor noise and the floor's rim that RANSAC left out.

@@ -90,6 +90,20 @@ class ExtractionConfig(BaseModel):
     support_min_points: int = Field(
         default=50, ge=1, description="Fewest horizontal points that make a support plane."
     )
+    support_cover_fraction: float = Field(
+        default=0.25,
+        gt=0,
+        le=1,
+        description="A horizontal plane is the object's support only when at least this share "
+        "of what stands above it (the seeds above it, where given) stands over its outline; "
+        "otherwise it is a neighbour's top, beside the object (neighbours.py).",
+    )
+    neighbour_margin_m: float = Field(
+        default=0.02,
+        ge=0,
+        description="A neighbour's top's outline grows by this much: its sides, seen under "
+        "the outline, go with it, metres.",
+    )
     # Radius outlier removal. Thesis: 50 neighbours in 50 cm; nb 8 in 3 cm keeps the same points
     # in a third of the time on these clouds (measured, docs/RESULTS.md).
     nb_points: int = Field(default=8, ge=0, description="Radius outliers: min neighbours.")
@@ -155,6 +169,20 @@ class ExtractionConfig(BaseModel):
         description="Remove vertical planes that are background: their points run past at "
         "least `background_min_sides` sides of the quad (or fill most of it at the far depth) "
         "and almost nothing of the region lies behind them (a wall behind a desk).",
+    )
+    background_seed_front_fraction: float = Field(
+        default=0.95,
+        gt=0.5,
+        le=1,
+        description="A vertical plane with at least this share of the 2D stage's seeds in "
+        "front of it (and at most the rest on it), reaching past them on both sides, is a "
+        "wall behind the object (a frame-filling object's quad shows no wall past its sides).",
+    )
+    background_seed_reach_m: float = Field(
+        default=0.05,
+        ge=0,
+        description="How far past the seeds on each side, along its line, such a wall must "
+        "reach, metres.",
     )
     max_background_planes: int = Field(
         default=3, ge=0, description="Vertical-plane hypotheses examined (RANSAC rounds)."

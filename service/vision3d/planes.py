@@ -284,6 +284,8 @@ def _judge_plane(
     ins: np.ndarray,
     strips: list[tuple[slice, slice]],
     cfg: ExtractionConfig,
+    seeds: tuple[np.ndarray, np.ndarray] | None = None,
+    ground: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> _Plane:
     """A candidate plane with its verdict: background or not (see `_background_planes`)."""
     kept_in = ks & ins
@@ -301,9 +303,56 @@ def _judge_plane(
     n_on_in = int(np.count_nonzero(inl & ins))
     fills = n_on_in >= 0.25 * n_kept_in and front >= 0.15 * n_kept_in
     is_bg = behind_frac <= cfg.background_max_behind and (
-        sides >= cfg.background_min_sides or (fills and (sides >= 1 or not strips))
+        sides >= cfg.background_min_sides
+        or (fills and (sides >= 1 or not strips))
+        or (
+            seeds is not None
+            and ground is not None
+            and _behind_the_seeds(centre, n_w, inl, ground, seeds, cfg)
+        )
     )
     return _Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac)
+
+
+def _behind_the_seeds(
+    centre: np.ndarray,
+    n_w: np.ndarray,
+    inl: np.ndarray,
+    ground: tuple[np.ndarray, np.ndarray],
+    seeds: tuple[np.ndarray, np.ndarray],
+    cfg: ExtractionConfig,
+) -> bool:
+    """A wall behind the object by the 2D evidence: (almost) every seed stands in front of the
+    plane, none on it, and the plane reaches past the seeds on both sides along its line.
+
+    A frame-filling object's grown quad covers the whole image, so no wall is seen beyond its
+    sides; the seeds still say where the object is. An object's own faces are not walls: a
+    convex object lies behind each of its visible faces, and a desk's modesty panel spans
+    between the legs the seeds lie on.
+
+    Args:
+        centre, n_w: the plane's ground line (level x, z) and unit normal toward the camera.
+        inl: (h, w) bool, its inliers on the sub-grid; `ground` their grid's (x, z) arrays.
+        seeds: ((M, 2) the seeds' ground positions, (M,) their band, metres).
+    """
+    sg, sband = seeds
+    if sg.shape[0] < cfg.min_seeds:
+        return False
+    sd = (sg - centre) @ n_w
+    if np.mean(sd > sband) < cfg.background_seed_front_fraction:
+        return False
+    if np.mean(np.abs(sd) <= sband) > 1.0 - cfg.background_seed_front_fraction:
+        return False
+    t_dir = np.array([-n_w[1], n_w[0]])
+    gx, gz = ground
+    t_in = (np.stack([gx[inl], gz[inl]], axis=1) - centre) @ t_dir
+    t_in = t_in[np.isfinite(t_in)]
+    if t_in.size < 10:
+        return False
+    t_s = (sg - centre) @ t_dir
+    reach = cfg.background_seed_reach_m
+    lo, hi = np.percentile(t_in, [2.0, 98.0])
+    return bool(lo < float(np.min(t_s)) - reach and hi > float(np.max(t_s)) + reach)
 
 
 def _band_of(zz: np.ndarray, cfg: ExtractionConfig) -> np.ndarray:
@@ -318,6 +367,7 @@ def _background_planes(
     keep: np.ndarray,
     inside: np.ndarray,
     cfg: ExtractionConfig,
+    seeds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, list[_Plane]]:
     """Points of background vertical planes (walls behind the object) in an organized crop.
 
@@ -337,6 +387,9 @@ def _background_planes(
         keep: (H, W) bool, candidate points (floor already removed).
         inside: (H, W) bool, the quad's pixels.
         cfg: thresholds.
+        seeds: the 2D stage's seeds on the object, ((M, 2) level-frame ground positions,
+            (M,) depths in metres), or None: a plane every seed stands in front of, reaching
+            past them on both sides, is background too (`_behind_the_seeds`).
 
     Returns:
         ((H, W) bool mask of the points to remove, the planes examined).
@@ -365,6 +418,10 @@ def _background_planes(
     sample = flat_idx if flat_idx.size <= 400 else rng.choice(flat_idx, 400, replace=False)
     avail = np.ones(sample.size, dtype=bool)
     strips = _ring_strips(ins)
+    seeds_g = None
+    if seeds is not None:
+        ok = np.all(np.isfinite(seeds[0]), axis=1) & np.isfinite(seeds[1])
+        seeds_g = (seeds[0][ok], _band_of(seeds[1][ok], cfg))
     n_hyp = min(cfg.num_iterations, 100)
     for _ in range(cfg.max_background_planes):
         cand = sample[avail]
@@ -380,7 +437,7 @@ def _background_planes(
         sd = (gx - centre[0]) * n_w[0] + (gz - centre[1]) * n_w[1]
         inl = ks & (np.abs(sd) < band)
         avail &= ~inl.ravel()[sample]
-        plane = _judge_plane(centre, n_w, sd, band, inl, ks, ins, strips, cfg)
+        plane = _judge_plane(centre, n_w, sd, band, inl, ks, ins, strips, cfg, seeds_g, (gx, gz))
         planes.append(plane)
         if not plane.background:
             continue

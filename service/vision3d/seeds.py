@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import BadInputError, ExtractionError
 from .extraction_config import ExtractionConfig
-from .selection import _reach_kernel
+from .selection import _behind_kernel, _reach_kernel
 from .transforms import DOWN_AXIS, GROUND_AXES
 
 log = logging.getLogger(__name__)
@@ -127,16 +127,17 @@ def _same_top(
     cand = np.flatnonzero(touching & ~group)
     if cand.size == 0:
         return out
-    up = -p_level[..., DOWN_AXIS]
-
-    def top(mask: np.ndarray) -> float:
-        vals = up[mask]
-        return float(np.percentile(vals, 98)) if vals.size >= 10 else math.nan
-
-    g_top = top(np.isin(labels, np.flatnonzero(group)))
+    g_top = _top(np.isin(labels, np.flatnonzero(group)), p_level)
     for k in cand:
-        out[k] = abs(top(labels == k) - g_top) <= cfg.seed_top_m
+        out[k] = abs(_top(labels == k, p_level) - g_top) <= cfg.seed_top_m
     return out
+
+
+def _top(mask: np.ndarray, p_level: np.ndarray) -> float:
+    """The 98th percentile of the masked points' heights (level frame, upward; NaN under
+    10 points)."""
+    vals = -p_level[..., DOWN_AXIS][mask]
+    return float(np.percentile(vals, 98)) if vals.size >= 10 else math.nan
 
 
 def _object_clusters(
@@ -163,7 +164,9 @@ def _object_clusters(
     lab_on, cell_on = labels[on], cells[on]
     best = labels == picked[0]
     centre = p_level[best][:, list(GROUND_AXES)].mean(axis=0)
-    kernel = _reach_kernel(cfg.model_copy(update={"footprint_reach_m": cfg.seed_join_m}), centre)
+    join_cfg = cfg.model_copy(update={"footprint_reach_m": cfg.seed_join_m})
+    kernel = _reach_kernel(join_cfg, centre)
+    toward = centre / max(float(np.hypot(*centre)), 1e-9)
     seeded = np.zeros(n_labels, dtype=bool)
     seeded[picked] = True
     size = np.maximum(np.bincount(lab_on, minlength=n_labels), 1)
@@ -177,6 +180,13 @@ def _object_clusters(
         foot[cell_on[group[lab_on]]] = 1
         reach = (cv2.dilate(foot.reshape(shape), kernel) > 0).ravel()
         share = np.bincount(lab_on, weights=reach[cell_on], minlength=n_labels) / size
+        share_u = share
+        if cfg.footprint_reach_behind_m > 0:
+            # Unseeded components reach only a desk's depth behind its front (not the
+            # bookcase behind it); seeded ones keep the whole reach.
+            front = _behind_kernel(join_cfg, toward, np.flatnonzero(foot), shape)
+            reach_f = (cv2.dilate(foot.reshape(shape), front) > 0).ravel()
+            share_u = np.bincount(lab_on, weights=reach_f[cell_on], minlength=n_labels) / size
         # The group's cells under each component's footprint, over the group's cells.
         g_cells = np.flatnonzero(foot)
         over_n = np.bincount(p_lab, weights=np.isin(p_cell, g_cells), minlength=n_labels)
@@ -184,7 +194,7 @@ def _object_clusters(
         join = np.where(
             seeded,
             share > 0,
-            (share >= cfg.footprint_merge_fraction) | (over >= cfg.footprint_merge_fraction),
+            (share_u >= cfg.footprint_merge_fraction) | (over >= cfg.footprint_merge_fraction),
         )
         join |= _same_top(share > 0, group, labels, p_level, cfg)
         join[0] = False

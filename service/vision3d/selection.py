@@ -268,6 +268,43 @@ def _reach_kernel(cfg: ExtractionConfig, toward_xz: np.ndarray) -> np.ndarray:
     return k.astype(np.uint8)
 
 
+#: Width of the columns across the view in which `_behind_kernel` measures a group's depth, m.
+_BEHIND_COLUMN_M = 0.1
+
+
+def _behind_kernel(
+    cfg: ExtractionConfig, toward: np.ndarray, cells: np.ndarray, shape: tuple[int, int]
+) -> np.ndarray:
+    """The reach kernel with `footprint_reach_behind_m` counted from the group's front.
+
+    What is seen of a desk through its knee space stands within its depth behind its front:
+    once the group holds the top (its footprint the desk's whole depth), nothing far behind it
+    is the desk's (the bookcase behind a desk, seen through the knee space, within 0.7 m of
+    the top's back edge).
+
+    Args:
+        cfg: `footprint_reach_m`, `footprint_reach_behind_m`, `footprint_cell_m`.
+        toward: (2,) the direction away from the camera on the ground (level x, z).
+        cells: flat indices of the group's cells in a grid of `shape` (axes level x, z).
+    """
+    c = cfg.footprint_cell_m
+    d = toward / max(float(np.hypot(*toward)), 1e-9)
+    x, z = (cells // shape[1]) * c, (cells % shape[1]) * c
+    along, across = x * d[0] + z * d[1], -x * d[1] + z * d[0]
+    depth = 0.0
+    if along.size:
+        # The group's depth seen from the camera, column by column across the view (a desk
+        # turned 30° spans 1.1 m along the view over its width, 0.7 m at any one place).
+        col = np.floor((across - across.min()) / _BEHIND_COLUMN_M).astype(np.int64)
+        lo = np.full(col.max() + 1, np.inf)
+        hi = np.full(col.max() + 1, -np.inf)
+        np.minimum.at(lo, col, along)
+        np.maximum.at(hi, col, along)
+        depth = float(np.median((hi - lo)[np.isfinite(lo)]))
+    behind = max(cfg.footprint_reach_behind_m - depth, 0.0)
+    return _reach_kernel(cfg.model_copy(update={"footprint_reach_behind_m": behind}), toward)
+
+
 def _grow_group(
     group: np.ndarray,
     g_in: float,
@@ -279,10 +316,14 @@ def _grow_group(
     cells_u: np.ndarray,
     shape: tuple[int, int],
     kernel: np.ndarray,
+    behind: tuple[ExtractionConfig, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[float, float]:
     """Adds to `group` (in place), one at a time, the cluster within the reach kernel of the
     group's footprint that raises the IoU most, while one does; returns the group's pixels
-    inside the quad and in all."""
+    inside the quad and in all. `behind` (config, direction away from the camera, (K,) bool
+    candidates the seeds lie on) counts the reach behind from the group's front for the
+    unseeded candidates (`_behind_kernel`); a seeded one (the desk's half beyond an occluder)
+    keeps the whole reach."""
     nx, nz = shape
     while not group.all():
         new_iou = (g_in + a_in) / (g_all + a_all + q_area - g_in - a_in)
@@ -292,7 +333,12 @@ def _grow_group(
         foot = np.zeros(nx * nz, dtype=np.uint8)
         foot[cells_u[occ[group].max(axis=0) > 0]] = 1
         dil = cv2.dilate(foot.reshape(nx, nz), kernel).ravel()[cells_u].astype(np.float32)
-        gain[(occ @ dil) <= 0] = -1.0
+        reached = (occ @ dil) > 0
+        if behind is not None:
+            front = _behind_kernel(behind[0], behind[1], np.flatnonzero(foot), (nx, nz))
+            dil_f = cv2.dilate(foot.reshape(nx, nz), front).ravel()[cells_u].astype(np.float32)
+            reached = np.where(behind[2], reached, (occ @ dil_f) > 0)
+        gain[~reached] = -1.0
         c = int(np.argmax(gain))
         if gain[c] <= 0:
             break
@@ -330,6 +376,7 @@ def _select_iou(
     g_level: np.ndarray,
     counts: np.ndarray,
     cfg: ExtractionConfig,
+    seeded: np.ndarray | None = None,
 ) -> tuple[list[int], int]:
     """'iou' selection: the group of clusters whose pixels best match the quadrilateral.
 
@@ -349,6 +396,8 @@ def _select_iou(
         g_level: (H, W, 2) ground coordinates (level x, z), metres.
         counts: (n_labels - 1,) voxel-equivalent points per component.
         cfg: selection parameters.
+        seeded: (n_labels,) bool, components the 2D stage's seeds lie on, or None: with it,
+            unseeded ones reach only `footprint_reach_behind_m` behind the group's front.
 
     Returns:
         (chosen component indices — 0-based, the seed first — and the number admissible).
@@ -382,11 +431,22 @@ def _select_iou(
     group = member[best].copy()
     group[best] = True
     g_in, g_all = float(a_in[group].sum()), float(a_all[group].sum())
-    kernel = _reach_kernel(
-        cfg, g[np.isin(kk, np.flatnonzero(group))].mean(axis=0) if group.any() else lo
-    )
+    toward = g[np.isin(kk, np.flatnonzero(group))].mean(axis=0) if group.any() else lo
+    kernel = _reach_kernel(cfg, toward)
     g_in, g_all = _grow_group(
-        group, g_in, g_all, a_in, a_all, q_area, occ, cells_u, (nx, nz), kernel
+        group,
+        g_in,
+        g_all,
+        a_in,
+        a_all,
+        q_area,
+        occ,
+        cells_u,
+        (nx, nz),
+        kernel,
+        (cfg, toward, seeded[idx + 1])
+        if seeded is not None and cfg.footprint_reach_behind_m > 0
+        else None,
     )
     chosen = [int(idx[best])] + [int(idx[b]) for b in np.flatnonzero(group) if b != best]
     log.debug(

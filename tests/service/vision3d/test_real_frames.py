@@ -103,6 +103,29 @@ def test_each_bottle_is_one_object_without_floor_or_carpet(bottle) -> None:
     assert inside.mean() > 0.98, "points outside the bottle's outline: a neighbour or carpet"
 
 
+@pytest.mark.parametrize("method", ["image", "open3d"])
+def test_laptop_beside_a_box_measures_the_laptop_alone_from_a_grown_quad(method: str) -> None:
+    """The box touching the laptop's side has its top 9 cm up, beside the lid (23 cm): it is
+    a neighbour's top, not a support, and neither it nor its sides join the laptop.
+
+    The lid's width, edge to edge in the colour image (u 137-374 at v 200-230, 0.77-0.85 m
+    deep), is 0.364 m: a 15-inch laptop (the issue guessed 13 inches, 0.32 m, and asked for
+    0.28-0.37 m). The depth edge on the lid's left runs 4-5 px past the colour edge (the
+    Kinect's foreground fattening), about 7 mm at this depth. The test asks for the width
+    within 2 cm, as for the carton, and the issue's 0.18-0.27 m height.
+    """
+    res, _ = _locate(LAPTOP, "laptop", method)
+    d = res.detection
+    assert d.reason is None, d.reason
+    assert d.size_m is not None
+    length, _, height = d.size_m
+    assert abs(length - 0.364) <= 0.02, d.size_m
+    assert 0.18 <= height <= 0.27, d.size_m
+    # Without the box: its left face starts at u 378, its top at v 180-300.
+    u = res.extracted.pixels_uv[:, 0]
+    assert u.max() <= 382, u.max()
+
+
 def test_seeds_on_no_depth_give_a_reason_not_a_box() -> None:
     _, depth, k = _frame(CARTON[0])
     prepared = prepare_frame(FrameArrays(depth, k))
