@@ -281,6 +281,40 @@ def _seed_points(
     return level.to_level(np.stack([x, y, z[ok]], axis=1))
 
 
+def _support_or_neighbour_o3d(
+    pl: np.ndarray,
+    alive: np.ndarray,
+    inl: np.ndarray,
+    plane_y: float,
+    cfg: ExtractionConfig,
+    seed_pl: np.ndarray | None,
+    enough_above: bool,
+) -> bool:
+    """Removes the horizontal plane at `plane_y` (level down axis) from `alive` (in place) as
+    the object's support (with everything below it; only with `enough_above`) or as a
+    neighbour's top (`neighbours.top_role`); True when it was the support."""
+    y = pl[:, DOWN_AXIS]
+    g = pl[:, list(GROUND_AXES)]
+    over = alive & (y < plane_y - 2 * cfg.distance_threshold)
+    role, outline = top_role(
+        g[inl],
+        -plane_y,
+        g[over],
+        cfg,
+        None if seed_pl is None else -seed_pl[:, DOWN_AXIS],
+        None if seed_pl is None else seed_pl[:, list(GROUND_AXES)],
+        # Horizontal normals stop about a normal radius inside the top's edge.
+        edge_m=cfg.normals_radius_m,
+    )
+    log.debug("event=horizontal_surface up_m=%.3f role=%s", -plane_y, role)
+    if role == "support" and enough_above:
+        alive &= y < plane_y - cfg.distance_threshold
+        return True
+    if role == "neighbour" and outline is not None:
+        alive &= ~neighbour_mask(g, -y, outline, -plane_y, cfg.distance_threshold)
+    return False
+
+
 def _remove_horizontal_planes(
     o3d: Any,
     pcd: Any,
@@ -334,33 +368,17 @@ def _remove_horizontal_planes(
             is_floor = bool(plane_y >= float(np.percentile(y[alive], 95)) - cfg.distance_threshold)
         n_alive = int(np.count_nonzero(alive))
         above = int(np.count_nonzero(alive & (y < plane_y - 2 * cfg.distance_threshold)))
+        enough = above >= cfg.support_min_above_fraction * n_alive
         if is_floor and cfg.remove_floor:
             alive &= y < plane_y - cfg.distance_threshold
         elif (
             not is_floor
             and cfg.remove_support_plane
             # Enough above it to be a support; with seeds, those above it decide.
-            and (seed_pl is not None or above >= cfg.support_min_above_fraction * n_alive)
+            and (seed_pl is not None or enough)
+            and _support_or_neighbour_o3d(pl, alive, inl, plane_y, cfg, seed_pl, enough)
         ):
-            over = alive & (y < plane_y - 2 * cfg.distance_threshold)
-            role, outline = top_role(
-                pl[inl][:, list(GROUND_AXES)],
-                -plane_y,
-                pl[over][:, list(GROUND_AXES)],
-                cfg,
-                None if seed_pl is None else -seed_pl[:, DOWN_AXIS],
-                None if seed_pl is None else seed_pl[:, list(GROUND_AXES)],
-                # Horizontal normals stop about a normal radius inside the top's edge.
-                edge_m=cfg.normals_radius_m,
-            )
-            log.debug("event=horizontal_surface up_m=%.3f role=%s", -plane_y, role)
-            if role == "support" and above >= cfg.support_min_above_fraction * n_alive:
-                alive &= y < plane_y - cfg.distance_threshold
-                support_y = plane_y
-            elif role == "neighbour" and outline is not None:
-                alive &= ~neighbour_mask(
-                    pl[:, list(GROUND_AXES)], -y, outline, -plane_y, cfg.distance_threshold
-                )
+            support_y = plane_y
         cand[inl] = False
     if floor_y is not None and cfg.remove_floor:
         # Below-the-floor noise and the floor's rim that RANSAC left out.

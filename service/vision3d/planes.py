@@ -314,6 +314,16 @@ def _judge_plane(
     return _Plane(centre, n_w, int(np.count_nonzero(inl)), is_bg, sides, behind_frac)
 
 
+def _seed_bands(
+    seeds: tuple[np.ndarray, np.ndarray] | None, cfg: ExtractionConfig
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The seeds with a reading: (ground positions, their background band), or None."""
+    if seeds is None:
+        return None
+    ok = np.all(np.isfinite(seeds[0]), axis=1) & np.isfinite(seeds[1])
+    return seeds[0][ok], _band_of(seeds[1][ok], cfg)
+
+
 def _behind_the_seeds(
     centre: np.ndarray,
     n_w: np.ndarray,
@@ -375,11 +385,9 @@ def _background_planes(
     projection of the vertical-surface points (normal within `plane_max_tilt_deg` of
     horizontal), `max_background_planes` rounds, each on the points no earlier plane
     explained. A plane is background when almost nothing of the region lies behind it
-    (`background_max_behind`) and either its inliers are seen beyond at least
-    `background_min_sides` sides of the quad, or it fills a quarter of the quad with at least
-    15% of the quad's points standing in front of it. Its inliers are then removed on the full
-    grid, except those whose normal says they are not on the plane (a desk top or a cabinet
-    side reaching the wall).
+    (`background_max_behind`) and its inliers are seen beyond `background_min_sides` sides of
+    the quad, or it fills a quarter of the quad with 15% of the quad's points before it. Its inliers are then removed on the full
+    grid, except those whose normal says they are not on it (a desk top reaching the wall).
 
     Args:
         p_level: (H, W, 3) level-frame points, metres (NaN = none).
@@ -387,9 +395,8 @@ def _background_planes(
         keep: (H, W) bool, candidate points (floor already removed).
         inside: (H, W) bool, the quad's pixels.
         cfg: thresholds.
-        seeds: the 2D stage's seeds on the object, ((M, 2) level-frame ground positions,
-            (M,) depths in metres), or None: a plane every seed stands in front of, reaching
-            past them on both sides, is background too (`_behind_the_seeds`).
+        seeds: the 2D stage's seeds ((M, 2) level ground positions, (M,) depths, m) or
+            None; a wall behind all of them is background too (`_behind_the_seeds`).
 
     Returns:
         ((H, W) bool mask of the points to remove, the planes examined).
@@ -418,10 +425,7 @@ def _background_planes(
     sample = flat_idx if flat_idx.size <= 400 else rng.choice(flat_idx, 400, replace=False)
     avail = np.ones(sample.size, dtype=bool)
     strips = _ring_strips(ins)
-    seeds_g = None
-    if seeds is not None:
-        ok = np.all(np.isfinite(seeds[0]), axis=1) & np.isfinite(seeds[1])
-        seeds_g = (seeds[0][ok], _band_of(seeds[1][ok], cfg))
+    seeds_g = _seed_bands(seeds, cfg)
     n_hyp = min(cfg.num_iterations, 100)
     for _ in range(cfg.max_background_planes):
         cand = sample[avail]

@@ -432,22 +432,13 @@ def _select_iou(
     group[best] = True
     g_in, g_all = float(a_in[group].sum()), float(a_all[group].sum())
     toward = g[np.isin(kk, np.flatnonzero(group))].mean(axis=0) if group.any() else lo
-    kernel = _reach_kernel(cfg, toward)
+    behind = None
+    if seeded is not None and cfg.footprint_reach_behind_m > 0:
+        behind = (cfg, toward, seeded[idx + 1])
     g_in, g_all = _grow_group(
-        group,
-        g_in,
-        g_all,
-        a_in,
-        a_all,
-        q_area,
-        occ,
-        cells_u,
-        (nx, nz),
-        kernel,
-        (cfg, toward, seeded[idx + 1])
-        if seeded is not None and cfg.footprint_reach_behind_m > 0
-        else None,
-    )
+        group, g_in, g_all, a_in, a_all, q_area, occ, cells_u, (nx, nz),
+        _reach_kernel(cfg, toward), behind,
+    )  # fmt: skip
     chosen = [int(idx[best])] + [int(idx[b]) for b in np.flatnonzero(group) if b != best]
     log.debug(
         "event=select_iou clusters=%d best=%d iou=%.3f merged=%d",
