@@ -386,8 +386,9 @@ def _background_planes(
     horizontal), `max_background_planes` rounds, each on the points no earlier plane
     explained. A plane is background when almost nothing of the region lies behind it
     (`background_max_behind`) and its inliers are seen beyond `background_min_sides` sides of
-    the quad, or it fills a quarter of the quad with 15% of the quad's points before it. Its inliers are then removed on the full
-    grid, except those whose normal says they are not on it (a desk top reaching the wall).
+    the quad, or it fills a quarter of the quad with 15% of the quad's points before it. Its
+    inliers are then removed on the full grid, but for those whose normal says they are not
+    on it (a desk top reaching the wall).
 
     Args:
         p_level: (H, W, 3) level-frame points, metres (NaN = none).

@@ -294,13 +294,14 @@ def _behind_kernel(
     depth = 0.0
     if along.size:
         # The group's depth seen from the camera, column by column across the view (a desk
-        # turned 30° spans 1.1 m along the view over its width, 0.7 m at any one place).
+        # turned 30° spans 1.1 m along the view over its width, 0.7 m at any one place):
+        # where the top is seen whole, the desk's depth is known.
         col = np.floor((across - across.min()) / _BEHIND_COLUMN_M).astype(np.int64)
         lo = np.full(col.max() + 1, np.inf)
         hi = np.full(col.max() + 1, -np.inf)
         np.minimum.at(lo, col, along)
         np.maximum.at(hi, col, along)
-        depth = float(np.median((hi - lo)[np.isfinite(lo)]))
+        depth = float(np.percentile((hi - lo)[np.isfinite(lo)], 90.0))
     behind = max(cfg.footprint_reach_behind_m - depth, 0.0)
     return _reach_kernel(cfg.model_copy(update={"footprint_reach_behind_m": behind}), toward)
 

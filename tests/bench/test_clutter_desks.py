@@ -6,7 +6,8 @@ seed-based wall and reach rules (sizes in m, truth 1.20 × 0.60 × 0.74):
 - a frame-filling desk at 1.25 m before a wall 0.5 m behind it, no clutter: the grown quad
   covers the whole image, so no wall shows past its sides (3.44 × 1.65 × 0.74);
 - a desk at 2.5 m with a bookcase behind it, seen through the knee space (1.39 × 1.34 × 0.82);
-- a desk at 1.25 m turned 20°, where the quad-based group took in the wall (2.34 × 1.17 × 0.76).
+- a desk at 1.25 m turned 20°, where the quad-based group took in the wall (2.34 × 1.17 × 0.76);
+- a desk at 2.0 m turned -30°, the bookcase's shelf seen over its top (1.40 × 1.11 × 0.95).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from wheelchair_perception.service.vision3d.locate import (
     prepare_frame,
 )
 
-CASES = [(1.25, -30.0, False), (2.5, -30.0, True), (1.25, 20.0, True)]
+CASES = [(1.25, -30.0, False), (2.5, -30.0, True), (1.25, 20.0, True), (2.0, -30.0, True)]
 
 
 @pytest.mark.parametrize(("distance", "yaw", "cluttered"), CASES)
