@@ -479,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--pipeline-mode", default="auto", choices=("auto", "tracked", "full"), help="serve mode"
     )
+    ap.add_argument(
+        "--serve-config",
+        type=Path,
+        help="a `perception serve --config` file for the end-to-end runs (e.g. its "
+        "pipeline's frame_features); the stage costs use the defaults",
+    )
     ap.add_argument("--quick", action="store_true", help="a bounded smoke version")
     add_log_arg(ap, daemon=False)
     args = ap.parse_args(argv)
@@ -506,13 +512,27 @@ def main(argv: list[str] | None = None) -> int:
     for n in counts:
         print(f"end to end at 30 Hz, {n} classes, {duration:.0f} s …", flush=True)
         run = end_to_end(
-            models[str(n)], recording, duration, 30.0, args.workers, args.pipeline_mode
+            models[str(n)],
+            recording,
+            duration,
+            30.0,
+            args.workers,
+            args.pipeline_mode,
+            serve_config=args.serve_config,
         )
         windows[str(n)] = run.pop("_sets")
         run["first_detection"] = _first_detection(recording, windows[str(n)])
         results["e2e_30hz"][str(n)] = run
     print(f"end to end, as fast as possible, {target} classes …", flush=True)
-    fast = end_to_end(models[target], recording, duration, None, args.workers, args.pipeline_mode)
+    fast = end_to_end(
+        models[target],
+        recording,
+        duration,
+        None,
+        args.workers,
+        args.pipeline_mode,
+        serve_config=args.serve_config,
+    )
     results["e2e_fast"] = _without_raw(fast)
     base_fps = results["thesis_baseline"]["fps_one_core"]
     results["capacity_ratio_vs_thesis"] = results["e2e_fast"]["fps_out"] / base_fps

@@ -49,6 +49,20 @@ class PipelineConfig(BaseModel):
         "classes: 176 of 900 frames lost, p95 360 ms; at 10 Hz 43 lost, p95 323 ms); doors, "
         "desks and beds do not move, and the controller votes over sightings at 5 Hz.",
     )
+    frame_features: dict[str, Any] | None = Field(
+        default=None,
+        description="FeatureConfig fields for the live frames' features only (the model's "
+        'views keep theirs), e.g. {"pyramid_scale": 0.5, "sift_sigma": 1.0, '
+        '"max_features": 800}: full recognition 37-45 ms instead of 115-150 ms a frame at '
+        "recall -0.5 points on the speed bench, corners 0.24 % of the diagonal instead of "
+        "0.09 % (docs/PERFORMANCE.md, speed2d). None: the model's.",
+    )
+    flann_checks: int | None = Field(
+        default=None,
+        ge=1,
+        description="FLANN checks of the multi-view verification (None: the model's; models "
+        "trained before 18 Dec 2026 say 64, later ones 16).",
+    )
     structure_kinds: dict[str, str] = Field(
         default_factory=lambda: {"door": "door", "desk": "desk", "bed": "bed"},
         description="The structure kind of each 2D label that is one: a 2D detection and a "
@@ -71,6 +85,11 @@ class Pipeline:
 
         self.recognizer = recognizer
         self.config = config or PipelineConfig()
+        tune = getattr(recognizer, "tune_frames", None)
+        if tune is not None:
+            tune(self.config.frame_features, self.config.flann_checks)
+        elif self.config.frame_features or self.config.flann_checks:
+            raise ValueError("frame_features / flann_checks: this 2D module has no tune_frames")
         self.locate_config = LocateConfig(**self.config.locate)
         st = self.config.structures
         self.structures_config = None if st is None else StructuresConfig(**st)

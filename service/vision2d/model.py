@@ -112,6 +112,9 @@ class Recognizer:
         metadata: dict[str, Any] | None = None,
     ) -> None:
         self.feature_config = feature_config
+        #: Features of the live frames only, when they differ from the views' (set by the
+        #: pipeline's `frame_features`): None = `feature_config`.
+        self.frame_feature_config: FeatureConfig | None = None
         self.bof = bof
         self.detector = detector
         self.gate = gate
@@ -124,8 +127,33 @@ class Recognizer:
         return [str(c) for c in self.detector.classes_]
 
     def extract(self, image_bgr: np.ndarray) -> Features:
-        """Features of an image with this model's :class:`FeatureConfig`."""
-        return extract_features(image_bgr, self.feature_config)
+        """Features of a frame: `frame_feature_config` when set, else the model's."""
+        return extract_features(image_bgr, self.frame_feature_config or self.feature_config)
+
+    def tune_frames(self, frame_features: dict[str, Any] | None, checks: int | None) -> None:
+        """Frame-side speed options (docs/PERFORMANCE.md, speed2d): FeatureConfig fields for
+        the live frames only (the model's views keep theirs: e.g. the first octave at the
+        frame's own resolution, `pyramid_scale` 0.5 with `sift_sigma` 1.0) and the FLANN
+        checks of the verification (None: the model's).
+
+        Raises:
+            ValueError: a field that is not a FeatureConfig field, or the descriptor changed
+                (the views' descriptors must match the frames').
+        """
+        if frame_features:
+            cfg = FeatureConfig.model_validate(
+                {**self.feature_config.model_dump(), **frame_features}
+            )
+            if cfg.descriptor != self.feature_config.descriptor:
+                raise ValueError(
+                    f"frame_features: descriptor {cfg.descriptor!r} differs from the model's "
+                    f"{self.feature_config.descriptor!r}"
+                )
+            self.frame_feature_config = cfg
+        else:
+            self.frame_feature_config = None
+        if checks is not None:
+            self.detector.checks = int(checks)
 
     def classify(self, features: Features) -> dict[str, float]:
         """BoF class probabilities (normalised, sum 1)."""
