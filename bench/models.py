@@ -2,8 +2,9 @@
 
 The demo's five furniture classes come from the synthetic driver's training views; the other
 five are photos bundled with scikit-image, each expanded into its 15° multi-view set. None of
-them is a texture of the synthetic room (``drivers.synthetic.materials.TEXTURES`` puts astronaut on
-the door, coffee on the desk, chelsea on the cabinet …), so with 10 classes the extra five only
+them is a texture of the synthetic room the benchmark renders (``drivers.synthetic.materials.
+TEXTURES`` puts astronaut on the door, coffee on the desk, chelsea on the cabinet …; page and brick
+cover clutter, which the room has none of), so with 10 classes the extra five only
 cost what they cost (vocabulary, SVM, verification of wrong candidates) and any detection of
 them is false.
 """
@@ -55,7 +56,7 @@ def _train(labels: tuple[str, ...], out: Path) -> None:
     import cv2
     import numpy as np
     from tqdm import tqdm
-    from wheelchair_perception.drivers.synthetic.materials import TEXTURES
+    from wheelchair_perception.drivers.synthetic.scene import build_scene
     from wheelchair_perception.service.vision2d.augment import synthesize_views
     from wheelchair_perception.service.vision2d.bof import BagOfFeatures
     from wheelchair_perception.service.vision2d.datasets import load_caltech, skimage_photo
@@ -76,7 +77,8 @@ def _train(labels: tuple[str, ...], out: Path) -> None:
                 TrainingImage(s.load(), s.label, s.corners_px, name=s.path.name)
                 for s in load_caltech(tmp)
             ]
-    in_room = {photo for photo, _ in TEXTURES.values()}
+    # The scene the pipeline bench renders (its clutter textures are never in it).
+    in_room = {m.photo for m in build_scene("room").materials.materials if m.photo}
     for lab in labels:
         if lab in DEMO_LABELS:
             continue

@@ -35,7 +35,8 @@ TEXTURES: dict[str, tuple[str, str]] = {
     "box_front": ("camera", "box front and back"),
     "box_sides": ("gravel", "box left and right sides"),
     "box_top": ("text", "box top"),
-    # Clutter (drivers/synthetic/clutter.py): never on a benchmark class.
+    # Clutter (drivers/synthetic/clutter.py): never on a furniture class (page and brick are
+    # photo classes of bench pipeline's 10-class model, whose room has no clutter).
     "clutter_books": ("page", "clutter: printed box on a shelf"),
     "clutter_poster": ("moon", "clutter: a poster on the wall behind"),
     "clutter_print": ("cat", "clutter: printed box / bench cushion"),
