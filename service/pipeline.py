@@ -88,7 +88,7 @@ class Pipeline:
         tune = getattr(recognizer, "tune_frames", None)
         if tune is not None:
             tune(self.config.frame_features, self.config.flann_checks)
-        elif self.config.frame_features or self.config.flann_checks:
+        elif recognizer is not None and (self.config.frame_features or self.config.flann_checks):
             raise ValueError("frame_features / flann_checks: this 2D module has no tune_frames")
         self.locate_config = LocateConfig(**self.config.locate)
         st = self.config.structures

@@ -52,3 +52,10 @@ def test_no_frame_features_keeps_the_models(model: Recognizer) -> None:
 def test_bad_frame_features_are_refused(model: Recognizer, bad: dict) -> None:
     with pytest.raises(ValueError):
         Pipeline(_copy(model), PipelineConfig(frame_features=bad))
+
+
+def test_a_pipeline_without_a_2d_model_takes_the_options() -> None:
+    # The tracking worker of `serve` has no 2D model: the serve config's frame options are the
+    # recognizers' (it failed to start with them before).
+    pipe = Pipeline(None, PipelineConfig(frame_features=FAST, flann_checks=8))
+    assert pipe.recognizer is None
