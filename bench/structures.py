@@ -269,6 +269,7 @@ def write_outputs(
     """Summary, JSON, plots, the printed tables and (if asked) the RESULTS.md block."""
     from . import structures_profile as profile
     from . import structures_report as report
+    from .structures_plots import plots
 
     summary = report.summarize(rows)
     summary["time"]["stages_cpu_ms"] = profile.stage_summary(rows)
@@ -277,7 +278,7 @@ def write_outputs(
         json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1, default=float),
         encoding="utf-8",
     )
-    pngs = report.plots(rows, out)
+    pngs = plots(rows, out)
     stages = profile.stage_table(summary["time"]["stages_cpu_ms"])
     if results_md is not None:
         md = report.markdown(summary, meta)
