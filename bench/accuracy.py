@@ -158,11 +158,24 @@ def compare(slow: Mapping[str, Any], fast: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def inside_fraction(obj: Mapping[str, Any], size: tuple[int, int]) -> float:
+    """The fraction of the object's image rectangle (``corners_px``, unclipped) that lies
+    inside the image (1.0 when the truth has no corners)."""
+    c = obj.get("corners_px")
+    if c is None:
+        return 1.0
+    c = np.asarray(c, np.float64).reshape(-1, 2)
+    full = float(np.ptp(c[:, 0]) * np.ptp(c[:, 1]))
+    u0, v0, u1, v1 = _clipped_box(c, size)
+    return max(0.0, u1 - u0) * max(0.0, v1 - v0) / full if full > 0 else 0.0
+
+
 def first_detection_delays(
     sets: Iterable[DetectionSet],
     truth: list[list[dict[str, Any]]],
     rate_hz: float,
     *,
+    size: tuple[int, int] | None = None,
     max_wait_s: float = 5.0,
 ) -> dict[str, Any]:
     """Time to first detection: for every object entering the view (in view in frame s, not in
@@ -173,6 +186,9 @@ def first_detection_delays(
         sets: the DetectionSets received, any order (``published_ns`` set by the service).
         truth: the recording's ground truth per frame (frame ``seq`` ↦ truth[seq % len]).
         rate_hz: the input rate (to date frames whose set was not received).
+        size: the image (width, height): with it an object is in view only once at least
+            MIN_VISIBLE of its image rectangle is inside the image (an object turning into view
+            is not recognizable from its first column of pixels); without it, `in_view`.
         max_wait_s: an entry not detected within this is counted as missed.
 
     Returns:
@@ -193,7 +209,7 @@ def first_detection_delays(
     def seen(seq: int) -> dict[str, set[int]]:
         out: dict[str, set[int]] = {}
         for i, o in enumerate(truth[seq % len(truth)]):
-            if in_view(o):
+            if in_view(o) and (size is None or inside_fraction(o, size) >= MIN_VISIBLE):
                 out.setdefault(str(o["label"]), set()).add(int(o.get("instance_id", i)))
         return out
 

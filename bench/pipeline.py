@@ -362,6 +362,20 @@ def bench_recording(frames: int = 900) -> Path:
     return out
 
 
+def look_around_recording(frames: int = 900) -> Path:
+    """The chair looking left, ahead and right in turn in the room (objects entering the view
+    again and again: time to first detection), rendered once and cached."""
+    from wheelchair_perception.drivers.synthetic import write_recording
+
+    from .demo import cache_dir
+
+    out = cache_dir() / "recordings" / f"bench-look_around-{frames}-seed0"
+    if not (out / "groundtruth.json").exists():
+        print(f"rendering the look-around recording into {out} (first use only) …", flush=True)
+        write_recording(out, "room", "look_around", seed=0, frames=frames, overwrite=True)
+    return out
+
+
 def _procs(pid: int) -> list[Any]:
     import psutil
 
@@ -450,8 +464,8 @@ def _first_detection(recording: Path, sets: list[DetectionSet]) -> dict[str, Any
 
     if not (recording / "groundtruth.json").exists():
         return None
-    truth, _ = load_truth(recording)
-    return first_detection_delays(sets, truth, 30.0)
+    truth, size = load_truth(recording)
+    return first_detection_delays(sets, truth, 30.0, size=size)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -470,6 +484,12 @@ def main(argv: list[str] | None = None) -> int:
         "--recording",
         type=Path,
         help="recording (default: the room tour with ground truth, 900 frames, cached)",
+    )
+    ap.add_argument(
+        "--look-recording",
+        type=Path,
+        help="recording for the time to first detection, with ground truth (default: the "
+        "chair looking around the room, 900 frames, cached)",
     )
     ap.add_argument("--classes", default="1,5,10", help="class counts of the 30 Hz runs")
     ap.add_argument("--frames", type=int, default=60, help="frames for the stage costs")
@@ -534,6 +554,23 @@ def main(argv: list[str] | None = None) -> int:
         serve_config=args.serve_config,
     )
     results["e2e_fast"] = _without_raw(fast)
+    print(f"time to first detection: looking around at 30 Hz, {target} classes …", flush=True)
+    look = args.look_recording or look_around_recording(120 if args.quick else 900)
+    seen = end_to_end(
+        models[target],
+        look,
+        duration,
+        30.0,
+        args.workers,
+        args.pipeline_mode,
+        serve_config=args.serve_config,
+    )
+    results["first_detection"] = {
+        "recording": str(look),
+        "classes": int(target),
+        **(_first_detection(look, seen.pop("_sets")) or {}),
+        "run": _without_raw(seen),
+    }
     base_fps = results["thesis_baseline"]["fps_one_core"]
     results["capacity_ratio_vs_thesis"] = results["e2e_fast"]["fps_out"] / base_fps
     print(f"accuracy: slow mode on up to {acc_frames} frames vs the 30 Hz stream …", flush=True)

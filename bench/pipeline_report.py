@@ -122,11 +122,11 @@ def targets(r: dict[str, Any]) -> list[dict[str, Any]]:
         ),
         ("no memory growth over the run (PSS last − first)", growth, "MB", lambda v: v <= 20),
     ]
-    fd = run.get("first_detection") or {}
+    fd = r.get("first_detection") or run.get("first_detection") or {}
     if fd.get("detected"):
         rows.append(
             (
-                "time to first detection p95 ≤ 200 ms at 30 Hz",
+                f"time to first detection p95 ≤ 200 ms at 30 Hz ({fd['entries']} entries)",
                 fd["p95_ms"],
                 "ms",
                 lambda v: v <= 200,
@@ -220,8 +220,13 @@ def report(r: dict[str, Any]) -> str:
             f"{x['rss_mb_first']:.0f} → {x['rss_mb_last']:.0f} ({x['rss_mb_peak']:.0f}) | "
             f"{x['pss_mb_first']:.0f} → {x['pss_mb_last']:.0f} ({x['pss_mb_peak']:.0f}) |"
         )
-    for n, x in r["e2e_30hz"].items():
-        fd = x.get("first_detection")
+    named = [
+        (f"room tour, {n} classes", x.get("first_detection")) for n, x in r["e2e_30hz"].items()
+    ]
+    look = r.get("first_detection")
+    if look:
+        named.append((f"looking around, {look['classes']} classes", look))
+    for name, fd in named:
         if fd and fd.get("entries"):
             shown = (
                 f"p50 {fd['p50_ms']:.0f} ms, p95 {fd['p95_ms']:.0f} ms, max {fd['max_ms']:.0f} ms"
@@ -229,7 +234,7 @@ def report(r: dict[str, Any]) -> str:
                 else "none detected"
             )
             lines.append(
-                f"\ntime to first detection, 30 Hz, {n} classes: {fd['entries']} objects "
+                f"\ntime to first detection, 30 Hz, {name}: {fd['entries']} objects "
                 f"entering the view, {fd['detected']} detected within 5 s ({shown}), "
                 f"{fd['missed']} missed"
             )

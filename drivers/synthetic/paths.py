@@ -14,7 +14,13 @@ log = logging.getLogger(__name__)
 
 ChairPose = tuple[float, float, float]
 
-PATH_NAMES: tuple[str, ...] = ("static", "drive_to_door", "drive_to_desk", "room_tour")
+PATH_NAMES: tuple[str, ...] = (
+    "static",
+    "drive_to_door",
+    "drive_to_desk",
+    "room_tour",
+    "look_around",
+)
 
 STOP_BEFORE_DOOR_M = 1.0
 STOP_BEFORE_DESK_M = 0.9
@@ -103,6 +109,28 @@ def _jitter(
     return out
 
 
+#: look_around: where the chair stands (room frame) and the headings it looks at in turn.
+LOOK_AROUND_POSE: tuple[float, float] = (2.6, 0.0)
+LOOK_AROUND_HEADINGS_DEG: tuple[float, ...] = (0.0, 80.0, 0.0, -80.0)
+LOOK_AROUND_DWELL_S = 1.5
+LOOK_AROUND_TURN_S = 1.0
+
+
+def _look_around(n_frames: int, fps: float = 30.0) -> list[ChairPose]:
+    """Dwell at each heading, turn to the next, cycling until n_frames poses."""
+    dwell, turn = round(LOOK_AROUND_DWELL_S * fps), round(LOOK_AROUND_TURN_S * fps)
+    x, y = LOOK_AROUND_POSE
+    poses: list[ChairPose] = []
+    i = 0
+    while len(poses) < n_frames:
+        here = math.radians(LOOK_AROUND_HEADINGS_DEG[i % len(LOOK_AROUND_HEADINGS_DEG)])
+        nxt = math.radians(LOOK_AROUND_HEADINGS_DEG[(i + 1) % len(LOOK_AROUND_HEADINGS_DEG)])
+        poses += [(x, y, here)] * dwell
+        poses += _turn((x, y, here), nxt, turn + 1)[1:]
+        i += 1
+    return poses[:n_frames]
+
+
 def camera_path(
     name: str, n_frames: int, seed: int = 0, *, scene: Scene | None = None
 ) -> list[ChairPose]:
@@ -119,6 +147,10 @@ def camera_path(
         room_tour: the `make demo` path. Slowly toward the door with door and desk both
             fully in view and in depth range (45 % of the frames), a turn on the spot toward
             the desk (20 %), then straight at the desk until 1.5 m from its front (35 %).
+        look_around: standing in the room, the chair looks left, ahead and right in turn
+            (headings LOOK_AROUND_HEADINGS_DEG, LOOK_AROUND_DWELL_S at each, LOOK_AROUND_TURN_S
+            per turn at 30 fps), so objects leave and enter the view again and again: the
+            scene for time-to-first-detection (bench pipeline).
 
     Args:
         name: one of PATH_NAMES.
@@ -140,6 +172,10 @@ def camera_path(
     elif name == "drive_to_door":
         start = (1.0, -0.4, 0.0) if in_room else scene.start_pose  # type: ignore[union-attr]
         poses = _bezier(start, _target(scene, "door", STOP_BEFORE_DOOR_M), _ease(n_frames))
+    elif name == "look_around":
+        if not in_room:
+            raise ValueError("look_around needs scene 'room'")
+        poses = _look_around(n_frames)
     elif name == "drive_to_desk":
         start = (1.0, 0.6, 0.0) if in_room else scene.start_pose  # type: ignore[union-attr]
         poses = _bezier(start, _target(scene, "desk", STOP_BEFORE_DESK_M), _ease(n_frames))

@@ -32,7 +32,7 @@ class SyntheticSource(RgbdSource):
 
     Args:
         scene_name: a build_scene name ("room", "door", "desk", "bed", "flat_wall").
-        path: a camera_path name ("static", "drive_to_door", "drive_to_desk", "room_tour").
+        path: a camera_path name (paths.PATH_NAMES).
         n_frames: frames in the path (one pass).
         rate_hz: nominal frame rate, Hz.
         seed: seed of the scene's procedural textures, the path wobble and the noise.

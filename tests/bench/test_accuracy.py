@@ -7,6 +7,7 @@ from wheelchair_perception.bench.accuracy import (
     compare,
     first_detection_delays,
     in_view,
+    inside_fraction,
     score_stream,
 )
 from wheelchair_perception.schemas.detections import Detection, DetectionSet
@@ -148,3 +149,25 @@ def test_time_to_first_detection_dates_frames_whose_set_was_lost() -> None:
     got = first_detection_delays(sets, truth, 30.0)
     assert got["detected"] == 1
     assert got["p50_ms"] == pytest.approx(period / 1e6 + 50.0, abs=0.01)
+
+
+def test_time_to_first_detection_starts_when_half_the_object_is_inside_the_image() -> None:
+    period = 33_333_333
+    # A desk 200 px wide turning into view from the right edge (640): 10 %, 40 %, 60 %, 100 %.
+    truth = [[]] + [[_gt("desk", (x, 100, x + 200, 300))] for x in (620, 560, 520, 400)]
+    sets = [
+        DetectionSet(
+            seq=s,
+            stamp_ns=s * period,
+            published_ns=s * period + 30_000_000,
+            detections=[_det("desk", (600, 200))] if s == 4 else [],
+        )
+        for s in range(5)
+    ]
+    # Without the image size the clock starts at the first column (frame 1), with it at 60 %.
+    assert first_detection_delays(sets, truth, 30.0)["p50_ms"] == pytest.approx(
+        3 * period / 1e6 + 30.0, abs=0.01
+    )
+    got = first_detection_delays(sets, truth, 30.0, size=SIZE)
+    assert got["entries"] == 1 and got["p50_ms"] == pytest.approx(period / 1e6 + 30.0, abs=0.01)
+    assert inside_fraction(truth[2][0], SIZE) == pytest.approx(79 / 200)
