@@ -192,7 +192,8 @@ def first_detection_delays(
         max_wait_s: an entry not detected within this is counted as missed.
 
     Returns:
-        {"entries", "detected", "missed", "p50_ms", "p95_ms", "max_ms", "delays_ms"}.
+        {"entries", "detected", "missed", "p50_ms", "p95_ms", "max_ms", "delays_ms",
+        "by_label": {label: {"entries", "detected"}}}.
     """
     by_seq = {ds.seq: ds for ds in sets}
     if not by_seq or rate_hz <= 0:
@@ -215,10 +216,13 @@ def first_detection_delays(
 
     delays: list[float] = []
     missed = 0
+    by_label: dict[str, dict[str, int]] = {}
     for s in range(seqs[0] + 1, seqs[-1] + 1):
         before, now = seen(s - 1), seen(s)
         for label, ids in now.items():
             for _ in ids - before.get(label, set()):
+                tally = by_label.setdefault(label, {"entries": 0, "detected": 0})
+                tally["entries"] += 1
                 t0 = stamp_of(s)
                 first = next(
                     (
@@ -234,6 +238,7 @@ def first_detection_delays(
                     missed += 1
                 else:
                     delays.append((first.published_ns - t0) / 1e6)
+                    tally["detected"] += 1
     arr = np.asarray(delays or [np.nan])
     return {
         "entries": len(delays) + missed,
@@ -243,4 +248,5 @@ def first_detection_delays(
         "p95_ms": float(np.nanpercentile(arr, 95)) if delays else None,
         "max_ms": float(np.nanmax(arr)) if delays else None,
         "delays_ms": [round(x, 1) for x in delays],
+        "by_label": by_label,
     }

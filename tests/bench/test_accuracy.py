@@ -128,6 +128,10 @@ def test_time_to_first_detection_of_objects_entering_the_view() -> None:
                                  detections=dets))  # fmt: skip
     got = first_detection_delays(sets, truth, 30.0, max_wait_s=0.5)
     assert got["entries"] == 2 and got["detected"] == 1 and got["missed"] == 1
+    assert got["by_label"] == {
+        "desk": {"entries": 1, "detected": 1},
+        "door": {"entries": 1, "detected": 0},
+    }
     # Entered at frame 3, first held by frame 5's set, published 40 ms after its capture.
     assert got["p50_ms"] == pytest.approx(2 * period / 1e6 + 40.0, abs=0.01)
 
