@@ -19,6 +19,9 @@ import pytest  # noqa: E402
 
 from tests.helpers import Listener, free_port  # noqa: E402
 
+# The ``linked`` fixture (two Zenoh sessions over a link a test can cut).
+pytest_plugins = ["tests.plumbing.linkcut"]
+
 
 @pytest.fixture(autouse=True)
 def _root_logging_restored() -> Iterator[None]:

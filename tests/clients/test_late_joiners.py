@@ -7,10 +7,8 @@ import json
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from typing import Any
 
-import pytest
 import zenoh
 from wheelchair_perception.clients.controller.config import ControllerConfig
 from wheelchair_perception.clients.controller.node import ControllerNode
@@ -25,21 +23,9 @@ from wheelchair_perception.schemas.detections import DetectionSet
 from wheelchair_perception.schemas.wire import decode, encode
 
 from tests.helpers import REPO, free_port, wait_for
-from tests.plumbing.linkcut import BOUND_S, CuttableLink, cut_while, linked_sessions, wait_matched
+from tests.plumbing.linkcut import BOUND_S, cut_while, dets, wait_matched
 
 KEY = keys.detections()
-
-
-@pytest.fixture
-def linked() -> Iterator[tuple[zenoh.Session, zenoh.Session, CuttableLink]]:
-    """(service side, clients' side, the link between them that the test can cut)."""
-    with linked_sessions() as sessions:
-        yield sessions
-
-
-def dets(seq: int) -> bytes:
-    """DetectionSet ``seq``, stamped now."""
-    return encode(DetectionSet(seq=seq, stamp_ns=time.time_ns()))
 
 
 def test_controller_and_dashboard_count_the_detection_sets_they_missed(linked) -> None:

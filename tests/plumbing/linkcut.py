@@ -1,14 +1,21 @@
-"""A loopback TCP relay whose links a test can cut and restore (a Zenoh link lost for a while)."""
+"""A loopback TCP relay whose links a test can cut and restore (a Zenoh link lost for a while).
+
+Also a pytest plugin (tests/conftest.py's ``pytest_plugins``): the ``linked`` fixture.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import socket
 import threading
+import time
 from collections.abc import Callable, Iterator
 
+import pytest
 import zenoh
 from wheelchair_perception.plumbing import bus
+from wheelchair_perception.schemas.detections import DetectionSet
+from wheelchair_perception.schemas.wire import encode
 
 from tests.helpers import free_port, wait_for
 
@@ -155,3 +162,15 @@ def cut_while(
     publish()
     link.restore()
     wait_for(lambda: connected(a), BOUND_S, "the sessions linked again")
+
+
+@pytest.fixture
+def linked() -> Iterator[tuple[zenoh.Session, zenoh.Session, CuttableLink]]:
+    """(publishing side, subscribing side, the link between them that the test can cut)."""
+    with linked_sessions() as sessions:
+        yield sessions
+
+
+def dets(seq: int) -> bytes:
+    """The payload of DetectionSet ``seq``, stamped now."""
+    return encode(DetectionSet(seq=seq, stamp_ns=time.time_ns()))

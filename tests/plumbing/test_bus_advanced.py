@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import msgpack
 import pytest
@@ -20,22 +20,10 @@ from wheelchair_perception.schemas.detections import DetectionSet, Metrics
 from wheelchair_perception.schemas.wire import decode, encode
 
 from tests.helpers import wait_for
-from tests.plumbing.linkcut import BOUND_S, CuttableLink, cut_while, linked_sessions, wait_matched
+from tests.plumbing.linkcut import BOUND_S, cut_while, dets, wait_matched
 
 KEY = keys.detections()
 CACHE = 3
-
-
-@pytest.fixture
-def linked() -> Iterator[tuple[zenoh.Session, zenoh.Session, CuttableLink]]:
-    """(publisher side, subscriber side, the link between them that the test can cut)."""
-    with linked_sessions() as sessions:
-        yield sessions
-
-
-def dets(seq: int) -> bytes:
-    """The payload of DetectionSet ``seq``."""
-    return encode(DetectionSet(seq=seq, stamp_ns=time.time_ns()))
 
 
 def metrics_of(component: str) -> Metrics:
