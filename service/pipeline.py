@@ -55,7 +55,9 @@ class PipelineConfig(BaseModel):
         'views keep theirs), e.g. {"pyramid_scale": 0.5, "sift_sigma": 1.0, '
         '"max_features": 800}: full recognition 37-45 ms instead of 115-150 ms a frame at '
         "recall -0.5 points on the speed bench, corners 0.24 % of the diagonal instead of "
-        "0.09 % (docs/PERFORMANCE.md, speed2d). None: the model's.",
+        "0.09 %, time to first detection p95 about 200 ms instead of 280-380 ms; but the room "
+        "tour's far door is lost: the service's recall there 0.60-0.63 instead of 0.80-0.82 "
+        "(docs/PERFORMANCE.md). None: the model's.",
     )
     flann_checks: int | None = Field(
         default=None,
