@@ -371,6 +371,16 @@ def _band_of(zz: np.ndarray, cfg: ExtractionConfig) -> np.ndarray:
 
 
 @np.errstate(invalid="ignore", divide="ignore")
+def _ground_arrays(
+    ps: np.ndarray, normals: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ground x, ground z) grids, the flat (N, 2) ground positions and unit ground normals."""
+    gx, gz = ps[..., GROUND_AXES[0]], ps[..., GROUND_AXES[1]]
+    gf = np.stack([gx.ravel(), gz.ravel()], axis=1)
+    ng = np.stack([normals[..., GROUND_AXES[0]].ravel(), normals[..., GROUND_AXES[1]].ravel()], 1)
+    return gx, gz, gf, ng / np.linalg.norm(ng, axis=1, keepdims=True)
+
+
 def _background_planes(
     p_level: np.ndarray,
     z: np.ndarray,
@@ -415,10 +425,7 @@ def _background_planes(
     flat_idx = np.flatnonzero(vert)
     if flat_idx.size < 50:
         return removed, planes
-    gx, gz = ps[..., GROUND_AXES[0]], ps[..., GROUND_AXES[1]]
-    gf = np.stack([gx.ravel(), gz.ravel()], axis=1)
-    ng = np.stack([normals[..., GROUND_AXES[0]].ravel(), normals[..., GROUND_AXES[1]].ravel()], 1)
-    ngf = ng / np.linalg.norm(ng, axis=1, keepdims=True)
+    gx, gz, gf, ngf = _ground_arrays(ps, normals)
     band = _band_of(zs, cfg)
     band_f = band.ravel()
     band_full: np.ndarray | None = None
