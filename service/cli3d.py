@@ -17,7 +17,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 from wheelchair_perception.schemas.images import ImageHeaderError, ImageTooLarge, check_image_pixels
 
 from .structures import detect_structures
-from .structures.fusion import fuse
+from .structures.fusion import fuse, one_per_object
 from .vision3d.extraction_config import ExtractionConfig
 from .vision3d.locate import (
     FrameArrays,
@@ -433,6 +433,7 @@ def locate_main(argv: list[str] | None = None) -> int:
     if args.structures:
         found = detect_structures(prepared, chair=config.chair)
         dets = fuse(dets, found)
+    dets = one_per_object(dets)
     try:
         if args.cloud:
             write_ply(args.cloud, located, color)

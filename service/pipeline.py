@@ -230,7 +230,7 @@ class Pipeline:
         """The DetectionSet of located objects and the frame's structures (fused with them
         where they are the same object): ``3d.objects`` is the time since ``t3`` (the 3D
         stage's start, wherever the objects were located), ``total`` since ``t0``."""
-        from .structures.fusion import fuse
+        from .structures.fusion import fuse, one_per_object
 
         now = time.perf_counter()
         located: list[Detection] = []
@@ -240,7 +240,7 @@ class Pipeline:
                 timings[f"3d.{k}"] = timings.get(f"3d.{k}", 0.0) + v
         found, st_t = structures or ([], {})
         timings.update(st_t)
-        detections = fuse(located, found, kinds=self.config.structure_kinds)
+        detections = one_per_object(fuse(located, found, kinds=self.config.structure_kinds))
         timings["3d.objects"] = (now - t3) * 1e3
         timings["total"] = (now - t0) * 1e3
         return DetectionSet(

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
+import cv2
+import numpy as np
 from wheelchair_perception.schemas.detections import Detection
 
 #: The structure kind each appearance label is, by default: the generic labels themselves.
@@ -105,3 +107,56 @@ def fuse(
             fields.update({k: getattr(match, k) for k in _BOX})
         out.append(det.model_copy(update={**fields, "source": "both", "reason": None}))
     return out + left
+
+
+def _footprint_and_span(d: Detection) -> tuple[np.ndarray, float, float] | None:
+    """The box's footprint (4, 2) on the camera's x-z plane (bottom corners) and its vertical
+    span (camera y, down) as (top, bottom); None without a box."""
+    if d.corners_m is None:
+        return None
+    c = np.asarray(d.corners_m, np.float32)
+    if not np.isfinite(c).all():
+        return None
+    foot = cv2.convexHull(c[:4][:, [0, 2]]).reshape(-1, 2)
+    return foot, float(c[:, 1].min()), float(c[:, 1].max())
+
+
+def same_object(a: Detection, b: Detection, min_overlap: float = 0.3) -> bool:
+    """True when two detections of one label have boxes that are one object: their footprints
+    overlap by `min_overlap` of the smaller one, and so do their vertical spans (two boxes
+    stacked on a shelf share a footprint, not a span). Solid objects do not interpenetrate: two
+    of them share a few centimetres of box at most, from the boxes' errors (two partial boxes
+    of one bed, each seen through one tile of its cover, shared 49 %)."""
+    if a.label != b.label:
+        return False
+    fa, fb = _footprint_and_span(a), _footprint_and_span(b)
+    if fa is None or fb is None:
+        return False
+    (pa, ta, ba), (pb, tb, bb) = fa, fb
+    span = min(ba - ta, bb - tb)
+    if span <= 0 or (min(ba, bb) - max(ta, tb)) < min_overlap * span:
+        return False
+    smaller = min(cv2.contourArea(pa), cv2.contourArea(pb))
+    if smaller <= 0:
+        return False
+    inter, _ = cv2.intersectConvexConvex(pa, pb)
+    return float(inter) >= min_overlap * smaller
+
+
+def _preference(d: Detection) -> tuple[int, int, float]:
+    return (d.source == "both", d.inliers, d.score)
+
+
+def one_per_object(detections: Sequence[Detection]) -> list[Detection]:
+    """The detections with each object once: of detections of one label whose boxes are one
+    object (:func:`same_object`: a repeated texture, such as a tiled bed cover, matched twice
+    on the same bed), the one fused with the geometry is kept, else the one with the most
+    inliers, then the highest score. Order is kept; detections without a box are kept."""
+    dets = list(detections)
+    drop: set[int] = set()
+    for i, a in enumerate(dets):
+        for j in range(i + 1, len(dets)):
+            if i in drop or j in drop or not same_object(a, dets[j]):
+                continue
+            drop.add(j if _preference(a) >= _preference(dets[j]) else i)
+    return [d for k, d in enumerate(dets) if k not in drop]
