@@ -349,31 +349,29 @@ def slow_mode_sets(model: Path, recording: Path, seqs: list[int]) -> list[Detect
     return out
 
 
-def bench_recording(frames: int = 900) -> Path:
-    """The room tour with ground truth (``groundtruth.json``), rendered once and cached."""
+def _room_recording(path: str, frames: int) -> Path:
+    """A recording of scene `room` along camera path `path`, with ground truth
+    (``groundtruth.json``), rendered once and cached."""
     from wheelchair_perception.drivers.synthetic import write_recording
 
     from .demo import cache_dir
 
-    out = cache_dir() / "recordings" / f"bench-room_tour-{frames}-seed0"
+    out = cache_dir() / "recordings" / f"bench-{path}-{frames}-seed0"
     if not (out / "groundtruth.json").exists():
-        print(f"rendering the benchmark recording into {out} (first use only) …", flush=True)
-        write_recording(out, "room", "room_tour", seed=0, frames=frames, overwrite=True)
+        print(f"rendering the {path} recording into {out} (first use only) …", flush=True)
+        write_recording(out, "room", path, seed=0, frames=frames, overwrite=True)
     return out
+
+
+def bench_recording(frames: int = 900) -> Path:
+    """The room tour with ground truth, rendered once and cached."""
+    return _room_recording("room_tour", frames)
 
 
 def look_around_recording(frames: int = 900) -> Path:
     """The chair looking left, ahead and right in turn in the room (objects entering the view
     again and again: time to first detection), rendered once and cached."""
-    from wheelchair_perception.drivers.synthetic import write_recording
-
-    from .demo import cache_dir
-
-    out = cache_dir() / "recordings" / f"bench-look_around-{frames}-seed0"
-    if not (out / "groundtruth.json").exists():
-        print(f"rendering the look-around recording into {out} (first use only) …", flush=True)
-        write_recording(out, "room", "look_around", seed=0, frames=frames, overwrite=True)
-    return out
+    return _room_recording("look_around", frames)
 
 
 def _procs(pid: int) -> list[Any]:
@@ -529,42 +527,25 @@ def main(argv: list[str] | None = None) -> int:
     results["thesis_baseline"] = stage_costs(models[target], recording, frames, THESIS_LOCATE)
     results["e2e_30hz"] = {}
     windows: dict[str, list[DetectionSet]] = {}
+
+    def e2e(model: Path, rec: Path, rate_hz: float | None) -> dict[str, Any]:
+        return end_to_end(
+            model, rec, duration, rate_hz, args.workers, args.pipeline_mode,
+            serve_config=args.serve_config,
+        )  # fmt: skip
+
     for n in counts:
         print(f"end to end at 30 Hz, {n} classes, {duration:.0f} s …", flush=True)
-        run = end_to_end(
-            models[str(n)],
-            recording,
-            duration,
-            30.0,
-            args.workers,
-            args.pipeline_mode,
-            serve_config=args.serve_config,
-        )
+        run = e2e(models[str(n)], recording, 30.0)
         windows[str(n)] = run.pop("_sets")
         run["first_detection"] = _first_detection(recording, windows[str(n)])
         results["e2e_30hz"][str(n)] = run
     print(f"end to end, as fast as possible, {target} classes …", flush=True)
-    fast = end_to_end(
-        models[target],
-        recording,
-        duration,
-        None,
-        args.workers,
-        args.pipeline_mode,
-        serve_config=args.serve_config,
-    )
+    fast = e2e(models[target], recording, None)
     results["e2e_fast"] = _without_raw(fast)
     print(f"time to first detection: looking around at 30 Hz, {target} classes …", flush=True)
     look = args.look_recording or look_around_recording(120 if args.quick else 900)
-    seen = end_to_end(
-        models[target],
-        look,
-        duration,
-        30.0,
-        args.workers,
-        args.pipeline_mode,
-        serve_config=args.serve_config,
-    )
+    seen = e2e(models[target], look, 30.0)
     results["first_detection"] = {
         "recording": str(look),
         "classes": int(target),
