@@ -80,7 +80,12 @@
     setBox(b[2] - b[0] >= 4 && b[3] - b[1] >= 4 ? b : null);
   });
 
-  $("enroll-draw").addEventListener("click", () => setDrawing(!en.drawing));
+  $("enroll-draw").addEventListener("click", () => {
+    setDrawing(!en.drawing);
+    // The form is below the image: bring the image into view to draw on (instantly, so that it
+    // does not move under the pointer; scroll-margin-top keeps it clear of the sticky header).
+    if (en.drawing) canvas.scrollIntoView({ block: "nearest", behavior: "instant" });
+  });
   $("enroll-clear").addEventListener("click", () => { setDrawing(false); setBox(null); });
 
   // ------------------------------------------------------------------ requests

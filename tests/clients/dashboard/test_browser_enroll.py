@@ -144,6 +144,31 @@ def page(dashboard: Running, player: Player, tmp_path: Path) -> Iterator[Any]:
             ctx.close()
 
 
+#: Sampled on every animation frame for this long while the page updates (stage timings,
+#: detection rows): the window spans many updates at the player's 10 Hz.
+LAYOUT_WINDOW_MS = 2000
+
+_LAYOUT_SAMPLES = """(ms) => new Promise((done) => {
+  const seen = new Set(), t0 = performance.now(), u0 = dashboard.updates;
+  const tick = () => {
+    const r = document.getElementById("color").getBoundingClientRect();
+    seen.add(`${document.body.scrollHeight} ${Math.round(r.top + window.scrollY)}`);
+    if (performance.now() - t0 < ms) requestAnimationFrame(tick);
+    else done([[...seen], dashboard.updates - u0]);
+  };
+  tick();
+})"""
+
+
+def _layout_holds_still(page: Any) -> None:
+    """The page's height and the colour image's place on it do not change while the figures do:
+    a scrolled page whose height changes moves the image under a pointer drawing a box (the
+    stage-timing legend's line count once did, between tracked and full frames)."""
+    seen, updates = page.evaluate(_LAYOUT_SAMPLES, LAYOUT_WINDOW_MS)
+    assert updates > 0, "the page did not update while its layout was watched"
+    assert len(seen) == 1, f"page height / image top changed as the page updated: {seen}"
+
+
 def _drag_box(page: Any, box: tuple[float, float, float, float]) -> None:
     """Drag ``box`` (image pixels) on the colour canvas, as a user would: aiming at the image
     where it is at each step (the status line above the grid wraps as its figures change
@@ -168,6 +193,7 @@ def test_enrol_from_the_page_and_the_service_switches(
     base_classes = json.loads((dashboard.model / "manifest.json").read_text())["classes"]
     assert LABEL not in base_classes
     page.wait_for_function("dashboard.enroll.status.available === true", timeout=10_000)
+    _layout_holds_still(page)
     _drag_box(page, CABINET_BOX)
     drawn = page.evaluate("dashboard.enroll.box")
     # The canvas is smaller than the image: a CSS pixel is more than one image pixel.
