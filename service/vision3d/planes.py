@@ -199,7 +199,7 @@ def _fit_wall_line(
     j = rng.integers(0, gc.shape[0], 10 * n_hyp)
     d = gc[j] - gc[i]
     length = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
-    u = d / length[:, None]
+    u = d / np.maximum(length, 1e-9)[:, None]  # i == j: length 0, dropped just below
     good = (length > 0.1) & (np.abs(u[:, 0] * ngc[i, 0] + u[:, 1] * ngc[i, 1]) < 0.5)
     good &= np.abs(u[:, 0] * ngc[j, 0] + u[:, 1] * ngc[j, 1]) < 0.5
     sel_h = np.flatnonzero(good)[:n_hyp]
