@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any, Protocol
@@ -48,6 +49,19 @@ class PipelineConfig(BaseModel):
         "stream they took the tracking worker past its frame period (bench pipeline, 10 "
         "classes: 176 of 900 frames lost, p95 360 ms; at 10 Hz 43 lost, p95 323 ms); doors, "
         "desks and beds do not move, and the controller votes over sightings at 5 Hz.",
+    )
+    locate_hz: float = Field(
+        default=10.0,
+        ge=0,
+        description="Tracked mode: the 3D stage of each tracked object runs at most this many "
+        "times a second (by the frames' stamps; 0 = every frame); between, its box is carried "
+        "by the planar rigid motion of its tracked seeds (service.vision3d.carry), or measured "
+        "when they do not agree on one.",
+    )
+    carry: dict[str, Any] = Field(
+        default_factory=dict,
+        description="service.vision3d.carry CarryConfig fields (overrides): when a box may be "
+        "carried by its points.",
     )
     frame_features: dict[str, Any] | None = Field(
         default=None,
@@ -198,24 +212,37 @@ class Pipeline:
         t0: float,
         executor: Executor | None = None,
         prepared: Any = None,
+        carried: dict[int, Detection] | None = None,
+        on_located: Callable[[int, Detection], None] | None = None,
     ) -> DetectionSet:
-        """The 3D stage of a frame's 2D results and its structures, and its DetectionSet."""
+        """The 3D stage of a frame's 2D results and its structures, and its DetectionSet.
+
+        ``carried`` holds the results, by index, of the objects the 3D stage is not run on
+        (boxes carried from an earlier frame); ``on_located(i, detection)`` is told each of
+        the others' results."""
+        carried = carried or {}
+        todo = [i for i in range(len(dets2d)) if i not in carried]
         geometry = self.geometry_on(frame)
-        if (dets2d or geometry) and prepared is None:
+        if (todo or geometry) and prepared is None:
             prepared, timings["3d.prepare"] = self._timed_prepare(frame)
         timings.setdefault("3d.prepare", 0.0)
         t3 = time.perf_counter()
-        results: list[tuple[Detection, dict[str, float]]]
+        located: list[tuple[Detection, dict[str, float]]]
         structures: tuple[list[Detection], dict[str, float]] = ([], {})
-        if executor is not None and (len(dets2d) > 1 or (dets2d and geometry)):
+        if executor is not None and (len(todo) > 1 or (todo and geometry)):
             future = executor.submit(self.detect_structures, prepared) if geometry else None
-            results = list(executor.map(lambda d: self.locate_one(prepared, d), dets2d))
+            located = list(executor.map(lambda i: self.locate_one(prepared, dets2d[i]), todo))
             if future is not None:
                 structures = future.result()
         else:
-            results = [self.locate_one(prepared, d) for d in dets2d]
+            located = [self.locate_one(prepared, dets2d[i]) for i in todo]
             if geometry:
                 structures = self.detect_structures(prepared)
+        mine = dict(zip(todo, located, strict=True))
+        if on_located is not None:
+            for i, (det, _) in mine.items():
+                on_located(i, det)
+        results = [mine[i] if i in mine else (carried[i], {}) for i in range(len(dets2d))]
         return self.assemble(frame, results, timings, t0, t3, structures)
 
     def assemble(
@@ -272,9 +299,11 @@ class TrackedPipeline:
 
     def __init__(self, pipeline: Pipeline, tracker: Any = None) -> None:
         from .vision2d.quadtrack import QuadTracker
+        from .vision3d.carry import Carrier, CarryConfig
 
         self.pipeline = pipeline
         self.tracker = tracker if tracker is not None else QuadTracker()
+        self.carrier = Carrier(pipeline.config.locate_hz, CarryConfig(**pipeline.config.carry))
 
     def recognized(self, seq: int, detections: list[Any]) -> None:
         """A recognition result of frame ``seq`` (an earlier or the latest processed frame)."""
@@ -287,9 +316,34 @@ class TrackedPipeline:
         tracks = self.tracker.step(frame.seq, frame.color_array())
         return as_dicts(tracks, self.tracker.config.scale)[: self.pipeline.config.max_objects]
 
+    def plan_3d(
+        self, frame: RgbdFrame, dets2d: list[dict[str, Any]], timings: dict[str, float]
+    ) -> tuple[dict[int, Detection], list[int]]:
+        """The objects whose boxes are carried into this frame, and those to locate."""
+        t = time.perf_counter()
+        carried, todo = self.carrier.plan(
+            frame.stamp_ns, frame.depth_array(), frame.intrinsics, frame.mount, dets2d
+        )
+        timings["3d.carry"] = (time.perf_counter() - t) * 1e3
+        return carried, todo
+
+    def located(self, frame: RgbdFrame, det2d: dict[str, Any], detection: Detection) -> None:
+        """The 3D stage's result for an object :meth:`plan_3d` left to locate."""
+        self.carrier.located(frame.stamp_ns, det2d, detection)
+
     def process(self, frame: RgbdFrame, executor: Executor | None = None) -> DetectionSet:
-        """Carry the live objects into this frame and locate them in 3D."""
+        """Carry the live objects into this frame and locate them in 3D (or carry their
+        boxes, between the 3D stage's runs: `PipelineConfig.locate_hz`)."""
         t0 = time.perf_counter()
         dets2d = self.track(frame)
         timings: dict[str, float] = {"2d.track": (time.perf_counter() - t0) * 1e3}
-        return self.pipeline.finish(frame, dets2d, timings, t0, executor)
+        carried, _ = self.plan_3d(frame, dets2d, timings)
+        return self.pipeline.finish(
+            frame,
+            dets2d,
+            timings,
+            t0,
+            executor,
+            carried=carried,
+            on_located=lambda i, det: self.located(frame, dets2d[i], det),
+        )

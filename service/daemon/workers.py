@@ -10,7 +10,7 @@ import signal
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -294,6 +294,7 @@ class _TrackJob:
     prepared: Any = None
     error: bytes | None = None
     structures: Any = None
+    todo: list[int] = field(default_factory=list)
 
 
 def _track_loop(
@@ -352,12 +353,15 @@ class _TrackLoop:
         self.reclaim()  # ready() restarts a dead helper: its old shares come back here
         t0 = time.perf_counter()
         dets2d = self.tracked.track(frame)
+        timings = {"2d.track": (time.perf_counter() - t0) * 1e3, "3d.prepare": 0.0}
+        carried, todo = self.tracked.plan_3d(frame, dets2d, timings)
         t3 = time.perf_counter()
-        timings = {"2d.track": (t3 - t0) * 1e3, "3d.prepare": 0.0}
-        job = _TrackJob(frame, dets2d, timings, t0, [None] * len(dets2d), t3)
+        job = _TrackJob(frame, dets2d, timings, t0, [None] * len(dets2d), t3, todo=todo)
+        for i, det in carried.items():
+            job.results[i] = (det, {})
         mine: list[int] = []
         assign: dict[int, list[int]] = {}
-        for i in range(len(dets2d)):
+        for i in todo:
             if not live:
                 mine.append(i)
                 continue
@@ -457,6 +461,8 @@ class _TrackLoop:
             if job.error is not None:
                 conn.send_bytes(TAG_ERROR + job.error)
                 continue
+            for i in job.todo:  # the boxes the next frames may carry
+                self.tracked.located(job.frame, job.dets2d[i], job.results[i][0])
             result = self.pipeline.assemble(
                 job.frame, job.results, job.timings, job.t0, job.t3, job.structures
             )

@@ -109,6 +109,9 @@ class Track2D:
         pts: (N, 2) tracked points in the current frame, working pixels (generic corners and
             the recognition's inliers).
         is_seed: (N,) bool, which of `pts` are the recognition's inliers (on the object).
+        ids: (N,) int64, each point's identity: kept while the point is tracked, through a
+            re-anchoring with its own seeds, and across a recognition's new seeds where one
+            lands on an old seed (what lets the 3D stage carry a box by its points' motion).
         has_seeds: the recognition that started it gave inliers (without them, the 3D stage
             gets no seeds).
     """
@@ -125,21 +128,28 @@ class Track2D:
     anchor_pts: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     pts: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     is_seed: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, bool))
+    ids: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
     has_seeds: bool = False
     seeded: int = 0
 
     def keep(self, mask: np.ndarray) -> None:
         """Keep only the points `mask` selects (anchor, current and their marks together)."""
-        self.anchor_pts, self.pts, self.is_seed = (
+        self.anchor_pts, self.pts, self.is_seed, self.ids = (
             self.anchor_pts[mask],
             self.pts[mask],
             self.is_seed[mask],
+            self.ids[mask],
         )
 
     @property
     def seeds(self) -> np.ndarray:
         """(M, 2) the recognition's inliers still tracked, working pixels."""
         return self.pts[self.is_seed]
+
+    @property
+    def seed_ids(self) -> np.ndarray:
+        """(M,) the identities of :attr:`seeds`."""
+        return self.ids[self.is_seed]
 
 
 def _quad_bbox(c: np.ndarray) -> tuple[float, float, float, float]:
@@ -195,6 +205,7 @@ class QuadTracker:
         self.tracks: list[Track2D] = []
         self._grays: OrderedDict[int, np.ndarray] = OrderedDict()
         self._keys = itertools.count(1)
+        self._point_ids = itertools.count(1)
         self.seq: int | None = None
         self.stats = {
             "lost_points": 0,
@@ -268,6 +279,8 @@ class QuadTracker:
         pts = np.concatenate([kept, generic])
         if len(pts) < self.config.min_points:
             return False
+        kept_ids = t.seed_ids if seeds is None else self._new_ids(len(kept))
+        t.ids = np.concatenate([kept_ids, self._new_ids(len(generic))])
         t.anchor_corners = corners_full.astype(np.float64).copy()
         t.corners_px = t.anchor_corners.copy()
         t.anchor_pts = pts.copy()
@@ -276,6 +289,26 @@ class QuadTracker:
         t.seeded = len(pts)
         t.inliers = len(pts)
         return True
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        return np.fromiter(itertools.islice(self._point_ids, n), np.int64, n)
+
+    @staticmethod
+    def _inherit_ids(new: Track2D, old: Track2D, radius_px: float = 1.0) -> None:
+        """A recognition's seeds that land (within ``radius_px`` working pixels, mutually
+        nearest) on the seeds of the track they replace take those seeds' identities: the
+        same model keypoints found again, the same points on the object."""
+        a, b = new.seeds, old.seeds
+        if len(a) == 0 or len(b) == 0:
+            return
+        d2 = ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+        ab, ba = d2.argmin(axis=1), d2.argmin(axis=0)
+        ia = np.flatnonzero(
+            (ba[ab] == np.arange(len(a))) & (d2[np.arange(len(a)), ab] <= radius_px**2)
+        )
+        if ia.size:
+            seed_idx = np.flatnonzero(new.is_seed)
+            new.ids[seed_idx[ia]] = old.seed_ids[ab[ia]]
 
     def _seeds_of(self, d: Any, shape: tuple[int, ...]) -> np.ndarray | None:
         """A recognition's inliers in working pixels (at most `max_seeds`, those inside the
@@ -422,6 +455,7 @@ class QuadTracker:
             if best is not None:
                 matched.add(best.key)
                 t.key = best.key
+                self._inherit_ids(t, best)
                 self.tracks[self.tracks.index(best)] = t
             elif len(self.tracks) < self.config.max_tracks:
                 t.key = next(self._keys)
@@ -447,7 +481,8 @@ def _get(d: Any, name: str, default: Any = None) -> Any:
 def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, Any]]:
     """Tracks as the 2D results the 3D stage takes.
 
-    Each has label, score, corners_px, inliers, recognized_seq, and seeds_px: the
+    Each has label, score, corners_px, inliers, recognized_seq, track_key (the tracker's
+    identity of the object), seed_ids (each seed's point identity) and seeds_px: the
     recognition's inliers still tracked, full-size pixels (fewer as points are lost; the 3D
     stage says ``too_few_seeds`` below its ``min_seeds``), or None when the recognition gave
     none (the quadrilateral-based selection then decides alone, as for a quad by hand). The
@@ -465,6 +500,8 @@ def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, An
             "inliers": t.inliers,
             "recognized_seq": t.recognized_seq,
             "seeds_px": np.round(t.seeds / scale, 1).tolist() if t.has_seeds else None,
+            "track_key": t.key,
+            "seed_ids": t.seed_ids.tolist() if t.has_seeds else None,
         }
         for t in tracks
     ]

@@ -162,7 +162,7 @@ def _field(det: Any, name: str, default: Any = None) -> Any:
     return getattr(det, name, default)
 
 
-def _two_d_part(det: Any) -> tuple[dict[str, Any], np.ndarray | None, str | None]:
+def two_d_part(det: Any) -> tuple[dict[str, Any], np.ndarray | None, str | None]:
     """The Detection fields of a 2D result, its corners array, and a reason if unusable."""
     label = str(_field(det, "label", "") or "unknown")[:64]
     try:
@@ -245,7 +245,7 @@ def locate_object_full(
 ) -> LocatedObject:
     """`locate_object`, also returning the extracted cloud and the box estimate."""
     cfg = config or LocateConfig()
-    part, corners, reason = _two_d_part(det2d)
+    part, corners, reason = two_d_part(det2d)
     timings: dict[str, float] = {}
     if reason is not None or corners is None:
         log.info("event=locate_skipped label=%s reason=%s", part["label"], reason)
@@ -370,7 +370,7 @@ def locate(
         log.warning("event=prepare_failed reason=%s detail=%r", reason, str(exc))
         out = []
         for d in dets:
-            part, _, r = _two_d_part(d)
+            part, _, r = two_d_part(d)
             out.append(Detection(**part, reason=r or f"{reason}: {exc}"))
         return out
     if timings is not None:

@@ -54,7 +54,7 @@ class FakeHelper:
 
     def receive(self) -> list[Any] | None:
         try:
-            return json.loads(self.conn.recv_bytes())  # type: ignore[no-any-return]
+            return [(r, {}) for r in json.loads(self.conn.recv_bytes())]
         except (EOFError, OSError):
             self.conn.close()
             self.conn = None
@@ -78,13 +78,13 @@ class FakePipeline:
     def prepare_3d(self, frame: RgbdFrame) -> str:
         return "prepared"
 
-    def locate_one(self, prepared: str, det: dict[str, Any]) -> str:
-        return f"local.{det['label']}"
+    def locate_one(self, prepared: str, det: dict[str, Any]) -> tuple[str, dict[str, float]]:
+        return f"local.{det['label']}", {}
 
     def assemble(
         self,
         frame: RgbdFrame,
-        results: list[str],
+        results: list[tuple[str, dict[str, float]]],
         timings: dict[str, float],
         t0: float,
         t3: float,
@@ -92,19 +92,36 @@ class FakePipeline:
     ) -> DetectionSet:
         # Where each object was located goes out in timings_ms (a DetectionSet has no room
         # for strings elsewhere); None: an object nobody located.
-        located = {str(r): 1.0 for r in results}
+        located = {str(r[0] if r else r): 1.0 for r in results}
         return DetectionSet(
             seq=frame.seq, stamp_ns=frame.stamp_ns, timings_ms={"total": 1.0, **located}
         )
 
 
 class FakeTracked:
-    """Every frame has two tracked objects, ``a`` and ``b``."""
+    """Every frame has two tracked objects, ``a`` and ``b``; those of ``carry`` have their
+    boxes carried (``carried.<label>``), the others are located (and reported to
+    :meth:`located`, in ``told``)."""
 
     pipeline = FakePipeline()
 
+    def __init__(self, carry: frozenset[str] = frozenset()) -> None:
+        self.carry = carry
+        self.told: list[tuple[int, str]] = []
+
     def track(self, frame: RgbdFrame) -> list[dict[str, Any]]:
         return [{"label": label, "corners_px": [[0, 0]] * 4} for label in ("a", "b")]
+
+    def plan_3d(
+        self, frame: RgbdFrame, dets2d: list[dict[str, Any]], timings: dict[str, float]
+    ) -> tuple[dict[int, str], list[int]]:
+        carried = {
+            i: f"carried.{d['label']}" for i, d in enumerate(dets2d) if d["label"] in self.carry
+        }
+        return carried, [i for i in range(len(dets2d)) if i not in carried]
+
+    def located(self, frame: RgbdFrame, det2d: dict[str, Any], detection: Any) -> None:
+        self.told.append((frame.seq, str(detection)))
 
 
 def _frame(seq: int) -> bytes:
@@ -118,10 +135,11 @@ def _frame(seq: int) -> bytes:
 class Worker:
     """A _TrackLoop on real pipes: the test is its parent and its helpers' far ends."""
 
-    def __init__(self) -> None:
+    def __init__(self, tracked: FakeTracked | None = None) -> None:
         self.parent, worker_end = mp.Pipe()
         self.helpers = [FakeHelper(), FakeHelper()]
-        self.loop = _TrackLoop(worker_end, ServeConfig(), 0, FakeTracked(), self.helpers)  # type: ignore[arg-type]
+        self.tracked = tracked or FakeTracked()
+        self.loop = _TrackLoop(worker_end, ServeConfig(), 0, self.tracked, self.helpers)  # type: ignore[arg-type]
         self.error: BaseException | None = None
         self.thread: threading.Thread | None = None
 
@@ -170,6 +188,28 @@ def test_shares_of_a_restarted_helper_are_located_by_the_worker() -> None:
     assert w.result() == (1, {"local.a", "helper.b"})
     assert w.result() == (2, {"helper.a", "helper.b"})
     w.stop()
+
+
+def test_a_carried_box_goes_to_no_helper_and_the_located_ones_are_told_in_frame_order() -> None:
+    """An object whose box is carried into the frame is not located again; the results of
+    those located are handed back (the keyframes later frames carry from) as frames leave."""
+    w = Worker(FakeTracked(carry=frozenset({"a"})))
+    a, b = w.helpers
+    for seq in (1, 2):
+        w.frame(seq)
+        assert w.loop.on_parent()
+    asked = []
+    for h in (a, b):  # least busy first: frame 1's share to one helper, frame 2's to the other
+        while h.far.poll(0.0):
+            labels = json.loads(h.far.recv_bytes())
+            asked.append(labels)
+            h.far.send_bytes(json.dumps([f"helper.{x}" for x in labels]).encode())
+    assert asked == [["b"], ["b"]], "a carried box is sent to no helper"
+    w.run()
+    assert w.result() == (1, {"carried.a", "helper.b"})
+    assert w.result() == (2, {"carried.a", "helper.b"})
+    w.stop()
+    assert w.tracked.told == [(1, "helper.b"), (2, "helper.b")]
 
 
 def test_both_helpers_killed_while_a_frame_arrives() -> None:

@@ -294,3 +294,40 @@ def test_without_inliers_no_seeds_and_malformed_ones_are_counted(
     qt.recognized(0, [_det("coffee", truth[0]) | {"seeds_px": [[-5, 10], *inl.tolist()]}])
     [t] = qt.tracks
     assert int(t.is_seed.sum()) == 10 and (t.seeds >= 0).all()
+
+
+def test_each_seed_keeps_its_identity_through_steps_reanchoring_and_a_new_recognition(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    """Seed identities pair the same points of the object across frames (what carries a 3D
+    box by its points' motion): kept while a point is tracked, through a re-anchoring, and
+    taken over by a new recognition's inlier that lands on an old seed."""
+    frames, truth = sequence
+    qt = QuadTracker(QuadTrackerConfig(reseed_fraction=1.0))
+    qt.step(0, frames[0])
+    inl = _inliers(frames[0], truth[0])
+    qt.recognized(0, [_det("coffee", _grown(truth[0])) | {"seeds_px": inl.tolist()}])
+    [t] = qt.tracks
+    first = dict(zip(t.seed_ids.tolist(), (t.seeds / qt.config.scale).tolist(), strict=True))
+    assert len(first) == len(inl) and len(set(t.ids.tolist())) == len(t.ids), "unique ids"
+    for i in range(1, 8):
+        [t] = qt.step(i, frames[i])
+        [d] = as_dicts([t], qt.config.scale)
+        assert d["track_key"] == t.key and len(d["seed_ids"]) == len(d["seeds_px"])
+        # Each seed, mapped back by the true motion, is the inlier of frame 0 of its id.
+        back = _back_to_first(np.asarray(d["seeds_px"]), truth, i)
+        origin = np.array([first[k] for k in d["seed_ids"]])
+        assert np.median(np.linalg.norm(back - origin, axis=1)) < 1.0
+    # A new recognition with the frame's seeds again (the same keypoints found): same ids;
+    # with points elsewhere: new ids.
+    [d] = as_dicts([t], qt.config.scale)
+    again = np.asarray(d["seeds_px"])
+    qt.recognized(7, [_det("coffee", _grown(truth[7])) | {"seeds_px": again.tolist()}])
+    [t2] = qt.tracks
+    assert t2.key == t.key
+    shared = set(t2.seed_ids.tolist()) & set(d["seed_ids"])
+    assert len(shared) >= 0.9 * len(again)
+    other = _inliers(frames[7], truth[7], n=25) + 3.0
+    qt.recognized(7, [_det("coffee", _grown(truth[7])) | {"seeds_px": other.tolist()}])
+    [t3] = qt.tracks
+    assert not set(t3.seed_ids.tolist()) & set(d["seed_ids"])
