@@ -40,8 +40,17 @@ class CarryConfig(BaseModel):
     min_inlier_fraction: float = Field(
         default=0.5, gt=0, le=1, description="Of the paired seeds, the share the motion fits."
     )
-    max_rms_m: float = Field(
-        default=0.02, gt=0, description="RMS residual of the fitted motion on its inliers, m."
+    inlier_sigmas: float = Field(
+        default=2.5,
+        gt=0,
+        description="A point fits the motion within this many sigmas of the Kinect depth noise "
+        "of a difference of two readings at its distance (at least min_tolerance_m).",
+    )
+    min_tolerance_m: float = Field(default=0.01, gt=0, description="The smallest fit bound, m.")
+    max_normalized_rms: float = Field(
+        default=1.5,
+        gt=0,
+        description="The inliers' RMS residual, in units of their expected noise, at most this.",
     )
     max_age_s: float = Field(
         default=0.5, gt=0, description="A keyframe older than this is not carried from."
@@ -104,11 +113,12 @@ def seed_points(
 
 @dataclass(frozen=True)
 class PlanarMotion:
-    """q = R(theta) p + t on the level frame's ground axes; heights unchanged."""
+    """q = R(theta) p + t on the level frame's ground axes; heights unchanged. `rms` is the
+    fit's residual in units of the points' expected depth noise."""
 
     theta_rad: float
     t: np.ndarray
-    rms_m: float
+    rms: float
     n_points: int
 
     def apply(self, points_level: np.ndarray) -> np.ndarray:
@@ -141,7 +151,11 @@ def planar_motion(
     before: SeedPoints, after: SeedPoints, config: CarryConfig | None = None
 ) -> PlanarMotion | None:
     """The planar rigid motion of the seeds both sets hold, or None when they do not agree on
-    one (too few, a residual above `max_rms_m`, a vertical shift, a motion beyond bounds)."""
+    one (too few, residuals beyond the depth noise, a vertical shift, a motion beyond bounds).
+
+    Depth noise sets the bounds: at 4 m a Kinect reading is 2.6 cm (1 sigma) and moves by
+    whole disparity steps of about 4.7 cm from frame to frame, so a fixed centimetre bound
+    refuses most far objects' points (measured on the room tour: half the door's seeds)."""
     cfg = config or CarryConfig()
     _, ia, ib = np.intersect1d(before.ids, after.ids, assume_unique=False, return_indices=True)
     if len(ia) < cfg.min_points:
@@ -150,6 +164,11 @@ def planar_motion(
     p3, q3 = before.level[ia], after.level[ib]
     p, q = p3[:, [gx, gz]], q3[:, [gx, gz]]
     dy = q3[:, DOWN_AXIS] - p3[:, DOWN_AXIS]
+    # A difference of two readings: sqrt(2) sigma, at the farther of the two.
+    far = np.maximum(np.linalg.norm(p3, axis=1), np.linalg.norm(q3, axis=1))
+    noise = np.maximum(
+        math.sqrt(2.0) * np.asarray(kinect_sigma_z_m(far)), cfg.min_tolerance_m / cfg.inlier_sigmas
+    )
     keep = np.ones(len(p), bool)
     theta, t, r = 0.0, np.zeros(2), np.zeros(len(p))
     for _ in range(3):
@@ -160,14 +179,14 @@ def planar_motion(
         moved = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], axis=1) + t
         dz = dy - np.median(dy[keep])
         r = np.sqrt(((moved - q) ** 2).sum(axis=1) + dz**2)
-        keep = r <= max(2.5 * float(np.median(r[keep])), 0.01)
+        keep = r <= cfg.inlier_sigmas * noise
     n = int(keep.sum())
-    rms = float(np.sqrt(np.mean(r[keep] ** 2))) if n else math.inf
+    rms = float(np.sqrt(np.mean((r[keep] / noise[keep]) ** 2))) if n else math.inf
     shift = float(np.linalg.norm(q[keep].mean(axis=0) - p[keep].mean(axis=0))) if n else math.inf
     if (
         n < cfg.min_points
         or n < cfg.min_inlier_fraction * len(p)
-        or rms > cfg.max_rms_m
+        or rms > cfg.max_normalized_rms
         or abs(math.degrees(theta)) > cfg.max_rotation_deg
         or shift > cfg.max_translation_m
         or abs(float(np.median(dy[keep]))) > cfg.max_vertical_m

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from wheelchair_perception.drivers.synthetic import Renderer, build_scene, camera_path
 from wheelchair_perception.service.daemon.workers import MAX_SEEDS, _seeds_of
-from wheelchair_perception.service.pipeline import Pipeline, TrackedPipeline
+from wheelchair_perception.service.pipeline import Pipeline, PipelineConfig, TrackedPipeline
+from wheelchair_perception.service.vision2d.quadtrack import as_dicts
 from wheelchair_perception.service.vision3d import locate as locate_mod
 
 
@@ -29,9 +30,12 @@ def seen(monkeypatch: pytest.MonkeyPatch) -> list[np.ndarray | None]:
     return calls
 
 
-def _frames(n: int) -> list[Any]:
+def _frames(n: int, path_frames: int = 30) -> list[Any]:
+    """Frames 1/3 of the way to the desk, 30 Hz stamps; the path in `path_frames` steps (30:
+    about 25 cm between frames, 300: 2.5 cm, a chair at 0.75 m/s)."""
     renderer = Renderer(build_scene("room"), seed=0)
-    poses = camera_path("drive_to_desk", 30)[10 : 10 + n]
+    start = path_frames // 3
+    poses = camera_path("drive_to_desk", path_frames)[start : start + n]
     return [
         renderer.render(p, frame_index=i).frame(i, (i + 1) * 33_333_333)
         for i, p in enumerate(poses)
@@ -61,7 +65,8 @@ def test_recognition_gives_the_homography_inliers(room_model: Path, seen) -> Non
 def test_tracking_gives_the_recognition_inliers_carried_in_full_size_pixels(
     room_model: Path, seen
 ) -> None:
-    pipe = Pipeline.from_model(room_model)
+    # The 3D stage on every frame (no box carried between): each frame's seeds are seen.
+    pipe = Pipeline.from_model(room_model, PipelineConfig(locate_hz=0))
     tracked = TrackedPipeline(pipe)
     frames = _frames(3)
     tracked.track(frames[0])
@@ -164,3 +169,33 @@ def test_a_forwarded_recognition_brings_its_inliers_to_the_tracker(room_model: P
     # A malformed message is logged, never fatal; the tracks stay.
     _serve_jobs(_Conn(TAG_RECOGNIZED + b"{not json"), ServeConfig(), 0, pipe, tracked, None)
     assert tracked.tracker.tracks
+
+
+def test_between_two_3d_stages_a_tracked_box_is_carried_where_the_3d_stage_puts_it(
+    room_model: Path,
+) -> None:
+    """Tracked mode at 30 Hz: each tracked object's 3D stage on at most `locate_hz` (10)
+    frames a second; on the frames between, its box is carried by its seeds' motion, and lands
+    where the 3D stage, run on that frame all the same for the comparison, puts it (no
+    structure detectors: a fused desk would take the geometry's box)."""
+    pipe = Pipeline.from_model(room_model, PipelineConfig(structures=None))
+    tracked = TrackedPipeline(pipe)
+    frames = _frames(10, path_frames=300)
+    tracked.track(frames[0])
+    tracked.recognized(frames[0].seq, pipe.detect_2d(frames[0], {}))
+    gaps = []
+    for f in frames[1:]:
+        out = tracked.process(f)
+        measured = {}
+        for d2 in as_dicts(tracked.tracker.tracks, tracked.tracker.config.scale):
+            det, _ = pipe.locate_one(pipe.prepare_3d(f), d2)
+            measured[d2["label"]] = det
+        for d in out.detections:
+            m = measured.get(d.label)
+            if d.center_m is not None and m is not None and m.center_m is not None:
+                gaps.append(float(np.linalg.norm(np.subtract(d.center_m, m.center_m))))
+    stats = tracked.carrier.stats
+    n_tracks = len(tracked.tracker.tracks)
+    assert n_tracks >= 1 and stats["carried"] >= 4 * n_tracks, stats
+    assert stats["located"] <= 4 * n_tracks, "the 3D stage on frames 1, 4 and 7 (and 10)"
+    assert gaps and np.median(gaps) < 0.02 and max(gaps) < 0.05, np.round(gaps, 3)
