@@ -545,7 +545,11 @@
   let timingKey = "";
   function renderTimings(st) {
     const t = st.detections.timings_ms || {};
-    const parts = Object.entries(t).filter(([k, v]) => k !== "total" && v !== null && v > 0);
+    // Longest first: the legend holds two lines (a fixed height, so that the page does not
+    // move as a frame's stage list changes); what does not fit is the least costly.
+    const parts = Object.entries(t)
+      .filter(([k, v]) => k !== "total" && v !== null && v > 0)
+      .sort((a, b) => b[1] - a[1]);
     const box = $("timings");
     box.hidden = !parts.length;
     if (!parts.length) return;
