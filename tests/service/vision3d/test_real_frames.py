@@ -217,3 +217,37 @@ def test_every_real_frame_locates_without_an_exception(name: str) -> None:
             u = ex.pixels_uv[:, 0]
             grow = 0.1 * (q[:, 0].max() - q[:, 0].min()) + 5
             assert u.min() >= q[:, 0].min() - grow and u.max() <= q[:, 0].max() + grow
+
+
+@pytest.mark.parametrize("obj", [CARTON, DETERGENT, BLEACH, LAPTOP], ids=lambda o: str(o[1]))
+def test_a_box_is_carried_by_real_seeds_only_when_they_agree(obj) -> None:
+    """Tracked mode carries a box by its seeds' motion (service/vision3d/carry.py). On a real
+    still the true motion is none: seeds that drifted by up to 2 px, as Lucas–Kanade points
+    do, read on the real depth give no motion (the motion moves the object's points by less
+    than 1 cm); seeds of which a share slid off the object onto what stands beside it never
+    give a wrong one (refused, so the 3D stage runs, or still under 1 cm)."""
+    from wheelchair_perception.service.vision3d.carry import planar_motion, seed_points
+
+    color, depth, k = _frame(obj[0])
+    level = prepare_frame(FrameArrays(depth, k)).level
+    seeds = _seeds(color, obj[1])
+    ids = np.arange(len(seeds))
+    before = seed_points(depth, k, level, seeds, ids)
+    assert len(before.ids) >= 10
+    rng = np.random.default_rng(1)
+    for drift in (0.5, 1.0, 2.0):
+        after = seed_points(depth, k, level, seeds + rng.uniform(-drift, drift, seeds.shape), ids)
+        m = planar_motion(before, after)
+        assert m is not None, f"drift {drift} px refused"
+        assert _moved_by(m, before.level) < 0.01, (drift, m)
+    width = obj[1][2] - obj[1][0]
+    for share in (0.3, 0.7):
+        slid = seeds.copy()
+        slid[: int(share * len(seeds)), 0] += width
+        m = planar_motion(before, seed_points(depth, k, level, slid, ids))
+        assert m is None or _moved_by(m, before.level) < 0.01, (share, m)
+
+
+def _moved_by(motion, points: np.ndarray) -> float:
+    """How far the motion moves the farthest of the points, metres."""
+    return float(np.linalg.norm(motion.apply(points) - points, axis=1).max())
