@@ -305,7 +305,12 @@ class Carrier:
             if level is None or period_ns <= 0 or key is None or ids is None or seeds is None:
                 todo.append(i)
                 continue
-            now = seed_points(depth, intrinsics, level, seeds, ids)
+            try:
+                now = seed_points(depth, intrinsics, level, seeds, ids)
+            except (TypeError, ValueError):  # malformed seeds: the 3D stage says what is wrong
+                self.stats["refused"] += 1
+                todo.append(i)
+                continue
             last = self._dispatched.get(key)
             due = last is None or not 0 <= stamp_ns - last < 0.95 * period_ns
             kf = self._keyframes.get(key)

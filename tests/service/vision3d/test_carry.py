@@ -204,3 +204,15 @@ def test_an_approach_pose_moves_with_its_object(render) -> None:
     assert wrap_yaw_deg(turn - spin) == pytest.approx(0.0, abs=1e-6), "heading turns as the pose"
     assert wrap_yaw_deg(got.base_yaw_deg - det.base_yaw_deg - turn) == pytest.approx(0.0, abs=1e-6)
     assert got.door.opening_width_m == 0.9 and got.score == 0.8
+
+
+def test_malformed_seeds_are_measured_not_carried(render) -> None:
+    a, _, (px, ids), _ = _seeds(render, 0.0, (0.0, 0.0))
+    d = _det(a, px, ids)
+    [det] = locate(FrameArrays(a.depth_m, a.intrinsics, a.mount), [d])
+    carrier = Carrier(hz=10.0)
+    carrier.plan(0, a.depth_m, a.intrinsics, a.mount, [d])
+    carrier.located(0, d, det)
+    for bad in ({**d, "seed_ids": ids[:-3].tolist()}, {**d, "seeds_px": "nonsense"}):
+        assert carrier.plan(33 * MS, a.depth_m, a.intrinsics, a.mount, [bad]) == ({}, [0])
+    assert carrier.stats["refused"] == 2
