@@ -26,7 +26,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from wheelchair_perception.schemas.detections import Detection
 from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount
 
-from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, kinect_sigma_z_m, wrap_yaw_deg
+from .transforms import (
+    DOWN_AXIS,
+    GROUND_AXES,
+    LevelFrame,
+    kinect_sigma_z_m,
+    project,
+    wrap_yaw_deg,
+)
 
 
 class CarryConfig(BaseModel):
@@ -247,6 +254,33 @@ def carry_detection(
     return Detection.model_validate(f)
 
 
+#: How far (a share of the quadrilateral's size) a carried box's centre may move in the image
+#: relative to the tracked quadrilateral, against where it was in the keyframe.
+IMAGE_AGREEMENT = 0.25
+
+
+def _image_offset(det: Detection, intrinsics: CameraIntrinsics) -> np.ndarray | None:
+    """The box centre's pixel relative to the quadrilateral's centre, in quad sizes."""
+    if det.center_m is None or det.center_m[2] <= 0:
+        return None
+    corners = np.asarray(det.corners_px, np.float64)
+    size = max(float(np.ptp(corners, axis=0).max()), 1.0)
+    uv = project(np.asarray([det.center_m], np.float64), intrinsics)[0]
+    return np.asarray((uv - corners.mean(axis=0)) / size)
+
+
+def _agrees_in_image(keyframe: Detection, carried: Detection, intrinsics: CameraIntrinsics) -> bool:
+    """The seeds' 3D motion and the tracker's 2D motion agree: the carried box sits where the
+    keyframe's box sat relative to the tracked quadrilateral (within IMAGE_AGREEMENT). A set
+    of seeds that moved together but wrongly (slid onto a wall behind) fails this."""
+    before, after = _image_offset(keyframe, intrinsics), _image_offset(carried, intrinsics)
+    return (
+        before is not None
+        and after is not None
+        and float(np.linalg.norm(after - before)) <= IMAGE_AGREEMENT
+    )
+
+
 @dataclass
 class _Keyframe:
     stamp_ns: int
@@ -321,8 +355,11 @@ class Carrier:
             ):
                 motion = planar_motion(kf.points, now, self.config)
                 part, _, bad = two_d_part(d)
+                got = None
                 if motion is not None and bad is None:
-                    carried[i] = carry_detection(kf.detection, motion, level, part)
+                    got = carry_detection(kf.detection, motion, level, part)
+                if got is not None and _agrees_in_image(kf.detection, got, intrinsics):
+                    carried[i] = got
                     self.stats["carried"] += 1
                     continue
                 self.stats["refused"] += 1

@@ -216,3 +216,24 @@ def test_malformed_seeds_are_measured_not_carried(render) -> None:
     for bad in ({**d, "seed_ids": ids[:-3].tolist()}, {**d, "seeds_px": "nonsense"}):
         assert carrier.plan(33 * MS, a.depth_m, a.intrinsics, a.mount, [bad]) == ({}, [0])
     assert carrier.stats["refused"] == 2
+
+
+def test_seeds_that_move_against_the_tracked_quad_are_not_carried(render) -> None:
+    """Seeds that agree on a motion the 2D tracker does not see (here: the quadrilateral of the
+    keyframe, while the seeds say the object moved 25 cm sideways) are refused: the carried box
+    would leave its quadrilateral."""
+    a, b, (px_a, id_a), (px_b, id_b) = _seeds(render, 0.0, (0.25, 0.0))
+    carrier = Carrier(hz=10.0)
+    d_a = _det(a, px_a, id_a)
+    carrier.plan(0, a.depth_m, a.intrinsics, a.mount, [d_a])
+    [det_a] = locate(FrameArrays(a.depth_m, a.intrinsics, a.mount), [d_a])
+    carrier.located(0, d_a, det_a)
+    pa = seed_points(a.depth_m, a.intrinsics, a.level, px_a, id_a)
+    pb = seed_points(b.depth_m, b.intrinsics, b.level, px_b, id_b)
+    assert planar_motion(pa, pb) is not None, "the seeds alone agree on the motion"
+    stale_quad = {**_det(b, px_b, id_b), "corners_px": a.quad}
+    assert carrier.plan(33 * MS, b.depth_m, b.intrinsics, b.mount, [stale_quad]) == ({}, [0])
+    assert carrier.stats["refused"] == 1
+    moved_quad = _det(b, px_b, id_b)  # the tracker saw it move: carried
+    carried, todo = carrier.plan(34 * MS, b.depth_m, b.intrinsics, b.mount, [moved_quad])
+    assert todo == [] and list(carried) == [0]
