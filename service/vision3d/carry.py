@@ -188,6 +188,13 @@ def planar_motion(
         r = np.sqrt(((moved - q) ** 2).sum(axis=1) + dz**2)
         keep = r <= cfg.inlier_sigmas * noise
     n = int(keep.sum())
+    if n > 3:
+        # A rotation the points do not resolve (within 2 standard errors of none: a small or
+        # far object's seeds span little) is none: it would only add their noise to the yaw.
+        a = p[keep] - p[keep].mean(axis=0)
+        se = math.sqrt(float(np.sum(r[keep] ** 2)) / (n - 3) / max(float(np.sum(a * a)), 1e-12))
+        if abs(theta) < 2.0 * se:
+            theta, t = 0.0, q[keep].mean(axis=0) - p[keep].mean(axis=0)
     rms = float(np.sqrt(np.mean((r[keep] / noise[keep]) ** 2))) if n else math.inf
     shift = float(np.linalg.norm(q[keep].mean(axis=0) - p[keep].mean(axis=0))) if n else math.inf
     if (

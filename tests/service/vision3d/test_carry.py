@@ -11,6 +11,7 @@ from wheelchair_perception.service.vision3d.carry import (
     Carrier,
     CarryConfig,
     PlanarMotion,
+    SeedPoints,
     carry_detection,
     planar_motion,
     seed_points,
@@ -237,3 +238,31 @@ def test_seeds_that_move_against_the_tracked_quad_are_not_carried(render) -> Non
     moved_quad = _det(b, px_b, id_b)  # the tracker saw it move: carried
     carried, todo = carrier.plan(34 * MS, b.depth_m, b.intrinsics, b.mount, [moved_quad])
     assert todo == [] and list(carried) == [0]
+
+
+def _points(n: int, spread_m: float, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    p = np.zeros((n, 3))
+    p[:, 0] = rng.uniform(-spread_m / 2, spread_m / 2, n)
+    p[:, 1] = rng.uniform(-0.3, 0.3, n)
+    p[:, 2] = 3.0 + rng.uniform(-spread_m / 4, spread_m / 4, n)
+    return p
+
+
+def test_a_rotation_the_seeds_do_not_resolve_is_none() -> None:
+    """Seeds that span 6 cm at 3 m (Kinect noise 1.5 cm there) cannot tell a 1° turn from
+    noise: the motion is their mean shift and no rotation, so the yaw keeps the keyframe's; a
+    metre-wide set resolves a 5° turn."""
+    ids = np.arange(40)
+    rng = np.random.default_rng(5)
+    small = _points(40, 0.06, 1)
+    moved = small + np.array([0.03, 0.0, -0.02])
+    moved[:, 2] += rng.normal(0, 0.01, 40)
+    m = planar_motion(SeedPoints(ids, small), SeedPoints(ids, moved))
+    assert m is not None and m.theta_rad == 0.0
+    np.testing.assert_allclose(m.t, [0.03, -0.02], atol=0.006)
+    wide = _points(40, 1.0, 2)
+    turn = PlanarMotion(math.radians(5.0), np.array([0.1, -0.05]), 0.0, 0).apply(wide)
+    turn[:, 2] += rng.normal(0, 0.005, 40)
+    m = planar_motion(SeedPoints(ids, wide), SeedPoints(ids, turn))
+    assert m is not None and math.degrees(m.theta_rad) == pytest.approx(5.0, abs=0.5)
