@@ -30,6 +30,7 @@ from .transforms import (
     DOWN_AXIS,
     GROUND_AXES,
     LevelFrame,
+    backproject_pixels,
     kinect_sigma_z_m,
     project,
     wrap_yaw_deg,
@@ -98,24 +99,8 @@ def seed_points(
     pid = np.asarray(ids, np.int64).reshape(-1)
     if len(px) != len(pid):
         raise ValueError(f"seed_points: {len(px)} seeds but {len(pid)} ids")
-    h, w = depth.shape[:2]
-    u, v = np.rint(px[:, 0]).astype(np.int64), np.rint(px[:, 1]).astype(np.int64)
-    inside = np.isfinite(px).all(axis=1) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    px, pid, u, v = px[inside], pid[inside], u[inside], v[inside]
-    z = depth[v, u].astype(np.float64)
-    if np.issubdtype(depth.dtype, np.integer):
-        z = z / float(intrinsics.depth_scale)
-    ok = np.isfinite(z) & (z > 0)
-    px, pid, z = px[ok], pid[ok], z[ok]
-    cam = np.stack(
-        [
-            (px[:, 0] - intrinsics.cx) / intrinsics.fx * z,
-            (px[:, 1] - intrinsics.cy) / intrinsics.fy * z,
-            z,
-        ],
-        axis=1,
-    )
-    return SeedPoints(pid, level.to_level(cam))
+    cam, ok = backproject_pixels(depth, intrinsics, px)
+    return SeedPoints(pid[ok], level.to_level(cam))
 
 
 @dataclass(frozen=True)
@@ -131,11 +116,8 @@ class PlanarMotion:
     def apply(self, points_level: np.ndarray) -> np.ndarray:
         """(N, 3) level-frame points moved."""
         gx, gz = GROUND_AXES
-        c, s = math.cos(self.theta_rad), math.sin(self.theta_rad)
         p = np.array(points_level, np.float64, copy=True).reshape(-1, 3)
-        x, z = p[:, gx].copy(), p[:, gz].copy()
-        p[:, gx] = c * x - s * z + self.t[0]
-        p[:, gz] = s * x + c * z + self.t[1]
+        p[:, [gx, gz]] = _rotated(self.theta_rad, p[:, [gx, gz]]) + self.t
         return p
 
     def rotate(self, direction_level: np.ndarray) -> np.ndarray:
@@ -144,14 +126,19 @@ class PlanarMotion:
         return moved.reshape(3)
 
 
+def _rotated(theta: float, xz: np.ndarray) -> np.ndarray:
+    """(N, 2) ground coordinates turned by `theta` (from the first axis toward the second)."""
+    c, s = math.cos(theta), math.sin(theta)
+    xz = np.asarray(xz, np.float64).reshape(-1, 2)
+    return np.stack([c * xz[:, 0] - s * xz[:, 1], s * xz[:, 0] + c * xz[:, 1]], axis=1)
+
+
 def _fit(p: np.ndarray, q: np.ndarray) -> tuple[float, np.ndarray]:
     """Least-squares rotation and translation taking (N, 2) p onto q."""
     cp, cq = p.mean(axis=0), q.mean(axis=0)
     a, b = p - cp, q - cq
     theta = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
-    c, s = math.cos(theta), math.sin(theta)
-    t = cq - np.array([c * cp[0] - s * cp[1], s * cp[0] + c * cp[1]])
-    return theta, t
+    return theta, cq - _rotated(theta, cp)[0]
 
 
 def planar_motion(
@@ -182,8 +169,7 @@ def planar_motion(
         if keep.sum() < 3:
             return None
         theta, t = _fit(p[keep], q[keep])
-        c, s = math.cos(theta), math.sin(theta)
-        moved = np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], axis=1) + t
+        moved = _rotated(theta, p) + t
         dz = dy - np.median(dy[keep])
         r = np.sqrt(((moved - q) ** 2).sum(axis=1) + dz**2)
         keep = r <= cfg.inlier_sigmas * noise
@@ -209,19 +195,14 @@ def planar_motion(
     return PlanarMotion(theta, t, rms, n)
 
 
-def _base_to_level(level: LevelFrame, p_base: np.ndarray) -> np.ndarray:
-    assert level.camera_to_base is not None
-    r, t = level.camera_to_base[:3, :3], level.camera_to_base[:3, 3]
-    return level.to_level((np.asarray(p_base, np.float64).reshape(-1, 3) - t) @ r)
-
-
 def _moved_pose(pose: dict[str, Any], motion: PlanarMotion, level: LevelFrame) -> dict[str, Any]:
     """A base-frame Pose2D (as a dict) moved by a level-frame motion."""
     assert level.camera_to_base is not None
     r = level.camera_to_base[:3, :3]
     yaw = math.radians(float(pose["yaw_deg"]))
-    p = motion.apply(_base_to_level(level, np.array([pose["x_m"], pose["y_m"], 0.0])))
-    moved = level.to_base(p)
+    at = level.from_base(np.array([pose["x_m"], pose["y_m"], 0.0]))
+    assert at is not None
+    moved = level.to_base(motion.apply(at))
     assert moved is not None
     d_level = level.rotation @ (r.T @ np.array([math.cos(yaw), math.sin(yaw), 0.0]))
     d_base = r @ (level.rotation.T @ motion.rotate(d_level))

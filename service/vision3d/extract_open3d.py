@@ -17,7 +17,15 @@ from .planes import _background_planes
 from .region import Job, QuadRoi
 from .seeds import seeds_on_grid, select_seeded
 from .selection import _select_iou, no_cluster_reason, select_clusters
-from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, backproject, kinect_sigma_z_m, project
+from .transforms import (
+    DOWN_AXIS,
+    GROUND_AXES,
+    LevelFrame,
+    backproject,
+    backproject_pixels,
+    kinect_sigma_z_m,
+    project,
+)
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +146,12 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     pcd.orient_normals_towards_camera_location(camera_location=np.zeros(3))
     timer.lap("normals")
     support_y: float | None = None
-    seed_pl = None if seeds_px is None else _seed_points(depth, intrinsics, seeds_px, level)
+    # The seeds at their pixels' centres (the ray of the depth pixel read).
+    seed_pl = (
+        None
+        if seeds_px is None
+        else level.to_level(backproject_pixels(depth, intrinsics, np.rint(seeds_px))[0])
+    )
     if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
         pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg, seed_pl)
     timer.lap("plane")
@@ -266,19 +279,6 @@ def _remove_background_o3d(
         drop |= inl
     log.debug("event=background_o3d planes=%d removed=%d", len(bg), int(np.count_nonzero(drop)))
     return pcd.select_by_index(np.flatnonzero(~drop).tolist())
-
-
-def _seed_points(
-    depth: np.ndarray, intrinsics: CameraIntrinsics, seeds_px: np.ndarray, level: LevelFrame
-) -> np.ndarray:
-    """(M, 3) level-frame points of the seeds with a depth reading."""
-    u = np.clip(np.rint(seeds_px[:, 0]).astype(np.int64), 0, intrinsics.width - 1)
-    v = np.clip(np.rint(seeds_px[:, 1]).astype(np.int64), 0, intrinsics.height - 1)
-    z = np.asarray(depth, dtype=np.float64)[v, u]
-    ok = np.isfinite(z) & (z > 0)
-    x = (u[ok] - intrinsics.cx) / intrinsics.fx * z[ok]
-    y = (v[ok] - intrinsics.cy) / intrinsics.fy * z[ok]
-    return level.to_level(np.stack([x, y, z[ok]], axis=1))
 
 
 def _support_or_neighbour_o3d(

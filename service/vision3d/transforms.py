@@ -114,6 +114,13 @@ class LevelFrame:
         p_cam = self.to_camera(points_level)
         return p_cam @ self.camera_to_base[:3, :3].T + self.camera_to_base[:3, 3]
 
+    def from_base(self, points_base: np.ndarray) -> np.ndarray | None:
+        """(N, 3) base-frame points → (N, 3) level-frame points, or None without a mount."""
+        if self.camera_to_base is None:
+            return None
+        r, t = self.camera_to_base[:3, :3], self.camera_to_base[:3, 3]
+        return self.to_level((np.asarray(points_base, np.float64).reshape(-1, 3) - t) @ r)
+
     def base_yaw_deg(self, direction_level: np.ndarray) -> float | None:
         """Heading in the base frame of a horizontal level-frame direction, wrapped (-90, 90]."""
         if self.camera_to_base is None:
@@ -154,6 +161,44 @@ def backproject(
     out[..., 1] = z * yv[:, None]
     out[..., 2] = z
     return out
+
+
+def backproject_pixels(
+    depth: np.ndarray, intrinsics: CameraIntrinsics, px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scattered pixels back-projected with the depth read at their nearest pixel.
+
+    Args:
+        depth: (H, W) depth, metres (floats) or raw sensor units (integers, 1/depth_scale m);
+            0, negative or NaN = no reading.
+        intrinsics: pinhole intrinsics of the image.
+        px: (N, 2) pixels (u, v); the ray goes through them as given (sub-pixel or not).
+
+    Returns:
+        (M, 3) camera-frame points, metres, and the (N,) mask of the pixels they come from
+        (inside the image, finite, with a reading).
+    """
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    h, w = depth.shape[:2]
+    ok = np.isfinite(px).all(axis=1)
+    u = np.rint(np.where(ok, px[:, 0], -1)).astype(np.int64)
+    v = np.rint(np.where(ok, px[:, 1], -1)).astype(np.int64)
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    z = np.zeros(len(px))
+    z[ok] = depth[v[ok], u[ok]]
+    if np.issubdtype(depth.dtype, np.integer):
+        z /= float(intrinsics.depth_scale)
+    ok &= np.isfinite(z) & (z > 0)
+    q, zq = px[ok], z[ok]
+    cam = np.stack(
+        [
+            (q[:, 0] - intrinsics.cx) / intrinsics.fx * zq,
+            (q[:, 1] - intrinsics.cy) / intrinsics.fy * zq,
+            zq,
+        ],
+        axis=1,
+    )
+    return cam, ok
 
 
 def project(points_cam: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
