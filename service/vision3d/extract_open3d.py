@@ -146,12 +146,7 @@ def _extract_open3d(job: Job) -> tuple[np.ndarray, np.ndarray, float | None, int
     pcd.orient_normals_towards_camera_location(camera_location=np.zeros(3))
     timer.lap("normals")
     support_y: float | None = None
-    # The seeds at their pixels' centres (the ray of the depth pixel read).
-    seed_pl = (
-        None
-        if seeds_px is None
-        else level.to_level(backproject_pixels(depth, intrinsics, np.rint(seeds_px))[0])
-    )
+    seed_pl = None if seeds_px is None else _seed_points(depth, intrinsics, seeds_px, level)
     if cfg.max_planes > 0 and (cfg.remove_floor or cfg.remove_support_plane):
         pcd, support_y = _remove_horizontal_planes(o3d, pcd, level, cfg, seed_pl)
     timer.lap("plane")
@@ -279,6 +274,14 @@ def _remove_background_o3d(
         drop |= inl
     log.debug("event=background_o3d planes=%d removed=%d", len(bg), int(np.count_nonzero(drop)))
     return pcd.select_by_index(np.flatnonzero(~drop).tolist())
+
+
+def _seed_points(
+    depth: np.ndarray, intrinsics: CameraIntrinsics, seeds_px: np.ndarray, level: LevelFrame
+) -> np.ndarray:
+    """(M, 3) level-frame points of the seeds with a depth reading, at their pixels' centres
+    (the ray of the depth pixel read)."""
+    return level.to_level(backproject_pixels(depth, intrinsics, np.rint(seeds_px))[0])
 
 
 def _support_or_neighbour_o3d(
