@@ -201,6 +201,9 @@ def run(quick: bool) -> dict[str, Any]:
             "yaw_range_deg": 45.0,
             "pitch_deg": 15.0,
             "distance_m": DISTANCE_M[LABEL],
+            "truth_size_lwh_m": [round(float(v), 4) for v in tests[0].size_lwh or ()]
+            if tests
+            else None,
         },
         "enroll": {
             **summary.to_dict(),
@@ -272,6 +275,15 @@ def markdown(doc: dict[str, Any]) -> str:
 
     tally = " | ".join(f"{c['tp']} / {c['fp']} / {c['fn']}" for c in (n, m, q))
     signed = " | ".join(cm(c["size_error_signed_median_m"]) for c in (n, m, q))
+    signed_alone = " | ".join(cm(c["measured_size_error_signed_median_m"]) for c in (n, m, q))
+    size = e.get("size_lwh_m")
+    truth = doc["pass"].get("truth_size_lwh_m")
+    size_text = (
+        f"measured size {' × '.join(f'{v:.3f}' for v in size)} m (truth "
+        f"{' × '.join(f'{v:.3f}' for v in truth)} m)"
+        if size and truth
+        else "size not measured"
+    )
     lines = [
         "## Enrolment from a synthetic pass (`perception bench enroll`, issue 18)",
         "",
@@ -287,12 +299,12 @@ def markdown(doc: dict[str, Any]) -> str:
         "quadrilateral's box grown by its size on every side with the tracked points as seeds "
         "(the default); the same with the mask searched in the quadrilateral only "
         "(`mask_grow=0`, how views were masked before); or the tracked quadrilateral itself. "
-        "Measured on the shared 2-core machine with other work running (times noisy).",
+        "Measured on the shared 2-core machine (times vary with its load).",
         "",
         f"Views kept: {e['views']} (estimated yaw {e['yaw_deg'][0]:+.0f}..{e['yaw_deg'][1]:+.0f}°, "
         f"pitch {e['pitch_deg'][0]:+.0f}..{e['pitch_deg'][1]:+.0f}°); enrol time on one core "
         f"{e['seconds_one_core']:.1f} s (target ≤ 30 s); other classes changed: "
-        f"{_changed_text(doc, doc['base_changed'])} (target: unchanged).",
+        f"{_changed_text(doc, doc['base_changed'])} (target: unchanged); {size_text}.",
         "",
         "| figure | view corners: mask box | mask box, mask in the quad only | tracked quad "
         "| target |",
@@ -306,16 +318,26 @@ def markdown(doc: dict[str, Any]) -> str:
             "corner_plane_within_5pct",
             "5 %",
         ),
-        row("3D size within 2 cm, every side", "size_within_2cm", "2 cm"),
+        row("3D size within 2 cm, every side (the enrolled size known)", "size_within_2cm", "2 cm"),
         f"| 3D size error, median l × w × h (signed) | {signed} | |",
-        row("3D stage on the true box, within 2 cm (reference)", "truth_box_size_within_2cm"),
+        row("3D size within 2 cm, measured alone (no size known)", "measured_size_within_2cm"),
+        f"| 3D size error measured alone, median (signed) | {signed_alone} | |",
+        row(
+            "3D stage on the true box, measured alone, within 2 cm (reference)",
+            "truth_box_size_within_2cm",
+        ),
         "",
-        "The reference row is the 3D stage on the true box of the same views, the rest of the "
-        f"gap to 100 % is the 3D stage's own: {_misses_text(doc['truth_box_misses'])}. Of the "
-        f"detections, {n['prior_used']} took the depth from the 3D stage's class prior for "
-        f"`{p['label']}` (a footprint thinner than its `thin_width_m` was seen from one face), "
-        f"{n['prior_within_2cm']} of them within 2 cm: the prior is the test object's own depth "
-        "here, which an enrolled label without a prior does not have. "
+        "The 3D stage is run as it treats a label a user enrolled: without the built-in class "
+        f"prior for `{p['label']}` (the default config's, the test object's own depth), with "
+        "only the size enrolment measured: each kept view's box of its depth mask, the 75th "
+        "percentile of length and width over the views (a box seen at a grazing angle loses "
+        "the far end of its face at the silhouette's edge, so each view's is a lower bound; the "
+        "width over the views that saw one), the median height. A detection of the class "
+        "carries that size (`Detection2D.known_size_m`) and the 3D stage extends a footprint "
+        "narrower than it away from the camera. Of the detections, "
+        f"{n['prior_used']} were completed so, {n['prior_within_2cm']} of them within 2 cm. "
+        "The reference row is the 3D stage alone on the true box of the same views: "
+        f"{_misses_text(doc['truth_box_misses'])}. "
         "A detection's corners are a kept view's corners "
         "mapped by the homography of the object's dominant plane: when the view's mask was "
         "searched in the tracked quadrilateral only, an oblique view's side was cut off the "

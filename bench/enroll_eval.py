@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -12,7 +12,9 @@ from wheelchair_perception.service.enroll.target import find_target
 from wheelchair_perception.service.enroll.viewpoint import reference_of
 from wheelchair_perception.service.vision2d.geometry import corner_error_fraction
 from wheelchair_perception.service.vision2d.model import Recognizer
+from wheelchair_perception.service.vision3d.geometry import GeometryConfig
 from wheelchair_perception.service.vision3d.locate import (
+    LocateConfig,
     LocatedObject,
     locate_object_full,
     prepare_frame,
@@ -26,6 +28,9 @@ MATCH_IOU = 0.5
 CORNER_TOLERANCE = 0.05
 #: The issue's 3D target: every side within 2 cm.
 SIZE_TOLERANCE_M = 0.02
+#: The 3D stage as it treats a label a user enrolled: no built-in class prior (the default
+#: config's `cabinet` prior is the test object's own depth), only the size the model measured.
+ENROLLED_LOCATE = LocateConfig(geometry=GeometryConfig(class_priors={}))
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -174,6 +179,8 @@ class NewClassFigures:
     #: Against the enrolled quad cast on the first frame's plane (the planar criterion).
     plane_corner_errors: list[float] = field(default_factory=list)
     size_errors_m: list[list[float]] = field(default_factory=list)
+    #: The same detections' boxes without the enrolled size (what the camera measured).
+    measured_size_errors_m: list[list[float]] = field(default_factory=list)
     located: int = 0
     #: The 3D stage alone, on the ground-truth box of the same views (a reference).
     truth_box_size_errors_m: list[list[float]] = field(default_factory=list)
@@ -200,6 +207,8 @@ class NewClassFigures:
         worst = np.max(np.abs(se), axis=1) if se.size else np.zeros(0)
         ref = np.asarray(self.truth_box_size_errors_m).reshape(-1, 3)
         ref_worst = np.max(np.abs(ref), axis=1) if ref.size else np.zeros(0)
+        ms = np.asarray(self.measured_size_errors_m).reshape(-1, 3)
+        ms_worst = np.max(np.abs(ms), axis=1) if ms.size else np.zeros(0)
         return {
             **self.tally.as_dict(),
             **_corner_figures("box", box),
@@ -214,6 +223,14 @@ class NewClassFigures:
             "size_within_2cm": round(float(np.mean(worst <= SIZE_TOLERANCE_M)), 4)
             if se.size
             else None,
+            "measured_size_within_2cm": round(float(np.mean(ms_worst <= SIZE_TOLERANCE_M)), 4)
+            if ms.size
+            else None,
+            "measured_size_error_signed_median_m": [
+                round(float(v), 4) for v in np.median(ms, axis=0)
+            ]
+            if ms.size
+            else None,
             "truth_box_size_error_median_m": [
                 round(float(v), 4) for v in np.median(np.abs(ref), axis=0)
             ]
@@ -226,10 +243,9 @@ class NewClassFigures:
         }
 
     def _prior_counts(self) -> dict[str, int]:
-        """Views whose depth came from the 3D stage's class prior, and those of them within
-        2 cm (detections, and the reference on the true box)."""
+        """Detections whose box the enrolled size completed, and those of them within 2 cm."""
         out = {}
-        for key, name in (("error_m", "prior"), ("truth_box_error_m", "truth_box_prior")):
+        for key, name in (("error_m", "prior"),):
             used = [v for v in self.per_view if v[name] and v[key] is not None]
             ok = [v for v in used if max(abs(e) for e in v[key]) <= SIZE_TOLERANCE_M]
             out[f"{name}_used"] = len(used)
@@ -238,10 +254,15 @@ class NewClassFigures:
 
 
 def _prior(located: LocatedObject) -> bool | None:
-    """Whether the 3D stage took the box's depth from its class prior (the object seen from
-    one face only), None without a box."""
+    """Whether the enrolled size completed the box's width (`geometry._complete_from_known`),
+    None without a box."""
     box = located.box
-    return None if box is None else box.footprint.method.endswith("+prior")
+    return None if box is None else box.footprint.method.endswith("+known")
+
+
+def _size_error(located: LocatedObject, truth: Sequence[float]) -> list[float] | None:
+    size = located.detection.size_m
+    return None if size is None else [a - b for a, b in zip(size, truth, strict=True)]
 
 
 def _rounded(values: Sequence[float] | None) -> list[float] | None:
@@ -258,11 +279,10 @@ def score_new_class(
         assert im.frame is not None and im.size_lwh is not None and im.corners_px is not None
         prepared = prepare_frame(im.frame)
         truth = {"label": label, "score": 1.0, "corners_px": im.corners_px}
-        ref_full = locate_object_full(prepared, truth)
-        ref3d = ref_full.detection
-        ref_err: list[float] | None = None
-        if ref3d.size_m is not None:
-            ref_err = [a - b for a, b in zip(ref3d.size_m, im.size_lwh, strict=True)]
+        ref_err = _size_error(
+            locate_object_full(prepared, truth, config=ENROLLED_LOCATE), im.size_lwh
+        )
+        if ref_err is not None:
             fig.truth_box_size_errors_m.append(ref_err)
         pose = im.pose
         view: dict[str, Any] = {
@@ -270,8 +290,8 @@ def score_new_class(
             "pitch_deg": pose.pitch_deg if pose else None,
             "distance_m": pose.distance_m if pose else None,
             "truth_box_error_m": _rounded(ref_err),
-            "truth_box_prior": _prior(ref_full),
             "error_m": None,
+            "measured_error_m": None,
             "prior": None,
         }
         fig.per_view.append(view)
@@ -286,14 +306,20 @@ def score_new_class(
         fig.box_corner_errors.append(corner_error_fraction(d.corners_px, im.corners_px))
         if im.plane_corners_px is not None:
             fig.plane_corner_errors.append(corner_error_fraction(d.corners_px, im.plane_corners_px))
-        det_full = locate_object_full(prepared, d)
-        det3d = det_full.detection
-        if det3d.size_m is not None:
+        det_full = locate_object_full(prepared, d, config=ENROLLED_LOCATE)
+        err = _size_error(det_full, im.size_lwh)
+        if err is not None:
             fig.located += 1
-            err = [a - b for a, b in zip(det3d.size_m, im.size_lwh, strict=True)]
             fig.size_errors_m.append(err)
             view["error_m"] = _rounded(err)
             view["prior"] = _prior(det_full)
+        alone = replace(d, known_size_m=None)
+        m_err = _size_error(
+            locate_object_full(prepared, alone, config=ENROLLED_LOCATE), im.size_lwh
+        )
+        if m_err is not None:
+            fig.measured_size_errors_m.append(m_err)
+            view["measured_error_m"] = _rounded(m_err)
     for im in negatives:
         fig.tally.fp += sum(d.label == label for d in model.detect(im.image))
     return fig

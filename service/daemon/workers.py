@@ -526,6 +526,7 @@ def _serve_jobs(
                             "inliers": int(d.inliers),
                             # The inliers: the 3D stage's seeds (at most MAX_SEEDS sent).
                             "seeds_px": np.round(_seeds_of(d), 1).tolist(),
+                            "known_size_m": d.known_size_m,
                         }
                         for d in dets
                     ],

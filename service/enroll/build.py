@@ -16,11 +16,13 @@ from ..structures.fusion import DEFAULT_KINDS
 from ..vision2d.bof import BagOfFeatures
 from ..vision2d.errors import DatasetError
 from ..vision2d.features import FeatureConfig
+from ..vision2d.manifest import enrolled_sizes
 from ..vision2d.model import Recognizer, TrainingImage, add_class, train_recognizer
 from ..vision3d.extraction_config import ExtractionConfig
+from ..vision3d.geometry import GeometryConfig
 from ..vision3d.locate import prepare_frame
 from .errors import EnrollError
-from .follow import FollowConfig, FollowResult, KeptView, follow
+from .follow import FollowConfig, FollowResult, KeptView, follow, object_size
 from .target import check_depth, find_target
 
 logger = logging.getLogger(__name__)
@@ -71,6 +73,8 @@ class EnrollSummary:
     skipped: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     geometric: bool = False
+    size_lwh_m: tuple[float, float, float] | None = None
+    """The object's measured size (`follow.object_size`), metres, or None."""
     kept: list[dict[str, Any]] = field(default_factory=list)
     """Per kept view: its frame's index in the input, viewpoint (degrees), the crop's box
     ``box_px`` (u0, v0, u1, v1) and its corners ``corners_px`` in that frame's pixels (the
@@ -103,6 +107,9 @@ class EnrollSummary:
             "skipped": dict(self.skipped),
             "warnings": list(self.warnings),
             "geometric": self.geometric,
+            "size_lwh_m": None
+            if self.size_lwh_m is None
+            else [round(v, 4) for v in self.size_lwh_m],
             "kept": [dict(k) for k in self.kept],
         }
 
@@ -156,12 +163,16 @@ def _train(
     ]
     yaws = [v.yaw_deg for v in res.views]
     pitches = [v.pitch_deg for v in res.views]
-    record = {
+    record: dict[str, Any] = {
         "views": len(res.views),
         "yaw_deg": [round(min(yaws), 1), round(max(yaws), 1)],
         "pitch_deg": [round(min(pitches), 1), round(max(pitches), 1)],
         "source": source,
     }
+    size = object_size(res.views, GeometryConfig().thin_width_m)
+    if size is not None:
+        # What the 3D stage completes a partly seen box to (Recognizer.known_sizes).
+        record["size_lwh_m"] = [round(v, 4) for v in size]
     enrolled: dict[str, Any] = {}
     if base is not None and isinstance(base.metadata.get("enrolled"), dict):
         enrolled.update(base.metadata["enrolled"])
@@ -205,6 +216,7 @@ def _summary(
         skipped=res.skipped,
         warnings=_warnings(label, res, per_view),
         geometric=label in DEFAULT_KINDS,
+        size_lwh_m=enrolled_sizes(model.metadata).get(label),
         kept=[_kept(v) for v in res.views],
     )
 

@@ -164,6 +164,11 @@ def _print_summary(s: EnrollSummary, out: Path) -> None:
         f"viewpoints yaw {s.yaw_deg[0]:+.0f}..{s.yaw_deg[1]:+.0f}° "
         f"(spread {s.yaw_spread_deg:.0f}°), pitch {s.pitch_deg[0]:+.0f}..{s.pitch_deg[1]:+.0f}°"
     )
+    if s.size_lwh_m is not None:
+        size = " × ".join(f"{v:.2f}" for v in s.size_lwh_m)
+        print(f"size       {size} m (l × w × h, its views' boxes; completes partly seen boxes)")
+    else:
+        print("size       not measured (fewer than two views gave a box)")
     print(f"classes    {len(s.classes)}: {', '.join(s.classes)}")
     print(f"time       {s.seconds:.1f} s")
     for w in s.warnings:

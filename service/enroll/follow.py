@@ -14,8 +14,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from wheelchair_perception.schemas.frames import RgbdFrame
 
 from ..vision2d.quadtrack import QuadTracker, QuadTrackerConfig, Track2D
-from ..vision3d.extraction import extract_object
+from ..vision3d.errors import GeometryError
+from ..vision3d.extraction import ExtractedObject, extract_object
 from ..vision3d.extraction_config import ExtractionConfig
+from ..vision3d.geometry import estimate_box
 from ..vision3d.transforms import LevelFrame
 from .errors import EnrollError
 from .target import Target, check_depth, object_mask
@@ -73,6 +75,8 @@ class KeptView:
         corners_px: (4, 2) the tracked quadrilateral in the crop, pixels.
         yaw_deg, pitch_deg: viewpoint relative to the first frame.
         offset_px: (u, v) of the crop's top-left corner in the frame.
+        size_lwh_m: the 3D stage's box of the view's depth mask (length, width, height),
+            metres, or None where no box could be made.
     """
 
     frame: int
@@ -82,6 +86,7 @@ class KeptView:
     yaw_deg: float
     pitch_deg: float
     offset_px: tuple[int, int]
+    size_lwh_m: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -141,11 +146,48 @@ def search_region(quad: np.ndarray, width: int, height: int, grow: float) -> np.
     return np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], np.float64)
 
 
+def measured_size(ex: ExtractedObject) -> tuple[float, float, float] | None:
+    """The 3D stage's box of an extracted cloud (length, width, height), metres, measured
+    alone (no class prior), or None where none can be made."""
+    try:
+        box = estimate_box(
+            ex.points_level, support_y_m=ex.support_level_y_m, bottom_unseen="bottom" in ex.borders
+        )
+    except GeometryError:
+        return None
+    length, width, height = (float(v) for v in box.size_lwh_m)
+    return length, width, height
+
+
+#: Fewest kept views with a box for the object's size to be recorded.
+MIN_SIZE_VIEWS = 2
+
+
+def object_size(views: list[KeptView], thin_width_m: float) -> tuple[float, float, float] | None:
+    """The object's size from its kept views' boxes (length, width, height), metres, or None
+    when fewer than MIN_SIZE_VIEWS views gave one.
+
+    Each view's box is a lower bound on the object's length and width (a face seen at a grazing
+    angle loses its far end at the silhouette's edge), so both are the 75th percentile over the
+    views, the width over the views that saw one (a footprint at least ``thin_width_m`` wide:
+    seen from one face a box shows none; when no view saw one the object is that thin). The
+    height stands on the support in every view: its median.
+    """
+    sizes = np.array([v.size_lwh_m for v in views if v.size_lwh_m is not None], np.float64)
+    if sizes.shape[0] < MIN_SIZE_VIEWS:
+        return None
+    wide = sizes[sizes[:, 1] >= thin_width_m, 1]
+    length = float(np.percentile(sizes[:, 0], 75))
+    width = float(np.percentile(wide if wide.size else sizes[:, 1], 75))
+    return max(length, width), min(length, width), float(np.median(sizes[:, 2]))
+
+
 def _frame_mask(
     frame: RgbdFrame, quad: np.ndarray, seeds: np.ndarray, cfg: ExtractionConfig, grow: float
-) -> np.ndarray | None:
-    """The object's pixels in a frame by depth: the tracked points as seeds, searched in the
-    tracked quad's box grown by ``grow`` (the object's sides lie beyond the quad)."""
+) -> tuple[np.ndarray, ExtractedObject] | None:
+    """The object's pixels in a frame by depth, and its cloud: the tracked points as seeds,
+    searched in the tracked quad's box grown by ``grow`` (the object's sides lie beyond the
+    quad)."""
     w, h = frame.intrinsics.width, frame.intrinsics.height
     region = search_region(quad, w, h, grow) if grow > 0 else quad
     ex = extract_object(
@@ -153,7 +195,7 @@ def _frame_mask(
     )
     if not ex.ok or ex.n_points == 0:
         return None
-    return object_mask(ex, (frame.intrinsics.height, frame.intrinsics.width))
+    return object_mask(ex, (frame.intrinsics.height, frame.intrinsics.width)), ex
 
 
 def _view_at(
@@ -176,14 +218,15 @@ def _view_at(
     except EnrollError:
         skipped["no_depth"] = skipped.get("no_depth", 0) + 1
         return None
-    mask = _frame_mask(frame, quad, track.pts / cfg.tracker.scale, ecfg, cfg.mask_grow)
-    if mask is None or not mask.any():
+    found = _frame_mask(frame, quad, track.pts / cfg.tracker.scale, ecfg, cfg.mask_grow)
+    if found is None or not found[0].any():
         skipped["no_cloud"] = skipped.get("no_cloud", 0) + 1
         return None
+    mask, ex = found
     image, m, corners, offset = crop_view(
         frame.color_array(), mask, quad, cfg.margin_px, cfg.view_corners
     )
-    return KeptView(i, image, m, corners, vp[0], vp[1], offset)
+    return KeptView(i, image, m, corners, vp[0], vp[1], offset, measured_size(ex))
 
 
 def follow(
@@ -224,7 +267,8 @@ def follow(
     image, m, corners, offset = crop_view(
         first.color_array(), target.mask, quad0, cfg.margin_px, cfg.view_corners
     )
-    out.views.append(KeptView(0, image, m, corners, 0.0, 0.0, offset))
+    size0 = measured_size(target.extracted)
+    out.views.append(KeptView(0, image, m, corners, 0.0, 0.0, offset, size0))
     out.tracked_frames = 1
     for i, frame in enumerate(frames, start=1):
         out.frames += 1

@@ -81,6 +81,7 @@ class Detection2D:
         inlier_xy: (n, 2) float32 frame positions of the inlier keypoints.
         inlier_rows: (n,) indices of the inlier keypoints in the frame's Features.
         inlier_ref_xy: (n, 2) float32 the inliers' positions in the reference frame.
+        known_size_m: the instance's (length, width, height) in metres, from enrolment, or None.
     """
 
     label: str
@@ -94,6 +95,7 @@ class Detection2D:
     inlier_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
     inlier_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     inlier_ref_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
+    known_size_m: tuple[float, float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary: label, score, corners_px ([[u, v] × 4]), inliers, view."""
@@ -558,8 +560,7 @@ class MultiViewDetector:
             logger.debug("event=reject label=%s group=%d reason=inliers n=%d", label, group, n_in)
             return None
         corners = ix.group_corners[group]
-        quad = cv2.perspectiveTransform(corners.reshape(-1, 1, 2).astype(np.float64), H)
-        quad = quad.reshape(4, 2)
+        quad = cv2.perspectiveTransform(corners.reshape(-1, 1, 2).astype(float), H).reshape(4, 2)
         why = quad_problem(
             quad,
             corners,
@@ -573,9 +574,7 @@ class MultiViewDetector:
             if spread < self.min_inlier_spread:
                 why = "inlier_spread"
         if why is not None:
-            logger.debug(
-                "event=reject label=%s group=%d reason=%s inliers=%d", label, group, why, n_in
-            )
+            logger.debug("event=reject label=%s group=%d reason=%s n=%d", label, group, why, n_in)
             return None
         views = ix.view_of[nn[rows[inl]]]
         return Detection2D(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Final, Literal
 
@@ -196,6 +197,39 @@ def _read_manifest(mpath: Path) -> Any:
         raise ModelError(f"{mpath} is not valid JSON ({exc}); {_RETRAIN}") from exc
 
 
+#: Largest enrolled size a model may hold, metres (a room's span).
+MAX_ENROLLED_SIZE_M = 20.0
+
+
+def enrolled_sizes(metadata: Mapping[str, Any]) -> dict[str, tuple[float, float, float]]:
+    """The enrolled classes' measured sizes: ``metadata["enrolled"][label]["size_lwh_m"]``.
+
+    Labels enrolled without a measured size are left out.
+
+    Raises:
+        ValueError: an entry that is not three finite sizes in (0, MAX_ENROLLED_SIZE_M] metres
+            (the message names its label).
+    """
+    enrolled = metadata.get("enrolled")
+    if not isinstance(enrolled, Mapping):
+        return {}
+    out: dict[str, tuple[float, float, float]] = {}
+    for label, record in enrolled.items():
+        raw = record.get("size_lwh_m") if isinstance(record, Mapping) else None
+        if raw is None:
+            continue
+        ok = isinstance(raw, list | tuple) and len(raw) == 3
+        ok = ok and all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw)
+        ok = ok and all(math.isfinite(v) and 0 < v <= MAX_ENROLLED_SIZE_M for v in raw)
+        if not ok:
+            raise ValueError(
+                f"enrolled class {label!r}: size_lwh_m must be 3 sizes in "
+                f"(0, {MAX_ENROLLED_SIZE_M:g}] m, got {raw!r}"
+            )
+        out[str(label)] = (float(raw[0]), float(raw[1]), float(raw[2]))
+    return out
+
+
 def _parse_manifest(mpath: Path) -> Manifest:
     doc = _read_manifest(mpath)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
@@ -232,4 +266,8 @@ def _parse_manifest(mpath: Path) -> Manifest:
         raise ModelError(f"{mpath}: a class is listed twice; {_RETRAIN}")
     if manifest.bof.vocabulary_words > manifest.bof.vocab_size:
         raise ModelError(f"{mpath}: bof.vocabulary_words exceeds bof.vocab_size; {_RETRAIN}")
+    try:
+        enrolled_sizes(manifest.training)
+    except ValueError as exc:
+        raise ModelError(f"{mpath}: training: {exc}; {_RETRAIN}") from exc
     return manifest

@@ -19,6 +19,7 @@ from .detector import Detection2D, MultiViewDetector, View
 from .errors import DatasetError
 from .features import FeatureConfig, Features, extract_features
 from .geometry import rect_corners
+from .manifest import enrolled_sizes
 
 logger = logging.getLogger(__name__)
 
@@ -120,6 +121,8 @@ class Recognizer:
         self.gate = gate
         self.max_classes = max_classes
         self.metadata: dict[str, Any] = dict(metadata or {})
+        #: Per enrolled class, its measured (length, width, height), metres.
+        self.known_sizes = enrolled_sizes(self.metadata)
 
     @property
     def classes(self) -> list[str]:
@@ -206,6 +209,7 @@ class Recognizer:
         dets = self.detector.detect(features, todo, timings=stage)
         for d in dets:
             d.probability = probs.get(d.label, float("nan"))
+            d.known_size_m = self.known_sizes.get(d.label)
             d.score = combined_score(d.probability, d.inliers, self.detector.inlier_scale)
         dets.sort(key=lambda d: -d.score)
         if timings is not None:

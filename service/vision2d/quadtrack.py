@@ -114,6 +114,7 @@ class Track2D:
             lands on an old seed (what lets the 3D stage carry a box by its points' motion).
         has_seeds: the recognition that started it gave inliers (without them, the 3D stage
             gets no seeds).
+        known_size_m: the instance's size as its model knows it (the recognition's), or None.
     """
 
     key: int
@@ -131,6 +132,7 @@ class Track2D:
     ids: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0, np.int64))
     has_seeds: bool = False
     seeded: int = 0
+    known_size_m: tuple[float, float, float] | None = None
 
     def keep(self, mask: np.ndarray) -> None:
         """Keep only the points `mask` selects (anchor, current and their marks together)."""
@@ -426,6 +428,7 @@ class QuadTracker:
                 inliers=int(_get(d, "inliers", 0) or 0),
                 recognized_seq=seq,
                 seq=seq,
+                known_size_m=_get(d, "known_size_m"),
             )
             seeds = self._seeds_of(d, self._grays[seq].shape)
             t.has_seeds = seeds is not None
@@ -482,7 +485,8 @@ def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, An
     """Tracks as the 2D results the 3D stage takes.
 
     Each has label, score, corners_px, inliers, recognized_seq, track_key (the tracker's
-    identity of the object), seed_ids (each seed's point identity) and seeds_px: the
+    identity of the object), seed_ids (each seed's point identity), known_size_m (the
+    recognition's, or None) and seeds_px: the
     recognition's inliers still tracked, full-size pixels (fewer as points are lost; the 3D
     stage says ``too_few_seeds`` below its ``min_seeds``), or None when the recognition gave
     none (the quadrilateral-based selection then decides alone, as for a quad by hand). The
@@ -502,6 +506,7 @@ def as_dicts(tracks: Sequence[Track2D], scale: float = 0.5) -> list[dict[str, An
             "seeds_px": np.round(t.seeds / scale, 1).tolist() if t.has_seeds else None,
             "track_key": t.key,
             "seed_ids": t.seed_ids.tolist() if t.has_seeds else None,
+            "known_size_m": t.known_size_m,
         }
         for t in tracks
     ]

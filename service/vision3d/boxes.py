@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import BoxEstimate, _add_frames, _footprint
+from .footprint import make_footprint
+from .geometry import BoxEstimate, _add_frames
 from .transforms import DOWN_AXIS, GROUND_AXES, LevelFrame, kinect_sigma_z_m
 
 
@@ -32,7 +33,7 @@ def box_from_rectangle(
         level: the level frame, to also report camera- and base-frame corners.
         method: recorded as the footprint's method.
     """
-    fp = _footprint(np.asarray(centre_xz, float), yaw_deg, length_m, width_m, method)
+    fp = make_footprint(np.asarray(centre_xz, float), yaw_deg, length_m, width_m, method)
     corners = np.empty((8, 3))
     gx, gz = GROUND_AXES
     for rows, y in ((slice(0, 4), y_bottom_m), (slice(4, 8), y_top_m)):

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
+
 
 class Vision3DError(Exception):
     """Base class of every 3D-stage failure; its message becomes a Detection's `reason`."""
@@ -18,6 +22,18 @@ class BadInputError(Vision3DError):
     """The frame or the quadrilateral cannot be used (shape, NaN corners, degenerate quad)."""
 
     reason = "bad_input"
+
+
+def as_numbers(value: Any, name: str, reason: str) -> np.ndarray:
+    """``value`` as a float64 array.
+
+    Raises:
+        BadInputError: it is not numbers (the message names ``name``; ``reason`` its code).
+    """
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BadInputError(f"{name}: not numbers ({exc})", reason=reason) from None
 
 
 class ExtractionError(Vision3DError):

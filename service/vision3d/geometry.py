@@ -12,12 +12,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .errors import GeometryError
+from .footprint import Footprint, complete_from_known, extend_unseen, make_footprint
 from .transforms import (
     DOWN_AXIS,
     GROUND_AXES,
     LevelFrame,
     kinect_sigma_z_m,
-    wrap_yaw_deg,
 )
 
 log = logging.getLogger(__name__)
@@ -83,31 +83,6 @@ class GeometryConfig(BaseModel):
 
 
 @dataclass
-class Footprint:
-    """A rectangle on the ground (level x, z), its size and heading.
-
-    Attributes:
-        corners_xz: (4, 2) corners counter-clockwise seen from above, metres.
-        centre_xz: (2,) centre, metres.
-        length_m: the longer side, metres.
-        width_m: the shorter side, metres.
-        yaw_deg: heading of the length axis from level +x toward +z, (-90, 90].
-        method: "rect" or "thesis".
-        visible_xz: (3, 2) the thesis's visible corners A (min x), B (min z), C (max x), or None.
-        hidden_xz: (2,) the hidden corner by Cramer's rule, or None (degenerate L).
-    """
-
-    corners_xz: np.ndarray
-    centre_xz: np.ndarray
-    length_m: float
-    width_m: float
-    yaw_deg: float
-    method: str
-    visible_xz: np.ndarray | None = None
-    hidden_xz: np.ndarray | None = None
-
-
-@dataclass
 class BoxEstimate:
     """An object's box in the level frame, with camera- and base-frame copies when known.
 
@@ -142,50 +117,6 @@ class BoxEstimate:
     center_base: np.ndarray | None = None
     corners_base: np.ndarray | None = None
     base_yaw_deg: float | None = None
-
-
-def _rect_from_axes(centre: np.ndarray, yaw_deg: float, length: float, width: float) -> np.ndarray:
-    """(4, 2) corners counter-clockwise from above: −L−W, +L−W, +L+W, −L+W."""
-    t = math.radians(yaw_deg)
-    e_len = np.array([math.cos(t), math.sin(t)])
-    e_wid = np.array([-math.sin(t), math.cos(t)])  # +90° counter-clockwise
-    hl, hw = length / 2, width / 2
-    return np.array(
-        [
-            centre - hl * e_len - hw * e_wid,
-            centre + hl * e_len - hw * e_wid,
-            centre + hl * e_len + hw * e_wid,
-            centre - hl * e_len + hw * e_wid,
-        ]
-    )
-
-
-def _footprint(
-    centre: np.ndarray,
-    dir_a_deg: float,
-    size_a: float,
-    size_b: float,
-    method: str,
-    **extra: np.ndarray | None,
-) -> Footprint:
-    """Footprint from a centre, the heading of side a and the two side lengths."""
-    if size_a >= size_b:
-        yaw, length, width = wrap_yaw_deg(dir_a_deg), size_a, size_b
-    else:
-        yaw, length, width = wrap_yaw_deg(dir_a_deg + 90.0), size_b, size_a
-    corners = _rect_from_axes(centre, yaw, length, width)
-    return Footprint(
-        corners, np.asarray(centre, float), float(length), float(width), yaw, method, **extra
-    )
-
-
-def _extend_unseen(fp: Footprint, width_m: float) -> Footprint:
-    """Grow a one-face footprint to `width_m`, away from the camera (at the level origin)."""
-    t = math.radians(fp.yaw_deg)
-    e_wid = np.array([-math.sin(t), math.cos(t)])
-    away = e_wid if float(fp.centre_xz @ e_wid) >= 0 else -e_wid
-    centre = fp.centre_xz + 0.5 * (width_m - fp.width_m) * away
-    return _footprint(centre, fp.yaw_deg, fp.length_m, width_m, fp.method + "+prior")
 
 
 def hidden_corner_cramer(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray | None:
@@ -237,7 +168,7 @@ def thesis_footprint(points_level: np.ndarray, *, slice_thickness_m: float = 0.0
         ab = b - a
         dir_ab = math.degrees(math.atan2(ab[1], ab[0]))
         centre = 0.5 * (b + d)
-        return _footprint(
+        return make_footprint(
             centre, dir_ab, s1, s2, "thesis", visible_xz=np.array([a, b, c]), hidden_xz=d
         )
     # Degenerate L (one face seen head-on): the front edge A–C and the depth behind it.
@@ -250,7 +181,7 @@ def thesis_footprint(points_level: np.ndarray, *, slice_thickness_m: float = 0.0
         n = -n  # away from the camera
     depth = float(np.max((g - a) @ n))
     centre = a + 0.5 * ac + 0.5 * depth * n
-    return _footprint(
+    return make_footprint(
         centre,
         math.degrees(math.atan2(ac[1], ac[0])),
         s1,
@@ -343,7 +274,7 @@ def rect_footprint(
         v0 = _face_side(v, v0, +1, float(cam @ e2) < v0, face_band_m, u, ext_u)
         v1 = _face_side(v, v1, -1, float(cam @ e2) > v1, face_band_m, u, ext_u)
     centre = 0.5 * (u0 + u1) * e1 + 0.5 * (v0 + v1) * e2 + mean
-    return _footprint(centre, best, u1 - u0, v1 - v0, "rect")
+    return make_footprint(centre, best, u1 - u0, v1 - v0, "rect")
 
 
 def _refine_orthogonal(g: np.ndarray, theta_deg: float, k: int, band_m: float) -> float:
@@ -503,6 +434,22 @@ def _add_frames(est: BoxEstimate, level: LevelFrame) -> None:
         est.base_yaw_deg = level.base_yaw_deg(e_len)
 
 
+def _completed(
+    fp: Footprint,
+    cfg: GeometryConfig,
+    label: str | None,
+    known_size_m: tuple[float, float, float] | None,
+) -> Footprint:
+    """The footprint with what the camera could not see: the instance's known size, else (seen
+    from one face only) the class prior's depth."""
+    if known_size_m is not None:
+        return complete_from_known(fp, known_size_m, cfg.thin_width_m)
+    prior = cfg.class_priors.get(label or "", {}).get("width_m")
+    if prior is not None and fp.width_m < cfg.thin_width_m and prior > fp.width_m:
+        return extend_unseen(fp, float(prior))
+    return fp
+
+
 def estimate_box(
     points_level: np.ndarray,
     *,
@@ -511,6 +458,7 @@ def estimate_box(
     level: LevelFrame | None = None,
     bottom_unseen: bool = False,
     label: str | None = None,
+    known_size_m: tuple[float, float, float] | None = None,
 ) -> BoxEstimate:
     """Size, yaw, corners and distance of an object cloud's box (thesis §5.3 and beyond).
 
@@ -524,6 +472,9 @@ def estimate_box(
         bottom_unseen: the cloud reaches the image's lower border, so its bottom is out of
             view: put it on the support plane whatever the gap.
         label: class name, for the class priors of unobserved dimensions.
+        known_size_m: the instance's own (length, width, height), metres, when the model knows
+            it (measured at enrolment): a footprint narrower than it had its far side unseen
+            and is extended to it (see `complete_from_known`); it supersedes the class prior.
 
     Returns:
         The box; `rect` and `thesis` hold both footprint estimates, `footprint` the reported one.
@@ -545,24 +496,14 @@ def estimate_box(
     fp = (rect or thesis) if cfg.estimator == "rect" else (thesis or rect)
     if fp is None:
         raise GeometryError("no footprint could be estimated", reason="degenerate_box")
-    prior = cfg.class_priors.get(label or "", {}).get("width_m")
-    if prior is not None and fp.width_m < cfg.thin_width_m and prior > fp.width_m:
-        fp = _extend_unseen(fp, float(prior))
+    fp = _completed(fp, cfg, label, known_size_m)
     if fp.method.startswith("thesis"):
         y_top, y_bot = float(p_all[:, DOWN_AXIS].min()), float(p_all[:, DOWN_AXIS].max())
         height = y_bot - y_top
     corners = np.empty((8, 3))
-    gx, gz = GROUND_AXES
-    corners[:4, gx], corners[:4, gz], corners[:4, DOWN_AXIS] = (
-        fp.corners_xz[:, 0],
-        fp.corners_xz[:, 1],
-        y_bot,
-    )
-    corners[4:, gx], corners[4:, gz], corners[4:, DOWN_AXIS] = (
-        fp.corners_xz[:, 0],
-        fp.corners_xz[:, 1],
-        y_top,
-    )
+    for rows, y_at in ((slice(0, 4), y_bot), (slice(4, 8), y_top)):  # bottom 4, then top 4
+        corners[rows, list(GROUND_AXES)] = fp.corners_xz
+        corners[rows, DOWN_AXIS] = y_at
     centre = corners.mean(axis=0)
     dist = np.linalg.norm(corners, axis=1)
     ref = int(np.argmin(dist))

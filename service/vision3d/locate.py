@@ -17,7 +17,7 @@ from wheelchair_perception.schemas.frames import CameraIntrinsics, CameraMount, 
 
 from . import affordances
 from .affordances import AffordanceConfig
-from .errors import BadInputError, Vision3DError
+from .errors import BadInputError, Vision3DError, as_numbers
 from .extraction import ExtractedObject, extract_object
 from .extraction_config import ExtractionConfig
 from .geometry import BoxEstimate, GeometryConfig, estimate_box
@@ -207,6 +207,34 @@ def seeds_of(det: Any) -> Any:
     return _field(det, "inlier_xy") if seeds is None else seeds
 
 
+#: Largest known size accepted from a 2D result, metres (a room's span).
+MAX_KNOWN_SIZE_M = 20.0
+
+
+def known_size_of(det: Any) -> tuple[float, float, float] | None:
+    """A 2D result's ``known_size_m`` (the instance's length, width, height as its model
+    knows them, from enrolment), or None when it has none.
+
+    Raises:
+        BadInputError: not three finite sizes in (0, MAX_KNOWN_SIZE_M] (``bad_known_size``).
+    """
+    raw = _field(det, "known_size_m")
+    if raw is None:
+        return None
+    v = as_numbers(raw, "known_size_m", "bad_known_size")
+    if (
+        v.shape != (3,)
+        or not np.all(np.isfinite(v))
+        or np.any(v <= 0)
+        or np.any(v > MAX_KNOWN_SIZE_M)
+    ):
+        raise BadInputError(
+            f"known_size_m: expected 3 sizes in (0, {MAX_KNOWN_SIZE_M:g}] m, got {raw!r}",
+            reason="bad_known_size",
+        )
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _tup(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -252,6 +280,7 @@ def locate_object_full(
         return LocatedObject(Detection(**part, reason=reason), timings_ms=timings)
     ex: ExtractedObject | None = None
     try:
+        known = known_size_of(det2d)
         ecfg = cfg.extraction.for_label(part["label"])
         ex = extract_object(
             prepared.depth_m,
@@ -280,6 +309,7 @@ def locate_object_full(
             level=prepared.level,
             bottom_unseen="bottom" in ex.borders,
             label=part["label"],
+            known_size_m=known,
         )
         t1 = time.perf_counter()
         timings["geometry"] = (t1 - t0) * 1e3
@@ -328,7 +358,8 @@ def locate_object(
     Args:
         prepared: from `prepare_frame`.
         det2d: anything with label, score, corners_px (4, 2) pixels TL, TR, BR, BL, and
-            optionally inliers and id (a vision2d Detection2D, a schemas Detection, a dict).
+            optionally inliers, id, seeds_px and known_size_m (the instance's size, from
+            enrolment) (a vision2d Detection2D, a schemas Detection, a dict).
         config: 3D-stage configuration (class overrides applied by label).
         timings: if given, stage milliseconds are added to it ("extract.<stage>", "geometry",
             "affordance").

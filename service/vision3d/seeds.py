@@ -27,7 +27,7 @@ import math
 import cv2
 import numpy as np
 
-from .errors import BadInputError, ExtractionError
+from .errors import BadInputError, ExtractionError, as_numbers
 from .extraction_config import ExtractionConfig
 from .selection import _behind_kernel, _reach_kernel
 from .transforms import DOWN_AXIS, GROUND_AXES
@@ -43,10 +43,7 @@ def validate_seeds(seeds_px: object, width: int, height: int) -> np.ndarray | No
     """
     if seeds_px is None:
         return None
-    try:
-        s = np.asarray(seeds_px, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise BadInputError(f"seeds_px: not numbers ({exc})", reason="bad_seeds") from None
+    s = as_numbers(seeds_px, "seeds_px", "bad_seeds")
     if s.size == 0:
         return np.zeros((0, 2))
     if s.ndim != 2 or s.shape[1] != 2:

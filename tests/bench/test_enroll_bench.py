@@ -37,7 +37,10 @@ def test_quick_bench_writes_json_and_results_block(tmp_path: Path) -> None:
     assert 0 <= misses["views"] <= new["test_views"] and len(misses["by_side"]) == 3
     assert len(doc["per_view"]) == new["test_views"]
     assert 0 <= new["prior_within_2cm"] <= new["prior_used"] <= new["tp"]
-    assert 0 <= new["truth_box_prior_within_2cm"] <= new["truth_box_prior_used"]
+    # The enrolled size is recorded, and the boxes are scored with it and without it.
+    size = doc["enroll"]["size_lwh_m"]
+    assert size is not None and len(size) == 3 and size[0] >= size[1] > 0
+    assert 0.0 <= new["measured_size_within_2cm"] <= 1.0
     text = md.read_text()
     assert "kept text" in text and BEGIN in text and END in text
     assert "Enrolment from a synthetic pass" in text

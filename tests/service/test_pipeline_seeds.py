@@ -153,6 +153,10 @@ def test_a_forwarded_recognition_brings_its_inliers_to_the_tracker(room_model: P
     )
 
     pipe = Pipeline.from_model(room_model)
+    # As if each class had been enrolled: its size goes with its recognitions.
+    pipe.recognizer.known_sizes = {
+        c: (1.0 + i, 0.5, 0.7) for i, c in enumerate(pipe.recognizer.classes)
+    }
     [f0] = _frames(1)
     rec = _Conn(JOB_RECOGNIZE, encode(f0))
     _serve_jobs(rec, ServeConfig(), 1, pipe, None, None)
@@ -166,6 +170,7 @@ def test_a_forwarded_recognition_brings_its_inliers_to_the_tracker(room_model: P
     for t in tracked.tracker.tracks:
         want = _seeds_of(dets[t.label])
         np.testing.assert_allclose(t.seeds / tracked.tracker.config.scale, want, atol=0.051)
+        assert tuple(t.known_size_m) == pipe.recognizer.known_sizes[t.label]
     # A malformed message is logged, never fatal; the tracks stay.
     _serve_jobs(_Conn(TAG_RECOGNIZED + b"{not json"), ServeConfig(), 0, pipe, tracked, None)
     assert tracked.tracker.tracks

@@ -198,6 +198,7 @@
       summary.textContent = `${sm.views} views kept of ${sm.frames} frames (${sm.tracked_frames} tracked) · ` +
         `yaw ${sm.yaw_deg[0]}…${sm.yaw_deg[1]}° · pitch ${sm.pitch_deg[0]}…${sm.pitch_deg[1]}° · ` +
         `${Math.round(sm.features_per_view)} keypoints a view · found by ${sm.found_by} · ` +
+        (sm.size_lwh_m ? `size ${sm.size_lwh_m.map((v) => v.toFixed(2)).join(" × ")} m · ` : "") +
         `classes: ${sm.classes.join(", ")}`;
       loadThumbs(job);
     } else {

@@ -233,7 +233,10 @@ def test_enrol_from_the_page_and_the_service_switches(
         f".filter((i) => i.complete && i.naturalWidth > 0).length === {views}",
         timeout=15_000,
     )
-    assert "views kept" in page.inner_text("#enroll-summary")
+    text = page.inner_text("#enroll-summary")
+    assert "views kept" in text
+    size = job["summary"]["size_lwh_m"]  # measured from the kept views' boxes
+    assert size is not None and " × ".join(f"{v:.2f}" for v in size) in text, text
     stages = page.inner_text("#enroll-stages")
     for stage in ("record", "find", "follow", "train", "save"):
         assert stage in stages, stages

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,7 +26,9 @@ from wheelchair_perception.service.enroll.follow import (
 from wheelchair_perception.service.enroll.target import find_target, mask_box
 from wheelchair_perception.service.enroll.viewpoint import reference_of, viewpoint_deg
 from wheelchair_perception.service.vision2d.quadtrack import QuadTracker, QuadTrackerConfig
-from wheelchair_perception.service.vision3d.locate import prepare_frame
+from wheelchair_perception.service.vision2d.store import load_model, save_model
+from wheelchair_perception.service.vision3d.geometry import GeometryConfig
+from wheelchair_perception.service.vision3d.locate import LocateConfig, locate_object, prepare_frame
 
 from .conftest import Pass
 
@@ -99,6 +103,31 @@ def test_enroll_from_scratch_recognizes_a_held_out_view(cabinet_pass: Pass) -> N
     dets = model.detect(frame.color_array())
     assert dets and dets[0].label == "cabinet"
     assert _iou(np.asarray(dets[0].corners_px), gt.corners_px) > 0.5
+
+
+def test_the_enrolled_size_completes_a_box_seen_from_its_front(
+    cabinet_pass: Pass, tmp_path: Path
+) -> None:
+    """Enrolment measures the object's size from its views (the 0.8 × 0.4 × 1.2 m cabinet);
+    the model keeps it, its detections carry it, and the 3D stage completes with it the depth
+    that a view from the front cannot show."""
+    model, summary = enroll(cabinet_pass.frames, "cabinet")
+    assert summary.size_lwh_m is not None
+    np.testing.assert_allclose(summary.size_lwh_m, (0.8, 0.4, 1.2), atol=0.02)
+    model = load_model(save_model(model, tmp_path / "model"))
+    assert model.known_sizes["cabinet"] == pytest.approx(summary.size_lwh_m, abs=1e-4)
+    frame, truth = cabinet_pass.renderer.render(Pose(0.0, 8.0, 2.4), 998)
+    gt = truth.object("cabinet")
+    assert gt is not None
+    [det] = [d for d in model.detect(frame.color_array()) if d.label == "cabinet"]
+    assert det.known_size_m == model.known_sizes["cabinet"]
+    no_prior = LocateConfig(geometry=GeometryConfig(class_priors={}))
+    prepared = prepare_frame(frame)
+    seen = locate_object(prepared, replace(det, known_size_m=None), config=no_prior)
+    done = locate_object(prepared, det, config=no_prior)
+    assert seen.size_m is not None and done.size_m is not None
+    assert seen.size_m[1] < 0.06  # one face: no depth seen
+    np.testing.assert_allclose(done.size_m, gt.size_lwh, atol=0.02)
 
 
 def test_a_narrow_pass_warns(cabinet_pass: Pass) -> None:

@@ -115,6 +115,21 @@ def test_a_confirming_recognition_reanchors_without_duplicating(
     assert sorted(x.label for x in qt.tracks) == ["chelsea", "coffee"]
 
 
+def test_the_known_size_of_the_last_recognition_goes_to_the_3d_stage(
+    sequence: tuple[list[np.ndarray], list[np.ndarray]],
+) -> None:
+    """An enrolled instance's size rides with its track (the 3D stage completes the box with
+    it); a re-anchoring recognition brings its own (a swapped model may know another)."""
+    frames, truth = sequence
+    qt = QuadTracker()
+    qt.step(0, frames[0])
+    qt.recognized(0, [{**_det("coffee", truth[0]), "known_size_m": (0.3, 0.2, 0.1)}])
+    qt.step(1, frames[1])
+    assert [d["known_size_m"] for d in as_dicts(qt.tracks)] == [(0.3, 0.2, 0.1)]
+    qt.recognized(1, [_det("coffee", truth[1])])
+    assert [d["known_size_m"] for d in as_dicts(qt.tracks)] == [None]
+
+
 def test_missed_recognitions_end_a_track(
     sequence: tuple[list[np.ndarray], list[np.ndarray]],
 ) -> None:

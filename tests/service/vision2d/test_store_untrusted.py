@@ -177,6 +177,12 @@ def unknown_manifest_key(path: Path) -> None:
     _write_manifest(path, doc)
 
 
+def enrolled_size_not_sizes(path: Path) -> None:
+    doc = _manifest(path)
+    doc["training"] = {"enrolled": {"coins": {"views": 3, "size_lwh_m": [0.4, 1e9, -1]}}}
+    _write_manifest(path, doc)
+
+
 def huge_manifest(path: Path) -> None:
     doc = _manifest(path)
     doc["training"] = {"pad": "x" * (MAX_MANIFEST_BYTES + 1)}
@@ -233,6 +239,7 @@ CASES: dict[str, tuple[Callable[[Path], None], str]] = {
     "NaN in the manifest": (nan_in_manifest, "not valid JSON (NaN"),
     "unknown manifest key": (unknown_manifest_key, "bof.pickle"),
     "huge manifest": (huge_manifest, "larger than"),
+    "enrolled size not sizes": (enrolled_size_not_sizes, "'coins': size_lwh_m must be 3 sizes"),
     "NaN in the vocabulary": (nan_in_vocabulary, "vocabulary holds NaN"),
     "view index out of range": (view_index_out_of_range, "view index out of range"),
     "view groups with a gap": (view_groups_with_a_gap, "view groups"),

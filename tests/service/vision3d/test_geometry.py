@@ -116,3 +116,47 @@ def test_geometry_rejects_too_few_points() -> None:
 
     with pytest.raises(GeometryError):
         estimate_box(np.zeros((5, 3)), config=GeometryConfig())
+
+
+def _face(x: tuple[float, float], z: tuple[float, float], floor_y: float = 1.0) -> np.ndarray:
+    """Points of a vertical face 1.2 m high standing on the floor (level frame, y down)."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    t = rng.random(n)
+    xs = x[0] + t * (x[1] - x[0])
+    zs = z[0] + t * (z[1] - z[0])
+    ys = floor_y - 1.2 * rng.random(n)
+    return np.c_[xs, ys, zs + rng.normal(0.0, 0.002, n)]
+
+
+def test_a_known_size_completes_a_box_seen_from_its_front() -> None:
+    """The front face of a 0.8 × 0.4 × 1.2 m cabinet 2 m ahead shows no depth: with the
+    instance's size known, the box reaches 0.4 m behind the face, away from the camera."""
+    front = _face((-0.4, 0.4), (2.0, 2.0))
+    alone = estimate_box(front, support_y_m=1.0, config=GeometryConfig(class_priors={}))
+    assert alone.size_lwh_m[1] < 0.03
+    box = estimate_box(front, support_y_m=1.0, known_size_m=(0.8, 0.4, 1.2))
+    assert box.footprint.method.endswith("+known")
+    np.testing.assert_allclose(box.size_lwh_m, [0.8, 0.4, 1.2], atol=0.01)
+    assert box.center_level[2] == pytest.approx(2.2, abs=0.01)  # behind the face, not before
+
+
+def test_a_known_size_from_the_side_takes_the_length_as_depth() -> None:
+    """Seen from its side, the visible face is the known width long: the unseen depth is the
+    known length (the box turns a quarter)."""
+    side = _face((-0.2, 0.2), (2.0, 2.0))
+    box = estimate_box(side, support_y_m=1.0, known_size_m=(0.8, 0.4, 1.2))
+    np.testing.assert_allclose(box.size_lwh_m, [0.8, 0.4, 1.2], atol=0.01)
+    assert box.center_level[2] == pytest.approx(2.4, abs=0.01)
+    assert abs(abs(box.yaw_deg) - 90.0) < 2.0  # the length axis points away from the camera
+
+
+def test_a_box_seen_wider_than_its_known_size_is_kept_as_measured() -> None:
+    """Both faces of an L seen, 0.45 m deep: the measurement stands (the known size only ever
+    adds what the camera could not see)."""
+    pts = np.r_[_face((-0.4, 0.4), (2.0, 2.0)), _face((0.4, 0.4), (2.0, 2.45))]
+    measured = estimate_box(pts, support_y_m=1.0, config=GeometryConfig(class_priors={}))
+    box = estimate_box(pts, support_y_m=1.0, known_size_m=(0.8, 0.4, 1.2))
+    assert not box.footprint.method.endswith("+known")
+    np.testing.assert_allclose(box.size_lwh_m, measured.size_lwh_m)
+    assert box.size_lwh_m[1] == pytest.approx(0.45, abs=0.02)

@@ -72,6 +72,29 @@ def test_bad_corners_never_raise(render, corners, reason: str) -> None:
     assert d.reason is not None and d.reason.startswith(reason)
 
 
+@pytest.mark.parametrize(
+    "size", [(0.8, 0.5), (0.8, np.nan, 0.6), (0.8, -0.5, 0.6), (0.8, 0.5, 99.0), "big", [None] * 3]
+)
+def test_a_malformed_known_size_is_a_reason(render, size: object) -> None:
+    r = render(box_scene())
+    [d] = locate(
+        FrameArrays(r.depth_m, r.intrinsics, r.mount),
+        [{"label": "box", "score": 0.5, "corners_px": r.quad, "known_size_m": size}],
+    )
+    assert no_3d(d)
+    assert d.reason is not None and d.reason.startswith("bad_known_size")
+
+
+def test_a_known_size_never_shrinks_a_measured_box(render) -> None:
+    """The known size completes what the camera could not see; it never cuts what it saw."""
+    r = render(box_scene(2.0, 30.0))
+    arrays = FrameArrays(r.depth_m, r.intrinsics, r.mount)
+    [measured] = locate(arrays, [{"label": "box", "score": 1.0, "corners_px": r.quad}])
+    small = {"label": "box", "score": 1.0, "corners_px": r.quad, "known_size_m": (0.3, 0.2, 0.2)}
+    [d] = locate(arrays, [small])
+    assert d.size_m == measured.size_m and d.center_m == measured.center_m
+
+
 @pytest.mark.parametrize("fill", [0.0, np.nan])
 def test_no_depth_in_region(render, fill: float) -> None:
     r = render(box_scene())
