@@ -297,7 +297,37 @@ def _figures(
     )
     # Of the sets after the switch, the share with the new class (is it held, once found?).
     doc["new_class_share_after"] = round(sum(map(has, after)) / max(1, len(after)), 3)
+    doc.update(_sizes_after(after))
     return doc
+
+
+def _sizes_after(after: list[DetectionSet]) -> dict[str, Any]:
+    """The new class's boxes through the service (carried ones included) against the truth:
+    the share within 2 cm on every side, and the signed median error (l, w, h)."""
+    import numpy as np
+
+    from .enroll import LABEL
+    from .enroll_eval import SIZE_TOLERANCE_M
+    from .enroll_pass import object_scene
+
+    truth = np.asarray(object_scene(LABEL).objects[0].box.size_lwh, float)
+    errs = np.array(
+        [
+            np.asarray(d.size_m, float) - truth
+            for ds in after
+            for d in ds.detections
+            if d.label == LABEL and d.size_m is not None
+        ]
+    ).reshape(-1, 3)
+    if not errs.size:
+        return {"new_class_boxes": 0}
+    return {
+        "new_class_boxes": int(errs.shape[0]),
+        "new_class_size_within_2cm": round(
+            float(np.mean(np.abs(errs).max(axis=1) <= SIZE_TOLERANCE_M)), 4
+        ),
+        "new_class_size_error_signed_median_m": [round(float(v), 4) for v in np.median(errs, 0)],
+    }
 
 
 def _missing_by_phase(sets: list[DetectionSet], asked_ns: int, switched_ns: int) -> dict[str, int]:
@@ -382,7 +412,9 @@ def report(doc: dict[str, Any]) -> str:
         f"first '{doc['new_class']}' detection after the switch: {s.get('first_detection_s')} s "
         f"(target <= {FIRST_DETECTION_TARGET_S:g} s); before it: "
         f"{s.get('new_class_before_switch')}; share of sets after: "
-        f"{s.get('new_class_share_after')}",
+        f"{s.get('new_class_share_after')}; its boxes ({s.get('new_class_boxes')}) within "
+        f"2 cm of the truth on every side: {s.get('new_class_size_within_2cm')} (signed median "
+        f"{s.get('new_class_size_error_signed_median_m')} m)",
     ]
     return "\n".join(lines)
 
