@@ -80,6 +80,21 @@ class DoorwayConfig(BaseModel):
     obstacle_heights_m: tuple[float, float] = Field(
         default=(0.05, 1.8), description="What stands in the opening between these heights, m."
     )
+    leaf_thickness_m: float = Field(
+        default=0.04,
+        ge=0,
+        le=0.12,
+        description="A door leaf's thickness (interior leaves are 35-45 mm), metres: what an "
+        "ajar leaf takes of the opening is its width (the opening's) times cos(angle) plus "
+        "this times sin(angle).",
+    )
+    leaf_seen_share: float = Field(
+        default=0.75,
+        ge=0,
+        le=1,
+        description="An ajar leaf's passage is measured from its angle when the leaf is seen "
+        "along at least this share of the opening it takes (its free end may be unseen).",
+    )
 
 
 @dataclass
@@ -408,6 +423,10 @@ def _measure(
         elif b - 0.5 * width < hinge_t < b + reach:
             b = max(hinge_t, c1)
     state = "open" if angle is None or angle >= cfg.open_angle_deg else "ajar"
+    if state == "ajar" and angle is not None:
+        c0, c1 = _passage_beside_leaf(
+            (a, b), (c0, c1), angle, hinge_t, cfg.leaf_thickness_m, cfg.leaf_seen_share
+        )
     blocked = angle is None and c1 - c0 < (b - a) - 0.05
     return Doorway(
         wall, (a, b), (c0, c1), state, angle, blocked, head, top_seen, see, floor_through
@@ -526,6 +545,34 @@ def _leaf(
         best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)
         best_n = line.n_inliers
     return best
+
+
+def _passage_beside_leaf(
+    jambs: tuple[float, float],
+    seen: tuple[float, float],
+    angle_deg: float,
+    hinge_t: float,
+    thickness_m: float,
+    seen_share: float,
+) -> tuple[float, float]:
+    """The passage an ajar leaf leaves, along the wall: from the leaf's free edge to the far
+    jamb. A leaf fills its frame, so it takes the opening's width times cos(angle) (plus its
+    thickness times sin(angle)) from its hinge side; the gap seen between the samples is an
+    upper bound only (the free edge, swung toward the camera, is often not seen), so the
+    passage is the narrower of the two, when the leaf is seen along at least ``seen_share``
+    of what it takes (else the gap seen stands)."""
+    a, b = jambs
+    th = math.radians(angle_deg)
+    taken = (b - a) * math.cos(th) + thickness_m * math.sin(th)
+    c0, c1 = seen
+    at_a = abs(hinge_t - a) <= abs(hinge_t - b)
+    # Only a leaf seen along most of what it takes is one: a line fitted to something else in
+    # an open doorway (the wall beyond, seen at an angle) predicts a leaf that is not there.
+    if (c0 - a if at_a else b - c1) < seen_share * taken:
+        return seen
+    if at_a:
+        return min(max(c0, a + taken), c1), c1
+    return c0, max(min(c1, b - taken), c0)
 
 
 def _largest_gap(values: np.ndarray, lo: float, hi: float) -> tuple[float, float]:

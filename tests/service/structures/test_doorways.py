@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from wheelchair_perception.service.structures import detect_structures
@@ -43,6 +45,25 @@ def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> No
     assert info is not None and info.state == "ajar"
     assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
     assert not info.passable and info.reason == "too_narrow"
+
+
+@pytest.mark.parametrize("distance", [1.5, 2.0])
+def test_an_ajar_leaf_whose_free_end_is_unseen_is_measured_by_its_angle(distance: float) -> None:
+    """A 1 m leaf ajar 25° seen from 0.3 m aside, turned 15°: its free end, swung toward the
+    camera, gives no depth, so the gap between the samples read 0.21-0.29 m for a passage of
+    0.08 m. The leaf fills its frame: what it takes follows from its angle."""
+    pose = (1.0 + 3.5 - distance, 0.3, math.radians(-15.0))
+    prepared, res = render(
+        "door", opening_width_m=1.0, open_angle_deg=25.0, distance_m=3.5, pose=pose
+    )
+    truth = res.object("door")
+    assert truth is not None
+    doors = _doors(prepared)
+    assert len(doors) == 1, doors
+    info = doors[0].door
+    assert info is not None and info.state == "ajar"
+    assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
+    assert not info.passable
 
 
 @pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
