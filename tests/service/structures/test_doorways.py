@@ -34,9 +34,8 @@ def test_an_open_textureless_doorway_is_found_and_passable(distance: float) -> N
     assert d.door.approach is not None and abs(d.door.approach.y_m) < 0.1
 
 
-@pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
-def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> None:
-    prepared, res = render("door", opening_width_m=0.9, open_angle_deg=40.0, distance_m=distance)
+def _ajar_measured(prepared, res):  # type: ignore[no-untyped-def]
+    """The one door found, ajar, its passage within 4 cm of the truth; its DoorInfo."""
     truth = res.object("door")
     assert truth is not None
     doors = _doors(prepared)
@@ -44,6 +43,14 @@ def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> No
     info = doors[0].door
     assert info is not None and info.state == "ajar"
     assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
+    return info
+
+
+@pytest.mark.parametrize("distance", [1.5, 2.5, 3.5])
+def test_an_ajar_door_is_measured_by_what_its_leaf_leaves(distance: float) -> None:
+    info = _ajar_measured(
+        *render("door", opening_width_m=0.9, open_angle_deg=40.0, distance_m=distance)
+    )
     assert not info.passable and info.reason == "too_narrow"
 
 
@@ -53,16 +60,9 @@ def test_an_ajar_leaf_whose_free_end_is_unseen_is_measured_by_its_angle(distance
     camera, gives no depth, so the gap between the samples read 0.21-0.29 m for a passage of
     0.08 m. The leaf fills its frame: what it takes follows from its angle."""
     pose = (1.0 + 3.5 - distance, 0.3, math.radians(-15.0))
-    prepared, res = render(
-        "door", opening_width_m=1.0, open_angle_deg=25.0, distance_m=3.5, pose=pose
+    info = _ajar_measured(
+        *render("door", opening_width_m=1.0, open_angle_deg=25.0, distance_m=3.5, pose=pose)
     )
-    truth = res.object("door")
-    assert truth is not None
-    doors = _doors(prepared)
-    assert len(doors) == 1, doors
-    info = doors[0].door
-    assert info is not None and info.state == "ajar"
-    assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.04)
     assert not info.passable
 
 
