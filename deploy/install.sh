@@ -23,6 +23,9 @@
 #                      dashboards reach this laptop, e.g. 192.168.1.20,wheelchair.local
 #   --no-enable        install the units without enabling them
 #   --start            start wheelchair.target at the end
+#   --enroll           teaching new objects from the dashboard page: the dashboard's drop-in
+#                      (write access to /var/lib/wheelchair, more memory), the state folder
+#                      setgid group wheelchair, and the page's token /etc/wheelchair/dashboard.token
 set -euo pipefail
 
 SRC_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -33,6 +36,7 @@ PYTHON=python3
 ROUTER_SAN=""
 ENABLE=1
 START=0
+ENROLL=0
 
 usage() { sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; }
 
@@ -45,6 +49,7 @@ while [ $# -gt 0 ]; do
     --router-san) ROUTER_SAN="${2:?--router-san needs a list}"; shift ;;
     --no-enable) ENABLE=0 ;;
     --start) START=1 ;;
+    --enroll) ENROLL=1 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "install.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
@@ -156,6 +161,25 @@ write_json_if_missing "$ETC/controller.json"
 # and edit it; the capture unit passes it (WHEELCHAIR_CAPTURE), the controller needs it.
 write_json_if_missing "$ETC/mount.json"
 [ -e "$STATE/model" ] || say "no model in $STATE/model yet: copy one (perception train … --out)"
+if [ "$ENROLL" = 1 ]; then
+  # The dashboard writes models here and the service reads them: group wheelchair, setgid so
+  # that what is made inside keeps the group (the drop-in's UMask 0027 keeps it group-readable).
+  run chmod 2775 "$STATE"
+  if [ -z "$ROOT" ]; then run chgrp wheelchair "$STATE"; fi
+  TOKEN="$ETC/dashboard.token"
+  if [ -e "$TOKEN" ]; then
+    say "$TOKEN exists, kept"
+  else
+    echo "+ (a random token) > $TOKEN"
+    if [ "$DRY_RUN" = 0 ]; then
+      (umask 0077 && "$PYTHON" -c 'import secrets; print(secrets.token_urlsafe(32))' > "$TOKEN")
+    fi
+  fi
+  if [ -z "$ROOT" ]; then
+    run chown root:wheelchair-dashboard "$TOKEN"
+    run chmod 0640 "$TOKEN"
+  fi
+fi
 
 # --- certificates --------------------------------------------------------------------------------
 # Idempotent: keeps the CA and the existing certificates, issues missing ones, rewrites the
@@ -193,6 +217,13 @@ run install -d -m 0755 "$UNIT_DIR"
 for unit in "$SRC_DIR"/deploy/systemd/*.service "$SRC_DIR"/deploy/systemd/wheelchair.target; do
   run install -m 0644 "$unit" "$UNIT_DIR/$(basename "$unit")"
 done
+DROPIN="$UNIT_DIR/wheelchair-dashboard.service.d/enroll.conf"
+if [ "$ENROLL" = 1 ]; then
+  run install -d -m 0755 "$(dirname "$DROPIN")"
+  run install -m 0644 "$SRC_DIR/deploy/systemd/enroll/wheelchair-dashboard-enroll.conf" "$DROPIN"
+elif [ -e "$DROPIN" ]; then
+  say "$DROPIN kept (enrolment from the page stays on; remove it to turn it off)"
+fi
 SYSTEMCTL=(systemctl ${ROOT:+--root="$ROOT"})
 if command -v systemctl >/dev/null; then
   [ -z "$ROOT" ] && run systemctl daemon-reload

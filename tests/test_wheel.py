@@ -97,6 +97,8 @@ def test_one_import_root_and_package_data(installed: Path, tmp_path: Path) -> No
         "assert (static / 'index.html').is_file()\n"
         "assert (files('wheelchair_perception.deploy') / 'systemd/wheelchair-perception.service')"
         ".is_file()\n"
+        "assert (files('wheelchair_perception.deploy') / 'systemd/enroll/"
+        "wheelchair-dashboard-enroll.conf').is_file()\n"
     )
     r = _run([py, "-c", probe], cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]

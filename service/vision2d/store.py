@@ -235,6 +235,9 @@ def save_model(model: Recognizer, directory: str | Path, *, force: bool = False)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
     try:
+        # mkdtemp makes it 0700 whatever the umask: the model would stay unreadable to the
+        # service's user after `cp -r` or a rename into its folder (deploy/README.md).
+        os.chmod(tmp, 0o777 & ~_umask())
         bof_arrays = model.bof.state_arrays()
         det_arrays = model.detector.state_arrays()
         storage = _pack_descriptors(det_arrays)
@@ -258,6 +261,19 @@ def save_model(model: Recognizer, directory: str | Path, *, force: bool = False)
         model.feature_config.descriptor,
     )
     return dest
+
+
+def _umask() -> int:
+    """This process's umask (from /proc where it is, else set and restored)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 # ---------------------------------------------------------------------------- load

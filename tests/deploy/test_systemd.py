@@ -9,6 +9,7 @@ import shlex
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -53,6 +54,20 @@ def _name(unit: Path) -> str:
     return unit.stem.removeprefix("wheelchair-")
 
 
+#: Optional drop-ins (install.sh installs them on request): unit name → file.
+DROPINS = {"dashboard": UNITS / "enroll" / "wheelchair-dashboard-enroll.conf"}
+
+
+def _dropin_env(name: str) -> dict[str, str]:
+    """The variables a unit's optional drop-in sets (Environment=NAME="VALUE")."""
+    dropin = DROPINS.get(name)
+    out: dict[str, str] = {}
+    for value in _directives(dropin).get("Environment", []) if dropin else []:
+        key, _, val = value.partition("=")
+        out[key] = val.strip('"')
+    return out
+
+
 # ----------------------------------------------------------------------------- units
 
 
@@ -95,9 +110,11 @@ def test_unit_policy(unit: Path) -> None:
         assert one["CPUQuota"] and int(one["Nice"]) > 0
     # Each node presents its own certificate: the config named after the unit's node.
     assert f"zenoh-{name}.json5" in one["ExecStart"]
-    # Every variable the command line uses is defined in the environment file.
+    # Every variable the command line uses is defined in the environment file, or by one of
+    # the unit's optional drop-ins (unset without it: the words it adds are left out).
     used = set(re.findall(r"\$\{?(\w+)\}?", one["ExecStart"]))
-    assert used <= set(_env()), used - set(_env())
+    known = set(_env()) | set(_dropin_env(name))
+    assert used <= known, used - known
 
 
 # Where each unit's command line is parsed: (module, parser function); the capture's driver
@@ -111,11 +128,18 @@ PARSERS = {
 }
 
 
-@pytest.mark.parametrize("unit", SERVICES, ids=_name)
-def test_exec_start_parses(unit: Path) -> None:
-    """The command line of each unit, with the environment file applied, is accepted."""
+@pytest.mark.parametrize(
+    ("unit", "dropin"),
+    [(u, False) for u in SERVICES] + [(UNITS / f"wheelchair-{n}.service", True) for n in DROPINS],
+    ids=lambda v: _name(v) if isinstance(v, Path) else ("with drop-in" if v else "alone"),
+)
+def test_exec_start_parses(unit: Path, dropin: bool) -> None:
+    """The command line of each unit, with the environment file applied (and its optional
+    drop-in's variables, or without them), is accepted."""
     line = _directives(unit)["ExecStart"][-1]
-    env = _env()
+    env = {k: "" for k in _dropin_env(_name(unit))} | _env()
+    if dropin:
+        env |= _dropin_env(_name(unit))
     line = re.sub(r"\$\{(\w+)\}", lambda m: shlex.quote(env[m.group(1)]), line)
     line = re.sub(r"\$(\w+)", lambda m: env[m.group(1)], line)  # unbraced: split into words
     argv = shlex.split(line)
@@ -126,7 +150,10 @@ def test_exec_start_parses(unit: Path) -> None:
     parser = getattr(importlib.import_module(module), func)()
     if _name(unit) == "capture":  # drivers.cli parses from the subcommand on
         args = [command, *args]
-    parser.parse_args(args)  # SystemExit on an unknown option or a bad value
+    ns = parser.parse_args(args)  # SystemExit on an unknown option or a bad value
+    if _name(unit) == "dashboard":  # enrolment from the page: on with the drop-in only
+        want = Path("/var/lib/wheelchair/model") if dropin else None
+        assert ns.enroll_model == want and (ns.token_file is not None) == dropin
 
 
 def _verify_copy(tmp: Path) -> Path:
@@ -136,6 +163,10 @@ def _verify_copy(tmp: Path) -> Path:
     for unit in [*SERVICES, UNITS / "wheelchair.target"]:
         text = unit.read_text().replace(INSTALLED_PERCEPTION, str(VENV_PERCEPTION))
         (out / unit.name).write_text(text)
+    for name, dropin in DROPINS.items():  # verified as installed (install.sh --enroll)
+        d = out / f"wheelchair-{name}.service.d"
+        d.mkdir()
+        shutil.copy(dropin, d / "enroll.conf")
     return out
 
 
@@ -147,7 +178,12 @@ def test_systemd_analyze_verify(tmp_path: Path) -> None:
         pytest.skip(f"{VENV_PERCEPTION} does not exist (pip install -e . first)")
     units = _verify_copy(tmp_path)
     proc = subprocess.run(
-        ["systemd-analyze", "verify", "--man=no", *sorted(str(p) for p in units.iterdir())],
+        [
+            "systemd-analyze",
+            "verify",
+            "--man=no",
+            *sorted(str(p) for p in units.iterdir() if p.is_file()),
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -420,6 +456,20 @@ def test_install_into_a_root_is_idempotent(tmp_path: Path) -> None:
     assert "Creating user" not in second.stdout + second.stderr
     assert "Created symlink" not in second.stdout + second.stderr
     assert (etc / "passwd").read_text() == passwd
+
+    # Enrolment from the page, asked for: the dashboard's drop-in, a token only root and the
+    # dashboard read, the state folder setgid (what the dashboard writes keeps group
+    # wheelchair); asked again, the token is kept.
+    enrol = _install("--skip-venv", "--enroll", root=root)
+    assert enrol.returncode == 0, enrol.stdout + enrol.stderr
+    dropin = etc / "systemd/system/wheelchair-dashboard.service.d/enroll.conf"
+    assert dropin.read_text() == DROPINS["dashboard"].read_text()
+    token = etc / "wheelchair/dashboard.token"
+    secret = token.read_text()
+    assert len(secret.strip()) >= 32 and stat.S_IMODE(token.stat().st_mode) == 0o600
+    assert stat.S_IMODE((root / "var/lib/wheelchair").stat().st_mode) == 0o2775
+    assert _install("--skip-venv", "--enroll", root=root).returncode == 0
+    assert token.read_text() == secret, "the token was replaced"
 
     # The admin renames the robot: the CA of the old one is not reused for it (refused, named).
     env.write_text(env.read_text() + "WHEELCHAIR_ROBOT=chair-2\n")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import zipfile
 from pathlib import Path
 
@@ -83,6 +85,22 @@ def test_save_replaces_atomically(model: Recognizer, saved: Path) -> None:
     save_model(model, saved)
     assert sorted(p.name for p in saved.iterdir()) == sorted([MANIFEST, BOF_FILE, DETECTOR_FILE])
     assert [p.name for p in saved.parent.iterdir()] == ["model"]  # no temporary leftovers
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_a_saved_model_folder_follows_the_umask(
+    model: Recognizer, tmp_path: Path, umask: int
+) -> None:
+    """Readable by whom the umask allows, like any folder (the temporary folder it is made in
+    is 0700): a model copied or renamed into the service's folder stays readable to it."""
+    old = os.umask(umask)
+    try:
+        out = save_model(model, tmp_path / "m")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~umask
+    for f in out.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask
 
 
 def test_missing_model_or_file(saved: Path, tmp_path: Path) -> None:
