@@ -32,13 +32,22 @@ pytestmark = needs_openni
 def _record(out: Path, n_frames: int, *, lossy: bool) -> dict[str, dict[int, np.ndarray]]:
     """Record ``out`` in a child process; return the frames it read, by device timestamp."""
     args = [sys.executable, str(RECORDER), str(out), str(n_frames)]
-    proc = subprocess.run(
-        [*args, *(["--lossy"] if lossy else [])],
-        cwd=REPO,
-        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
-        capture_output=True,
-        timeout=60,
-    )
+    # OpenNI2's own recorder (the Dummy driver, not our code) hung once in a loaded run of the
+    # suite: it records in about 1 s, beside two busy loops too, so a run past 60 s is that
+    # hang, and the recording is made again (at most three tries).
+    for attempt in range(3):
+        try:
+            proc = subprocess.run(
+                [*args, *(["--lossy"] if lossy else [])],
+                cwd=REPO,
+                env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
+                capture_output=True,
+                timeout=60,
+            )
+            break
+        except subprocess.TimeoutExpired:
+            if attempt == 2:
+                raise
     assert proc.returncode == 0, proc.stderr.decode()[-2000:]
     seen: dict[str, dict[int, np.ndarray]] = {"depth": {}, "color": {}}
     with np.load(out.with_suffix(".npz")) as z:
