@@ -169,6 +169,20 @@ def _corner_figures(name: str, errors: np.ndarray) -> dict[str, float | None]:
     }
 
 
+def size_figures(errors_m: Any) -> dict[str, Any]:
+    """Signed (l, w, h) size errors, metres: the share within SIZE_TOLERANCE_M on every side
+    (``within_2cm``), and the per-side median of the signed and of the absolute errors; None
+    where there are none."""
+    e = np.asarray(errors_m, np.float64).reshape(-1, 3)
+    if not e.size:
+        return {"within_2cm": None, "signed_median_m": None, "median_m": None}
+    return {
+        "within_2cm": round(float(np.mean(np.abs(e).max(axis=1) <= SIZE_TOLERANCE_M)), 4),
+        "signed_median_m": [round(float(v), 4) for v in np.median(e, axis=0)],
+        "median_m": [round(float(v), 4) for v in np.median(np.abs(e), axis=0)],
+    }
+
+
 @dataclass
 class NewClassFigures:
     """Recognition, corner and 3D figures of the enrolled class."""
@@ -203,58 +217,34 @@ class NewClassFigures:
 
     def as_dict(self) -> dict[str, Any]:
         box, plane = np.asarray(self.box_corner_errors), np.asarray(self.plane_corner_errors)
-        se = np.asarray(self.size_errors_m).reshape(-1, 3)
-        worst = np.max(np.abs(se), axis=1) if se.size else np.zeros(0)
-        ref = np.asarray(self.truth_box_size_errors_m).reshape(-1, 3)
-        ref_worst = np.max(np.abs(ref), axis=1) if ref.size else np.zeros(0)
-        ms = np.asarray(self.measured_size_errors_m).reshape(-1, 3)
-        ms_worst = np.max(np.abs(ms), axis=1) if ms.size else np.zeros(0)
+        se = size_figures(self.size_errors_m)
+        ms = size_figures(self.measured_size_errors_m)
+        ref = size_figures(self.truth_box_size_errors_m)
         return {
             **self.tally.as_dict(),
             **_corner_figures("box", box),
             **_corner_figures("plane", plane),
             "located": self.located,
-            "size_error_median_m": [round(float(v), 4) for v in np.median(np.abs(se), axis=0)]
-            if se.size
-            else None,
-            "size_error_signed_median_m": [round(float(v), 4) for v in np.median(se, axis=0)]
-            if se.size
-            else None,
-            "size_within_2cm": round(float(np.mean(worst <= SIZE_TOLERANCE_M)), 4)
-            if se.size
-            else None,
-            "measured_size_within_2cm": round(float(np.mean(ms_worst <= SIZE_TOLERANCE_M)), 4)
-            if ms.size
-            else None,
-            "measured_size_error_signed_median_m": [
-                round(float(v), 4) for v in np.median(ms, axis=0)
-            ]
-            if ms.size
-            else None,
-            "truth_box_size_error_median_m": [
-                round(float(v), 4) for v in np.median(np.abs(ref), axis=0)
-            ]
-            if ref.size
-            else None,
-            "truth_box_size_within_2cm": round(float(np.mean(ref_worst <= SIZE_TOLERANCE_M)), 4)
-            if ref.size
-            else None,
+            "size_error_median_m": se["median_m"],
+            "size_error_signed_median_m": se["signed_median_m"],
+            "size_within_2cm": se["within_2cm"],
+            "measured_size_within_2cm": ms["within_2cm"],
+            "measured_size_error_signed_median_m": ms["signed_median_m"],
+            "truth_box_size_error_median_m": ref["median_m"],
+            "truth_box_size_within_2cm": ref["within_2cm"],
             **self._prior_counts(),
         }
 
     def _prior_counts(self) -> dict[str, int]:
-        """Detections whose box the enrolled size completed, and those of them within 2 cm."""
-        out = {}
-        for key, name in (("error_m", "prior"),):
-            used = [v for v in self.per_view if v[name] and v[key] is not None]
-            ok = [v for v in used if max(abs(e) for e in v[key]) <= SIZE_TOLERANCE_M]
-            out[f"{name}_used"] = len(used)
-            out[f"{name}_within_2cm"] = len(ok)
-        return out
+        """Detections whose box the enrolled size completed (``prior_used``), and those of
+        them within 2 cm."""
+        used = [v for v in self.per_view if v["prior"] and v["error_m"] is not None]
+        ok = [v for v in used if max(abs(e) for e in v["error_m"]) <= SIZE_TOLERANCE_M]
+        return {"prior_used": len(used), "prior_within_2cm": len(ok)}
 
 
-def _prior(located: LocatedObject) -> bool | None:
-    """Whether the enrolled size completed the box's width (`geometry._complete_from_known`),
+def _completed_by_size(located: LocatedObject) -> bool | None:
+    """Whether the enrolled size completed the box's width (`footprint.complete_from_known`),
     None without a box."""
     box = located.box
     return None if box is None else box.footprint.method.endswith("+known")
@@ -312,7 +302,7 @@ def score_new_class(
             fig.located += 1
             fig.size_errors_m.append(err)
             view["error_m"] = _rounded(err)
-            view["prior"] = _prior(det_full)
+            view["prior"] = _completed_by_size(det_full)
         alone = replace(d, known_size_m=None)
         m_err = _size_error(
             locate_object_full(prepared, alone, config=ENROLLED_LOCATE), im.size_lwh

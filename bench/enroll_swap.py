@@ -307,26 +307,23 @@ def _sizes_after(after: list[DetectionSet]) -> dict[str, Any]:
     import numpy as np
 
     from .enroll import LABEL
-    from .enroll_eval import SIZE_TOLERANCE_M
+    from .enroll_eval import size_figures
     from .enroll_pass import object_scene
 
     truth = np.asarray(object_scene(LABEL).objects[0].box.size_lwh, float)
-    errs = np.array(
-        [
-            np.asarray(d.size_m, float) - truth
-            for ds in after
-            for d in ds.detections
-            if d.label == LABEL and d.size_m is not None
-        ]
-    ).reshape(-1, 3)
-    if not errs.size:
+    errs = [
+        np.asarray(d.size_m, float) - truth
+        for ds in after
+        for d in ds.detections
+        if d.label == LABEL and d.size_m is not None
+    ]
+    if not errs:
         return {"new_class_boxes": 0}
+    fig = size_figures(errs)
     return {
-        "new_class_boxes": int(errs.shape[0]),
-        "new_class_size_within_2cm": round(
-            float(np.mean(np.abs(errs).max(axis=1) <= SIZE_TOLERANCE_M)), 4
-        ),
-        "new_class_size_error_signed_median_m": [round(float(v), 4) for v in np.median(errs, 0)],
+        "new_class_boxes": len(errs),
+        "new_class_size_within_2cm": fig["within_2cm"],
+        "new_class_size_error_signed_median_m": fig["signed_median_m"],
     }
 
 

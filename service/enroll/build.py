@@ -16,7 +16,6 @@ from ..structures.fusion import DEFAULT_KINDS
 from ..vision2d.bof import BagOfFeatures
 from ..vision2d.errors import DatasetError
 from ..vision2d.features import FeatureConfig
-from ..vision2d.manifest import enrolled_sizes
 from ..vision2d.model import Recognizer, TrainingImage, add_class, train_recognizer
 from ..vision3d.extraction_config import ExtractionConfig
 from ..vision3d.geometry import GeometryConfig
@@ -216,7 +215,7 @@ def _summary(
         skipped=res.skipped,
         warnings=_warnings(label, res, per_view),
         geometric=label in DEFAULT_KINDS,
-        size_lwh_m=enrolled_sizes(model.metadata).get(label),
+        size_lwh_m=model.known_sizes.get(label),
         kept=[_kept(v) for v in res.views],
     )
 
