@@ -150,9 +150,7 @@ def find_ridges(
     noise = median(np.abs(seen - median(seen))) if seen.size else 0.0
     need = max(min_proud_m, 3.0 * 1.4826 * (noise if math.isfinite(noise) else 0.0))
     with np.errstate(invalid="ignore"):
-        # In both halves: a door frame runs from the floor past the top of the band (a desk's
-        # legs standing out of its modesty panel do not).
-        up = (both >= need) & (np.nan_to_num(prof, nan=-np.inf) >= 0.5 * need).all(axis=0)
+        up = both >= need
     out: list[Ridge] = []
     i, n = 0, up.size
     while i < n:
@@ -163,8 +161,15 @@ def find_ridges(
         while j + 1 < n and up[j + 1]:
             j += 1
         t0, t1 = float(edges[i]), float(edges[j + 1])
-        if width_m[0] <= t1 - t0 <= width_m[1] and _flanked(
-            edges, both, i, j, need, flank_m, view_t
+        # In both halves: a door frame runs from the floor past the top of the band (a desk's
+        # legs standing out of its modesty panel do not). Judged over the strip, not per bin:
+        # at 3 m and more one bin's half holds a few noisy samples.
+        halves = np.nan_to_num(prof[:, i : j + 1], nan=-np.inf)
+        tall = bool(np.all(np.median(halves, axis=1) >= 0.5 * need))
+        if (
+            tall
+            and width_m[0] <= t1 - t0 <= width_m[1]
+            and _flanked(edges, both, i, j, need, flank_m, view_t)
         ):
             out.append(Ridge(t0, t1, median(both[i : j + 1])))  # all seen: `up`
         i = j + 1

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import itertools
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .doorframes import bin_index, closed_frames, find_ridges, protrusion_profile
+from .leaves import find_leaf, passage_beside_leaf
 from .order import median, percentile, percentiles
 from .stages import NO_CLOCK, StageClock
 from .walls import Wall, band_threshold_m, find_walls
@@ -58,6 +58,19 @@ class DoorwayConfig(BaseModel):
         default=0.06,
         gt=0,
         description="A jamb's edge is within this of the same place in 80 % of the rows, m.",
+    )
+    max_jamb_scatter_m: float = Field(
+        default=0.09,
+        gt=0,
+        description="... or within this, m, when the edge is straight (`max_jamb_bend_m`): a "
+        "jamb at an ajar leaf's hinge seen through noisy depth (3 m and more), whose rows "
+        "scatter about one place.",
+    )
+    max_jamb_bend_m: float = Field(
+        default=0.01,
+        ge=0,
+        description="A straight edge's medians over four bands of rows (heights) lie within "
+        "this of each other, m (a person's side bends with the body: 2-7 cm).",
     )
     side_strip_m: float = Field(
         default=0.25, gt=0, description="The strip of wall checked beside each jamb, metres."
@@ -292,8 +305,9 @@ def _jamb_edges(
 
     Returns:
         (left edge, right edge, spread) in metres; None when either edge is not a jamb: a
-        jamb is straight and vertical, so its edge is at the same place in every row (the
-        gap between two people standing side by side is not).
+        jamb is straight and vertical, so its edge is at the same place in every row, or
+        scatters about one place at every height (the gap between two people standing side
+        by side does neither).
     """
     a, b = gap
     left = (t < a + 1e-6) & (t > a - reach)
@@ -304,11 +318,20 @@ def _jamb_edges(
         if per_row.size < cfg.min_jamb_rows:
             return None
         p10, p50, p90 = percentiles(per_row, (10, 50, 90))
-        if p90 - p10 > cfg.max_jamb_spread_m:
+        if p90 - p10 > cfg.max_jamb_spread_m and not (
+            p90 - p10 <= cfg.max_jamb_scatter_m and _bend_m(per_row) <= cfg.max_jamb_bend_m
+        ):
             return None
         edges.append(float(p50))
         spread = max(spread, float(p90 - p10))
     return edges[0], edges[1], spread
+
+
+def _bend_m(per_row: np.ndarray) -> float:
+    """How far an edge's medians over four bands of its rows (in row order: heights) lie
+    apart, metres: about 0 for a straight vertical edge, however noisy its rows."""
+    meds = [median(band) for band in np.array_split(per_row, 4)]
+    return float(max(meds) - min(meds))
 
 
 def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
@@ -337,6 +360,7 @@ class _WallView:
     on_wall: np.ndarray
     """(N,) on its line within the band's heights."""
     _behind: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    _front: tuple[np.ndarray, np.ndarray] | None = None
 
     def behind(self, s: _Samples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(where d > thr (N,) bool, t where their rays cross the wall line, their band
@@ -346,6 +370,14 @@ class _WallView:
             cross = self.wall.crossing_t_xz(s.x[behind], s.z[behind])
             self._behind = (behind, cross, s.band[behind])
         return self._behind
+
+    def front(self, s: _Samples) -> tuple[np.ndarray, np.ndarray]:
+        """(t where their rays cross the wall line, their own t) of the band's samples in
+        front of the line: what hides the wall from the camera, computed once per wall."""
+        if self._front is None:
+            front = (self.d < -self.thr) & s.band
+            self._front = (self.wall.crossing_t_xz(s.x[front], s.z[front]), self.t[front])
+        return self._front
 
 
 def _openings_in(
@@ -383,7 +415,7 @@ def _measure(
     a, b = jambs
     width = b - a
     behind, cross, band_b = view.behind(s)
-    if not _solid_beside(t, view.on_wall, cross, band_b, a, b, cfg):
+    if not _solid_beside(t, view.on_wall, cross, band_b, view.front(s), a, b, cfg):
         return None
     through = (cross > a) & (cross < b)
     see = _covered_m(cross[through], a, b, cfg.bin_m)
@@ -395,7 +427,9 @@ def _measure(
     keep = (hi >= h0) & (hi <= h1) & (np.abs(di) <= width)
     keep &= ~(view.near[inside] & ((ti < a + 0.02) | (ti > b - 0.02)))
     inside = inside[keep]
-    leaf = _leaf(s.x[inside], s.z[inside], d[inside], wall, a, b, cfg)
+    leaf = find_leaf(
+        s.x[inside], s.z[inside], d[inside], wall, a, b, cfg.min_leaf_m, cfg.hinge_reach_m
+    )
     # What lies behind must be seen through it; a leaf hinged at a jamb may hide most of it.
     seen = see >= cfg.min_see_through_m and floor_through >= cfg.min_floor_through
     if not seen:
@@ -424,7 +458,7 @@ def _measure(
             b = max(hinge_t, c1)
     state = "open" if angle is None or angle >= cfg.open_angle_deg else "ajar"
     if state == "ajar" and angle is not None:
-        c0, c1 = _passage_beside_leaf(
+        c0, c1 = passage_beside_leaf(
             (a, b), (c0, c1), angle, hinge_t, cfg.leaf_thickness_m, cfg.leaf_seen_share
         )
     blocked = angle is None and c1 - c0 < (b - a) - 0.05
@@ -438,6 +472,7 @@ def _solid_beside(
     on: np.ndarray,
     cross_behind: np.ndarray,
     band_b: np.ndarray,
+    front: tuple[np.ndarray, np.ndarray],
     a: float,
     b: float,
     cfg: DoorwayConfig,
@@ -449,13 +484,24 @@ def _solid_beside(
     front of a wall does not count against it: an open leaf hides its hinge side).
 
     `on`: the samples on the wall line in the band; `cross_behind`, `band_b`: where the rays
-    of the samples behind it cross the line, and which of those are in the band."""
+    of the samples behind it cross the line, and which of those are in the band;
+    `front`: where the rays of the band's samples in front of it cross the line, and where
+    those samples are along it. A strip hidden by a leaf open toward the camera (most of what
+    is seen through it stands at right angles to the wall at the jamb) is not judged: the few
+    rays that pass the leaf's edge say nothing of it. A person in front of the wall is no
+    leaf: the gap between two people standing before a wall stays framed by people."""
+    cross_front, t_front = front
     w = cfg.side_strip_m
-    for s0, s1 in ((a - w, a), (b, b + w)):
+    for s0, s1, jamb in ((a - w, a, a), (b, b + w, b)):
         n_on = int(np.count_nonzero(on & (t > s0) & (t < s1)))
         n_back = int(np.count_nonzero(band_b & (cross_behind > s0) & (cross_behind < s1)))
         if n_on + n_back < 20:
-            continue  # too little seen there to judge (a leaf open toward the camera hides it)
+            continue  # too little seen there to judge
+        hiding = (cross_front > s0) & (cross_front < s1)
+        n_front = int(np.count_nonzero(hiding))
+        at_jamb = int(np.count_nonzero(np.abs(t_front[hiding] - jamb) <= cfg.hinge_reach_m))
+        if n_front > 2 * (n_on + n_back) and at_jamb >= 0.8 * n_front:
+            continue  # hidden by a leaf open toward the camera
         if n_back > cfg.max_recess_share * (n_on + n_back):
             return False
     return True
@@ -496,83 +542,6 @@ def _head(
     # The bins of the head: not far below the bins' median (the leaf's bins are).
     head_bins = seen & (lowest >= median(lowest[seen]) - 0.15)
     return percentile(h[over][head_bins[idx]], 2), top_seen
-
-
-def _leaf(
-    x: np.ndarray,
-    z: np.ndarray,
-    d: np.ndarray,
-    wall: Wall,
-    a: float,
-    b: float,
-    cfg: DoorwayConfig,
-) -> tuple[float, float, float] | None:
-    """A leaf in the opening: a straight vertical panel in front of or behind the wall whose
-    line meets the wall near a jamb or inside the opening (its hinge end may be unseen: a
-    leaf seen edge-on gives no depth). `x`, `z`, `d`: the samples in the opening.
-
-    Returns:
-        (angle to the wall in degrees, t where its line meets the wall, how near its seen
-        samples come to that hinge point in metres) or None.
-    """
-    best: tuple[float, float, float] | None = None
-    best_n = 0
-    for side in (d < 0, d > 0):
-        px, pz = x[side], z[side]
-        if px.size < 15:
-            continue
-        lines = find_walls((px, pz), max_walls=1, min_inliers=15, min_extent_m=cfg.min_leaf_m)
-        if not lines or lines[0].n_inliers <= best_n:
-            continue
-        line = lines[0]
-        # Where the leaf's line meets the wall's line.
-        denom = float(line.along @ wall.normal)
-        if abs(denom) < 1e-6:
-            continue
-        s = float((wall.origin_xz - line.origin_xz) @ wall.normal) / denom
-        hinge_t = float((line.origin_xz + s * line.along - wall.origin_xz) @ wall.along)
-        if not a - cfg.hinge_reach_m <= hinge_t <= b + cfg.hinge_reach_m:
-            continue
-        cosang = abs(float(line.along @ wall.along))
-        # How close the leaf's seen samples come to its hinge.
-        hx, hz = wall.origin_xz + hinge_t * wall.along
-        on = np.abs(line.behind_xz(px, pz)) <= band_threshold_m(np.sqrt(px * px + pz * pz))
-        if on.any():
-            dx, dz = px[on] - hx, pz[on] - hz
-            touch = float(np.min(np.sqrt(dx * dx + dz * dz)))
-        else:
-            touch = math.inf
-        best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)
-        best_n = line.n_inliers
-    return best
-
-
-def _passage_beside_leaf(
-    jambs: tuple[float, float],
-    seen: tuple[float, float],
-    angle_deg: float,
-    hinge_t: float,
-    thickness_m: float,
-    seen_share: float,
-) -> tuple[float, float]:
-    """The passage an ajar leaf leaves, along the wall: from the leaf's free edge to the far
-    jamb. A leaf fills its frame, so it takes the opening's width times cos(angle) (plus its
-    thickness times sin(angle)) from its hinge side; the gap seen between the samples is an
-    upper bound only (the free edge, swung toward the camera, is often not seen), so the
-    passage is the narrower of the two, when the leaf is seen along at least ``seen_share``
-    of what it takes (else the gap seen stands)."""
-    a, b = jambs
-    th = math.radians(angle_deg)
-    taken = (b - a) * math.cos(th) + thickness_m * math.sin(th)
-    c0, c1 = seen
-    at_a = abs(hinge_t - a) <= abs(hinge_t - b)
-    # Only a leaf seen along most of what it takes is one: a line fitted to something else in
-    # an open doorway (the wall beyond, seen at an angle) predicts a leaf that is not there.
-    if (c0 - a if at_a else b - c1) < seen_share * taken:
-        return seen
-    if at_a:
-        return min(max(c0, a + taken), c1), c1
-    return c0, max(min(c1, b - taken), c0)
 
 
 def _largest_gap(values: np.ndarray, lo: float, hi: float) -> tuple[float, float]:

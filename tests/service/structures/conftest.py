@@ -26,19 +26,28 @@ REAL_FRAMES = ("laptop_and_box", "mug_on_table_stereo", "objects_on_floor", "peo
 
 @functools.lru_cache(maxsize=64)
 def _render(
-    name: str, params: tuple[tuple[str, Any], ...], pose: tuple[float, float, float], tilt: float
+    name: str,
+    params: tuple[tuple[str, Any], ...],
+    pose: tuple[float, float, float],
+    tilt: float,
+    seeds: tuple[int, int, int],
 ) -> RenderResult:
     p = dict(params)
     people = p.pop("person_at", None)
-    scene = people_scene(seed=0) if name == "people" else build_scene(name, seed=0, **p)
+    scene_seed, noise_seed, frame_index = seeds
+    scene = (
+        people_scene(seed=scene_seed)
+        if name == "people"
+        else build_scene(name, seed=scene_seed, **p)
+    )
     if people is not None:
         rng = np.random.default_rng(3)
         mesh, _ = person(scene.materials, rng, textured=False)
         x, y = people
         scene.room = Mesh.concat([scene.room, mesh.transformed(pose_matrix(x, y, -math.pi / 2))])
     mount = CameraMount(tilt_deg=tilt)
-    renderer = Renderer(scene, mount=mount, noise=KinectNoise.fitted_to_real(), seed=1)
-    return renderer.render(pose)
+    renderer = Renderer(scene, mount=mount, noise=KinectNoise.fitted_to_real(), seed=noise_seed)
+    return renderer.render(pose, frame_index=frame_index)
 
 
 def render(
@@ -46,10 +55,14 @@ def render(
     *,
     pose: tuple[float, float, float] = (1.0, 0.0, 0.0),
     tilt: float = 10.0,
+    seeds: tuple[int, int, int] = (0, 1, 0),
     **params: Any,
 ) -> tuple[PreparedFrame, RenderResult]:
-    """A synthetic frame, prepared for the 3D stage (with its mount), and its ground truth."""
-    res = _render(name, tuple(sorted(params.items())), pose, tilt)
+    """A synthetic frame, prepared for the 3D stage (with its mount), and its ground truth.
+
+    `seeds`: (scene seed, noise seed, frame index); a `perception bench structures` door
+    approach's frame k is (seed, seed, k), a people negative's (s, 880 + s, 0)."""
+    res = _render(name, tuple(sorted(params.items())), pose, tilt, seeds)
     return prepare_frame(FrameArrays(res.depth, res.intrinsics, res.mount)), res
 
 

@@ -118,3 +118,89 @@ def test_a_person_standing_in_the_opening_makes_it_not_passable(x: float) -> Non
 def test_no_doorway_is_invented_where_there_is_none(scene: str, params: dict) -> None:
     prepared, _ = render(scene, **params)
     assert _doors(prepared) == []
+
+
+def _one_door(prepared, res):  # type: ignore[no-untyped-def]
+    """The one door found within 0.3 m of the truth, its DoorInfo."""
+    doors = _doors(prepared)
+    near = [
+        d
+        for d in doors
+        if d.base_position_m is not None
+        and np.linalg.norm(np.asarray(d.base_position_m[:2]) - base_xy_of(res, "door")) < 0.3
+    ]
+    assert len(near) == 1, doors
+    assert near[0].door is not None
+    return near[0].door
+
+
+@pytest.mark.parametrize(("width", "angle"), [(0.9, 40.0), (1.0, 25.0)])
+def test_an_ajar_door_at_3_m_whose_hinge_jamb_scatters_is_found(width: float, angle: float) -> None:
+    """At 3 m the leaf stays within the wall line's noise band for 4-8 cm beyond its hinge,
+    so the hinge jamb's edge scatters over 6.6-6.7 cm of rows (the limit for a jamb is 6 cm:
+    people's sides wander as much); its medians over four bands of heights agree within
+    1 mm: it is straight, and the door is found (the bench's frames: approach seeds 118
+    and 122, 3 m is their sixth frame)."""
+    pose = (1.0 + 5.5 - 3.0, 0.4, 0.0)
+    seed = 118 if width == 0.9 else 122
+    info = _one_door(
+        *render(
+            "door",
+            opening_width_m=width,
+            open_angle_deg=angle,
+            distance_m=5.5,
+            pose=pose,
+            seeds=(seed, seed, 5),
+        )
+    )
+    assert info.state == "ajar" and not info.passable
+
+
+def test_an_open_door_whose_leaf_hides_its_hinge_side_is_found() -> None:
+    """Seen from 0.3 m aside, turned 15°, a leaf open 90° toward the camera hides the wall
+    beside its hinge; the few rays past its edge reach the room behind, which read as a
+    recess beside the jamb (no solid wall): the strip hidden by the leaf is not judged (the
+    bench's frame: approach seed 111, its eighth frame)."""
+    pose = (1.0 + 5.5 - 2.0, -0.3, math.radians(15.0))
+    prepared, res = render(
+        "door",
+        opening_width_m=1.0,
+        open_angle_deg=90.0,
+        distance_m=5.5,
+        pose=pose,
+        seeds=(111, 111, 7),
+    )
+    info = _one_door(prepared, res)
+    truth = res.object("door")
+    assert truth is not None
+    assert info.state == "open"
+    assert info.opening_width_m == pytest.approx(truth.affordance["passage_width_m"], abs=0.05)
+    assert info.passable == (truth.affordance["passage_width_m"] >= info.required_width_m)
+
+
+def test_a_closed_door_at_3_5_m_seen_turned_is_found() -> None:
+    """At 3.5 m, turned 15°, the jamb's protrusion is noisy bin by bin (one half of a bin
+    3 mm, the other 11 mm, for a need of 6.5 mm): each half is judged over the jamb's strip
+    (the bench's frame: approach seed 136, its fifth frame)."""
+    pose = (1.0 + 5.5 - 3.5, 0.3, math.radians(-15.0))
+    info = _one_door(
+        *render(
+            "door",
+            opening_width_m=1.0,
+            open_angle_deg=0.0,
+            distance_m=5.5,
+            pose=pose,
+            seeds=(136, 136, 4),
+        )
+    )
+    assert info.state == "closed" and not info.passable
+
+
+def test_the_gap_between_people_before_a_wall_is_no_doorway() -> None:
+    """Two people standing before a wall 1.5 m apart hide the wall beside the gap between
+    them: a strip hidden by a person is judged all the same (only a leaf at right angles to
+    the wall at the jamb is let off), and the view between them past the person's edge goes
+    into the room: no doorway there (the bench's people negative 1)."""
+    prepared, _ = render("people", pose=(0.0, 0.0, 0.0), seeds=(1, 881, 0))
+    lateral = [d.base_position_m[1] for d in _doors(prepared) if d.base_position_m is not None]
+    assert not any(-1.2 < y < -0.4 for y in lateral), lateral
