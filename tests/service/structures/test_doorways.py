@@ -120,8 +120,26 @@ def test_no_doorway_is_invented_where_there_is_none(scene: str, params: dict) ->
     assert _doors(prepared) == []
 
 
-def _one_door(prepared, res):  # type: ignore[no-untyped-def]
-    """The one door found within 0.3 m of the truth, its DoorInfo."""
+#: The bench's door approaches (`bench.structures_sets`) start 5.5 m from the wall's front and
+#: step through DISTANCES; an approach's seed builds its scene and seeds its noise, and its
+#: frame k is the k-th distance.
+DISTANCES = (5.5, 5.0, 4.5, 4.0, 3.5, 3.0, 2.5, 2.0, 1.5, 1.0, 0.8)
+
+
+def _bench_door(  # type: ignore[no-untyped-def]
+    seed: int, width: float, angle: float, lateral: float, heading: float, distance: float
+):
+    """A `bench structures` door frame, and the one door found within 0.3 m of the truth
+    (its DoorInfo)."""
+    pose = (1.0 + 5.5 - distance, lateral, math.radians(heading))
+    prepared, res = render(
+        "door",
+        opening_width_m=width,
+        open_angle_deg=angle,
+        distance_m=5.5,
+        pose=pose,
+        seeds=(seed, seed, DISTANCES.index(distance)),
+    )
     doors = _doors(prepared)
     near = [
         d
@@ -131,46 +149,26 @@ def _one_door(prepared, res):  # type: ignore[no-untyped-def]
     ]
     assert len(near) == 1, doors
     assert near[0].door is not None
-    return near[0].door
+    return near[0].door, res
 
 
-@pytest.mark.parametrize(("width", "angle"), [(0.9, 40.0), (1.0, 25.0)])
-def test_an_ajar_door_at_3_m_whose_hinge_jamb_scatters_is_found(width: float, angle: float) -> None:
+@pytest.mark.parametrize(("seed", "width", "angle"), [(118, 0.9, 40.0), (122, 1.0, 25.0)])
+def test_an_ajar_door_at_3_m_whose_hinge_jamb_scatters_is_found(
+    seed: int, width: float, angle: float
+) -> None:
     """At 3 m the leaf stays within the wall line's noise band for 4-8 cm beyond its hinge,
     so the hinge jamb's edge scatters over 6.6-6.7 cm of rows (the limit for a jamb is 6 cm:
     people's sides wander as much); its medians over four bands of heights agree within
-    1 mm: it is straight, and the door is found (the bench's frames: approach seeds 118
-    and 122, 3 m is their sixth frame)."""
-    pose = (1.0 + 5.5 - 3.0, 0.4, 0.0)
-    seed = 118 if width == 0.9 else 122
-    info = _one_door(
-        *render(
-            "door",
-            opening_width_m=width,
-            open_angle_deg=angle,
-            distance_m=5.5,
-            pose=pose,
-            seeds=(seed, seed, 5),
-        )
-    )
+    1 mm: it is straight, and the door is found."""
+    info, _ = _bench_door(seed, width, angle, 0.4, 0.0, 3.0)
     assert info.state == "ajar" and not info.passable
 
 
 def test_an_open_door_whose_leaf_hides_its_hinge_side_is_found() -> None:
     """Seen from 0.3 m aside, turned 15°, a leaf open 90° toward the camera hides the wall
     beside its hinge; the few rays past its edge reach the room behind, which read as a
-    recess beside the jamb (no solid wall): the strip hidden by the leaf is not judged (the
-    bench's frame: approach seed 111, its eighth frame)."""
-    pose = (1.0 + 5.5 - 2.0, -0.3, math.radians(15.0))
-    prepared, res = render(
-        "door",
-        opening_width_m=1.0,
-        open_angle_deg=90.0,
-        distance_m=5.5,
-        pose=pose,
-        seeds=(111, 111, 7),
-    )
-    info = _one_door(prepared, res)
+    recess beside the jamb (no solid wall): the strip hidden by the leaf is not judged."""
+    info, res = _bench_door(111, 1.0, 90.0, -0.3, 15.0, 2.0)
     truth = res.object("door")
     assert truth is not None
     assert info.state == "open"
@@ -180,19 +178,8 @@ def test_an_open_door_whose_leaf_hides_its_hinge_side_is_found() -> None:
 
 def test_a_closed_door_at_3_5_m_seen_turned_is_found() -> None:
     """At 3.5 m, turned 15°, the jamb's protrusion is noisy bin by bin (one half of a bin
-    3 mm, the other 11 mm, for a need of 6.5 mm): each half is judged over the jamb's strip
-    (the bench's frame: approach seed 136, its fifth frame)."""
-    pose = (1.0 + 5.5 - 3.5, 0.3, math.radians(-15.0))
-    info = _one_door(
-        *render(
-            "door",
-            opening_width_m=1.0,
-            open_angle_deg=0.0,
-            distance_m=5.5,
-            pose=pose,
-            seeds=(136, 136, 4),
-        )
-    )
+    3 mm, the other 11 mm, for a need of 6.5 mm): each half is judged over the jamb's strip."""
+    info, _ = _bench_door(136, 1.0, 0.0, 0.3, -15.0, 3.5)
     assert info.state == "closed" and not info.passable
 
 
