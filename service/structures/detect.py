@@ -19,7 +19,8 @@ from ..vision3d.transforms import LevelFrame, project
 from .beds import Bed, BedConfig, find_beds
 from .cloud import LevelCloud
 from .desks import Desk, DeskConfig, find_desks
-from .doorways import Doorway, DoorwayConfig, find_doorways
+from .doorway_config import DoorwayConfig
+from .doorways import Doorway, find_doorways
 from .stages import NO_CLOCK, StageClock
 
 if TYPE_CHECKING:

@@ -1,4 +1,5 @@
-"""Doorways: an opening between two jambs in a wall plane, the floor continuing through it."""
+"""Doorways: an opening between two jambs in a wall plane, the floor continuing through it
+(options: `doorway_config.DoorwayConfig`)."""
 
 from __future__ import annotations
 
@@ -6,108 +7,15 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from .cloud import LevelCloud
 from .doorframes import bin_index, closed_frames, find_ridges, protrusion_profile
+from .doorway_config import DoorwayConfig
+from .jambs import JambRule, jamb_edge, jamb_edges
 from .leaves import find_leaf, passage_beside_leaf
-from .order import median, percentile, percentiles
+from .order import median, percentile
 from .stages import NO_CLOCK, StageClock
 from .walls import Wall, band_threshold_m, find_walls
-
-
-class DoorwayConfig(BaseModel):
-    """How doorways are found and measured."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    band_m: tuple[float, float] = Field(
-        default=(0.25, 1.75), description="Heights searched for the jambs and the gap, metres."
-    )
-    min_width_m: float = Field(default=0.6, gt=0, description="Narrowest opening, metres.")
-    max_width_m: float = Field(default=1.6, gt=0, description="Widest opening, metres.")
-    min_height_m: float = Field(
-        default=1.8, gt=0, description="Lowest head (where the top is in view), metres."
-    )
-    bin_m: float = Field(default=0.02, gt=0, description="Bins along the wall, metres.")
-    min_see_through_m: float = Field(
-        default=0.2,
-        ge=0,
-        description="An opening shows this much width of what lies behind the wall, metres.",
-    )
-    min_floor_through: int = Field(
-        default=5, ge=0, description="Floor samples seen behind the wall through the opening."
-    )
-    closed_angle_deg: float = Field(
-        default=5.0, ge=0, description="A leaf within this angle of the wall closes it, deg."
-    )
-    open_angle_deg: float = Field(
-        default=80.0, ge=0, description="A leaf at this angle or more leaves it open, deg."
-    )
-    min_leaf_m: float = Field(default=0.25, gt=0, description="Shortest leaf seen, metres.")
-    hinge_reach_m: float = Field(
-        default=0.15, gt=0, description="A leaf's inner end lies this close to a jamb, metres."
-    )
-    min_wall_samples: int = Field(
-        default=120, ge=10, description="Samples (every eighth pixel row) on a wall."
-    )
-    min_jamb_rows: int = Field(
-        default=8, ge=1, description="Sampled rows in which each jamb's edge is seen."
-    )
-    max_jamb_spread_m: float = Field(
-        default=0.06,
-        gt=0,
-        description="A jamb's edge is within this of the same place in 80 % of the rows, m.",
-    )
-    max_jamb_scatter_m: float = Field(
-        default=0.09,
-        gt=0,
-        description="... or within this, m, when the edge is straight (`max_jamb_bend_m`): a "
-        "jamb at an ajar leaf's hinge seen through noisy depth (3 m and more), whose rows "
-        "scatter about one place.",
-    )
-    max_jamb_bend_m: float = Field(
-        default=0.01,
-        ge=0,
-        description="A straight edge's medians over four bands of rows (heights) lie within "
-        "this of each other, m (a person's side bends with the body: 2-7 cm).",
-    )
-    side_strip_m: float = Field(
-        default=0.25, gt=0, description="The strip of wall checked beside each jamb, metres."
-    )
-    max_recess_share: float = Field(
-        default=0.15,
-        ge=0,
-        le=1,
-        description="Of what is seen through that strip, at most this share lies behind the "
-        "wall line (a wall is solid; shelves and people in a row are not).",
-    )
-    min_jamb_proud_m: float = Field(
-        default=0.005,
-        ge=0,
-        description="A closed door's jambs stand at least this far out of the wall, metres.",
-    )
-    max_closed_width_m: float = Field(
-        default=1.45, gt=0, description="Widest closed door (frame inner width), metres."
-    )
-    obstacle_heights_m: tuple[float, float] = Field(
-        default=(0.05, 1.8), description="What stands in the opening between these heights, m."
-    )
-    leaf_thickness_m: float = Field(
-        default=0.04,
-        ge=0,
-        le=0.12,
-        description="A door leaf's thickness (interior leaves are 35-45 mm), metres: what an "
-        "ajar leaf takes of the opening is its width (the opening's) times cos(angle) plus "
-        "this times sin(angle).",
-    )
-    leaf_seen_share: float = Field(
-        default=0.75,
-        ge=0,
-        le=1,
-        description="An ajar leaf's passage is measured from its angle when the leaf is seen "
-        "along at least this share of the opening it takes (its free end may be unseen).",
-    )
 
 
 @dataclass
@@ -127,6 +35,9 @@ class Doorway:
         floor_through: floor samples seen behind the wall through the opening.
         jamb_spread_m: how far the jambs' edges wander over the rows (p10-p90, the worse
             side), metres: the smaller, the straighter.
+        far_jamb_seen: False when the jamb away from an ajar leaf's hinge is not seen (out of
+            the image, or hidden): the width is the leaf's seen length, and the width and the
+            clear passage are lower bounds.
     """
 
     wall: Wall
@@ -140,6 +51,7 @@ class Doorway:
     see_through_m: float
     floor_through: int
     jamb_spread_m: float = 0.0
+    far_jamb_seen: bool = True
 
     @property
     def width_m(self) -> float:
@@ -207,7 +119,7 @@ def find_doorways(
         found = _openings_in(wall, s, t, d, thr, cfg)
         with clock.stage("doorframes"):
             out += found + _closed_in(wall, s, t, d, thr, cfg, found)
-    return _one_per_place(out)
+    return _one_per_place(out, 2 * cfg.hinge_reach_m)
 
 
 def _same_place(a: Doorway, b: Doorway) -> bool:
@@ -221,13 +133,34 @@ def _same_place(a: Doorway, b: Doorway) -> bool:
     return hi - lo >= 0.25 * min(a.width_m, b.width_m)
 
 
-def _one_per_place(doors: list[Doorway]) -> list[Doorway]:
+def _jamb_points(door: Doorway) -> np.ndarray:
+    """(2, 2) the jambs' ground points (level x, z), metres."""
+    return door.wall.origin_xz + np.outer(door.jambs_t, door.wall.along)
+
+
+def _shares_a_jamb(seen: Doorway, hinged: Doorway, reach_m: float) -> bool:
+    """True when a doorway whose far jamb is not seen has a jamb where one of a doorway seen
+    whole has one: a leaf and its wall meet at the hinge, and either line can be taken for
+    the wall; the doorway found between two jambs has the right one."""
+    a, b = _jamb_points(seen), _jamb_points(hinged)
+    gaps = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    return bool(np.min(gaps) <= reach_m)
+
+
+def _one_per_place(doors: list[Doorway], reach_m: float) -> list[Doorway]:
     """One doorway per place: of those that overlap along a wall, the one with the straightest
-    jambs (a person's side in an opening can pass for a jamb)."""
+    jambs (a person's side in an opening can pass for a jamb); those seen between two jambs
+    first, and one whose far jamb is not seen only where it shares no jamb with them
+    (`reach_m`: how near two jambs are the same)."""
     kept: list[Doorway] = []
-    for door in sorted(doors, key=lambda d: d.jamb_spread_m):
-        if not any(_same_place(k, door) for k in kept):
-            kept.append(door)
+    for door in sorted(doors, key=lambda d: (not d.far_jamb_seen, d.jamb_spread_m)):
+        if any(_same_place(k, door) for k in kept):
+            continue
+        if not door.far_jamb_seen and any(
+            _shares_a_jamb(k, door, reach_m) for k in kept if k.far_jamb_seen
+        ):
+            continue
+        kept.append(door)
     kept.sort(key=lambda d: -d.clear_width_m)
     return kept
 
@@ -286,62 +219,34 @@ def _occupied(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
     return out
 
 
-def _jamb_edges(
-    t: np.ndarray,
-    rows: np.ndarray,
-    gap: tuple[float, float],
-    reach: float,
-    cfg: DoorwayConfig,
-) -> tuple[float, float, float] | None:
-    """The jambs' inner edges and their spread: per image row, the wall's last sample before
-    the gap and first after it; the median over rows (a coarse bin edge is refined).
-
-    Args:
-        t: (M,) the wall's own samples (on its line, in the band): along the wall, metres.
-        rows: (M,) their sampled rows.
-        gap: the gap's (start, end) along the wall, metres.
-        reach: the edges are looked for this far outside the gap, metres.
-        cfg: detector options.
-
-    Returns:
-        (left edge, right edge, spread) in metres; None when either edge is not a jamb: a
-        jamb is straight and vertical, so its edge is at the same place in every row, or
-        scatters about one place at every height (the gap between two people standing side
-        by side does neither).
-    """
-    a, b = gap
-    left = (t < a + 1e-6) & (t > a - reach)
-    right = (t > b - 1e-6) & (t < b + reach)
-    edges, spread = [], 0.0
-    for side, fn in ((left, np.max), (right, np.min)):
-        per_row = _per_row(t[side], rows[side], fn)
-        if per_row.size < cfg.min_jamb_rows:
-            return None
-        p10, p50, p90 = percentiles(per_row, (10, 50, 90))
-        if p90 - p10 > cfg.max_jamb_spread_m and not (
-            p90 - p10 <= cfg.max_jamb_scatter_m and _bend_m(per_row) <= cfg.max_jamb_bend_m
-        ):
-            return None
-        edges.append(float(p50))
-        spread = max(spread, float(p90 - p10))
-    return edges[0], edges[1], spread
+def _leaf_samples(
+    view: _WallView, s: _Samples, fi: np.ndarray, ahead: np.ndarray, e: float, cfg: DoorwayConfig
+) -> np.ndarray | None:
+    """The samples in front of the wall that could be a leaf hinged at its jamb `e` (every
+    fourth sampled row, as for the walls: plenty for a line), or None when they cannot: none
+    reaches as far from the jamb as a leaf would, or seen from the jamb, most of what stands
+    within a leaf's reach does not share one direction (a 4° bin): a leaf is a line through
+    its hinge. `fi`: the wall's samples in front of it; `ahead`: their distance from the jamb
+    along the wall, away from the wall."""
+    front = fi[(ahead > 0) & (ahead < cfg.max_width_m)]
+    front = front[s.row[front] % 4 == 0]
+    ex, ez = view.wall.origin_xz + e * view.wall.along
+    dx, dz = s.x[front] - ex, s.z[front] - ez
+    r2 = dx * dx + dz * dz
+    within = r2 <= (cfg.max_leaf_m + cfg.hinge_reach_m) ** 2
+    front, dx, dz = front[within], dx[within], dz[within]
+    far = cfg.min_width_m - cfg.hinge_reach_m  # the hinge is within reach of the jamb
+    if front.size < 15 or float(np.max(r2[within])) < far * far:
+        return None
+    bearing = np.degrees(np.arctan2(dz, dx))
+    peak = int(np.max(np.bincount(((bearing + 180.0) // 4.0).astype(np.intp))))
+    return front if peak >= max(15, 0.3 * front.size) else None
 
 
-def _bend_m(per_row: np.ndarray) -> float:
-    """How far an edge's medians over four bands of its rows (in row order: heights) lie
-    apart, metres: about 0 for a straight vertical edge, however noisy its rows."""
-    meds = [median(band) for band in np.array_split(per_row, 4)]
-    return float(max(meds) - min(meds))
-
-
-def _per_row(t: np.ndarray, rows: np.ndarray, fn: object) -> np.ndarray:
-    if t.size == 0:
-        return t
-    order = np.argsort(rows, kind="stable")
-    r, tt = rows[order], t[order]
-    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
-    reduce = np.maximum if fn is np.max else np.minimum
-    return reduce.reduceat(tt, starts)
+def _jamb_rule(cfg: DoorwayConfig) -> JambRule:
+    return JambRule(
+        cfg.min_jamb_rows, cfg.max_jamb_spread_m, cfg.max_jamb_scatter_m, cfg.max_jamb_bend_m
+    )
 
 
 @dataclass
@@ -361,6 +266,7 @@ class _WallView:
     """(N,) on its line within the band's heights."""
     _behind: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     _front: tuple[np.ndarray, np.ndarray] | None = None
+    _front_idx: np.ndarray | None = None
 
     def behind(self, s: _Samples) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(where d > thr (N,) bool, t where their rays cross the wall line, their band
@@ -375,9 +281,15 @@ class _WallView:
         """(t where their rays cross the wall line, their own t) of the band's samples in
         front of the line: what hides the wall from the camera, computed once per wall."""
         if self._front is None:
-            front = (self.d < -self.thr) & s.band
+            front = self.front_idx(s)
             self._front = (self.wall.crossing_t_xz(s.x[front], s.z[front]), self.t[front])
         return self._front
+
+    def front_idx(self, s: _Samples) -> np.ndarray:
+        """Indices of the band's samples in front of the wall line, computed once per wall."""
+        if self._front_idx is None:
+            self._front_idx = np.flatnonzero((self.d < -self.thr) & s.band)
+        return self._front_idx
 
 
 def _openings_in(
@@ -394,7 +306,7 @@ def _openings_in(
     for gap in _gaps(t_on, t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
         if not cfg.min_width_m - 2 * cfg.bin_m <= gap[1] - gap[0] <= cfg.max_width_m:
             continue
-        edges = _jamb_edges(t_on, rows_on, gap, 0.1, cfg)
+        edges = jamb_edges(t_on, rows_on, gap, 0.1, _jamb_rule(cfg))
         if edges is None:
             continue
         jambs, spread = (edges[0], edges[1]), edges[2]
@@ -404,6 +316,66 @@ def _openings_in(
         door = _measure(view, s, jambs, cfg)
         if door is not None:
             door.jamb_spread_m = spread
+            out.append(door)
+    return out + _hinged_at_ends(view, s, t_on, rows_on, cfg, out)
+
+
+def _hinged_at_ends(
+    view: _WallView,
+    s: _Samples,
+    t_on: np.ndarray,
+    rows_on: np.ndarray,
+    cfg: DoorwayConfig,
+    found: list[Doorway],
+) -> list[Doorway]:
+    """Doorways whose far jamb is not seen: the wall ends in view at a jamb, and an ajar
+    leaf swung toward the camera is hinged there and hides the opening (near a door, or seen
+    from aside, the far jamb lies out of the image or in the shadow of the leaf's free edge).
+    A leaf fills its frame, so the opening is at least as wide as the leaf is seen: its
+    width, and the passage beside the leaf, are lower bounds (`Doorway.far_jamb_seen`).
+    `found`: the wall's doorways between two jambs (an end that is one of their jambs is
+    theirs)."""
+    wall = view.wall
+    reach = 2 * cfg.hinge_reach_m  # the leaf is seen reaching its hinge at the end
+    lo, hi = wall.view_t(s.edge_rays_xz)
+    out = []
+    for end, sign in ((wall.t_range[0], -1.0), (wall.t_range[1], 1.0)):
+        inside_m = sign * ((hi if sign > 0 else lo) - end)  # from the end to the image edge
+        seen_m = sign * (end - (lo if sign > 0 else hi))  # the wall seen before the end
+        if inside_m < 2 * cfg.bin_m or seen_m < cfg.side_strip_m:
+            continue  # the wall runs out of the image there, or is hardly seen
+        if any(min(abs(d.jambs_t[0] - end), abs(d.jambs_t[1] - end)) < reach for d in found):
+            continue
+        fi = view.front_idx(s)
+        ahead = sign * (view.t[fi] - end)
+        if np.count_nonzero((ahead > -reach) & (ahead < reach) & (view.d[fi] > -reach)) < 5:
+            continue
+        near = sign * (t_on - end) > -0.1
+        edge = jamb_edge(t_on[near], rows_on[near], sign > 0, _jamb_rule(cfg))
+        if edge is None:
+            continue
+        e = edge[0]
+        front = _leaf_samples(view, s, fi, ahead + sign * (end - e), e, cfg)
+        if front is None:
+            continue
+        t0, t1 = min(e, e + sign * cfg.max_width_m), max(e, e + sign * cfg.max_width_m)
+        leaf = find_leaf(
+            s.x[front], s.z[front], view.d[front], wall, t0, t1, cfg.min_leaf_m, cfg.hinge_reach_m
+        )
+        if leaf is None or not cfg.closed_angle_deg < leaf.angle_deg < cfg.open_angle_deg:
+            continue
+        if abs(leaf.hinge_t - e) > cfg.hinge_reach_m or leaf.touch_m > 2 * cfg.hinge_reach_m:
+            continue  # hinged at the jamb, and seen reaching it
+        wall_seen_m = sign * (end - wall.t_range[0 if sign > 0 else 1])
+        if not cfg.min_width_m <= leaf.seen_m <= min(cfg.max_leaf_m, wall_seen_m):
+            # A leaf is no narrower than the narrowest door, no wider than the widest leaf,
+            # and shorter than the wall seen (where a leaf meets its wall at the hinge, either
+            # line could be taken for the wall: the longer one is).
+            continue
+        width = min(leaf.seen_m, cfg.max_width_m)
+        door = _measure(view, s, (e, e + width) if sign > 0 else (e - width, e), cfg)
+        if door is not None and door.state == "ajar":
+            door.jamb_spread_m, door.far_jamb_seen = edge[1], False
             out.append(door)
     return out
 
@@ -435,11 +407,11 @@ def _measure(
     if not seen:
         # Not seen through: only an ajar leaf hinged right at a jamb, hiding the opening,
         # makes it a doorway.
-        if leaf is None or leaf[0] >= cfg.open_angle_deg:
+        if leaf is None or leaf.angle_deg >= cfg.open_angle_deg:
             return None
-        if min(abs(leaf[1] - a), abs(leaf[1] - b)) > cfg.hinge_reach_m:
+        if min(abs(leaf.hinge_t - a), abs(leaf.hinge_t - b)) > cfg.hinge_reach_m:
             return None
-        if leaf[2] > 2 * cfg.hinge_reach_m:  # the leaf must be seen reaching its hinge
+        if leaf.touch_m > 2 * cfg.hinge_reach_m:  # the leaf must be seen reaching its hinge
             return None
     head, top_seen = _head(s, t, view.near, a, b)
     if head is not None and head < cfg.min_height_m:
@@ -447,7 +419,7 @@ def _measure(
     c0, c1 = _largest_gap(t[inside], a, b)
     angle: float | None = None
     if leaf is not None:
-        angle, hinge_t, _ = leaf
+        angle, hinge_t = leaf.angle_deg, leaf.hinge_t
         # The leaf can hide the wall beyond its hinge: then the frame ends at the hinge (a
         # leaf swung toward the camera hides the wall next to it too, so its hinge may lie a
         # little outside the jambs seen).

@@ -3,10 +3,28 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from .walls import Wall, band_threshold_m, find_walls
+
+
+@dataclass(frozen=True)
+class Leaf:
+    """A leaf's line where it meets the wall.
+
+    Attributes:
+        angle_deg: its angle to the wall, degrees.
+        hinge_t: where its line meets the wall line, metres along the wall.
+        touch_m: how near its seen samples come to that hinge point, metres.
+        seen_m: how far from the hinge point its seen samples reach along its line, metres.
+    """
+
+    angle_deg: float
+    hinge_t: float
+    touch_m: float
+    seen_m: float
 
 
 def find_leaf(
@@ -18,7 +36,7 @@ def find_leaf(
     b: float,
     min_leaf_m: float,
     hinge_reach_m: float,
-) -> tuple[float, float, float] | None:
+) -> Leaf | None:
     """A leaf in the opening: a straight vertical panel in front of or behind the wall whose
     line meets the wall near a jamb or inside the opening (its hinge end may be unseen: a
     leaf seen edge-on gives no depth). `x`, `z`, `d`: the samples in the opening; `a`, `b`:
@@ -26,10 +44,9 @@ def find_leaf(
     leaf's line meets the wall within this of the opening, metres.
 
     Returns:
-        (angle to the wall in degrees, t where its line meets the wall, how near its seen
-        samples come to that hinge point in metres) or None.
+        The leaf of the most samples, or None.
     """
-    best: tuple[float, float, float] | None = None
+    best: Leaf | None = None
     best_n = 0
     for side in (d < 0, d > 0):
         px, pz = x[side], z[side]
@@ -53,10 +70,11 @@ def find_leaf(
         on = np.abs(line.behind_xz(px, pz)) <= band_threshold_m(np.sqrt(px * px + pz * pz))
         if on.any():
             dx, dz = px[on] - hx, pz[on] - hz
-            touch = float(np.min(np.sqrt(dx * dx + dz * dz)))
+            dist = np.sqrt(dx * dx + dz * dz)
+            touch, seen = float(np.min(dist)), float(np.max(dist))
         else:
-            touch = math.inf
-        best = (math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch)
+            touch, seen = math.inf, 0.0
+        best = Leaf(math.degrees(math.acos(min(1.0, cosang))), hinge_t, touch, seen)
         best_n = line.n_inliers
     return best
 

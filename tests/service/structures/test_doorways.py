@@ -126,13 +126,12 @@ def test_no_doorway_is_invented_where_there_is_none(scene: str, params: dict) ->
 DISTANCES = (5.5, 5.0, 4.5, 4.0, 3.5, 3.0, 2.5, 2.0, 1.5, 1.0, 0.8)
 
 
-def _bench_door(  # type: ignore[no-untyped-def]
+def _bench_frame(  # type: ignore[no-untyped-def]
     seed: int, width: float, angle: float, lateral: float, heading: float, distance: float
 ):
-    """A `bench structures` door frame, and the one door found within 0.3 m of the truth
-    (its DoorInfo)."""
+    """A `bench structures` door frame (prepared) and its truth."""
     pose = (1.0 + 5.5 - distance, lateral, math.radians(heading))
-    prepared, res = render(
+    return render(
         "door",
         opening_width_m=width,
         open_angle_deg=angle,
@@ -140,6 +139,14 @@ def _bench_door(  # type: ignore[no-untyped-def]
         pose=pose,
         seeds=(seed, seed, DISTANCES.index(distance)),
     )
+
+
+def _bench_door(  # type: ignore[no-untyped-def]
+    seed: int, width: float, angle: float, lateral: float, heading: float, distance: float
+):
+    """A `bench structures` door frame's one door found within 0.3 m of the truth (its
+    DoorInfo), and the truth."""
+    prepared, res = _bench_frame(seed, width, angle, lateral, heading, distance)
     doors = _doors(prepared)
     near = [
         d
@@ -191,3 +198,35 @@ def test_the_gap_between_people_before_a_wall_is_no_doorway() -> None:
     prepared, _ = render("people", pose=(0.0, 0.0, 0.0), seeds=(1, 881, 0))
     lateral = [d.base_position_m[1] for d in _doors(prepared) if d.base_position_m is not None]
     assert not any(-1.2 < y < -0.4 for y in lateral), lateral
+
+
+@pytest.mark.parametrize(
+    ("seed", "width", "angle", "distance"),
+    [(114, 0.8, 60.0, 1.0), (118, 0.9, 40.0, 1.5), (122, 1.0, 25.0, 1.5)],
+)
+def test_an_ajar_door_whose_far_jamb_is_out_of_the_image_is_found_by_its_leaf(
+    seed: int, width: float, angle: float, distance: float
+) -> None:
+    """Seen from 0.4 m aside near the door, the far jamb is out of the image, and the leaf,
+    swung toward the camera from the hinge jamb, hides the opening: there is no gap between
+    two jambs. The wall ends in view at a straight jamb with the leaf hinged there; a leaf
+    fills its frame, so the door is at least as wide as the leaf is seen, and the passage
+    beside it is a lower bound (never more than the truth)."""
+    info, res = _bench_door(seed, width, angle, 0.4, 0.0, distance)
+    truth = res.object("door")
+    assert truth is not None
+    assert info.state == "ajar" and not info.passable and info.reason == "too_narrow"
+    assert info.opening_width_m <= truth.affordance["passage_width_m"] + 0.02
+
+
+def test_a_leaf_and_its_wall_meeting_at_the_hinge_give_one_door() -> None:
+    """Where a leaf meets its wall at the hinge, either line can be taken for the wall: the
+    leaf's line, ending at the hinge, with the wall for its 'leaf', makes a second doorway
+    there. The doorway seen between two jambs has the right wall, and no second one shares
+    its jamb (the bench's 0.9 m door ajar 40°, from 0.3 m aside turned 15°, at 3 m)."""
+    prepared, res = _bench_frame(120, 0.9, 40.0, 0.3, -15.0, 3.0)
+    doors = _doors(prepared)
+    assert len(doors) == 1, doors
+    assert doors[0].door is not None and doors[0].door.state == "ajar"
+    assert doors[0].base_position_m is not None
+    assert np.linalg.norm(np.asarray(doors[0].base_position_m[:2]) - base_xy_of(res, "door")) < 0.1
