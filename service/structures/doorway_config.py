@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .jambs import JambRule
+
 
 class DoorwayConfig(BaseModel):
     """How doorways are found and measured."""
@@ -103,3 +105,13 @@ class DoorwayConfig(BaseModel):
         description="An ajar leaf's passage is measured from its angle when the leaf is seen "
         "along at least this share of the opening it takes (its free end may be unseen).",
     )
+
+    @property
+    def jamb_rule(self) -> JambRule:
+        """The jamb fields, as `jambs.jamb_edge` takes them."""
+        return JambRule(
+            self.min_jamb_rows,
+            self.max_jamb_spread_m,
+            self.max_jamb_scatter_m,
+            self.max_jamb_bend_m,
+        )

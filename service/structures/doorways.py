@@ -11,7 +11,7 @@ import numpy as np
 from .cloud import LevelCloud
 from .doorframes import bin_index, closed_frames, find_ridges, protrusion_profile
 from .doorway_config import DoorwayConfig
-from .jambs import JambRule, jamb_edge, jamb_edges
+from .jambs import jamb_edge, jamb_edges
 from .leaves import find_leaf, passage_beside_leaf
 from .order import median, percentile
 from .stages import NO_CLOCK, StageClock
@@ -243,12 +243,6 @@ def _leaf_samples(
     return front if peak >= max(15, 0.3 * front.size) else None
 
 
-def _jamb_rule(cfg: DoorwayConfig) -> JambRule:
-    return JambRule(
-        cfg.min_jamb_rows, cfg.max_jamb_spread_m, cfg.max_jamb_scatter_m, cfg.max_jamb_bend_m
-    )
-
-
 @dataclass
 class _WallView:
     """One wall's coordinates of the frame's samples, and what every opening in it uses."""
@@ -306,7 +300,7 @@ def _openings_in(
     for gap in _gaps(t_on, t0 - cfg.max_width_m, t1 + cfg.max_width_m, cfg.bin_m):
         if not cfg.min_width_m - 2 * cfg.bin_m <= gap[1] - gap[0] <= cfg.max_width_m:
             continue
-        edges = jamb_edges(t_on, rows_on, gap, 0.1, _jamb_rule(cfg))
+        edges = jamb_edges(t_on, rows_on, gap, 0.1, cfg.jamb_rule)
         if edges is None:
             continue
         jambs, spread = (edges[0], edges[1]), edges[2]
@@ -351,7 +345,7 @@ def _hinged_at_ends(
         if np.count_nonzero((ahead > -reach) & (ahead < reach) & (view.d[fi] > -reach)) < 5:
             continue
         near = sign * (t_on - end) > -0.1
-        edge = jamb_edge(t_on[near], rows_on[near], sign > 0, _jamb_rule(cfg))
+        edge = jamb_edge(t_on[near], rows_on[near], sign > 0, cfg.jamb_rule)
         if edge is None:
             continue
         e = edge[0]
